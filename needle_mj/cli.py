@@ -1,0 +1,181 @@
+"""`needle-mj` command line (typer + rich).
+
+Every command validates its input and fails with one line on stderr and a non-zero exit;
+nothing half-written is left where a good output was.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Callable
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+app = typer.Typer(
+    name="needle-mj",
+    help="MuJoCo testbed for steering long, torsionally compliant bevel-tip needles.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+console = Console()
+err_console = Console(stderr=True)
+
+
+class UserError(Exception):
+    """A problem with the user's input; reported as one line."""
+
+
+def fail(message: str, code: int = 2) -> None:
+    err_console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    raise typer.Exit(code)
+
+
+def guarded(fn: Callable) -> Callable:
+    """Turn expected failures into one clear line and exit code 2."""
+    from pydantic import ValidationError
+
+    from needle_mj.config import ConfigError
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except typer.Exit:
+            raise
+        except (UserError, ConfigError, ValueError, FileNotFoundError, PermissionError, IsADirectoryError) as err:
+            msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+            if isinstance(err, ValidationError):
+                from needle_mj.config import _one_line
+
+                msg = _one_line(err, "parameter")
+            fail(msg)
+
+    return wrapper
+
+
+def _finite_positive(name: str, value: float) -> float:
+    if not math.isfinite(value) or value <= 0:
+        raise UserError(f"{name} must be a positive finite number, got {value}")
+    return value
+
+
+# ---------------------------------------------------------------------------- tissues
+@app.command()
+@guarded
+def tissues(
+    preset: Annotated[list[Path] | None, typer.Argument(help="Extra user preset files to validate and list.")] = None,
+) -> None:
+    """List the tissue presets and their key parameters."""
+    from needle_mj.config import load_tissue, preset_names
+
+    rows = [load_tissue(n) for n in preset_names()] + [load_tissue(p) for p in preset or []]
+    table = Table(title="needle-mj tissue presets (SI units)")
+    for col in ("name", "κ mean ± sd (1/m)", "radius (mm)", "Coulomb (N·m/m)", "viscous (N·m·s/m)", "stick–slip", "sensor", "extras"):
+        table.add_column(col)
+    for t in rows:
+        c, f = t.curvature, t.friction
+        extras = []
+        if t.route is not None:
+            extras.append(f"route {len(t.route)} seg")
+        if t.obstacles is not None:
+            extras.append(f"{t.obstacles.count} obstacles")
+        if t.registration is not None:
+            extras.append(f"registration {t.registration.fiducial_noise_m * 1e3:.1f} mm")
+        sensor = ", ".join(f"{k}={v}" for k, v in t.sensor.items()) or "defaults"
+        table.add_row(
+            t.name,
+            f"{c.mean_per_m:.2f} ± {c.spread_per_m:.2f}",
+            f"{1e3 / c.mean_per_m:.0f}",
+            f"{f.coulomb_nm_per_m:.2e} (×LN σ {f.coulomb_spread:.2f}, depth {f.depth_variation:.2f})",
+            f"{f.viscous_nms_per_m:.1e}",
+            f"{f.stick_slip_ratio:.2f}",
+            sensor,
+            "; ".join(extras) or "–",
+        )
+    console.print(table)
+    for t in rows:
+        console.print(f"[bold]{t.name}[/]: {t.description}", highlight=False)
+
+
+# ---------------------------------------------------------------------------- demo
+@app.command()
+@guarded
+def demo(
+    tissue: Annotated[str, typer.Option(help="Preset name or path to a preset .toml.")] = "gelatin",
+    seed: Annotated[int, typer.Option(min=0, help="Root seed.")] = 0,
+    insertions: Annotated[int, typer.Option(min=1, help="Insertions for the lag statistics.")] = 5,
+    depth_mm: Annotated[float, typer.Option(help="Insertion depth (mm).")] = 60.0,
+    links: Annotated[int | None, typer.Option(help="Number of links N (default: the model default).")] = None,
+    out: Annotated[Path, typer.Option(help="Output directory for the rerun recording.")] = Path("needle-mj-demo"),
+) -> None:
+    """Steering-like open-loop insertions: print the roll lag |θ−α| and write a .rrd."""
+    import numpy as np
+
+    from needle_mj.config import NeedleParams, validated
+    from needle_mj.demo import lag_statistics, record_demo
+    from needle_mj.simulator import Simulator
+
+    depth_m = _finite_positive("--depth-mm", depth_mm) / 1e3
+    if depth_m > 0.2:
+        raise UserError(f"--depth-mm must be at most 200 mm, got {depth_mm}")
+    needle = validated(NeedleParams, "needle", **({} if links is None else {"n_links": links}))
+    sim = Simulator(tissue, needle=needle)
+    t0 = time.perf_counter()
+    stats = lag_statistics(sim, [seed + i for i in range(insertions)], depth_m)
+    wall = time.perf_counter() - t0
+    sim_s = stats.n_samples * 0.025
+    table = Table(title=f"roll lag |θ − α| in {sim.preset.name}: {insertions} steering-like insertions to {depth_mm:g} mm")
+    for col in ("mean (deg)", "p95 (deg)", "max (deg)", "reversals / insertion", "real-time factor"):
+        table.add_column(col, justify="right")
+    table.add_row(
+        f"{np.degrees(stats.mean_rad):.1f}", f"{np.degrees(stats.p95_rad):.1f}", f"{np.degrees(stats.max_rad):.1f}",
+        f"{stats.reversals_per_insertion:.1f}", f"{sim_s / wall:.0f}×",
+    )
+    console.print(table)
+    rrd = out / f"demo_{sim.preset.name}_seed{seed}.rrd"
+    record_demo(sim, seed, rrd, depth_m)
+    warnings = sim.mujoco_warnings()
+    console.print(f"MuJoCo warnings: {warnings or 'none'}")
+    console.print(f"rerun recording: {rrd}  (open with: needle-mj view {rrd})", highlight=False)
+
+
+# ---------------------------------------------------------------------------- view
+@app.command()
+@guarded
+def view(rrd: Annotated[Path, typer.Argument(help="A .rrd recording.")]) -> None:
+    """Open a recording in the rerun viewer (or say how, where no viewer can be shown)."""
+    import os
+
+    if not rrd.is_file():
+        raise UserError(f"recording not found: {rrd}")
+    with rrd.open("rb") as fh:
+        if fh.read(4) not in (b"RRF2", b"RRF3", b"RRIS"):
+            raise UserError(f"not a rerun recording (.rrd): {rrd}")
+    exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    has_display = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or sys.platform in ("darwin", "win32")
+    if not has_display or not Path(exe).exists():
+        console.print(
+            f"No display here. Copy {rrd} to a machine with rerun-sdk 0.41 and run:  rerun {rrd.name}\n"
+            f"or serve it to a browser from here:  rerun --web-viewer {rrd}",
+            highlight=False,
+        )
+        return
+    subprocess.Popen([exe, str(rrd)])
+    console.print(f"opened {rrd} in the rerun viewer")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

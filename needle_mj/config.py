@@ -1,0 +1,323 @@
+"""Validated, frozen configuration: needle, setup (bronchoscope channel), numerics, sensors
+and tissue presets.
+
+Every model is a frozen pydantic model: it is built once, validated on construction and
+never mutated. Factories (`default_route()`, `load_tissue()`) return fresh values, so there
+is no shared default to mutate. All quantities are SI with the unit in the field name.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from needle_mj import constants as C
+
+PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+Fraction = Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)]
+
+TISSUE_SCHEMA = "needle-mj/tissue/1"
+
+
+class ConfigError(ValueError):
+    """A configuration value or file that cannot be used. Its message is one line."""
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+# --------------------------------------------------------------------------------------
+# Needle
+# --------------------------------------------------------------------------------------
+
+
+class NeedleParams(_Frozen):
+    """A nitinol tube needle. Defaults: the paper's needle (see `needle_mj.constants`)."""
+
+    outer_diameter_m: PositiveFloat = C.NEEDLE_OUTER_DIAMETER_M
+    inner_diameter_m: NonNegFloat = C.NEEDLE_INNER_DIAMETER_M
+    length_m: PositiveFloat = C.NEEDLE_LENGTH_M
+    shear_modulus_pa: PositiveFloat = C.NITINOL_SHEAR_MODULUS_PA
+    density_kg_per_m3: PositiveFloat = C.NITINOL_DENSITY_KG_PER_M3
+    n_links: Annotated[int, Field(ge=2, le=512)] = C.DEFAULT_N_LINKS
+
+    @model_validator(mode="after")
+    def _tube(self) -> "NeedleParams":
+        if self.inner_diameter_m >= self.outer_diameter_m:
+            raise ValueError(
+                f"inner_diameter_m ({self.inner_diameter_m}) must be smaller than "
+                f"outer_diameter_m ({self.outer_diameter_m})"
+            )
+        return self
+
+    @property
+    def polar_moment_m4(self) -> float:
+        """J = π(OD⁴ − ID⁴)/32."""
+        return math.pi * (self.outer_diameter_m**4 - self.inner_diameter_m**4) / 32.0
+
+    @property
+    def torsional_rigidity_nm2(self) -> float:
+        """GJ in N·m² (N·m per rad per m)."""
+        return self.shear_modulus_pa * self.polar_moment_m4
+
+    @property
+    def link_length_m(self) -> float:
+        return self.length_m / self.n_links
+
+
+# --------------------------------------------------------------------------------------
+# Setup: the bronchoscope working channel the shaft runs through.
+# --------------------------------------------------------------------------------------
+
+
+class ChannelSegment(_Frozen):
+    """One constant-curvature piece of the channel centreline, proximal to distal.
+
+    `plane_angle_rad` is the bending direction in the local (parallel-transport) frame at
+    the segment start, measured from +x toward +y; the centreline curves toward
+    (cos φ, sin φ, 0).
+    """
+
+    length_m: PositiveFloat
+    curvature_per_m: NonNegFloat = 0.0
+    plane_angle_rad: FiniteFloat = 0.0
+
+
+def default_route() -> tuple[ChannelSegment, ...]:
+    """A bronchoscope deployed to a peripheral airway: straight proximal run through the
+    scope's insertion tube and then two bends of 250 mm and 125 mm radius (a representative
+    lobar/segmental route; a modelling choice, see models/README.md). Total 1.0 m."""
+    return (
+        ChannelSegment(length_m=0.55),
+        ChannelSegment(length_m=0.15, curvature_per_m=4.0, plane_angle_rad=0.0),
+        ChannelSegment(length_m=0.10),
+        ChannelSegment(length_m=0.10, curvature_per_m=8.0, plane_angle_rad=math.pi / 2),
+        ChannelSegment(length_m=0.10),
+    )
+
+
+class SetupParams(_Frozen):
+    """The deployment setup: channel route and the channel's torsional friction.
+
+    Channel Coulomb torque per unit length is m = coulomb_nm_per_m + coulomb_curvature_nm·|κ|:
+    a base term from the shaft's weight and preload on the wall, plus a capstan-like term
+    (normal force ∝ tension × curvature). Calibrated, not measured: see models/README.md.
+    """
+
+    route: tuple[ChannelSegment, ...] = Field(default_factory=default_route)
+    coulomb_nm_per_m: NonNegFloat = 2.4e-3
+    coulomb_curvature_nm: NonNegFloat = 7.5e-4
+    viscous_nms_per_m: NonNegFloat = 2.0e-5
+
+    @model_validator(mode="after")
+    def _route(self) -> "SetupParams":
+        if len(self.route) == 0:
+            raise ValueError("route must have at least one channel segment")
+        return self
+
+    @property
+    def channel_length_m(self) -> float:
+        return float(sum(seg.length_m for seg in self.route))
+
+
+# --------------------------------------------------------------------------------------
+# Numerics
+# --------------------------------------------------------------------------------------
+
+
+class NumericsParams(_Frozen):
+    """MuJoCo settings for the torsion chain. Defaults justified in models/README.md."""
+
+    timestep_s: PositiveFloat = C.DEFAULT_TIMESTEP_S
+    twist_damping_time_s: NonNegFloat = C.TWIST_DAMPING_TIME_S
+    armature_kg_m2_per_m: PositiveFloat = C.ARMATURE_KG_M2_PER_M
+    friction_solref: tuple[PositiveFloat, PositiveFloat] = C.FRICTION_SOLREF
+    friction_solimp: tuple[float, float, float, float, float] = C.FRICTION_SOLIMP
+
+    @model_validator(mode="after")
+    def _substeps(self) -> "NumericsParams":
+        n = C.CONTROL_PERIOD_S / self.timestep_s
+        if abs(n - round(n)) > 1e-6 * n or round(n) < 1:
+            raise ValueError(
+                f"timestep_s ({self.timestep_s}) must divide the control period "
+                f"({C.CONTROL_PERIOD_S} s) into a whole number of substeps"
+            )
+        return self
+
+    @property
+    def substeps(self) -> int:
+        return int(round(C.CONTROL_PERIOD_S / self.timestep_s))
+
+    @property
+    def exact_timestep_s(self) -> float:
+        """The timestep MuJoCo uses: the control period over a whole number of substeps."""
+        return C.CONTROL_PERIOD_S / self.substeps
+
+
+# --------------------------------------------------------------------------------------
+# Sensors
+# --------------------------------------------------------------------------------------
+
+
+class SensorParams(_Frozen):
+    """EM tracker (NDI Aurora class) and encoders. RMS values are 3-D (position) and total
+    angle (orientation); the per-axis standard deviations follow from them."""
+
+    rate_hz: PositiveFloat = C.CONTROL_RATE_HZ
+    position_rms_5dof_m: NonNegFloat = C.AURORA_5DOF_POSITION_RMS_M
+    angle_rms_5dof_rad: NonNegFloat = C.AURORA_5DOF_ANGLE_RMS_RAD
+    position_rms_6dof_m: NonNegFloat = C.AURORA_6DOF_POSITION_RMS_M
+    angle_rms_6dof_rad: NonNegFloat = C.AURORA_6DOF_ANGLE_RMS_RAD
+    bias_m: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = (0.0, 0.0, 0.0)
+    """Constant position bias added to every reading (tracker-frame offset)."""
+    bias_spread_m: NonNegFloat = 0.0
+    """Std of a further per-insertion random bias (per axis)."""
+    distortion_per_m: NonNegFloat = 0.0
+    """Std of the entries of a per-insertion linear field-distortion matrix D: p̂ = (I + D)p."""
+    latency_steps: Annotated[int, Field(ge=0, le=400)] = 0
+    dropout_probability: Fraction = 0.0
+
+    @model_validator(mode="after")
+    def _rate(self) -> "SensorParams":
+        if abs(self.rate_hz - C.CONTROL_RATE_HZ) > 1e-9:
+            raise ValueError(
+                f"rate_hz ({self.rate_hz}) must equal the control rate ({C.CONTROL_RATE_HZ} Hz): "
+                "the tracker is sampled once per control period"
+            )
+        return self
+
+
+# --------------------------------------------------------------------------------------
+# Tissue presets
+# --------------------------------------------------------------------------------------
+
+
+class TissueCurvature(_Frozen):
+    mean_per_m: PositiveFloat
+    """Mean bevel-tip path curvature κ (1/m)."""
+    spread_per_m: NonNegFloat = 0.0
+    """Std of κ between insertions."""
+    depth_variation: NonNegFloat = 0.0
+    """Relative std of κ along depth within one insertion."""
+    correlation_length_m: PositiveFloat = 0.02
+
+
+class TissueFriction(_Frozen):
+    coulomb_nm_per_m: NonNegFloat
+    """Coulomb torsional friction per unit inserted length (N·m/m)."""
+    coulomb_spread: NonNegFloat = 0.0
+    """Log-normal sigma of the per-insertion scale of the Coulomb friction."""
+    depth_variation: NonNegFloat = 0.0
+    """Relative std of the Coulomb friction along depth."""
+    correlation_length_m: PositiveFloat = 0.01
+    viscous_nms_per_m: NonNegFloat = 0.0
+    """Viscous torsional friction per unit length (N·m·s/rad per m)."""
+    stick_slip_ratio: Annotated[float, Field(ge=1.0, allow_inf_nan=False)] = 1.0
+    """Static over kinetic friction; 1 disables stick–slip."""
+    stick_velocity_rad_per_s: PositiveFloat = 0.05
+    """Below this link roll rate a link counts as sticking."""
+
+
+class ObstacleParams(_Frozen):
+    """Airways and vessels placed from a seeded generator (used by the lung scenario)."""
+
+    count: Annotated[int, Field(ge=0, le=200)] = 0
+    radius_range_m: tuple[PositiveFloat, PositiveFloat] = (0.001, 0.004)
+    length_m: PositiveFloat = 0.08
+
+
+class RegistrationParams(_Frozen):
+    """CT-to-tracker point-based registration from noisy fiducials (lung scenario)."""
+
+    n_fiducials: Annotated[int, Field(ge=3, le=64)] = 4
+    fiducial_noise_m: NonNegFloat = 0.0
+    fiducial_spread_m: PositiveFloat = 0.05
+
+
+class TissuePreset(_Frozen):
+    schema_: str = Field(alias="schema", default=TISSUE_SCHEMA)
+    name: Annotated[str, Field(min_length=1)]
+    description: str = ""
+    sources: tuple[str, ...] = ()
+    curvature: TissueCurvature
+    friction: TissueFriction
+    sensor: dict[str, Any] = Field(default_factory=dict)
+    """Overrides of `SensorParams` fields: the sensing conditions of this tissue's setup."""
+    route: tuple[ChannelSegment, ...] | None = None
+    """Optional deployment route through the channel for this scenario."""
+    obstacles: ObstacleParams | None = None
+    registration: RegistrationParams | None = None
+
+    model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True)
+
+    @model_validator(mode="after")
+    def _check(self) -> "TissuePreset":
+        if self.schema_ != TISSUE_SCHEMA:
+            raise ValueError(f"schema must be {TISSUE_SCHEMA!r}, got {self.schema_!r}")
+        SensorParams(**self.sensor)  # validate the overrides now, not at first use
+        return self
+
+    def sensor_params(self) -> SensorParams:
+        return SensorParams(**self.sensor)
+
+    def setup_params(self) -> SetupParams:
+        return SetupParams(route=self.route) if self.route is not None else SetupParams()
+
+
+def _one_line(err: ValidationError, what: str) -> str:
+    first = err.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"]) or "value"
+    msg = first["msg"].removeprefix("Value error, ")
+    more = f" (+{err.error_count() - 1} more)" if err.error_count() > 1 else ""
+    return f"invalid {what}: {loc}: {msg}{more}"
+
+
+def validated(cls: type[BaseModel], what: str, /, **values: Any) -> Any:
+    """Build `cls(**values)`, turning a pydantic error into a one-line `ConfigError`."""
+    try:
+        return cls(**values)
+    except ValidationError as err:
+        raise ConfigError(_one_line(err, what)) from None
+
+
+def preset_names() -> list[str]:
+    """Names of the shipped tissue presets."""
+    files = resources.files("needle_mj.presets")
+    return sorted(p.name.removesuffix(".toml") for p in files.iterdir() if p.name.endswith(".toml"))
+
+
+def load_tissue(name_or_path: str | Path) -> TissuePreset:
+    """Load a shipped preset by name ("gelatin", "brain", "lung") or a user preset file
+    (a `.toml` with the same schema). Raises `ConfigError` with one line on any problem."""
+    text: str
+    origin: str
+    p = Path(name_or_path)
+    if str(name_or_path) in preset_names():
+        text = resources.files("needle_mj.presets").joinpath(f"{name_or_path}.toml").read_text()
+        origin = f"preset {name_or_path!r}"
+    elif p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise ConfigError(f"tissue preset file not found: {p}")
+        text = p.read_text()
+        origin = f"tissue preset {p}"
+    else:
+        raise ConfigError(
+            f"unknown tissue {str(name_or_path)!r}: choose one of {', '.join(preset_names())} "
+            "or give a path to a .toml preset"
+        )
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"malformed {origin}: {err}") from None
+    try:
+        return TissuePreset.model_validate(raw)
+    except ValidationError as err:
+        raise ConfigError(_one_line(err, origin)) from None

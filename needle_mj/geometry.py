@@ -1,0 +1,248 @@
+"""Rotations, the swing–twist roll of DESIGN.md, and the exact SE(3) step of the bevel-tip
+unicycle (Webster et al. 2006).
+
+Conventions: rotation matrices act on column vectors and map tip-frame coordinates to the
+insertion (world) frame. Quaternions are MuJoCo's (w, x, y, z). All functions accept a
+leading batch dimension where noted.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+E_Z = np.array([0.0, 0.0, 1.0])
+
+
+def hat(w: np.ndarray) -> np.ndarray:
+    """Skew matrix [w]× of a 3-vector (or a batch (..., 3) → (..., 3, 3))."""
+    w = np.asarray(w, dtype=float)
+    z = np.zeros(w.shape[:-1])
+    return np.stack(
+        [
+            np.stack([z, -w[..., 2], w[..., 1]], -1),
+            np.stack([w[..., 2], z, -w[..., 0]], -1),
+            np.stack([-w[..., 1], w[..., 0], z], -1),
+        ],
+        -2,
+    )
+
+
+def rot_z(theta: np.ndarray | float) -> np.ndarray:
+    """Rz(θ), batched over θ."""
+    c, s = np.cos(theta), np.sin(theta)
+    z, o = np.zeros_like(c), np.ones_like(c)
+    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+
+
+def so3_exp(w: np.ndarray) -> np.ndarray:
+    """exp([w]×) by Rodrigues' formula, batched over (..., 3)."""
+    w = np.asarray(w, dtype=float)
+    th = np.linalg.norm(w, axis=-1)[..., None, None]
+    K = hat(w)
+    small = th < 1e-8
+    th_s = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th**2 / 6.0, np.sin(th_s) / th_s)
+    b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(th_s)) / th_s**2)
+    return np.eye(3) + a * K + b * (K @ K)
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Rotation vector of R (inverse of `so3_exp`), batched; valid away from angle π."""
+    R = np.asarray(R, dtype=float)
+    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    th = np.arccos(cos)
+    v = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    small = th < 1e-8
+    f = np.where(small, 0.5 + th**2 / 12.0, th / (2.0 * np.sin(np.where(small, 1.0, th))))
+    return f[..., None] * v
+
+
+def se3_exp(v: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """exp of the body twist (v, w) held for unit time: returns (R, p) with p = V·v.
+
+    Batched over (..., 3). The closed form avoids a generic matrix exponential.
+    """
+    v = np.asarray(v, dtype=float)
+    w = np.asarray(w, dtype=float)
+    th = np.linalg.norm(w, axis=-1)[..., None, None]
+    K = hat(w)
+    K2 = K @ K
+    small = th < 1e-6
+    th_s = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th**2 / 6.0, np.sin(th_s) / th_s)
+    b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(th_s)) / th_s**2)
+    c = np.where(small, 1.0 / 6.0 - th**2 / 120.0, (th_s - np.sin(th_s)) / th_s**3)
+    R = np.eye(3) + a * K + b * K2
+    V = np.eye(3) + b * K + c * K2
+    return R, (V @ v[..., None])[..., 0]
+
+
+def unicycle_step(
+    R: np.ndarray, p: np.ndarray, u1: np.ndarray | float, u2: np.ndarray | float,
+    kappa: np.ndarray | float, dt: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One exact step of the bevel-tip unicycle g_{k+1} = g_k·exp(ξ̂·dt).
+
+    Body twist ξ: v = (0, 0, u1), ω = (κ·u1, 0, u2). With u2 = 0 the tip moves on a circle of
+    radius 1/κ whose centre is at (0, −1/κ, 0) in the tip frame: it curves toward −y.
+
+    Shapes: R (..., 3, 3), p (..., 3); u1 [m/s], u2 [rad/s], κ [1/m] broadcast over the batch.
+    """
+    u1 = np.asarray(u1, dtype=float)
+    u2 = np.asarray(u2, dtype=float)
+    kappa = np.asarray(kappa, dtype=float)
+    z = np.zeros(np.broadcast(u1, u2, kappa).shape)
+    v = np.stack([z, z, z + u1 * dt], -1)
+    w = np.stack([z + kappa * u1 * dt, z, z + u2 * dt], -1)
+    dR, dp = se3_exp(v, w)
+    return R @ dR, p + (R @ dp[..., None])[..., 0]
+
+
+def unicycle_increment(u1: float, u2: float, kappa: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Scalar fast path of one unicycle step: the body-frame increment (dR, dp) such that
+    R_{k+1} = R_k·dR and p_{k+1} = p_k + R_k·dp. Same maths as `unicycle_step`, written out
+    for ω = (wx, 0, wz), v = (0, 0, vz)."""
+    wx, wz, vz = kappa * u1 * dt, u2 * dt, u1 * dt
+    th2 = wx * wx + wz * wz
+    if th2 < 1e-12:
+        a, b, c = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0, 1.0 / 6.0 - th2 / 120.0
+    else:
+        th = math.sqrt(th2)
+        sn, cs = math.sin(th), math.cos(th)
+        a, b, c = sn / th, (1.0 - cs) / th2, (th - sn) / (th2 * th)
+    # K = [[0,-wz,0],[wz,0,-wx],[0,wx,0]];  K² = [[-wz²,0,wx·wz],[0,-th²,0],[wx·wz,0,-wx²]]
+    dR = np.array(
+        [
+            [1.0 - b * wz * wz, -a * wz, b * wx * wz],
+            [a * wz, 1.0 - b * th2, -a * wx],
+            [b * wx * wz, a * wx, 1.0 - b * wx * wx],
+        ]
+    )
+    dp = np.array([vz * c * wx * wz, -vz * b * wx, vz * (1.0 - c * wx * wx)])
+    return dR, dp
+
+
+def twist_angle_fast(R: np.ndarray) -> float:
+    """Scalar `twist_angle`: θ = 2·atan2(q_z, q_w) of R's quaternion. For R = S(η)·Rz(θ)
+    the swing quaternion has no z part, so the product's z/w ratio is tan(θ/2)."""
+    w = math.sqrt(max(0.0, 1.0 + R[0, 0] + R[1, 1] + R[2, 2])) / 2.0
+    z_times_4w = R[1, 0] - R[0, 1]
+    return 2.0 * math.atan2(z_times_4w, 4.0 * w * w) if w > 1e-9 else twist_angle(R[None])[0]
+
+
+def rot_z_fast(theta: float) -> np.ndarray:
+    """Scalar Rz(θ)."""
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def so3_exp_fast(wx: float, wy: float, wz: float) -> np.ndarray:
+    """Scalar `so3_exp` for one rotation vector (Rodrigues, written out)."""
+    th2 = wx * wx + wy * wy + wz * wz
+    if th2 < 1e-16:
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    return np.array(
+        [
+            [1.0 - b * (wy * wy + wz * wz), b * wx * wy - a * wz, b * wx * wz + a * wy],
+            [b * wx * wy + a * wz, 1.0 - b * (wx * wx + wz * wz), b * wy * wz - a * wx],
+            [b * wx * wz - a * wy, b * wy * wz + a * wx, 1.0 - b * (wx * wx + wy * wy)],
+        ]
+    )
+
+
+def swing(eta: np.ndarray) -> np.ndarray:
+    """S(η): the minimal rotation taking e_z to the unit vector η (batched (..., 3))."""
+    eta = np.asarray(eta, dtype=float)
+    eta = eta / np.linalg.norm(eta, axis=-1, keepdims=True)
+    axis = np.cross(E_Z, eta)
+    s = np.linalg.norm(axis, axis=-1)
+    c = eta[..., 2]
+    ang = np.arctan2(s, c)
+    unit = axis / np.where(s > 1e-12, s, 1.0)[..., None]
+    return so3_exp(unit * ang[..., None])
+
+
+def heading(R: np.ndarray) -> np.ndarray:
+    """η = R·e_z, the sensor axis (batched)."""
+    return np.asarray(R)[..., :, 2]
+
+
+def twist_angle(R: np.ndarray) -> np.ndarray:
+    """θ of the swing–twist decomposition R = S(η)·Rz(θ), wrapped to (−π, π].
+
+    With S(η)ᵀR = Rz(θ): θ = atan2(M[1,0], M[0,0]) for M = S(η)ᵀR. Singular only at
+    η = −e_z (a needle pointing straight back), which never happens in an insertion.
+    """
+    R = np.asarray(R, dtype=float)
+    M = np.swapaxes(swing(heading(R)), -1, -2) @ R
+    return np.arctan2(M[..., 1, 0], M[..., 0, 0])
+
+
+def from_swing_twist(eta: np.ndarray, theta: np.ndarray | float) -> np.ndarray:
+    """R̃ = S(η)·Rz(θ): the full orientation rebuilt from a heading and a roll."""
+    return swing(eta) @ rot_z(theta)
+
+
+def wrap_angle(a: np.ndarray | float) -> np.ndarray:
+    """Wrap to (−π, π]."""
+    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2.0 * np.pi)
+
+
+def unwrap_next(prev: float, raw: float) -> float:
+    """The unwrapped angle nearest to `prev` that equals `raw` modulo 2π."""
+    d = raw - prev
+    return prev + (d - 2.0 * math.pi * math.floor((d + math.pi) / (2.0 * math.pi)))
+
+
+def angular_error(R_est: np.ndarray, R_true: np.ndarray) -> np.ndarray:
+    """Ω = arccos((tr(R̃ᵀR) − 1)/2) in rad, batched."""
+    M = np.swapaxes(np.asarray(R_est), -1, -2) @ np.asarray(R_true)
+    cos = (np.trace(M, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.arccos(np.clip(cos, -1.0, 1.0))
+
+
+def mat_to_quat(R: np.ndarray) -> np.ndarray:
+    """Rotation matrix → unit quaternion (w, x, y, z) with w ≥ 0, batched."""
+    R = np.asarray(R, dtype=float)
+    shape = R.shape[:-2]
+    R = R.reshape(-1, 3, 3)
+    q = np.empty((R.shape[0], 4))
+    tr = np.trace(R, axis1=1, axis2=2)
+    for k in range(R.shape[0]):  # Shepperd's method, branch per matrix
+        m = R[k]
+        t = tr[k]
+        if t > 0:
+            s = 2.0 * np.sqrt(t + 1.0)
+            q[k] = (0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s)
+        elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+            s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+            q[k] = ((m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s)
+        elif m[1, 1] > m[2, 2]:
+            s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+            q[k] = ((m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s)
+        else:
+            s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+            q[k] = ((m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s)
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return q.reshape(shape + (4,))
+
+
+def quat_to_mat(q: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) → rotation matrix, batched."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )

@@ -1,0 +1,1 @@
+"""Shipped tissue presets (TOML). User presets use the same schema; see README."""

@@ -1,0 +1,122 @@
+"""The torsion chain in MuJoCo: per-link friction in, roll angles out.
+
+`TorsionChain` owns one `MjModel`/`MjData` pair. Once per control period the caller sets
+each link's Coulomb friction (→ `dof_frictionloss`, N·m) and viscous friction
+(→ `dof_damping`, N·m·s/rad) from where the link currently is, then advances the chain
+with a roll-rate command to the drive. Windup, the dead band on reversal and stick–slip
+come out of MuJoCo's dry-friction constraints and the twist tendons; nothing imposes them.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from needle_mj import constants as C
+from needle_mj.config import NeedleParams, NumericsParams
+
+
+class TorsionChain:
+    """N roll DOFs coupled by twist tendons and driven at the base.
+
+    Attributes are addressed by MJCF name once, at construction.
+    """
+
+    def __init__(self, model: mujoco.MjModel, needle: NeedleParams, numerics: NumericsParams):
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self.needle = needle
+        self.numerics = numerics
+        n = needle.n_links
+        self.n_links = n
+        self.dof = np.array([model.joint(C.roll_joint(i)).dofadr[0] for i in range(1, n + 1)])
+        self.qadr = np.array([model.joint(C.roll_joint(i)).qposadr[0] for i in range(1, n + 1)])
+        # the roll DOFs are the model's only DOFs, in order: address them as one slice
+        assert np.array_equal(self.dof, np.arange(self.dof[0], self.dof[0] + n)), "roll DOFs not contiguous"
+        self._dofs = slice(int(self.dof[0]), int(self.dof[0]) + n)
+        self._frictionloss = model.dof_frictionloss[self._dofs]  # views into the model
+        self._damping = model.dof_damping[self._dofs]
+        act = model.actuator(C.ROLL_DRIVE_ACTUATOR)
+        self.act_id = int(act.id)
+        self.act_adr = int(model.actuator_actadr[act.id])
+        self._static_extra = np.zeros(n)
+        self._kinetic = np.zeros(n)
+        self._stick_velocity = np.inf
+
+    # ---------------------------------------------------------------- state
+    def reset(self) -> None:
+        mujoco.mj_resetData(self.model, self.data)
+        self._frictionloss[:] = 0.0
+        self._damping[:] = 0.0
+        self._static_extra[:] = 0.0
+        self._kinetic[:] = 0.0
+
+    @property
+    def alpha(self) -> float:
+        """Actuator roll α (rad): the drive's integrated roll command."""
+        return float(self.data.act[self.act_adr])
+
+    @property
+    def rolls(self) -> np.ndarray:
+        """Absolute link rolls q_i (rad), base to tip, shape (N,)."""
+        return self.data.qpos[self.qadr].copy()
+
+    @property
+    def tip_roll(self) -> float:
+        return float(self.data.qpos[self.qadr[-1]])
+
+    @property
+    def roll_rates(self) -> np.ndarray:
+        return self.data.qvel[self.dof].copy()
+
+    # ---------------------------------------------------------------- friction
+    def set_friction(
+        self,
+        coulomb_nm: np.ndarray,
+        viscous_nms: np.ndarray,
+        static_extra_nm: np.ndarray | None = None,
+        stick_velocity_rad_per_s: float = np.inf,
+    ) -> None:
+        """Per-link friction for the coming period.
+
+        coulomb_nm: kinetic Coulomb torque per link (N·m), shape (N,).
+        viscous_nms: viscous coefficient per link (N·m·s/rad), shape (N,).
+        static_extra_nm: extra breakaway torque of a sticking link (static − kinetic), or None.
+        """
+        self._kinetic[:] = coulomb_nm
+        self._damping[:] = viscous_nms
+        if static_extra_nm is None:
+            self._static_extra[:] = 0.0
+            self._frictionloss[:] = coulomb_nm
+        else:
+            self._static_extra[:] = static_extra_nm
+            self._stick_velocity = stick_velocity_rad_per_s
+
+    def apply_tip_torque(self, torque_nm: float) -> None:
+        """External torque on the tip link about its axis (N·m), held until changed."""
+        self.data.qfrc_applied[self.dof[-1]] = torque_nm
+
+    # ---------------------------------------------------------------- stepping
+    def advance(self, u_roll_rad_per_s: float, n_substeps: int) -> None:
+        """Advance `n_substeps` MuJoCo steps with the drive commanded at u_roll (rad/s)."""
+        self.data.ctrl[self.act_id] = u_roll_rad_per_s
+        if not self._static_extra.any():
+            mujoco.mj_step(self.model, self.data, nstep=n_substeps)
+            return
+        # stick–slip: a link that is (nearly) at rest resists with the static level
+        qvel = self.data.qvel[self._dofs]
+        for _ in range(n_substeps):
+            sticking = np.abs(qvel) < self._stick_velocity
+            self._frictionloss[:] = self._kinetic + sticking * self._static_extra
+            mujoco.mj_step(self.model, self.data)
+
+    def warnings(self) -> dict[str, int]:
+        """MuJoCo warnings raised so far, by name (empty when clean)."""
+        out = {}
+        for name, w in mujoco.mjtWarning.__members__.items():
+            if name == "mjNWARNING":
+                continue
+            count = int(self.data.warning[int(w)].number)
+            if count:
+                out[name] = count
+        return out

@@ -1,0 +1,158 @@
+"""Whole insertions through the public Simulator API."""
+
+import math
+
+import numpy as np
+import pytest
+
+from needle_mj import constants as C
+from needle_mj.config import ChannelSegment, NeedleParams, SetupParams
+from needle_mj.demo import run_open_loop, steering_profile
+from needle_mj.simulator import Simulator
+
+from .helpers import PRESETS, frictionless_setup, preset, scaled_friction, tortuous_route
+
+
+def steer(sim, seed, n, u_insert=C.INSERTION_SPEED_M_PER_S):
+    u = steering_profile(np.random.default_rng(seed), n)
+    obs = [sim.reset(seed)]
+    for k in range(n):
+        obs.append(sim.step(u_insert, u[k]))
+    return obs
+
+
+@pytest.mark.parametrize("n_links", [8, 16, 32])
+def test_frictionless_curved_channel_tip_tracks_alpha(n_links):
+    sim = Simulator(preset(coulomb=0.0), needle=NeedleParams(n_links=n_links), setup=frictionless_setup(tortuous_route()))
+    obs = steer(sim, 0, 400)
+    alpha = np.array([o.alpha for o in obs])
+    q_tip = np.array([o.tip_link_roll for o in obs])
+    assert np.ptp(alpha) > 2.0  # it really rolled back and forth
+    # exact up to the sub-period transient of a 2λ2 rate step (torsional modes settle in ~τ)
+    np.testing.assert_allclose(q_tip, alpha, atol=2e-3)
+    u = np.array([o.u_roll for o in obs])
+    settled = np.ones(len(obs), bool)
+    for k in np.flatnonzero(np.diff(u[1:]) != 0) + 2:  # index of the first period after a reversal
+        settled[k : k + 3] = False
+    settled[:3] = False
+    np.testing.assert_allclose(q_tip[settled], alpha[settled], atol=1e-5)
+
+
+def test_frictionless_roll_only_gives_theta_equal_alpha():
+    sim = Simulator(preset(coulomb=0.0), setup=frictionless_setup(tortuous_route()))
+    obs = steer(sim, 1, 200, u_insert=0.0)
+    np.testing.assert_allclose([o.roll for o in obs], [o.alpha for o in obs], atol=2e-3)
+
+
+@pytest.mark.parametrize("kappa", [3.0, 5.0, 8.0])
+def test_unrolled_tip_cuts_a_circular_arc_toward_minus_y(kappa):
+    sim = Simulator(preset(coulomb=0.01, kappa=kappa))  # friction present, but no roll command
+    sim.reset(0)
+    centre = np.array([0.0, -1.0 / kappa, 0.0])
+    for _ in range(480):
+        o = sim.step(C.INSERTION_SPEED_M_PER_S, 0.0)
+        assert o.tip_link_roll == 0.0
+        assert np.linalg.norm(o.tip_position - centre) == pytest.approx(1.0 / kappa, rel=1e-9)
+    assert o.tip_position[1] < -1e-3 and abs(o.tip_position[0]) < 1e-12
+    assert o.insert_len == pytest.approx(0.06)
+
+
+def test_lag_of_channel_friction_matches_partial_rod():
+    """Friction m on the distal part [a, L] of a straight rod only (straight channel, no
+    insertion): lag = m·(a(L−a) + (L−a)²/2)/GJ."""
+    needle = NeedleParams(n_links=32)
+    L_ch, m = 0.9, 3e-3
+    setup = SetupParams(route=(ChannelSegment(length_m=L_ch),), coulomb_nm_per_m=m, coulomb_curvature_nm=0.0, viscous_nms_per_m=0.0)
+    sim = Simulator(preset(coulomb=0.0), needle=needle, setup=setup)
+    sim.reset(0)
+    a = needle.length_m - L_ch
+    expected = m * (a * L_ch + L_ch**2 / 2) / needle.torsional_rigidity_nm2
+    for _ in range(int((2 * expected / (2 * math.pi) + 0.5) / C.CONTROL_PERIOD_S)):
+        o = sim.step(0.0, 2 * math.pi)
+    assert (o.alpha - o.roll) == pytest.approx(expected, rel=0.02)
+
+
+@pytest.mark.parametrize("tissue", PRESETS)
+def test_whole_insertion_has_no_mujoco_warning(tissue):
+    sim = Simulator(tissue)
+    obs = run_open_loop(sim, seed=3, depth_m=C.TARGET_DEPTH_RANGE_M[1])
+    assert sim.mujoco_warnings() == {}
+    assert obs[-1].insert_len == pytest.approx(0.075)
+    assert all(np.isfinite(o.roll) and np.all(np.isfinite(o.tip_position)) for o in obs)
+
+
+def _rollout_arrays(sim, seed):
+    obs = run_open_loop(sim, seed, depth_m=0.03)
+    return np.array(
+        [np.concatenate([[o.alpha, o.roll, o.insert_len], o.tip_position, o.tip_rotation.ravel(),
+                         o.sensor5.position, o.sensor5.axis, o.sensor6.position, o.sensor6.rotation.ravel()]) for o in obs]
+    )
+
+
+@pytest.mark.parametrize("tissue", PRESETS)
+def test_same_seed_gives_bit_identical_rollouts(tissue):
+    a = _rollout_arrays(Simulator(tissue), 7)
+    b = _rollout_arrays(Simulator(tissue), 7)
+    assert a.tobytes() == b.tobytes()
+    sim = Simulator(tissue)  # reusing one simulator across resets changes nothing either
+    _rollout_arrays(sim, 1)
+    assert _rollout_arrays(sim, 7).tobytes() == a.tobytes()
+    assert not np.array_equal(_rollout_arrays(sim, 8), a)
+
+
+def test_lag_grows_with_inserted_length():
+    sim = Simulator("gelatin")
+    sim.reset(0)
+    lags = {}
+    for k in range(int(0.06 / (C.INSERTION_SPEED_M_PER_S * C.CONTROL_PERIOD_S))):
+        o = sim.step(C.INSERTION_SPEED_M_PER_S, 2 * math.pi)
+        depth_mm = round(o.insert_len * 1e3, 6)
+        if depth_mm in (10.0, 35.0, 60.0):
+            lags[depth_mm] = o.alpha - o.roll
+    assert lags[10.0] < lags[35.0] < lags[60.0]
+    # the growth is the tissue torque m_t·d acting over the shaft: Δlag ≈ m_t·Δd·L/GJ
+    f = sim.preset.friction
+    needle = sim.needle
+    predicted = f.coulomb_nm_per_m * sim.tissue.coulomb_scale * 0.05 * needle.length_m / needle.torsional_rigidity_nm2
+    assert (lags[60.0] - lags[10.0]) == pytest.approx(predicted, rel=0.35)
+
+
+@pytest.mark.parametrize("tissue", PRESETS)
+def test_lag_grows_with_friction(tissue):
+    def mean_lag(t):
+        obs = run_open_loop(Simulator(t), seed=2, depth_m=0.05)
+        return np.mean([abs(o.roll - o.alpha) for o in obs])
+
+    base, more = mean_lag(tissue), mean_lag(scaled_friction(tissue, 3.0))
+    assert more > base * 1.005
+    setup = Simulator(tissue).setup
+    stiffer = setup.model_copy(update={"coulomb_nm_per_m": 1.5 * setup.coulomb_nm_per_m})
+    obs = run_open_loop(Simulator(tissue, setup=stiffer), seed=2, depth_m=0.05)
+    assert np.mean([abs(o.roll - o.alpha) for o in obs]) > base * 1.1
+
+
+def test_step_refuses_bad_commands():
+    sim = Simulator("gelatin")
+    with pytest.raises(RuntimeError):
+        sim.step(0.005, 1.0)
+    sim.reset(0)
+    for bad in [(math.nan, 0.0), (0.005, math.inf), (-0.001, 0.0)]:
+        with pytest.raises(ValueError):
+            sim.step(*bad)
+
+
+def test_link_poses_follow_channel_then_tissue():
+    sim = Simulator("gelatin")
+    obs = run_open_loop(sim, seed=0, depth_m=0.06)
+    pos, rot = sim.link_poses()
+    # the tip node is at the tip, nodes inside the tissue lie on the cut path
+    np.testing.assert_allclose(pos[-1], obs[-1].tip_position, atol=1e-9)
+    np.testing.assert_allclose(rot[-1], obs[-1].tip_rotation, atol=1e-9)
+    sig = sim.link_sigma()
+    assert np.all(pos[sig < 0, 2] < 1e-9)  # channel part lies behind the entry plane
+    spacing = np.linalg.norm(np.diff(pos, axis=0), axis=1)
+    assert np.all(spacing <= sim.needle.link_length_m + 1e-9)  # chords never exceed arc
+    assert np.all(spacing >= 0.97 * sim.needle.link_length_m)
+    sim.sync_mujoco()
+    tip_body = sim.model.body("link_16").id
+    np.testing.assert_allclose(sim.chain.data.xpos[tip_body], obs[-1].tip_position, atol=1e-9)
