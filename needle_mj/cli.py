@@ -173,6 +173,24 @@ def view(rrd: Annotated[Path, typer.Argument(help="A .rrd recording.")]) -> None
     console.print(f"opened {rrd} in the rerun viewer")
 
 
+# Commands that live beside their package register themselves on `app` through a
+# `register(app)` function in these modules.
+_COMMAND_MODULES: tuple[str, ...] = (
+    # "needle_mj.cli_generate",
+    # "estimation.cli",
+)
+
+
+def _register_commands() -> None:
+    import importlib
+
+    for name in _COMMAND_MODULES:
+        importlib.import_module(name).register(app)
+
+
+_register_commands()
+
+
 def main() -> None:
     app()
 

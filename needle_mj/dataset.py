@@ -1,0 +1,254 @@
+"""Dataset directories in the contract schema (DESIGN.md "Contract: a dataset directory").
+
+    DIR/manifest.json          schema_version, tissue, seed, n_insertions, rate_hz, generator,
+                               params (needle, setup, sensor, tissue, numerics), units
+    DIR/data/*.parquet         one row per control sample; this writer puts one insertion per
+                               shard (data/insertion_000042.parquet) so that runs can resume
+
+`read_dataset` validates any directory in this schema, whatever made it, and names the
+file and column at fault. Extra columns are allowed and kept.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from needle_mj.io import atomic_path, write_json_atomic
+
+SCHEMA_VERSION = "needle-mj/dataset/1"
+
+COLUMN_UNITS: dict[str, str] = {
+    "insertion": "-",
+    "step": "-",
+    "t": "s",
+    "alpha": "rad",
+    "insert_len": "m",
+    "u_insert": "m/s",
+    "u_roll": "rad/s",
+    "tip_pos_x": "m", "tip_pos_y": "m", "tip_pos_z": "m",
+    "tip_quat_w": "-", "tip_quat_x": "-", "tip_quat_y": "-", "tip_quat_z": "-",
+    "roll": "rad",
+    "sensor_pos_x": "m", "sensor_pos_y": "m", "sensor_pos_z": "m",
+    "sensor_axis_x": "-", "sensor_axis_y": "-", "sensor_axis_z": "-",
+    "target_x": "m", "target_y": "m", "target_z": "m",
+}
+"""The contract's columns, in order, with their units."""
+
+EXTRA_COLUMN_UNITS: dict[str, str] = {
+    "sensor_valid": "-",
+    "sensor6_pos_x": "m", "sensor6_pos_y": "m", "sensor6_pos_z": "m",
+    "sensor6_quat_w": "-", "sensor6_quat_x": "-", "sensor6_quat_y": "-", "sensor6_quat_z": "-",
+    "tip_link_roll": "rad",
+}
+"""Extra columns this generator writes: dropout flag, the 6-DOF reading, the tip link's roll
+against its path frame."""
+
+REQUIRED_MANIFEST_KEYS = ("schema_version", "tissue", "seed", "n_insertions", "rate_hz", "generator", "params", "units")
+_INT_COLUMNS = ("insertion", "step")
+
+
+class DatasetError(ValueError):
+    """A dataset that is missing, corrupt or not in the schema; the message is one line."""
+
+
+def shard_name(insertion: int) -> str:
+    return f"insertion_{insertion:06d}.parquet"
+
+
+# ------------------------------------------------------------------------------ writing
+def observations_to_columns(insertion: int, observations: list, target: np.ndarray) -> dict[str, np.ndarray]:
+    """Columns (contract + extras) for one insertion's list of `Observation`s."""
+    n = len(observations)
+    tgt = np.asarray(target, dtype=float).reshape(3)
+    cols: dict[str, np.ndarray] = {
+        "insertion": np.full(n, insertion, dtype=np.int64),
+        "step": np.array([o.step for o in observations], dtype=np.int64),
+        "t": np.array([o.t for o in observations]),
+        "alpha": np.array([o.alpha for o in observations]),
+        "insert_len": np.array([o.insert_len for o in observations]),
+        "u_insert": np.array([o.u_insert for o in observations]),
+        "u_roll": np.array([o.u_roll for o in observations]),
+    }
+    pos = np.array([o.tip_position for o in observations])
+    quat = np.array([o.tip_quat for o in observations])
+    s5p = np.array([o.sensor5.position for o in observations])
+    s5a = np.array([o.sensor5.axis for o in observations])
+    s6p = np.array([o.sensor6.position for o in observations])
+    from needle_mj.geometry import mat_to_quat
+
+    s6q = mat_to_quat(np.array([o.sensor6.rotation for o in observations]))
+    for j, ax in enumerate("xyz"):
+        cols[f"tip_pos_{ax}"] = pos[:, j]
+    for j, ax in enumerate("wxyz"):
+        cols[f"tip_quat_{ax}"] = quat[:, j]
+    cols["roll"] = np.array([o.roll for o in observations])
+    for j, ax in enumerate("xyz"):
+        cols[f"sensor_pos_{ax}"] = s5p[:, j]
+    for j, ax in enumerate("xyz"):
+        cols[f"sensor_axis_{ax}"] = s5a[:, j]
+    for j, ax in enumerate("xyz"):
+        cols[f"target_{ax}"] = np.full(n, tgt[j])
+    cols["sensor_valid"] = np.array([o.sensor5.valid for o in observations], dtype=bool)
+    for j, ax in enumerate("xyz"):
+        cols[f"sensor6_pos_{ax}"] = s6p[:, j]
+    for j, ax in enumerate("wxyz"):
+        cols[f"sensor6_quat_{ax}"] = s6q[:, j]
+    cols["tip_link_roll"] = np.array([o.tip_link_roll for o in observations])
+    return cols
+
+
+def write_shard(path: str | Path, columns: Mapping[str, np.ndarray]) -> None:
+    """Write one Parquet shard atomically (temporary file, then rename)."""
+    table = pa.table({k: pa.array(np.asarray(v)) for k, v in columns.items()})
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+
+
+def write_manifest(directory: str | Path, manifest: Mapping[str, Any]) -> None:
+    missing = [k for k in REQUIRED_MANIFEST_KEYS if k not in manifest]
+    if missing:
+        raise DatasetError(f"manifest lacks {', '.join(missing)}")
+    write_json_atomic(Path(directory) / "manifest.json", dict(manifest))
+
+
+def make_manifest(
+    *, tissue: str, seed: int, n_insertions: int, params: Mapping[str, Any], generator_version: str,
+    rate_hz: float = 40.0, extra: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "tissue": tissue,
+        "seed": seed,
+        "n_insertions": n_insertions,
+        "rate_hz": rate_hz,
+        "generator": {"name": "needle-mj", "version": generator_version},
+        "params": dict(params),
+        "units": {**COLUMN_UNITS, **EXTRA_COLUMN_UNITS},
+        **(dict(extra) if extra else {}),
+    }
+
+
+# ------------------------------------------------------------------------------ reading
+@dataclass(frozen=True)
+class Dataset:
+    """A validated dataset: its manifest and its rows (all shards, sorted by insertion, step)."""
+
+    path: Path
+    manifest: dict[str, Any]
+    columns: dict[str, np.ndarray]
+
+    @property
+    def insertion_ids(self) -> np.ndarray:
+        return np.unique(self.columns["insertion"])
+
+    @property
+    def n_insertions(self) -> int:
+        return len(self.insertion_ids)
+
+    def insertions(self) -> Iterator[dict[str, np.ndarray]]:
+        """Per-insertion column dicts, in insertion order."""
+        ins = self.columns["insertion"]
+        bounds = np.flatnonzero(np.diff(ins)) + 1
+        starts = np.concatenate([[0], bounds])
+        ends = np.concatenate([bounds, [len(ins)]])
+        for a, b in zip(starts, ends):
+            yield {k: v[a:b] for k, v in self.columns.items()}
+
+
+def read_manifest(directory: str | Path) -> dict[str, Any]:
+    d = Path(directory)
+    if not d.exists():
+        raise DatasetError(f"dataset not found: {d}")
+    if not d.is_dir():
+        raise DatasetError(f"not a dataset directory: {d}")
+    mf = d / "manifest.json"
+    if not mf.is_file():
+        raise DatasetError(f"not a dataset: {mf} is missing")
+    try:
+        manifest = json.loads(mf.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DatasetError(f"corrupt manifest {mf}: {err}") from None
+    if not isinstance(manifest, dict):
+        raise DatasetError(f"corrupt manifest {mf}: not a JSON object")
+    missing = [k for k in REQUIRED_MANIFEST_KEYS if k not in manifest]
+    if missing:
+        raise DatasetError(f"manifest {mf} lacks key(s): {', '.join(missing)}")
+    if manifest["schema_version"] != SCHEMA_VERSION:
+        raise DatasetError(f"{mf}: schema_version {manifest['schema_version']!r} is not {SCHEMA_VERSION!r}")
+    return manifest
+
+
+def read_dataset(directory: str | Path, require_complete: bool = True) -> Dataset:
+    """Read and validate a dataset directory. Raises `DatasetError` naming the problem."""
+    d = Path(directory)
+    manifest = read_manifest(d)
+    shards = sorted((d / "data").glob("*.parquet"))
+    if not shards:
+        raise DatasetError(f"dataset {d} has no data/*.parquet shards")
+    parts: list[dict[str, np.ndarray]] = []
+    for shard in shards:
+        try:
+            table = pq.read_table(shard)
+        except Exception as err:  # pyarrow raises several types for damaged files
+            raise DatasetError(f"corrupt shard {shard}: {str(err).splitlines()[0]}") from None
+        parts.append(_validate_table(table, shard))
+    names = list(parts[0])
+    for shard, part in zip(shards, parts):
+        if list(part) != names:
+            diff = sorted(set(names) ^ set(part))
+            raise DatasetError(f"shard {shard} has different columns from {shards[0].name}: {', '.join(diff)}")
+    columns = {k: np.concatenate([p[k] for p in parts]) for k in names}
+    order = np.lexsort((columns["step"], columns["insertion"]))
+    columns = {k: v[order] for k, v in columns.items()}
+    ins, step = columns["insertion"], columns["step"]
+    dup = (np.diff(ins) == 0) & (np.diff(step) == 0)
+    if np.any(dup):
+        k = int(np.flatnonzero(dup)[0])
+        raise DatasetError(f"dataset {d}: duplicate row for insertion {ins[k]} step {step[k]}")
+    n_found = len(np.unique(ins))
+    if require_complete and n_found != int(manifest["n_insertions"]):
+        raise DatasetError(f"dataset {d}: manifest says {manifest['n_insertions']} insertions, shards hold {n_found}")
+    return Dataset(path=d, manifest=manifest, columns=columns)
+
+
+def _validate_table(table: pa.Table, shard: Path) -> dict[str, np.ndarray]:
+    present = set(table.column_names)
+    for name in COLUMN_UNITS:
+        if name not in present:
+            raise DatasetError(f"shard {shard} lacks required column {name!r}")
+    out: dict[str, np.ndarray] = {}
+    for name in table.column_names:
+        col = table.column(name)
+        if name in COLUMN_UNITS:
+            if not (pa.types.is_integer(col.type) or pa.types.is_floating(col.type)):
+                raise DatasetError(f"shard {shard}: column {name!r} has type {col.type}, expected a number")
+            if col.null_count:
+                raise DatasetError(f"shard {shard}: column {name!r} has {col.null_count} missing values")
+            arr = col.to_numpy()
+            if name in _INT_COLUMNS:
+                if pa.types.is_floating(col.type) and not np.all(arr == np.round(arr)):
+                    raise DatasetError(f"shard {shard}: column {name!r} must hold whole numbers")
+                arr = arr.astype(np.int64)
+            else:
+                arr = arr.astype(np.float64)
+                if not np.all(np.isfinite(arr)):
+                    raise DatasetError(f"shard {shard}: column {name!r} has non-finite values")
+            out[name] = arr
+        else:
+            out[name] = col.to_numpy(zero_copy_only=False)
+    n = np.sqrt(out["sensor_axis_x"] ** 2 + out["sensor_axis_y"] ** 2 + out["sensor_axis_z"] ** 2)
+    if np.any(np.abs(n - 1.0) > 1e-3):
+        raise DatasetError(f"shard {shard}: sensor_axis_* is not a unit vector (norm {n.min():.3f}–{n.max():.3f})")
+    q = np.sqrt(sum(out[f"tip_quat_{a}"] ** 2 for a in "wxyz"))
+    if np.any(np.abs(q - 1.0) > 1e-3):
+        raise DatasetError(f"shard {shard}: tip_quat_* is not a unit quaternion")
+    return out
+
