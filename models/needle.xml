@@ -7,8 +7,9 @@
   <!-- discrete: the only integrator that treats tendon stiffness implicitly in position,
        which the stiff twist elements (GJ/Δs) need at a 5 ms step. Gravity plays no part in
        the roll dynamics; contacts are enabled only in scenes with obstacles. -->
-  <option timestep="0.005" integrator="discrete" gravity="0 0 0" solver="Newton" jacobian="sparse">
-    <flag contact="disable"/>
+  <!-- refsafe off: the friction solref (1 ms) is below 2·timestep on purpose (constants.py) -->
+  <option timestep="0.008333333333333333" integrator="discrete" gravity="0 0 0" solver="Newton" jacobian="sparse">
+    <flag contact="disable" refsafe="disable"/>
   </option>
 
   <default>
@@ -16,7 +17,7 @@
       <!-- absolute roll against the parallel-transport frame carried by the link's mocap parent;
            the builder sets each joint's armature (per metre of shaft × link length) -->
       <joint type="hinge" axis="0 0 1" limited="false"
-             solreffriction="0.01 1" solimpfriction="0.999 0.9999 0.001 0.5 2"/>
+             solreffriction="0.001 1" solimpfriction="0.999 0.9999 0.001 0.5 2"/>
       <geom type="capsule" contype="0" conaffinity="0" group="1" material="nitinol"/>
     </default>
     <default class="channel">

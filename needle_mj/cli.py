@@ -68,6 +68,26 @@ def _finite_positive(name: str, value: float) -> float:
     return value
 
 
+def load_needle(path: Path | None, n_links: int | None = None):
+    """NeedleParams from an optional TOML file (its fields, SI units) and an N override."""
+    import tomllib
+
+    from needle_mj.config import NeedleParams, validated
+
+    values: dict = {}
+    if path is not None:
+        if not path.is_file():
+            raise UserError(f"needle file not found: {path}")
+        try:
+            values = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as err:
+            raise UserError(f"malformed needle file {path}: {err}") from None
+        values = values.get("needle", values)
+    if n_links is not None:
+        values["n_links"] = n_links
+    return validated(NeedleParams, "needle", **values)
+
+
 # ---------------------------------------------------------------------------- tissues
 @app.command()
 @guarded
@@ -115,19 +135,21 @@ def demo(
     insertions: Annotated[int, typer.Option(min=1, help="Insertions for the lag statistics.")] = 5,
     depth_mm: Annotated[float, typer.Option(help="Insertion depth (mm).")] = 60.0,
     links: Annotated[int | None, typer.Option(help="Number of links N (default: the model default).")] = None,
+    needle_file: Annotated[
+        Path | None, typer.Option("--needle", help="TOML file of needle parameters (NeedleParams fields, SI units).")
+    ] = None,
     out: Annotated[Path, typer.Option(help="Output directory for the rerun recording.")] = Path("needle-mj-demo"),
 ) -> None:
     """Steering-like open-loop insertions: print the roll lag |θ−α| and write a .rrd."""
     import numpy as np
 
-    from needle_mj.config import NeedleParams, validated
     from needle_mj.demo import lag_statistics, record_demo
     from needle_mj.simulator import Simulator
 
     depth_m = _finite_positive("--depth-mm", depth_mm) / 1e3
     if depth_m > 0.2:
         raise UserError(f"--depth-mm must be at most 200 mm, got {depth_mm}")
-    needle = validated(NeedleParams, "needle", **({} if links is None else {"n_links": links}))
+    needle = load_needle(needle_file, links)
     sim = Simulator(tissue, needle=needle)
     t0 = time.perf_counter()
     stats = lag_statistics(sim, [seed + i for i in range(insertions)], depth_m)

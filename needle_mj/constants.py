@@ -77,9 +77,13 @@ DEFAULT_TIMESTEP_S = 0.025 / 3
 dead band at 2π rad/s within about 1 % of m_f·L²/GJ with the `discrete` integrator; 5 ms
 halves that error at 5/3 the cost (models/README.md, benchmarks/RESULTS.md)."""
 
-TWIST_DAMPING_TIME_S = 0.005
-"""Kelvin–Voigt time constant of the twist elements (damping = τ·GJ/Δs). It stands in for
-material damping; it acts only on *relative* rotation, so it adds nothing to the steady lag."""
+TWIST_DAMPING_TIME_S = 0.001
+"""Kelvin–Voigt time constant τ of the twist elements (damping = τ·GJ/Δs). It acts only on
+relative rotation, so it adds nothing to the steady lag. It is needed: the `discrete`
+integrator couples neighbouring links implicitly only through this damping (with τ = 0 a
+base rotation reaches link i only after i steps). Larger τ loads the links at each
+reversal and shortens the dead band (−1.3 % at 1.5 ms, −1.7 % at 2 ms, 2π rad/s); 1 ms
+keeps it at −0.4 % (models/README.md)."""
 
 ARMATURE_KG_M2_PER_M = 2.5e-8
 """Rotor inertia added to the roll DOFs per metre of shaft (each link gets this × its length,
@@ -88,9 +92,12 @@ kg·m²/m; the armature regularises the friction constraint while keeping the to
 quasi-static: the lowest torsional mode, damped by the Kelvin–Voigt term, settles within a
 few ms, far inside the 25 ms control period."""
 
-FRICTION_SOLREF = (0.01, 1.0)
-"""solref for the dry-friction constraints: stiffer than MuJoCo's default (0.02, 1) so that
-the soft constraint does not creep under sustained sub-threshold load (TOOLING.md)."""
+FRICTION_SOLREF = (0.001, 1.0)
+"""solref for the dry-friction constraints. MuJoCo's default (0.02, 1) lets a slipping link
+coast for ~timeconst after the drive reverses (2° of overshoot at 2π rad/s with 0.01) and
+lets a sticking link creep (TOOLING.md). 1 ms, below the 2·timestep that `refsafe` would
+impose, is why needle.xml disables refsafe; the friction constraint is velocity-level (no
+position error term) and stays stable. Dead band error: −0.3 % (1 rad/s), −0.4 % (2π rad/s)."""
 
 FRICTION_SOLIMP = (0.999, 0.9999, 0.001, 0.5, 2.0)
 """solimp for the dry-friction constraints: impedance close to 1 so that a sticking link

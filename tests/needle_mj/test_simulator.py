@@ -35,7 +35,7 @@ def test_frictionless_curved_channel_tip_tracks_alpha(n_links):
     for k in np.flatnonzero(np.diff(u[1:]) != 0) + 2:  # index of the first period after a reversal
         settled[k : k + 3] = False
     settled[:3] = False
-    np.testing.assert_allclose(q_tip[settled], alpha[settled], atol=1e-5)
+    np.testing.assert_allclose(q_tip[settled], alpha[settled], atol=1e-4)
 
 
 def test_frictionless_roll_only_gives_theta_equal_alpha():

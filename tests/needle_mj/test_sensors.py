@@ -1,0 +1,85 @@
+"""The EM tracker's noise, bias, distortion, latency and dropouts against their definitions."""
+
+import math
+
+import numpy as np
+import pytest
+
+from needle_mj.config import SensorParams
+from needle_mj.geometry import so3_exp
+from needle_mj.sensors import EMTracker
+
+
+def tracker(seed=0, **kw):
+    t = EMTracker(SensorParams(**kw))
+    rngs = [np.random.default_rng([seed, k]) for k in range(3)]
+    t.reset(*rngs)
+    return t
+
+
+def poses(n, seed=1):
+    rng = np.random.default_rng(seed)
+    return [(rng.normal(0, 0.02, 3), so3_exp(rng.normal(0, 0.5, 3))) for _ in range(n)]
+
+
+@pytest.mark.parametrize("pos_rms,ang_rms", [(0.7e-3, math.radians(0.2)), (0.9e-3, math.radians(0.3))])
+def test_noise_rms_matches_datasheet_figures(pos_rms, ang_rms):
+    t = tracker(position_rms_5dof_m=pos_rms, angle_rms_5dof_rad=ang_rms, position_rms_6dof_m=pos_rms, angle_rms_6dof_rad=ang_rms)
+    e5p, e5a, e6p, e6a = [], [], [], []
+    for p, R in poses(6000):
+        r5, r6 = t.measure(p, R)
+        e5p.append(np.linalg.norm(r5.position - p))
+        e5a.append(math.acos(np.clip(r5.axis @ R[:, 2], -1, 1)))
+        e6p.append(np.linalg.norm(r6.position - p))
+        e6a.append(math.acos(np.clip((np.trace(R.T @ r6.rotation) - 1) / 2, -1, 1)))
+        assert np.linalg.norm(r5.axis) == pytest.approx(1.0, abs=1e-12)
+    for e, target in [(e5p, pos_rms), (e5a, ang_rms), (e6p, pos_rms), (e6a, ang_rms)]:
+        assert np.sqrt(np.mean(np.square(e))) == pytest.approx(target, rel=0.05)
+
+
+def test_noise_free_reading_is_exact_plus_bias():
+    bias = (1e-3, -2e-3, 0.5e-3)
+    t = tracker(position_rms_5dof_m=0, angle_rms_5dof_rad=0, position_rms_6dof_m=0, angle_rms_6dof_rad=0, bias_m=bias)
+    for p, R in poses(20):
+        r5, r6 = t.measure(p, R)
+        np.testing.assert_allclose(r5.position, p + bias, atol=1e-15)
+        np.testing.assert_allclose(r5.axis, R[:, 2], atol=1e-15)
+        np.testing.assert_allclose(r6.rotation, R, atol=1e-15)
+
+
+def test_latency_delays_by_whole_periods():
+    t = tracker(position_rms_5dof_m=0, angle_rms_5dof_rad=0, position_rms_6dof_m=0, angle_rms_6dof_rad=0, latency_steps=3)
+    ps = poses(12)
+    out = [t.measure(p, R)[0].position for p, R in ps]
+    for k in range(3, 12):
+        np.testing.assert_allclose(out[k], ps[k - 3][0])
+    np.testing.assert_allclose(out[0], ps[0][0])  # before any history, the first sample
+
+
+def test_dropouts_hold_the_last_reading_at_the_set_rate():
+    t = tracker(dropout_probability=0.2)
+    valid, held = [], 0
+    last = None
+    for p, R in poses(5000):
+        r5, _ = t.measure(p, R)
+        valid.append(r5.valid)
+        if not r5.valid:
+            np.testing.assert_array_equal(r5.position, last.position)
+            held += 1
+        else:
+            last = r5
+    assert 1 - np.mean(valid) == pytest.approx(0.2, abs=0.02)
+
+
+def test_distortion_is_a_per_insertion_linear_map():
+    t = tracker(position_rms_5dof_m=0, angle_rms_5dof_rad=0, position_rms_6dof_m=0, angle_rms_6dof_rad=0, distortion_per_m=0.01)
+    D = t.distortion
+    assert not np.allclose(D, np.eye(3))
+    for p, R in poses(10):
+        np.testing.assert_allclose(t.measure(p, R)[0].position, D @ p, atol=1e-15)
+
+
+def test_same_streams_same_readings():
+    a = [tracker(5).measure(p, R)[0].position for p, R in poses(5)]
+    b = [tracker(5).measure(p, R)[0].position for p, R in poses(5)]
+    assert np.array_equal(a, b)
