@@ -98,28 +98,28 @@ def tissues(
     from needle_mj.config import load_tissue, preset_names
 
     rows = [load_tissue(n) for n in preset_names()] + [load_tissue(p) for p in preset or []]
-    table = Table(title="needle-mj tissue presets (SI units)")
-    for col in ("name", "κ mean ± sd (1/m)", "radius (mm)", "Coulomb (N·m/m)", "viscous (N·m·s/m)", "stick–slip", "sensor", "extras"):
+    table = Table(title="tissue presets (SI units; Coulomb in N·m/m, viscous in N·m·s/m)")
+    for col in ("name", "κ (1/m)", "Coulomb", "viscous", "stick–slip", "heterogeneity", "scenario"):
         table.add_column(col)
     for t in rows:
         c, f = t.curvature, t.friction
-        extras = []
+        scenario = []
         if t.route is not None:
-            extras.append(f"route {len(t.route)} seg")
+            scenario.append(f"{len(t.route)}-segment route")
         if t.obstacles is not None:
-            extras.append(f"{t.obstacles.count} obstacles")
+            scenario.append(f"{t.obstacles.count} obstacles")
         if t.registration is not None:
-            extras.append(f"registration {t.registration.fiducial_noise_m * 1e3:.1f} mm")
-        sensor = ", ".join(f"{k}={v}" for k, v in t.sensor.items()) or "defaults"
+            scenario.append(f"registration σ {t.registration.fiducial_noise_m * 1e3:.1f} mm")
+        if t.sensor:
+            scenario.append("sensor: " + ", ".join(t.sensor))
         table.add_row(
             t.name,
             f"{c.mean_per_m:.2f} ± {c.spread_per_m:.2f}",
-            f"{1e3 / c.mean_per_m:.0f}",
-            f"{f.coulomb_nm_per_m:.2e} (×LN σ {f.coulomb_spread:.2f}, depth {f.depth_variation:.2f})",
+            f"{f.coulomb_nm_per_m:.2e}",
             f"{f.viscous_nms_per_m:.1e}",
             f"{f.stick_slip_ratio:.2f}",
-            sensor,
-            "; ".join(extras) or "–",
+            f"LN σ {f.coulomb_spread:.2f}, depth {f.depth_variation:.2f}",
+            "; ".join(scenario) or "clean field",
         )
     console.print(table)
     for t in rows:
