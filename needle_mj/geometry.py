@@ -167,6 +167,11 @@ def swing(eta: np.ndarray) -> np.ndarray:
     return so3_exp(unit * ang[..., None])
 
 
+def frame_with_z(z: np.ndarray) -> np.ndarray:
+    """A rotation whose third column is the unit vector z (any completion): S(z)."""
+    return swing(np.asarray(z, dtype=float)[None])[0] if z[2] > -0.999999 else np.diag([1.0, -1.0, -1.0])
+
+
 def heading(R: np.ndarray) -> np.ndarray:
     """η = R·e_z, the sensor axis (batched)."""
     return np.asarray(R)[..., :, 2]
@@ -207,27 +212,30 @@ def angular_error(R_est: np.ndarray, R_true: np.ndarray) -> np.ndarray:
 
 
 def mat_to_quat(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix → unit quaternion (w, x, y, z) with w ≥ 0, batched."""
+    """Rotation matrix → unit quaternion (w, x, y, z) with w ≥ 0, batched.
+
+    Shepperd's method, vectorised: each matrix uses the branch of its largest of
+    (trace, R00, R11, R22), which keeps the square root well conditioned.
+    """
     R = np.asarray(R, dtype=float)
     shape = R.shape[:-2]
-    R = R.reshape(-1, 3, 3)
-    q = np.empty((R.shape[0], 4))
-    tr = np.trace(R, axis1=1, axis2=2)
-    for k in range(R.shape[0]):  # Shepperd's method, branch per matrix
-        m = R[k]
-        t = tr[k]
-        if t > 0:
-            s = 2.0 * np.sqrt(t + 1.0)
-            q[k] = (0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s)
-        elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-            s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-            q[k] = ((m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s)
-        elif m[1, 1] > m[2, 2]:
-            s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-            q[k] = ((m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s)
-        else:
-            s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-            q[k] = ((m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s)
+    m = R.reshape(-1, 3, 3)
+    m00, m11, m22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
+    tr = m00 + m11 + m22
+    branch = np.argmax(np.stack([tr, m00, m11, m22], 1), 1)
+    q = np.empty((m.shape[0], 4))
+    k = branch == 0
+    s = 2.0 * np.sqrt(np.maximum(tr[k] + 1.0, 1e-300))
+    q[k] = np.stack([0.25 * s, (m[k, 2, 1] - m[k, 1, 2]) / s, (m[k, 0, 2] - m[k, 2, 0]) / s, (m[k, 1, 0] - m[k, 0, 1]) / s], 1)
+    k = branch == 1
+    s = 2.0 * np.sqrt(np.maximum(1.0 + m00[k] - m11[k] - m22[k], 1e-300))
+    q[k] = np.stack([(m[k, 2, 1] - m[k, 1, 2]) / s, 0.25 * s, (m[k, 0, 1] + m[k, 1, 0]) / s, (m[k, 0, 2] + m[k, 2, 0]) / s], 1)
+    k = branch == 2
+    s = 2.0 * np.sqrt(np.maximum(1.0 + m11[k] - m00[k] - m22[k], 1e-300))
+    q[k] = np.stack([(m[k, 0, 2] - m[k, 2, 0]) / s, (m[k, 0, 1] + m[k, 1, 0]) / s, 0.25 * s, (m[k, 1, 2] + m[k, 2, 1]) / s], 1)
+    k = branch == 3
+    s = 2.0 * np.sqrt(np.maximum(1.0 + m22[k] - m00[k] - m11[k], 1e-300))
+    q[k] = np.stack([(m[k, 1, 0] - m[k, 0, 1]) / s, (m[k, 0, 2] + m[k, 2, 0]) / s, (m[k, 1, 2] + m[k, 2, 1]) / s, 0.25 * s], 1)
     q *= np.where(q[:, :1] < 0, -1.0, 1.0)
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     return q.reshape(shape + (4,))

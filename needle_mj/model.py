@@ -59,9 +59,17 @@ def build_spec(
     needle: NeedleParams,
     numerics: NumericsParams,
     channel: ChannelPath | None = None,
-    obstacles: list[tuple[np.ndarray, np.ndarray, float]] | None = None,
+    n_obstacles: int = 0,
+    obstacle_max_radius_m: float = 0.005,
+    obstacle_half_length_m: float = 0.04,
 ) -> mujoco.MjSpec:
-    """The scene spec with N links appended. `obstacles` are capsules (start, end, radius)."""
+    """The scene spec with N links appended, and `n_obstacles` obstacle capsules
+    (`obstacle_{j}`) whose pose and size the simulator sets per trial.
+
+    Collision filtering: links have contype 1, obstacles conaffinity 1, nothing else
+    collides. Contacts stay disabled during stepping (they must not act on the roll); the
+    simulator turns them on only to query which links touch which obstacles.
+    """
     spec = mujoco.MjSpec.from_file(str(models_dir() / "scene.xml"))
     spec.option.timestep = numerics.exact_timestep_s
     needle_cls = spec.find_default("needle")
@@ -97,7 +105,7 @@ def build_spec(
         centre = 0.0 if i < n else -h / 4
         link.add_geom(
             default=needle_cls, name=C.link_geom(i), size=[ro, max(length / 2 - ro, 1e-5), 0.0], pos=[0, 0, centre],
-            material="tip" if i == n else "nitinol",
+            material="tip" if i == n else "nitinol", contype=1 if n_obstacles else 0,
         )
 
     k = gj / h
@@ -131,13 +139,16 @@ def build_spec(
                 size=[CHANNEL_RADIUS_M, 0, 0],
             )
 
-    if obstacles:
-        spec.option.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
-        for j, (a, b, r) in enumerate(obstacles):
-            spec.worldbody.add_geom(
-                name=f"{C.OBSTACLE_GEOM_PREFIX}{j}", default=spec.find_default("obstacle"),
-                type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=np.concatenate([a, b]), size=[r, 0, 0],
-            )
+    # Each obstacle is a capsule on its own mocap body, compiled at its largest size: MuJoCo's
+    # collision bounds are built at compile time, so per-trial poses go through the mocap
+    # body and per-trial radii only ever shrink the geom inside its compiled bounds.
+    for j in range(n_obstacles):
+        body = spec.worldbody.add_body(name=f"{C.OBSTACLE_BODY_PREFIX}{j}", mocap=True, pos=[0.0, 0.0, -1.0 - j])
+        body.add_geom(
+            name=f"{C.OBSTACLE_GEOM_PREFIX}{j}", default=spec.find_default("obstacle"),
+            type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[obstacle_max_radius_m, obstacle_half_length_m, 0.0],
+            conaffinity=1,
+        )
     return spec
 
 
@@ -145,9 +156,11 @@ def build_model(
     needle: NeedleParams,
     numerics: NumericsParams,
     channel: ChannelPath | None = None,
-    obstacles: list[tuple[np.ndarray, np.ndarray, float]] | None = None,
+    n_obstacles: int = 0,
+    obstacle_max_radius_m: float = 0.005,
+    obstacle_half_length_m: float = 0.04,
 ) -> mujoco.MjModel:
-    return build_spec(needle, numerics, channel, obstacles).compile()
+    return build_spec(needle, numerics, channel, n_obstacles, obstacle_max_radius_m, obstacle_half_length_m).compile()
 
 
 __all__ = ["build_model", "build_spec", "link_spans_m", "models_dir", "node_positions_m"]

@@ -34,8 +34,9 @@ from needle_mj.config import (
     TissuePreset,
     load_tissue,
 )
-from needle_mj.geometry import mat_to_quat, rot_z, rot_z_fast, twist_angle_fast, unicycle_increment, unwrap_next
+from needle_mj.geometry import frame_with_z, mat_to_quat, rot_z, rot_z_fast, twist_angle_fast, unicycle_increment, unwrap_next
 from needle_mj.model import build_model, link_spans_m, node_positions_m
+from needle_mj.obstacles import Capsule, generate_obstacles
 from needle_mj.path import ChannelPath, TissuePath
 from needle_mj.seeding import as_seed_sequence, stream
 from needle_mj.sensors import EMTracker, Reading5, Reading6
@@ -63,6 +64,8 @@ class Observation:
     tip_link_roll: float
     sensor5: Reading5
     sensor6: Reading6
+    obstacle_contacts: tuple[int, ...] = ()
+    """Obstacles (indices into `Simulator.obstacles`) touched by a link this period."""
 
     @property
     def tip_quat(self) -> np.ndarray:
@@ -98,7 +101,13 @@ class Simulator:
                 f"({self.needle.length_m:.3f} m)"
             )
         self.channel = ChannelPath.from_route(self.setup.route)
-        self.model: mujoco.MjModel = build_model(self.needle, self.numerics, self.channel)
+        self._n_obstacles = self.preset.obstacles.count if self.preset.obstacles else 0
+        obs_params = self.preset.obstacles
+        self.model: mujoco.MjModel = build_model(
+            self.needle, self.numerics, self.channel, self._n_obstacles,
+            obstacle_max_radius_m=obs_params.radius_range_m[1] if obs_params else 0.005,
+            obstacle_half_length_m=obs_params.length_m / 2 if obs_params else 0.04,
+        )
         self.chain = TorsionChain(self.model, self.needle, self.numerics)
         self.tracker = EMTracker(self.sensor_params)
 
@@ -110,8 +119,21 @@ class Simulator:
         self._mocap = np.array(
             [self.model.body(C.link_frame_body(i)).mocapid[0] for i in range(1, self.needle.n_links + 1)]
         )
+        self._obstacle_geoms = np.array(
+            [self.model.geom(f"{C.OBSTACLE_GEOM_PREFIX}{j}").id for j in range(self._n_obstacles)], dtype=int
+        )
+        self._obstacle_mocap = np.array(
+            [self.model.body(f"{C.OBSTACLE_BODY_PREFIX}{j}").mocapid[0] for j in range(self._n_obstacles)], dtype=int
+        )
+        self._obstacle_max_size = (
+            (obs_params.radius_range_m[1], obs_params.length_m / 2) if obs_params else (0.0, 0.0)
+        )
+        self._obstacle_index = np.full(self.model.ngeom, -1, dtype=int)  # geom id → obstacle index
+        self._obstacle_index[self._obstacle_geoms] = np.arange(self._n_obstacles)
         self.tissue: TissueRealization | None = None
         self.target: np.ndarray | None = None
+        self.obstacles: list[Capsule] = []
+        self.collided: set[int] = set()
 
     # ------------------------------------------------------------------ lifecycle
     def reset(self, seed: int | np.random.SeedSequence, target: np.ndarray | None = None) -> Observation:
@@ -130,6 +152,11 @@ class Simulator:
                 raise ValueError(f"target must be finite, got {target}")
         self.target = target
         self.chain.reset()
+        self.collided = set()
+        if self._n_obstacles:
+            keep = [target] if target is not None else []
+            self.obstacles = generate_obstacles(self.preset.obstacles, stream(ss, "obstacles"), keep)
+            self._place_obstacles()
         self._step = 0
         self._insert_len = 0.0
         self._R = np.eye(3)
@@ -175,10 +202,11 @@ class Simulator:
         self._insert_len = tip_sigma + u_insert * T
         self.tissue_path.append(self._insert_len, self._p, self._R @ rot_z_fast(-q1))
         self._step += 1
-        self._last = self._observe(u_insert, u_roll)
+        contacts = self._obstacle_contacts() if self._n_obstacles else ()
+        self._last = self._observe(u_insert, u_roll, contacts)
         return self._last
 
-    def _observe(self, u_insert: float, u_roll: float) -> Observation:
+    def _observe(self, u_insert: float, u_roll: float, contacts: tuple[int, ...] = ()) -> Observation:
         self._theta = unwrap_next(self._theta, twist_angle_fast(self._R))
         r5, r6 = self.tracker.measure(self._p, self._R)
         return Observation(
@@ -194,7 +222,37 @@ class Simulator:
             tip_link_roll=self.chain.tip_roll,
             sensor5=r5,
             sensor6=r6,
+            obstacle_contacts=contacts,
         )
+
+    # ------------------------------------------------------------------ obstacles
+    def _place_obstacles(self) -> None:
+        m, d = self.model, self.chain.data
+        for gid, mid, cap in zip(self._obstacle_geoms, self._obstacle_mocap, self.obstacles):
+            axis = cap.b - cap.a
+            length = float(np.linalg.norm(axis))
+            d.mocap_pos[mid] = 0.5 * (cap.a + cap.b)
+            d.mocap_quat[mid] = mat_to_quat(frame_with_z(axis / length))
+            # never larger than compiled (the collision bounds were built for that size)
+            m.geom_size[gid, 0] = min(cap.radius_m, self._obstacle_max_size[0])
+            m.geom_size[gid, 1] = min(length / 2, self._obstacle_max_size[1])
+
+    def _obstacle_contacts(self) -> tuple[int, ...]:
+        """Which obstacles a link touches now. Contacts are enabled only for this query, so
+        they never act on the roll dynamics."""
+        self.sync_mujoco()
+        m, d = self.model, self.chain.data
+        m.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+        try:
+            mujoco.mj_collision(m, d)
+            # collision filtering admits only link–obstacle pairs; map geoms to obstacles
+            pairs = np.asarray(d.contact.geom[: d.ncon]).ravel()
+            hit = set(self._obstacle_index[pairs[self._obstacle_index[pairs] >= 0]].tolist())
+        finally:
+            m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+            d.ncon = 0
+        self.collided |= hit
+        return tuple(sorted(hit))
 
     # ------------------------------------------------------------------ queries
     @property
@@ -214,9 +272,8 @@ class Simulator:
         """Path position σ of every roll node (N,), m."""
         return self._insert_len - (self.needle.length_m - self._node_s)
 
-    def link_poses(self) -> tuple[np.ndarray, np.ndarray]:
-        """World position (N, 3) and orientation (N, 3, 3) of every roll node: the path frame
-        under it, rolled by the link's simulated roll."""
+    def _path_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """Path position (N, 3) and parallel-transport frame (N, 3, 3) under every node."""
         sig = self.link_sigma()
         pos = np.empty((len(sig), 3))
         frames = np.empty((len(sig), 3, 3))
@@ -225,19 +282,18 @@ class Simulator:
             pos[~inside], frames[~inside] = self.channel.pose(sig[~inside])
         if np.any(inside):
             pos[inside], frames[inside] = self.tissue_path.pose(sig[inside])
+        return pos, frames
+
+    def link_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """World position (N, 3) and orientation (N, 3, 3) of every roll node: the path frame
+        under it, rolled by the link's simulated roll."""
+        pos, frames = self._path_poses()
         return pos, frames @ rot_z(self.chain.rolls)
 
     def sync_mujoco(self) -> None:
         """Move the link frames in MjData to the current path poses (for rendering or
         collision queries; the roll dynamics do not depend on them)."""
-        pos, _ = self.link_poses()
-        sig = self.link_sigma()
-        frames = np.empty((len(sig), 3, 3))
-        inside = sig > 0
-        if np.any(~inside):
-            frames[~inside] = self.channel.pose(sig[~inside])[1]
-        if np.any(inside):
-            frames[inside] = self.tissue_path.pose(sig[inside])[1]
+        pos, frames = self._path_poses()
         self.chain.data.mocap_pos[self._mocap] = pos
         self.chain.data.mocap_quat[self._mocap] = mat_to_quat(frames)
         mujoco.mj_kinematics(self.model, self.chain.data)

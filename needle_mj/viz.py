@@ -79,8 +79,9 @@ class RerunSink:
         )
 
     # ------------------------------------------------------------------ static scene
-    def log_scene(self, sim, obstacles: list[tuple[np.ndarray, np.ndarray, float]] | None = None) -> None:
-        """Static geometry: tissue block, channel centreline, obstacles and target."""
+    def log_scene(self, sim, target: np.ndarray | None = None) -> None:
+        """Static geometry: tissue block, channel centreline, the simulator's obstacles and
+        the target (default: `sim.target`; pass the commanded one where they differ)."""
         import mujoco
 
         m = sim.model
@@ -96,7 +97,8 @@ class RerunSink:
             rr.LineStrips3D([sim.channel.positions], radii=[1.4e-3], colors=[_CHANNEL + (90,)]),
             static=True,
         )
-        for j, (a, b, r) in enumerate(obstacles or []):
+        for j, cap in enumerate(getattr(sim, "obstacles", [])):
+            a, b, r = cap.a, cap.b, cap.radius_m
             axis = np.asarray(b) - np.asarray(a)
             length = float(np.linalg.norm(axis))
             z = axis / length
@@ -110,8 +112,9 @@ class RerunSink:
                 rr.Capsules3D(lengths=[length], radii=[r], translations=[a], quaternions=[_xyzw(R)], colors=[(200, 40, 50, 140)]),
                 static=True,
             )
-        if sim.target is not None:
-            self.rec.log("world/target", rr.Points3D([sim.target], radii=[1.5e-3], colors=[_TARGET]), static=True)
+        target = sim.target if target is None else target
+        if target is not None:
+            self.rec.log("world/target", rr.Points3D([target], radii=[1.5e-3], colors=[_TARGET]), static=True)
         self.rec.log("plots/roll/theta", rr.SeriesLines(colors=[_TIP], names=["θ true"], widths=[2.0]), static=True)
         self.rec.log("plots/roll/alpha", rr.SeriesLines(colors=[(120, 120, 120)], names=["α actuator"]), static=True)
         self.rec.log("plots/lag/theta_minus_alpha", rr.SeriesLines(colors=[(200, 60, 60)], names=["θ − α"]), static=True)
