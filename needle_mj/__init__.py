@@ -4,6 +4,10 @@ Public API (kept stable; see README):
     Simulator, Observation           one insertion stepped at 40 Hz
     NeedleParams, SetupParams, SensorParams, NumericsParams, TissuePreset, load_tissue
     read_dataset, Dataset            dataset directories in the contract schema
+    read_manifest, read_shard        (validating) parts of a dataset
+    write_shard, write_manifest, make_manifest, observations_to_columns   dataset writing
+The controller and closed-loop runner are in `control`, the estimators in `estimation`,
+dataset generation (`GenerateSpec`, `generate`) in `needle_mj.generate`.
 """
 
 __version__ = "0.1.0"
@@ -19,7 +23,17 @@ from needle_mj.config import (
     load_tissue,
     preset_names,
 )
-from needle_mj.dataset import Dataset, DatasetError, read_dataset
+from needle_mj.dataset import (
+    Dataset,
+    DatasetError,
+    make_manifest,
+    observations_to_columns,
+    read_dataset,
+    read_manifest,
+    read_shard,
+    write_manifest,
+    write_shard,
+)
 from needle_mj.simulator import Observation, Simulator
 
 __all__ = [
@@ -27,4 +41,5 @@ __all__ = [
     "ChannelSegment", "ConfigError", "Dataset", "DatasetError", "NeedleParams", "NumericsParams",
     "Observation", "SensorParams", "SetupParams", "Simulator", "TissuePreset",
     "load_tissue", "preset_names", "read_dataset",
+    "make_manifest", "observations_to_columns", "read_manifest", "read_shard", "write_manifest", "write_shard",
 ]

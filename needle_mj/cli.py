@@ -198,8 +198,8 @@ def view(rrd: Annotated[Path, typer.Argument(help="A .rrd recording.")]) -> None
 # Commands that live beside their package register themselves on `app` through a
 # `register(app)` function in these modules.
 _COMMAND_MODULES: tuple[str, ...] = (
-    # "needle_mj.cli_generate",
-    # "estimation.cli",
+    "needle_mj.cli_generate",
+    "estimation.cli",
 )
 
 

@@ -168,14 +168,22 @@ class NumericsParams(_Frozen):
 
 
 class SensorParams(_Frozen):
-    """EM tracker (NDI Aurora class) and encoders. RMS values are 3-D (position) and total
-    angle (orientation); the per-axis standard deviations follow from them."""
+    """EM tracker (NDI Aurora class) and encoders.
+
+    RMS values are the total error: 3-D for position, total angle for orientation; per-axis
+    standard deviations follow from them. Each error is the sum of white sample-to-sample
+    jitter (`jitter_fraction` of the RMS) and a slowly varying first-order Gauss–Markov
+    error with correlation time `error_correlation_time_s` (the rest): an EM tracker's
+    accuracy is dominated by field errors that change only as the sensor moves, while its
+    jitter is small (LITERATURE.md: jitter ≈ 0.14 mm against ≈ 0.48 mm accuracy)."""
 
     rate_hz: PositiveFloat = C.CONTROL_RATE_HZ
     position_rms_5dof_m: NonNegFloat = C.AURORA_5DOF_POSITION_RMS_M
     angle_rms_5dof_rad: NonNegFloat = C.AURORA_5DOF_ANGLE_RMS_RAD
     position_rms_6dof_m: NonNegFloat = C.AURORA_6DOF_POSITION_RMS_M
     angle_rms_6dof_rad: NonNegFloat = C.AURORA_6DOF_ANGLE_RMS_RAD
+    jitter_fraction: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = C.AURORA_JITTER_FRACTION
+    error_correlation_time_s: PositiveFloat = C.EM_ERROR_CORRELATION_TIME_S
     bias_m: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = (0.0, 0.0, 0.0)
     """Constant position bias added to every reading (tracker-frame offset)."""
     bias_spread_m: NonNegFloat = 0.0

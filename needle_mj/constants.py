@@ -63,6 +63,17 @@ AURORA_5DOF_ANGLE_RMS_RAD = math.radians(0.2)
 AURORA_6DOF_POSITION_RMS_M = 0.48e-3
 AURORA_6DOF_ANGLE_RMS_RAD = math.radians(0.3)
 
+AURORA_JITTER_FRACTION = 0.14 / 0.48
+"""Share of the RMS error that is white jitter: Aurora jitter ≈ 0.14 mm against ≈ 0.48 mm
+6-DOF accuracy (LITERATURE.md). The same share is applied to the angular error (no separate
+angular jitter figure was found)."""
+
+EM_ERROR_CORRELATION_TIME_S = 2.0
+"""Correlation time of the slowly varying part of the EM error. A modelling choice: field
+errors depend on position, and the tip moves at 5 mm/s, so they change over seconds. White
+error at the full accuracy RMS would make the sliding variable chatter at 40 Hz (about 170
+reversals per insertion instead of the ~20 of real steering runs, DESIGN.md)."""
+
 # --------------------------------------------------------------------------------------
 # Numerical model (modelling choices, justified in models/README.md).
 # --------------------------------------------------------------------------------------

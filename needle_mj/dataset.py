@@ -11,7 +11,10 @@ file and column at fault. Extra columns are allowed and kept.
 
 from __future__ import annotations
 
+import functools
 import json
+import os
+import re
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +24,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from needle_mj.io import atomic_path, write_json_atomic
+from needle_mj.geometry import mat_to_quat
+from needle_mj.io import atomic_path
 
 SCHEMA_VERSION = "needle-mj/dataset/1"
 
@@ -59,8 +63,61 @@ class DatasetError(ValueError):
     """A dataset that is missing, corrupt or not in the schema; the message is one line."""
 
 
+_SHARD_NAME = re.compile(r"insertion_(\d+)\.parquet")
+
+
 def shard_name(insertion: int) -> str:
     return f"insertion_{insertion:06d}.parquet"
+
+
+def shard_index(name: str) -> int | None:
+    """The insertion id in a shard file name written by `shard_name`, or None for any other name."""
+    m = _SHARD_NAME.fullmatch(name)
+    return int(m.group(1)) if m else None
+
+
+def manifest_difference(existing: Mapping[str, Any], requested: Mapping[str, Any]) -> str | None:
+    """The first difference between an existing manifest and a requested one, as one line
+    ('params.tissue.name: "gelatin" in the dataset, "brain" requested'), or None.
+
+    Both sides are compared as JSON values (tuples and lists alike, numbers by value), so a
+    manifest read back from disk equals the one it was written from.
+    """
+    return _first_difference(json.loads(json.dumps(existing)), json.loads(json.dumps(requested)), "")
+
+
+def _first_difference(a: Any, b: Any, path: str) -> str | None:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for key in list(a) + [k for k in b if k not in a]:
+            sub = f"{path}.{key}" if path else str(key)
+            if key not in b:
+                return f"{sub}: {_short(a[key])} in the dataset, absent from the request"
+            if key not in a:
+                return f"{sub}: absent from the dataset, {_short(b[key])} requested"
+            diff = _first_difference(a[key], b[key], sub)
+            if diff:
+                return diff
+        return None
+    if isinstance(a, list) and isinstance(b, list):
+        if len(a) != len(b):
+            return f"{path}: {len(a)} entries in the dataset, {len(b)} requested"
+        for k, (x, y) in enumerate(zip(a, b)):
+            diff = _first_difference(x, y, f"{path}[{k}]")
+            if diff:
+                return diff
+        return None
+    if isinstance(a, bool) or isinstance(b, bool):
+        same = a is b
+    elif isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        same = a == b  # JSON may write a whole float either way
+    else:
+        same = type(a) is type(b) and a == b
+    return None if same else f"{path or 'manifest'}: {_short(a)} in the dataset, {_short(b)} requested"
+
+
+def _short(v: Any, limit: int = 60) -> str:
+    text = json.dumps(v, ensure_ascii=False)
+    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 # ------------------------------------------------------------------------------ writing
@@ -78,12 +135,11 @@ def observations_to_columns(insertion: int, observations: list, target: np.ndarr
         "u_roll": np.array([o.u_roll for o in observations]),
     }
     pos = np.array([o.tip_position for o in observations])
-    quat = np.array([o.tip_quat for o in observations])
+    # one batched conversion (bit-identical to each Observation.tip_quat, and much cheaper)
+    quat = mat_to_quat(np.array([o.tip_rotation for o in observations]))
     s5p = np.array([o.sensor5.position for o in observations])
     s5a = np.array([o.sensor5.axis for o in observations])
     s6p = np.array([o.sensor6.position for o in observations])
-    from needle_mj.geometry import mat_to_quat
-
     s6q = mat_to_quat(np.array([o.sensor6.rotation for o in observations]))
     for j, ax in enumerate("xyz"):
         cols[f"tip_pos_{ax}"] = pos[:, j]
@@ -105,18 +161,36 @@ def observations_to_columns(insertion: int, observations: list, target: np.ndarr
     return cols
 
 
+@functools.cache
+def _umask() -> int:
+    # read once: os.umask can only be queried by setting it, which is process-wide
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _readable_like_a_normal_file(tmp: Path) -> None:
+    """Give a temporary file the mode a plain open() would (0666 less the umask): mkstemp
+    makes it 0600, and the rename would carry that onto a dataset meant to be shared."""
+    os.chmod(tmp, 0o666 & ~_umask())
+
+
 def write_shard(path: str | Path, columns: Mapping[str, np.ndarray]) -> None:
     """Write one Parquet shard atomically (temporary file, then rename)."""
     table = pa.table({k: pa.array(np.asarray(v)) for k, v in columns.items()})
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd")
+        _readable_like_a_normal_file(tmp)
 
 
 def write_manifest(directory: str | Path, manifest: Mapping[str, Any]) -> None:
+    """Write DIR/manifest.json atomically."""
     missing = [k for k in REQUIRED_MANIFEST_KEYS if k not in manifest]
     if missing:
         raise DatasetError(f"manifest lacks {', '.join(missing)}")
-    write_json_atomic(Path(directory) / "manifest.json", dict(manifest))
+    with atomic_path(Path(directory) / "manifest.json") as tmp:
+        tmp.write_text(json.dumps(dict(manifest), indent=2, sort_keys=False) + "\n")
+        _readable_like_a_normal_file(tmp)
 
 
 def make_manifest(
@@ -193,13 +267,7 @@ def read_dataset(directory: str | Path, require_complete: bool = True) -> Datase
     shards = sorted((d / "data").glob("*.parquet"))
     if not shards:
         raise DatasetError(f"dataset {d} has no data/*.parquet shards")
-    parts: list[dict[str, np.ndarray]] = []
-    for shard in shards:
-        try:
-            table = pq.read_table(shard)
-        except Exception as err:  # pyarrow raises several types for damaged files
-            raise DatasetError(f"corrupt shard {shard}: {str(err).splitlines()[0]}") from None
-        parts.append(_validate_table(table, shard))
+    parts = [read_shard(shard) for shard in shards]
     names = list(parts[0])
     for shard, part in zip(shards, parts):
         if list(part) != names:
@@ -217,6 +285,26 @@ def read_dataset(directory: str | Path, require_complete: bool = True) -> Datase
     if require_complete and n_found != int(manifest["n_insertions"]):
         raise DatasetError(f"dataset {d}: manifest says {manifest['n_insertions']} insertions, shards hold {n_found}")
     return Dataset(path=d, manifest=manifest, columns=columns)
+
+
+def read_shard(path: str | Path) -> dict[str, np.ndarray]:
+    """Read and validate one shard: its columns as arrays. Raises `DatasetError` naming the
+    file and the problem (unreadable file, missing or non-numeric column, bad values, or an
+    `insertion` column that disagrees with a `shard_name`-style file name)."""
+    shard = Path(path)
+    try:
+        table = pq.read_table(shard)
+    except Exception as err:  # pyarrow raises several types for damaged files
+        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise DatasetError(f"corrupt shard {shard}: {msg}") from None
+    if table.num_rows == 0:
+        raise DatasetError(f"shard {shard} has no rows")
+    cols = _validate_table(table, shard)
+    index = shard_index(shard.name)
+    if index is not None and len(cols["insertion"]) and np.any(cols["insertion"] != index):
+        found = int(cols["insertion"][cols["insertion"] != index][0])
+        raise DatasetError(f"shard {shard} holds insertion {found}, but its name says {index}")
+    return cols
 
 
 def _validate_table(table: pa.Table, shard: Path) -> dict[str, np.ndarray]:

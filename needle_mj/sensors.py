@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from needle_mj import constants as C
 from needle_mj.config import SensorParams
 from needle_mj.geometry import so3_exp_fast
 
@@ -41,12 +42,21 @@ class Reading6:
 
 
 class EMTracker:
+    """Both sensors' error = slow Gauss–Markov part + white jitter (see `SensorParams`).
+
+    Per component, with a = exp(−T/τ): g_{k+1} = a·g_k + √(1−a²)·w_k, g_0 ~ N(0, 1), and
+    error_k = σ·(√(1−f²)·g_k + f·n_k), so the stationary RMS is σ whatever f and τ are.
+    """
+
     def __init__(self, params: SensorParams):
         self.params = params
-        self._sig_p5 = params.position_rms_5dof_m / np.sqrt(3.0)
-        self._sig_a5 = params.angle_rms_5dof_rad / np.sqrt(2.0)
-        self._sig_p6 = params.position_rms_6dof_m / np.sqrt(3.0)
-        self._sig_a6 = params.angle_rms_6dof_rad / np.sqrt(3.0)
+        # per-component standard deviations: 5-DOF (x, y, z, two axis tilts), 6-DOF (x, y, z, 3 rotations)
+        self._sig5 = np.array([params.position_rms_5dof_m / np.sqrt(3.0)] * 3 + [params.angle_rms_5dof_rad / np.sqrt(2.0)] * 2)
+        self._sig6 = np.array([params.position_rms_6dof_m / np.sqrt(3.0)] * 3 + [params.angle_rms_6dof_rad / np.sqrt(3.0)] * 3)
+        f = params.jitter_fraction
+        self._jit, self._slow = f, math.sqrt(max(0.0, 1.0 - f * f))
+        self._a = math.exp(-C.CONTROL_PERIOD_S / params.error_correlation_time_s)
+        self._b = math.sqrt(1.0 - self._a * self._a)
 
     def reset(
         self,
@@ -59,6 +69,8 @@ class EMTracker:
         self._rng5, self._rng6, self._rngf = rng_5dof, rng_6dof, rng_faults
         self.bias_m = np.asarray(p.bias_m, dtype=float) + rng_faults.normal(0.0, 1.0, 3) * p.bias_spread_m
         self.distortion = np.eye(3) + rng_faults.normal(0.0, 1.0, (3, 3)) * p.distortion_per_m
+        self._g5 = rng_5dof.standard_normal(5)  # stationary start of the slow errors
+        self._g6 = rng_6dof.standard_normal(6)
         self._delay: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=p.latency_steps + 1)
         self._last5: Reading5 | None = None
         self._last6: Reading6 | None = None
@@ -71,10 +83,13 @@ class EMTracker:
         seen = self.distortion @ pos + self.bias_m
 
         # noise streams advance every sample, whether or not it drops out
-        n5 = self._rng5.standard_normal(5)
-        n6 = self._rng6.standard_normal(6)
-        n5p, n5a = n5[:3] * self._sig_p5, n5[3:] * self._sig_a5
-        n6p, n6a = n6[:3] * self._sig_p6, n6[3:] * self._sig_a6
+        w5, w6 = self._rng5.standard_normal(10), self._rng6.standard_normal(12)
+        self._g5 = self._a * self._g5 + self._b * w5[:5]
+        self._g6 = self._a * self._g6 + self._b * w6[:6]
+        e5 = self._sig5 * (self._slow * self._g5 + self._jit * w5[5:])
+        e6 = self._sig6 * (self._slow * self._g6 + self._jit * w6[6:])
+        n5p, n5a = e5[:3], e5[3:]
+        n6p, n6a = e6[:3], e6[3:]
         dropped = p.dropout_probability > 0 and self._rngf.random() < p.dropout_probability
 
         if dropped and self._last5 is not None:

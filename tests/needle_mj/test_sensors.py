@@ -23,18 +23,40 @@ def poses(n, seed=1):
 
 
 @pytest.mark.parametrize("pos_rms,ang_rms", [(0.7e-3, math.radians(0.2)), (0.9e-3, math.radians(0.3))])
-def test_noise_rms_matches_datasheet_figures(pos_rms, ang_rms):
-    t = tracker(position_rms_5dof_m=pos_rms, angle_rms_5dof_rad=ang_rms, position_rms_6dof_m=pos_rms, angle_rms_6dof_rad=ang_rms)
+@pytest.mark.parametrize("jitter_fraction", [0.29, 1.0])
+def test_noise_rms_matches_datasheet_figures(pos_rms, ang_rms, jitter_fraction):
+    """Ensemble RMS over many insertions equals the configured total RMS."""
+    kw = dict(position_rms_5dof_m=pos_rms, angle_rms_5dof_rad=ang_rms, position_rms_6dof_m=pos_rms,
+              angle_rms_6dof_rad=ang_rms, jitter_fraction=jitter_fraction)
     e5p, e5a, e6p, e6a = [], [], [], []
-    for p, R in poses(6000):
-        r5, r6 = t.measure(p, R)
-        e5p.append(np.linalg.norm(r5.position - p))
-        e5a.append(math.acos(np.clip(r5.axis @ R[:, 2], -1, 1)))
-        e6p.append(np.linalg.norm(r6.position - p))
-        e6a.append(math.acos(np.clip((np.trace(R.T @ r6.rotation) - 1) / 2, -1, 1)))
-        assert np.linalg.norm(r5.axis) == pytest.approx(1.0, abs=1e-12)
+    ps = poses(20)
+    for seed in range(300):
+        t = tracker(seed, **kw)
+        for p, R in ps:
+            r5, r6 = t.measure(p, R)
+            e5p.append(np.linalg.norm(r5.position - p))
+            e5a.append(math.acos(np.clip(r5.axis @ R[:, 2], -1, 1)))
+            e6p.append(np.linalg.norm(r6.position - p))
+            e6a.append(math.acos(np.clip((np.trace(R.T @ r6.rotation) - 1) / 2, -1, 1)))
+            assert np.linalg.norm(r5.axis) == pytest.approx(1.0, abs=1e-12)
     for e, target in [(e5p, pos_rms), (e5a, ang_rms), (e6p, pos_rms), (e6a, ang_rms)]:
         assert np.sqrt(np.mean(np.square(e))) == pytest.approx(target, rel=0.05)
+
+
+@pytest.mark.parametrize("tau", [0.5, 2.0, 8.0])
+def test_error_splits_into_jitter_and_gauss_markov_drift(tau):
+    """Sample-to-sample differences have variance 2σ²(f² + (1−f²)(1−a)), a = e^(−T/τ), and
+    the slow part's lag-k autocorrelation is a^k."""
+    sig, f = 1e-3, 0.3
+    t = tracker(3, position_rms_5dof_m=sig * math.sqrt(3), angle_rms_5dof_rad=0, position_rms_6dof_m=0,
+                angle_rms_6dof_rad=0, jitter_fraction=f, error_correlation_time_s=tau)
+    p, R = np.zeros(3), np.eye(3)
+    x = np.array([t.measure(p, R)[0].position[0] for _ in range(40000)])
+    a = math.exp(-0.025 / tau)
+    assert np.var(np.diff(x)) == pytest.approx(2 * sig**2 * (f**2 + (1 - f**2) * (1 - a)), rel=0.05)
+    k = 40
+    rho = np.corrcoef(x[:-k], x[k:])[0, 1]
+    assert rho == pytest.approx((1 - f**2) * a**k, abs=0.06)
 
 
 def test_noise_free_reading_is_exact_plus_bias():

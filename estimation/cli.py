@@ -1,0 +1,174 @@
+"""`needle-mj train` and `needle-mj score` (registered on the main app by `register(app)`).
+
+    needle-mj train DATASET --out MODEL [--seed S] [--epochs E] [...]
+    needle-mj score MODEL DATASET [--json] [--model-dir DIR] [--kappa-per-m K]
+
+`score`'s MODEL is a model directory (the LSTM) or the name of a registered estimator
+("rigid", "ekf", "oracle", ...), so baselines are scored by the same command on the same
+footing. The EKF takes κ from `--kappa-per-m`, else the dataset manifest's nominal tissue
+curvature, else its tuned/default value; its Q from `--model-dir DIR/ekf.json` when given
+(tuned on that model's training split), else the module defaults; its R from the dataset's
+sensor parameters when the manifest has them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+PAPER_VAL_RMSE = 0.0457
+
+
+def register(app: typer.Typer) -> None:
+    from needle_mj.cli import UserError, console, guarded
+
+    @app.command()
+    @guarded
+    def train(
+        dataset: Annotated[Path, typer.Argument(help="Dataset directory (contract schema).")],
+        out: Annotated[Path, typer.Option("--out", help="Model directory to write (replaced if it is a model directory).")],
+        seed: Annotated[int, typer.Option(min=0, help="Root seed: split, initialisation, mini-batch order.")] = 0,
+        epochs: Annotated[int, typer.Option(min=1, help="Maximum epochs (early stopping may end sooner).")] = 300,
+        patience: Annotated[int, typer.Option(min=1, help="Epochs without a better validation RMSE before stopping.")] = 40,
+        hidden_size: Annotated[int, typer.Option(min=1, max=1024, help="LSTM units (paper: 30).")] = 30,
+        ensemble: Annotated[int, typer.Option(min=1, max=64, help="Members trained on disjoint validation folds.")] = 1,
+        batch_size: Annotated[int, typer.Option(min=1, help="Insertions per mini-batch.")] = 16,
+        learning_rate: Annotated[float, typer.Option(help="Adam learning rate.")] = 5e-3,
+        dropout: Annotated[float, typer.Option(help="Dropout between the fully connected layers.")] = 0.2,
+        threads: Annotated[int, typer.Option(min=1, max=2, help="torch threads.")] = 2,
+        tune_ekf: Annotated[bool, typer.Option("--tune-ekf/--no-tune-ekf", help="Also tune the EKF's Q on the training split (MODEL/ekf.json).")] = True,
+    ) -> None:
+        """Train the paper's LSTM roll estimator (split by insertion, ~89/11, seeded)."""
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        from estimation.lstm import Architecture
+        from estimation.training import TrainSettings, check_out, load, train as run_train, write_model
+        from needle_mj.config import validated
+
+        if not math.isfinite(learning_rate) or learning_rate <= 0:
+            raise UserError(f"--learning-rate must be a positive finite number, got {learning_rate}")
+        if not (0.0 <= dropout < 1.0):
+            raise UserError(f"--dropout must be in [0, 1), got {dropout}")
+        check_out(out)  # fail before any work
+        arch = validated(Architecture, "architecture", hidden_size=hidden_size, dropout=dropout, n_members=ensemble)
+        settings = validated(
+            TrainSettings, "training settings", seed=seed, max_epochs=epochs, patience=patience, batch_size=batch_size,
+            learning_rate=learning_rate, threads=threads, tune_ekf=tune_ekf,
+        )
+        ds, insertions = load(dataset)
+        console.print(
+            f"training on {dataset} ({len(insertions)} insertions, {sum(len(c['t']) for c in insertions)} samples), "
+            f"seed {seed}, {ensemble} member(s), {threads} thread(s)",
+            highlight=False,
+        )
+        with Progress(
+            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+            TimeElapsedColumn(), console=console, transient=False,
+        ) as bar:
+            tasks: dict[int, int] = {}
+
+            def on_epoch(ev: dict) -> None:
+                k = ev["member"]
+                if k not in tasks:
+                    tasks[k] = bar.add_task(f"member {k}" if ensemble > 1 else "epochs", total=ev["max_epochs"], info="")
+                bar.update(tasks[k], completed=ev["epoch"], info=(
+                    f"train {ev['train_loss']:.4f}  val {ev['val_rmse']:.4f}  best {ev['best_val_rmse']:.4f} @ {ev['best_epoch']}"))
+
+            ekf_task: list[int] = []
+
+            def on_ekf(done: int, total: int) -> None:
+                if not ekf_task:
+                    ekf_task.append(bar.add_task("EKF Q grid", total=total, info="training split only"))
+                bar.update(ekf_task[0], completed=done)
+
+            result = run_train(ds, insertions, arch, settings, progress=on_epoch, ekf_progress=on_ekf)
+            for k, t in tasks.items():  # early stopping: show the bar as finished
+                bar.update(t, total=result.members[k].epochs, completed=result.members[k].epochs)
+        write_model(out, result)
+        m = result.metrics()
+        console.print(
+            f"validation RMSE {m['val_rmse']:.4f} (paper: {PAPER_VAL_RMSE}), training RMSE {m['train_rmse']:.4f}, "
+            f"{m['epochs']} epochs (best {m['best_epoch']}), {m['n_train']} train / {m['n_val']} val insertions; "
+            f"{m['lstm_wall_s']:.1f} s LSTM + {m['ekf_tuning_wall_s']:.1f} s EKF tuning on {threads} thread(s)",
+            highlight=False,
+        )
+        if result.ekf_record is not None:
+            p = result.ekf_record["params"]
+            console.print(
+                f"EKF tuned on the training split: q_roll {p['q_roll_rad2_per_rad']:g} rad²/rad, "
+                f"q_bend {p['q_bend_rad2_per_m']:g} rad²/m, q_pos {p['q_pos_m2_per_m']:g} m²/m, κ {p['kappa_per_m']:g} /m "
+                f"(training RMSE {result.ekf_record['best_rmse']:.4f})",
+                highlight=False,
+            )
+        console.print(f"model written to {out}", highlight=False)
+
+    @app.command()
+    @guarded
+    def score(
+        model: Annotated[str, typer.Argument(help="A model directory, or an estimator name (rigid, ekf, oracle, lstm).")],
+        dataset: Annotated[Path, typer.Argument(help="Dataset directory (contract schema).")],
+        as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object (the results contract).")] = False,
+        model_dir: Annotated[Path | None, typer.Option("--model-dir", help="Model directory for a named estimator (lstm weights; the EKF's tuned ekf.json).")] = None,
+        kappa_per_m: Annotated[float | None, typer.Option("--kappa-per-m", help="EKF: nominal curvature κ (1/m); default from the dataset manifest.")] = None,
+    ) -> None:
+        """Offline RMSE of (sin θ, cos θ) and mean angular error Ω, per insertion and overall."""
+        from rich.table import Table
+
+        from estimation.registry import available, make_estimator
+        from estimation.training import load, manifest_ekf_options, score_estimator
+
+        if kappa_per_m is not None and (not math.isfinite(kappa_per_m) or kappa_per_m <= 0):
+            raise UserError(f"--kappa-per-m must be a positive finite number, got {kappa_per_m}")
+        if model_dir is not None and not model_dir.is_dir():
+            raise UserError(f"--model-dir {model_dir} is not a directory")
+        ds, insertions = load(dataset)
+        path = Path(model)
+        if path.is_dir():
+            from estimation.lstm import LSTMEstimator
+
+            if model_dir is not None:
+                raise UserError("give the model directory either as MODEL or as --model-dir, not both")
+            estimator, label = LSTMEstimator.from_model_dir(path), f"lstm ({path})"
+        elif model in available():
+            opts: dict = {}
+            if model == "ekf":
+                from needle_mj.config import SensorParams
+
+                man = manifest_ekf_options(ds.manifest)
+                opts["kappa_per_m"] = kappa_per_m if kappa_per_m is not None else man.get("kappa_per_m")
+                if "position_rms_m" in man or "angle_rms_rad" in man:
+                    d = SensorParams()
+                    opts["sensor"] = SensorParams(
+                        position_rms_5dof_m=man.get("position_rms_m", d.position_rms_5dof_m),
+                        angle_rms_5dof_rad=man.get("angle_rms_rad", d.angle_rms_5dof_rad),
+                    )
+            estimator, label = make_estimator(model, model_dir=model_dir, **opts), model
+        elif path.exists():
+            raise UserError(f"MODEL {model} is a file, not a model directory")
+        else:
+            raise UserError(f"MODEL {model!r} is neither a model directory nor an estimator name ({', '.join(available())})")
+        t0 = time.perf_counter()
+        res = score_estimator(estimator, insertions)
+        wall = time.perf_counter() - t0
+        if as_json:
+            sys.stdout.write(json.dumps(res.to_json(), allow_nan=False) + "\n")
+            return
+        table = Table(title=f"{label} on {dataset}: {len(res.per_insertion)} insertions")
+        for col in ("insertion", "RMSE (sin θ, cos θ)", "mean Ω (deg)"):
+            table.add_column(col, justify="right")
+        for r in res.per_insertion:
+            table.add_row(str(r["insertion"]), f"{r['rmse']:.4f}", f"{math.degrees(r['mean_angular_error_rad']):.2f}")
+        table.add_section()
+        table.add_row("all", f"{res.rmse:.4f}", f"{math.degrees(res.mean_angular_error_rad):.2f}")
+        console.print(table)
+        console.print(
+            f"overall: rmse {res.rmse:.4f}, mean angular error {res.mean_angular_error_rad:.4f} rad "
+            f"({math.degrees(res.mean_angular_error_rad):.2f}°), pooled over all samples ({wall:.1f} s)",
+            highlight=False,
+        )

@@ -1,0 +1,401 @@
+"""The paper's learned roll estimator: an LSTM from the sensed 5-DOF state and α to (sin θ, cos θ).
+
+Network (Emerson et al. 2020, "Learned Roll Estimation"; DESIGN.md "LSTM (the paper)"):
+
+    X (8) → LSTM (30) → fully connected (30) → dropout (0.2) → fully connected (2) = Y
+
+- X = [p/z_max, η, sin α, cos α]: the sensed position p (m, insertion frame) scaled
+  isotropically by z_max = 0.075 m (the paper's min–max scaling by the maximum insertion
+  length), the sensed axis η (unit), and the actuator roll α (rad). The paper's "5 units"
+  input layer is a slip: its X has 8 components.
+- Y = [sin θ, cos θ], θ the true tip roll of the swing–twist decomposition R = S(η)·Rz(θ).
+- Layer stack. The paper lists "LSTM layer (30 units), fully-connected layer (30 units),
+  output regression layer (2 units)". That is MATLAB's sequence-to-sequence regression
+  template (sequenceInputLayer → lstmLayer → fullyConnectedLayer → dropoutLayer →
+  fullyConnectedLayer(numResponses) → regressionLayer), so dropout sits between the two
+  fully connected layers and there is no activation between them (`fc_activation="none"`;
+  "tanh" and "relu" are options). Dropout p = 0.2 follows the authors' public demo
+  (LITERATURE.md). Initialisation follows MATLAB's defaults: Glorot-uniform input and
+  dense weights, orthogonal recurrent weights, zero biases except a unit forget-gate bias.
+- θ̃ = atan2(Y_sin, Y_cos), unwrapped along the insertion (its first value is taken on α's
+  branch, as the true roll starts at α); R̃ = S(η)·Rz(θ̃) with the *sensed* axis η; p̃ = p.
+
+Online use (`LSTMEstimator`) steps one sample at a time carrying (h, c), in numpy with the
+exported float32 weights cast to float64: about 10 µs per update on one core, against
+about 40 µs for a torch eager step (TOOLING.md). It equals the torch full-sequence forward
+to well within 1e-5 (tests/estimation/test_lstm.py).
+
+Ensembles. A model directory may hold K members trained on different validation folds
+(the authors' demo uses 3). The estimate averages the members' (sin, cos) outputs; the
+spread, the RMS angular deviation of the members' θ̃ from the ensemble's (rad), is kept in
+`LSTMEstimator.spread_rad` (and `LSTMBatch.spread_rad`) as a confidence; 0 for K = 1.
+
+Shapes: T samples of one insertion, n insertions, K members, H hidden units.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from estimation.base import BatchEstimator, Estimate, Estimator, Measurement
+from needle_mj import constants as C
+
+Z_MAX_M = C.Z_MAX_M
+
+FEATURE_SPEC: dict[str, Any] = {
+    "version": 1,
+    "definition": "X = [p/z_max, eta, sin(alpha), cos(alpha)]",
+    "names": ["p_x/z_max", "p_y/z_max", "p_z/z_max", "eta_x", "eta_y", "eta_z", "sin_alpha", "cos_alpha"],
+    "columns": {
+        "position": ["sensor_pos_x", "sensor_pos_y", "sensor_pos_z"],
+        "axis": ["sensor_axis_x", "sensor_axis_y", "sensor_axis_z"],
+        "alpha": "alpha",
+    },
+    "z_max_m": Z_MAX_M,
+}
+"""The feature definition this code computes. A model directory must carry exactly this."""
+
+TARGET_SPEC: dict[str, Any] = {
+    "definition": "Y = [sin(theta), cos(theta)]",
+    "names": ["sin_theta", "cos_theta"],
+    "column": "roll",
+}
+
+N_FEATURES = 8
+N_OUTPUTS = 2
+
+
+class Architecture(BaseModel):
+    """Layer sizes and regularisation. Defaults: the paper's network."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    input_size: Literal[8] = 8
+    hidden_size: int = Field(default=30, ge=1, le=1024)
+    fc_size: int = Field(default=30, ge=1, le=1024)
+    output_size: Literal[2] = 2
+    dropout: float = Field(default=0.2, ge=0.0, lt=1.0)
+    fc_activation: Literal["none", "tanh", "relu"] = "none"
+    n_members: int = Field(default=1, ge=1, le=64)
+
+
+def weight_shapes(arch: Architecture) -> dict[str, tuple[int, ...]]:
+    """Tensor names and shapes of one member (PyTorch layout; LSTM gates in order i, f, g, o)."""
+    H, F = arch.hidden_size, arch.fc_size
+    return {
+        "lstm.weight_ih": (4 * H, N_FEATURES),
+        "lstm.weight_hh": (4 * H, H),
+        "lstm.bias_ih": (4 * H,),
+        "lstm.bias_hh": (4 * H,),
+        "fc.weight": (F, H),
+        "fc.bias": (F,),
+        "out.weight": (N_OUTPUTS, F),
+        "out.bias": (N_OUTPUTS,),
+    }
+
+
+# ---------------------------------------------------------------------------- features
+def features(position: np.ndarray, axis: np.ndarray, alpha: np.ndarray, z_max_m: float = Z_MAX_M) -> np.ndarray:
+    """X (..., 8) from positions (..., 3) m, unit axes (..., 3) and α (...,) rad."""
+    a = np.asarray(alpha, dtype=float)
+    return np.concatenate(
+        [np.asarray(position, dtype=float) / z_max_m, np.asarray(axis, dtype=float), np.sin(a)[..., None], np.cos(a)[..., None]],
+        -1,
+    )
+
+
+def features_from_columns(cols: Mapping[str, np.ndarray]) -> np.ndarray:
+    """X (T, 8) float32 from one insertion's dataset columns."""
+    spec = FEATURE_SPEC["columns"]
+    pos = np.stack([cols[c] for c in spec["position"]], -1)
+    axis = np.stack([cols[c] for c in spec["axis"]], -1)
+    return features(pos, axis, cols[spec["alpha"]]).astype(np.float32)
+
+
+def targets_from_columns(cols: Mapping[str, np.ndarray]) -> np.ndarray:
+    """Y (T, 2) float32 = [sin θ, cos θ] from the `roll` column."""
+    th = np.asarray(cols[TARGET_SPEC["column"]], dtype=float)
+    return np.stack([np.sin(th), np.cos(th)], -1).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------- torch model
+def torch_module(arch: Architecture):
+    """A fresh `RollLSTM` (imports torch only when a network is trained or checked)."""
+    import torch
+    from torch import nn
+
+    class RollLSTM(nn.Module):
+        """One member. forward(x (B, T, 8), state=None) → (y (B, T, 2), (h, c) each (1, B, H))."""
+
+        def __init__(self, arch: Architecture):
+            super().__init__()
+            self.arch = arch
+            self.lstm = nn.LSTM(N_FEATURES, arch.hidden_size, batch_first=True)
+            self.fc = nn.Linear(arch.hidden_size, arch.fc_size)
+            self.drop = nn.Dropout(arch.dropout)
+            self.out = nn.Linear(arch.fc_size, N_OUTPUTS)
+            self.act = {"none": nn.Identity(), "tanh": nn.Tanh(), "relu": nn.ReLU()}[arch.fc_activation]
+
+        def forward(self, x, state=None):
+            h, state = self.lstm(x, state)
+            return self.out(self.drop(self.act(self.fc(h)))), state
+
+        @torch.no_grad()
+        def init_matlab(self, generator: "torch.Generator") -> None:
+            """MATLAB's defaults: Glorot-uniform input/dense weights, orthogonal recurrent
+            weights, zero biases with a unit forget-gate bias."""
+
+            def glorot(w):
+                fan_out, fan_in = w.shape
+                bound = math.sqrt(6.0 / (fan_in + fan_out))
+                w.copy_(torch.rand(w.shape, generator=generator, dtype=w.dtype) * 2 * bound - bound)
+
+            Hs = self.arch.hidden_size
+            glorot(self.lstm.weight_ih_l0)
+            q, r = torch.linalg.qr(torch.randn((4 * Hs, Hs), generator=generator, dtype=torch.float64))
+            q = q * torch.sign(torch.diagonal(r))  # a uniformly random orthogonal matrix
+            self.lstm.weight_hh_l0.copy_(q.to(self.lstm.weight_hh_l0.dtype))
+            self.lstm.bias_ih_l0.zero_()
+            self.lstm.bias_hh_l0.zero_()
+            self.lstm.bias_ih_l0[Hs:2 * Hs] = 1.0  # forget gate (PyTorch gate order i, f, g, o)
+            for lin in (self.fc, self.out):
+                glorot(lin.weight)
+                lin.bias.zero_()
+
+    return RollLSTM(arch)
+
+
+_TORCH_NAMES = {
+    "lstm.weight_ih": "lstm.weight_ih_l0",
+    "lstm.weight_hh": "lstm.weight_hh_l0",
+    "lstm.bias_ih": "lstm.bias_ih_l0",
+    "lstm.bias_hh": "lstm.bias_hh_l0",
+    "fc.weight": "fc.weight",
+    "fc.bias": "fc.bias",
+    "out.weight": "out.weight",
+    "out.bias": "out.bias",
+}
+
+
+def module_to_arrays(module) -> dict[str, np.ndarray]:
+    """One member's weights as float32 arrays under the names of `weight_shapes`."""
+    sd = module.state_dict()
+    return {k: sd[v].detach().cpu().numpy().astype(np.float32).copy() for k, v in _TORCH_NAMES.items()}
+
+
+def module_from_arrays(arch: Architecture, arrays: Mapping[str, np.ndarray]):
+    """A `RollLSTM` (eval mode) holding the given member weights."""
+    import torch
+
+    m = torch_module(arch)
+    m.load_state_dict({v: torch.from_numpy(np.asarray(arrays[k], dtype=np.float32).copy()) for k, v in _TORCH_NAMES.items()})
+    return m.eval()
+
+
+# ---------------------------------------------------------------------------- numpy core
+class NumpyEnsemble:
+    """The K members' weights, stacked for one vectorised numpy step (float64).
+
+    step(x (n, 8), h (n, K, H), c (n, K, H)) → (y (n, K, 2), h, c).
+    """
+
+    def __init__(self, arch: Architecture, members: Sequence[Mapping[str, np.ndarray]]):
+        if len(members) != arch.n_members:
+            raise ValueError(f"architecture says {arch.n_members} member(s), got {len(members)} weight sets")
+        self.arch = arch
+        H = arch.hidden_size
+        st = lambda k: np.stack([np.asarray(m[k], dtype=np.float64) for m in members])  # noqa: E731
+        Wx, Wh = st("lstm.weight_ih"), st("lstm.weight_hh")      # (K, 4H, 8), (K, 4H, H)
+        # [x, h] @ Wᵀ in one product; the sigmoid gates use σ(a) = ½·(1 + tanh(a/2)), so the
+        # weights and biases of i, f, o are pre-scaled by ½ and one tanh serves all four gates.
+        scale = np.ones(4 * H)
+        scale[0:2 * H] = 0.5
+        scale[3 * H:] = 0.5
+        self.Wt = np.swapaxes(np.concatenate([Wx, Wh], -1), -1, -2) * scale  # (K, 8+H, 4H)
+        self.b = (st("lstm.bias_ih") + st("lstm.bias_hh")) * scale            # (K, 4H)
+        self.W1t = np.swapaxes(st("fc.weight"), -1, -2)                       # (K, H, F)
+        self.b1 = st("fc.bias")
+        self.W2t = np.swapaxes(st("out.weight"), -1, -2)                      # (K, F, 2)
+        self.b2 = st("out.bias")
+        self.K, self.H = arch.n_members, H
+        self._act = {"none": None, "tanh": np.tanh, "relu": lambda v: np.maximum(v, 0.0)}[arch.fc_activation]
+        # per-member views for the one-insertion fast path (`step1`)
+        self.views = [(self.Wt[k], self.b[k], self.W1t[k], self.b1[k], self.W2t[k], self.b2[k]) for k in range(self.K)]
+
+    def zero_state(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        return np.zeros((n, self.K, self.H)), np.zeros((n, self.K, self.H))
+
+    def step(self, x: np.ndarray, h: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        H = self.H
+        n = x.shape[0]
+        z = np.concatenate([np.broadcast_to(x[:, None, :], (n, self.K, x.shape[-1])), h], -1)  # (n, K, 8+H)
+        g = np.tanh(np.matmul(z[:, :, None, :], self.Wt)[:, :, 0, :] + self.b)               # (n, K, 4H)
+        i, f, gg, o = g[..., :H], g[..., H:2 * H], g[..., 2 * H:3 * H], g[..., 3 * H:]
+        c = 0.5 * ((1.0 + f) * c + (1.0 + i) * gg)
+        h = 0.5 * (1.0 + o) * np.tanh(c)
+        a = np.matmul(h[:, :, None, :], self.W1t)[:, :, 0, :] + self.b1
+        if self._act is not None:
+            a = self._act(a)
+        y = np.matmul(a[:, :, None, :], self.W2t)[:, :, 0, :] + self.b2
+        return y, h, c
+
+    def step1(self, k: int, x: np.ndarray, h: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Member k, one insertion: x (8,), h and c (H,) → (y (2,), h, c). Same maths as
+        `step` with the fewest numpy calls (the ≤ 50 µs per-update budget)."""
+        H = self.H
+        Wt, b, W1t, b1, W2t, b2 = self.views[k]
+        g = np.tanh(np.concatenate((x, h)) @ Wt + b)
+        c = 0.5 * ((1.0 + g[H:2 * H]) * c + (1.0 + g[:H]) * g[2 * H:3 * H])
+        h = 0.5 * (1.0 + g[3 * H:]) * np.tanh(c)
+        a = h @ W1t + b1
+        if self._act is not None:
+            a = self._act(a)
+        return a @ W2t + b2, h, c
+
+    def forward(self, X: np.ndarray) -> np.ndarray:
+        """Y (n, T, K, 2) for X (n, T, 8), stepping from a zero state."""
+        n, T, _ = X.shape
+        h, c = self.zero_state(n)
+        Y = np.empty((n, T, self.K, N_OUTPUTS))
+        for t in range(T):
+            Y[:, t], h, c = self.step(X[:, t], h, c)
+        return Y
+
+
+def combine(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ensemble outputs y (..., K, 2) → (θ̃ wrapped (...,), spread (...,) rad)."""
+    m = y.mean(-2)
+    th = np.arctan2(m[..., 0], m[..., 1])
+    if y.shape[-2] == 1:
+        return th, np.zeros(th.shape)
+    dev = np.arctan2(y[..., 0], y[..., 1]) - th[..., None]
+    dev = np.pi - np.mod(np.pi - dev, 2.0 * np.pi)
+    return th, np.sqrt((dev**2).mean(-1))
+
+
+def swing_twist_fast(ex: float, ey: float, ez: float, theta: float) -> np.ndarray:
+    """R̃ = S(η)·Rz(θ) for a unit axis η = (ex, ey, ez) with ez > −1, in closed form:
+    S(η) = [[1 − ex²/(1+ez), −ex·ey/(1+ez), ex], [−ex·ey/(1+ez), 1 − ey²/(1+ez), ey], [−ex, −ey, ez]]."""
+    k = 1.0 / (1.0 + ez) if ez > -1.0 + 1e-12 else 0.0
+    s00, s01 = 1.0 - ex * ex * k, -ex * ey * k
+    s10, s11 = s01, 1.0 - ey * ey * k
+    s20, s21 = -ex, -ey
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array(
+        [
+            [s00 * c + s01 * s, s01 * c - s00 * s, ex],
+            [s10 * c + s11 * s, s11 * c - s10 * s, ey],
+            [s20 * c + s21 * s, s21 * c - s20 * s, ez],
+        ]
+    )
+
+
+def _nearest(prev: float, raw: float) -> float:
+    d = raw - prev
+    return prev + (d - 2.0 * math.pi * math.floor((d + math.pi) / (2.0 * math.pi)))
+
+
+# ---------------------------------------------------------------------------- estimators
+class LSTMEstimator(Estimator):
+    """The trained network behind the estimator interface (numpy online stepping).
+
+    Build it with `LSTMEstimator.from_model_dir(path)` (validated, no code is run) or from
+    an architecture and member weight dicts. `spread_rad` holds the ensemble spread of the
+    last estimate (0 for one member).
+    """
+
+    name = "lstm"
+
+    def __init__(self, arch: Architecture, members: Sequence[Mapping[str, np.ndarray]], z_max_m: float = Z_MAX_M):
+        self.arch = arch
+        self.core = NumpyEnsemble(arch, members)
+        self.z_max_m = float(z_max_m)
+        self.spread_rad = 0.0
+        self._members = [dict(m) for m in members]
+
+    @classmethod
+    def from_model_dir(cls, path) -> "LSTMEstimator":
+        from estimation.modeldir import load_model_dir
+
+        bundle = load_model_dir(path)
+        return cls(bundle.architecture, bundle.members, bundle.z_max_m)
+
+    def reset(self, m: Measurement) -> Estimate:
+        self._h = [np.zeros(self.core.H) for _ in range(self.core.K)]
+        self._c = [np.zeros(self.core.H) for _ in range(self.core.K)]
+        self._theta = None
+        return self.update(m)
+
+    def update(self, m: Measurement) -> Estimate:
+        px, py, pz = np.asarray(m.position, dtype=float).tolist()
+        ex, ey, ez = np.asarray(m.axis, dtype=float).tolist()
+        al = float(m.alpha)
+        zm = self.z_max_m
+        x = np.array((px / zm, py / zm, pz / zm, ex, ey, ez, math.sin(al), math.cos(al)))
+        core, hs, cs = self.core, self._h, self._c
+        if core.K == 1:
+            y, hs[0], cs[0] = core.step1(0, x, hs[0], cs[0])
+            s, c = y.tolist()
+            raw = math.atan2(s, c)
+        else:
+            ys = []
+            for k in range(core.K):
+                y, hs[k], cs[k] = core.step1(k, x, hs[k], cs[k])
+                ys.append(y.tolist())
+            # `combine` in Python floats (numpy calls on 2-vectors cost more than the maths)
+            raw = math.atan2(sum(v[0] for v in ys), sum(v[1] for v in ys))
+            dev = [math.remainder(math.atan2(v[0], v[1]) - raw, 2.0 * math.pi) for v in ys]
+            self.spread_rad = math.sqrt(sum(d * d for d in dev) / len(dev))
+        # unwrap along the insertion; the first estimate goes on α's branch (θ starts at α)
+        self._theta = _nearest(al if self._theta is None else self._theta, raw)
+        return Estimate(self._theta, np.array((px, py, pz)), swing_twist_fast(ex, ey, ez, self._theta))
+
+    def batch(self, n: int) -> "LSTMBatch":
+        return LSTMBatch(self, n)
+
+    def clone(self) -> "LSTMEstimator":
+        return LSTMEstimator(self.arch, self._members, self.z_max_m)
+
+
+class LSTMBatch(BatchEstimator):
+    """n insertions in lockstep: one vectorised numpy step for all of them (and all members)."""
+
+    def __init__(self, est: LSTMEstimator, n: int):
+        self.core = est.core
+        self.z_max_m = est.z_max_m
+        self.n = n
+        self.spread_rad = np.zeros(n)
+
+    def reset(self, ms: Sequence[Measurement]) -> list[Estimate]:
+        self._h, self._c = self.core.zero_state(self.n)
+        self._theta = None
+        return self.update(ms)
+
+    def update(self, ms: Sequence[Measurement]) -> list[Estimate]:
+        if len(ms) != self.n:
+            raise ValueError(f"this batch holds {self.n} insertions, got {len(ms)} measurements")
+        pos = np.array([m.position for m in ms], dtype=float)
+        axis = np.array([m.axis for m in ms], dtype=float)
+        alpha = np.array([m.alpha for m in ms], dtype=float)
+        y, self._h, self._c = self.core.step(features(pos, axis, alpha, self.z_max_m), self._h, self._c)
+        raw, self.spread_rad = combine(y)
+        prev = alpha if self._theta is None else self._theta
+        d = raw - prev
+        self._theta = prev + (np.pi - np.mod(np.pi - d, 2.0 * np.pi))
+        from needle_mj.geometry import from_swing_twist
+
+        R = from_swing_twist(axis, self._theta)
+        return [Estimate(float(self._theta[i]), pos[i], R[i]) for i in range(self.n)]
+
+
+def unwrap_sequence(raw: np.ndarray, alpha0: np.ndarray | float) -> np.ndarray:
+    """Unwrap wrapped estimates raw (..., T) along time, the first onto α0's branch."""
+    first = np.asarray(alpha0, dtype=float) + (np.pi - np.mod(np.pi - (raw[..., 0] - alpha0), 2.0 * np.pi))
+    d = np.diff(raw, axis=-1)
+    d = np.pi - np.mod(np.pi - d, 2.0 * np.pi)
+    return np.concatenate([first[..., None], first[..., None] + np.cumsum(d, axis=-1)], -1)

@@ -1,0 +1,597 @@
+"""Training the LSTM, tuning the EKF on the same training split, and scoring any estimator.
+
+Both work on any dataset in the contract schema (DESIGN.md "Contract: a dataset
+directory"), whatever made it. They read only contract columns — sensor_pos_*,
+sensor_axis_*, alpha, roll, u_insert, u_roll, insert_len, t, insertion, step and, for the
+angular error, tip_quat_* — plus the optional extras sensor_valid (dropouts) and sensor6_*
+(the oracle). Other columns are ignored.
+
+Training (`train`)
+------------------
+- Split by insertion, seeded (`seeding.stream(seed, "split")`): n_val = max(1, round(n·30/270))
+  validation insertions (30 of the paper's 270), the rest for training. An ensemble of K
+  members uses K disjoint validation folds of that size, each member training on the rest.
+- Loss: the RMSE of Y = [sin θ, cos θ] over every time step of every insertion in the
+  mini-batch (padding masked out), as the paper states. Adam; gradient-norm clipping at 1
+  (a guard against exploding BPTT gradients over 600-sample sequences); dropout as in the
+  architecture; early stopping on the validation RMSE (the best epoch's weights are kept).
+- Deterministic for a seed on CPU: torch.manual_seed from the seed's "init" stream, the
+  mini-batch order from a Generator of the same stream, `torch.use_deterministic_algorithms`,
+  and a fixed thread count (results are bit-identical for the same seed and thread count).
+- Metrics: `val_rmse` (best epoch, eval mode, raw network outputs: the paper's 0.0457 is
+  this number) and `train_rmse` (same weights, eval mode, training insertions). For an
+  ensemble these are the means over members, each on its own fold; per-member values are
+  kept too.
+
+Scoring (`score_estimator`)
+---------------------------
+Runs the estimator online through its batched interface, sample by sample, exactly as it
+would run in the loop, then reports per insertion and overall (pooled over all samples):
+- rmse: RMSE of (sin θ̃, cos θ̃) against (sin θ, cos θ), averaged over both components,
+  i.e. √(mean 2·sin²((θ̃ − θ)/2));
+- mean_angular_error_rad: mean of Ω = arccos((tr(R̃ᵀR) − 1)/2) between the estimator's R̃
+  (S(η_sensed)·Rz(θ̃) for the roll-only estimators, the filter's own orientation for the
+  EKF) and the true tip orientation from tip_quat_*.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import math
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from estimation.base import Estimator, Measurement
+from estimation.lstm import (
+    FEATURE_SPEC,
+    TARGET_SPEC,
+    Architecture,
+    features_from_columns,
+    module_to_arrays,
+    targets_from_columns,
+    torch_module,
+)
+from needle_mj import constants as C
+from needle_mj.dataset import Dataset, read_dataset
+from needle_mj.geometry import angular_error, quat_to_mat
+from needle_mj.seeding import child, stream
+
+VAL_FRACTION = 30.0 / 270.0
+"""The paper's split: 30 of 270 insertions for validation (≈ 11 %)."""
+
+
+class TrainSettings(BaseModel):
+    """Training settings (all recorded in config.json). Defaults: the paper where it says,
+    otherwise the choices documented in the module docstring."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    seed: int = Field(default=0, ge=0)
+    max_epochs: int = Field(default=300, ge=1, le=100_000)
+    patience: int = Field(default=40, ge=1)
+    """Stop after this many epochs without a better validation RMSE."""
+    batch_size: int = Field(default=16, ge=1)
+    """Insertions per mini-batch."""
+    learning_rate: float = Field(default=5e-3, gt=0, allow_inf_nan=False)
+    grad_clip_norm: float = Field(default=1.0, gt=0, allow_inf_nan=False)
+    weight_decay: float = Field(default=0.0, ge=0, allow_inf_nan=False)
+    val_fraction: float = Field(default=VAL_FRACTION, gt=0, lt=1)
+    threads: int = Field(default=2, ge=1, le=2)
+    """torch threads (the project's machines share 2 cores)."""
+    tune_ekf: bool = True
+    """Also tune the EKF's Q on the training split and write ekf.json."""
+
+
+# ------------------------------------------------------------------------------ data
+def insertion_list(ds: Dataset) -> list[dict[str, np.ndarray]]:
+    """The dataset's insertions as column dicts, each checked for what the estimators need."""
+    out = []
+    for cols in ds.insertions():
+        ins = int(cols["insertion"][0])
+        if len(cols["t"]) < 2:
+            raise ValueError(f"dataset {ds.path}: insertion {ins} has {len(cols['t'])} sample(s); at least 2 are needed")
+        steps = cols["step"]
+        if np.any(np.diff(steps) != 1):
+            k = int(np.flatnonzero(np.diff(steps) != 1)[0])
+            raise ValueError(f"dataset {ds.path}: insertion {ins} skips from step {steps[k]} to {steps[k + 1]}")
+        dt = np.diff(np.asarray(cols["t"], dtype=float))
+        if np.any(dt <= 0):
+            raise ValueError(f"dataset {ds.path}: insertion {ins} has non-increasing t")
+        out.append(cols)
+    if not out:
+        raise ValueError(f"dataset {ds.path} holds no insertions")
+    return out
+
+
+def load(path: str | Path) -> tuple[Dataset, list[dict[str, np.ndarray]]]:
+    ds = read_dataset(path)
+    return ds, insertion_list(ds)
+
+
+def measurements(cols: Mapping[str, np.ndarray], with_6dof: bool = False) -> list[Measurement]:
+    """One insertion's rows as `Measurement`s (dt from t; the oracle's 6-DOF from sensor6_*)."""
+    pos = np.stack([cols[f"sensor_pos_{a}"] for a in "xyz"], -1).astype(float)
+    axis = np.stack([cols[f"sensor_axis_{a}"] for a in "xyz"], -1).astype(float)
+    t = np.asarray(cols["t"], dtype=float)
+    dt = np.concatenate([[C.CONTROL_PERIOD_S], np.diff(t)])
+    valid = np.asarray(cols["sensor_valid"], dtype=bool) if "sensor_valid" in cols else np.ones(len(t), bool)
+    rot6 = pos6 = None
+    if with_6dof:
+        need = [f"sensor6_quat_{a}" for a in "wxyz"] + [f"sensor6_pos_{a}" for a in "xyz"]
+        missing = [c for c in need if c not in cols]
+        if missing:
+            raise ValueError(f"the oracle needs the 6-DOF columns; the dataset lacks {', '.join(missing)}")
+        rot6 = quat_to_mat(np.stack([cols[f"sensor6_quat_{a}"] for a in "wxyz"], -1).astype(float))
+        pos6 = np.stack([cols[f"sensor6_pos_{a}"] for a in "xyz"], -1).astype(float)
+    alpha, u1, u2, L = (np.asarray(cols[k], dtype=float) for k in ("alpha", "u_insert", "u_roll", "insert_len"))
+    return [
+        Measurement(
+            position=pos[k], axis=axis[k], alpha=float(alpha[k]), u_insert=float(u1[k]), u_roll=float(u2[k]),
+            insert_len=float(L[k]), valid=bool(valid[k]), dt=float(dt[k]),
+            rotation6=None if rot6 is None else rot6[k], position6=None if pos6 is None else pos6[k],
+        )
+        for k in range(len(t))
+    ]
+
+
+def padded(arrays: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Stack (T_i, d) arrays into (n, T_max, d) with zeros after each end, and the (n, T_max) mask."""
+    T = max(len(a) for a in arrays)
+    out = np.zeros((len(arrays), T) + arrays[0].shape[1:], dtype=arrays[0].dtype)
+    mask = np.zeros((len(arrays), T), dtype=bool)
+    for i, a in enumerate(arrays):
+        out[i, : len(a)] = a
+        mask[i, : len(a)] = True
+    return out, mask
+
+
+# ------------------------------------------------------------------------------ split
+def split_folds(ids: Sequence[int], seed: int, n_members: int = 1, val_fraction: float = VAL_FRACTION) -> list[dict[str, list[int]]]:
+    """Seeded split by insertion: for each member, its train and val insertion ids.
+
+    n_val = max(1, round(n·val_fraction)); member k validates on the k-th block of n_val ids
+    of a seeded permutation and trains on all the others."""
+    ids = sorted(int(i) for i in ids)
+    n = len(ids)
+    if n < 2:
+        raise ValueError(f"training needs at least 2 insertions (1 to train, 1 to validate), the dataset has {n}")
+    n_val = max(1, int(round(n * val_fraction)))
+    n_val = min(n_val, n - 1)
+    if n_members * n_val > n or n - n_val < 1:
+        raise ValueError(
+            f"an ensemble of {n_members} members needs {n_members} disjoint validation folds of {n_val} insertions, "
+            f"but the dataset has only {n}"
+        )
+    perm = stream(seed, "split").permutation(n)
+    folds = []
+    for k in range(n_members):
+        val_idx = set(perm[k * n_val:(k + 1) * n_val].tolist())
+        folds.append({
+            "train": [ids[i] for i in range(n) if i not in val_idx],
+            "val": sorted(ids[i] for i in val_idx),
+        })
+    return folds
+
+
+# ------------------------------------------------------------------------------ torch
+@contextlib.contextmanager
+def torch_determinism(threads: int) -> Iterator[None]:
+    """Deterministic algorithms and a fixed thread count for the block; restored after."""
+    import torch
+
+    prev_threads = torch.get_num_threads()
+    prev_det = torch.are_deterministic_algorithms_enabled()
+    torch.set_num_threads(threads)
+    torch.use_deterministic_algorithms(True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(prev_det)
+        torch.set_num_threads(prev_threads)
+
+
+def _masked_rmse(y, Y, mask):
+    """√(Σ mask·(y − Y)² / (2·Σ mask)): RMSE over all real samples and both outputs."""
+    import torch
+
+    m = mask.unsqueeze(-1).to(y.dtype)
+    return torch.sqrt(((y - Y) ** 2 * m).sum() / (m.sum() * y.shape[-1]))
+
+
+@dataclass
+class MemberResult:
+    arrays: dict[str, np.ndarray]
+    train_ids: list[int]
+    val_ids: list[int]
+    val_rmse: float
+    train_rmse: float
+    best_epoch: int
+    epochs: int
+    history: list[dict[str, float]]
+    wall_s: float
+
+
+@dataclass
+class TrainResult:
+    architecture: Architecture
+    settings: TrainSettings
+    members: list[MemberResult]
+    ekf_record: dict[str, Any] | None
+    wall_s: float
+    dataset: dict[str, Any] = field(default_factory=dict)
+    ekf_wall_s: float = 0.0
+
+    @property
+    def val_rmse(self) -> float:
+        return float(np.mean([m.val_rmse for m in self.members]))
+
+    @property
+    def train_rmse(self) -> float:
+        return float(np.mean([m.train_rmse for m in self.members]))
+
+    def metrics(self) -> dict[str, Any]:
+        ms = self.members
+        out: dict[str, Any] = {
+            "val_rmse": self.val_rmse,
+            "train_rmse": self.train_rmse,
+            "epochs": int(max(m.epochs for m in ms)),
+            "best_epoch": int(ms[0].best_epoch) if len(ms) == 1 else [m.best_epoch for m in ms],
+            "n_train": len(ms[0].train_ids),
+            "n_val": len(ms[0].val_ids),
+            "n_members": len(ms),
+            "train_wall_s": self.wall_s,
+            "lstm_wall_s": float(sum(m.wall_s for m in ms)),
+            "ekf_tuning_wall_s": self.ekf_wall_s,
+            "paper_val_rmse": 0.0457,
+        }
+        if len(ms) > 1:
+            out["members"] = [
+                {"val_rmse": m.val_rmse, "train_rmse": m.train_rmse, "epochs": m.epochs, "best_epoch": m.best_epoch}
+                for m in ms
+            ]
+        if self.ekf_record is not None:
+            out["ekf_train_rmse"] = self.ekf_record["best_rmse"]
+        out["history"] = [m.history for m in ms] if len(ms) > 1 else ms[0].history
+        return out
+
+    def config(self) -> dict[str, Any]:
+        s = self.settings
+        return {
+            "schema_version": "needle-mj/model/1",
+            "kind": "lstm",
+            "architecture": self.architecture.model_dump(),
+            "features": copy.deepcopy(FEATURE_SPEC),
+            "target": copy.deepcopy(TARGET_SPEC),
+            "split": {
+                "by": "insertion",
+                "seed": s.seed,
+                "val_fraction": s.val_fraction,
+                "members": [{"train": m.train_ids, "val": m.val_ids} for m in self.members],
+            },
+            "training": {
+                **s.model_dump(),
+                "loss": "RMSE of [sin θ, cos θ] over all time steps of all insertions in the mini-batch (padding masked)",
+                "optimizer": "Adam (β = 0.9, 0.999; ε = 1e-8)",
+                "early_stopping": "on validation RMSE; best epoch kept",
+                "initialisation": "MATLAB defaults: Glorot-uniform input/dense, orthogonal recurrent, unit forget-gate bias",
+                "torch_version": _torch_version(),
+            },
+            "dataset": self.dataset,
+            "metrics": {k: v for k, v in self.metrics().items() if k not in ("history", "members")},
+        }
+
+
+def _torch_version() -> str:
+    import torch
+
+    return str(torch.__version__)
+
+
+ProgressFn = Callable[[dict[str, Any]], None]
+
+
+def train_member(
+    arch: Architecture, settings: TrainSettings, X: Sequence[np.ndarray], Y: Sequence[np.ndarray],
+    ids: Sequence[int], train_ids: Sequence[int], val_ids: Sequence[int], member: int,
+    progress: ProgressFn | None = None,
+) -> MemberResult:
+    """Train one member; X[i] (T_i, 8), Y[i] (T_i, 2) float32 for insertion ids[i]."""
+    import torch
+
+    t0 = time.perf_counter()
+    index = {int(i): j for j, i in enumerate(ids)}
+    tr = [index[i] for i in train_ids]
+    va = [index[i] for i in val_ids]
+    Xtr, Mtr = padded([X[j] for j in tr])
+    Ytr, _ = padded([Y[j] for j in tr])
+    Xva, Mva = padded([X[j] for j in va])
+    Yva, _ = padded([Y[j] for j in va])
+    len_tr = Mtr.sum(1)
+    Xtr_t, Ytr_t, Mtr_t = torch.from_numpy(Xtr), torch.from_numpy(Ytr), torch.from_numpy(Mtr)
+    Xva_t, Yva_t, Mva_t = torch.from_numpy(Xva), torch.from_numpy(Yva), torch.from_numpy(Mva)
+
+    rng = stream(child(settings.seed, member), "init")
+    torch_seed = int(rng.integers(2**62))
+    order_rng = np.random.default_rng(int(rng.integers(2**62)))
+    torch.manual_seed(torch_seed)
+    gen = torch.Generator().manual_seed(torch_seed)
+    model = torch_module(arch)
+    model.init_matlab(gen)
+    opt = torch.optim.Adam(model.parameters(), lr=settings.learning_rate, weight_decay=settings.weight_decay)
+
+    def evaluate(Xt, Yt, Mt) -> float:
+        model.eval()
+        with torch.no_grad():
+            y, _ = model(Xt)
+            return float(_masked_rmse(y, Yt, Mt))
+
+    best = (math.inf, 0, copy.deepcopy(model.state_dict()))
+    history: list[dict[str, float]] = []
+    epoch = 0
+    for epoch in range(1, settings.max_epochs + 1):
+        model.train()
+        perm = order_rng.permutation(len(tr))
+        losses, weights = [], []
+        for b0 in range(0, len(perm), settings.batch_size):
+            bi = perm[b0:b0 + settings.batch_size]
+            T = int(len_tr[bi].max())  # crop the padding that no insertion of this batch needs
+            xb, yb, mb = Xtr_t[bi, :T], Ytr_t[bi, :T], Mtr_t[bi, :T]
+            opt.zero_grad(set_to_none=True)
+            y, _ = model(xb)
+            loss = _masked_rmse(y, yb, mb)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), settings.grad_clip_norm)
+            opt.step()
+            losses.append(float(loss.detach()))
+            weights.append(float(mb.sum()))
+        train_loss = float(np.sqrt(np.average(np.square(losses), weights=weights)))
+        val = evaluate(Xva_t, Yva_t, Mva_t)
+        if not math.isfinite(val):
+            raise ValueError(f"training diverged at epoch {epoch} (validation RMSE {val}); lower --learning-rate")
+        if val < best[0]:
+            best = (val, epoch, copy.deepcopy(model.state_dict()))
+        history.append({"epoch": epoch, "train_loss": train_loss, "val_rmse": val})
+        if progress:
+            progress({"member": member, "epoch": epoch, "max_epochs": settings.max_epochs, "train_loss": train_loss,
+                      "val_rmse": val, "best_val_rmse": best[0], "best_epoch": best[1]})
+        if epoch - best[1] >= settings.patience:
+            break
+    model.load_state_dict(best[2])
+    train_rmse = evaluate(Xtr_t, Ytr_t, Mtr_t)
+    return MemberResult(
+        arrays=module_to_arrays(model), train_ids=[int(i) for i in train_ids], val_ids=[int(i) for i in val_ids],
+        val_rmse=best[0], train_rmse=train_rmse, best_epoch=best[1], epochs=epoch, history=history,
+        wall_s=time.perf_counter() - t0,
+    )
+
+
+def train(
+    ds: Dataset, insertions: Sequence[Mapping[str, np.ndarray]], arch: Architecture | None = None,
+    settings: TrainSettings | None = None, progress: ProgressFn | None = None,
+    ekf_progress: Callable[[int, int], None] | None = None,
+) -> TrainResult:
+    """Train the LSTM (all members) and, if settings.tune_ekf, tune the EKF on member 0's
+    training insertions. Pure computation: nothing is written."""
+    arch = arch or Architecture()
+    settings = settings or TrainSettings()
+    t0 = time.perf_counter()
+    ids = [int(c["insertion"][0]) for c in insertions]
+    folds = split_folds(ids, settings.seed, arch.n_members, settings.val_fraction)
+    X = [features_from_columns(c) for c in insertions]
+    Y = [targets_from_columns(c) for c in insertions]
+    members = []
+    with torch_determinism(settings.threads):
+        for k, fold in enumerate(folds):
+            members.append(train_member(arch, settings, X, Y, ids, fold["train"], fold["val"], k, progress))
+    ekf_record = None
+    t_ekf = time.perf_counter()
+    if settings.tune_ekf:
+        train_set = set(folds[0]["train"])
+        ekf_record = tune_ekf([c for c in insertions if int(c["insertion"][0]) in train_set], ds.manifest, ekf_progress)
+    ekf_wall = time.perf_counter() - t_ekf if settings.tune_ekf else 0.0
+    m = ds.manifest
+    provenance = {
+        "path": str(Path(ds.path).resolve()), "schema_version": m.get("schema_version"), "tissue": m.get("tissue"),
+        "seed": m.get("seed"), "n_insertions": len(ids), "generator": m.get("generator"),
+    }
+    return TrainResult(arch, settings, members, ekf_record, time.perf_counter() - t0, provenance, ekf_wall)
+
+
+# ------------------------------------------------------------------------------ EKF
+def _get(d: Any, *keys: str) -> Any:
+    for k in keys:
+        if not isinstance(d, Mapping) or k not in d:
+            return None
+        d = d[k]
+    return d
+
+
+def manifest_ekf_options(manifest: Mapping[str, Any]) -> dict[str, float]:
+    """What a dataset's manifest says about the EKF's inputs: the tissue's nominal κ
+    (params.tissue.curvature.mean_per_m) and the 5-DOF sensor RMS (params.sensor), where given."""
+    out: dict[str, float] = {}
+    kappa = _get(manifest, "params", "tissue", "curvature", "mean_per_m")
+    if isinstance(kappa, (int, float)) and math.isfinite(kappa) and kappa > 0:
+        out["kappa_per_m"] = float(kappa)
+    for src, dst in (("position_rms_5dof_m", "position_rms_m"), ("angle_rms_5dof_rad", "angle_rms_rad")):
+        v = _get(manifest, "params", "sensor", src)
+        if isinstance(v, (int, float)) and math.isfinite(v) and v >= 0:
+            out[dst] = float(v)
+    return out
+
+
+def ekf_params(base: Any = None, kappa_per_m: float | None = None, position_rms_m: float | None = None,
+               angle_rms_rad: float | None = None):
+    """EKF parameters: `base` (tuned EKFParams, or None for the module defaults) with κ and
+    the sensor noise replaced where given."""
+    from estimation.ekf import EKFParams
+
+    p = base or EKFParams()
+    upd: dict[str, float] = {}
+    if kappa_per_m is not None:
+        upd["kappa_per_m"] = float(kappa_per_m)
+    if position_rms_m is not None or angle_rms_rad is not None:
+        ref = EKFParams.from_sensor(
+            position_rms_m if position_rms_m is not None else p.position_std_m * math.sqrt(3.0),
+            angle_rms_rad if angle_rms_rad is not None else p.axis_std_rad * math.sqrt(2.0),
+        )
+        upd["position_std_m"] = ref.position_std_m
+        upd["axis_std_rad"] = ref.axis_std_rad
+    return EKFParams(**{**p.model_dump(), **upd})
+
+
+def tune_ekf(insertions: Sequence[Mapping[str, np.ndarray]], manifest: Mapping[str, Any],
+             progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Tune the EKF's Q on these (training) insertions; returns the ekf.json record."""
+    from estimation.ekf import SequenceInputs, tune
+
+    inputs = SequenceInputs.from_insertions(insertions)
+    roll, _ = padded([np.asarray(c["roll"], dtype=float)[:, None] for c in insertions])
+    opts = manifest_ekf_options(manifest)
+    base = ekf_params(None, **opts)
+    _, record = tune(inputs, roll[..., 0], base, progress=progress)
+    record["training_insertions"] = [int(c["insertion"][0]) for c in insertions]
+    record["kappa_source"] = "dataset manifest params.tissue.curvature.mean_per_m" if "kappa_per_m" in opts else "default"
+    return record
+
+
+# ------------------------------------------------------------------------------ writing
+def write_model(out: str | Path, result: TrainResult) -> Path:
+    """Write the model directory atomically: a temporary sibling, then a rename. An existing
+    model directory at `out` is replaced; anything else there is refused (nothing written)."""
+    from estimation.modeldir import is_model_dir, save_model_dir
+
+    out = Path(out)
+    check_out(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    try:
+        note = _note(result)
+        save_model_dir(tmp, result.config(), [m.arrays for m in result.members], result.metrics(), result.ekf_record, note)
+        _umask_permissions(tmp)
+        if out.exists():
+            if out.is_dir() and not any(out.iterdir()):
+                out.rmdir()
+            elif is_model_dir(out):
+                old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
+                old.rmdir()
+                os.replace(out, old)
+                os.replace(tmp, out)
+                shutil.rmtree(old, ignore_errors=True)
+                return out
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def _umask_permissions(d: Path) -> None:
+    """mkdtemp makes a private (0700) directory; give the model the usual umask permissions."""
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(d, 0o777 & ~mask)
+    for f in d.iterdir():
+        os.chmod(f, 0o666 & ~mask)
+
+
+def check_out(out: Path) -> None:
+    """Refuse an --out that exists and is not a model directory (or an empty directory)."""
+    from estimation.modeldir import is_model_dir
+
+    if out.exists():
+        if out.is_dir() and not any(out.iterdir()):
+            return
+        if out.is_dir() and is_model_dir(out):
+            return
+        raise ValueError(f"--out {out} exists and is not a model directory; refusing to overwrite it")
+
+
+def _note(result: TrainResult) -> str:
+    a = result.architecture
+    return (
+        "# needle-mj LSTM roll estimator\n\n"
+        f"X (8) → LSTM ({a.hidden_size}) → FC ({a.fc_size}) → dropout ({a.dropout}) → FC (2); {a.n_members} member(s).\n"
+        f"Validation RMSE {result.val_rmse:.4f} (paper: 0.0457), training RMSE {result.train_rmse:.4f}.\n"
+        f"Trained on {result.dataset.get('path')} ({result.dataset.get('n_insertions')} insertions).\n"
+        "Load with `estimation.make_estimator('lstm', model_dir=...)`; score with `needle-mj score MODEL DATASET`.\n"
+    )
+
+
+# ------------------------------------------------------------------------------ scoring
+@dataclass(frozen=True)
+class ScoreResult:
+    rmse: float
+    mean_angular_error_rad: float
+    per_insertion: list[dict[str, float]]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "rmse": self.rmse,
+            "mean_angular_error_rad": self.mean_angular_error_rad,
+            "n_insertions": len(self.per_insertion),
+            "per_insertion": self.per_insertion,
+        }
+
+
+def run_estimator(estimator: Estimator, insertions: Sequence[Mapping[str, np.ndarray]], chunk: int = 256):
+    """Run `estimator` online over every insertion, many at once through `estimator.batch`.
+
+    Returns per insertion (θ̃ (T,), R̃ (T, 3, 3)). Shorter insertions are padded with their
+    last measurement (zero commands) and the padded outputs discarded."""
+    needs6 = getattr(estimator, "needs_6dof", False)
+    out: list[tuple[np.ndarray, np.ndarray]] = []
+    for c0 in range(0, len(insertions), chunk):
+        group = insertions[c0:c0 + chunk]
+        seqs = [measurements(c, with_6dof=needs6) for c in group]
+        lengths = [len(s) for s in seqs]
+        T = max(lengths)
+        theta = [np.empty(L) for L in lengths]
+        rot = [np.empty((L, 3, 3)) for L in lengths]
+        b = estimator.batch(len(group))
+        for k in range(T):
+            ms = [s[k] if k < len(s) else _hold(s[-1]) for s in seqs]
+            ests = b.reset(ms) if k == 0 else b.update(ms)
+            for i, e in enumerate(ests):
+                if k < lengths[i]:
+                    theta[i][k] = e.theta
+                    rot[i][k] = e.rotation
+        out.extend(zip(theta, rot))
+    return out
+
+
+def _hold(m: Measurement) -> Measurement:
+    import dataclasses
+
+    return dataclasses.replace(m, u_insert=0.0, u_roll=0.0)
+
+
+def score_outputs(insertions: Sequence[Mapping[str, np.ndarray]], outputs: Sequence[tuple[np.ndarray, np.ndarray]]) -> ScoreResult:
+    """Score estimates (θ̃ (T,), R̃ (T, 3, 3)) per insertion against the dataset's truth."""
+    from estimation.ekf import sincos_sq_error
+
+    rows, sq_all, om_all = [], [], []
+    for cols, (theta, R) in zip(insertions, outputs, strict=True):
+        truth = np.asarray(cols["roll"], dtype=float)
+        sq = sincos_sq_error(theta, truth)
+        R_true = quat_to_mat(np.stack([cols[f"tip_quat_{a}"] for a in "wxyz"], -1).astype(float))
+        om = angular_error(R, R_true)
+        rows.append({"insertion": int(cols["insertion"][0]), "rmse": float(np.sqrt(sq.mean())),
+                     "mean_angular_error_rad": float(om.mean())})
+        sq_all.append(sq)
+        om_all.append(om)
+    return ScoreResult(float(np.sqrt(np.concatenate(sq_all).mean())), float(np.concatenate(om_all).mean()), rows)
+
+
+def score_estimator(estimator: Estimator, insertions: Sequence[Mapping[str, np.ndarray]]) -> ScoreResult:
+    return score_outputs(insertions, run_estimator(estimator, insertions))

@@ -1,0 +1,561 @@
+"""Dataset generation: N closed-loop insertions with the oracle estimator in the loop.
+
+This is how the paper collected its training data (Emerson et al. 2020): sliding-mode
+steering to targets drawn uniformly in the reachable workspace, with the embedded 6-DOF EM
+sensor as the estimate the controller acts on.
+
+    spec = GenerateSpec.create("gelatin", seed=0, n_insertions=270)
+    report = generate(spec, "runs/gel270", workers=2)           # or backend="ray"
+    ds = read_dataset("runs/gel270")
+
+Determinism. Insertion i depends only on the spec and on `child(seed, i)`: its tissue draw
+and sensor noise come from that SeedSequence's streams (`Simulator.reset`), its target from
+its "targets" stream. So the dataset is the same, byte for byte, whatever the worker count,
+the backend or the order the insertions finish in, and a resumed run equals an
+uninterrupted one.
+
+Output (DESIGN.md "Contract: a dataset directory"): DIR/manifest.json, written first, with
+the full parameters; then one shard per insertion, DIR/data/insertion_000042.parquet, each
+written atomically by the driver process. A shard therefore either exists whole or not at
+all, and resuming is skipping the shards that exist. A request whose manifest differs from
+the one at DIR (another tissue, seed, count, parameter or generator version) is refused
+before anything is touched.
+
+Backends. "local": one process (workers = 1) or a pool of spawned processes, each holding one
+Simulator that it resets per insertion. "ray": one actor per worker on a Ray cluster (the
+one at `address`, or a local one started with num_cpus = workers); workers send the columns
+back, so the cluster needs no shared file system, but it needs this package installed at
+the same version (checked).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from control.runner import InsertionSummary, count_reversals, run_insertion
+from control.sliding_mode import SlidingModeConfig, SlidingModeController
+from control.targets import Workspace, needle_curvature_floor_per_m, reachable_mask
+from estimation.base import OracleEstimator
+from needle_mj import __version__
+from needle_mj import constants as C
+from needle_mj.config import (
+    NeedleParams,
+    NumericsParams,
+    SensorParams,
+    SetupParams,
+    TissuePreset,
+    load_tissue,
+)
+from needle_mj.dataset import (
+    COLUMN_UNITS,
+    Dataset,
+    DatasetError,
+    make_manifest,
+    manifest_difference,
+    observations_to_columns,
+    read_manifest,
+    read_shard,
+    shard_index,
+    shard_name,
+    write_manifest,
+    write_shard,
+)
+from needle_mj.seeding import child, stream
+from needle_mj.simulator import Simulator
+
+ESTIMATOR = "oracle"
+"""The estimator in the loop while generating: the 6-DOF sensor, as in the paper."""
+
+MAX_INSERTIONS = 1_000_000
+BACKENDS = ("local", "ray")
+
+
+class GenerateError(ValueError):
+    """A generation request that cannot be carried out; the message is one line."""
+
+
+# ------------------------------------------------------------------------------ the request
+class GenerateSpec(BaseModel):
+    """Everything that determines a dataset's content (and nothing that does not: worker
+    count and backend are not here). Build it with `GenerateSpec.create`.
+
+    curvature_margin_sigmas: targets must be reachable by a needle of curvature
+        mean − margin·spread of the preset (see `control.targets.needle_curvature_floor_per_m`),
+        after the controller's worst-case alignment lead λ1·π/λ2.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    tissue: TissuePreset
+    seed: Annotated[int, Field(ge=0)]
+    n_insertions: Annotated[int, Field(ge=1, le=MAX_INSERTIONS)]
+    needle: NeedleParams
+    setup: SetupParams
+    sensor: SensorParams
+    numerics: NumericsParams
+    controller: SlidingModeConfig
+    workspace: Workspace = Workspace()
+    curvature_margin_sigmas: Annotated[float, Field(ge=0, le=10, allow_inf_nan=False)] = 2.0
+
+    @classmethod
+    def create(
+        cls,
+        tissue: str | Path | TissuePreset,
+        seed: int,
+        n_insertions: int,
+        *,
+        needle: NeedleParams | None = None,
+        setup: SetupParams | None = None,
+        sensor: SensorParams | None = None,
+        numerics: NumericsParams | None = None,
+        controller: SlidingModeConfig | None = None,
+        workspace: Workspace | None = None,
+        curvature_margin_sigmas: float = 2.0,
+    ) -> "GenerateSpec":
+        """Resolve the defaults as `Simulator` does: setup and sensor from the tissue preset's
+        scenario, the paper's needle and controller gains. Raises ConfigError / ValueError
+        with one line on a bad value."""
+        preset = tissue if isinstance(tissue, TissuePreset) else load_tissue(tissue)
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise GenerateError(f"seed must be a non-negative integer, got {seed!r}")
+        if isinstance(n_insertions, bool) or not isinstance(n_insertions, (int, np.integer)) or not (
+            1 <= n_insertions <= MAX_INSERTIONS
+        ):
+            raise GenerateError(f"the number of insertions must be an integer in 1–{MAX_INSERTIONS}, got {n_insertions!r}")
+        return cls(
+            tissue=preset,
+            seed=int(seed),
+            n_insertions=int(n_insertions),
+            needle=needle or NeedleParams(),
+            setup=setup or preset.setup_params(),
+            sensor=sensor or preset.sensor_params(),
+            numerics=numerics or NumericsParams(),
+            controller=controller or SlidingModeConfig(),
+            workspace=workspace or Workspace(),
+            curvature_margin_sigmas=curvature_margin_sigmas,
+        )
+
+    # ---------------------------------------------------------------- derived
+    @property
+    def curvature_floor_per_m(self) -> float:
+        return needle_curvature_floor_per_m(self.tissue, self.curvature_margin_sigmas)
+
+    @property
+    def alignment_lead_m(self) -> float:
+        return self.controller.alignment_lead_m
+
+    def simulator(self) -> Simulator:
+        return Simulator(self.tissue, needle=self.needle, setup=self.setup, sensor=self.sensor, numerics=self.numerics)
+
+    def insertion_seed(self, index: int) -> np.random.SeedSequence:
+        return child(self.seed, index)
+
+    def target(self, index: int) -> np.ndarray:
+        """Insertion `index`'s target (3,) m: uniform in the workspace, reachable by the
+        preset's needle; drawn from the "targets" stream of `child(seed, index)`."""
+        kappa, lead = self.curvature_floor_per_m, self.alignment_lead_m
+        rng = stream(self.insertion_seed(index), "targets")
+        return self.workspace.sample(rng, 1, accept=lambda p: reachable_mask(p, kappa, lead))[0]
+
+    def manifest(self) -> dict[str, Any]:
+        """The dataset manifest (DESIGN.md), with the full parameters of this request."""
+        params = {
+            "needle": self.needle.model_dump(mode="json"),
+            "setup": self.setup.model_dump(mode="json"),
+            "sensor": self.sensor.model_dump(mode="json"),
+            "tissue": self.tissue.model_dump(mode="json", by_alias=True),
+            "numerics": self.numerics.model_dump(mode="json"),
+            "controller": {"law": "sliding_mode_rucker2013", **self.controller.model_dump(mode="json")},
+            "targets": {
+                "workspace": {
+                    "arc_radius_m": self.workspace.arc_radius_m,
+                    "depth_min_m": self.workspace.depth_min_m,
+                    "depth_max_m": self.workspace.depth_max_m,
+                },
+                "distribution": "uniform in volume in the workspace, rejected unless reachable",
+                "curvature_margin_sigmas": self.curvature_margin_sigmas,
+                "curvature_floor_per_m": self.curvature_floor_per_m,
+                "alignment_lead_m": self.alignment_lead_m,
+            },
+            "estimator": ESTIMATOR,
+        }
+        return make_manifest(
+            tissue=self.tissue.name,
+            seed=self.seed,
+            n_insertions=self.n_insertions,
+            params=params,
+            generator_version=__version__,
+            rate_hz=C.CONTROL_RATE_HZ,
+            extra={
+                "seeding": "insertion i runs with numpy SeedSequence(entropy=seed, spawn_key=(i,)) "
+                "(needle_mj.seeding.child); its target comes from that sequence's 'targets' stream"
+            },
+        )
+
+
+# ------------------------------------------------------------------------------ one insertion
+def simulate_insertion(spec: GenerateSpec, index: int, sim: Simulator | None = None) -> tuple[dict[str, np.ndarray], InsertionSummary]:
+    """Run insertion `index` of `spec` and return its shard columns and summary. `sim`, if
+    given, must have been built from the same spec; it is reset here (a reused simulator
+    gives the same result as a fresh one)."""
+    if not 0 <= index < spec.n_insertions:
+        raise IndexError(f"insertion {index} is outside 0–{spec.n_insertions - 1}")
+    sim = sim or spec.simulator()
+    target = spec.target(index)
+    record = run_insertion(sim, OracleEstimator(), target, spec.insertion_seed(index), SlidingModeController(spec.controller))
+    return observations_to_columns(index, record.observations, target), record.summary
+
+
+# workers: one Simulator per process, built once from the spec it was started with
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(spec: GenerateSpec) -> None:
+    _WORKER["spec"] = spec
+    _WORKER["sim"] = spec.simulator()
+
+
+def _pool_init(spec: GenerateSpec) -> None:
+    # Ctrl-C reaches the whole process group; the driver handles it (it stops the pool and
+    # keeps the shards written so far), so the workers ignore it instead of printing tracebacks
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _worker_init(spec)
+
+
+def _worker_run(index: int) -> tuple[int, dict[str, np.ndarray], InsertionSummary]:
+    cols, summary = simulate_insertion(_WORKER["spec"], index, _WORKER["sim"])
+    return index, cols, summary
+
+
+class _RayWorker:
+    """Body of the Ray actor (wrapped with `ray.remote` at run time, so that importing this
+    module does not import Ray)."""
+
+    def __init__(self, spec: GenerateSpec):
+        _worker_init(spec)
+
+    def version(self) -> str:
+        return __version__
+
+    def run(self, index: int) -> tuple[int, dict[str, np.ndarray], InsertionSummary]:
+        return _worker_run(index)
+
+
+# ------------------------------------------------------------------------------ the output dir
+@dataclass(frozen=True)
+class OutputPlan:
+    """What a request will do at its output directory: which insertions are still to run."""
+
+    out: Path
+    pending: list[int]
+    n_existing: int
+    resumed: bool
+
+
+def plan_output(spec: GenerateSpec, out: str | Path) -> OutputPlan:
+    """Check `out` against the request without touching it. Raises GenerateError (one line)
+    for an output that is not a directory, a non-empty directory that holds no dataset, a
+    different dataset, a corrupt manifest or shard, or a shard that does not belong."""
+    out = Path(out)
+    requested = spec.manifest()
+    if out.exists() and not out.is_dir():
+        raise GenerateError(f"--out {out} exists and is not a directory")
+    if not out.exists() or not any(out.iterdir()):
+        return OutputPlan(out, list(range(spec.n_insertions)), 0, False)
+    if not (out / "manifest.json").is_file():
+        raise GenerateError(f"--out {out} is not empty and holds no dataset manifest; refusing to write into it")
+    try:
+        existing = read_manifest(out)
+    except DatasetError as err:
+        raise GenerateError(f"--out {out} holds a dataset whose manifest cannot be used ({err}); refusing to touch it") from None
+    diff = manifest_difference(existing, requested)
+    if diff:
+        raise GenerateError(
+            f"--out {out} holds a different dataset ({diff}); nothing was changed: "
+            "rerun with its parameters to resume it, or choose another --out"
+        )
+    done = set()
+    data = out / "data"
+    for shard in sorted(data.glob("*.parquet")) if data.is_dir() else []:
+        index = shard_index(shard.name)
+        if index is None or index >= spec.n_insertions:
+            raise GenerateError(f"{shard} does not belong to this dataset of {spec.n_insertions} insertions; refusing to resume")
+        try:
+            cols = read_shard(shard)
+        except DatasetError as err:
+            raise GenerateError(f"{err}; delete it and rerun to regenerate that insertion") from None
+        if not set(COLUMN_UNITS) <= set(cols):  # read_shard checks this too; kept explicit
+            raise GenerateError(f"{shard} lacks contract columns; delete it and rerun")
+        done.add(index)
+    pending = [i for i in range(spec.n_insertions) if i not in done]
+    return OutputPlan(out, pending, len(done), True)
+
+
+def _remove_stale_temporaries(data: Path) -> None:
+    """Delete the temporary files of shard writes that a killed run left (`atomic_path`
+    names them .insertion_000042.parquet.XXXX.tmp); they were never renamed into place."""
+    if data.is_dir():
+        for tmp in data.glob(".insertion_*.parquet.*.tmp"):
+            tmp.unlink(missing_ok=True)
+
+
+def _prepare_output(spec: GenerateSpec, plan: OutputPlan) -> None:
+    """Create the directory and write the manifest (first, before any shard). On failure,
+    remove what this call created so that nothing is left behind."""
+    out = plan.out
+    created: list[Path] = []
+    try:
+        if not out.exists():
+            out.mkdir(parents=True)
+            created.append(out)
+        if not plan.resumed:
+            # before data/: a run killed in between leaves a directory that resumes, not one
+            # that is "not empty and holds no manifest"
+            write_manifest(out, spec.manifest())
+        if not (out / "data").exists():
+            (out / "data").mkdir()
+            created.append(out / "data")
+        _remove_stale_temporaries(out / "data")
+    except OSError as err:
+        for d in reversed(created):
+            with contextlib.suppress(OSError):
+                d.rmdir()
+        raise GenerateError(f"cannot write to --out {out}: {err.strerror or err}") from None
+
+
+# ------------------------------------------------------------------------------ running
+@dataclass(frozen=True)
+class GenerateReport:
+    """What a call to `generate` did. summaries: those of the insertions run by this call."""
+
+    out: Path
+    n_insertions: int
+    n_skipped: int
+    n_written: int
+    wall_s: float
+    backend: str
+    workers: int
+    summaries: dict[int, InsertionSummary]
+
+
+ProgressCallback = Callable[[int, int, int | None], None]
+"""on_progress(done, total, index): called once at the start (index None) and after each
+written shard."""
+
+
+def generate(
+    spec: GenerateSpec,
+    out: str | Path,
+    *,
+    workers: int | None = None,
+    backend: str = "local",
+    address: str | None = None,
+    on_progress: ProgressCallback | None = None,
+) -> GenerateReport:
+    """Generate (or resume) the dataset of `spec` at `out`. See the module docstring.
+
+    workers: processes (local) or actors (ray); default 1 for local, the cluster's CPUs for
+    Ray. address: an existing Ray cluster ("auto", "host:port" or "ray://host:port"); only
+    with backend="ray". Raises GenerateError (one line) on a bad request; on an interrupt
+    or a failure the shards written so far stay, and rerunning resumes.
+    """
+    if backend not in BACKENDS:
+        raise GenerateError(f"unknown backend {backend!r}: choose local or ray")
+    if address is not None and backend != "ray":
+        raise GenerateError("--address needs --backend ray")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1):
+        raise GenerateError(f"workers must be a positive integer, got {workers!r}")
+    t0 = time.perf_counter()
+    plan = plan_output(spec, out)
+    _prepare_output(spec, plan)
+    total = spec.n_insertions
+    done = plan.n_existing
+    summaries: dict[int, InsertionSummary] = {}
+    if on_progress:
+        on_progress(done, total, None)
+
+    def emit(index: int, cols: dict[str, np.ndarray], summary: InsertionSummary) -> None:
+        nonlocal done
+        write_shard(plan.out / "data" / shard_name(index), cols)
+        summaries[index] = summary
+        done += 1
+        if on_progress:
+            on_progress(done, total, index)
+
+    used = 0
+    if plan.pending:
+        if backend == "local":
+            used = min(workers or 1, len(plan.pending))
+            _run_local(spec, plan.pending, used, emit)
+        else:
+            used = _run_ray(spec, plan.pending, workers, address, emit)
+    return GenerateReport(
+        out=plan.out, n_insertions=total, n_skipped=plan.n_existing, n_written=len(summaries),
+        wall_s=time.perf_counter() - t0, backend=backend, workers=used, summaries=summaries,
+    )
+
+
+@contextlib.contextmanager
+def _single_threaded_children() -> Iterator[None]:
+    """Each worker runs one small-matrix simulation; BLAS thread pools in the children would
+    only oversubscribe the cores. Children read the environment when they start."""
+    keys = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+    saved = {k: os.environ.get(k) for k in keys}
+    for k in keys:
+        os.environ.setdefault(k, "1")
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _run_local(spec: GenerateSpec, pending: Sequence[int], workers: int, emit) -> None:
+    if workers == 1:
+        sim = spec.simulator()
+        for index in pending:
+            emit(index, *simulate_insertion(spec, index, sim))
+        return
+    import multiprocessing
+
+    with _single_threaded_children():
+        pool = ProcessPoolExecutor(
+            max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+            initializer=_pool_init, initargs=(spec,),
+        )
+        try:
+            # keep a bounded window of tasks in flight so that an interrupt loses little work
+            queue = list(pending)[::-1]
+            running = set()
+            while queue or running:
+                while queue and len(running) < 2 * workers:
+                    running.add(pool.submit(_worker_run, queue.pop()))
+                finished, running = wait(running, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    emit(*_result(fut))
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown(wait=True)
+
+
+def _result(fut):
+    try:
+        return fut.result()
+    except (KeyboardInterrupt, GenerateError):
+        raise
+    except Exception as err:
+        raise GenerateError(f"an insertion failed in a worker: {type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}") from err
+
+
+def _run_ray(spec: GenerateSpec, pending: Sequence[int], workers: int | None, address: str | None, emit) -> int:
+    import logging
+
+    import ray
+    from ray.util import ActorPool
+
+    connected_here = False  # a connection this call made is this call's to close
+    if not ray.is_initialized():
+        kwargs: dict[str, Any] = dict(include_dashboard=False, logging_level=logging.ERROR, log_to_driver=False)
+        try:
+            if address is not None:
+                ray.init(address=address, **kwargs)
+            else:
+                ray.init(num_cpus=workers or (os.cpu_count() or 1), **kwargs)
+        except Exception as err:  # ConnectionError, RuntimeError, ValueError from Ray's start-up
+            where = f"the Ray cluster at {address}" if address else "a local Ray instance"
+            raise GenerateError(f"cannot start or join {where}: {str(err).splitlines()[0] if str(err) else type(err).__name__}") from None
+        connected_here = True
+    actors = []
+    try:
+        cpus = int(ray.cluster_resources().get("CPU", 1))
+        n_actors = min(workers or max(cpus, 1), len(pending))
+        Actor = ray.remote(num_cpus=1)(_RayWorker)
+        actors = [Actor.remote(spec) for _ in range(n_actors)]
+        versions = set(ray.get([a.version.remote() for a in actors]))
+        if versions != {__version__}:
+            raise GenerateError(f"the Ray workers run needle-mj {', '.join(sorted(versions))}, this driver {__version__}")
+        pool = ActorPool(actors)
+        try:
+            for index, cols, summary in pool.map_unordered(lambda a, i: a.run.remote(i), list(pending)):
+                emit(index, cols, summary)
+        except ray.exceptions.RayTaskError as err:
+            cause = err.cause if getattr(err, "cause", None) is not None else err
+            raise GenerateError(f"an insertion failed on a Ray worker: {type(cause).__name__}: {str(cause).splitlines()[0]}") from None
+        return n_actors
+    finally:
+        for a in actors:
+            with contextlib.suppress(Exception):
+                ray.kill(a)
+        if connected_here:
+            ray.shutdown()  # stops a local instance started here; only disconnects from a cluster
+
+
+# ------------------------------------------------------------------------------ statistics
+@dataclass(frozen=True)
+class DatasetStats:
+    """Closed-loop statistics of a dataset, from its columns alone (any dataset in the
+    schema). Lengths in m, angles in rad; per-insertion arrays are in insertion order.
+
+    targeting_error_m: ‖tip_pos(last sample) − target‖ per insertion.
+    lag_abs_rad: |θ − α| over every sample of every insertion (mean, p95, max given).
+    reversals: sign changes of the nonzero u_roll commands, per insertion.
+    """
+
+    n_insertions: int
+    n_samples: int
+    targeting_error_m: np.ndarray
+    reversals: np.ndarray
+    steps: np.ndarray
+    lag_mean_rad: float
+    lag_p95_rad: float
+    lag_max_rad: float
+
+    def as_dict(self) -> dict[str, Any]:
+        te = self.targeting_error_m
+        return {
+            "n_insertions": self.n_insertions,
+            "n_samples": self.n_samples,
+            "targeting_error_m": {"mean": float(te.mean()), "median": float(np.median(te)), "max": float(te.max())},
+            "abs_roll_lag_rad": {"mean": self.lag_mean_rad, "p95": self.lag_p95_rad, "max": self.lag_max_rad},
+            "reversals_per_insertion": float(self.reversals.mean()),
+            "steps_per_insertion": float(self.steps.mean()),
+        }
+
+
+def dataset_stats(ds: Dataset) -> DatasetStats:
+    te, rev, steps, lags = [], [], [], []
+    for ins in ds.insertions():
+        tip = np.stack([ins["tip_pos_x"], ins["tip_pos_y"], ins["tip_pos_z"]], -1)
+        tgt = np.stack([ins["target_x"], ins["target_y"], ins["target_z"]], -1)
+        te.append(float(np.linalg.norm(tip[-1] - tgt[-1])))
+        rev.append(count_reversals(ins["u_roll"][1:]))
+        steps.append(int(ins["step"][-1]))
+        lags.append(np.abs(ins["roll"] - ins["alpha"]))
+    lag = np.concatenate(lags)
+    return DatasetStats(
+        n_insertions=len(te), n_samples=int(lag.size), targeting_error_m=np.array(te), reversals=np.array(rev),
+        steps=np.array(steps), lag_mean_rad=float(lag.mean()), lag_p95_rad=float(np.percentile(lag, 95)),
+        lag_max_rad=float(lag.max()),
+    )
+
+
+__all__ = [
+    "BACKENDS", "DatasetStats", "ESTIMATOR", "GenerateError", "GenerateReport", "GenerateSpec", "OutputPlan",
+    "dataset_stats", "generate", "plan_output", "simulate_insertion",
+]

@@ -1,0 +1,262 @@
+"""The error-state EKF: its linearisation, its filterpy and vectorised forms, convergence
+where its model is true, covariance consistency (NEES) and Q tuning on training data."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from filterpy.stats import NEES
+from scipy.stats import chi2
+
+from estimation.ekf import (
+    DIM_X,
+    H,
+    EKFBatch,
+    EKFEstimator,
+    EKFParams,
+    SequenceInputs,
+    error_state,
+    filter_sequences,
+    initial_state,
+    innovation,
+    predict,
+    roll_of,
+    tune,
+    update,
+)
+from estimation.registry import make_estimator
+from estimation.training import measurements
+from needle_mj.dataset import observations_to_columns
+from needle_mj.demo import run_open_loop
+from needle_mj.geometry import quat_to_mat, rot_z, so3_exp, twist_angle, unicycle_step
+from needle_mj.simulator import Simulator
+from tests.needle_mj.helpers import frictionless_setup, preset
+
+from .helpers import NOISE_FREE
+
+KAPPA = 5.0
+
+
+def _random_rotation(rng, n=None):
+    w = rng.normal(size=(3,) if n is None else (n, 3))
+    return so3_exp(w)
+
+
+def _frictionless_insertions(n, seed0, sensor=None, depth_m=0.05):
+    """Insertions of a torsionally free needle (no channel or tissue friction, constant κ):
+    the EKF's rigid unicycle is then the true model."""
+    sim = Simulator(preset(coulomb=0.0, kappa=KAPPA), setup=frictionless_setup(), sensor=sensor)
+    out = []
+    for i in range(n):
+        obs = run_open_loop(sim, seed0 + i, depth_m)
+        out.append(observations_to_columns(i, obs, obs[-1].tip_position))
+    return out
+
+
+def _truth(insertions):
+    Rt = np.stack([quat_to_mat(np.stack([c[f"tip_quat_{a}"] for a in "wxyz"], -1)) for c in insertions])
+    pt = np.stack([np.stack([c[f"tip_pos_{a}"] for a in "xyz"], -1) for c in insertions])
+    return Rt, pt, np.stack([c["roll"] for c in insertions])
+
+
+# ----------------------------------------------------------------------------- the model
+@pytest.mark.parametrize("u1,u2", [(5e-3, 2 * math.pi), (5e-3, -2 * math.pi), (0.0, 3.0), (5e-3, 0.0), (0.0, 0.0)])
+def test_predict_moves_the_nominal_pose_by_the_exact_unicycle_step(u1, u2):
+    rng = np.random.default_rng(1)
+    R, p = _random_rotation(rng), rng.normal(size=3) * 0.01
+    R1, p1, P1 = predict(R, p, np.eye(6) * 1e-6, u1, u2, 0.025, EKFParams(kappa_per_m=KAPPA))
+    R2, p2 = unicycle_step(R, p, u1, u2, KAPPA, 0.025)
+    np.testing.assert_allclose(R1, R2, atol=1e-14)
+    np.testing.assert_allclose(p1, p2, atol=1e-16)
+    np.testing.assert_allclose(P1, P1.T, atol=1e-20)
+
+
+@pytest.mark.parametrize("u1,u2", [(5e-3, 2 * math.pi), (5e-3, -1.0), (0.02, 0.5)])
+def test_state_jacobian_F_matches_finite_differences(u1, u2):
+    """F maps a small error δ before the step to the error after it, in the filter's chart."""
+    rng = np.random.default_rng(2)
+    params = EKFParams(kappa_per_m=KAPPA, q_roll_rad2_per_rad=0, q_bend_rad2_per_m=0, q_pos_m2_per_m=0)
+    R, p = _random_rotation(rng), rng.normal(size=3) * 0.01
+    dt = 0.025
+    Rn, pn, _ = predict(R, p, np.zeros((6, 6)), u1, u2, dt, params)
+    eps = 1e-6
+    for j in range(DIM_X):
+        d = np.zeros(6)
+        d[j] = eps
+        Rp, pp = R @ so3_exp(d[3:]), p + d[:3]
+        Rq, pq, _ = predict(Rp, pp, np.zeros((6, 6)), u1, u2, dt, params)
+        fd = error_state(Rn, pn, Rq, pq) / eps  # column j of F
+        P = np.zeros((6, 6))
+        P[j, j] = 1.0
+        _, _, Pn = predict(R, p, P, u1, u2, dt, params)
+        # with P = e_j e_jᵀ and no Q, P' = F e_j e_jᵀ Fᵀ = f_j f_jᵀ, so column j of P' divided by
+        # √P'_jj is ±f_j (F's diagonal is ≈ 1, so the sign is that of fd_j)
+        col = Pn[:, j] / math.sqrt(Pn[j, j]) * np.sign(fd[j])
+        np.testing.assert_allclose(col, fd, atol=1e-6)
+
+
+def test_measurement_jacobian_H_matches_the_innovation_of_a_perturbed_state():
+    rng = np.random.default_rng(3)
+    R, p = _random_rotation(rng), rng.normal(size=3) * 0.01
+    eps = 1e-7
+    for j in range(DIM_X):
+        d = np.zeros(6)
+        d[j] = eps
+        z_pos, z_axis = p + d[:3], (R @ so3_exp(d[3:]))[:, 2]  # the reading of the true state R·Exp(δφ), p + δp
+        np.testing.assert_allclose(innovation(R, p, z_pos, z_axis) / eps, H[:, j], atol=1e-6)
+
+
+def test_axis_residual_is_the_exact_log_map_for_large_tilts():
+    R = np.eye(3)
+    for ang in (0.1, 1.0, 2.5):
+        axis = np.array([math.sin(ang), 0.0, math.cos(ang)])
+        y = innovation(R, np.zeros(3), np.zeros(3), axis)
+        np.testing.assert_allclose(y[3:], [ang, 0.0], atol=1e-12)
+
+
+def test_roll_of_equals_the_swing_twist_angle():
+    rng = np.random.default_rng(4)
+    Rs = _random_rotation(rng, 200)
+    Rs = Rs[Rs[:, 2, 2] > -0.95]
+    np.testing.assert_allclose(np.cos(roll_of(Rs) - twist_angle(Rs)), 1.0, atol=1e-12)
+
+
+def test_update_with_an_invalid_reading_changes_nothing():
+    rng = np.random.default_rng(5)
+    R, p, P = _random_rotation(rng, 3), rng.normal(size=(3, 3)), np.broadcast_to(np.eye(6) * 1e-4, (3, 6, 6)).copy()
+    z_axis = R[:, :, 2] + 0.01
+    z_axis /= np.linalg.norm(z_axis, axis=-1, keepdims=True)
+    R1, p1, P1, *_ , ll = update(R, p, P, p + 1e-3, z_axis, EKFParams(), valid=np.array([True, False, True]))
+    np.testing.assert_array_equal(R1[1], R[1])
+    np.testing.assert_array_equal(p1[1], p[1])
+    np.testing.assert_array_equal(P1[1], P[1])
+    assert ll[1] == 0.0 and not np.allclose(p1[0], p[0])
+
+
+# ----------------------------------------------------------------------------- filterpy vs vectorised
+def test_filterpy_estimator_equals_the_vectorised_batch(gel_test):
+    from needle_mj.dataset import read_dataset
+
+    ins = list(read_dataset(gel_test).insertions())[:3]
+    params = EKFParams(q_roll_rad2_per_rad=0.1, q_bend_rad2_per_m=1e-4, q_pos_m2_per_m=1e-8)
+    seq = filter_sequences(SequenceInputs.from_insertions(ins), params)
+    batch = EKFBatch(params, len(ins))
+    mss = [measurements(c) for c in ins]
+    T = min(len(m) for m in mss)
+    for i, c in enumerate(ins):
+        est = EKFEstimator(params)
+        th = [est.reset(mss[i][0]).theta] + [est.update(m).theta for m in mss[i][1:]]
+        np.testing.assert_allclose(th, seq["theta"][i, : len(th)], atol=1e-9)
+        np.testing.assert_allclose(est.R, seq["rotation"][i, len(th) - 1], atol=1e-9)
+        np.testing.assert_allclose(est.P, est.P.T, atol=1e-18)
+    out = [batch.reset([m[0] for m in mss])] + [batch.update([m[k] for m in mss]) for k in range(1, T)]
+    np.testing.assert_allclose([[e.theta for e in row] for row in out], seq["theta"][:, :T].T, atol=1e-9)
+    # and through the registry, `batch(n)` is the vectorised form
+    assert isinstance(make_estimator("ekf").batch(2), EKFBatch)
+
+
+# ----------------------------------------------------------------------------- where the model is true
+@pytest.mark.parametrize("roll_offset_rad", [0.0, 0.3, -0.8, 1.5])
+def test_noise_free_frictionless_roll_error_converges_to_zero(roll_offset_rad):
+    """No torsion, no noise, the true κ: the rigid unicycle is exact, so an initial roll
+    error is observed through the heading's evolution and removed."""
+    ins = _frictionless_insertions(3, 10, sensor=NOISE_FREE)
+    inp = SequenceInputs.from_insertions(ins)
+    params = EKFParams.from_sensor(0.0, 0.0, kappa_per_m=KAPPA, q_roll_rad2_per_rad=0.0, q_bend_rad2_per_m=0.0,
+                                   q_pos_m2_per_m=0.0, init_roll_std_rad=max(abs(roll_offset_rad), 0.05))
+    R0, p0, P0 = initial_state(inp.position[:, 0], inp.axis[:, 0], inp.alpha[:, 0], params)
+    R0 = R0 @ rot_z(np.full(len(ins), roll_offset_rad))
+    out = filter_sequences(inp, params, initial=(R0, p0, P0))
+    _, _, roll = _truth(ins)
+    err = np.abs(out["theta"] - roll)  # unwrapped on both sides: no 2π slips allowed either
+    assert np.all(np.abs(err[:, 0] - abs(roll_offset_rad)) < 1e-6)
+    assert np.all(err[:, 80:] < math.radians(0.5))   # after 2 s of steering
+    assert np.all(err[:, -40:] < math.radians(0.05))  # and near zero at the end
+
+
+def test_noise_free_frictionless_reading_reset_tracks_alpha_through_turns():
+    """Started from the reading (θ0 = α0, exact here), the tuned-style EKF stays on the truth
+    while α turns through several revolutions back and forth."""
+    ins = _frictionless_insertions(2, 20, sensor=NOISE_FREE, depth_m=0.06)
+    est = make_estimator("ekf", kappa_per_m=KAPPA)
+    for c in ins:
+        ms = measurements(c)
+        th = [est.reset(ms[0]).theta] + [est.update(m).theta for m in ms[1:]]
+        assert np.ptp(c["alpha"]) > 2.0
+        np.testing.assert_allclose(th, c["roll"], atol=math.radians(0.5))
+
+
+# ----------------------------------------------------------------------------- consistency
+def white_aurora_sensor():
+    """The Aurora 5-DOF noise of the sensor model as white noise. The simulator's default
+    error is mostly a slow Gauss–Markov process (`SensorParams.jitter_fraction`,
+    `error_correlation_time_s`); a filter with white R is consistent only against white
+    errors, which is what NEES tests."""
+    from needle_mj.config import SensorParams
+
+    white = {"jitter_fraction": 1.0} if "jitter_fraction" in SensorParams.model_fields else {}
+    return SensorParams(**white)
+
+
+@pytest.fixture(scope="module")
+def noisy_frictionless():
+    return _frictionless_insertions(24, 1000, sensor=white_aurora_sensor(), depth_m=0.05)
+
+
+def _nees(ins, params, rng):
+    inp = SequenceInputs.from_insertions(ins)
+    M = len(ins)
+    R0, p0, P0 = initial_state(inp.position[:, 0], inp.axis[:, 0], inp.alpha[:, 0], params)
+    # Monte-Carlo consistency needs the initial error drawn from P0: the reading-based reset
+    # already carries the sensor's position and heading errors; the roll part is drawn here.
+    R0 = R0 @ rot_z(rng.normal(size=M) * params.init_roll_std_rad)
+    out = filter_sequences(inp, params, keep_cov=True, initial=(R0, p0, P0))
+    Rt, pt, _ = _truth(ins)
+    err = error_state(out["rotation"], out["position"], Rt, pt)
+    return np.array([NEES(err[i], np.zeros_like(err[i]), out["cov"][i]) for i in range(M)])  # (M, T)
+
+
+@pytest.mark.parametrize("noise_scale,consistent", [(1.0, True), (0.3, False)])
+def test_nees_is_within_chi_square_bounds_when_R_matches_the_sensor(noisy_frictionless, noise_scale, consistent):
+    """Average NEES over M Monte-Carlo runs ~ χ²(6M)/M. With R from the sensor model it stays in
+    the two-sided 95 % band at almost every step; with R understated ×0.3 in σ it does not —
+    the test can tell a consistent filter from an overconfident one."""
+    ins = noisy_frictionless
+    M = len(ins)
+    base = EKFParams.from_sensor(kappa_per_m=KAPPA, q_roll_rad2_per_rad=1e-6, q_bend_rad2_per_m=0.0, q_pos_m2_per_m=0.0)
+    params = base.model_copy(update={"position_std_m": base.position_std_m * noise_scale,
+                                     "axis_std_rad": base.axis_std_rad * noise_scale})
+    nees = _nees(ins, params, np.random.default_rng(0))
+    avg = nees.mean(0)
+    lo, hi = chi2.ppf([0.025, 0.975], DIM_X * M) / M
+    inside = np.mean((avg > lo) & (avg < hi))
+    if consistent:
+        assert inside > 0.9, f"only {inside:.0%} of steps inside [{lo:.2f}, {hi:.2f}]; mean NEES {avg.mean():.2f}"
+        assert abs(avg.mean() - DIM_X) < 0.15 * DIM_X
+    else:
+        assert inside < 0.2 and avg.mean() > hi
+
+
+# ----------------------------------------------------------------------------- tuning
+def test_tune_picks_the_grid_minimum_and_beats_the_untuned_filter_on_its_training_data(gel24):
+    from needle_mj.dataset import read_dataset
+
+    ins = list(read_dataset(gel24).insertions())[:8]
+    inp = SequenceInputs.from_insertions(ins)
+    roll = np.zeros(inp.alpha.shape)
+    for i, c in enumerate(ins):
+        roll[i, : len(c["roll"])] = c["roll"]
+    grid = {"q_roll_rad2_per_rad": [0.0, 0.01, 1.0], "q_bend_rad2_per_m": [1e-6, 1e-3], "q_pos_m2_per_m": [1e-9]}
+    best, rec = tune(inp, roll, EKFParams(kappa_per_m=KAPPA), grid, max_filters=20)  # forces several chunks
+    rmses = [r["rmse"] for r in rec["results"]]
+    assert len(rmses) == 6 and rec["best_rmse"] == min(rmses)
+    assert best.q_roll_rad2_per_rad == rec["params"]["q_roll_rad2_per_rad"]
+    # a grid point scored in the chunked search equals a stand-alone run
+    one = filter_sequences(inp, best, keep_rotation=False)["theta"]
+    mask = np.arange(roll.shape[1])[None] < inp.lengths[:, None]
+    rmse = math.sqrt(np.mean(2 * np.sin(0.5 * (one - roll))[mask] ** 2))
+    assert rmse == pytest.approx(rec["best_rmse"], rel=1e-9)
+    rigid = math.sqrt(np.mean(2 * np.sin(0.5 * (inp.alpha - roll))[mask] ** 2))
+    assert rec["best_rmse"] < rigid  # tuned, the EKF beats the rigid guess on its training data

@@ -1,0 +1,363 @@
+"""`needle-mj generate`: the dataset contract, determinism across workers and backends,
+resume after a kill, and refusal of bad or mismatched requests without touching anything."""
+
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from control.sliding_mode import SlidingModeConfig
+from control.targets import Workspace, reachable_mask
+from needle_mj import __version__
+from needle_mj import constants as C
+from needle_mj.config import SensorParams, TissuePreset, load_tissue
+from needle_mj.dataset import (
+    COLUMN_UNITS,
+    EXTRA_COLUMN_UNITS,
+    DatasetError,
+    read_dataset,
+    read_manifest,
+    shard_name,
+)
+from needle_mj.generate import GenerateError, GenerateSpec, dataset_stats, generate, plan_output, simulate_insertion
+
+SEED, N = 3, 4
+SPEC = GenerateSpec.create("gelatin", seed=SEED, n_insertions=N)
+
+
+def snapshot(d: Path) -> dict[str, tuple[bytes, int]]:
+    """Every file under d: its bytes and its modification time."""
+    return {str(p.relative_to(d)): (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def contents(d: Path) -> dict[str, bytes]:
+    return {k: v[0] for k, v in snapshot(d).items()}
+
+
+def cli(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "needle_mj.cli", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def assert_refused(res, fragment):
+    assert res.returncode != 0
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, res.stderr
+    assert lines[0].startswith("error:") and fragment in lines[0], lines[0]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> Path:
+    """The dataset of SPEC, generated in-process with one worker."""
+    out = tmp_path_factory.mktemp("reference") / "gel"
+    report = generate(SPEC, out, workers=1)
+    assert (report.n_written, report.n_skipped, report.workers) == (N, 0, 1)
+    return out
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    ray = pytest.importorskip("ray")
+    import logging
+
+    ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.ERROR, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+# ------------------------------------------------------------------------------ the contract
+def test_manifest_holds_the_full_parameters(reference):
+    m = read_manifest(reference)
+    assert (m["tissue"], m["seed"], m["n_insertions"], m["rate_hz"]) == ("gelatin", SEED, N, 40.0)
+    assert m["generator"] == {"name": "needle-mj", "version": __version__}
+    assert m["units"] == {**COLUMN_UNITS, **EXTRA_COLUMN_UNITS}
+    p = m["params"]
+    assert TissuePreset.model_validate(p["tissue"]) == load_tissue("gelatin")
+    assert p["needle"] == SPEC.needle.model_dump(mode="json")
+    assert p["sensor"] == load_tissue("gelatin").sensor_params().model_dump(mode="json")
+    assert p["setup"] == SPEC.setup.model_dump(mode="json") and p["numerics"] == SPEC.numerics.model_dump(mode="json")
+    ctl = p["controller"]
+    assert ctl["insertion_speed_m_per_s"] == 0.005 and ctl["roll_speed_rad_per_s"] == 2 * math.pi and ctl["rate_hz"] == 40.0
+    assert p["estimator"] == "oracle"
+    assert p["targets"]["curvature_floor_per_m"] == pytest.approx(5.0 - 2 * 0.15)
+
+
+def test_shards_hold_the_contract_columns_and_closed_loop_insertions(reference):
+    ds = read_dataset(reference)
+    assert ds.n_insertions == N and list(ds.insertion_ids) == list(range(N))
+    assert list(ds.columns)[: len(COLUMN_UNITS)] == list(COLUMN_UNITS)
+    assert set(ds.columns) == set(COLUMN_UNITS) | set(EXTRA_COLUMN_UNITS)
+    W = Workspace()
+    for i, ins in enumerate(ds.insertions()):
+        n = len(ins["step"])
+        np.testing.assert_array_equal(ins["step"], np.arange(n))
+        np.testing.assert_allclose(ins["t"], ins["step"] * C.CONTROL_PERIOD_S)
+        assert ins["tip_pos_z"][0] == 0.0 and ins["alpha"][0] == 0.0 and ins["tip_quat_w"][0] == 1.0
+        assert ins["u_insert"][0] == 0.0 and np.all(ins["u_insert"][1:] <= 0.005) and np.all(ins["u_insert"][1:-1] == 0.005)
+        assert set(np.abs(ins["u_roll"][1:])) <= {0.0, 2 * math.pi}
+        target = np.array([ins["target_x"][0], ins["target_y"][0], ins["target_z"][0]])
+        for ax in "xyz":
+            assert np.all(ins[f"target_{ax}"] == ins[f"target_{ax}"][0])
+        np.testing.assert_array_equal(target, SPEC.target(i))
+        assert W.contains(target) and reachable_mask(target, SPEC.curvature_floor_per_m, SPEC.alignment_lead_m)
+        assert 0.030 < ins["insert_len"][-1] < 0.085  # it steered to a 40–75 mm target and stopped
+        np.testing.assert_allclose(np.diff(ins["alpha"]), ins["u_roll"][1:] * C.CONTROL_PERIOD_S, atol=1e-9)  # α = ∫u_α
+
+
+def test_targets_depend_only_on_the_seed_and_the_insertion():
+    big = GenerateSpec.create("gelatin", seed=SEED, n_insertions=500)
+    other = GenerateSpec.create("gelatin", seed=SEED + 1, n_insertions=N)
+    for i in range(N):
+        np.testing.assert_array_equal(SPEC.target(i), big.target(i))  # not on the count
+        assert not np.array_equal(SPEC.target(i), other.target(i))
+    assert len({tuple(SPEC.target(i)) for i in range(N)}) == N
+
+
+def test_stats_agree_with_the_runner(reference):
+    stats = dataset_stats(read_dataset(reference))
+    for i in range(2):
+        _, summary = simulate_insertion(SPEC, i)
+        assert stats.targeting_error_m[i] == pytest.approx(summary.targeting_error_m, abs=1e-15)
+        assert stats.reversals[i] == summary.reversals and stats.steps[i] == summary.steps
+    d = stats.as_dict()
+    assert d["n_insertions"] == N and d["targeting_error_m"]["max"] >= d["targeting_error_m"]["median"]
+    assert 0 < d["abs_roll_lag_rad"]["mean"] <= d["abs_roll_lag_rad"]["p95"] <= d["abs_roll_lag_rad"]["max"]
+
+
+def test_a_reused_simulator_gives_the_same_insertion_as_a_fresh_one():
+    sim = SPEC.simulator()
+    simulate_insertion(SPEC, 0, sim)  # leave it in some state
+    reused, _ = simulate_insertion(SPEC, 2, sim)
+    fresh, _ = simulate_insertion(SPEC, 2)
+    assert reused.keys() == fresh.keys()
+    for k in fresh:
+        np.testing.assert_array_equal(reused[k], fresh[k], err_msg=k)
+
+
+# ------------------------------------------------------------------------------ determinism
+def test_one_and_two_workers_write_identical_bytes(reference, tmp_path):
+    out = tmp_path / "w2"
+    report = generate(SPEC, out, workers=2)
+    assert report.workers == 2 and report.n_written == N
+    assert contents(out) == contents(reference)
+
+
+def test_ray_backend_writes_identical_bytes(reference, tmp_path, ray_local):
+    out = tmp_path / "ray"
+    report = generate(SPEC, out, workers=2, backend="ray")
+    assert (report.backend, report.workers, report.n_written) == ("ray", 2, N)
+    assert contents(out) == contents(reference)
+    assert ray_local.is_initialized()  # a connection it did not make is left open
+
+
+def test_cli_joins_an_existing_ray_cluster(reference, tmp_path, ray_local):
+    address = ray_local.get_runtime_context().gcs_address
+    out = tmp_path / "ray-cli"
+    res = cli("generate", "--tissue", "gelatin", "--insertions", str(N), "--seed", str(SEED), "--out", str(out),
+              "--backend", "ray", "--address", address)
+    assert res.returncode == 0, res.stderr
+    assert f"wrote {N} insertion(s)" in res.stdout and "ray, " in res.stdout
+    assert contents(out) == contents(reference)
+
+
+# ------------------------------------------------------------------------------ resume
+def test_resume_after_lost_shards_equals_an_uninterrupted_run(reference, tmp_path):
+    out = tmp_path / "resume"
+    shutil.copytree(reference, out)
+    for i in (1, 3):
+        (out / "data" / shard_name(i)).unlink()
+    stale = out / "data" / f".{shard_name(1)}.k1ll3d.tmp"  # what a killed shard write leaves
+    stale.write_bytes(b"PAR1 half a file")
+    kept = {i: (out / "data" / shard_name(i)).stat() for i in (0, 2)}
+    plan = plan_output(SPEC, out)
+    assert plan.resumed and plan.pending == [1, 3] and plan.n_existing == 2
+    report = generate(SPEC, out, workers=1)
+    assert (report.n_skipped, report.n_written) == (2, 2) and sorted(report.summaries) == [1, 3]
+    assert not stale.exists()
+    for i, st in kept.items():  # finished shards are skipped, not rewritten
+        now = (out / "data" / shard_name(i)).stat()
+        assert (now.st_ino, now.st_mtime_ns) == (st.st_ino, st.st_mtime_ns)
+    assert contents(out) == contents(reference)
+    again = generate(SPEC, out)
+    assert (again.n_written, again.n_skipped) == (0, N)
+
+
+def test_a_killed_generation_resumes_to_the_uninterrupted_dataset(tmp_path):
+    n = 10
+    spec = GenerateSpec.create("gelatin", seed=SEED, n_insertions=n)
+    uninterrupted = tmp_path / "whole"
+    generate(spec, uninterrupted)
+    out = tmp_path / "killed"
+    args = ["generate", "--tissue", "gelatin", "--insertions", str(n), "--seed", str(SEED), "--out", str(out)]
+    proc = subprocess.Popen([sys.executable, "-m", "needle_mj.cli", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while not list((out / "data").glob("insertion_*.parquet")):
+            assert proc.poll() is None and time.monotonic() < deadline, "generation ended before it could be killed"
+            time.sleep(0.005)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    done = len(list((out / "data").glob("insertion_*.parquet")))
+    assert 1 <= done < n, "the kill should have interrupted the run"
+    with pytest.raises(DatasetError, match=f"manifest says {n} insertions"):
+        read_dataset(out)  # incomplete, and the reader says so
+    res = cli(*args)
+    assert res.returncode == 0, res.stderr
+    assert f"kept {done} already present" in res.stdout
+    assert contents(out) == contents(uninterrupted)
+
+
+# ------------------------------------------------------------------------------ refusals
+@pytest.mark.parametrize(
+    "change,fragment",
+    [
+        (dict(seed=SEED + 1), "seed: 3 in the dataset, 4 requested"),
+        (dict(tissue="brain"), "tissue"),
+        (dict(n_insertions=N + 1), "n_insertions"),
+        (dict(controller=SlidingModeConfig(boundary_layer_rad=0.1)), "params.controller.boundary_layer_rad"),
+        (dict(sensor=SensorParams(position_rms_6dof_m=1e-3)), "params.sensor.position_rms_6dof_m"),
+    ],
+)
+def test_a_different_request_is_refused_and_nothing_is_touched(reference, change, fragment):
+    kw = dict(tissue="gelatin", seed=SEED, n_insertions=N) | change
+    spec = GenerateSpec.create(kw.pop("tissue"), kw.pop("seed"), kw.pop("n_insertions"), **kw)
+    before = snapshot(reference)
+    with pytest.raises(GenerateError) as err:
+        generate(spec, reference)
+    assert "holds a different dataset" in str(err.value) and fragment in str(err.value)
+    assert "\n" not in str(err.value)
+    assert snapshot(reference) == before
+
+
+def test_a_dataset_from_another_generator_version_is_not_resumed(reference, tmp_path):
+    out = tmp_path / "old"
+    shutil.copytree(reference, out)
+    m = json.loads((out / "manifest.json").read_text())
+    m["generator"]["version"] = "0.0.9"
+    (out / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(GenerateError, match="generator.version"):
+        generate(SPEC, out)
+
+
+def test_output_that_is_not_a_dataset_is_refused(tmp_path):
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    with pytest.raises(GenerateError, match="holds no dataset manifest"):
+        generate(SPEC, foreign)
+    assert [p.name for p in foreign.iterdir()] == ["notes.txt"]
+    a_file = tmp_path / "file.parquet"
+    a_file.write_text("x")
+    with pytest.raises(GenerateError, match="not a directory"):
+        generate(SPEC, a_file)
+    with pytest.raises(GenerateError, match="cannot write"):
+        generate(SPEC, a_file / "sub")
+    assert a_file.read_text() == "x"
+
+
+def test_an_empty_directory_is_used(tmp_path):
+    out = tmp_path / "empty"
+    out.mkdir()
+    spec = GenerateSpec.create("gelatin", seed=SEED, n_insertions=1)
+    assert generate(spec, out).n_written == 1
+
+
+def test_a_corrupt_shard_stops_the_resume_and_is_named(reference, tmp_path):
+    out = tmp_path / "corrupt"
+    shutil.copytree(reference, out)
+    bad = out / "data" / shard_name(2)
+    bad.write_bytes(bad.read_bytes()[:300])
+    before = snapshot(out)
+    with pytest.raises(GenerateError, match=f"corrupt shard .*{shard_name(2)}.*delete it and rerun"):
+        generate(SPEC, out)
+    assert snapshot(out) == before
+    with pytest.raises(DatasetError, match=f"corrupt shard .*{shard_name(2)}"):
+        read_dataset(out)
+
+
+def test_a_stray_shard_stops_the_resume(reference, tmp_path):
+    out = tmp_path / "stray"
+    shutil.copytree(reference, out)
+    shutil.copy(out / "data" / shard_name(0), out / "data" / shard_name(N + 3))
+    with pytest.raises(GenerateError, match="does not belong"):
+        generate(SPEC, out)
+
+
+def test_spec_refuses_bad_counts_and_seeds():
+    with pytest.raises(GenerateError, match="insertions"):
+        GenerateSpec.create("gelatin", seed=0, n_insertions=0)
+    with pytest.raises(GenerateError, match="seed"):
+        GenerateSpec.create("gelatin", seed=-1, n_insertions=3)
+    with pytest.raises(GenerateError, match="backend"):
+        generate(SPEC, "/nonexistent-never-created", backend="spark")
+    with pytest.raises(GenerateError, match="--address needs --backend ray"):
+        generate(SPEC, "/nonexistent-never-created", address="auto")
+    assert not Path("/nonexistent-never-created").exists()
+
+
+# ------------------------------------------------------------------------------ the command line
+def test_cli_generates_then_resumes(tmp_path):
+    out = tmp_path / "cli"
+    args = ["generate", "--tissue", "brain", "--insertions", "2", "--seed", "5", "--out", str(out)]
+    first = cli(*args)
+    assert first.returncode == 0, first.stderr
+    assert "wrote 2 insertion(s), kept 0" in first.stdout and "targeting error" in first.stdout
+    assert read_dataset(out).manifest["tissue"] == "brain"
+    second = cli(*args)
+    assert second.returncode == 0 and "wrote 0 insertion(s), kept 2" in second.stdout
+
+
+@pytest.mark.parametrize(
+    "args,fragment",
+    [
+        (["--tissue", "liver", "--insertions", "2", "--seed", "0"], "unknown tissue 'liver'"),
+        (["--tissue", "gelatin", "--insertions", "0", "--seed", "0"], "--insertions must be at least 1"),
+        (["--tissue", "gelatin", "--insertions", "many", "--seed", "0"], "--insertions must be an integer"),
+        (["--tissue", "gelatin", "--insertions", "2", "--seed", "-4"], "--seed must be at least 0"),
+        (["--tissue", "gelatin", "--insertions", "2"], "--seed is required"),
+        (["--insertions", "2", "--seed", "0"], "--tissue is required"),
+        (["--tissue", "gelatin", "--insertions", "2", "--seed", "0", "--workers", "0"], "--workers must be at least 1"),
+        (["--tissue", "gelatin", "--insertions", "2", "--seed", "0", "--backend", "dask"], "--backend must be local or ray"),
+        (["--tissue", "gelatin", "--insertions", "2", "--seed", "0", "--address", "auto"], "--address needs --backend ray"),
+    ],
+)
+def test_cli_bad_input_is_refused_with_one_line(tmp_path, args, fragment):
+    out = tmp_path / "never"
+    assert_refused(cli("generate", *args, "--out", str(out)), fragment)
+    assert not out.exists()
+
+
+def test_cli_refuses_unwritable_and_different_outputs(reference, tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("keep me")
+    assert_refused(cli("generate", "--tissue", "gelatin", "--insertions", "2", "--seed", "0", "--out", str(blocker / "ds")),
+                   "cannot write to --out")
+    assert blocker.read_text() == "keep me"
+    before = snapshot(reference)
+    assert_refused(cli("generate", "--tissue", "gelatin", "--insertions", str(N), "--seed", "9", "--out", str(reference)),
+                   "holds a different dataset (seed: 3 in the dataset, 9 requested)")
+    assert snapshot(reference) == before
+    assert_refused(cli("generate", "--tissue", "gelatin", "--insertions", "2", "--seed", "0"), "--out is required")
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root ignores directory permissions")
+def test_cli_refuses_a_read_only_parent(tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        assert_refused(cli("generate", "--tissue", "gelatin", "--insertions", "1", "--seed", "0", "--out", str(ro / "ds")),
+                       "cannot write to --out")
+        assert not (ro / "ds").exists()
+    finally:
+        ro.chmod(0o700)
