@@ -114,7 +114,7 @@ def main() -> None:
         with torch.inference_mode():
             _, tstate["s"] = net(xt, tstate["s"])
 
-    rows.append(("lstm torch eager step (reference)", time_updates(lambda m: tstate.update(s=None), torch_step, ms, N // 4), "–"))
+    rows.append(("lstm torch eager step, nn.LSTM module (reference)", time_updates(lambda m: tstate.update(s=None), torch_step, ms, N // 4), "–"))
 
     arch3 = lstm.arch.model_copy(update={"n_members": 3})
     ens = LSTMEstimator(arch3, paper_members(arch3))
@@ -141,8 +141,10 @@ def main() -> None:
     print(f"### Estimator latency ({datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, "
           f"{platform.processor() or platform.machine()}, python {platform.python_version()}, numpy {np.__version__}, "
           f"torch {torch.__version__})\n")
-    print("Command: `OMP_NUM_THREADS=1 taskset -c 0 .venv/bin/python benchmarks/bench_estimators.py`"
-          + (f" `--model {args.model}`" if args.model else "") + "\n")
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else "?"
+    print(f"Command: `{' '.join(['OMP_NUM_THREADS=' + os.environ.get('OMP_NUM_THREADS', '?'), 'python'] + sys.argv)}` "
+          f"(CPU affinity {cpus}, torch threads {torch.get_num_threads()}; load average "
+          f"{' / '.join(f'{x:.2f}' for x in os.getloadavg())} at the end)\n")
     print("One update = `Estimator.update(Measurement) → Estimate` per 25 ms control period, one core, "
           f"{N} timed updates replaying a simulated gelatin insertion.\n")
     print("| estimator | p50 (µs) | p99 (µs) | mean (µs) | budget at p99 | within |")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -34,68 +35,120 @@ def _save(fig, path: Path) -> Path:
 
 
 def angular_error_histograms(omega_rad: Mapping[str, np.ndarray], title: str, path: Path) -> Path:
-    """Per-step angular error Ω over all trials, one histogram per estimator (Fig. 3)."""
+    """Per-step angular error Ω pooled over all trials, one histogram per estimator, with
+    its mean as a dashed line (Fig. 3). omega_rad: name → Ω samples (rad)."""
     names = list(omega_rad)
-    fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names), 2.8), sharey=True, squeeze=False)
-    bins = np.linspace(0, 180, 37)
+    # own y scale per panel: the oracle's Ω piles up in the first bin and would flatten the rest
+    fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names), 3.0), squeeze=False, constrained_layout=True)
+    bins = np.linspace(0, 180, 73)
     for i, (ax, name) in enumerate(zip(axes[0], names)):
-        deg = np.degrees(np.asarray(omega_rad[name]))
+        deg = np.degrees(np.asarray(omega_rad[name], dtype=float))
+        deg = deg[np.isfinite(deg)]
         ax.hist(deg, bins=bins, color=colour(name, i), alpha=0.85, density=True)
-        ax.axvline(deg.mean(), color="k", lw=1, ls="--")
-        ax.set_title(f"{name}: mean {deg.mean():.1f}°", fontsize=10)
+        if len(deg):
+            ax.axvline(deg.mean(), color="k", lw=1, ls="--")
+            ax.set_title(f"{name}: mean {deg.mean():.1f}°", fontsize=10)
+        else:
+            ax.set_title(f"{name}: no finite samples", fontsize=10)
         ax.set_xlabel("Ω (deg)")
-    axes[0][0].set_ylabel("density")
+        ax.set_xlim(0, 180)
+    axes[0][0].set_ylabel("density (1/deg)")
     fig.suptitle(title, fontsize=11)
     return _save(fig, path)
 
 
-def targeting_errors(errors_m: Mapping[str, np.ndarray], title: str, path: Path) -> Path:
-    """Targeting error per trial with each estimator's mean as a line, and a 0–2 mm inset
-    (Fig. 4)."""
-    fig, (ax, inset) = plt.subplots(1, 2, figsize=(9, 3.2), gridspec_kw={"width_ratios": [3, 2]})
-    for i, (name, err) in enumerate(errors_m.items()):
-        mm = 1e3 * np.asarray(err)
-        trials = np.arange(1, len(mm) + 1)
-        for a in (ax, inset):
-            a.plot(trials, mm, "o", color=colour(name, i), label=f"{name} (mean {mm.mean():.2f} mm)", ms=4)
-            a.axhline(mm.mean(), color=colour(name, i), lw=1)
-    ax.set_xlabel("trial")
-    ax.set_ylabel("targeting error (mm)")
-    ax.legend(fontsize=8)
-    inset.set_ylim(0, 2)
-    inset.set_xlabel("trial")
-    inset.set_title("0–2 mm", fontsize=9)
-    fig.suptitle(title, fontsize=11)
-    return _save(fig, path)
-
-
-def roll_timeseries(
-    t_s: np.ndarray,
-    theta_rad: np.ndarray,
-    alpha_rad: np.ndarray,
-    estimates_rad: Mapping[str, np.ndarray],
-    omega_rad: Mapping[str, np.ndarray],
+def targeting_errors(
+    errors_m: Mapping[str, np.ndarray],
     title: str,
     path: Path,
+    reference_m: np.ndarray | None = None,
+    reference_label: str = "reference",
 ) -> Path:
-    """True roll θ, each estimate θ̃, the actuator roll α, and Ω per estimator (Fig. 6).
+    """Targeting error per trial, each estimator's mean as a line, and an inset with the
+    0–2 mm range (Fig. 4). errors_m: name → per-trial errors (m), trials in order.
+    reference_m: an optional per-trial series drawn as crosses (e.g. the lung's target
+    registration error, the floor below which no estimator can get)."""
+    from matplotlib.ticker import MaxNLocator
 
-    Angles are drawn wrapped to (−180°, 180°] so estimates that differ by turns overlay.
-    Each estimator's θ̃ comes from its own closed-loop trial; θ and α shown are those of the
-    first estimator's trial when the trials differ."""
-    wrap = lambda a: np.degrees(np.angle(np.exp(1j * np.asarray(a))))  # noqa: E731
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 5), sharex=True, gridspec_kw={"height_ratios": [3, 2]})
-    top.plot(t_s, wrap(theta_rad), color="k", lw=2, label="θ true")
-    top.plot(t_s, wrap(alpha_rad), color="0.6", lw=1, ls=":", label="α actuator")
-    for i, (name, est) in enumerate(estimates_rad.items()):
-        top.plot(t_s[: len(est)], wrap(est), color=colour(name, i), lw=1.2, label=f"θ̃ {name}")
-    top.set_ylabel("roll (deg, wrapped)")
-    top.legend(fontsize=8, ncol=3)
-    for i, (name, om) in enumerate(omega_rad.items()):
-        deg = np.degrees(np.asarray(om))
-        bottom.plot(t_s[: len(deg)], deg, color=colour(name, i), lw=1.2, label=f"Ω {name}")
-        bottom.axhline(deg.mean(), color=colour(name, i), lw=1, ls="--")
+    fig, ax = plt.subplots(figsize=(8, 4.2))
+    names = list(errors_m)
+    peak = 0.0
+    n_trials = max((len(v) for v in errors_m.values()), default=0)
+    width = 0.5 / max(len(names), 1)
+    series = []
+    for i, name in enumerate(names):
+        mm = 1e3 * np.asarray(errors_m[name], dtype=float)
+        trials = np.arange(1, len(mm) + 1) + (i - (len(names) - 1) / 2) * width  # side by side per trial
+        mean = float(np.nanmean(mm)) if len(mm) else float("nan")
+        series.append((name, i, trials, mm, mean))
+        peak = max(peak, float(np.nanmax(mm)) if len(mm) else 0.0)
+    ref = None if reference_m is None else 1e3 * np.asarray(reference_m, dtype=float)
+    if ref is not None and len(ref):
+        peak = max(peak, float(np.nanmax(ref)))
+    peak = max(peak, 2.0)
+    inset = ax.inset_axes([0.08, 0.56, 0.86, 0.40])  # above the data: the main axis is stretched to 2.3 × peak
+    for a in (ax, inset):
+        for name, i, trials, mm, mean in series:
+            label = f"{name} (mean {mean:.2f} mm)" if a is ax else None
+            a.plot(trials, mm, "o", color=colour(name, i), ms=4, label=label)
+            a.axhline(mean, color=colour(name, i), lw=1)
+        if ref is not None and len(ref):
+            a.plot(np.arange(1, len(ref) + 1), ref, "x", color="k", ms=5,
+                   label=f"{reference_label} (mean {np.nanmean(ref):.2f} mm)" if a is ax else None)
+    ax.set_ylim(0, 2.3 * peak)
+    ax.set_xlim(0.4, n_trials + 0.6)
+    ax.set_xlabel("trial")
+    ax.set_ylabel("targeting error (mm)")
+    ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))  # outside: never over a point
+    inset.set_ylim(0, 2)
+    inset.set_xlim(0.4, n_trials + 0.6)
+    inset.set_title("0–2 mm", fontsize=8, pad=2)
+    for a in (ax, inset):
+        a.xaxis.set_major_locator(MaxNLocator(integer=True))
+    inset.tick_params(labelsize=7)
+    ax.set_title(title, fontsize=11)
+    return _save(fig, path)
+
+
+def _nearest_turn(estimate: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """The estimate shifted by the whole number of turns that best overlays it on the
+    reference (roll estimates are defined modulo 2π; the shift changes no error)."""
+    est = np.asarray(estimate, dtype=float)
+    ok = np.isfinite(est)
+    if not ok.any():
+        return est
+    k = np.round(np.nanmedian(np.asarray(reference)[: len(est)][ok] - est[ok]) / (2 * np.pi))
+    return est + 2 * np.pi * k
+
+
+def roll_timeseries(runs: Mapping[str, Any], title: str, path: Path) -> Path:
+    """One trial's roll time series (Fig. 6): for each estimator's run, the true tip roll θ,
+    its estimate θ̃ and the actuator roll α (unwrapped, degrees); below, Ω of every run with
+    its mean dashed. runs: name → an object with t_s, theta_rad, alpha_rad, theta_est_rad and
+    omega_rad arrays (`control.evaluate.RunSeries`). In paired trials each estimator steers
+    its own run, so θ and α differ between the panels."""
+    names = list(runs)
+    fig, axes = plt.subplots(
+        len(names) + 1, 1, figsize=(8.5, 1.9 * len(names) + 2.2), sharex=True,
+        gridspec_kw={"height_ratios": [2] * len(names) + [2]}, squeeze=False,
+    )
+    axes = axes[:, 0]
+    for i, name in enumerate(names):
+        r, ax = runs[name], axes[i]
+        ax.plot(r.t_s, np.degrees(r.theta_rad), color="k", lw=1.8, label="θ true")
+        ax.plot(r.t_s, np.degrees(_nearest_turn(r.theta_est_rad, r.theta_rad)), color=colour(name, i), lw=1.2, label=f"θ̃ {name}")
+        ax.plot(r.t_s, np.degrees(r.alpha_rad), color="0.55", lw=1, ls=":", label="α actuator")
+        ax.set_ylabel(f"{name}\nroll (deg)", fontsize=9)
+        ax.legend(fontsize=7, ncol=3, loc="upper left")
+    bottom = axes[-1]
+    for i, name in enumerate(names):
+        r = runs[name]
+        deg = np.degrees(np.asarray(r.omega_rad, dtype=float))
+        bottom.plot(r.t_s[: len(deg)], deg, color=colour(name, i), lw=1.1, label=f"Ω {name} (mean {np.nanmean(deg):.1f}°)")
+        bottom.axhline(np.nanmean(deg), color=colour(name, i), lw=1, ls="--")
     bottom.set_ylabel("Ω (deg)")
-    bottom.set_xlabel("time (s)")
+    bottom.set_ylim(0, 180)
+    bottom.set_xlabel("time since insertion start (s)")
+    bottom.legend(fontsize=7, ncol=2, loc="upper left")
     fig.suptitle(title, fontsize=11)
     return _save(fig, path)

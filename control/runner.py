@@ -14,10 +14,12 @@ Each control period, for every insertion still running:
 An insertion ends when the controller says stop (the target is no longer ahead, e_z ≤ 0,
 by the estimate) or after its terminal partial step, or at the insertion limit.
 
-Batches step in lockstep: one estimator batch update and one vectorised controller call per
-period for all running insertions, so a vectorised estimator (or, later, a batched
-simulator) drops in without changing the loop. Per-insertion results do not depend on the
-batch they ran in: each insertion's randomness comes only from its own seed.
+Batches step in lockstep: one estimator batch update, one vectorised controller call and,
+for simulators that share their parameters, one `BatchSimulator` step (MuJoCo in C across
+the insertions, vectorised friction, kinematics and sensors) per period for all running
+insertions. Per-insertion results do not depend on the batch they ran in: each insertion's
+randomness comes only from its own seed, and the batched simulator is bit-identical to
+stepping each Simulator (tests/needle_mj/test_batch.py, tests/control/test_runner.py).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import numpy as np
 
 from control.sliding_mode import SlidingModeController, sliding_variable, tip_frame_error
 from estimation.base import BatchEstimator, Estimate, Estimator, LoopBatch, Measurement
+from needle_mj.batch import BatchSimulator
 from needle_mj.geometry import angular_error
 from needle_mj.simulator import Observation, Simulator
 
@@ -120,12 +123,20 @@ def _as_batch(estimators, n: int) -> tuple[BatchEstimator, bool]:
     return LoopBatch(members), any(m.needs_6dof for m in members)
 
 
+MIN_BATCH = 4
+"""Fewest running insertions that `run_batch` steps through a `BatchSimulator`: its fixed
+cost per period (a few hundred numpy calls) pays off only above this; fewer are stepped by
+their own Simulators. The choice never changes a result (the two are bit-identical)."""
+
+
 def run_batch(
     sims: Sequence[Simulator],
     estimators: Estimator | BatchEstimator | Sequence[Estimator],
     targets_m: np.ndarray,
     seeds: Sequence[int | np.random.SeedSequence],
     controller: SlidingModeController | None = None,
+    *,
+    threads: int = 1,
 ) -> list[InsertionRecord]:
     """Run n closed-loop insertions in lockstep and return one record per insertion.
 
@@ -136,6 +147,12 @@ def run_batch(
         is always updated with n measurements.
     targets_m: (n, 3) targets in the insertion frame (m). seeds: n seeds.
     controller: the sliding-mode controller (default gains if None).
+    threads: MuJoCo threads across the insertions (`BatchSimulator`); results do not depend
+        on it.
+
+    When the simulators share their parameters and at least `MIN_BATCH` are running, they
+    are stepped together by a `needle_mj.batch.BatchSimulator` (bit-identical to stepping
+    each; the simulators hold the final state afterwards either way).
     """
     n = len(sims)
     targets = np.asarray(targets_m, dtype=float).reshape(n, 3)
@@ -147,44 +164,58 @@ def run_batch(
     batch, with_6dof = _as_batch(estimators, n)
     loop_members = batch.members if isinstance(batch, LoopBatch) else None
 
-    obs = [[sim.reset(seed, target=t)] for sim, seed, t in zip(sims, seeds, targets)]
-    last_m = [Measurement.from_observation(o[0], with_6dof=with_6dof) for o in obs]
-    est = [[e] for e in batch.reset(last_m)]
-    running = np.ones(n, dtype=bool)
-    reason: list[str | None] = [None] * n
-
-    while running.any():
-        idx = np.flatnonzero(running)
-        P = np.array([est[i][-1].position for i in idx], dtype=float)
-        R = np.array([est[i][-1].rotation for i in idx], dtype=float)
-        bad = ~(np.isfinite(P).all(axis=1) & np.isfinite(R).all(axis=(1, 2)))
-        if bad.any():
-            for i in idx[bad]:
-                running[i] = False
-                reason[i] = STOP_ESTIMATE_NOT_FINITE
-            idx, P, R = idx[~bad], P[~bad], R[~bad]
-            if not len(idx):
-                continue
-        cmd = ctl.command(P, R, targets[idx], np.array([obs[i][-1].insert_len for i in idx]))
-        stepped = []
-        for j, i in enumerate(idx):
-            if cmd.stop[j]:
-                running[i] = False
-                continue
-            obs[i].append(sims[i].step(cmd.u_insert_m_per_s[j], cmd.u_roll_rad_per_s[j]))
-            last_m[i] = Measurement.from_observation(obs[i][-1], with_6dof=with_6dof)
-            stepped.append(i)
-            if cmd.final[j]:
-                running[i] = False
-        if not stepped:
-            continue
-        if loop_members is not None:  # independent members: update only those that stepped
-            for i in stepped:
-                est[i].append(loop_members[i].update(last_m[i]))
+    engine = BatchSimulator(sims, nthread=threads) if n >= MIN_BATCH and BatchSimulator.compatible(sims) else None
+    try:
+        if engine is not None:
+            obs = [[o] for o in engine.reset(seeds, targets)]
         else:
-            new = batch.update(last_m)
-            for i in stepped:
-                est[i].append(new[i])
+            obs = [[sim.reset(seed, target=t)] for sim, seed, t in zip(sims, seeds, targets)]
+        last_m = [Measurement.from_observation(o[0], with_6dof=with_6dof) for o in obs]
+        est = [[e] for e in batch.reset(last_m)]
+        running = np.ones(n, dtype=bool)
+        reason: list[str | None] = [None] * n
+
+        while running.any():
+            idx = np.flatnonzero(running)
+            P = np.array([est[i][-1].position for i in idx], dtype=float)
+            R = np.array([est[i][-1].rotation for i in idx], dtype=float)
+            bad = ~(np.isfinite(P).all(axis=1) & np.isfinite(R).all(axis=(1, 2)))
+            if bad.any():
+                for i in idx[bad]:
+                    running[i] = False
+                    reason[i] = STOP_ESTIMATE_NOT_FINITE
+                idx, P, R = idx[~bad], P[~bad], R[~bad]
+                if not len(idx):
+                    continue
+            cmd = ctl.command(P, R, targets[idx], np.array([obs[i][-1].insert_len for i in idx]))
+            go = np.flatnonzero(~cmd.stop)
+            running[idx[cmd.stop]] = False
+            ids = idx[go]
+            if engine is not None and len(ids) < MIN_BATCH:
+                engine.sync()  # the last few go on in their own Simulators, from the same state
+                engine = None
+            u1, u2 = cmd.u_insert_m_per_s[go], cmd.u_roll_rad_per_s[go]
+            if engine is not None:
+                new = engine.step(u1, u2, ids=ids)
+            else:
+                new = [sims[i].step(a, b) for i, a, b in zip(ids.tolist(), u1, u2)]
+            stepped = ids.tolist()
+            for i, o in zip(stepped, new):
+                obs[i].append(o)
+                last_m[i] = Measurement.from_observation(o, with_6dof=with_6dof)
+            running[ids[cmd.final[go]]] = False
+            if not stepped:
+                continue
+            if loop_members is not None:  # independent members: update only those that stepped
+                for i in stepped:
+                    est[i].append(loop_members[i].update(last_m[i]))
+            else:
+                new_est = batch.update(last_m)
+                for i in stepped:
+                    est[i].append(new_est[i])
+    finally:
+        if engine is not None:
+            engine.sync()
 
     limit = ctl.config.max_insertion_m - 1e-9
     for i in range(n):
@@ -231,6 +262,6 @@ def _record(observations: list[Observation], estimates: list[Estimate], target: 
 
 
 __all__ = [
-    "STOP_ESTIMATE_NOT_FINITE", "STOP_INSERTION_LIMIT", "STOP_TARGET_PLANE", "InsertionRecord", "InsertionSummary",
+    "MIN_BATCH", "STOP_ESTIMATE_NOT_FINITE", "STOP_INSERTION_LIMIT", "STOP_TARGET_PLANE", "InsertionRecord", "InsertionSummary",
     "closest_approach_m", "count_reversals", "run_batch", "run_insertion",
 ]

@@ -1,4 +1,9 @@
-"""Roll estimators behind one interface (see `estimation.base`)."""
+"""Roll estimators behind one interface (see `estimation.base`).
+
+oracle and rigid live in `estimation.base`; the EKF in `estimation.ekf` and the LSTM in
+`estimation.lstm` are imported on first use (filterpy and torch are slow to import), so
+`from estimation import EKFEstimator` works without making `import estimation` slow.
+"""
 
 from estimation.base import (
     BatchEstimator,
@@ -9,9 +14,28 @@ from estimation.base import (
     OracleEstimator,
     RigidEstimator,
 )
-from estimation.registry import available, make_estimator
+from estimation.registry import available, make_estimator, register
+
+_LAZY = {
+    "EKFEstimator": "estimation.ekf",
+    "EKFParams": "estimation.ekf",
+    "LSTMEstimator": "estimation.lstm",
+    "Architecture": "estimation.lstm",
+    "load_model_dir": "estimation.modeldir",
+    "ModelDirError": "estimation.modeldir",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'estimation' has no attribute {name!r}")
+
 
 __all__ = [
-    "BatchEstimator", "Estimate", "Estimator", "LoopBatch", "Measurement",
-    "OracleEstimator", "RigidEstimator", "available", "make_estimator",
+    "Architecture", "BatchEstimator", "EKFEstimator", "EKFParams", "Estimate", "Estimator", "LSTMEstimator",
+    "LoopBatch", "Measurement", "ModelDirError", "OracleEstimator", "RigidEstimator", "available", "load_model_dir",
+    "make_estimator", "register",
 ]

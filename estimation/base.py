@@ -19,7 +19,7 @@ from typing import ClassVar
 import numpy as np
 
 from needle_mj import constants as C
-from needle_mj.geometry import from_swing_twist, twist_angle_fast
+from needle_mj.geometry import from_swing_twist_fast, twist_angle_fast, twist_angle_fast_rows, unwrap_next_rows
 
 
 @dataclass(frozen=True)
@@ -130,6 +130,32 @@ class OracleEstimator(Estimator):
         self._theta = unwrap_next(self._theta, raw)
         return Estimate(self._theta, m.position6, m.rotation6)
 
+    def batch(self, n: int) -> "OracleBatch":
+        return OracleBatch(n)
+
+
+class OracleBatch(BatchEstimator):
+    """n oracles in lockstep: the same bits as n `OracleEstimator`s (the swing–twist roll of
+    the 6-DOF readings, vectorised with `twist_angle_fast_rows`), at a fraction of the cost
+    per insertion (the closed loop of `needle-mj generate`)."""
+
+    needs_6dof = True
+
+    def __init__(self, n: int):
+        self.n = n
+
+    def reset(self, ms: Sequence[Measurement]) -> list[Estimate]:
+        self._theta = np.zeros(self.n)
+        return self.update(ms)
+
+    def update(self, ms: Sequence[Measurement]) -> list[Estimate]:
+        if len(ms) != self.n:
+            raise ValueError(f"this batch holds {self.n} insertions, got {len(ms)} measurements")
+        if any(m.rotation6 is None or m.position6 is None for m in ms):
+            raise ValueError("the oracle needs the 6-DOF reading (Measurement.rotation6/position6)")
+        self._theta = unwrap_next_rows(self._theta, twist_angle_fast_rows(np.array([m.rotation6 for m in ms])))
+        return [Estimate(th, m.position6, m.rotation6) for th, m in zip(self._theta.tolist(), ms)]
+
 
 class RigidEstimator(Estimator):
     """A torsionally rigid needle: θ̃ = α."""
@@ -140,4 +166,4 @@ class RigidEstimator(Estimator):
         return self.update(m)
 
     def update(self, m: Measurement) -> Estimate:
-        return Estimate(m.alpha, m.position, from_swing_twist(m.axis, m.alpha))
+        return Estimate(m.alpha, m.position, from_swing_twist_fast(m.axis, m.alpha))

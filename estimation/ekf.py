@@ -328,6 +328,7 @@ class EKFEstimator(Estimator):
         self._Rm = self.params.measurement_cov()
         self._F = np.eye(DIM_X)  # work buffers: only their off-identity blocks change
         self._G = np.eye(DIM_X)
+        self.kf: ExtendedKalmanFilter | None = None
 
     def reset(self, m: Measurement) -> Estimate:
         p = self.params
@@ -391,6 +392,8 @@ class EKFEstimator(Estimator):
         self.P = G @ kf.P @ G.T
 
     def update(self, m: Measurement) -> Estimate:
+        if self.kf is None:
+            raise RuntimeError("call reset() with the first measurement before update()")
         self._predict(float(m.u_insert), float(m.u_roll), float(m.dt))
         if m.valid:
             self._correct(np.asarray(m.position, dtype=float), np.asarray(m.axis, dtype=float))

@@ -317,6 +317,9 @@ class LSTMEstimator(Estimator):
         self.z_max_m = float(z_max_m)
         self.spread_rad = 0.0
         self._members = [dict(m) for m in members]
+        self._h: list[np.ndarray] | None = None
+        self._c: list[np.ndarray] | None = None
+        self._theta: float | None = None
 
     @classmethod
     def from_model_dir(cls, path) -> "LSTMEstimator":
@@ -338,6 +341,8 @@ class LSTMEstimator(Estimator):
         zm = self.z_max_m
         x = np.array((px / zm, py / zm, pz / zm, ex, ey, ez, math.sin(al), math.cos(al)))
         core, hs, cs = self.core, self._h, self._c
+        if hs is None:
+            raise RuntimeError("call reset() with the first measurement before update()")
         if core.K == 1:
             y, hs[0], cs[0] = core.step1(0, x, hs[0], cs[0])
             s, c = y.tolist()

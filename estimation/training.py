@@ -94,19 +94,17 @@ class TrainSettings(BaseModel):
 
 # ------------------------------------------------------------------------------ data
 def insertion_list(ds: Dataset) -> list[dict[str, np.ndarray]]:
-    """The dataset's insertions as column dicts, each checked for what the estimators need."""
+    """The dataset's insertions as column dicts, checked for what the estimators need."""
     out = []
     for cols in ds.insertions():
-        ins = int(cols["insertion"][0])
-        if len(cols["t"]) < 2:
-            raise ValueError(f"dataset {ds.path}: insertion {ins} has {len(cols['t'])} sample(s); at least 2 are needed")
-        steps = cols["step"]
-        if np.any(np.diff(steps) != 1):
-            k = int(np.flatnonzero(np.diff(steps) != 1)[0])
-            raise ValueError(f"dataset {ds.path}: insertion {ins} skips from step {steps[k]} to {steps[k + 1]}")
+        # Rows come sorted by (insertion, step); gaps in `step` (dropped frames of a real
+        # recording) are allowed, dt comes from t, which must increase.
         dt = np.diff(np.asarray(cols["t"], dtype=float))
         if np.any(dt <= 0):
-            raise ValueError(f"dataset {ds.path}: insertion {ins} has non-increasing t")
+            k = int(np.flatnonzero(dt <= 0)[0])
+            raise ValueError(
+                f"dataset {ds.path}: insertion {int(cols['insertion'][0])} has non-increasing t at step {int(cols['step'][k + 1])}"
+            )
         out.append(cols)
     if not out:
         raise ValueError(f"dataset {ds.path} holds no insertions")

@@ -2,6 +2,7 @@
 
 Public API (kept stable; see README):
     Simulator, Observation           one insertion stepped at 40 Hz
+    BatchSimulator                   many insertions stepped together (bit-identical)
     NeedleParams, SetupParams, SensorParams, NumericsParams, TissuePreset, load_tissue
     read_dataset, Dataset            dataset directories in the contract schema
     read_manifest, read_shard        (validating) parts of a dataset
@@ -35,10 +36,11 @@ from needle_mj.dataset import (
     write_shard,
 )
 from needle_mj.simulator import Observation, Simulator
+from needle_mj.batch import BatchSimulator
 
 __all__ = [
     "__version__",
-    "ChannelSegment", "ConfigError", "Dataset", "DatasetError", "NeedleParams", "NumericsParams",
+    "BatchSimulator", "ChannelSegment", "ConfigError", "Dataset", "DatasetError", "NeedleParams", "NumericsParams",
     "Observation", "SensorParams", "SetupParams", "Simulator", "TissuePreset",
     "load_tissue", "preset_names", "read_dataset",
     "make_manifest", "observations_to_columns", "read_manifest", "read_shard", "write_manifest", "write_shard",

@@ -200,6 +200,7 @@ def view(rrd: Annotated[Path, typer.Argument(help="A .rrd recording.")]) -> None
 _COMMAND_MODULES: tuple[str, ...] = (
     "needle_mj.cli_generate",
     "estimation.cli",
+    "control.cli",
 )
 
 
@@ -214,7 +215,26 @@ _register_commands()
 
 
 def main() -> None:
-    app()
+    """Entry point. The argument parser's own usage errors (a bad option value, an unknown
+    option, a missing argument) are reported as one line too, instead of a usage box."""
+    try:
+        # without standalone mode click returns a raised Exit's code instead of exiting
+        code = app(standalone_mode=False)
+        if isinstance(code, int) and not isinstance(code, bool):
+            sys.exit(code)
+    except typer.Exit as err:
+        sys.exit(err.exit_code)
+    except typer.Abort:
+        err_console.print("[bold red]error:[/] interrupted", highlight=False)
+        sys.exit(130)
+    except Exception as err:
+        # typer vendors click; its ClickException family carries format_message/exit_code
+        if not (hasattr(err, "format_message") and hasattr(err, "exit_code")):
+            raise
+        ctx = getattr(err, "ctx", None)
+        hint = f" (see: needle-mj {ctx.info_name} --help)" if ctx is not None and ctx.parent is not None else ""
+        err_console.print(f"[bold red]error:[/] {err.format_message()}{hint}", highlight=False, soft_wrap=True)
+        sys.exit(err.exit_code or 2)
 
 
 if __name__ == "__main__":

@@ -21,8 +21,12 @@ all, and resuming is skipping the shards that exist. A request whose manifest di
 the one at DIR (another tissue, seed, count, parameter or generator version) is refused
 before anything is touched.
 
-Backends. "local": one process (workers = 1) or a pool of spawned processes, each holding one
-Simulator that it resets per insertion. "ray": one actor per worker on a Ray cluster (the
+Batches. Each worker steps a batch of up to `BATCH_INSERTIONS` insertions together
+(`simulate_batch`: lockstep closed loop, MuJoCo batched in C, vectorised friction,
+kinematics and sensors); the driver writes their shards as each batch comes back.
+
+Backends. "local": one process (workers = 1) or a pool of spawned processes, each holding
+Simulators that it resets per batch. "ray": one actor per worker on a Ray cluster (the
 one at `address`, or a local one started with num_cpus = workers); workers send the columns
 back, so the cluster needs no shared file system, but it needs this package installed at
 the same version (checked).
@@ -42,7 +46,7 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from control.runner import InsertionSummary, count_reversals, run_insertion
+from control.runner import InsertionSummary, count_reversals, run_batch
 from control.sliding_mode import SlidingModeConfig, SlidingModeController
 from control.targets import Workspace, needle_curvature_floor_per_m, reachable_mask
 from estimation.base import OracleEstimator
@@ -203,26 +207,60 @@ class GenerateSpec(BaseModel):
         )
 
 
-# ------------------------------------------------------------------------------ one insertion
+# ------------------------------------------------------------------------------ insertions
+BATCH_INSERTIONS = 16
+"""Insertions a worker steps together (`simulate_batch`). More amortise the batch's fixed
+cost per period over more insertions; fewer lose less work to an interrupt and balance the
+workers better. It never changes the dataset: an insertion's result does not depend on its
+batch (needle_mj/batch.py)."""
+
+
 def simulate_insertion(spec: GenerateSpec, index: int, sim: Simulator | None = None) -> tuple[dict[str, np.ndarray], InsertionSummary]:
     """Run insertion `index` of `spec` and return its shard columns and summary. `sim`, if
     given, must have been built from the same spec; it is reset here (a reused simulator
     gives the same result as a fresh one)."""
-    if not 0 <= index < spec.n_insertions:
-        raise IndexError(f"insertion {index} is outside 0–{spec.n_insertions - 1}")
-    sim = sim or spec.simulator()
-    target = spec.target(index)
-    record = run_insertion(sim, OracleEstimator(), target, spec.insertion_seed(index), SlidingModeController(spec.controller))
-    return observations_to_columns(index, record.observations, target), record.summary
+    return simulate_batch(spec, [index], None if sim is None else [sim])[0]
 
 
-# workers: one Simulator per process, built once from the spec it was started with
+def simulate_batch(
+    spec: GenerateSpec, indices: Sequence[int], sims: Sequence[Simulator] | None = None, threads: int = 1,
+) -> list[tuple[dict[str, np.ndarray], InsertionSummary]]:
+    """Run insertions `indices` of `spec` together (closed loop, lockstep, batched physics)
+    and return each one's shard columns and summary, in the order of `indices`. `sims`, if
+    given, holds at least len(indices) simulators built from the same spec; they are reset
+    here. Each result equals `simulate_insertion(spec, index)`, whatever the batch."""
+    indices = [int(i) for i in indices]
+    for index in indices:
+        if not 0 <= index < spec.n_insertions:
+            raise IndexError(f"insertion {index} is outside 0–{spec.n_insertions - 1}")
+    if sims is None:
+        sims = [spec.simulator() for _ in indices]
+    elif len(sims) < len(indices):
+        raise ValueError(f"need {len(indices)} simulators, got {len(sims)}")
+    targets = np.array([spec.target(i) for i in indices]).reshape(len(indices), 3)
+    records = run_batch(  # the vectorised oracle: the same bits as one OracleEstimator per insertion
+        list(sims[: len(indices)]), OracleEstimator().batch(len(indices)), targets, [spec.insertion_seed(i) for i in indices],
+        SlidingModeController(spec.controller), threads=threads,
+    )
+    return [(observations_to_columns(i, r.observations, t), r.summary) for i, r, t in zip(indices, records, targets)]
+
+
+def chunk_indices(pending: Sequence[int], workers: int, batch: int = BATCH_INSERTIONS) -> list[list[int]]:
+    """Split the pending insertions into batches for `workers` workers: at most `batch` each,
+    and at least two per worker while there are enough, so that the workers stay busy and
+    an interrupt loses little."""
+    pending = list(pending)
+    size = max(1, min(batch, -(-len(pending) // (2 * max(workers, 1)))))
+    return [pending[k:k + size] for k in range(0, len(pending), size)]
+
+
+# workers: Simulators built once per process from the spec it was started with, reused
 _WORKER: dict[str, Any] = {}
 
 
 def _worker_init(spec: GenerateSpec) -> None:
     _WORKER["spec"] = spec
-    _WORKER["sim"] = spec.simulator()
+    _WORKER["sims"] = []
 
 
 def _pool_init(spec: GenerateSpec) -> None:
@@ -234,9 +272,11 @@ def _pool_init(spec: GenerateSpec) -> None:
     _worker_init(spec)
 
 
-def _worker_run(index: int) -> tuple[int, dict[str, np.ndarray], InsertionSummary]:
-    cols, summary = simulate_insertion(_WORKER["spec"], index, _WORKER["sim"])
-    return index, cols, summary
+def _worker_run(indices: list[int]) -> list[tuple[int, dict[str, np.ndarray], InsertionSummary]]:
+    spec, sims = _WORKER["spec"], _WORKER["sims"]
+    while len(sims) < len(indices):
+        sims.append(spec.simulator())
+    return [(i, cols, summary) for i, (cols, summary) in zip(indices, simulate_batch(spec, indices, sims))]
 
 
 class _RayWorker:
@@ -249,8 +289,8 @@ class _RayWorker:
     def version(self) -> str:
         return __version__
 
-    def run(self, index: int) -> tuple[int, dict[str, np.ndarray], InsertionSummary]:
-        return _worker_run(index)
+    def run(self, indices: list[int]) -> list[tuple[int, dict[str, np.ndarray], InsertionSummary]]:
+        return _worker_run(indices)
 
 
 # ------------------------------------------------------------------------------ the output dir
@@ -427,9 +467,13 @@ def _single_threaded_children() -> Iterator[None]:
 
 def _run_local(spec: GenerateSpec, pending: Sequence[int], workers: int, emit) -> None:
     if workers == 1:
-        sim = spec.simulator()
-        for index in pending:
-            emit(index, *simulate_insertion(spec, index, sim))
+        _worker_init(spec)
+        try:
+            for chunk in chunk_indices(pending, 1):
+                for index, cols, summary in _worker_run(chunk):
+                    emit(index, cols, summary)
+        finally:
+            _WORKER.clear()
         return
     import multiprocessing
 
@@ -440,14 +484,15 @@ def _run_local(spec: GenerateSpec, pending: Sequence[int], workers: int, emit) -
         )
         try:
             # keep a bounded window of tasks in flight so that an interrupt loses little work
-            queue = list(pending)[::-1]
+            queue = chunk_indices(pending, workers)[::-1]
             running = set()
             while queue or running:
                 while queue and len(running) < 2 * workers:
                     running.add(pool.submit(_worker_run, queue.pop()))
                 finished, running = wait(running, return_when=FIRST_COMPLETED)
                 for fut in finished:
-                    emit(*_result(fut))
+                    for result in _result(fut):
+                        emit(*result)
         except BaseException:
             pool.shutdown(wait=False, cancel_futures=True)
             raise
@@ -492,8 +537,9 @@ def _run_ray(spec: GenerateSpec, pending: Sequence[int], workers: int | None, ad
             raise GenerateError(f"the Ray workers run needle-mj {', '.join(sorted(versions))}, this driver {__version__}")
         pool = ActorPool(actors)
         try:
-            for index, cols, summary in pool.map_unordered(lambda a, i: a.run.remote(i), list(pending)):
-                emit(index, cols, summary)
+            for results in pool.map_unordered(lambda a, c: a.run.remote(c), chunk_indices(pending, n_actors)):
+                for index, cols, summary in results:
+                    emit(index, cols, summary)
         except ray.exceptions.RayTaskError as err:
             cause = err.cause if getattr(err, "cause", None) is not None else err
             raise GenerateError(f"an insertion failed on a Ray worker: {type(cause).__name__}: {str(cause).splitlines()[0]}") from None
@@ -556,6 +602,6 @@ def dataset_stats(ds: Dataset) -> DatasetStats:
 
 
 __all__ = [
-    "BACKENDS", "DatasetStats", "ESTIMATOR", "GenerateError", "GenerateReport", "GenerateSpec", "OutputPlan",
-    "dataset_stats", "generate", "plan_output", "simulate_insertion",
+    "BACKENDS", "BATCH_INSERTIONS", "DatasetStats", "ESTIMATOR", "GenerateError", "GenerateReport", "GenerateSpec",
+    "OutputPlan", "chunk_indices", "dataset_stats", "generate", "plan_output", "simulate_batch", "simulate_insertion",
 ]

@@ -132,6 +132,25 @@ def twist_angle_fast(R: np.ndarray) -> float:
     return 2.0 * math.atan2(z_times_4w, 4.0 * w * w) if w > 1e-9 else twist_angle(R[None])[0]
 
 
+def twist_angle_fast_rows(R: np.ndarray) -> np.ndarray:
+    """`twist_angle_fast` of each of R (n, 3, 3) → (n,), with the same bits: the same
+    operations elementwise, and atan2 from `math` (numpy's SIMD transcendentals may differ
+    from libm in the last bit on some CPUs)."""
+    R = np.asarray(R, dtype=float)
+    w = np.sqrt(np.maximum(0.0, 1.0 + R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2])) / 2.0
+    y, x = (R[:, 1, 0] - R[:, 0, 1]).tolist(), (4.0 * w * w).tolist()
+    out = 2.0 * np.fromiter(map(math.atan2, y, x), float, len(y))
+    for k in np.flatnonzero(~(w > 1e-9)).tolist():  # near a half turn: the scalar fallback
+        out[k] = twist_angle(R[k][None])[0]
+    return out
+
+
+def unwrap_next_rows(prev: np.ndarray, raw: np.ndarray) -> np.ndarray:
+    """`unwrap_next` elementwise over arrays, with the same bits."""
+    d = np.asarray(raw, dtype=float) - prev
+    return prev + (d - 2.0 * math.pi * np.floor((d + math.pi) / (2.0 * math.pi)))
+
+
 def rot_z_fast(theta: float) -> np.ndarray:
     """Scalar Rz(θ)."""
     c, s = math.cos(theta), math.sin(theta)
@@ -191,6 +210,23 @@ def twist_angle(R: np.ndarray) -> np.ndarray:
 def from_swing_twist(eta: np.ndarray, theta: np.ndarray | float) -> np.ndarray:
     """R̃ = S(η)·Rz(θ): the full orientation rebuilt from a heading and a roll."""
     return swing(eta) @ rot_z(theta)
+
+
+def from_swing_twist_fast(eta: np.ndarray, theta: float) -> np.ndarray:
+    """Scalar `from_swing_twist`: R̃ = S(η)·Rz(θ) for one unit axis η with η_z > −1, in closed
+    form: S(η) = [[1 − ηx²/(1+ηz), −ηxηy/(1+ηz), ηx], [−ηxηy/(1+ηz), 1 − ηy²/(1+ηz), ηy],
+    [−ηx, −ηy, ηz]]."""
+    ex, ey, ez = float(eta[0]), float(eta[1]), float(eta[2])
+    k = 1.0 / (1.0 + ez) if ez > -1.0 + 1e-12 else 0.0
+    s00, s01, s11 = 1.0 - ex * ex * k, -ex * ey * k, 1.0 - ey * ey * k
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array(
+        [
+            [s00 * c + s01 * s, s01 * c - s00 * s, ex],
+            [s01 * c + s11 * s, s11 * c - s01 * s, ey],
+            [-ex * c - ey * s, -ey * c + ex * s, ez],
+        ]
+    )
 
 
 def wrap_angle(a: np.ndarray | float) -> np.ndarray:

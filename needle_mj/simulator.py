@@ -241,6 +241,10 @@ class Simulator:
         """Which obstacles a link touches now. Contacts are enabled only for this query, so
         they never act on the roll dynamics."""
         self.sync_mujoco()
+        return self._collide()
+
+    def _collide(self) -> tuple[int, ...]:
+        """The contact query on the kinematics in MjData (`sync_mujoco` computed them)."""
         m, d = self.model, self.chain.data
         m.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
         try:

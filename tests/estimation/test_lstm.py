@@ -119,8 +119,11 @@ def test_online_numpy_step_equals_the_torch_full_sequence_forward(gel_test, hidd
 def test_estimate_rebuilds_R_from_the_sensed_axis(gel_test):
     arch = Architecture()
     est = LSTMEstimator(arch, _members(arch))
-    for m in _measurements(_insertion(gel_test))[:50]:
-        e = est.update(m) if hasattr(est, "_h") else est.reset(m)
+    ms = _measurements(_insertion(gel_test))[:50]
+    with pytest.raises(RuntimeError, match="call reset"):
+        est.update(ms[0])
+    for k, m in enumerate(ms):
+        e = est.update(m) if k else est.reset(m)
         np.testing.assert_allclose(e.rotation, from_swing_twist(m.axis, e.theta), atol=1e-12)
         np.testing.assert_allclose(e.position, m.position)
 

@@ -79,3 +79,16 @@ def test_every_registered_model_free_estimator_scores_a_generated_set(gel_test):
     rigid = score_estimator(make_estimator("rigid"), ins)
     ekf = score_estimator(make_estimator("ekf", kappa_per_m=5.0), ins)
     assert 0 < rigid.rmse < 1.5 and 0 < ekf.rmse < 1.5 and len(ekf.per_insertion) == 8
+
+
+def test_non_increasing_time_is_refused_naming_the_insertion(tmp_path):
+    from needle_mj.dataset import read_dataset, shard_name, write_shard
+
+    d = synthetic_dataset(tmp_path / "d", n_insertions=2, n_steps=30)
+    ds = read_dataset(d)
+    cols = {k: v[ds.columns["insertion"] == 1] for k, v in ds.columns.items()}
+    cols["t"] = cols["t"].copy()
+    cols["t"][10] = cols["t"][9]
+    write_shard(d / "data" / shard_name(1), cols)
+    with pytest.raises(ValueError, match="insertion 1 has non-increasing t at step 10"):
+        load(d)

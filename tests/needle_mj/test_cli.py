@@ -41,6 +41,9 @@ def test_demo_prints_lag_and_writes_recording(tmp_path):
         (["demo", "--depth-mm", "-5"], "--depth-mm"),
         (["demo", "--depth-mm", "nan"], "--depth-mm"),
         (["tissues", "/nonexistent/preset.toml"], "not found"),
+        (["demo", "--seed", "-1"], "--seed"),
+        (["demo", "--bogus"], "No such option"),
+        (["no-such-command"], "No such command"),
     ],
 )
 def test_bad_input_refused_with_one_line(args, fragment):

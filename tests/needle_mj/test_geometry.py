@@ -97,3 +97,11 @@ def test_unwrap_keeps_roll_continuous():
     for t in truth[1:]:
         prev = g.unwrap_next(prev, float(g.wrap_angle(t)))
     assert prev == pytest.approx(truth[-1], abs=1e-9)
+
+
+def test_scalar_swing_twist_matches_batched():
+    rng = np.random.default_rng(6)
+    R = random_rotations(100, seed=6)
+    theta = rng.normal(size=100) * 3
+    for r, th in zip(R, theta):
+        np.testing.assert_allclose(g.from_swing_twist_fast(r[:, 2], th), g.from_swing_twist(r[:, 2], th), atol=1e-12)

@@ -1,0 +1,92 @@
+"""`needle-mj evaluate` and `needle-mj reproduce` as a user meets them: exit codes, one-line
+errors, outputs, and nothing written where a request was refused."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+
+def run(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "needle_mj.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def assert_refused(res, fragment):
+    assert res.returncode != 0
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, res.stderr
+    assert lines[0].startswith("error:") and fragment in lines[0], lines[0]
+
+
+def test_evaluate_writes_results_and_prints_the_summary(tmp_path, tiny_model):
+    out = tmp_path / "ev"
+    res = run("evaluate", "--model", str(tiny_model), "--tissue", "brain", "--trials", "1",
+              "--estimators", "lstm,rigid", "--seed", "4", "--out", str(out), "--no-figures", "--record-hz", "2")
+    assert res.returncode == 0, res.stderr
+    assert "targeting error (mm)" in res.stdout and "mean Ω" in res.stdout and "lstm" in res.stdout
+    data = json.loads((out / "results.json").read_text())
+    assert data["tissue"] == "brain" and data["seed"] == 4 and set(data["summary"]) == {"lstm", "rigid"}
+    assert (out / "trial_000.rrd").is_file() and not list(out.glob("*.png"))
+
+
+@pytest.mark.parametrize(
+    "args,fragment",
+    [
+        (["--estimators", "lstm,kalman"], "unknown estimator 'kalman'"),
+        (["--estimators", "lstm,,rigid"], "--estimators"),
+        (["--trials", "0"], "--trials must be at least 1"),
+        (["--trials", "three"], "--trials must be an integer"),
+        (["--seed", "-2"], "--seed must be at least 0"),
+        (["--tissue", "liver"], "unknown tissue 'liver'"),
+        (["--record-hz", "0"], "--record-hz"),
+    ],
+)
+def test_evaluate_bad_input_is_refused_with_one_line(args, fragment, tmp_path, tiny_model):
+    out = tmp_path / "ev"
+    res = run("evaluate", "--model", str(tiny_model), "--trials", "1", "--out", str(out), *args)
+    assert_refused(res, fragment)
+    assert not out.exists()
+
+
+def test_evaluate_refuses_lstm_without_a_model_and_a_model_of_other_features(tmp_path, tiny_model):
+    out = tmp_path / "ev"
+    assert_refused(run("evaluate", "--estimators", "lstm,ekf", "--trials", "1", "--out", str(out)), "needs a trained model")
+    bad = tmp_path / "other_features"
+    shutil.copytree(tiny_model, bad)
+    cfg = json.loads((bad / "config.json").read_text())
+    cfg["features"]["names"][0] = "p_x"
+    (bad / "config.json").write_text(json.dumps(cfg))
+    assert_refused(run("evaluate", "--model", str(bad), "--trials", "1", "--out", str(out)), "feature definition")
+    assert_refused(run("evaluate", "--model", str(tmp_path / "nope"), "--trials", "1", "--out", str(out)), "not found")
+    assert not out.exists()
+
+
+def test_evaluate_refuses_an_output_that_is_not_an_evaluation(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert_refused(run("evaluate", "--estimators", "rigid", "--trials", "1", "--out", str(f)), "not a directory")
+    d = tmp_path / "d"
+    d.mkdir()
+    (d / "keep.txt").write_text("mine")
+    assert_refused(run("evaluate", "--estimators", "rigid", "--trials", "1", "--out", str(d)), "holds no evaluation")
+    assert [p.name for p in d.iterdir()] == ["keep.txt"]
+    assert_refused(run("evaluate", "--estimators", "rigid", "--trials", "1"), "--out is required")
+
+
+def test_reproduce_refuses_bad_output_directories(tmp_path):
+    assert_refused(run("reproduce"), "--out is required")
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert_refused(run("reproduce", "--quick", "--out", str(f)), "not a directory")
+    d = tmp_path / "d"
+    d.mkdir()
+    (d / "keep.txt").write_text("mine")
+    assert_refused(run("reproduce", "--quick", "--out", str(d)), "holds no reproduce run")
+    assert_refused(run("reproduce", "--quick", "--force", "--out", str(d)), "holds no reproduce run")
+    assert [p.name for p in d.iterdir()] == ["keep.txt"]
+    assert_refused(run("reproduce", "--quick", "--workers", "0", "--out", str(tmp_path / "new")), "--workers")
+    assert not (tmp_path / "new").exists()

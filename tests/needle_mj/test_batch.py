@@ -1,0 +1,235 @@
+"""The batched simulator is the Simulator, bit for bit: per preset (gelatin has stick–slip,
+lung has obstacles and dropouts), with sensor latency, for a batch of one, for insertions
+that stop at different periods, on two threads, and after handing the state back."""
+
+import math
+
+import numpy as np
+import pytest
+
+from needle_mj import constants as C
+from needle_mj.batch import NOISE_BLOCK, BatchSimulator, interp_rows
+from needle_mj.config import NeedleParams, SensorParams
+from needle_mj.demo import steering_profile
+from needle_mj.generate import GenerateSpec, simulate_batch, simulate_insertion
+from needle_mj.seeding import stream
+from needle_mj.simulator import Simulator
+
+from .helpers import preset
+
+V = C.INSERTION_SPEED_M_PER_S
+
+
+def assert_obs_equal(a, b, where=""):
+    for f in ("step", "t", "alpha", "insert_len", "u_insert", "u_roll", "roll", "tip_link_roll", "obstacle_contacts"):
+        assert getattr(a, f) == getattr(b, f), f"{where}: {f}"
+    for f in ("tip_position", "tip_rotation"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f"{where}: {f}")
+    for s in ("sensor5", "sensor6"):
+        ra, rb = getattr(a, s), getattr(b, s)
+        assert ra.valid == rb.valid, f"{where}: {s}.valid"
+        for f in ("position", "axis") if s == "sensor5" else ("position", "rotation"):
+            np.testing.assert_array_equal(getattr(ra, f), getattr(rb, f), err_msg=f"{where}: {s}.{f}")
+
+
+def assert_state_equal(x: Simulator, y: Simulator, where=""):
+    """Everything a later step depends on, and what callers read."""
+    dx, dy = x.chain.data, y.chain.data
+    for f in ("time", "qpos", "qvel", "act", "qacc_warmstart", "ctrl", "mocap_pos", "mocap_quat"):
+        np.testing.assert_array_equal(getattr(dx, f), getattr(dy, f), err_msg=f"{where}: data.{f}")
+    for f in ("dof_frictionloss", "dof_damping"):
+        np.testing.assert_array_equal(getattr(x.model, f), getattr(y.model, f), err_msg=f"{where}: model.{f}")
+    np.testing.assert_array_equal(x.chain._kinetic, y.chain._kinetic)
+    np.testing.assert_array_equal(x.chain._static_extra, y.chain._static_extra)
+    assert x.chain._stick_velocity == y.chain._stick_velocity
+    assert (x._step, x._insert_len, x._theta) == (y._step, y._insert_len, y._theta), where
+    np.testing.assert_array_equal(x._p, y._p)
+    np.testing.assert_array_equal(x._R, y._R)
+    assert_obs_equal(x.observation, y.observation, where)
+    np.testing.assert_array_equal(x.tissue_path.sigma, y.tissue_path.sigma)
+    np.testing.assert_array_equal(x.tissue_path.positions, y.tissue_path.positions)
+    np.testing.assert_array_equal(x.link_poses()[1], y.link_poses()[1])
+    assert x.collided == y.collided and x.mujoco_warnings() == y.mujoco_warnings()
+    tx, ty = x.tracker, y.tracker
+    np.testing.assert_array_equal(tx._g5, ty._g5)
+    np.testing.assert_array_equal(tx._g6, ty._g6)
+    assert len(tx._delay) == len(ty._delay)
+    for (pa, ra), (pb, rb) in zip(tx._delay, ty._delay):
+        np.testing.assert_array_equal(pa, pb)
+        np.testing.assert_array_equal(ra, rb)
+    for r in ("_rng5", "_rng6", "_rngf"):  # the streams stand at the same place
+        assert getattr(tx, r).bit_generator.state == getattr(ty, r).bit_generator.state, f"{where}: {r}"
+
+
+def commands(seed: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Steering-like roll commands and an insertion speed with pure-roll pauses (u1 = 0
+    every seventh period, which makes the tissue path replace its last sample)."""
+    u2 = steering_profile(stream(seed, "profile"), n)
+    u1 = np.where(np.arange(n) % 7 == 3, 0.0, V)
+    return u1, u2
+
+
+def run_single(make, seed, n):
+    sim = make()
+    u1, u2 = commands(seed, n)
+    obs = [sim.reset(seed)]
+    obs += [sim.step(a, b) for a, b in zip(u1, u2)]
+    return sim, obs
+
+
+def run_batched(make, seeds, lengths, nthread=1):
+    sims = [make() for _ in seeds]
+    batch = BatchSimulator(sims, nthread=nthread)
+    cmds = [commands(s, n) for s, n in zip(seeds, lengths)]
+    obs = [[o] for o in batch.reset(seeds)]
+    for k in range(max(lengths)):
+        ids = [i for i, n in enumerate(lengths) if k < n]  # insertions stop at different periods
+        u1 = [cmds[i][0][k] for i in ids]
+        u2 = [cmds[i][1][k] for i in ids]
+        for i, o in zip(ids, batch.step(u1, u2, ids=None if len(ids) == len(seeds) else ids)):
+            obs[i].append(o)
+    batch.sync()
+    return sims, obs
+
+
+def check_against_single(make, seeds, lengths, nthread=1):
+    sims, obs = run_batched(make, seeds, lengths, nthread)
+    for i, (seed, n) in enumerate(zip(seeds, lengths)):
+        ref_sim, ref = run_single(make, seed, n)
+        assert len(obs[i]) == len(ref) == n + 1
+        for k, (a, b) in enumerate(zip(obs[i], ref)):
+            assert_obs_equal(a, b, f"insertion {i}, period {k}")
+        assert_state_equal(sims[i], ref_sim, f"insertion {i}")
+    return sims, obs
+
+
+# ------------------------------------------------------------------------------ per preset
+@pytest.mark.parametrize("tissue,lengths", [
+    ("gelatin", [300, 120, 300, 7]),   # stick–slip: friction re-evaluated every substep
+    ("brain", [300, 250, 40]),
+    ("lung", [480, 300, 480]),         # obstacles (contacts at depth), dropouts, distortion
+])
+def test_batched_equals_single_per_preset(tissue, lengths):
+    seeds = [26, 21, 32] if tissue == "lung" else list(range(20, 20 + len(lengths)))  # lung: contacts and dropouts
+    _, obs = check_against_single(lambda: Simulator(tissue), seeds, lengths)
+    if tissue == "lung":  # the case is only a check if contacts and dropouts happened
+        assert any(o.obstacle_contacts for ob in obs for o in ob)
+        assert any(not o.sensor5.valid for ob in obs for o in ob)
+
+
+def test_a_batch_of_one_is_the_single_simulator():
+    check_against_single(lambda: Simulator("gelatin"), [3], [200])
+
+
+def test_sensor_latency_bias_distortion_and_dropouts():
+    sensor = SensorParams(latency_steps=3, dropout_probability=0.2, bias_spread_m=1e-3, distortion_per_m=0.02)
+    _, obs = check_against_single(lambda: Simulator("gelatin", sensor=sensor), [1, 2, 3], [130, 70, 2])
+    assert any(not o.sensor5.valid for o in obs[0])
+
+
+def test_stick_slip_without_tissue_friction_keeps_the_last_levels():
+    # static extra all zero: the chain keeps the previous period's friction (TorsionChain)
+    check_against_single(lambda: Simulator(preset(coulomb=0.0, viscous=1e-4, stick=1.3)), [0, 1], [90, 60])
+
+
+def test_other_needles_and_two_threads():
+    needle = NeedleParams(n_links=9)
+    check_against_single(lambda: Simulator("gelatin", needle=needle), [4, 5, 6, 7, 8], [80, 80, 50, 80, 10], nthread=2)
+
+
+def test_noise_blocks_longer_than_a_block_and_independent_of_the_batch():
+    n = NOISE_BLOCK + 20
+    a, oa = run_batched(lambda: Simulator("brain"), [11, 12], [n, n])
+    b, ob = run_batched(lambda: Simulator("brain"), [12, 13, 11], [n, 5, n])  # other mates, other order
+    for x, y in ((0, 2), (1, 0)):
+        for o1, o2 in zip(oa[x], ob[y]):
+            assert_obs_equal(o1, o2)
+        assert_state_equal(a[x], b[y])
+
+
+def test_a_synced_insertion_goes_on_in_its_own_simulator():
+    """run_batch hands the last few insertions back to their Simulators mid-run."""
+    make = lambda: Simulator("gelatin")  # noqa: E731
+    seeds, n, cut = [7, 8], 150, NOISE_BLOCK + 5  # mid noise block: the unused draws are undone
+    sims = [make() for _ in seeds]
+    batch = BatchSimulator(sims)
+    batch.reset(seeds)
+    cmds = [commands(s, n) for s in seeds]
+    for k in range(cut):
+        batch.step([c[0][k] for c in cmds], [c[1][k] for c in cmds])
+    batch.sync()
+    for sim, seed, (u1, u2) in zip(sims, seeds, cmds):
+        tail = [sim.step(a, b) for a, b in zip(u1[cut:], u2[cut:])]
+        ref_sim, ref = run_single(make, seed, n)
+        for a, b in zip(tail, ref[cut + 1:]):
+            assert_obs_equal(a, b)
+        assert_state_equal(sim, ref_sim)
+
+
+# ------------------------------------------------------------------------------ helpers exact
+def test_interp_rows_is_numpys_interpolation_bit_for_bit():
+    rng = np.random.default_rng(0)
+    xp = np.arange(0.0, 0.30 + 5e-5, 1e-4)
+    fp = np.cumsum(rng.uniform(0, 1e-3, (4, len(xp))), axis=1)
+    x = np.concatenate([rng.uniform(-0.01, 0.31, (4, 50)), xp[rng.integers(0, len(xp), (4, 10))],
+                        np.full((4, 1), xp[-1]), np.full((4, 1), xp[0]), np.full((4, 1), -0.0)], 1)
+    rows = np.array([2, 0, 3, 1])
+    got = interp_rows(x, xp, fp.ravel(), rows * len(xp))
+    want = np.array([np.interp(x[j], xp, fp[r]) for j, r in enumerate(rows)])
+    np.testing.assert_array_equal(got, want)
+
+
+def test_block_draws_equal_single_draws():
+    """The property the noise blocks rest on (numpy Generators fill sequentially)."""
+    a, b = np.random.default_rng(5), np.random.default_rng(5)
+    np.testing.assert_array_equal(np.array([a.standard_normal(10) for _ in range(9)]), b.standard_normal((9, 10)))
+    np.testing.assert_array_equal(np.array([a.random() for _ in range(9)]), b.random(9))
+
+
+# ------------------------------------------------------------------------------ refusals
+def test_bad_batches_and_commands_are_refused():
+    with pytest.raises(ValueError, match="share"):
+        BatchSimulator([Simulator("gelatin"), Simulator("brain")])
+    s = Simulator("gelatin")
+    with pytest.raises(ValueError, match="own Simulator"):
+        BatchSimulator([s, s])
+    batch = BatchSimulator([Simulator("gelatin"), Simulator("gelatin")])
+    with pytest.raises(RuntimeError, match="reset"):
+        batch.step([V, V], [1.0, 1.0])
+    batch.reset([0, 1])
+    with pytest.raises(ValueError, match="finite"):
+        batch.step([V, math.nan], [1.0, 1.0])
+    with pytest.raises(ValueError, match="retraction"):
+        batch.step([V, -V], [1.0, 1.0])
+    with pytest.raises(ValueError, match="sorted"):
+        batch.step([V, V], [1.0, 1.0], ids=[1, 0])
+    with pytest.raises(ValueError, match="commands"):
+        batch.step([V], [1.0])
+    assert batch.observations[0].step == 0  # nothing moved
+
+
+# ------------------------------------------------------------------------------ generate
+def test_simulate_batch_equals_one_insertion_at_a_time():
+    spec = GenerateSpec.create("gelatin", seed=2, n_insertions=8)
+    batched = simulate_batch(spec, [5, 0, 3, 6, 1])
+    for index, (cols, summary) in zip([5, 0, 3, 6, 1], batched):
+        one_cols, one_summary = simulate_insertion(spec, index)
+        assert cols.keys() == one_cols.keys()
+        for k in cols:
+            np.testing.assert_array_equal(cols[k], one_cols[k], err_msg=k)
+        assert summary.targeting_error_m == one_summary.targeting_error_m and summary.steps == one_summary.steps
+
+
+def test_the_vectorised_oracle_is_the_oracle():
+    from estimation.base import LoopBatch, Measurement, OracleBatch, OracleEstimator
+
+    sims, obs = run_batched(lambda: Simulator("gelatin"), [1, 2, 3], [150, 150, 150])
+    loop, vec = LoopBatch([OracleEstimator() for _ in range(3)]), OracleEstimator().batch(3)
+    assert isinstance(vec, OracleBatch)
+    for k in range(151):
+        ms = [Measurement.from_observation(o[k], with_6dof=True) for o in obs]
+        a, b = (loop.reset(ms), vec.reset(ms)) if k == 0 else (loop.update(ms), vec.update(ms))
+        for x, y in zip(a, b):
+            assert x.theta == y.theta
+            np.testing.assert_array_equal(x.rotation, y.rotation)
+            np.testing.assert_array_equal(x.position, y.position)
