@@ -427,20 +427,19 @@ class BatchSimulator:
         self._damp[sel, dofs] = (
             self._visc_setup * (in_ch[:, 1:] - in_ch[:, :-1]) + self._visc_tissue * (in_tis[:, 1:] - in_tis[:, :-1])
         )
-        # TorsionChain.set_friction: without stick–slip the kinetic level; with it the static
-        # extra, re-evaluated every substep (an all-zero extra keeps last period's levels)
+        # TorsionChain.set_friction: the kinetic level always; with stick–slip the static
+        # extra on top for sticking links, re-evaluated every substep
         self._kinetic[sel] = coulomb
+        self._fl[sel, dofs] = coulomb
         if self._ratio > 1.0:
             static = tip > 0
             extra = (self._ratio - 1.0) * tis
             if not static.all():
                 extra[~static] = 0.0
-                self._fl[I[~static], dofs] = coulomb[~static]
             self._had_static[sel] |= static
             ss = extra.any(axis=1)
         else:
             extra = np.zeros_like(tis)
-            self._fl[sel, dofs] = coulomb
             ss = np.zeros(len(I), dtype=bool)
         self._extra[sel] = extra
 

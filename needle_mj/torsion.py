@@ -85,9 +85,10 @@ class TorsionChain:
         """
         self._kinetic[:] = coulomb_nm
         self._damping[:] = viscous_nms
+        # the kinetic level always; with stick–slip, advance() raises sticking links per substep
+        self._frictionloss[:] = coulomb_nm
         if static_extra_nm is None:
             self._static_extra[:] = 0.0
-            self._frictionloss[:] = coulomb_nm
         else:
             self._static_extra[:] = static_extra_nm
             self._stick_velocity = stick_velocity_rad_per_s

@@ -156,3 +156,11 @@ def test_link_poses_follow_channel_then_tissue():
     sim.sync_mujoco()
     tip_body = sim.model.body("link_16").id
     np.testing.assert_allclose(sim.chain.data.xpos[tip_body], obs[-1].tip_position, atol=1e-9)
+
+
+def test_stick_slip_without_tissue_friction_changes_nothing():
+    """Stick–slip acts on tissue friction only: with none, a ratio > 1 must give the same
+    rollout as ratio 1 (the channel friction keeps following the sliding shaft)."""
+    a = steer(Simulator(preset(coulomb=0.0, stick=1.0)), 5, 300)
+    b = steer(Simulator(preset(coulomb=0.0, stick=1.5)), 5, 300)
+    np.testing.assert_array_equal([o.tip_link_roll for o in a], [o.tip_link_roll for o in b])
