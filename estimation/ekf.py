@@ -107,7 +107,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from estimation.base import BatchEstimator, Estimate, Estimator, Measurement
 from needle_mj import constants as C
-from needle_mj.geometry import hat, rot_z, se3_exp, so3_exp, so3_exp_fast, swing, twist_angle_fast, unwrap_next
+from needle_mj.geometry import unicycle_increment, hat, rot_z, se3_exp, so3_exp, so3_exp_fast, swing, twist_angle_fast, unwrap_next
 
 DIM_X = 6
 DIM_Z = 5
@@ -346,20 +346,8 @@ class EKFEstimator(Estimator):
         # twist exponential and one numpy array per matrix, because at 6×6 the cost is the
         # number of numpy calls, not the arithmetic (the ≤ 100 µs per-update budget).
         pr = self.params
-        wx, wz, vz = pr.kappa_per_m * u_insert * dt, u_roll * dt, u_insert * dt
-        th2 = wx * wx + wz * wz
-        if th2 < 1e-12:
-            a, b, c = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0, 1.0 / 6.0 - th2 / 120.0
-        else:
-            th = math.sqrt(th2)
-            sn, cs = math.sin(th), math.cos(th)
-            a, b, c = sn / th, (1.0 - cs) / th2, (th - sn) / (th2 * th)
-        dR = np.array((
-            1.0 - b * wz * wz, -a * wz, b * wx * wz,
-            a * wz, 1.0 - b * th2, -a * wx,
-            b * wx * wz, a * wx, 1.0 - b * wx * wx,
-        )).reshape(3, 3)
-        dpx, dpy, dpz = vz * c * wx * wz, -vz * b * wx, vz * (1.0 - c * wx * wx)
+        dR, dp = unicycle_increment(u_insert, u_roll, pr.kappa_per_m, dt)
+        dpx, dpy, dpz = dp.tolist()
         R = self.R
         F = self._F
         F[0:3, 3:6] = R @ np.array((0.0, dpz, -dpy, -dpz, 0.0, dpx, dpy, -dpx, 0.0)).reshape(3, 3)  # −R·[dp]×

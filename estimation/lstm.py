@@ -40,6 +40,8 @@ from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
 import numpy as np
+
+from needle_mj.geometry import from_swing_twist_fast, unwrap_next
 from pydantic import BaseModel, ConfigDict, Field
 
 from estimation.base import BatchEstimator, Estimate, Estimator, Measurement
@@ -279,25 +281,8 @@ def combine(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def swing_twist_fast(ex: float, ey: float, ez: float, theta: float) -> np.ndarray:
-    """R̃ = S(η)·Rz(θ) for a unit axis η = (ex, ey, ez) with ez > −1, in closed form:
-    S(η) = [[1 − ex²/(1+ez), −ex·ey/(1+ez), ex], [−ex·ey/(1+ez), 1 − ey²/(1+ez), ey], [−ex, −ey, ez]]."""
-    k = 1.0 / (1.0 + ez) if ez > -1.0 + 1e-12 else 0.0
-    s00, s01 = 1.0 - ex * ex * k, -ex * ey * k
-    s10, s11 = s01, 1.0 - ey * ey * k
-    s20, s21 = -ex, -ey
-    c, s = math.cos(theta), math.sin(theta)
-    return np.array(
-        [
-            [s00 * c + s01 * s, s01 * c - s00 * s, ex],
-            [s10 * c + s11 * s, s11 * c - s10 * s, ey],
-            [s20 * c + s21 * s, s21 * c - s20 * s, ez],
-        ]
-    )
-
-
-def _nearest(prev: float, raw: float) -> float:
-    d = raw - prev
-    return prev + (d - 2.0 * math.pi * math.floor((d + math.pi) / (2.0 * math.pi)))
+    """R̃ = S(η)·Rz(θ) for a unit axis η = (ex, ey, ez) (`geometry.from_swing_twist_fast`)."""
+    return from_swing_twist_fast((ex, ey, ez), theta)
 
 
 # ---------------------------------------------------------------------------- estimators
@@ -357,7 +342,7 @@ class LSTMEstimator(Estimator):
             dev = [math.remainder(math.atan2(v[0], v[1]) - raw, 2.0 * math.pi) for v in ys]
             self.spread_rad = math.sqrt(sum(d * d for d in dev) / len(dev))
         # unwrap along the insertion; the first estimate goes on α's branch (θ starts at α)
-        self._theta = _nearest(al if self._theta is None else self._theta, raw)
+        self._theta = unwrap_next(al if self._theta is None else self._theta, raw)
         return Estimate(self._theta, np.array((px, py, pz)), swing_twist_fast(ex, ey, ez, self._theta))
 
     def batch(self, n: int) -> "LSTMBatch":
