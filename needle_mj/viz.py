@@ -57,6 +57,18 @@ def _xyzw(R: np.ndarray) -> np.ndarray:
     return np.concatenate([q[..., 1:], q[..., :1]], -1)
 
 
+def _spatial_views() -> rrb.Vertical:
+    """The 3-D column shared by every blueprint: tissue close-up above the whole needle."""
+    return rrb.Vertical(
+        rrb.Spatial3DView(
+            origin="world", name="tissue (close-up)",
+            eye_controls=rrb.EyeControls3D(position=[0.12, -0.10, -0.02], look_target=[0.0, 0.0, 0.04]),
+        ),
+        rrb.Spatial3DView(origin="world", name="whole needle and channel"),
+        row_shares=[3, 2],
+    )
+
+
 def estimator_colour(i: int) -> tuple[int, int, int]:
     return _ESTIMATOR_COLOURS[i % len(_ESTIMATOR_COLOURS)]
 
@@ -169,14 +181,7 @@ class RerunSink:
             plots.append(rrb.TimeSeriesView(origin="plots/error", name="angular error Ω (deg)"))
         return rrb.Blueprint(
             rrb.Horizontal(
-                rrb.Vertical(
-                    rrb.Spatial3DView(
-                        origin="world", name="tissue (close-up)",
-                        eye_controls=rrb.EyeControls3D(position=[0.12, -0.10, -0.02], look_target=[0.0, 0.0, 0.04]),
-                    ),
-                    rrb.Spatial3DView(origin="world", name="whole needle and channel"),
-                    row_shares=[3, 2],
-                ),
+                _spatial_views(),
                 rrb.Vertical(*plots),
                 column_shares=[3, 2],
             ),
@@ -261,14 +266,7 @@ class TrialSink:
         roll = [rrb.TimeSeriesView(origin=f"plots/roll/{n}", name=f"{n}: θ, θ̃, α (deg)") for n in names]
         return rrb.Blueprint(
             rrb.Horizontal(
-                rrb.Vertical(
-                    rrb.Spatial3DView(
-                        origin="world", name="tissue (close-up)",
-                        eye_controls=rrb.EyeControls3D(position=[0.12, -0.10, -0.02], look_target=[0.0, 0.0, 0.04]),
-                    ),
-                    rrb.Spatial3DView(origin="world", name="whole needle and channel"),
-                    row_shares=[3, 2],
-                ),
+                _spatial_views(),
                 rrb.Vertical(
                     rrb.Tabs(*roll, active_tab=0) if len(roll) > 1 else roll[0],
                     rrb.TimeSeriesView(origin="plots/error", name="angular error Ω per estimator (deg)"),

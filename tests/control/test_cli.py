@@ -5,21 +5,10 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 
 import pytest
 
-
-def run(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "needle_mj.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=300)
-
-
-def assert_refused(res, fragment):
-    assert res.returncode != 0
-    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1, res.stderr
-    assert lines[0].startswith("error:") and fragment in lines[0], lines[0]
+from tests.cli import assert_refused, run
 
 
 def test_evaluate_writes_results_and_prints_the_summary(tmp_path, tiny_model):

@@ -1,20 +1,9 @@
 """The command line as a user meets it: exit codes, one-line errors, outputs."""
 
-import subprocess
-import sys
 
 import pytest
 
-
-def run(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "needle_mj.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=300)
-
-
-def assert_refused(res, fragment):
-    assert res.returncode != 0
-    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1, res.stderr
-    assert lines[0].startswith("error:") and fragment in lines[0], lines[0]
+from tests.cli import assert_refused, run
 
 
 def test_tissues_lists_presets():
