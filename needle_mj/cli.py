@@ -201,6 +201,9 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "needle_mj.cli_generate",
     "estimation.cli",
     "control.cli",
+    "needle_mj.experiments.cli_import",
+    "needle_mj.experiments.cli_replay",
+    "needle_mj.experiments.cli_ecosystem",
 )
 
 

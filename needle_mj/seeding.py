@@ -19,6 +19,7 @@ PURPOSES = (
     "profile",       # open-loop actuation profiles (demo, studies)
     "split",         # train/validation split
     "init",          # network initialisation
+    "holdout",       # calibration/held-out split of recorded insertions
 )
 
 
