@@ -5,10 +5,12 @@
   <compiler angle="radian" autolimits="true"/>
 
   <!-- discrete: the only integrator that treats tendon stiffness implicitly in position,
-       which the stiff twist elements (GJ/Δs) need at a 5 ms step. Gravity plays no part in
-       the roll dynamics; contacts are enabled only in scenes with obstacles. -->
-  <!-- refsafe off: the friction solref (1 ms) is below 2·timestep on purpose (constants.py) -->
-  <option timestep="0.008333333333333333" integrator="discrete" gravity="0 0 0" solver="Newton" jacobian="sparse">
+       which the stiff twist elements (GJ/Δs) need at the 25/3 ms step. Gravity plays no part
+       in the roll dynamics; contacts are enabled only in scenes with obstacles.
+       The timestep and the friction solref/solimp are NOT set here: the builder
+       (needle_mj/model.py) sets them from NumericsParams, whose defaults live in constants.py.
+       refsafe off: the friction solref (1 ms) is below 2·timestep on purpose. -->
+  <option integrator="discrete" gravity="0 0 0" solver="Newton" jacobian="sparse">
     <flag contact="disable" refsafe="disable"/>
   </option>
 
@@ -16,8 +18,7 @@
     <default class="needle">
       <!-- absolute roll against the parallel-transport frame carried by the link's mocap parent;
            the builder sets each joint's armature (per metre of shaft × link length) -->
-      <joint type="hinge" axis="0 0 1" limited="false"
-             solreffriction="0.001 1" solimpfriction="0.999 0.9999 0.001 0.5 2"/>
+      <joint type="hinge" axis="0 0 1" limited="false"/>
       <geom type="capsule" contype="0" conaffinity="0" group="1" material="nitinol"/>
     </default>
     <default class="channel">

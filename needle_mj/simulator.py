@@ -9,7 +9,8 @@ Each period:
 1. every link's friction is set from where its material currently is on the path
    (channel: base + curvature term; tissue: the insertion's realization; proximal: none),
    averaged over the link's span;
-2. MuJoCo advances the torsion chain with the roll command (5 substeps by default);
+2. MuJoCo advances the torsion chain with the roll command (`NumericsParams.substeps`, 3 by
+   default);
 3. the tip advances along Webster's unicycle by the exact SE(3) exponential, with
    u1 = the insertion command and u2 = the *simulated* tip-link roll rate over the period;
 4. the EM tracker and encoders are read.

@@ -42,6 +42,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from needle_mj import constants as C
 from needle_mj.geometry import mat_to_quat
 
 _STEEL = (190, 192, 198)
@@ -97,7 +98,7 @@ def log_static_scene(
     import mujoco
 
     m = sim.model
-    gid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "tissue_block")
+    gid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, C.TISSUE_GEOM)
     if gid >= 0:
         rec.log(
             "world/tissue",
