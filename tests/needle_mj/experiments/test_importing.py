@@ -1,0 +1,439 @@
+"""`needle-mj import` (emerson-mat, ndi-csv) and `needle-mj subset`: round trips on synthetic
+files written here (mirroring the verified layouts), every bad-file case, subsets."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from needle_mj.dataset import read_dataset, shard_name
+from needle_mj.experiments.importing import (
+    QUAT_NORM_TOL,
+    ImportFormatError,
+    dataset_fingerprint,
+    import_recordings,
+    write_subset,
+)
+from needle_mj.experiments.split import holdout_split
+from needle_mj.geometry import from_swing_twist, mat_to_quat, quat_to_mat, so3_exp
+from tests.cli import assert_refused, run
+
+DT = 0.025
+
+
+# ------------------------------------------------------------------------------ emerson-mat
+def emerson_truth(n: int = 160, seed: int = 1) -> dict[str, np.ndarray]:
+    """A known insertion in the relative frame: heading, roll over several turns, positions."""
+    k = np.arange(n)
+    a = 3.0 * np.sin(k / 20.0) + 0.15 * k          # α − α0 (rad): reversals and > 3 turns
+    theta = 0.8 * a - 0.4 * np.sin(k / 7.0) * (k > 0)  # θ0 = 0: the relative frame starts at identity
+    phi = 0.002 * k                               # bend away from e_z
+    psi = 0.3 + 0.01 * k
+    eta = np.stack([np.sin(phi) * np.cos(psi), np.sin(phi) * np.sin(psi), np.cos(phi)], 1)
+    R = from_swing_twist(eta, theta)
+    L_mm = 0.13 * k
+    p_mm = np.stack([0.5 * np.sin(k / 30.0), -0.02 * k, 0.95 * L_mm], 1)
+    p_mm[0] = 0.0
+    q = mat_to_quat(R)
+    q[5::7] *= -1.0                               # the same rotation, other sign: must not matter
+    return {"a": a, "theta": theta, "eta": eta, "R": R, "L_mm": L_mm, "p_mm": p_mm, "q": q,
+            "des_mm": np.array([1.0, -2.5, 19.0])}
+
+
+def write_emerson(path: Path, elements: list[dict | None], drop_field: str | None = None, name: str = "pts1to60") -> None:
+    """A MATLAB v7.3-like file: struct array `name` (N×1) whose fields hold object references
+    into /#refs#, arrays stored transposed ((N, 2), (N, 7), (1, 3)), empty elements as a (2,)
+    uint64 dataset with MATLAB_empty = 1, act(2,:) starting at π — as in pts1to60_v2.mat."""
+    with h5py.File(path, "w") as f:
+        refs = f.create_group("#refs#")
+        g = f.create_group(name)
+        g.attrs["MATLAB_class"] = np.bytes_("struct")
+        fields = [x for x in ("pose_n", "act", "des_n", "pose") if x != drop_field]
+        cols = {fld: [] for fld in fields}
+        for e, el in enumerate(elements):
+            for fld in fields:
+                key = f"{fld}_{e}"
+                if el is None:
+                    ds = refs.create_dataset(key, data=np.zeros(2, np.uint64))
+                    ds.attrs["MATLAB_empty"] = np.uint8(1)
+                else:
+                    ds = refs.create_dataset(key, data=el[fld])
+                ds.attrs["MATLAB_class"] = np.bytes_("double")
+                cols[fld].append(ds.ref)
+        for fld in fields:
+            d = g.create_dataset(fld, (len(elements), 1), dtype=h5py.ref_dtype)
+            for e, r in enumerate(cols[fld]):
+                d[e, 0] = r
+
+
+def emerson_element(tr: dict) -> dict:
+    act = np.stack([tr["L_mm"], math.pi + tr["a"]], 1)
+    pose_n = np.concatenate([tr["p_mm"], tr["q"]], 1)
+    return {"act": act, "pose_n": pose_n, "des_n": tr["des_mm"][None, :], "pose": pose_n + 0.0}
+
+
+def test_emerson_round_trip_recovers_pose_roll_alpha_exactly(tmp_path):
+    tr0, tr1 = emerson_truth(160), emerson_truth(90)
+    src = tmp_path / "rec.mat"
+    write_emerson(src, [emerson_element(tr0), None, emerson_element(tr1)])
+    rep = import_recordings("emerson-mat", [src], tmp_path / "ds")
+    assert rep.n_insertions == 2 and rep.n_written == 2
+    assert [s["element"] for s in rep.skipped_sources] == [2]
+    ds = read_dataset(tmp_path / "ds")
+    assert ds.manifest["rate_hz"] == 40.0 and ds.manifest["seed"] is None
+    assert ds.manifest["source"]["format"] == "emerson-mat"
+    assert [int(i) for i in ds.insertion_ids] == [0, 2]  # element index: ids survive skipping
+    for cols, tr in zip(ds.insertions(), (tr0, tr1)):
+        n = len(tr["a"])
+        np.testing.assert_allclose(cols["t"], np.arange(n) * DT, atol=1e-12)
+        np.testing.assert_allclose(cols["alpha"], tr["a"], atol=1e-12)
+        np.testing.assert_allclose(cols["roll"], tr["theta"], atol=1e-9)
+        np.testing.assert_allclose(cols["insert_len"], tr["L_mm"] / 1e3, atol=1e-15)
+        pos = np.stack([cols[f"tip_pos_{a}"] for a in "xyz"], 1)
+        np.testing.assert_allclose(pos, tr["p_mm"] / 1e3, atol=1e-12)
+        np.testing.assert_allclose(np.stack([cols[f"sensor_pos_{a}"] for a in "xyz"], 1), pos, atol=0)
+        np.testing.assert_allclose(np.stack([cols[f"sensor_axis_{a}"] for a in "xyz"], 1), tr["eta"], atol=1e-12)
+        R = quat_to_mat(np.stack([cols[f"tip_quat_{a}"] for a in "wxyz"], 1))
+        np.testing.assert_allclose(R, tr["R"], atol=1e-12)
+        R6 = quat_to_mat(np.stack([cols[f"sensor6_quat_{a}"] for a in "wxyz"], 1))
+        np.testing.assert_allclose(R6, tr["R"], atol=1e-12)
+        np.testing.assert_allclose(cols["target_x"], tr["des_mm"][0] / 1e3)
+        np.testing.assert_allclose(cols["target_z"], tr["des_mm"][2] / 1e3)
+        # commanded inputs: forward differences that integrate back to the encoder signals
+        np.testing.assert_allclose(np.concatenate([[0.0], np.cumsum(cols["u_roll"][:-1] * DT)]), tr["a"], atol=1e-9)
+        np.testing.assert_allclose(cols["u_insert"][:-1], 0.13e-3 / DT, rtol=1e-9)
+        assert cols["u_insert"][-1] == 0.0 and cols["sensor_valid"].all()
+
+
+def test_emerson_ids_continue_across_files_and_name_the_element(tmp_path):
+    a, b = tmp_path / "a.mat", tmp_path / "b.mat"
+    write_emerson(a, [emerson_element(emerson_truth(40)), None, emerson_element(emerson_truth(41))])
+    write_emerson(b, [None, emerson_element(emerson_truth(42))], name="pts61to120")
+    rep = import_recordings("emerson-mat", [a, b], tmp_path / "ds")
+    ds = read_dataset(tmp_path / "ds")
+    assert [int(i) for i in ds.insertion_ids] == [0, 2, 4]  # b's elements follow a's three
+    assert [len(c["t"]) for c in ds.insertions()] == [40, 41, 42]
+    assert [(s["file"], s["element"], s["insertion"]) for s in rep.skipped_sources] == [("a.mat", 2, 1), ("b.mat", 1, 3)]
+    assert [f["name"] for f in ds.manifest["source"]["files"]] == ["a.mat", "b.mat"]
+    with pytest.raises(ImportFormatError, match="holds a different dataset"):  # another order is another import
+        import_recordings("emerson-mat", [b, a], tmp_path / "ds")
+
+
+def test_emerson_oracle_scores_zero_and_rigid_scores_the_known_lag(tmp_path):
+    from estimation.registry import make_estimator
+    from estimation.training import insertion_list, score_estimator
+
+    tr = emerson_truth(120)
+    src = tmp_path / "rec.mat"
+    write_emerson(src, [emerson_element(tr)])
+    import_recordings("emerson-mat", [src], tmp_path / "ds")
+    ins = insertion_list(read_dataset(tmp_path / "ds"))
+    assert score_estimator(make_estimator("oracle"), ins).rmse < 1e-9
+    rigid = score_estimator(make_estimator("rigid"), ins).rmse
+    # score's RMSE: over time steps and the two components of (sin, cos), here θ̃ = α
+    d = np.stack([np.sin(tr["a"]) - np.sin(tr["theta"]), np.cos(tr["a"]) - np.cos(tr["theta"])], 1)
+    assert rigid == pytest.approx(math.sqrt(np.mean(d**2)), rel=1e-9)
+
+
+def _bad_emerson(tmp_path, mutate=None, drop_field=None):
+    el = emerson_element(emerson_truth(60))
+    if mutate:
+        mutate(el)
+    src = tmp_path / "bad.mat"
+    write_emerson(src, [el], drop_field=drop_field)
+    return src
+
+
+def _nan_row(el):
+    el["pose_n"][17, 2] = np.nan
+
+
+def _non_unit(el):
+    el["pose_n"][9, 3:] *= 1.0 + 5 * QUAT_NORM_TOL
+
+
+def _act_wrong_shape(el):
+    el["act"] = np.concatenate([el["act"], el["act"][:, :1]], 1)
+
+
+def _act_in_metres(el):
+    el["act"][:, 0] /= 1e3
+
+
+def _short_act(el):
+    el["act"] = el["act"][:-3]
+
+
+@pytest.mark.parametrize(
+    "mutate, drop, fragment",
+    [
+        (None, "des_n", "lacks field 'des_n'"),
+        (_nan_row, None, "pose_n has a NaN or infinite value at sample 18"),
+        (_non_unit, None, "quaternion at sample 10 has norm"),
+        (_act_wrong_shape, None, "act has shape 3×60"),
+        (_act_in_metres, None, "check the units"),
+        (_short_act, None, "act has 57 samples but pose_n has 60"),
+    ],
+)
+def test_emerson_bad_files_are_refused_naming_file_and_field(tmp_path, mutate, drop, fragment):
+    src = _bad_emerson(tmp_path, mutate, drop)
+    out = tmp_path / "ds"
+    with pytest.raises(ImportFormatError, match="bad.mat") as err:
+        import_recordings("emerson-mat", [src], out)
+    assert fragment in str(err.value) and "\n" not in str(err.value)
+    assert not out.exists()  # nothing half-written
+
+
+def test_not_hdf5_and_unknown_format_are_refused(tmp_path):
+    src = tmp_path / "x.mat"
+    src.write_text("MATLAB 5.0 MAT-file, not v7.3")
+    with pytest.raises(ImportFormatError, match="not a MATLAB v7.3"):
+        import_recordings("emerson-mat", [src], tmp_path / "ds")
+    with pytest.raises(ImportFormatError, match="unknown format"):
+        import_recordings("vicon", [src], tmp_path / "ds")
+
+
+# ------------------------------------------------------------------------------ ndi-csv
+W_ROT = so3_exp(np.array([0.4, -1.1, 0.7]))   # the tracker's frame against the insertion frame
+W_POS_MM = np.array([-3.0, -31.0, -71.0])
+V_MM_S = W_ROT @ np.array([0.0, 0.0, 5.0])    # straight insertion at 5 mm/s along the first heading
+OMEGA = 3.0                                   # rad/s about the needle axis: several turns
+
+
+def tracker_pose(t: np.ndarray, t0: float, axis=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Tracker-frame pose: constant velocity, constant angular velocity about a body-fixed
+    axis, so that linear interpolation and slerp are exact."""
+    u = np.asarray(axis, float) / np.linalg.norm(axis)
+    R = W_ROT @ so3_exp(OMEGA * (t - t0)[:, None] * u)
+    p = W_POS_MM + (t - t0)[:, None] * V_MM_S
+    return p, R
+
+
+def write_tracker(path: Path, t: np.ndarray, p: np.ndarray, R: np.ndarray, missing=(), style="capi",
+                  edit=None) -> None:
+    q = mat_to_quat(R)
+    if style == "capi":  # NDI CAPI sample / ToolBox-style header with timespec columns
+        head = "#Tools,ToolInfo,Frame#,PortHandle,Face#,timespec_s,timespec_ns,TransformStatus,Q0,Qx,Qy,Qz,Tx,Ty,Tz,Error,#Markers"
+    else:                # NDI Track-style header: frame numbers only, two tools
+        head = "Tools,Port 1,Frame,Face,State,Q0,Qx,Qy,Qz,Tx,Ty,Tz,Error,Port 2,Frame,Face,State,Q0,Qx,Qy,Qz,Tx,Ty,Tz,Error"
+    lines = [head]
+    for i, ti in enumerate(t):
+        miss = i in missing
+        pose = ["", "", "", "", "", "", ""] if miss else [f"{x:.17g}" for x in (*q[i], *p[i])]
+        state = "Missing" if miss else "OK"
+        if style == "capi":
+            s, ns = int(ti // 1), round((ti - ti // 1) * 1e9)
+            lines.append(",".join(["1", "tip s/n:1", str(i), "Port:1", "0", str(s), str(ns), state, *pose, "0.12", "0"]))
+        else:
+            other = ["Port 2", str(i), "0", "OK", "1", "0", "0", "0", "9", "9", "9", "0.1"]
+            lines.append(",".join(["2", "Port 1", str(i), "0", state, *pose, "0.12", *other]))
+    if edit:
+        lines = edit(lines)
+    path.write_text("\n".join(lines) + "\n")
+
+
+def write_actuator(path: Path, t: np.ndarray, ins_mm: np.ndarray, roll_rad: np.ndarray, header="time_s,insertion_mm,roll_rad",
+                   scale_ins=1.0, scale_roll=1.0) -> None:
+    rows = [header] + [f"{a:.17g},{b * scale_ins:.17g},{c * scale_roll:.17g}" for a, b, c in zip(t, ins_mm, roll_rad)]
+    path.write_text("\n".join(rows) + "\n")
+
+
+def ndi_files(tmp_path: Path, name="a", style="capi", missing=(), axis=(0.0, 0.0, 1.0), act_header="time_s,insertion_mm,roll_rad",
+              scale_ins=1.0, scale_roll=1.0, edit=None):
+    t_tr = 0.0123 + np.arange(321) / 40.0     # 40 Hz tracker, phase-shifted against the control clock
+    p, R = tracker_pose(t_tr, t_tr[0], axis)
+    t_act = -0.5 + np.arange(840) / 100.0     # 100 Hz actuator log, longer on the left
+    ins = 10.0 + 5.0 * t_act
+    roll = 2.0 + 1.7 * t_act
+    tracker, act = tmp_path / f"{name}_tip.csv", tmp_path / f"{name}_act.csv"
+    write_tracker(tracker, t_tr, p, R, missing, style, edit)
+    write_actuator(act, t_act, ins, roll, act_header, scale_ins, scale_roll)
+    return tracker, act, t_tr, t_act
+
+
+def test_ndi_round_trip_resamples_onto_the_control_clock_exactly(tmp_path):
+    tracker, act, t_tr, t_act = ndi_files(tmp_path, missing=(100, 101, 102))
+    import_recordings("ndi-csv", [tracker, act], tmp_path / "ds")
+    ds = read_dataset(tmp_path / "ds")
+    cols = next(ds.insertions())
+    t0, t1 = t_tr[0], min(t_tr[-1], t_act[-1])
+    tk = t0 + np.arange(int(math.floor((t1 - t0) * 40.0 + 1e-9)) + 1) / 40.0
+    assert len(cols["t"]) == len(tk)
+    np.testing.assert_allclose(cols["t"], tk - t0, atol=1e-12)
+    # relative to the first tip pose: straight along +z at 5 mm/s, rolling at OMEGA about the axis
+    np.testing.assert_allclose(cols["tip_pos_z"], 5e-3 * (tk - t0), atol=1e-9)
+    np.testing.assert_allclose(cols["tip_pos_x"], 0.0, atol=1e-9)
+    np.testing.assert_allclose(cols["roll"], OMEGA * (tk - t0), atol=1e-7)
+    assert cols["roll"][-1] > 4 * math.pi      # unwrapped through several turns
+    np.testing.assert_allclose(cols["sensor_axis_z"], 1.0, atol=1e-12)
+    np.testing.assert_allclose(cols["alpha"], 1.7 * (tk - t0), atol=1e-9)
+    np.testing.assert_allclose(cols["insert_len"], (10.0 + 5.0 * tk) / 1e3, atol=1e-12)
+    np.testing.assert_allclose(cols["target_z"], 5e-3 * (tk[-1] - t0), atol=1e-9)  # final tip position
+    # three missing 40 Hz frames: the control samples more than a period from any valid frame are dropouts
+    valid_t = np.delete(t_tr, [100, 101, 102])
+    dist = np.min(np.abs(tk[:, None] - valid_t[None, :]), 1)
+    np.testing.assert_array_equal(cols["sensor_valid"], dist <= 0.025 + 1e-9)
+    assert (~cols["sensor_valid"]).sum() >= 1
+
+
+def test_ndi_track_export_with_frames_and_a_tilted_rotation(tmp_path):
+    axis = (0.3, -0.2, 1.0)
+    tracker, act, t_tr, _ = ndi_files(tmp_path, style="track", axis=axis)
+    # NDI Track has frame numbers only; Frame 0 is at t = 0 on the log's clock
+    import_recordings("ndi-csv", [tracker, act], tmp_path / "ds", frame_rate_hz=40.0)
+    cols = next(read_dataset(tmp_path / "ds").insertions())
+    t0 = 0.0
+    tk = t0 + np.arange(len(cols["t"])) / 40.0
+    u = np.asarray(axis) / np.linalg.norm(axis)
+    R_expected = so3_exp(OMEGA * tk[:, None] * u)   # R0ᵀR(t): slerp of a one-axis rotation is exact
+    R = quat_to_mat(np.stack([cols[f"tip_quat_{a}"] for a in "wxyz"], 1))
+    np.testing.assert_allclose(R, R_expected, atol=1e-9)
+    np.testing.assert_allclose(cols["tip_pos_z"], 5e-3 * tk, atol=1e-9)
+    assert len(cols["t"]) == 316  # overlap of frames 0..320 (0–8 s) and the log (to 7.89 s): 0–7.875 s
+
+
+@pytest.mark.parametrize(
+    "kwargs, fragment",
+    [
+        ({"edit": lambda ls: [ls[0].replace(",Tz,", ",Tq,")] + ls[1:]}, "missing column Tz"),
+        ({"edit": lambda ls: ls[:51] + [ls[52], ls[51]] + ls[53:]}, "time is not increasing at row 53"),
+        ({"edit": lambda ls: ls[:20] + [_nan_pose(ls[20])] + ls[21:]}, "row 21 has a blank or NaN pose"),
+        ({"edit": lambda ls: ls[:30] + [_scale_quat(ls[30], 1.01)] + ls[31:]}, "quaternion at row 31 has norm"),
+        ({"act_header": "time_s,insertion_cm,roll_rad"}, "need exactly one of insertion_mm, insertion_m (found insertion_cm)"),
+        ({"act_header": "time_s,insertion_m,roll_rad"}, "insertion length reaches"),
+        ({"act_header": "time_s,insertion_mm,roll_rad", "scale_ins": 1e-3}, "check the units"),
+        ({"act_header": "t,insertion_mm,roll_rad"}, "missing column time_s"),
+    ],
+)
+def test_ndi_bad_files_are_refused_naming_file_and_row(tmp_path, kwargs, fragment):
+    tracker, act, _, _ = ndi_files(tmp_path, **kwargs)
+    with pytest.raises(ImportFormatError) as err:
+        import_recordings("ndi-csv", [tracker, act], tmp_path / "ds")
+    msg = str(err.value)
+    assert fragment in msg and "\n" not in msg and ("a_tip.csv" in msg or "a_act.csv" in msg)
+    assert not (tmp_path / "ds").exists()
+
+
+def _nan_pose(line: str) -> str:
+    c = line.split(",")
+    c[8:15] = ["nan"] * 7  # Q0..Tz of the CAPI-style row, its state still OK
+    return ",".join(c)
+
+
+def _scale_quat(line: str, f: float) -> str:
+    c = line.split(",")
+    for j in range(8, 12):
+        c[j] = repr(float(c[j]) * f)
+    return ",".join(c)
+
+
+def test_ndi_pairs_and_overlap_are_checked(tmp_path):
+    tracker, act, _, _ = ndi_files(tmp_path)
+    with pytest.raises(ImportFormatError, match="pairs TRACKER.csv ACTUATOR.csv; got 3 files"):
+        import_recordings("ndi-csv", [tracker, act, tracker], tmp_path / "ds")
+    late = tmp_path / "late_act.csv"
+    write_actuator(late, 100.0 + np.arange(10) / 100.0, np.arange(10.0), np.zeros(10))
+    with pytest.raises(ImportFormatError, match="overlap for less than one control period"):
+        import_recordings("ndi-csv", [tracker, late], tmp_path / "ds")
+    with pytest.raises(ImportFormatError, match="no time column"):
+        t2, a2, _, _ = ndi_files(tmp_path, name="b", style="track")
+        import_recordings("ndi-csv", [t2, a2], tmp_path / "ds")
+
+
+# ------------------------------------------------------------------------------ output handling
+def test_resume_is_exact_and_a_different_import_is_refused_untouched(tmp_path):
+    a = tmp_path / "a.mat"
+    write_emerson(a, [emerson_element(emerson_truth(50)), emerson_element(emerson_truth(70))])
+    out = tmp_path / "ds"
+    import_recordings("emerson-mat", [a], out)
+    before = {p.name: p.read_bytes() for p in sorted((out / "data").iterdir())} | {"m": (out / "manifest.json").read_bytes()}
+    (out / "data" / shard_name(1)).unlink()
+    rep = import_recordings("emerson-mat", [a], out)
+    assert (rep.n_written, rep.n_skipped_existing) == (1, 1)
+    again = import_recordings("emerson-mat", [a], out)  # now a no-op
+    assert (again.n_written, again.n_skipped_existing) == (0, 2)
+    after = {p.name: p.read_bytes() for p in sorted((out / "data").iterdir())} | {"m": (out / "manifest.json").read_bytes()}
+    assert after == before
+    b = tmp_path / "b.mat"
+    write_emerson(b, [emerson_element(emerson_truth(55))])
+    with pytest.raises(ImportFormatError, match="holds a different dataset"):
+        import_recordings("emerson-mat", [b], out)
+    assert {p.name: p.read_bytes() for p in sorted((out / "data").iterdir())} | {"m": (out / "manifest.json").read_bytes()} == before
+    junk = tmp_path / "junk"
+    junk.mkdir()
+    (junk / "notes.txt").write_text("mine")
+    with pytest.raises(ImportFormatError, match="holds no dataset manifest"):
+        import_recordings("emerson-mat", [a], junk)
+    assert sorted(p.name for p in junk.iterdir()) == ["notes.txt"]
+
+
+def test_cli_import_and_subset_one_line_errors(tmp_path):
+    src = _bad_emerson(tmp_path, _non_unit)
+    res = run("import", "emerson-mat", str(src), "--out", str(tmp_path / "ds"))
+    assert res.returncode == 2
+    assert_refused(res, "not unit")
+    good = tmp_path / "good.mat"
+    write_emerson(good, [emerson_element(emerson_truth(40)) for _ in range(4)])
+    res = run("import", "emerson-mat", str(good), "--out", str(tmp_path / "ds"))
+    assert res.returncode == 0, res.stderr
+    res = run("subset", str(tmp_path / "ds"), "--part", "fit", "--holdout", "0.5", "--seed", "3", "--out", str(tmp_path / "fit"))
+    assert res.returncode == 0, res.stderr
+    assert json.loads((tmp_path / "fit" / "manifest.json").read_text())["subset"]["insertions"] == holdout_split(range(4), 3, 0.5)[0]
+    res = run("subset", str(tmp_path / "ds"), "--part", "both", "--out", str(tmp_path / "x"))
+    assert res.returncode == 2
+    assert_refused(res, "--part must be fit or heldout")
+
+
+# ------------------------------------------------------------------------------ subsets
+def test_subsets_are_disjoint_deterministic_and_readable(tmp_path):
+    src = tmp_path / "rec.mat"
+    elements = [emerson_element(emerson_truth(30 + 3 * k)) for k in range(10)]
+    elements[4] = None
+    write_emerson(src, elements)
+    ds_dir = tmp_path / "ds"
+    import_recordings("emerson-mat", [src], ds_dir)
+    ids = [int(i) for i in read_dataset(ds_dir).insertion_ids]
+    fit_ids, held_ids = holdout_split(ids, seed=0, fraction=0.3)
+    got_fit, _ = write_subset(ds_dir, tmp_path / "fit", part="fit", seed=0, fraction=0.3)
+    got_held, _ = write_subset(ds_dir, tmp_path / "held", part="heldout", seed=0, fraction=0.3)
+    assert (got_fit, got_held) == (fit_ids, held_ids)
+    assert not set(got_fit) & set(got_held) and sorted(got_fit + got_held) == ids
+    fit, held = read_dataset(tmp_path / "fit"), read_dataset(tmp_path / "held")
+    assert [int(i) for i in fit.insertion_ids] == fit_ids and [int(i) for i in held.insertion_ids] == held_ids
+    sub = held.manifest["subset"]
+    assert (sub["part"], sub["seed"], sub["fraction"], sub["insertions"]) == ("heldout", 0, 0.3, held_ids)
+    assert sub["parent_fingerprint"] == dataset_fingerprint(ds_dir) and sub["parent_n_insertions"] == len(ids)
+    assert held.manifest["source"] == read_dataset(ds_dir).manifest["source"]
+    for i in held_ids:  # shards are copied byte for byte
+        assert (tmp_path / "held" / "data" / shard_name(i)).read_bytes() == (ds_dir / "data" / shard_name(i)).read_bytes()
+    # the same request again is a no-op with the same bytes; another split into it is refused
+    snapshot = {p.name: p.read_bytes() for p in (tmp_path / "held" / "data").iterdir()}
+    assert write_subset(ds_dir, tmp_path / "held", part="heldout", seed=0, fraction=0.3) == (held_ids, 0)
+    with pytest.raises(ImportFormatError, match="holds a different dataset"):
+        write_subset(ds_dir, tmp_path / "held", part="heldout", seed=1, fraction=0.3)
+    assert {p.name: p.read_bytes() for p in (tmp_path / "held" / "data").iterdir()} == snapshot
+    # a fresh directory gets the same bytes (determinism)
+    write_subset(ds_dir, tmp_path / "held2", part="heldout", seed=0, fraction=0.3)
+    assert dataset_fingerprint(tmp_path / "held2") == dataset_fingerprint(tmp_path / "held")
+
+
+def test_an_output_being_written_elsewhere_is_refused(tmp_path):
+    from filelock import FileLock
+
+    from needle_mj.experiments.importing import LOCK_NAME
+
+    src = tmp_path / "rec.mat"
+    write_emerson(src, [emerson_element(emerson_truth(30))])
+    out = tmp_path / "ds"
+    out.mkdir()
+    with FileLock(str(out / LOCK_NAME)):
+        with pytest.raises(ImportFormatError, match="being written by another process"):
+            import_recordings("emerson-mat", [src], out)
+        assert (out / LOCK_NAME).exists() and not (out / "manifest.json").exists()
+    assert import_recordings("emerson-mat", [src], out).n_written == 1
+    assert not (out / LOCK_NAME).exists()  # released and removed after the write
