@@ -7,6 +7,10 @@
 
 A factory is called as `factory(model_dir=None, **options)`; options a factory does not use
 are ignored, so a runner can pass the same options (e.g. the tissue's `kappa_per_m`) to all.
+
+Installed packages add estimators through the `needle_mj.estimators` entry-point group
+(`ENTRY_POINT_GROUP`); they appear in `available()` and so in `score`, `evaluate` and
+`benchmark` without this package knowing them.
 """
 
 from __future__ import annotations
@@ -47,11 +51,20 @@ def _make_lstm(model_dir: str | Path | None = None, **_: Any) -> Estimator:
     return LSTMEstimator.from_model_dir(model_dir)
 
 
+def _make_torsion(model_dir: str | Path | None = None, **options: Any) -> Estimator:
+    """Torsion-aware filter: its chain and friction from `preset`/`tissue`, `needle`, `setup`,
+    `sensor` (estimation.torsion_aware.make_torsion); model_dir is not used."""
+    from estimation.torsion_aware import make_torsion
+
+    return make_torsion(model_dir=model_dir, **options)
+
+
 _FACTORIES: dict[str, Callable[..., Estimator]] = {
     "oracle": lambda model_dir=None, **_: OracleEstimator(),
     "rigid": lambda model_dir=None, **_: RigidEstimator(),
     "ekf": _make_ekf,
     "lstm": _make_lstm,
+    "torsion": _make_torsion,
 }
 
 
@@ -60,16 +73,92 @@ def register(name: str, factory: Callable[..., Estimator]) -> None:
     _FACTORIES[name] = factory
 
 
+# ---------------------------------------------------------------------------- plugins
+ENTRY_POINT_GROUP = "needle_mj.estimators"
+"""Installed packages add estimators by declaring entry points in this group, e.g. in their
+pyproject.toml:
+
+    [project.entry-points."needle_mj.estimators"]
+    mine = "my_package.module:factory"
+
+The entry point's object is a factory `factory(model_dir=None, **options) -> Estimator` (an
+`Estimator` subclass whose constructor takes no required arguments also works). Plugins
+are discovered lazily: `available()` reads only the installed metadata (names), and the
+plugin's module is imported on the first `make_estimator(name)`. Names registered here
+(built-ins and `register`) take precedence over a plugin of the same name."""
+
+
+class PluginError(ValueError):
+    """An estimator plugin that cannot be loaded or built; the message is one line naming
+    the plugin, the object its entry point points to and its distribution."""
+
+
+def _plugin_entry_points() -> dict[str, Any]:
+    """name → EntryPoint of the `needle_mj.estimators` group, read from the installed
+    metadata now (so a plugin installed after import is seen), without importing anything.
+    The first distribution on sys.path wins when two declare the same name."""
+    from importlib.metadata import entry_points
+
+    found: dict[str, Any] = {}
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        found.setdefault(ep.name, ep)
+    return found
+
+
+def plugins() -> dict[str, str]:
+    """Installed estimator plugins: name → "module:object (distribution)"; not loaded."""
+    return {n: _describe(ep) for n, ep in sorted(_plugin_entry_points().items())}
+
+
+def _describe(ep: Any) -> str:
+    dist = getattr(ep, "dist", None)
+    return f"{ep.value} ({dist.name} {dist.version})" if dist is not None else ep.value
+
+
+def _load_plugin(name: str, ep: Any) -> Callable[..., Estimator]:
+    try:
+        obj = ep.load()
+    except Exception as err:  # any failure inside a third-party import is the plugin's
+        raise PluginError(
+            f"estimator plugin {name!r} ({_describe(ep)}) failed to load: {type(err).__name__}: {_first_line(err)}"
+        ) from None
+    if not callable(obj):
+        raise PluginError(f"estimator plugin {name!r} ({_describe(ep)}) is not callable (a factory or Estimator class)")
+    return obj
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else "(no message)"
+
+
 def available() -> list[str]:
-    return sorted(_FACTORIES)
+    """Registered estimator names and installed plugin names, sorted."""
+    return sorted(set(_FACTORIES) | set(_plugin_entry_points()))
 
 
 def make_estimator(name: str, model_dir: str | Path | None = None, **options: Any) -> Estimator:
-    """Build the estimator registered as `name`; `options` go to its factory."""
-    if name not in _FACTORIES:
+    """Build the estimator registered as `name` (or the installed plugin of that name);
+    `options` go to its factory. A broken plugin raises `PluginError` (one line naming it)."""
+    if name in _FACTORIES:
+        factory = _FACTORIES[name]
+        return factory(model_dir=model_dir, **_accepted(factory, options))
+    eps = _plugin_entry_points()
+    if name not in eps:
         raise ValueError(f"unknown estimator {name!r}: choose from {', '.join(available())}")
-    factory = _FACTORIES[name]
-    return factory(model_dir=model_dir, **_accepted(factory, options))
+    factory = _load_plugin(name, eps[name])
+    try:
+        # model_dir too only if the factory takes it (an Estimator class may take nothing)
+        est = factory(**_accepted(factory, {"model_dir": model_dir, **options}))
+    except Exception as err:
+        raise PluginError(
+            f"estimator plugin {name!r} ({_describe(eps[name])}) failed to build: {type(err).__name__}: {_first_line(err)}"
+        ) from None
+    if not isinstance(est, Estimator):
+        raise PluginError(
+            f"estimator plugin {name!r} ({_describe(eps[name])}) returned {type(est).__name__}, not an estimation.Estimator"
+        )
+    return est
 
 
 def _accepted(factory: Callable[..., Estimator], options: dict[str, Any]) -> dict[str, Any]:
