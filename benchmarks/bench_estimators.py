@@ -11,7 +11,8 @@ warm-up, so p99 includes the machine's jitter (it is shared: compare within a ru
 Rows: lstm (numpy online step, the estimator itself), its bare numpy LSTM step, the same
 network stepped in torch eager (inference_mode, for reference), an ensemble of 3, the EKF
 (filterpy update + own SE(3) propagation), the EKF vectorised over 30 insertions (cost per
-insertion), and rigid. Budgets: ≤ 50 µs (lstm) and ≤ 100 µs (ekf) at p99.
+insertion), the torsion-aware filter (one insertion, and vectorised over 30), and rigid.
+Budgets: ≤ 50 µs (lstm) and ≤ 100 µs (ekf, torsion) at p99.
 Without --model the LSTM has the paper's architecture with MATLAB-initialised weights (the
 latency does not depend on the values).
 """
@@ -134,6 +135,14 @@ def main() -> None:
 
     per = time_updates(b_reset, b_update, ms, N // 20, warmup=200) / nb
     rows.append((f"ekf vectorised over {nb} insertions (per insertion)", per, "–"))
+
+    from estimation.torsion_aware import TorsionEstimator, TorsionParams
+
+    tor = TorsionEstimator(TorsionParams.from_preset("gelatin"))
+    rows.append(("torsion (8-element shaft model + 7-state EKF)", time_updates(tor.reset, tor.update, ms, N), "≤ 100 µs"))
+    tbatch = tor.batch(nb)
+    per = time_updates(lambda m: tbatch.reset([m] * nb), lambda m: tbatch.update([m] * nb), ms, N // 20, warmup=200) / nb
+    rows.append((f"torsion vectorised over {nb} insertions (per insertion)", per, "–"))
 
     rigid = RigidEstimator()
     rows.append(("rigid (θ̃ = α)", time_updates(rigid.reset, rigid.update, ms, N // 2), "–"))

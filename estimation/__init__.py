@@ -23,6 +23,8 @@ _LAZY = {
     "Architecture": "estimation.lstm",
     "load_model_dir": "estimation.modeldir",
     "ModelDirError": "estimation.modeldir",
+    "TorsionEstimator": "estimation.torsion_aware",
+    "TorsionParams": "estimation.torsion_aware",
 }
 
 
@@ -36,6 +38,6 @@ def __getattr__(name: str):
 
 __all__ = [
     "Architecture", "BatchEstimator", "EKFEstimator", "EKFParams", "Estimate", "Estimator", "LSTMEstimator",
-    "LoopBatch", "Measurement", "ModelDirError", "OracleEstimator", "RigidEstimator", "available", "load_model_dir",
+    "LoopBatch", "Measurement", "ModelDirError", "OracleEstimator", "RigidEstimator", "TorsionEstimator", "TorsionParams", "available", "load_model_dir",
     "make_estimator", "register",
 ]

@@ -1,0 +1,792 @@
+"""A torsion-aware roll estimator: the EKF's SE(3) error-state filter driven by a reduced
+model of the twisting shaft, with the shaft's friction scale estimated from the bending.
+
+Why this design
+---------------
+The paper's EKF (`estimation.ekf`) takes the tip roll rate as the actuator's, u2 = u_α. On a
+1.3 m nitinol tube that is wrong in exactly the way that matters for steering: the tip lags
+the base by tens of degrees, and after every reversal it stands still for a dead band of
+twice the steady lag while the shaft unwinds. The sliding-mode controller reverses the base
+about 20 times per insertion, so a rigid-model filter predicts tip motion that never
+happens and has to be pulled back by the heading, every time. Here the roll process is the
+output of a reduced copy of the physics instead:
+
+1. **Reduced torsion chain** (`LumpedChain`). The shaft is M lumped elements (default 8)
+   with twist stiffness GJ/Δs, the same trapezoid lumping as the simulator (models/README.md:
+   it gives the rod's steady lag m_f·L²/(2GJ) and, on reversal, the dead band m_f·L²/GJ
+   exactly for any M). Each link feels Coulomb friction from where its material is on the
+   path (the bronchoscope channel: the setup's base and capstan-like curvature terms per
+   route segment; tissue: the preset's nominal density; proximal of the channel: none),
+   viscous friction, and a static breakaway level where the preset sets stick–slip. There
+   is no inertia (the simulator's lowest torsional mode is ≈ 400 rad/s, far above the
+   40 Hz control): each period solves the *quasi-static incremental problem*
+
+       q⁺ = argmin_q  Σ_j GJ/(2Δs)·(q_{j−1} − q_j)²
+                      + Σ_i [s·c_i·|q_i − q_i⁻| + d_i/(2·dt)·(q_i − q_i⁻)²],    q_0 = α,
+
+   exactly, by a primal–dual active-set iteration (each link sticks, or slips up/down; a
+   few tridiagonal solves, batched). Windup, the dead band and stick–slip come out of it;
+   nothing imposes a lag formula. The modelled tip increment Δq_M drives the unicycle
+   (u2 = Δq_M/dt), with κ the tissue's nominal curvature, as in the EKF.
+2. **Friction scale s** (one extra filter state, prior 1 ± `scale_std`; off by default,
+   see `DEFAULTS` for why and when to turn it on). Friction is the
+   one quantity the user of a needle does not know per insertion (the presets spread the
+   tissue's Coulomb level log-normally, vary it along depth, and the channel's level is
+   calibrated, not measured). Its effect on the chain is carried by the tangent
+   J = ∂q/∂s, propagated with the same tridiagonal solves (stuck links keep J, slipping
+   links solve the linearised balance). The roll error then grows as δθ⁺ = δθ + ΔJ_M·δs,
+   so when the measured heading says the tip is behind the model, the filter splits the
+   correction between the pose (δθ) and the friction (δs), and moves the whole chain by
+   J·δs: the windup, and with it the next dead band, is corrected from the bending. That is
+   the torsion-state correction; roll is observable only through how the 5-DOF heading
+   turns under insertion (Tully et al.), exactly as for the EKF.
+3. **Measurement and update**: the EKF's (`estimation.ekf.innovation`: position plus the
+   sensed axis on the tangent plane of the predicted tip frame), Joseph form, error state
+   re-centred after every update. Dropouts (Measurement.valid False) skip the update; the
+   chain keeps predicting from α and the insertion length.
+
+A particle filter over the torsion state was the alternative; with one scalar unknown the
+Gaussian tangent carries it at a fraction of the cost (≈ 7 states instead of hundreds of
+chain copies), which the per-update budget needs.
+
+Parameters (all from a preset, never from a test set)
+-----------------------------------------------------
+`TorsionParams.from_preset(tissue, needle, setup, sensor)`: GJ and L from `NeedleParams`;
+the channel route, its Coulomb (base + curvature) and viscous densities from `SetupParams`;
+tissue Coulomb and viscous densities and the stick–slip ratio from the tissue preset
+(its nominal values: the per-insertion scale is what s estimates); κ the preset's mean
+curvature; R from the 5-DOF sensor RMS exactly as in the EKF (`EKFParams.from_sensor`).
+Filter noise: q_pos and q_bend are the EKF's tuned defaults (`estimation.ekf.DEFAULT_Q`,
+flat at their floors there). q_roll (rad² per rad of modelled tip rotation: unmodelled
+geometric and tissue effects), q_twist (rad² per rad of modelled windup change: the lag's
+sensitivity to unmodelled friction), the scale's prior `scale_std` and its random walk
+q_scale (1/m inserted: friction varying along depth) were chosen on training data only;
+`DEFAULTS` gives the search and the reason.
+
+Cost
+----
+One update is an active-set iteration of tridiagonal solves over the M links (one solve in
+most periods; up to 7 at the end of a dead band, when the breakaway runs down the shaft;
+capped at 2M + 4), a 7×7 covariance propagation and a 5×5 innovation solve. At M = 8
+`TorsionEstimator` (one insertion) is a scalar fast path of the same maths (Python floats
+for the chain; the tests check it against the batch to 1e-9 rad); `batch(n)` vectorises
+over insertions. Measured on the shared 2-core machine (load 6–10, so plain p99s there are
+the machine's: 4–5 ms for the EKF too): the per-sample minimum over 25 replays of the
+benchmark insertion, i.e. the cost of the work itself, is p50 54 µs, p99 81 µs, max 82 µs
+(the EKF: 42 / 44 / 67 µs); plain p50 59–66 µs against the EKF's 45. The slowest periods
+are those with several active-set solves. Vectorised over 30 insertions: p50 20–33 µs per
+insertion. benchmarks/bench_estimators.py has the rows.
+
+Measured (offline `needle-mj score`, pooled RMSE of (sin θ, cos θ); 30 closed-loop test
+insertions per tissue, seed 1313; real: the 17 held-out insertions of Emerson et al.'s public
+gelatin recordings, pts1to60_v2.mat; LSTM trained on 270 simulated gelatin insertions)
+
+    data                                     torsion   EKF     LSTM    θ̃ = α
+    simulated gelatin                        0.027     0.442   0.036   0.651
+    simulated brain                          0.016     0.464   0.087   0.607
+    simulated lung                           0.011     0.536   0.201   0.751
+    real gelatin, shipped gelatin preset     0.440     0.924   0.431   0.515
+    real gelatin, calibrated on the fit part 0.111     0.914 (κ 7.8)
+
+In simulation the reduced chain is the simulator's own physics with nominal friction, so it
+is nearly exact (an inverse crime, stated): with the channel friction 0.7× or 1.4× the
+assumed value its RMSE rises to 0.22/0.27 (open loop, 10 insertions), and `scale_std=0.3`
+brings it back to 0.12/0.10. On the recordings the shipped preset's friction is wrong and
+the filter only matches the LSTM; with the calibration (`score --preset CAL.toml
+--calibration CAL.calibration.json`) it is 4× better.
+
+Frames and units: insertion frame, SI (m, rad, s, N·m). Shapes: batch arrays lead with the
+number of insertions n; chain arrays are (n, M), base (link 1) to tip (link M).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from estimation.base import BatchEstimator, Estimate, Estimator, Measurement
+from needle_mj import constants as C
+from needle_mj.config import NeedleParams, SensorParams, SetupParams, TissuePreset, load_tissue
+from needle_mj.geometry import (
+    from_swing_twist_fast,
+    hat,
+    rot_z,
+    rot_z_fast,
+    se3_exp,
+    so3_exp,
+    so3_exp_fast,
+    swing,
+    twist_angle_fast,
+    unicycle_increment,
+    unwrap_next,
+)
+
+DIM_X = 7  # (δp (3), δφ (3), δs)
+DIM_Z = 5
+
+_H = np.zeros((DIM_Z, DIM_X))
+_H[0:3, 0:3] = np.eye(3)
+_H[3, 4] = 1.0   # r_x ≈ +δφ_y (the EKF's chart, estimation.ekf.H)
+_H[4, 3] = -1.0  # r_y ≈ −δφ_x
+
+TABLE_STEP_M = 1e-4
+TABLE_MAX_INSERT_M = 0.30
+"""The per-link friction table: 0.1 mm in insertion length (a link's friction is linear in
+it between kinks, so the table is exact at its nodes and off by < 0.1 mm of one link's
+span elsewhere), up to the simulator's deepest tissue (needle_mj.tissue, 0.30 m)."""
+
+SCALE_BOUNDS = (0.1, 10.0)
+"""The friction scale is kept in this range (a filter excursion must not give negative or
+absurd friction)."""
+
+DEFAULTS: dict[str, float] = {
+    "q_roll_rad2_per_rad": 0.0,
+    "q_twist_rad2_per_rad": 0.0,
+    "q_scale_per_m": 0.0,
+    "scale_std": 0.0,
+    "init_roll_std_rad": 1e-3,
+}
+"""Filter noise defaults: trust the shaft model; the heading corrects the pose, not the roll.
+Chosen, like the EKF's Q, on training data only: the first 60 insertions of the 270-insertion
+simulated gelatin set (seed 0; the LSTM's training data) and the *fit* part of the real
+recordings (Emerson et al., pts1to60_v2.mat; `holdout_split(seed=0, fraction=0.3)`, 41
+insertions). Pooled RMSE of (sin θ, cos θ):
+
+    q_roll, q_twist, scale_std (P0 roll 0.05)   0, 0, 0    1e-4, 0, 0    0, 1e-3, 0    0, 0, 0.1 / 0.3
+    simulated gelatin (60)                      0.036      0.046         0.080         0.143 / 0.149
+    real fit split, shipped gelatin preset      0.338      –             –             0.58 / 0.70
+
+    P0 roll std (rad), q = 0                     0.05       0.01          1e-3          1e-6
+    simulated gelatin (60)                      0.036      0.029         0.026         0.026
+    real fit split, calibrated preset*          0.397      0.298         0.107         0.104
+    real fit split, shipped gelatin preset      0.338      0.334         0.447         0.459
+
+(*/work/scratch/rc gelatin_calibrated.toml + .calibration.json from `needle-mj calibrate`
+on the same fit split: channel friction, pre-wind, coil offset, tracker latency.) Every
+amount of heading-driven roll correction made the roll worse wherever the shaft model is
+right (the EKF, which lives on it, scores 0.92 on the real fit split, worse than θ̃ = α at
+0.52): the 5-DOF heading carries little roll information through the unicycle, its error
+is slow (Gauss–Markov in the simulator), and a real coil rides behind the bevel, so the
+bending answers a roll with a delay in inserted length (DESIGN.md "Sensors"). Hence no
+roll process noise and P0's roll at 1e-3 rad: an insertion starts with θ0 = α0 (−
+coil_roll_offset_rad). Only with a wrong friction model (the shipped preset on the real
+recordings) did the heading's pull help a little (0.338 at P0 0.05 against 0.447).
+The friction-scale state is kept as an option (`scale_std` > 0, with `q_scale_per_m` for
+friction that varies along depth): with a clean heading it recovers a wrong friction level
+(1.5× → 1.46, roll error 31° → 1.4°; tests/estimation/test_torsion_aware.py), and with
+the channel friction 0.7×/1.4× the assumed value it brings the simulated RMSE from
+0.22/0.27 back to 0.12/0.10."""
+
+
+class TorsionParams(BaseModel):
+    """Everything the torsion-aware filter needs besides the measurements. SI, frozen."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    length_m: float = Field(default=C.NEEDLE_LENGTH_M, gt=0, allow_inf_nan=False)
+    torsional_rigidity_nm2: float = Field(default=NeedleParams().torsional_rigidity_nm2, gt=0, allow_inf_nan=False)
+    n_elements: int = Field(default=8, ge=2, le=64)
+    channel_bounds_m: tuple[float, ...] = Field(default=(-1.0, 0.0), min_length=2)
+    """Route segment boundaries in path arc length σ (≤ 0), proximal to distal."""
+    channel_coulomb_nm_per_m: tuple[float, ...] = (2.4e-3,)
+    """Coulomb density of each channel segment (base + curvature term), N·m/m."""
+    channel_viscous_nms_per_m: float = Field(default=2.0e-5, ge=0, allow_inf_nan=False)
+    tissue_coulomb_nm_per_m: float = Field(default=0.0107, ge=0, allow_inf_nan=False)
+    tissue_viscous_nms_per_m: float = Field(default=2.5e-4, ge=0, allow_inf_nan=False)
+    stick_slip_ratio: float = Field(default=1.0, ge=1.0, allow_inf_nan=False)
+    kappa_per_m: float = Field(default=5.0, gt=0, allow_inf_nan=False)
+    position_std_m: float = Field(default=C.AURORA_5DOF_POSITION_RMS_M / math.sqrt(3.0), gt=0, allow_inf_nan=False)
+    axis_std_rad: float = Field(default=C.AURORA_5DOF_ANGLE_RMS_RAD / math.sqrt(2.0), gt=0, allow_inf_nan=False)
+    q_pos_m2_per_m: float = Field(default=1e-10, ge=0, allow_inf_nan=False)
+    q_bend_rad2_per_m: float = Field(default=1e-7, ge=0, allow_inf_nan=False)
+    q_roll_rad2_per_rad: float = Field(default=DEFAULTS["q_roll_rad2_per_rad"], ge=0, allow_inf_nan=False)
+    q_twist_rad2_per_rad: float = Field(default=DEFAULTS["q_twist_rad2_per_rad"], ge=0, allow_inf_nan=False)
+    q_scale_per_m: float = Field(default=DEFAULTS["q_scale_per_m"], ge=0, allow_inf_nan=False)
+    scale_std: float = Field(default=DEFAULTS["scale_std"], ge=0, allow_inf_nan=False)
+    init_roll_std_rad: float = Field(default=DEFAULTS["init_roll_std_rad"], gt=0, allow_inf_nan=False)
+    prewind_rad: float = Field(default=0.0, allow_inf_nan=False)
+    """Twist the shaft carries when an insertion starts: before the first sample the base
+    turned by this angle (at ≤ 2π rad/s, nothing inserted), as `needle-mj calibrate` fits it
+    (needle_mj.experiments.replay.simulate); 0: an untwisted start."""
+    coil_roll_offset_rad: float = Field(default=0.0, allow_inf_nan=False)
+    """Roll of the frame the estimate is reported in (a recording's 6-DOF coil, whose first
+    pose defines θ = 0) against the bevel that sets the bending direction; the filter runs in
+    the bevel frame and reports in the coil's. 0 for simulated truth (the bevel's roll)."""
+    output_latency_steps: int = Field(default=0, ge=0, le=400)
+    """Report the estimate this many samples late: the truth of a recording is a tracker
+    reading with this latency. 0 for simulated truth."""
+
+    @classmethod
+    def from_preset(
+        cls,
+        tissue: str | Path | TissuePreset = "gelatin",
+        needle: NeedleParams | None = None,
+        setup: SetupParams | None = None,
+        sensor: SensorParams | None = None,
+        kappa_per_m: float | None = None,
+        **values: Any,
+    ) -> "TorsionParams":
+        """From a tissue preset (name, .toml path or `TissuePreset`) and the needle, setup and
+        sensor parameter sets (None: the defaults, setup and sensor from the preset's scenario).
+        `values` override any field (e.g. n_elements, scale_std)."""
+        from estimation.ekf import DEFAULT_Q, EKFParams
+
+        preset = tissue if isinstance(tissue, TissuePreset) else load_tissue(tissue)
+        needle = needle or NeedleParams()
+        setup = setup or preset.setup_params()
+        sensor = sensor or preset.sensor_params()
+        lengths = np.array([seg.length_m for seg in setup.route])
+        bounds = np.concatenate([[0.0], np.cumsum(lengths)]) - lengths.sum()
+        dens = [setup.coulomb_nm_per_m + setup.coulomb_curvature_nm * seg.curvature_per_m for seg in setup.route]
+        r = EKFParams.from_sensor(sensor.position_rms_5dof_m, sensor.angle_rms_5dof_rad)
+        base = dict(
+            length_m=needle.length_m,
+            torsional_rigidity_nm2=needle.torsional_rigidity_nm2,
+            channel_bounds_m=tuple(float(b) for b in bounds),
+            channel_coulomb_nm_per_m=tuple(float(d) for d in dens),
+            channel_viscous_nms_per_m=setup.viscous_nms_per_m,
+            tissue_coulomb_nm_per_m=preset.friction.coulomb_nm_per_m,
+            tissue_viscous_nms_per_m=preset.friction.viscous_nms_per_m,
+            stick_slip_ratio=preset.friction.stick_slip_ratio,
+            kappa_per_m=float(kappa_per_m) if kappa_per_m is not None else preset.curvature.mean_per_m,
+            position_std_m=r.position_std_m,
+            axis_std_rad=r.axis_std_rad,
+            q_pos_m2_per_m=DEFAULT_Q["q_pos_m2_per_m"],
+            q_bend_rad2_per_m=DEFAULT_Q["q_bend_rad2_per_m"],
+        )
+        return cls(**{**base, **values})
+
+    def measurement_cov(self) -> np.ndarray:
+        return np.diag([self.position_std_m**2] * 3 + [self.axis_std_rad**2] * 2)
+
+    def initial_cov(self) -> np.ndarray:
+        return np.diag([self.position_std_m**2] * 3 + [self.axis_std_rad**2] * 2
+                       + [self.init_roll_std_rad**2, self.scale_std**2])
+
+
+# ---------------------------------------------------------------------------- the chain
+class LumpedChain:
+    """M quasi-static torsion elements on the deployment path (see the module docstring).
+
+    Link i (1..M) owns material [s_i − Δs/2, s_i + Δs/2] (the tip link the last Δs/2), as in
+    `needle_mj.model.link_spans_m`; element j joins node j−1 to node j (node 0 is the base,
+    held at α) with stiffness k = GJ/Δs.
+    """
+
+    def __init__(self, params: TorsionParams):
+        self.params = params
+        M = params.n_elements
+        self.n_elements = M
+        h = params.length_m / M
+        s = h * np.arange(1, M + 1)
+        self.bounds_s = np.concatenate([s[:1] - h / 2, np.minimum(s + h / 2, params.length_m)])  # (M+1,)
+        self.k_nm_per_rad = params.torsional_rigidity_nm2 / h
+        cb = np.asarray(params.channel_bounds_m, dtype=float)
+        cd = np.asarray(params.channel_coulomb_nm_per_m, dtype=float)
+        if len(cd) != len(cb) - 1:
+            raise ValueError("channel_coulomb_nm_per_m needs one density per segment")
+        self._ch_bounds = cb
+        self._ch_cum = np.concatenate([[0.0], np.cumsum(cd * np.diff(cb))])
+        idx = np.arange(M)
+        self._diag = (idx, idx)
+        self._sub = (idx[1:], idx[:-1])
+        self._sup = (idx[:-1], idx[1:])
+        self._interior = np.ones(M)
+        self._interior[-1] = 0.0  # the tip link has no distal element
+
+        # friction is piecewise linear in the insertion length: tabulate it once (both the
+        # batch and the one-insertion path read the table, so they agree to the bit)
+        grid = np.arange(0.0, TABLE_MAX_INSERT_M + TABLE_STEP_M / 2, TABLE_STEP_M)
+        self._table = np.stack(self.friction_exact(grid), 1)  # (G, 3, M)
+        self._dtable = np.diff(self._table, axis=0)
+
+    def friction(self, insert_len_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-link friction for tip insertion lengths (n,) m: Coulomb torque (n, M) N·m, its
+        tissue part (n, M) N·m and the viscous coefficient (n, M) N·m·s/rad (from the table,
+        linear between its nodes; lengths beyond `TABLE_MAX_INSERT_M` are clamped)."""
+        x = np.clip(np.asarray(insert_len_m, dtype=float), 0.0, TABLE_MAX_INSERT_M) / TABLE_STEP_M
+        i = np.minimum(x.astype(int), len(self._dtable) - 1)
+        T = self._table[i] + (x - i)[:, None, None] * self._dtable[i]
+        return T[:, 0], T[:, 1], T[:, 2]
+
+    def friction_one(self, insert_len_m: float) -> np.ndarray:
+        """`friction` for one insertion length: (3, M) rows Coulomb, tissue part, viscous."""
+        x = min(max(insert_len_m, 0.0), TABLE_MAX_INSERT_M) / TABLE_STEP_M
+        i = min(int(x), len(self._dtable) - 1)
+        return self._table[i] + (x - i) * self._dtable[i]
+
+    def friction_exact(self, insert_len_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`friction` computed directly from the path (no table)."""
+        p = self.params
+        tip = np.maximum(np.asarray(insert_len_m, dtype=float), 0.0)[:, None]
+        b = tip - (p.length_m - self.bounds_s)[None, :]  # (n, M+1) σ of the link boundaries
+        cum_ch = np.interp(b, self._ch_bounds, self._ch_cum)
+        in_t = np.minimum(np.maximum(b, 0.0), tip)
+        in_c = np.minimum(np.maximum(b, self._ch_bounds[0]), 0.0)
+        lt, lc = np.diff(in_t, axis=1), np.diff(in_c, axis=1)
+        tis = p.tissue_coulomb_nm_per_m * lt
+        return (np.diff(cum_ch, axis=1) + tis, tis,
+                p.channel_viscous_nms_per_m * lc + p.tissue_viscous_nms_per_m * lt)
+
+    def step(self, q: np.ndarray, J: np.ndarray, sign: np.ndarray, alpha: np.ndarray, coulomb_nm: np.ndarray,
+             static_extra_nm: np.ndarray, viscous_nms: np.ndarray, dt: np.ndarray, scale: np.ndarray,
+             max_iter: int | None = None):
+        """One quasi-static increment with the base moved to α (n,).
+
+        q (n, M) link rolls (rad) before; J (n, M) = ∂q/∂s before; sign (n, M) in {−1, 0, +1}:
+        each link's state over the last increment (0 = stuck). Coulomb friction of each link is
+        scale·coulomb_nm; a link that was stuck breaks away only above scale·(coulomb + static_extra).
+        Returns (q⁺, J⁺, sign⁺, iterations).
+        """
+        n, M = q.shape
+        k = self.k_nm_per_rad
+        vd = viscous_nms / (np.maximum(dt, 1e-9)[:, None] * k)   # viscous, in units of k
+        f = scale[:, None] * coulomb_nm / k                       # kinetic friction, rad of twist
+        thr = f + (sign == 0) * scale[:, None] * static_extra_nm / k
+        s = sign.astype(float)
+        max_iter = max_iter or 2 * M + 4
+        for it in range(1, max_iter + 1):
+            x, Jn = self._solve(q, J, s, alpha, f / np.maximum(scale[:, None], 1e-12), f, vd)
+            d = x - q
+            g = self._elastic(x, alpha) - vd * d  # net torque on each link, units of k
+            new = s.copy()
+            new[(s != 0) & (s * d < 0)] = 0.0
+            over = (s == 0) & (np.abs(g) > thr * (1 + 1e-9))
+            new[over] = np.sign(g[over])
+            if np.array_equal(new, s):
+                break
+            s = new
+        return x, Jn, s.astype(np.int8), it
+
+    def _elastic(self, x: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+        """Net elastic torque on each link (n, M), in units of k: (q_{i−1} − q_i) − (q_i − q_{i+1})."""
+        xf = np.concatenate([alpha[:, None], x], axis=1)
+        t = xf[:, :-1] - xf[:, 1:]  # twist of elements 1..M
+        out = t.copy()
+        out[:, :-1] -= t[:, 1:]
+        return out
+
+    def _solve(self, q, J, s, alpha, f_unit, f, vd):
+        """The linear system of an active set, for x = q⁺ and for the tangent J⁺ (two RHS)."""
+        n, M = q.shape
+        slip = s != 0
+        A = np.zeros((n, M, M))
+        diag = np.where(slip, -(1.0 + self._interior + vd), 1.0)
+        A[:, self._diag[0], self._diag[1]] = diag
+        A[:, self._sub[0], self._sub[1]] = slip[:, 1:]
+        A[:, self._sup[0], self._sup[1]] = slip[:, :-1]
+        rx = np.where(slip, s * f - vd * q, q)
+        rx[:, 0] -= slip[:, 0] * alpha
+        rj = np.where(slip, s * f_unit - vd * J, J)
+        sol = np.linalg.solve(A, np.stack([rx, rj], -1))
+        return sol[..., 0], sol[..., 1]
+
+    def prewound(self, alpha0: float, insert_len_m: float, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Initial (q (M,), J (M,), sign (M,)) with the base at α0 after `params.prewind_rad`
+        of base rotation (at ≤ 2π rad/s, 25 ms periods) from an untwisted shaft."""
+        M = self.n_elements
+        pw = self.params.prewind_rad
+        q, J, sign = np.zeros((1, M)), np.zeros((1, M)), np.zeros((1, M), dtype=np.int8)
+        if pw != 0.0:
+            T = C.CONTROL_PERIOD_S
+            n = int(math.ceil(abs(pw) / (2.0 * math.pi * T) - 1e-9))
+            c, tis, v = self.friction(np.array([insert_len_m]))
+            extra = (self.params.stick_slip_ratio - 1.0) * tis
+            for k in range(1, n + 1):
+                q, J, sign, _ = self.step(q, J, sign, np.array([pw * k / n]), c, extra, v, np.array([T]),
+                                          np.array([scale]))
+        return q[0] - pw + alpha0, J[0], sign[0]
+
+    def rollout(self, alpha: np.ndarray, insert_len_m: np.ndarray, dt: float = C.CONTROL_PERIOD_S,
+                scale: float = 1.0, coulomb_nm: np.ndarray | None = None) -> np.ndarray:
+        """Open-loop link rolls (T, M) for one base history α (T,) rad and insertion length
+        (T,) m, from an untwisted chain at α[0]. `coulomb_nm` (M,) replaces the path friction
+        (with no viscous and no stick–slip) when given: the closed-form test cases."""
+        T = len(alpha)
+        M = self.n_elements
+        q = np.full((1, M), float(alpha[0]))
+        J = np.zeros((1, M))
+        sign = np.zeros((1, M), dtype=np.int8)
+        out = np.empty((T, M))
+        out[0] = q[0]
+        sc = np.array([scale])
+        dts = np.array([dt])
+        for t in range(1, T):
+            if coulomb_nm is None:
+                c, tis, v = self.friction(np.array([insert_len_m[t - 1]]))
+                extra = (self.params.stick_slip_ratio - 1.0) * tis
+            else:
+                c, extra, v = np.asarray(coulomb_nm, float)[None], np.zeros((1, M)), np.zeros((1, M))
+            q, J, sign, _ = self.step(q, J, sign, np.array([float(alpha[t])]), c, extra, v, dts, sc)
+            out[t] = q[0]
+        return out
+
+
+# ---------------------------------------------------------------------------- the filter
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+
+
+def _roll_of(R: np.ndarray) -> np.ndarray:
+    """Swing–twist roll of R (..., 3, 3), wrapped (as `estimation.ekf.roll_of`)."""
+    return 2.0 * np.arctan2(R[..., 1, 0] - R[..., 0, 1], 1.0 + R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2])
+
+
+class TorsionBatch(BatchEstimator):
+    """n torsion-aware filters in lockstep, vectorised over insertions.
+
+    Public state after each call: R (n, 3, 3), p (n, 3) m, P (n, 7, 7) over (δp, δφ, δs),
+    scale (n,) friction scale, chain (n, M) modelled link rolls (rad, base to tip), tangent
+    (n, M) = ∂chain/∂scale, theta (n,) rad unwrapped.
+    """
+
+    def __init__(self, params: TorsionParams, n: int):
+        self.params = params
+        self.n = n
+        self.model = LumpedChain(params)
+        self._Rm = params.measurement_cov()
+
+    # ------------------------------------------------------------------ interface
+    def reset(self, ms: Sequence[Measurement]) -> list[Estimate]:
+        self._check(ms)
+        pr = self.params
+        pos = np.array([m.position for m in ms], dtype=float)
+        axis = np.array([m.axis for m in ms], dtype=float)
+        alpha = np.array([m.alpha for m in ms], dtype=float)
+        b0 = alpha - pr.coil_roll_offset_rad  # the bevel's roll when the coil reads α0
+        self.R = swing(axis) @ rot_z(b0)
+        self.p = pos
+        self.P = np.broadcast_to(pr.initial_cov(), (self.n, DIM_X, DIM_X)).copy()
+        init = [self.model.prewound(float(a), float(m.insert_len)) for a, m in zip(alpha, ms)]
+        self.chain = np.array([c[0] for c in init])
+        self.tangent = np.array([c[1] for c in init])
+        self.sign = np.array([c[2] for c in init], dtype=np.int8)
+        self.scale = np.ones(self.n)
+        self.alpha = alpha
+        self.theta = b0 + _wrap(_roll_of(self.R) - b0)
+        self._held: list[list[Estimate]] = []
+        return self._estimates()
+
+    def update(self, ms: Sequence[Measurement]) -> list[Estimate]:
+        self._check(ms)
+        u1 = np.array([m.u_insert for m in ms], dtype=float)
+        dt = np.array([m.dt for m in ms], dtype=float)
+        alpha = np.array([m.alpha for m in ms], dtype=float)
+        L = np.array([m.insert_len for m in ms], dtype=float)
+        valid = np.array([m.valid for m in ms], dtype=bool)
+        self._predict(u1, dt, alpha, L)
+        pos = np.array([m.position for m in ms], dtype=float)
+        axis = np.array([m.axis for m in ms], dtype=float)
+        self._correct(pos, axis, valid)
+        self.theta = self.theta + _wrap(_roll_of(self.R) - self.theta)
+        return self._estimates()
+
+    # ------------------------------------------------------------------ steps
+    def _predict(self, u1, dt, alpha, insert_len) -> None:
+        pr = self.params
+        # friction where the material was during the period (its start; the shaft moves
+        # u1·dt ≤ 0.125 mm per period)
+        L0 = np.maximum(insert_len - u1 * dt, 0.0)
+        c, tis, v = self.model.friction(L0)
+        extra = (pr.stick_slip_ratio - 1.0) * tis
+        q_tip0, J_tip0 = self.chain[:, -1].copy(), self.tangent[:, -1].copy()
+        self.chain, self.tangent, self.sign, _ = self.model.step(
+            self.chain, self.tangent, self.sign, alpha, c, extra, v, dt, self.scale)
+        dq = self.chain[:, -1] - q_tip0
+        dJ = self.tangent[:, -1] - J_tip0
+        dwind = (alpha - self.alpha) - dq
+        self.alpha = alpha
+        z = np.zeros(self.n)
+        dR, dp = se3_exp(np.stack([z, z, u1 * dt], -1), np.stack([pr.kappa_per_m * u1 * dt, z, dq], -1))
+        R = self.R
+        F = np.zeros((self.n, DIM_X, DIM_X))
+        F[:, range(DIM_X), range(DIM_X)] = 1.0
+        F[:, 0:3, 3:6] = -R @ hat(dp)
+        F[:, 3:6, 3:6] = np.swapaxes(dR, -1, -2)
+        F[:, 5, 6] = dJ  # a friction-scale error δs adds ΔJ_tip·δs of roll this period
+        P = F @ self.P @ np.swapaxes(F, -1, -2)
+        ds = np.abs(u1) * dt
+        qd = np.stack([pr.q_pos_m2_per_m * ds] * 3 + [pr.q_bend_rad2_per_m * ds] * 2
+                      + [pr.q_roll_rad2_per_rad * np.abs(dq) + pr.q_twist_rad2_per_rad * np.abs(dwind),
+                         pr.q_scale_per_m * ds], -1)
+        P[:, range(DIM_X), range(DIM_X)] += qd
+        self.p = self.p + (R @ dp[..., None])[..., 0]
+        self.R = R @ dR
+        self.P = P
+
+    def _correct(self, pos, axis, valid) -> None:
+        from estimation.ekf import innovation
+
+        if not valid.any():
+            return
+        P = self.P
+        # a dropout's held (or NaN) reading must not reach the state: zero its innovation
+        y = np.where(valid[:, None], innovation(self.R, self.p, np.where(valid[:, None], pos, self.p),
+                                                 np.where(valid[:, None], axis, self.R[:, :, 2])), 0.0)
+        PHt = P @ _H.T
+        S = _H @ PHt + self._Rm
+        K = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, -1, -2)), -1, -2) * valid[:, None, None]
+        delta = (K @ y[..., None])[..., 0]
+        IKH = np.eye(DIM_X) - K @ _H
+        P = IKH @ P @ np.swapaxes(IKH, -1, -2) + K @ self._Rm @ np.swapaxes(K, -1, -2)
+        self.p = self.p + delta[:, 0:3]
+        self.R = self.R @ so3_exp(delta[:, 3:6])
+        new_scale = np.clip(self.scale + delta[:, 6], *SCALE_BOUNDS)
+        ds = new_scale - self.scale
+        self.scale = new_scale
+        # the chain as it would be had the friction been s + δs all along (first order)
+        self.chain = self.chain + self.tangent * ds[:, None]
+        G = np.broadcast_to(np.eye(DIM_X), P.shape).copy()
+        G[:, 3:6, 3:6] -= 0.5 * hat(delta[:, 3:6])
+        self.P = G @ P @ np.swapaxes(G, -1, -2)
+
+    def _check(self, ms: Sequence[Measurement]) -> None:
+        if len(ms) != self.n:
+            raise ValueError(f"this batch holds {self.n} insertions, got {len(ms)} measurements")
+
+    def _estimates(self) -> list[Estimate]:
+        d = self.params.coil_roll_offset_rad
+        R = self.R @ rot_z(d) if d else self.R
+        now = [Estimate(float(self.theta[i] + d), self.p[i].copy(), R[i].copy()) for i in range(self.n)]
+        lag = self.params.output_latency_steps
+        if not lag:
+            return now
+        self._held.append(now)  # report the estimate `lag` samples late (the first one held)
+        if len(self._held) > lag + 1:
+            self._held.pop(0)
+        return self._held[0]
+
+    @property
+    def model_tip_roll(self) -> np.ndarray:
+        """The chain's modelled tip-link roll q_M (n,) rad (the physics prediction)."""
+        return self.chain[:, -1].copy()
+
+
+def _chain_step_scalar(q: list, J: list, sign: list, alpha: float, f: list, thr: list, fu: list, vd: list,
+                       max_iter: int, tangent: bool = True) -> tuple[list, list, list]:
+    """`LumpedChain.step` for one insertion in Python floats (the same active-set iteration
+    and equations, tridiagonal by the Thomas algorithm; all quantities in units of k):
+    at M ≈ 8 the cost is the number of interpreter operations, not numpy calls. Without
+    `tangent` J is returned unchanged (it is only read when the friction scale is estimated)."""
+    M = len(q)
+    s = list(sign)
+    last = M - 1
+    x = q
+    Jn = J
+    for _ in range(max_iter):
+        cp = [0.0] * M
+        dx = [0.0] * M
+        dj = [0.0] * M
+        px = pj = pc = 0.0
+        for i in range(M):
+            si = s[i]
+            if si:
+                a = 1.0 if i else 0.0
+                b = -(2.0 if i < last else 1.0) - vd[i]
+                c = 1.0 if i < last else 0.0
+                rx = si * f[i] - vd[i] * q[i] - (alpha if i == 0 else 0.0)
+            else:
+                a, b, c, rx = 0.0, 1.0, 0.0, q[i]
+            den = b - a * pc
+            pc = c / den
+            px = (rx - a * px) / den
+            cp[i], dx[i] = pc, px
+            if tangent:
+                pj = ((si * fu[i] - vd[i] * J[i]) if si else J[i]) - a * pj
+                pj /= den
+                dj[i] = pj
+        x = [0.0] * M
+        x[last] = dx[last]
+        for i in range(last - 1, -1, -1):
+            x[i] = dx[i] - cp[i] * x[i + 1]
+        if tangent:
+            Jn = [0.0] * M
+            Jn[last] = dj[last]
+            for i in range(last - 1, -1, -1):
+                Jn[i] = dj[i] - cp[i] * Jn[i + 1]
+        changed = False
+        prev = alpha
+        for i in range(M):
+            xi = x[i]
+            d = xi - q[i]
+            g = (prev - xi) - ((xi - x[i + 1]) if i < last else 0.0) - vd[i] * d
+            prev = xi
+            si = s[i]
+            if si:
+                if si * d < 0:
+                    s[i] = 0
+                    changed = True
+            elif abs(g) > thr[i] * (1 + 1e-9):
+                s[i] = 1 if g > 0 else -1
+                changed = True
+        if not changed:
+            break
+    return x, Jn, s
+
+
+_HT = _H.T.copy()
+_EYE = np.eye(DIM_X)
+
+
+class TorsionEstimator(Estimator):
+    """The torsion-aware filter for one insertion: the same maths as `TorsionBatch`, written
+    for one insertion (Python floats for the chain, one numpy call per matrix product for
+    the filter) because at this size the cost is call overhead (the ≤ 100 µs budget).
+
+    Public state after reset: `R` (3, 3), `p` (3,) m, `P` (7, 7), `scale`, `chain` (M,) rad
+    (modelled link rolls, base to tip), `tangent` (M,) = ∂chain/∂scale, `model_tip_roll`.
+    """
+
+    name = "torsion"
+
+    def __init__(self, params: TorsionParams | None = None):
+        self.params = params or TorsionParams()
+        self.model = LumpedChain(self.params)
+        self._Rm = self.params.measurement_cov()
+        self._P0 = self.params.initial_cov()
+        self._k = self.model.k_nm_per_rad
+        # the tangent ∂q/∂s matters only where the scale can move
+        self._tangent = self.params.scale_std > 0 or self.params.q_scale_per_m > 0
+        self._started = False
+
+    def reset(self, m: Measurement) -> Estimate:
+        a = float(m.alpha)
+        b0 = a - self.params.coil_roll_offset_rad  # the bevel's roll when the coil reads α0
+        self.R = from_swing_twist_fast(np.asarray(m.axis, dtype=float), b0)
+        self.p = np.array(m.position, dtype=float)
+        self.P = self._P0.copy()
+        q, J, sign = self.model.prewound(a, float(m.insert_len))
+        self.chain, self.tangent, self.sign = q.tolist(), J.tolist(), [int(x) for x in sign]
+        self.scale = 1.0
+        self.alpha = a
+        self.theta = unwrap_next(b0, twist_angle_fast(self.R))
+        self._started = True
+        self._held: list[Estimate] = []
+        return self._output()
+
+    def update(self, m: Measurement) -> Estimate:
+        if not self._started:
+            raise RuntimeError("call reset() with the first measurement before update()")
+        self._predict(float(m.u_insert), float(m.dt), float(m.alpha), float(m.insert_len))
+        if m.valid:
+            self._correct(np.asarray(m.position, dtype=float), np.asarray(m.axis, dtype=float))
+        self.theta = unwrap_next(self.theta, twist_angle_fast(self.R))
+        return self._output()
+
+    def _output(self) -> Estimate:
+        d = self.params.coil_roll_offset_rad
+        now = Estimate(self.theta + d, self.p.copy(), self.R @ rot_z_fast(d) if d else self.R.copy())
+        lag = self.params.output_latency_steps
+        if not lag:
+            return now
+        self._held.append(now)  # report the estimate `lag` samples late (the first one held)
+        if len(self._held) > lag + 1:
+            self._held.pop(0)
+        return self._held[0]
+
+    def _predict(self, u1: float, dt: float, alpha: float, insert_len: float) -> None:
+        pr = self.params
+        k = self._k
+        c, tis, v = (self.model.friction_one(max(insert_len - u1 * dt, 0.0)) / k).tolist()
+        sc = self.scale
+        f = [sc * x for x in c]
+        ex = (pr.stick_slip_ratio - 1.0) * sc
+        thr = [fi + (ex * e if si == 0 else 0.0) for fi, e, si in zip(f, tis, self.sign)]
+        idt = 1.0 / max(dt, 1e-9)
+        vd = [x * idt for x in v]
+        fu = c
+        q_tip0, J_tip0 = self.chain[-1], self.tangent[-1]
+        self.chain, self.tangent, self.sign = _chain_step_scalar(
+            self.chain, self.tangent, self.sign, alpha, f, thr, fu, vd, 2 * len(f) + 4, self._tangent)
+        dq = self.chain[-1] - q_tip0
+        dJ = self.tangent[-1] - J_tip0
+        dwind = (alpha - self.alpha) - dq
+        self.alpha = alpha
+        # the increment depends on u1·dt and dq only: written with dt = 1
+        dR, dp = unicycle_increment(u1 * dt, dq, pr.kappa_per_m, 1.0)
+        R = self.R
+        dpx, dpy, dpz = dp.tolist()
+        F = _EYE.copy()
+        F[0:3, 3:6] = R @ np.array((0.0, dpz, -dpy, -dpz, 0.0, dpx, dpy, -dpx, 0.0)).reshape(3, 3)  # −R·[dp]×
+        F[3:6, 3:6] = dR.T
+        F[5, 6] = dJ
+        P = F @ self.P @ F.T
+        ds = abs(u1) * dt
+        qp, qb = pr.q_pos_m2_per_m * ds, pr.q_bend_rad2_per_m * ds
+        q_th = pr.q_roll_rad2_per_rad * abs(dq) + pr.q_twist_rad2_per_rad * abs(dwind)
+        P.flat[::DIM_X + 1] += (qp, qp, qp, qb, qb, q_th, pr.q_scale_per_m * ds)
+        self.p = self.p + R @ dp
+        self.R = R @ dR
+        self.P = P
+
+    def _correct(self, position: np.ndarray, axis: np.ndarray) -> None:
+        R = self.R
+        vx, vy, vz = (R.T @ axis).tolist()
+        s = math.hypot(vx, vy)
+        fa = math.atan2(s, vz) / s if s > 1e-12 else 1.0
+        px, py, pz = self.p.tolist()
+        qx, qy, qz = position.tolist()
+        y = np.array((qx - px, qy - py, qz - pz, vx * fa, vy * fa))
+        P = self.P
+        PHt = P @ _HT
+        S = _H @ PHt + self._Rm
+        K = np.linalg.solve(S, PHt.T).T
+        d = (K @ y).tolist()
+        IKH = _EYE - K @ _H
+        P = IKH @ P @ IKH.T + K @ self._Rm @ K.T
+        self.p = np.array((px + d[0], py + d[1], pz + d[2]))
+        self.R = R @ so3_exp_fast(d[3], d[4], d[5])
+        new_scale = min(max(self.scale + d[6], SCALE_BOUNDS[0]), SCALE_BOUNDS[1])
+        dsc = new_scale - self.scale
+        self.scale = new_scale
+        if dsc:
+            self.chain = [x + j * dsc for x, j in zip(self.chain, self.tangent)]
+        G = _EYE.copy()
+        G[3:6, 3:6] = np.array((1.0, 0.5 * d[5], -0.5 * d[4], -0.5 * d[5], 1.0, 0.5 * d[3],
+                                0.5 * d[4], -0.5 * d[3], 1.0)).reshape(3, 3)
+        self.P = G @ P @ G.T
+
+    @property
+    def model_tip_roll(self) -> float:
+        """The chain's modelled tip-link roll q_M (rad): the physics prediction."""
+        return self.chain[-1]
+
+    def batch(self, n: int) -> TorsionBatch:
+        return TorsionBatch(self.params, n)
+
+
+def options_from_manifest(manifest: Mapping[str, Any]) -> dict[str, Any]:
+    """Factory options from a dataset manifest's `params` (tissue preset, needle, setup,
+    sensor), for those that are present and valid; the rest fall back to defaults."""
+    params = manifest.get("params") if isinstance(manifest, Mapping) else None
+    out: dict[str, Any] = {}
+    if not isinstance(params, Mapping):
+        return out
+    sections = (("tissue", TissuePreset), ("needle", NeedleParams), ("setup", SetupParams), ("sensor", SensorParams))
+    for key, cls in sections:
+        v = params.get(key)
+        if isinstance(v, Mapping):
+            try:
+                out[key] = cls.model_validate(dict(v))
+            except ValueError:
+                pass
+    return out
+
+
+def make_torsion(model_dir: str | Path | None = None, tissue: str | Path | TissuePreset | None = None,
+                 preset: str | Path | TissuePreset | None = None, needle: NeedleParams | None = None,
+                 setup: SetupParams | None = None, sensor: SensorParams | None = None,
+                 kappa_per_m: float | None = None, **options: Any) -> TorsionEstimator:
+    """Registry factory. The tissue comes from `preset` (a name, .toml or `TissuePreset`,
+    e.g. a calibrated file) if given, else `tissue`, else gelatin; needle, setup and sensor
+    default to the preset's scenario. `options` that are `TorsionParams` fields override them
+    (others are ignored, as registry factories do). model_dir is not used."""
+    t = preset if preset is not None else (tissue if tissue is not None else "gelatin")
+    fields = {k: v for k, v in options.items() if k in TorsionParams.model_fields}
+    return TorsionEstimator(TorsionParams.from_preset(t, needle=needle, setup=setup, sensor=sensor,
+                                                      kappa_per_m=kappa_per_m, **fields))
