@@ -1,0 +1,145 @@
+"""Calibration recovers the parameters a dataset was generated with, writes a preset that
+loads, and the command refuses bad input."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from estimation.training import load
+from needle_mj.config import NeedleParams, SensorParams, SetupParams, TissueCurvature, TissueFriction, TissuePreset, load_tissue
+from needle_mj.experiments import calibrate as cal
+from needle_mj.experiments import replay as rp
+from tests.cli import assert_refused, run
+from tests.needle_mj.experiments.test_replay import LINKS, make_dataset, small_preset
+
+TRUTH = {
+    "channel_scale": 0.6,
+    "coulomb": 0.016,      # prior 0.0107
+    "viscous": 4.0e-4,     # prior 2.5e-4
+    "kappa": 4.0,          # prior 5.0
+    "roll_offset": 0.4,    # prior 0
+    "position_rms": 1.0e-3,            # prior 0.7 mm
+    "angle_rms": math.radians(0.3),    # prior 0.2°
+}
+
+
+def truth_preset() -> TissuePreset:
+    """Homogeneous tissue (no spread, no depth variation): the realization is the nominal one."""
+    return TissuePreset(
+        name="perturbed", curvature=TissueCurvature(mean_per_m=TRUTH["kappa"]),
+        friction=TissueFriction(coulomb_nm_per_m=TRUTH["coulomb"], viscous_nms_per_m=TRUTH["viscous"], stick_slip_ratio=1.3),
+    )
+
+
+@pytest.fixture(scope="module")
+def perturbed_dataset(tmp_path_factory):
+    d = SetupParams()
+    setup = d.model_copy(update={"coulomb_nm_per_m": d.coulomb_nm_per_m * TRUTH["channel_scale"],
+                                 "coulomb_curvature_nm": d.coulomb_curvature_nm * TRUTH["channel_scale"]})
+    sensor = SensorParams(position_rms_5dof_m=TRUTH["position_rms"], angle_rms_5dof_rad=TRUTH["angle_rms"],
+                          roll_offset_rad=TRUTH["roll_offset"])
+    return make_dataset(tmp_path_factory.mktemp("cal") / "ds", truth_preset(), 5, seed=11, setup=setup, sensor=sensor)
+
+
+@pytest.fixture(scope="module")
+def perturbed(perturbed_dataset):
+    path = perturbed_dataset
+    ds, ins = load(path)
+    report = cal.calibrate(ds, ins, seed=0, holdout=0.4, base_tissue=small_preset(), max_evals=60,
+                           needle=NeedleParams(n_links=LINKS), fit_links=LINKS, dataset_label=str(path))
+    return path, report
+
+
+@pytest.mark.slow
+def test_calibration_recovers_the_identifiable_parameters_within_10_percent(perturbed):
+    _, report = perturbed
+    f = report.record["fitted"]
+    tor, geo, noise = f["torsion (replay objective)"], f["tip path (closed form)"], f["pose residuals (closed form)"]
+    assert tor["channel_scale"] == pytest.approx(TRUTH["channel_scale"], rel=0.10)
+    assert tor["friction.coulomb_nm_per_m"] == pytest.approx(TRUTH["coulomb"], rel=0.10)
+    assert tor["friction.viscous_nms_per_m"] == pytest.approx(TRUTH["viscous"], rel=0.10)
+    assert geo["curvature.mean_per_m"] == pytest.approx(TRUTH["kappa"], rel=0.10)
+    assert geo["sensor.roll_offset_rad"] == pytest.approx(TRUTH["roll_offset"], rel=0.10)
+    assert noise["sensor.position_rms_5dof_m"] == pytest.approx(TRUTH["position_rms"], rel=0.10)
+    assert noise["sensor.angle_rms_5dof_rad"] == pytest.approx(TRUTH["angle_rms"], rel=0.10)
+    # the held-out insertions were never fitted on, and the calibrated preset predicts them
+    split = report.record["split"]
+    assert set(split["fit_ids"]).isdisjoint(split["heldout_ids"]) and len(split["heldout_ids"]) == 2
+    h = report.record["heldout"]
+    assert h["calibrated"]["rmse"] < h["backlash"]["rmse"] and h["calibrated"]["rmse"] < h["base"]["rmse"]
+
+
+def test_closed_form_fit_is_exact_on_a_noise_free_unicycle_with_offset_and_tilt():
+    """Frames along Webster's unicycle, seen through a coil rolled by δ and tilted by ε."""
+    from needle_mj.geometry import mat_to_quat, so3_exp, unicycle_increment
+
+    kappa, delta, tilt = 6.0, -0.8, np.array([0.01, -0.02])
+    E = so3_exp(np.array([tilt[1], -tilt[0], 0.0]))  # z → z + (ε_x, ε_y) to first order
+    R, L, th, rows = np.eye(3), 0.0, 0.0, []
+    rng = np.random.default_rng(2)
+    u2 = 0.0
+    for k in range(400):
+        if k % 25 == 0:
+            u2 = rng.choice([-2 * math.pi, 2 * math.pi])
+        Rs = R @ E @ so3_exp(np.array([0.0, 0.0, delta]))
+        rows.append((mat_to_quat(Rs), L, th))
+        dR, _ = unicycle_increment(0.005, u2, kappa, 0.025)
+        R, L, th = R @ dR, L + 0.005 * 0.025, th + u2 * 0.025
+    q = np.array([r[0] for r in rows])
+    cols = {f"tip_quat_{a}": q[:, j] for j, a in enumerate("wxyz")}
+    cols.update(insert_len=np.array([r[1] for r in rows]), roll=np.array([r[2] for r in rows]))
+    g = cal.curvature_and_offset([cols])
+    assert g["kappa_per_m"] == pytest.approx(kappa, rel=1e-3)
+    assert g["roll_offset_rad"] == pytest.approx(delta, abs=1e-3)
+    assert g["sensor_axis_tilt_rad"] == pytest.approx(float(np.hypot(*tilt)), rel=1e-2)
+
+
+@pytest.mark.slow
+def test_written_preset_loads_and_replays_with_its_calibration_record(perturbed, tmp_path):
+    path, report = perturbed
+    out = tmp_path / "cal.toml"
+    toml, side = cal.write_calibration(out, report)
+    p = load_tissue(toml)
+    assert p.friction.coulomb_nm_per_m == report.preset.friction.coulomb_nm_per_m
+    assert p.curvature.mean_per_m == report.preset.curvature.mean_per_m
+    assert p.sensor_params().roll_offset_rad == report.preset.sensor_params().roll_offset_rad
+    assert any("needle-mj calibrate" in s for s in p.sources)
+    rec = cal.read_calibration(side)
+    assert rec.setup_for(SetupParams()).coulomb_nm_per_m == pytest.approx(SetupParams().coulomb_nm_per_m * report.record["fitted"]["torsion (replay objective)"]["channel_scale"])
+    # rewriting our own files is allowed; a file calibrate did not write is refused
+    cal.write_calibration(out, report)
+    foreign = tmp_path / "mine.toml"
+    foreign.write_text('schema = "needle-mj/tissue/1"\n')
+    with pytest.raises(cal.CalibrationError, match="not written by needle-mj calibrate"):
+        cal.check_preset_out(foreign)
+    # the CLI replays the held-out part with the preset and the record, as the report did
+    res = run("replay", str(path), "--tissue", str(toml), "--calibration", str(side), "--links", str(LINKS), "--json",
+              "--realization", "nominal", "--play-width-rad", "1.0")
+    assert res.returncode == 0, res.stderr
+    import json
+
+    full = json.loads(res.stdout)
+    held = set(report.record["split"]["heldout_ids"])
+    rows = {r["insertion"]: r["rmse"] for r in full["per_insertion"]}
+    _, ins = load(path)
+    model = rp.ReplayModel(p, NeedleParams(n_links=LINKS), rec.setup_for(p.setup_params()), p.sensor_params(),
+                           rp.ReplayModel.from_tissue(p).numerics, "x")
+    mine = rp.replay(model, [c for c in ins if int(c["insertion"][0]) in held], {"seed": None}, realization="nominal",
+                     play_width_rad=1.0, prewind_rad=rec.prewind_rad)
+    for r in mine.results["per_insertion"]:
+        assert rows[r["insertion"]] == pytest.approx(r["rmse"], rel=1e-12)
+
+
+@pytest.mark.parametrize("args,fragment", [
+    (["calibrate", "/nonexistent/ds", "--out", "{tmp}/x.toml"], "not found"),
+    (["calibrate", "{ds}", "--out", "{tmp}/x.toml", "--holdout", "1.5"], "--holdout"),
+    (["calibrate", "{ds}", "--out", "{tmp}/x.txt"], ".toml"),
+    (["calibrate", "{ds}", "--out", "{tmp}/x.toml", "--base-tissue", "no-such-tissue"], "unknown tissue"),
+])
+def test_cli_refusals(perturbed_dataset, tmp_path, args, fragment):
+    res = run(*[a.format(ds=perturbed_dataset, tmp=tmp_path) for a in args])
+    assert_refused(res, fragment)
+    assert not (tmp_path / "x.toml").exists()
