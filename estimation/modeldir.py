@@ -147,6 +147,17 @@ def _check_files(d: Path) -> None:
             )
 
 
+def _is_close(got: Any, want: float) -> bool:
+    """`got` is a JSON number equal to `want` to 1e-12 (False for bools, strings and ints too
+    large for a float, which JSON allows)."""
+    if isinstance(got, bool) or not isinstance(got, (int, float)):
+        return False
+    try:
+        return math.isclose(float(got), want, rel_tol=1e-12)
+    except OverflowError:
+        return False
+
+
 def _check_config(d: Path, cfg: dict[str, Any]) -> Architecture:
     where = d / CONFIG_FILE
     missing = [k for k in REQUIRED_CONFIG_KEYS if k not in cfg]
@@ -160,7 +171,8 @@ def _check_config(d: Path, cfg: dict[str, Any]) -> Architecture:
         arch = Architecture(**cfg["architecture"]) if isinstance(cfg["architecture"], dict) else None
     except ValidationError as err:
         e = err.errors()[0]
-        raise ModelDirError(f"{where}: architecture.{'.'.join(map(str, e['loc']))}: {e['msg']}") from None
+        loc = ".".join(str(p) if str(p).isidentifier() else repr(str(p)) for p in e["loc"])
+        raise ModelDirError(f"{where}: architecture.{loc}: {e['msg']}") from None
     if arch is None:
         raise ModelDirError(f"{where}: architecture must be an object")
     feats = cfg["features"]
@@ -169,7 +181,7 @@ def _check_config(d: Path, cfg: dict[str, Any]) -> Architecture:
     for key, want in FEATURE_SPEC.items():
         got = feats.get(key)
         same = (
-            isinstance(got, (int, float)) and math.isclose(float(got), float(want), rel_tol=1e-12)
+            _is_close(got, float(want))
             if isinstance(want, float) else got == want
         )
         if not same:
@@ -178,7 +190,8 @@ def _check_config(d: Path, cfg: dict[str, Any]) -> Architecture:
             )
     extra = sorted(set(feats) - set(FEATURE_SPEC))
     if extra:
-        raise ModelDirError(f"{where}: wrong feature definition: unknown key(s) features.{', features.'.join(extra)}")
+        names = ", ".join(f"features.{k}" if k.isidentifier() else f"features.{k!r}" for k in extra)
+        raise ModelDirError(f"{where}: wrong feature definition: unknown key(s) {names}")
     if cfg["target"] != TARGET_SPEC:
         raise ModelDirError(f"{where}: wrong target definition {cfg['target']!r}, expected {TARGET_SPEC!r}")
     split = cfg["split"]
@@ -212,7 +225,7 @@ def _load_weights(d: Path, arch: Architecture) -> list[dict[str, np.ndarray]]:
             raise ModelDirError(f"weights {path}: tensor {key} has non-finite values")
     extra = sorted(set(tensors) - set(expected))
     if extra:
-        raise ModelDirError(f"weights {path} hold unexpected tensor(s): {', '.join(extra[:4])}")
+        raise ModelDirError(f"weights {path} hold unexpected tensor(s): {', '.join(repr(k) for k in extra[:4])}")
     return [{n: tensors[member_key(k, n)] for n in shapes} for k in range(arch.n_members)]
 
 

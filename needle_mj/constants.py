@@ -150,3 +150,97 @@ TISSUE_GEOM = "tissue_block"
 CHANNEL_GEOM_PREFIX = "channel_seg_"
 OBSTACLE_GEOM_PREFIX = "obstacle_"
 OBSTACLE_BODY_PREFIX = "obstacle_body_"
+
+# --------------------------------------------------------------------------------------
+# Plausibility bounds (issue 14). A value beyond a `refuse_*` limit cannot be physical for
+# this model and is refused; one beyond a `warn_*` limit is merely unusual and gets a
+# one-line warning. Each bound's reason is its source; models/README.md has the table.
+# --------------------------------------------------------------------------------------
+
+
+class PlausibleRange:
+    """Limits for one quantity, in its SI unit: refuse < refuse_below or > refuse_above;
+    warn < warn_below or > warn_above (None: no limit on that side). `reason` says why the
+    upper limits, `reason_below` why the lower ones (default: `reason`), in one short line."""
+
+    __slots__ = ("unit", "refuse_below", "warn_below", "warn_above", "refuse_above", "reason", "reason_below")
+
+    def __init__(self, unit: str, *, refuse_below: float | None = None, warn_below: float | None = None,
+                 warn_above: float | None = None, refuse_above: float | None = None, reason: str,
+                 reason_below: str | None = None) -> None:
+        self.unit, self.reason = unit, reason
+        self.reason_below = reason_below or reason
+        self.refuse_below, self.warn_below = refuse_below, warn_below
+        self.warn_above, self.refuse_above = warn_above, refuse_above
+
+    def __repr__(self) -> str:
+        return (f"PlausibleRange({self.unit!r}, refuse < {self.refuse_below}, warn < {self.warn_below}, "
+                f"warn > {self.warn_above}, refuse > {self.refuse_above})")
+
+
+NEEDLE_LENGTH_BOUNDS = PlausibleRange(
+    "m", refuse_below=1e-3, warn_below=0.05, warn_above=3.0, refuse_above=10.0,
+    reason="no flexible endoscopic tool is longer than ~2.3 m",
+    reason_below="under 5 cm it cannot reach 40-75 mm targets; under 1 mm it is no slender rod",
+)
+"""Flexible instruments: bronchoscope working length ~0.6 m, colonoscope ~1.7 m, double-balloon
+enteroscope 2.3 m (the longest). Under 5 cm a needle cannot reach the 40-75 mm targets; under
+1 mm it is no longer than its own diameter and GJ/Δs torsion does not apply."""
+
+NEEDLE_OUTER_DIAMETER_BOUNDS = PlausibleRange(
+    "m", refuse_below=5e-5, warn_below=2e-4, warn_above=3.2e-3, refuse_above=1e-2,
+    reason="needle tubes end at 8 G (4.2 mm); bronchoscope channels are 1.2-3.2 mm",
+    reason_below="the finest needle tube is 34 G (0.16 mm)",
+)
+"""Hypodermic gauges (ISO 9626): 34 G = 0.16 mm to 8 G = 4.2 mm. Bronchoscope working channels
+are 1.2-3.2 mm, so a wider tube does not fit the setup modelled here; above 10 mm it is not a
+needle."""
+
+SHEAR_MODULUS_BOUNDS = PlausibleRange(
+    "Pa", refuse_below=1e5, warn_below=5e9, warn_above=1e11, refuse_above=6e11,
+    reason="diamond (535 GPa) is the stiffest solid; needle metals are 11-80 GPa",
+    reason_below="a tube softer than silicone (0.3 MPa) buckles; nitinol is 11-28 GPa",
+)
+"""Diamond (G ≈ 535 GPa) is the stiffest known solid. A tube softer than soft silicone
+(G ≈ 0.3 MPa) buckles before it cuts. Needle metals: nitinol 11-28 GPa (LITERATURE.md),
+stainless steel ≈ 77 GPa; polymers and tungsten (161 GPa) lie outside the warn band."""
+
+DENSITY_BOUNDS = PlausibleRange(
+    "kg/m³", refuse_below=100.0, warn_below=900.0, warn_above=2.0e4, refuse_above=2.3e4,
+    reason="no element is denser than osmium (22 590 kg/m³)",
+    reason_below="tube polymers start near 900 kg/m³; below 100 only foams",
+)
+"""Osmium, the densest element: 22 590 kg/m³. Tube materials: polymers ~900-2200, nitinol
+6450, steel ~7900, tungsten 19 300. Below 100 kg/m³ only foams and aerogels."""
+
+CURVATURE_BOUNDS = PlausibleRange(
+    "1/m", warn_above=100.0, refuse_above=1000.0,
+    reason="bevel-tip radii are tens to hundreds of mm; under 1 mm no tube bends",
+)
+"""Bevel-tip needles curve with radii from tens of mm (flexible, pre-bent or laser-patterned
+tips) to hundreds of mm (LITERATURE.md): κ up to ~50 /m; a bent bronchoscope tip ~100 /m. A
+radius under 1 mm is below the needle's own diameter scale and would strain nitinol far
+beyond its ~8 % recoverable strain (κ·OD/2 = 0.6 at OD 1.24 mm)."""
+
+COULOMB_FRICTION_BOUNDS = PlausibleRange(
+    "N·m/m", warn_above=0.1, refuse_above=20.0,
+    reason="m = μ·p·π·OD²/2: gelatin 0.011, 0.1 needs p > 100 kPa, μ ≤ 1, p ≤ 1 MPa, OD ≤ 3.2 mm give ≤ 16",
+)
+"""Torsional Coulomb friction per length m = μ·p·π·OD²/2 (contact pressure p over the
+circumference, lever OD/2). Gelatin: μ 0.3, p ~ E ~ 15 kPa (LITERATURE.md), OD 1.24 mm gives
+0.011, the calibrated 0.0107. 0.1 needs p > 100 kPa, stiffer than soft tissue; μ ≤ 1, p ≤ 1 MPa
+(beyond soft-tissue failure stress) and OD ≤ 3.2 mm bound it by 16."""
+
+VISCOUS_FRICTION_BOUNDS = PlausibleRange(
+    "N·m·s/m", warn_above=0.1 / ROLL_SPEED_RAD_PER_S, refuse_above=20.0 / ROLL_SPEED_RAD_PER_S,
+    reason="at λ2 = 2π rad/s the viscous torque would pass the Coulomb limits",
+)
+"""The Coulomb limits divided by the controller's roll speed λ2 = 2π rad/s."""
+
+LEARNING_RATE_BOUNDS = PlausibleRange(
+    "-", warn_above=0.1, refuse_above=1.0,
+    reason="Adam moves each weight by ~lr per step; initial weights are ~0.18",
+)
+"""Adam moves every weight by about the learning rate per step: at ≥ 1 each step exceeds the
+scale of the initial weights (1/√30 ≈ 0.18). Kingma & Ba (2015) recommend 1e-3 and the default
+here is 5e-3, so above 0.1 is unusual."""

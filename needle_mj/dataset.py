@@ -6,7 +6,10 @@
                                shard (data/insertion_000042.parquet) so that runs can resume
 
 `read_dataset` validates any directory in this schema, whatever made it, and names the
-file and column at fault. Extra columns are allowed and kept.
+file and column at fault: the manifest's contract keys and their JSON types
+(`ManifestModel`), every contract column, and the extra columns an estimator reads
+(`ESTIMATOR_EXTRA_COLUMNS`). Other extra columns are allowed and kept unchecked; columns are
+matched by name, so their order in a shard does not matter.
 """
 
 from __future__ import annotations
@@ -18,11 +21,12 @@ import re
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, StrictStr, ValidationError
 
 from needle_mj.geometry import mat_to_quat
 from needle_mj.io import atomic_path
@@ -58,9 +62,35 @@ against its path frame."""
 REQUIRED_MANIFEST_KEYS = ("schema_version", "tissue", "seed", "n_insertions", "rate_hz", "generator", "params", "units")
 _INT_COLUMNS = ("insertion", "step")
 
+ESTIMATOR_EXTRA_COLUMNS: tuple[str, ...] = (
+    "sensor_valid",
+    "sensor6_pos_x", "sensor6_pos_y", "sensor6_pos_z",
+    "sensor6_quat_w", "sensor6_quat_x", "sensor6_quat_y", "sensor6_quat_z",
+)
+"""The extra columns an estimator reads when they are present (the dropout flag; the
+oracle's 6-DOF reading). The reader checks them like contract columns, because a NaN there
+would otherwise reach a score as `rmse nan`."""
+
 
 class DatasetError(ValueError):
     """A dataset that is missing, corrupt or not in the schema; the message is one line."""
+
+
+class ManifestModel(BaseModel):
+    """The typed contract keys of manifest.json. Extra keys are allowed and kept (other
+    writers add their own); JSON types are strict, so "10" is not a count and true is not 1.
+    `seed` may be null: an imported real recording has none."""
+
+    model_config = ConfigDict(extra="allow", strict=True)
+
+    schema_version: StrictStr
+    tissue: Annotated[StrictStr, Field(min_length=1)]
+    seed: Annotated[StrictInt, Field(ge=0)] | None
+    n_insertions: Annotated[StrictInt, Field(ge=1)]
+    rate_hz: Annotated[float, Field(gt=0, allow_inf_nan=False)]  # strict: an int is fine, "40" is not
+    generator: dict[str, Any]
+    params: dict[str, Any]
+    units: dict[str, StrictStr]
 
 
 _SHARD_NAME = re.compile(r"insertion_(\d+)\.parquet")
@@ -256,8 +286,36 @@ def read_manifest(directory: str | Path) -> dict[str, Any]:
     if missing:
         raise DatasetError(f"manifest {mf} lacks key(s): {', '.join(missing)}")
     if manifest["schema_version"] != SCHEMA_VERSION:
-        raise DatasetError(f"{mf}: schema_version {manifest['schema_version']!r} is not {SCHEMA_VERSION!r}")
+        raise DatasetError(f"{mf}: schema_version {_short(manifest['schema_version'])} is not {SCHEMA_VERSION!r}")
+    try:
+        ManifestModel.model_validate(manifest)
+    except ValidationError as err:
+        first = err.errors()[0]
+        key = _data_path(manifest, first["loc"]) or "manifest"
+        got = _short(first["input"], 40) if "input" in first else "?"
+        raise DatasetError(f"manifest {mf}: key {key!r} is {got}: {first['msg'].lower()}") from None
     return manifest
+
+
+def _names(names: list[str], limit: int = 6) -> str:
+    """Column names for a one-line message: plain names as they are, others quoted (escaped)."""
+    shown = [n if n.isidentifier() else repr(n) for n in names[:limit]]
+    return ", ".join(shown) + (f" (+{len(names) - limit} more)" if len(names) > limit else "")
+
+
+def _data_path(data: Any, loc: tuple) -> str:
+    """The part of a pydantic error location that indexes into `data` ("units.roll"),
+    without the union-branch tags pydantic appends ("seed.int")."""
+    parts = []
+    for p in loc:
+        if isinstance(data, dict) and p in data:
+            data = data[p]
+        elif isinstance(data, list) and isinstance(p, int) and 0 <= p < len(data):
+            data = data[p]
+        else:
+            break
+        parts.append(str(p))
+    return ".".join(parts)
 
 
 def read_dataset(directory: str | Path, require_complete: bool = True) -> Dataset:
@@ -270,9 +328,17 @@ def read_dataset(directory: str | Path, require_complete: bool = True) -> Datase
     parts = [read_shard(shard) for shard in shards]
     names = list(parts[0])
     for shard, part in zip(shards, parts):
-        if list(part) != names:
-            diff = sorted(set(names) ^ set(part))
-            raise DatasetError(f"shard {shard} has different columns from {shards[0].name}: {', '.join(diff)}")
+        # columns are named, so their order within a shard does not matter
+        if set(part) != set(names):
+            only_here = sorted(set(part) - set(names))
+            only_first = sorted(set(names) - set(part))
+            what = "; ".join(
+                s for s in (
+                    f"only it has {_names(only_here)}" if only_here else "",
+                    f"it lacks {_names(only_first)}" if only_first else "",
+                ) if s
+            )
+            raise DatasetError(f"shard {shard} has different columns from {shards[0].name}: {what}")
     columns = {k: np.concatenate([p[k] for p in parts]) for k in names}
     order = np.lexsort((columns["step"], columns["insertion"]))
     columns = {k: v[order] for k, v in columns.items()}
@@ -292,6 +358,8 @@ def read_shard(path: str | Path) -> dict[str, np.ndarray]:
     file and the problem (unreadable file, missing or non-numeric column, bad values, or an
     `insertion` column that disagrees with a `shard_name`-style file name)."""
     shard = Path(path)
+    if shard.is_dir():  # pyarrow would read a directory as an (empty) partitioned dataset
+        raise DatasetError(f"shard {shard} is a directory, not a Parquet file")
     try:
         table = pq.read_table(shard)
     except Exception as err:  # pyarrow raises several types for damaged files
@@ -309,13 +377,25 @@ def read_shard(path: str | Path) -> dict[str, np.ndarray]:
 
 def _validate_table(table: pa.Table, shard: Path) -> dict[str, np.ndarray]:
     present = set(table.column_names)
+    if len(present) != len(table.column_names):
+        dup = sorted({c for c in table.column_names if table.column_names.count(c) > 1})
+        raise DatasetError(f"shard {shard} has duplicate column(s): {_names(dup)}")
     for name in COLUMN_UNITS:
         if name not in present:
             raise DatasetError(f"shard {shard} lacks required column {name!r}")
     out: dict[str, np.ndarray] = {}
     for name in table.column_names:
         col = table.column(name)
-        if name in COLUMN_UNITS:
+        if name == "sensor_valid":
+            if not (pa.types.is_boolean(col.type) or pa.types.is_integer(col.type)):
+                raise DatasetError(f"shard {shard}: column {name!r} has type {col.type}, expected a boolean")
+            if col.null_count:
+                raise DatasetError(f"shard {shard}: column {name!r} has {col.null_count} missing values")
+            arr = col.to_numpy(zero_copy_only=False)
+            if not pa.types.is_boolean(col.type) and not np.all((arr == 0) | (arr == 1)):
+                raise DatasetError(f"shard {shard}: column {name!r} must hold 0/1 or true/false")
+            out[name] = arr
+        elif name in COLUMN_UNITS or name in ESTIMATOR_EXTRA_COLUMNS:
             if not (pa.types.is_integer(col.type) or pa.types.is_floating(col.type)):
                 raise DatasetError(f"shard {shard}: column {name!r} has type {col.type}, expected a number")
             if col.null_count:
@@ -331,12 +411,20 @@ def _validate_table(table: pa.Table, shard: Path) -> dict[str, np.ndarray]:
                     raise DatasetError(f"shard {shard}: column {name!r} has non-finite values")
             out[name] = arr
         else:
-            out[name] = col.to_numpy(zero_copy_only=False)
-    n = np.sqrt(out["sensor_axis_x"] ** 2 + out["sensor_axis_y"] ** 2 + out["sensor_axis_z"] ** 2)
+            try:
+                out[name] = col.to_numpy(zero_copy_only=False)
+            except (pa.ArrowException, ValueError, TypeError) as err:
+                raise DatasetError(f"shard {shard}: extra column {name!r} of type {col.type} cannot be read: {err}") from None
+    with np.errstate(over="ignore"):  # a huge component squares to inf: still "not a unit vector"
+        n = np.sqrt(out["sensor_axis_x"] ** 2 + out["sensor_axis_y"] ** 2 + out["sensor_axis_z"] ** 2)
     if np.any(np.abs(n - 1.0) > 1e-3):
-        raise DatasetError(f"shard {shard}: sensor_axis_* is not a unit vector (norm {n.min():.3f}–{n.max():.3f})")
-    q = np.sqrt(sum(out[f"tip_quat_{a}"] ** 2 for a in "wxyz"))
-    if np.any(np.abs(q - 1.0) > 1e-3):
-        raise DatasetError(f"shard {shard}: tip_quat_* is not a unit quaternion")
+        raise DatasetError(f"shard {shard}: sensor_axis_* is not a unit vector (norm {n.min():.3g}–{n.max():.3g})")
+    for prefix in ("tip_quat", "sensor6_quat"):
+        if all(f"{prefix}_{a}" in out for a in "wxyz"):
+            with np.errstate(over="ignore"):
+                q = np.sqrt(sum(out[f"{prefix}_{a}"] ** 2 for a in "wxyz"))
+            if np.any(np.abs(q - 1.0) > 1e-3):
+                k = int(np.argmax(np.abs(q - 1.0)))
+                raise DatasetError(f"shard {shard}: {prefix}_* is not a unit quaternion (norm {q[k]:.3g} in row {k})")
     return out
 

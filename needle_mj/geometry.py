@@ -124,12 +124,19 @@ def unicycle_increment(u1: float, u2: float, kappa: float, dt: float) -> tuple[n
     return dR, dp
 
 
+_HALF_TURN_W = 1e-6
+"""Quaternion w below which `twist_angle_fast` falls back to `twist_angle`: 100× the rounding
+floor of w = √(1 + tr R)/2 (≈ 1e-8), so the fast ratio's error stays below ~1e-10 rad."""
+
+
 def twist_angle_fast(R: np.ndarray) -> float:
     """Scalar `twist_angle`: θ = 2·atan2(q_z, q_w) of R's quaternion. For R = S(η)·Rz(θ)
     the swing quaternion has no z part, so the product's z/w ratio is tan(θ/2)."""
     w = math.sqrt(max(0.0, 1.0 + R[0, 0] + R[1, 1] + R[2, 2])) / 2.0
     z_times_4w = R[1, 0] - R[0, 1]
-    return 2.0 * math.atan2(z_times_4w, 4.0 * w * w) if w > 1e-9 else twist_angle(R[None])[0]
+    # w comes from 1 + tr(R), whose rounding leaves w ~ 1e-8 at a true half turn (θ = π):
+    # below _HALF_TURN_W the ratio is noise (errors up to 2 rad were seen at θ = π exactly)
+    return 2.0 * math.atan2(z_times_4w, 4.0 * w * w) if w > _HALF_TURN_W else float(twist_angle(R[None])[0])
 
 
 def twist_angle_fast_rows(R: np.ndarray) -> np.ndarray:
@@ -140,7 +147,7 @@ def twist_angle_fast_rows(R: np.ndarray) -> np.ndarray:
     w = np.sqrt(np.maximum(0.0, 1.0 + R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2])) / 2.0
     y, x = (R[:, 1, 0] - R[:, 0, 1]).tolist(), (4.0 * w * w).tolist()
     out = 2.0 * np.fromiter(map(math.atan2, y, x), float, len(y))
-    for k in np.flatnonzero(~(w > 1e-9)).tolist():  # near a half turn: the scalar fallback
+    for k in np.flatnonzero(~(w > _HALF_TURN_W)).tolist():  # near a half turn: the scalar fallback
         out[k] = twist_angle(R[k][None])[0]
     return out
 
@@ -183,6 +190,10 @@ def swing(eta: np.ndarray) -> np.ndarray:
     c = eta[..., 2]
     ang = np.arctan2(s, c)
     unit = axis / np.where(s > 1e-12, s, 1.0)[..., None]
+    # η = −e_z: every half turn about an axis in the x–y plane is minimal, and the cross
+    # product gives none (it gave the identity, whose heading is +e_z); take e_x, as
+    # `frame_with_z` does (diag(1, −1, −1))
+    unit = np.where(((s <= 1e-12) & (c < 0))[..., None], np.array([1.0, 0.0, 0.0]), unit)
     return so3_exp(unit * ang[..., None])
 
 
@@ -204,7 +215,8 @@ def twist_angle(R: np.ndarray) -> np.ndarray:
     """
     R = np.asarray(R, dtype=float)
     M = np.swapaxes(swing(heading(R)), -1, -2) @ R
-    return np.arctan2(M[..., 1, 0], M[..., 0, 0])
+    th = np.arctan2(M[..., 1, 0], M[..., 0, 0])
+    return th + 2.0 * np.pi * (th <= -np.pi)  # atan2(−0, −1) = −π: keep the documented (−π, π]
 
 
 def from_swing_twist(eta: np.ndarray, theta: np.ndarray | float) -> np.ndarray:
@@ -217,7 +229,9 @@ def from_swing_twist_fast(eta: np.ndarray, theta: float) -> np.ndarray:
     form: S(η) = [[1 − ηx²/(1+ηz), −ηxηy/(1+ηz), ηx], [−ηxηy/(1+ηz), 1 − ηy²/(1+ηz), ηy],
     [−ηx, −ηy, ηz]]."""
     ex, ey, ez = float(eta[0]), float(eta[1]), float(eta[2])
-    k = 1.0 / (1.0 + ez) if ez > -1.0 + 1e-12 else 0.0
+    if ez <= -1.0 + 1e-12:  # straight back: the closed form divides by 0; `swing`'s half turn about e_x
+        return from_swing_twist(eta, theta)
+    k = 1.0 / (1.0 + ez)
     s00, s01, s11 = 1.0 - ex * ex * k, -ex * ey * k, 1.0 - ey * ey * k
     c, s = math.cos(theta), math.sin(theta)
     return np.array(

@@ -126,3 +126,88 @@ def test_manifest_difference_compares_json_values():
     assert manifest_difference({"x": [1]}, {"x": [1, 2]}) == "x: 1 entries in the dataset, 2 requested"
     assert manifest_difference({"a": 1, "b": 2}, {"a": 1}) == "b: 2 in the dataset, absent from the request"
     assert manifest_difference({"a": 1}, {"a": 1, "c": "v"}) == 'c: absent from the dataset, "v" requested'
+
+
+# ------------------------------------------------------------ issue 14: regressions
+def _set(t, name, values):
+    return t.set_column(t.schema.get_field_index(name), name, pa.array(values))
+
+
+@pytest.mark.parametrize("column", ["sensor6_quat_w", "sensor6_pos_y"])
+def test_nan_in_an_extra_column_an_estimator_reads_names_file_and_column(dataset, column):
+    """Issue 14 case 7: NaN in sensor6_* used to reach `score oracle` as rmse nan."""
+    s0 = dataset / "data" / shard_name(0)
+    _rewrite(s0, lambda t: _set(t, column, np.where(np.arange(len(t)) == 3, np.nan, t.column(column).to_numpy())))
+    with pytest.raises(DatasetError, match=rf"insertion_000000.parquet: column '{column}' has non-finite values"):
+        read_dataset(dataset)
+
+
+def test_extra_columns_the_estimators_read_are_typed_and_the_rest_pass(dataset):
+    s0 = dataset / "data" / shard_name(0)
+    good = s0.read_bytes()
+    _rewrite(s0, lambda t: _set(t, "sensor_valid", ["yes"] * len(t)))
+    with pytest.raises(DatasetError, match="column 'sensor_valid' has type string, expected a boolean"):
+        read_shard(s0)
+    s0.write_bytes(good)
+    _rewrite(s0, lambda t: _set(t, "sensor6_quat_x", np.full(len(t), 0.5)))  # |q| != 1
+    with pytest.raises(DatasetError, match=r"sensor6_quat_\* is not a unit quaternion"):
+        read_shard(s0)
+    s0.write_bytes(good)
+    # a NaN in a column no estimator reads is the writer's business (extra columns are allowed)
+    _rewrite(s0, lambda t: _set(t, "tip_link_roll", np.full(len(t), np.nan)))
+    assert np.all(np.isnan(read_shard(s0)["tip_link_roll"]))
+
+
+@pytest.mark.parametrize(
+    "value,fragment",
+    [(None, "key 'n_insertions' is null"), ("ten", "key 'n_insertions' is \"ten\""), (True, "'n_insertions' is true"),
+     (0, "greater than or equal to 1"), (2.5, "'n_insertions' is 2.5")],
+)
+def test_manifest_types_are_checked_naming_file_and_key(dataset, value, fragment):
+    """Issue 14 case 8: n_insertions null gave a traceback, "ten" a message without file or key."""
+    mf = dataset / "manifest.json"
+    m = json.loads(mf.read_text())
+    m["n_insertions"] = value
+    mf.write_text(json.dumps(m))
+    with pytest.raises(DatasetError) as err:
+        read_dataset(dataset)
+    msg = str(err.value)
+    assert str(mf) in msg and fragment in msg and "\n" not in msg, msg
+
+
+def test_manifest_schema_allows_extra_keys_and_names_nested_keys(dataset):
+    mf = dataset / "manifest.json"
+    m = json.loads(mf.read_text())
+    m["made_by"] = {"anything": [1, 2]}
+    m["seed"] = None  # an imported recording has no seed
+    mf.write_text(json.dumps(m))
+    assert read_dataset(dataset).manifest["made_by"] == {"anything": [1, 2]}
+    m["units"]["roll"] = 3
+    mf.write_text(json.dumps(m))
+    with pytest.raises(DatasetError, match=r"key 'units.roll' is 3"):
+        read_dataset(dataset)
+    m["units"]["roll"], m["rate_hz"] = "rad", "40"
+    mf.write_text(json.dumps(m))
+    with pytest.raises(DatasetError, match=r"key 'rate_hz' is \"40\""):
+        read_dataset(dataset)
+
+
+def test_reordered_shard_columns_are_read_by_name(dataset):
+    """Issue 14 case 11: reordered columns gave 'different columns from …:' with an empty list."""
+    s1 = dataset / "data" / shard_name(1)
+    before = read_dataset(dataset).columns
+    _rewrite(s1, lambda t: t.select(list(reversed(t.column_names))))
+    after = read_dataset(dataset).columns
+    assert list(after) == list(before)
+    for k in before:
+        np.testing.assert_array_equal(after[k], before[k], err_msg=k)
+    _rewrite(s1, lambda t: t.drop_columns(["tip_link_roll"]).append_column("other", pa.array(np.zeros(len(t)))))
+    with pytest.raises(DatasetError, match="only it has other; it lacks tip_link_roll"):
+        read_dataset(dataset)
+
+
+def test_a_directory_named_like_a_shard_is_named_as_a_directory(dataset):
+    """Issue 14 case 11: it used to say 'has no rows'."""
+    (dataset / "data" / shard_name(2)).mkdir()
+    with pytest.raises(DatasetError, match=r"insertion_000002.parquet is a directory, not a Parquet file"):
+        read_dataset(dataset)
