@@ -159,7 +159,7 @@ def register(app: typer.Typer) -> None:
     def reproduce(
         out: Annotated[Path | None, typer.Option(help="Output directory; a rerun reuses its finished stages.", metavar="DIR")] = None,
         quick: Annotated[bool, typer.Option("--quick", help="The same pipeline at small sizes (about a minute on 2 cores).")] = False,
-        force: Annotated[bool, typer.Option("--force", help="Redo every stage (deletes this run's dataset, model and evaluations in DIR).")] = False,
+        force: Annotated[bool, typer.Option("--force", help="Redo every stage (deletes the files an earlier run wrote in DIR: dataset, model, evaluations; nothing else).")] = False,
         workers: Annotated[str, typer.Option(help="Processes for dataset generation (the dataset is the same for any count).", metavar="K")] = "2",
     ) -> None:
         """The paper end to end: generate the gelatin dataset, train the LSTM, evaluate

@@ -36,8 +36,10 @@ Obstacles (airways, vessels) come from the simulator, placed per reset from the 
 obstacles any link touched during the run. No obstacle avoidance is attempted (the paper
 neither).
 
-Outputs in DIR (written to a temporary sibling, then renamed into place, so DIR is either
-the previous complete evaluation or the new complete one):
+Outputs in DIR (written to a temporary sibling, then published by `needle_mj.io.publishing`
+under a lock, so DIR is either the previous complete evaluation or the new complete one; it
+records its files in DIR/.needle-mj-owned.json, and a DIR holding anything else, such as
+the model being evaluated or a user's file, is refused before any work):
 - results.json (DESIGN.md "Contract: machine-readable results", plus extra keys);
 - fig3_angular_error.png, fig4_targeting_error.png, fig6_roll_trial_NNN.png (the paper's
   Figs. 3, 4 and 6; Fig. 6 for the representative trial, see `representative_trial`);
@@ -55,12 +57,11 @@ Units: SI throughout (m, rad, s); figures and console output show mm and degrees
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import math
-import os
-import shutil
-import tempfile
+import re
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -78,7 +79,7 @@ from needle_mj import __version__
 from needle_mj import constants as C
 from needle_mj.config import NeedleParams, NumericsParams, SensorParams, SetupParams, TissuePreset, load_tissue
 from needle_mj.geometry import angular_error
-from needle_mj.io import atomic_path
+from needle_mj.io import Writer, atomic_path, prepare_publish, publishing
 from needle_mj.registration import Registration, simulate_registration
 from needle_mj.seeding import child, stream
 from needle_mj.simulator import Simulator
@@ -262,6 +263,8 @@ def build_estimators(spec: EvaluateSpec) -> dict[str, Estimator]:
     from estimation.registry import make_estimator
 
     opts = {"kappa_per_m": spec.kappa_nominal_per_m, "sensor": spec.sensor}
+    # the torsion-aware filter models the shaft: it also needs the needle, setup and tissue
+    opts.update(tissue=spec.tissue, needle=spec.needle, setup=spec.setup)
     return {n: make_estimator(n, model_dir=spec.model_dir, **opts) for n in spec.estimators}
 
 
@@ -526,7 +529,10 @@ def record_trial(path: str | Path, spec: EvaluateSpec, outcome: TrialOutcome, si
                     e = record.estimates[k]
                     pos, rot = sim.link_poses()
                     sink.log_step(name, o_rec, (e.position, e.rotation), pos, rot, lengths)
-        stream_.flush(timeout_sec=60.0)
+        try:
+            stream_.flush(timeout_sec=60.0)
+        except RuntimeError as err:  # rerun's file writer failed (full disk, I/O error): an OSError naming the file
+            raise OSError(errno.EIO, f"rerun could not write the recording ({err})", str(path)) from None
         stream_.disconnect()
     return path
 
@@ -542,34 +548,39 @@ def is_evaluation_dir(path: str | Path) -> bool:
         return False
 
 
+def _evaluation_file(name: str) -> bool:
+    return name == RESULTS_FILE or bool(_FIGURE_NAME.fullmatch(name) or _RECORDING_NAME.fullmatch(name))
+
+
+_FIGURE_NAME = re.compile(r"fig\d_[A-Za-z0-9_]+\.png")
+_RECORDING_NAME = re.compile(r"trial_\d{3,}\.rrd")
+
+
+def _legacy_evaluation_names(d: Path) -> set[str] | None:
+    """An evaluation written before ownership records: results.json and the figures and
+    recordings it lists."""
+    if not is_evaluation_dir(d):
+        return None
+    try:
+        res = json.loads((d / RESULTS_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+    listed = [*(res.get("figures") or []), *(res.get("recordings") or [])]
+    return {RESULTS_FILE, *(n for n in listed if isinstance(n, str))}
+
+
+EVALUATION_WRITER = Writer("evaluate", "an evaluation (results.json)", may_write=_evaluation_file,
+                           legacy=_legacy_evaluation_names)
+"""What `evaluate` writes into DIR (needle_mj.io.Writer): only these files are ever
+replaced or deleted."""
+
+
 def check_out(out: str | Path) -> None:
-    """Refuse an --out that is a file, or a non-empty directory that holds no evaluation
-    (an earlier evaluation there is replaced, whole, once the new one is complete)."""
-    out = Path(out)
-    if out.exists():
-        if not out.is_dir():
-            raise EvaluateError(f"--out {out} exists and is not a directory")
-        if any(out.iterdir()) and not is_evaluation_dir(out):
-            raise EvaluateError(f"--out {out} is not empty and holds no evaluation (results.json); refusing to write into it")
-
-
-def _publish(tmp: Path, out: Path) -> None:
-    """Move the finished temporary directory onto `out`: the old evaluation (if any) is
-    moved aside first and deleted after, so `out` is never half-written."""
-    mask = os.umask(0)
-    os.umask(mask)
-    os.chmod(tmp, 0o777 & ~mask)  # mkdtemp makes 0700 directories
-    if out.exists():
-        if out.is_dir() and not any(out.iterdir()):
-            out.rmdir()
-        else:
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
-            old.rmdir()
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-            return
-    os.replace(tmp, out)
+    """Refuse, before any work, an --out that cannot be written (a file, under a file, not
+    writable, a symbolic link) or that holds anything `evaluate` did not write, such as a
+    model directory or a user's file (one line, OutputError). An earlier evaluation there
+    is replaced, whole, once the new one is complete."""
+    prepare_publish(out, EVALUATION_WRITER, clean=False)
 
 
 # ------------------------------------------------------------------------------ running
@@ -602,9 +613,8 @@ def evaluate(spec: EvaluateSpec, out: str | Path, *, on_progress: ProgressFn | N
     estimators = build_estimators(spec)
     names = list(spec.estimators)
     sims = {n: spec.simulator() for n in names}
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
-    try:
+    # locked for the whole run; published only complete (needle_mj.io.publishing)
+    with publishing(out, EVALUATION_WRITER) as tmp:
         rows: list[dict[str, Any]] = []
         series: dict[int, dict[str, RunSeries]] = {}
         recordings: list[Path] = []
@@ -657,10 +667,6 @@ def evaluate(spec: EvaluateSpec, out: str | Path, *, on_progress: ProgressFn | N
         results = _json_safe(results)
         with atomic_path(tmp / RESULTS_FILE) as f:
             f.write_text(json.dumps(results, indent=2, allow_nan=False) + "\n")
-        _publish(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return EvaluationReport(
         out=out, results=results, figures=[out / p.name for p in figure_paths], recordings=recordings,
         wall_s=time.perf_counter() - t0,
@@ -708,6 +714,6 @@ def _write_figures(spec, tmp: Path, rows, series, pooled, rep: int, figs) -> lis
 
 __all__ = [
     "EvaluateError", "EvaluateSpec", "EvaluationReport", "RESULTS_FILE", "RESULTS_SCHEMA", "RunSeries", "TrialOutcome",
-    "TrialSetup", "build_estimators", "check_model_dir", "check_out", "evaluate", "is_evaluation_dir", "model_hash",
+    "EVALUATION_WRITER", "TrialSetup", "build_estimators", "check_model_dir", "check_out", "evaluate", "is_evaluation_dir", "model_hash",
     "record_trial", "recording_name", "representative_trial", "run_trial", "summarise", "trial_rows", "trial_setup",
 ]

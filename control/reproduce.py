@@ -23,9 +23,13 @@ finished stage: the dataset (generation resumes where it stopped and skips a com
 one), the model (when its config names this dataset and these training settings) and each
 tissue (when its results.json carries the fingerprint of this evaluation, which includes
 the model's content hash: a retrained model re-evaluates every tissue). The report is
-always rewritten. `force=True` deletes this run's stage outputs and redoes everything. A
-DIR that holds another plan's run (quick against full) is refused unless forced; a
-non-empty DIR without reproduce.json is always refused (nothing there is ours to delete).
+always rewritten. `force=True` deletes this run's stage outputs and redoes everything: only
+the files needle-mj wrote, under this code's stage names (never paths read from
+reproduce.json), never through a symbolic link (`prepare_out`). A DIR that holds another
+plan's run (quick against full) is refused unless forced; a non-empty DIR without
+reproduce.json is always refused (nothing there is ours to delete). The whole run holds
+`needle_mj.io.output_lock(DIR)`, and it removes the temporary directories a killed earlier
+run left (`remove_stale_temporaries`).
 
 Units: SI in every file; the report shows mm and degrees.
 """
@@ -34,6 +38,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -42,9 +47,9 @@ from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from control.evaluate import RESULTS_FILE, EvaluateSpec, evaluate
+from control.evaluate import EVALUATION_WRITER, RESULTS_FILE, EvaluateSpec, evaluate
 from needle_mj import __version__
-from needle_mj.io import atomic_path, write_json_atomic
+from needle_mj.io import atomic_path, is_simple_name, output_lock, remove_owned, write_json_atomic
 
 REPRODUCE_SCHEMA = "needle-mj/reproduce/1"
 MARKER_FILE = "reproduce.json"
@@ -105,6 +110,9 @@ class ReproducePlan(BaseModel):
                    trials={"gelatin": 4, "brain": 2, "lung": 2}, record_3d_hz=5.0)
 
     def check(self) -> None:
+        bad = [t for t in self.trials if not is_simple_name(t) or t in (DATASET_DIR, MODEL_DIR)]
+        if bad:
+            raise ValueError(f"tissue names must be plain preset names (they name subdirectories of --out), got {bad[0]!r}")
         missing = [t for t in self.trials if t not in self.eval_seeds]
         if missing:
             raise ValueError(f"no evaluation seed for tissue(s) {', '.join(missing)}")
@@ -193,20 +201,70 @@ def inspect_out(out: str | Path, plan: ReproducePlan, force: bool) -> str:
 
 
 def prepare_out(out: str | Path, plan: ReproducePlan, force: bool) -> str:
-    """`inspect_out`, then, for "redo", delete the earlier run's stage outputs (only the
-    names a reproduce run writes)."""
+    """`inspect_out`, then, for "redo", delete the earlier run's stage outputs: only the
+    files needle-mj wrote (a dataset's manifest and shards, the files a model or an
+    evaluation directory records as its own, report.md), only under the stage names this
+    code uses (never names read from a file), never through a symbolic link, and never
+    outside `out`. Also removes the temporary directories of a killed earlier run. Raises
+    ReproduceError naming what was left if anything else is in the way. The caller holds
+    `output_lock(out)`."""
     out = Path(out)
     action = inspect_out(out, plan, force)
+    if out.is_dir():
+        remove_stale_temporaries(out, plan)
     if action == "redo":
-        marker = _read_marker(out) or {}
-        old_tissues = list((marker.get("plan") or {}).get("trials") or {})
-        for name in [DATASET_DIR, MODEL_DIR, REPORT_FILE, MARKER_FILE, *plan.trials, *old_tissues]:
-            p = out / name
-            if p.is_dir():
-                shutil.rmtree(p)
-            elif p.exists():
+        from estimation.training import MODEL_WRITER
+        from needle_mj.generate import remove_dataset
+
+        left: list[str] = []
+        for name, remove in [(DATASET_DIR, remove_dataset), (MODEL_DIR, lambda p: remove_owned(p, MODEL_WRITER)),
+                             *((t, lambda p: remove_owned(p, EVALUATION_WRITER)) for t in plan.trials)]:
+            p = _inside(out, name)
+            if p.exists():
+                left += [f"{name}/{n}" for n in remove(p)]
+        for name in (REPORT_FILE,):
+            p = _inside(out, name)
+            if p.is_file():
                 p.unlink()
+        if left:
+            shown = ", ".join(left[:3]) + (f" and {len(left) - 3} more" if len(left) > 3 else "")
+            raise ReproduceError(f"--force removed this run's outputs in {out} but kept what needle-mj did not write ({shown}); "
+                                 "move it away and rerun")
     return action
+
+
+def _inside(out: Path, name: str) -> Path:
+    """out/name, refused if it is a symbolic link or resolves anywhere but directly in out."""
+    p = out / name
+    if p.is_symlink():
+        raise ReproduceError(f"{p} is a symbolic link; reproduce never deletes through one: remove it yourself")
+    if p.exists() and p.resolve().parent != out.resolve():
+        raise ReproduceError(f"{p} resolves outside {out}; refusing to touch it")
+    return p
+
+
+_STALE_TMP = r"([a-z0-9_]{8}\.(tmp|old)|needle-mj-[0-9a-f]{8}\.tmp)"
+"""needle-mj's temporary directories beside a stage output: tempfile.mkdtemp's names as
+earlier versions made them (.tmp and .old), and today's publisher's (needle_mj.io)."""
+
+
+def remove_stale_temporaries(out: Path, plan: ReproducePlan) -> list[Path]:
+    """Delete the temporary directories that a killed earlier run of needle-mj left in
+    `out` beside its stage outputs (`.<stage>.XXXXXXXX.tmp`, by needle-mj's own naming
+    patterns): only those names, for this plan's stages, only directories, and an old
+    version's `.old` copy only where the stage output itself is in place. The caller holds
+    `output_lock(out)`, so no live run is using them."""
+    removed = []
+    for stage in (MODEL_DIR, *plan.trials):
+        pat = re.compile(rf"\.{re.escape(stage)}\.{_STALE_TMP}")
+        for p in out.iterdir():
+            if not pat.fullmatch(p.name) or not p.is_dir() or p.is_symlink():
+                continue
+            if p.name.endswith(".old") and not (out / stage).is_dir():
+                continue  # an interrupted swap's previous output: not ours to drop while it is the only copy
+            shutil.rmtree(p, ignore_errors=True)
+            removed.append(p)
+    return removed
 
 
 def _write_marker(out: Path, plan: ReproducePlan, stages: list[StageRecord], complete: bool, extra: dict | None = None) -> None:
@@ -248,7 +306,7 @@ def _settings(plan: ReproducePlan):
                          threads=plan.train_threads)
 
 
-def _model_reusable(model: Path, plan: ReproducePlan) -> bool:
+def model_reusable(model: Path, plan: ReproducePlan) -> bool:
     """A model directory there was trained on this plan's dataset with these settings."""
     from estimation.modeldir import ModelDirError, load_model_dir
 
@@ -263,7 +321,9 @@ def _model_reusable(model: Path, plan: ReproducePlan) -> bool:
     return (
         ds.get("tissue") == plan.dataset_tissue and ds.get("seed") == plan.dataset_seed
         and ds.get("n_insertions") == plan.n_insertions
-        and all(tr.get(k) == want[k] for k in ("seed", "max_epochs", "patience", "batch_size", "learning_rate", "tune_ekf"))
+        # the weights depend on the torch thread count too (estimation.training), so it must match
+        and all(tr.get(k) == want[k] for k in ("seed", "max_epochs", "patience", "batch_size", "learning_rate", "tune_ekf",
+                                               "threads"))
         and ((model / "ekf.json").is_file() or not plan.tune_ekf)
     )
 
@@ -274,7 +334,7 @@ def _stage_model(out: Path, plan: ReproducePlan, rep: Reporter) -> StageRecord:
 
     t0 = time.perf_counter()
     model = out / MODEL_DIR
-    if _model_reusable(model, plan):
+    if model_reusable(model, plan):
         m = json.loads((model / "metrics.json").read_text())
         note = f"trained model there (validation RMSE {m['val_rmse']:.4f})"
         rep.stage("train", "train the LSTM (240/30 split)", 1)
@@ -350,6 +410,11 @@ def reproduce(plan: ReproducePlan, out: str | Path, *, force: bool = False, work
     plan.check()
     rep = reporter or Reporter()
     out = Path(out)
+    with output_lock(out):  # the whole run; stages lock their own subdirectories too
+        return _reproduce_locked(plan, out, force, workers, rep)
+
+
+def _reproduce_locked(plan: ReproducePlan, out: Path, force: bool, workers: int, rep: Reporter) -> ReproduceResult:
     t0 = time.perf_counter()
     prepare_out(out, plan, force)
     out.mkdir(parents=True, exist_ok=True)
@@ -580,4 +645,5 @@ def render_report(plan: ReproducePlan, metrics: dict[str, Any], results: dict[st
 
 
 __all__ = ["PAPER", "REPORT_FILE", "ReproduceError", "ReproducePlan", "ReproduceResult", "Reporter", "StageRecord",
-           "comparison_table", "evaluation_spec", "table_columns", "table_markdown", "inspect_out", "prepare_out", "render_report", "reproduce"]
+           "comparison_table", "evaluation_spec", "model_reusable", "table_columns", "table_markdown", "inspect_out", "prepare_out",
+           "remove_stale_temporaries", "render_report", "reproduce"]

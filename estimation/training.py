@@ -18,6 +18,9 @@ Training (`train`)
 - Deterministic for a seed on CPU: torch.manual_seed from the seed's "init" stream, the
   mini-batch order from a Generator of the same stream, `torch.use_deterministic_algorithms`,
   and a fixed thread count (results are bit-identical for the same seed and thread count).
+- Fine-tuning (`train(..., warm=...)`, estimation.finetune): each member starts from a base
+  model's weights, frozen groups are left out of Adam, the base itself is the epoch-0
+  candidate of early stopping, and config.json records the lineage.
 - Metrics: `val_rmse` (best epoch, eval mode, raw network outputs: the paper's 0.0457 is
   this number) and `train_rmse` (same weights, eval mode, training insertions). For an
   ensemble these are the means over members, each on its own fold; per-member values are
@@ -39,9 +42,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
-import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -52,6 +52,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from estimation.base import Estimator, Measurement
+from estimation.finetune import WarmStart
 from estimation.lstm import (
     FEATURE_SPEC,
     TARGET_SPEC,
@@ -228,6 +229,8 @@ class TrainResult:
     wall_s: float
     dataset: dict[str, Any] = field(default_factory=dict)
     ekf_wall_s: float = 0.0
+    lineage: dict[str, Any] | None = None
+    """Base model, datasets and settings of a fine-tuned model (estimation.finetune); None from scratch."""
 
     @property
     def val_rmse(self) -> float:
@@ -286,6 +289,7 @@ class TrainResult:
             },
             "dataset": self.dataset,
             "metrics": {k: v for k, v in self.metrics().items() if k not in ("history", "members")},
+            **({"lineage": self.lineage} if self.lineage is not None else {}),
         }
 
 
@@ -301,9 +305,10 @@ ProgressFn = Callable[[dict[str, Any]], None]
 def train_member(
     arch: Architecture, settings: TrainSettings, X: Sequence[np.ndarray], Y: Sequence[np.ndarray],
     ids: Sequence[int], train_ids: Sequence[int], val_ids: Sequence[int], member: int,
-    progress: ProgressFn | None = None,
+    progress: ProgressFn | None = None, warm: WarmStart | None = None,
 ) -> MemberResult:
-    """Train one member; X[i] (T_i, 8), Y[i] (T_i, 2) float32 for insertion ids[i]."""
+    """Train one member; X[i] (T_i, 8), Y[i] (T_i, 2) float32 for insertion ids[i].
+    With `warm`, start from its base model's weights and freeze its groups (estimation.finetune)."""
     import torch
 
     t0 = time.perf_counter()
@@ -325,7 +330,10 @@ def train_member(
     gen = torch.Generator().manual_seed(torch_seed)
     model = torch_module(arch)
     model.init_matlab(gen)
-    opt = torch.optim.Adam(model.parameters(), lr=settings.learning_rate, weight_decay=settings.weight_decay)
+    if warm is not None:
+        warm.apply(model, member)
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(trainable, lr=settings.learning_rate, weight_decay=settings.weight_decay)
 
     def evaluate(Xt, Yt, Mt) -> float:
         model.eval()
@@ -334,6 +342,8 @@ def train_member(
             return float(_masked_rmse(y, Yt, Mt))
 
     best = (math.inf, 0, copy.deepcopy(model.state_dict()))
+    if warm is not None:  # the base itself is a candidate: fine-tuning never ends worse on validation
+        best = (evaluate(Xva_t, Yva_t, Mva_t), 0, best[2])
     history: list[dict[str, float]] = []
     epoch = 0
     for epoch in range(1, settings.max_epochs + 1):
@@ -376,10 +386,11 @@ def train_member(
 def train(
     ds: Dataset, insertions: Sequence[Mapping[str, np.ndarray]], arch: Architecture | None = None,
     settings: TrainSettings | None = None, progress: ProgressFn | None = None,
-    ekf_progress: Callable[[int, int], None] | None = None,
+    ekf_progress: Callable[[int, int], None] | None = None, warm: WarmStart | None = None,
 ) -> TrainResult:
     """Train the LSTM (all members) and, if settings.tune_ekf, tune the EKF on member 0's
-    training insertions. Pure computation: nothing is written."""
+    training insertions. Pure computation: nothing is written. `warm`: fine-tune from a base
+    model (estimation.finetune.prepare_warm_start) and record the lineage."""
     arch = arch or Architecture()
     settings = settings or TrainSettings()
     t0 = time.perf_counter()
@@ -390,7 +401,7 @@ def train(
     members = []
     with torch_determinism(settings.threads):
         for k, fold in enumerate(folds):
-            members.append(train_member(arch, settings, X, Y, ids, fold["train"], fold["val"], k, progress))
+            members.append(train_member(arch, settings, X, Y, ids, fold["train"], fold["val"], k, progress, warm))
     ekf_record = None
     t_ekf = time.perf_counter()
     if settings.tune_ekf:
@@ -402,7 +413,8 @@ def train(
         "path": str(Path(ds.path).resolve()), "schema_version": m.get("schema_version"), "tissue": m.get("tissue"),
         "seed": m.get("seed"), "n_insertions": len(ids), "generator": m.get("generator"),
     }
-    return TrainResult(arch, settings, members, ekf_record, time.perf_counter() - t0, provenance, ekf_wall)
+    lineage = warm.lineage(ds.path, settings.model_dump()) if warm is not None else None
+    return TrainResult(arch, settings, members, ekf_record, time.perf_counter() - t0, provenance, ekf_wall, lineage)
 
 
 # ------------------------------------------------------------------------------ EKF
@@ -465,54 +477,53 @@ def tune_ekf(insertions: Sequence[Mapping[str, np.ndarray]], manifest: Mapping[s
 
 # ------------------------------------------------------------------------------ writing
 def write_model(out: str | Path, result: TrainResult) -> Path:
-    """Write the model directory atomically: a temporary sibling, then a rename. An existing
-    model directory at `out` is replaced; anything else there is refused (nothing written)."""
-    from estimation.modeldir import is_model_dir, save_model_dir
+    """Publish the model directory atomically (needle_mj.io.publishing: a locked output, a
+    temporary sibling, then a rename, with an ownership record). An earlier model directory
+    at `out` is replaced only if it holds nothing but what `train` wrote; anything else
+    there is refused, and nothing is written."""
+    from estimation.modeldir import save_model_dir
+    from needle_mj.io import publishing
 
     out = Path(out)
-    check_out(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
-    try:
-        note = _note(result)
-        save_model_dir(tmp, result.config(), [m.arrays for m in result.members], result.metrics(), result.ekf_record, note)
-        _umask_permissions(tmp)
-        if out.exists():
-            if out.is_dir() and not any(out.iterdir()):
-                out.rmdir()
-            elif is_model_dir(out):
-                old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
-                old.rmdir()
-                os.replace(out, old)
-                os.replace(tmp, out)
-                shutil.rmtree(old, ignore_errors=True)
-                return out
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    with publishing(out, MODEL_WRITER) as tmp:
+        save_model_dir(tmp, result.config(), [m.arrays for m in result.members], result.metrics(), result.ekf_record,
+                       _note(result))
     return out
 
 
-def _umask_permissions(d: Path) -> None:
-    """mkdtemp makes a private (0700) directory; give the model the usual umask permissions."""
-    mask = os.umask(0)
-    os.umask(mask)
-    os.chmod(d, 0o777 & ~mask)
-    for f in d.iterdir():
-        os.chmod(f, 0o666 & ~mask)
+def _legacy_model_names(d: Path) -> set[str] | None:
+    """A model directory written before ownership records: the files `train` writes."""
+    from estimation.modeldir import OPTIONAL_FILES, REQUIRED_FILES, is_model_dir
+
+    if not is_model_dir(d):
+        return None
+    return {p.name for p in d.iterdir() if p.name in (*REQUIRED_FILES, *OPTIONAL_FILES)}
+
+
+def _model_file(name: str) -> bool:
+    from estimation.modeldir import OPTIONAL_FILES, REQUIRED_FILES
+
+    return name in (*REQUIRED_FILES, *OPTIONAL_FILES)
+
+
+def _model_writer():
+    from needle_mj.io import Writer
+
+    return Writer("train", "a model directory", may_write=_model_file, legacy=_legacy_model_names)
+
+
+MODEL_WRITER = _model_writer()
+"""What `train` writes into a model directory (needle_mj.io.Writer): only these files are
+ever replaced or deleted."""
 
 
 def check_out(out: Path) -> None:
-    """Refuse an --out that exists and is not a model directory (or an empty directory)."""
-    from estimation.modeldir import is_model_dir
+    """Refuse, before any work, an --out that cannot be written (a file, under a file, not
+    writable, a symbolic link) or that holds anything `train` did not write (one line,
+    OutputError)."""
+    from needle_mj.io import prepare_publish
 
-    if out.exists():
-        if out.is_dir() and not any(out.iterdir()):
-            return
-        if out.is_dir() and is_model_dir(out):
-            return
-        raise ValueError(f"--out {out} exists and is not a model directory; refusing to overwrite it")
+    prepare_publish(out, MODEL_WRITER, clean=False)
 
 
 def _note(result: TrainResult) -> str:

@@ -58,6 +58,10 @@ def guarded(fn: Callable) -> Callable:
 
                 msg = _one_line(err, "parameter")
             fail(msg)
+        except OSError as err:  # read-only file system, full disk, a path under a file, ...: one line naming the path
+            from needle_mj.io import os_error_line
+
+            fail(os_error_line(err))
 
     return wrapper
 
@@ -75,17 +79,29 @@ def load_needle(path: Path | None, n_links: int | None = None):
     from needle_mj.config import NeedleParams, validated
 
     values: dict = {}
+    what = "needle"
     if path is not None:
+        if path.is_dir():
+            raise UserError(f"needle file {path} is a directory, not a .toml file")
         if not path.is_file():
             raise UserError(f"needle file not found: {path}")
         try:
-            values = tomllib.loads(path.read_text())
+            values = tomllib.loads(path.read_bytes().decode("utf-8"))
+        except UnicodeDecodeError as err:
+            raise UserError(f"malformed needle file {path}: not UTF-8 text (byte {err.start}); TOML files are UTF-8") from None
         except tomllib.TOMLDecodeError as err:
-            raise UserError(f"malformed needle file {path}: {err}") from None
-        values = values.get("needle", values)
+            raise UserError(f"malformed needle file {path}: {str(err).splitlines()[0]}") from None
+        if "needle" in values:
+            if not isinstance(values["needle"], dict):
+                raise UserError(
+                    f"malformed needle file {path}: 'needle' must be a TOML table of NeedleParams fields, "
+                    f"got {type(values['needle']).__name__}"
+                )
+            values = values["needle"]
+        what = f"needle file {path}"
     if n_links is not None:
         values["n_links"] = n_links
-    return validated(NeedleParams, "needle", **values)
+    return validated(NeedleParams, what, **values)
 
 
 # ---------------------------------------------------------------------------- tissues
@@ -150,6 +166,9 @@ def demo(
     if depth_m > 0.2:
         raise UserError(f"--depth-mm must be at most 200 mm, got {depth_mm}")
     needle = load_needle(needle_file, links)
+    from needle_mj.io import check_output_path
+
+    check_output_path(out)  # an unwritable --out fails now, not after the simulation
     sim = Simulator(tissue, needle=needle)
     t0 = time.perf_counter()
     stats = lag_statistics(sim, [seed + i for i in range(insertions)], depth_m)
@@ -177,6 +196,8 @@ def view(rrd: Annotated[Path, typer.Argument(help="A .rrd recording.")]) -> None
     """Open a recording in the rerun viewer (or say how, where no viewer can be shown)."""
     import os
 
+    if rrd.is_dir():
+        raise UserError(f"{rrd} is a directory, not a rerun recording (.rrd file)")
     if not rrd.is_file():
         raise UserError(f"recording not found: {rrd}")
     with rrd.open("rb") as fh:
@@ -204,6 +225,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "needle_mj.experiments.cli_import",
     "needle_mj.experiments.cli_replay",
     "needle_mj.experiments.cli_ecosystem",
+    "needle_mj.experiments.cli_learning",
 )
 
 
@@ -217,9 +239,18 @@ def _register_commands() -> None:
 _register_commands()
 
 
+def _show_warning_one_line(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings (e.g. a plausibility warning on an unusual parameter) as one "warning:" line."""
+    text = str(message).splitlines()[0] if str(message) else category.__name__
+    err_console.print(f"[bold yellow]warning:[/] {text}", highlight=False, soft_wrap=True)
+
+
 def main() -> None:
     """Entry point. The argument parser's own usage errors (a bad option value, an unknown
     option, a missing argument) are reported as one line too, instead of a usage box."""
+    import warnings
+
+    warnings.showwarning = _show_warning_one_line
     try:
         # without standalone mode click returns a raised Exit's code instead of exiting
         code = app(standalone_mode=False)

@@ -8,6 +8,7 @@ sliding-mode steering runs show; DESIGN.md "Calibration anchors").
 
 from __future__ import annotations
 
+import errno
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -104,6 +105,9 @@ def record_demo(sim: Simulator, seed: int, path: Path, depth_m: float = 0.060) -
             sink.log_step(o, pos, rot, lengths)
 
         obs = run_open_loop(sim, seed, depth_m, on_step=log)
-        rec.flush(timeout_sec=30.0)
+        try:
+            rec.flush(timeout_sec=30.0)
+        except RuntimeError as err:  # rerun's file writer failed (full disk, I/O error): an OSError naming the file
+            raise OSError(errno.EIO, f"rerun could not write the recording ({err})", str(path)) from None
         rec.disconnect()
     return obs

@@ -21,6 +21,14 @@ all, and resuming is skipping the shards that exist. A request whose manifest di
 the one at DIR (another tissue, seed, count, parameter or generator version) is refused
 before anything is touched.
 
+Safety (issue 14). The whole run holds `needle_mj.io.output_lock(DIR)`: a second run into
+the same DIR fails at once, naming the holder's pid. Every shard carries the spec's
+fingerprint (`GenerateSpec.fingerprint`, a hash of the manifest) and its insertion index
+in its Parquet metadata, and a resume refuses a shard whose fingerprint or index is not
+this manifest's (a shard written before fingerprints existed is checked by its target).
+Pool workers exit when the driver dies (`exit_with_parent`), and a Ray address that does
+not answer is refused within `RAY_PROBE_TIMEOUT_S`.
+
 Batches. Each worker steps a batch of up to `BATCH_INSERTIONS` insertions together
 (`simulate_batch`: lockstep closed loop, MuJoCo batched in C, vectorised friction,
 kinematics and sensors); the driver writes their shards as each batch comes back.
@@ -35,7 +43,11 @@ the same version (checked).
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import json
 import os
+import re
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -72,8 +84,8 @@ from needle_mj.dataset import (
     shard_index,
     shard_name,
     write_manifest,
-    write_shard,
 )
+from needle_mj.io import OutputError, atomic_path, check_output_path, output_lock
 from needle_mj.seeding import child, stream
 from needle_mj.simulator import Simulator
 
@@ -206,6 +218,12 @@ class GenerateSpec(BaseModel):
             },
         )
 
+    def fingerprint(self) -> str:
+        """SHA-256 of the manifest (seed, count, every parameter, generator version): stored
+        in each shard so that a resume can tell that the shard belongs to this dataset."""
+        text = json.dumps(self.manifest(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()
+
 
 # ------------------------------------------------------------------------------ insertions
 BATCH_INSERTIONS = 16
@@ -263,13 +281,35 @@ def _worker_init(spec: GenerateSpec) -> None:
     _WORKER["sims"] = []
 
 
-def _pool_init(spec: GenerateSpec) -> None:
+def _pool_init(spec: GenerateSpec, parent_pid: int) -> None:
     # Ctrl-C reaches the whole process group; the driver handles it (it stops the pool and
     # keeps the shards written so far), so the workers ignore it instead of printing tracebacks
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    exit_with_parent(parent_pid)
     _worker_init(spec)
+
+
+PARENT_POLL_S = 0.5
+"""How often a pool worker checks that its driver is still alive."""
+
+
+def exit_with_parent(parent_pid: int) -> None:
+    """Make this (worker) process exit when `parent_pid` dies, e.g. by kill -9, instead of
+    living on as an orphan holding a simulator: a daemon thread polls os.getppid(), which
+    changes when the parent dies and the process is re-parented. Portable; a kill is
+    noticed within PARENT_POLL_S (once the worker's current Python step yields the GIL)."""
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(PARENT_POLL_S)
+            if os.getppid() != parent_pid:
+                os._exit(1)  # no clean-up to do: the driver writes every file
+
+    threading.Thread(target=watch, name="needle-mj-parent-watch", daemon=True).start()
 
 
 def _worker_run(indices: list[int]) -> list[tuple[int, dict[str, np.ndarray], InsertionSummary]]:
@@ -328,6 +368,7 @@ def plan_output(spec: GenerateSpec, out: str | Path) -> OutputPlan:
         )
     done = set()
     data = out / "data"
+    fingerprint = spec.fingerprint()
     for shard in sorted(data.glob("*.parquet")) if data.is_dir() else []:
         index = shard_index(shard.name)
         if index is None or index >= spec.n_insertions:
@@ -338,17 +379,104 @@ def plan_output(spec: GenerateSpec, out: str | Path) -> OutputPlan:
             raise GenerateError(f"{err}; delete it and rerun to regenerate that insertion") from None
         if not set(COLUMN_UNITS) <= set(cols):  # read_shard checks this too; kept explicit
             raise GenerateError(f"{shard} lacks contract columns; delete it and rerun")
+        _check_shard_belongs(spec, fingerprint, shard, index, cols)
         done.add(index)
     pending = [i for i in range(spec.n_insertions) if i not in done]
     return OutputPlan(out, pending, len(done), True)
+
+
+SHARD_FINGERPRINT_KEY = b"needle_mj.fingerprint"
+SHARD_INSERTION_KEY = b"needle_mj.insertion"
+"""Parquet key-value metadata of every shard `generate` writes: the spec's fingerprint and
+the insertion index, checked on resume."""
+
+
+def shard_metadata(path: str | Path) -> dict[bytes, bytes]:
+    """The key-value metadata of a Parquet shard (its footer only)."""
+    import pyarrow.parquet as pq
+
+    return dict(pq.read_schema(path).metadata or {})
+
+
+def write_generated_shard(path: Path, cols: dict[str, np.ndarray], index: int, fingerprint: str) -> None:
+    """Write one shard atomically, with the fingerprint of its spec and its insertion index
+    in the Parquet metadata. The bytes depend only on the columns and the spec, so they are
+    the same for any worker count or backend."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.table({k: pa.array(np.asarray(v)) for k, v in cols.items()})
+    table = table.replace_schema_metadata({
+        **(table.schema.metadata or {}),
+        SHARD_FINGERPRINT_KEY: fingerprint.encode(), SHARD_INSERTION_KEY: str(int(index)).encode(),
+    })
+    with atomic_path(path) as tmp:
+        try:
+            pq.write_table(table, tmp, compression="zstd")
+        except OSError as err:  # pyarrow's errors name no file (e.g. a full disk)
+            raise OSError(err.errno, (err.strerror or str(err)).splitlines()[0], str(path)) from None
+
+
+def _check_shard_belongs(spec: GenerateSpec, fingerprint: str, shard: Path, index: int, cols: dict[str, np.ndarray]) -> None:
+    """Refuse a shard written for another request: its stored fingerprint or index differs
+    (or, for a shard written before shards carried them, its target is not this seed's)."""
+    try:
+        meta = shard_metadata(shard)
+    except Exception as err:  # pyarrow raises several types for damaged files
+        raise GenerateError(f"corrupt shard {shard}: {str(err).splitlines()[0] if str(err) else type(err).__name__}") from None
+    hint = "refusing to resume: delete it and rerun to regenerate that insertion, or choose another --out"
+    if SHARD_FINGERPRINT_KEY in meta:
+        if meta[SHARD_FINGERPRINT_KEY] != fingerprint.encode():
+            raise GenerateError(f"{shard} was written for another request (its fingerprint is not this manifest's); {hint}")
+        if meta.get(SHARD_INSERTION_KEY) != str(index).encode():
+            raise GenerateError(f"{shard} holds insertion {meta.get(SHARD_INSERTION_KEY, b'?').decode(errors='replace')}, "
+                                f"not {index}; {hint}")
+        return
+    want = spec.target(index)
+    got = np.array([cols["target_x"][0], cols["target_y"][0], cols["target_z"][0]])
+    if not np.array_equal(got, want):
+        raise GenerateError(f"{shard} has no fingerprint and its target is not insertion {index}'s for seed {spec.seed}; {hint}")
+
+
+def remove_dataset(out: str | Path) -> list[str]:
+    """Delete a dataset that `generate` wrote at `out`: only its manifest, its shards and
+    their stale temporaries (by their names), then data/ and `out` if empty. Anything else
+    stays. Returns what was left, relative to `out`. Caller holds `output_lock(out)`."""
+    out = Path(out)
+    if out.is_symlink() or not out.is_dir():
+        return [out.name]
+    try:
+        if read_manifest(out)["generator"].get("name") != "needle-mj":
+            return sorted(p.name for p in out.iterdir())
+    except (DatasetError, AttributeError, TypeError):
+        return sorted(p.name for p in out.iterdir())  # not a dataset of ours: nothing is deleted
+    data = out / "data"
+    if data.is_dir() and not data.is_symlink():
+        for p in data.iterdir():
+            ours = shard_index(p.name) is not None or _STALE_SHARD.fullmatch(p.name)
+            if ours and p.is_file() and not p.is_symlink():
+                p.unlink()
+        if not any(data.iterdir()):
+            data.rmdir()
+    mf = out / "manifest.json"
+    if mf.is_file() and not mf.is_symlink():
+        mf.unlink()
+    left = sorted(str(p.relative_to(out)) for p in out.rglob("*"))
+    if not left:
+        out.rmdir()
+    return left
+
+
+_STALE_SHARD = re.compile(r"\.(insertion_\d+\.parquet|manifest\.json)\.[A-Za-z0-9_]+\.tmp")
 
 
 def _remove_stale_temporaries(data: Path) -> None:
     """Delete the temporary files of shard writes that a killed run left (`atomic_path`
     names them .insertion_000042.parquet.XXXX.tmp); they were never renamed into place."""
     if data.is_dir():
-        for tmp in data.glob(".insertion_*.parquet.*.tmp"):
-            tmp.unlink(missing_ok=True)
+        for tmp in data.iterdir():
+            if _STALE_SHARD.fullmatch(tmp.name) and tmp.is_file() and not tmp.is_symlink():
+                tmp.unlink(missing_ok=True)
 
 
 def _prepare_output(spec: GenerateSpec, plan: OutputPlan) -> None:
@@ -418,17 +546,28 @@ def generate(
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1):
         raise GenerateError(f"workers must be a positive integer, got {workers!r}")
     t0 = time.perf_counter()
+    try:
+        check_output_path(out)
+        with output_lock(out):  # the whole run: a second writer fails at once, naming this pid
+            return _generate_locked(spec, Path(out), workers, backend, address, on_progress, t0)
+    except OutputError as err:
+        raise GenerateError(str(err)) from None
+
+
+def _generate_locked(spec: GenerateSpec, out: Path, workers: int | None, backend: str, address: str | None,
+                     on_progress: ProgressCallback | None, t0: float) -> GenerateReport:
     plan = plan_output(spec, out)
     _prepare_output(spec, plan)
     total = spec.n_insertions
     done = plan.n_existing
     summaries: dict[int, InsertionSummary] = {}
+    fingerprint = spec.fingerprint()
     if on_progress:
         on_progress(done, total, None)
 
     def emit(index: int, cols: dict[str, np.ndarray], summary: InsertionSummary) -> None:
         nonlocal done
-        write_shard(plan.out / "data" / shard_name(index), cols)
+        write_generated_shard(plan.out / "data" / shard_name(index), cols, index, fingerprint)
         summaries[index] = summary
         done += 1
         if on_progress:
@@ -480,7 +619,7 @@ def _run_local(spec: GenerateSpec, pending: Sequence[int], workers: int, emit) -
     with _single_threaded_children():
         pool = ProcessPoolExecutor(
             max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-            initializer=_pool_init, initargs=(spec,),
+            initializer=_pool_init, initargs=(spec, os.getpid()),
         )
         try:
             # keep a bounded window of tasks in flight so that an interrupt loses little work
@@ -508,6 +647,32 @@ def _result(fut):
         raise GenerateError(f"an insertion failed in a worker: {type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}") from err
 
 
+RAY_PROBE_TIMEOUT_S = 10.0
+"""How long to wait for a TCP connection to a Ray cluster's address before giving up:
+ray.init itself retries an unreachable address for many minutes."""
+
+
+def probe_ray_address(address: str, timeout_s: float = RAY_PROBE_TIMEOUT_S) -> None:
+    """Refuse, within `timeout_s`, a Ray address (host:port or ray://host:port) that does
+    not accept a TCP connection. "auto" is resolved by Ray itself (from the local session
+    file, failing at once when there is none)."""
+    import socket
+
+    if address == "auto":
+        return
+    hostport = address[len("ray://"):] if address.startswith("ray://") else address
+    host, sep, port = hostport.rpartition(":")
+    host = host.strip("[]")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise GenerateError(f"--address must be auto, HOST:PORT or ray://HOST:PORT, got {address!r}")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout_s):
+            pass
+    except OSError as err:
+        reason = "timed out" if isinstance(err, TimeoutError) else (err.strerror or type(err).__name__)
+        raise GenerateError(f"cannot reach the Ray cluster at {address} ({reason} after at most {timeout_s:g} s)") from None
+
+
 def _run_ray(spec: GenerateSpec, pending: Sequence[int], workers: int | None, address: str | None, emit) -> int:
     import logging
 
@@ -517,6 +682,8 @@ def _run_ray(spec: GenerateSpec, pending: Sequence[int], workers: int | None, ad
     connected_here = False  # a connection this call made is this call's to close
     if not ray.is_initialized():
         kwargs: dict[str, Any] = dict(include_dashboard=False, logging_level=logging.ERROR, log_to_driver=False)
+        if address is not None:
+            probe_ray_address(address)
         try:
             if address is not None:
                 ray.init(address=address, **kwargs)

@@ -61,7 +61,7 @@ def test_evaluate_refuses_an_output_that_is_not_an_evaluation(tmp_path):
     d = tmp_path / "d"
     d.mkdir()
     (d / "keep.txt").write_text("mine")
-    assert_refused(run("evaluate", "--estimators", "rigid", "--trials", "1", "--out", str(d)), "holds no evaluation")
+    assert_refused(run("evaluate", "--estimators", "rigid", "--trials", "1", "--out", str(d)), "exists and is not an evaluation")
     assert [p.name for p in d.iterdir()] == ["keep.txt"]
     assert_refused(run("evaluate", "--estimators", "rigid", "--trials", "1"), "--out is required")
 

@@ -20,6 +20,7 @@ from control.evaluate import (
     trial_setup,
 )
 from needle_mj.config import RegistrationParams, load_tissue
+from needle_mj.io import OWNERSHIP_FILE, OutputError
 
 ALL = ("lstm", "ekf", "rigid", "oracle")
 TRIAL_KEYS = {"trial", "estimator", "targeting_error_m", "mean_angular_error_rad", "collisions"}
@@ -76,11 +77,13 @@ def test_progress_reports_every_trial_with_every_estimator(gel_eval):
 def test_outputs_are_complete_and_no_temporary_is_left(gel_eval):
     out, report, _ = gel_eval
     names = sorted(p.name for p in out.iterdir())
-    assert names == sorted(
+    written = sorted(
         ["results.json", "fig3_angular_error.png", "fig4_targeting_error.png",
          f"fig6_roll_trial_{report.results['representative_trial']:03d}.png", "trial_000.rrd", "trial_001.rrd"]
     )
-    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
+    assert names == sorted([*written, OWNERSHIP_FILE])
+    assert json.loads((out / OWNERSHIP_FILE).read_text())["files"] == written  # the record of what evaluate wrote
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]  # no temporary or lock is left
 
 
 def test_figures_are_valid_png_images(gel_eval):
@@ -285,7 +288,7 @@ def test_a_foreign_output_directory_is_refused_and_left_alone(tmp_path):
     out.mkdir()
     (out / "notes.txt").write_text("keep me")
     spec = EvaluateSpec.create("gelatin", seed=0, n_trials=1, estimators=("rigid",), **_no_figures())
-    with pytest.raises(EvaluateError, match="holds no evaluation"):
+    with pytest.raises(OutputError, match="exists and is not an evaluation"):
         evaluate(spec, out)
     assert [p.name for p in out.iterdir()] == ["notes.txt"]
 
@@ -305,5 +308,47 @@ def test_a_failed_evaluation_leaves_the_previous_one_in_place(tmp_path, monkeypa
     with pytest.raises(RuntimeError, match="disk full"):
         evaluate(EvaluateSpec.create("gelatin", seed=1, n_trials=2, estimators=("rigid",), figures=False), out)
     assert (out / "results.json").read_bytes() == before
-    assert sorted(p.name for p in out.iterdir()) == ["results.json", "trial_000.rrd", "trial_001.rrd"]
+    assert sorted(p.name for p in out.iterdir()) == [OWNERSHIP_FILE, "results.json", "trial_000.rrd", "trial_001.rrd"]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+# ---------------------------------------------------------------------------- issue 14: never delete what it did not write
+def _snapshot(d):
+    return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def test_evaluating_a_model_inside_out_is_refused_and_the_model_kept(tiny_model, tmp_path):
+    """Issue 14, defect 3: `evaluate --model ev1/model --out ev1` deleted the model."""
+    from tests.cli import assert_refused, run
+
+    ev1 = tmp_path / "ev1"
+    shutil.copytree(tiny_model, ev1 / "model")
+    (ev1 / "notes.txt").write_text("mine")
+    before = _snapshot(ev1)
+    spec = EvaluateSpec.create("gelatin", seed=0, n_trials=1, estimators=("lstm",), model_dir=ev1 / "model", **_no_figures())
+    with pytest.raises(OutputError, match="exists and is not an evaluation"):
+        evaluate(spec, ev1)
+    assert_refused(run("evaluate", "--model", str(ev1 / "model"), "--out", str(ev1), "--estimators", "lstm", "--trials", "1"),
+                   "exists and is not an evaluation")
+    assert _snapshot(ev1) == before
+
+
+def test_a_file_added_to_an_earlier_evaluation_is_never_removed(tmp_path):
+    out = tmp_path / "e"
+    spec = EvaluateSpec.create("gelatin", seed=0, n_trials=1, estimators=("rigid",), **_no_figures())
+    evaluate(spec, out)
+    (out / "my-analysis.txt").write_text("mine")
+    before = _snapshot(out)
+    with pytest.raises(OutputError, match=r"did not write \(my-analysis.txt\)"):
+        evaluate(spec, out)
+    assert _snapshot(out) == before
+
+
+def test_an_evaluation_from_before_ownership_records_is_replaced(tmp_path):
+    out = tmp_path / "e"
+    spec = EvaluateSpec.create("gelatin", seed=0, n_trials=1, estimators=("rigid",), figures=False, record_3d_hz=2.0)
+    evaluate(spec, out)
+    (out / OWNERSHIP_FILE).unlink()  # as an earlier version wrote it: results.json lists its files
+    report = evaluate(spec, out)
+    assert sorted(p.name for p in out.iterdir()) == [OWNERSHIP_FILE, "results.json", "trial_000.rrd"]
+    assert report.results["recordings"] == ["trial_000.rrd"]

@@ -5,10 +5,21 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
+import threading
 
 import pytest
 
-from control.reproduce import PAPER, ReproduceError, ReproducePlan, Reporter, inspect_out, reproduce
+from control.reproduce import (
+    PAPER,
+    ReproduceError,
+    ReproducePlan,
+    Reporter,
+    inspect_out,
+    model_reusable,
+    prepare_out,
+    reproduce,
+)
 
 TINY = ReproducePlan(
     quick=True, n_insertions=4, max_epochs=1, patience=1, tune_ekf=False,
@@ -116,3 +127,102 @@ def test_the_plans_seeds_keep_evaluation_apart_from_training():
     assert (full.n_insertions, full.trials) == (270, {"gelatin": 30, "brain": 10, "lung": 8})
     assert full.estimators == quick.estimators == ("lstm", "ekf", "rigid", "oracle")
     assert set(quick.trials) == set(full.trials) and quick.quick and not full.quick
+
+
+# ------------------------------------------------------------------------------ issue 14: what --force may delete
+def _snapshot(d):
+    return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def test_force_never_deletes_a_path_named_in_reproduce_json(tmp_path):
+    """Issue 14, defect 1: a marker whose plan names $PWD/victim made --force rmtree it."""
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / "thesis.tex").write_text("years of work")
+    (tmp_path / "sibling.txt").write_text("keep")
+    d = tmp_path / "d"
+    d.mkdir()
+    marker = {"schema_version": "needle-mj/reproduce/1",
+              "plan": {"quick": True, "trials": {str(victim): 1, "../sibling.txt": 1, "/": 1}}}
+    (d / "reproduce.json").write_text(json.dumps(marker))
+    assert prepare_out(d, ReproducePlan.quick_sizes(), force=True) == "redo"
+    assert (victim / "thesis.tex").read_text() == "years of work" and (tmp_path / "sibling.txt").read_text() == "keep"
+
+
+def test_force_removes_only_what_needle_mj_wrote(tiny_run, tmp_path):
+    d = tmp_path / "run"
+    shutil.copytree(tiny_run[0], d)
+    (d / "model" / "my-notes.md").write_text("mine")
+    (d / "dataset" / "data" / "README.txt").write_text("mine too")
+    (d / "top-level.txt").write_text("and this")
+    with pytest.raises(ReproduceError, match="kept what needle-mj did not write") as err:
+        prepare_out(d, TINY, force=True)
+    assert "dataset/data/README.txt" in str(err.value) and "model/my-notes.md" in str(err.value)
+    left = _snapshot(d)
+    assert left.pop("model/my-notes.md") == b"mine" and left.pop("dataset/data/README.txt") == b"mine too"
+    assert left.pop("top-level.txt") == b"and this"
+    assert set(left) == {"reproduce.json"}  # every file the run wrote is gone, and nothing else
+
+
+def test_force_never_deletes_through_a_symbolic_link(tiny_run, tmp_path):
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "results.json").write_text("{}")
+    d = tmp_path / "run"
+    shutil.copytree(tiny_run[0], d)
+    shutil.rmtree(d / "gelatin")
+    (d / "gelatin").symlink_to(elsewhere)
+    with pytest.raises(ReproduceError, match="is a symbolic link"):
+        prepare_out(d, TINY, force=True)
+    assert (elsewhere / "results.json").read_text() == "{}"
+
+
+def test_a_killed_runs_temporary_directories_are_removed_on_the_next_run(tiny_run, tmp_path):
+    """Issue 14, defect 6: a killed reproduce left .<tissue>.*.tmp directories for good."""
+    d = tmp_path / "run"
+    shutil.copytree(tiny_run[0], d)
+    stale = [d / ".gelatin.k1ll3d_x.tmp", d / ".lung.needle-mj-0123abcd.tmp", d / ".model.ab12cd34.old"]
+    for p in stale:
+        p.mkdir()
+        (p / "results.json").write_text("half")
+    users = [d / ".gelatin.mine.tmp", d / ".notes.abcdefgh.tmp"]  # not needle-mj's pattern or stage
+    for p in users:
+        p.mkdir()
+    again = reproduce(TINY, d, workers=1)
+    assert [s.status for s in again.stages] == ["reused"] * 4
+    assert not any(p.exists() for p in stale) and all(p.is_dir() for p in users)
+
+
+def test_a_model_trained_with_another_thread_count_is_not_reused(tiny_run, tmp_path):
+    """Issue 14, item 11: the weights depend on torch's thread count, so reuse must compare it."""
+    d = tmp_path / "model"
+    shutil.copytree(tiny_run[0] / "model", d)
+    assert model_reusable(d, TINY)
+    cfg = json.loads((d / "config.json").read_text())
+    cfg["training"]["threads"] = 2
+    (d / "config.json").write_text(json.dumps(cfg))
+    assert not model_reusable(d, TINY) and model_reusable(d, TINY.model_copy(update={"train_threads": 2}))
+
+
+def test_a_locked_run_directory_is_refused(tmp_path):
+    from needle_mj.io import OutputError, output_lock
+
+    out = tmp_path / "r"
+    errors = []
+
+    def other():
+        try:
+            reproduce(TINY, out, workers=1)
+        except OutputError as err:
+            errors.append(str(err))
+
+    with output_lock(out):
+        t = threading.Thread(target=other)
+        t.start()
+        t.join(timeout=60)
+    assert errors and "is being written by another needle-mj process" in errors[0] and not out.exists()
+
+
+def test_plan_tissue_names_must_be_plain_names():
+    with pytest.raises(ValueError, match="plain preset names"):
+        TINY.model_copy(update={"trials": {"../x": 1}, "eval_seeds": {"../x": 1}}).check()

@@ -100,3 +100,108 @@ def test_bad_input_gives_one_error_line_and_exit_2(tmp_path, synthetic, args, ma
     assert match in line, line
     assert (tmp_path / "occupied" / "data.txt").read_text() == "keep me"
     assert not (tmp_path / "m").exists()
+
+
+# ------------------------------------------------------------ issue 14: score regressions
+def _refused(res, fragment):
+    from tests.cli import assert_refused
+
+    assert res.returncode == 2, res.stderr
+    assert_refused(res, fragment)
+    return res.stderr.strip()
+
+
+def _with_sensor6(path, nan_at=None):
+    """Add the oracle's 6-DOF columns (= the truth) to a synthetic dataset; NaN in one sample."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    for shard in sorted((path / "data").glob("*.parquet")):
+        t = pq.read_table(shard)
+        for src, dst in [(f"tip_quat_{a}", f"sensor6_quat_{a}") for a in "wxyz"] + [
+                (f"tip_pos_{a}", f"sensor6_pos_{a}") for a in "xyz"]:
+            v = t.column(src).to_numpy().copy()
+            if nan_at is not None and dst == "sensor6_quat_w" and shard.name.endswith("000001.parquet"):
+                v[nan_at] = np.nan
+            t = t.append_column(dst, pa.array(v))
+        pq.write_table(t, shard)
+    return path
+
+
+def test_score_oracle_refuses_nan_in_the_6dof_columns_naming_file_and_column(tmp_path):
+    """Issue 14 case 7: it printed rmse nan with exit 0 (and --json named neither file nor column)."""
+    from tests.cli import run
+
+    from .helpers import synthetic_dataset
+
+    clean = _with_sensor6(synthetic_dataset(tmp_path / "clean", n_insertions=2, n_steps=30))
+    assert _score("oracle", clean)["rmse"] == pytest.approx(0, abs=1e-9)  # the oracle reads the truth here
+    bad = _with_sensor6(synthetic_dataset(tmp_path / "bad", n_insertions=2, n_steps=30), nan_at=7)
+    for extra in ([], ["--json"]):
+        res = run("score", "oracle", str(bad), *extra)
+        _refused(res, "insertion_000001.parquet: column 'sensor6_quat_w' has non-finite values")
+        assert res.stdout == ""
+
+
+def test_score_ekf_with_a_model_dir_lacking_ekf_json_is_refused(tmp_path, synthetic):
+    """Issue 14 case 11: it fell back to the default Q silently. Refused, with what to do."""
+    from tests.cli import run
+
+    (tmp_path / "m").mkdir()
+    line = _refused(run("score", "ekf", str(synthetic), "--model-dir", str(tmp_path / "m")), "has no ekf.json")
+    assert "leave out --model-dir" in line
+
+
+def test_an_estimator_name_wins_over_a_directory_of_that_name_unless_written_as_a_path(tmp_path, synthetic):
+    """Issue 14 case 11: a directory `rigid` in the working directory shadowed the estimator."""
+    from tests.cli import run
+
+    (tmp_path / "rigid").mkdir()
+    by_name = run("score", "rigid", str(synthetic), "--json", cwd=tmp_path)
+    assert by_name.returncode == 0, by_name.stderr
+    assert json.loads(by_name.stdout)["rmse"] == pytest.approx(0, abs=1e-12)  # roll = α in `synthetic`
+    _refused(run("score", "./rigid", str(synthetic), cwd=tmp_path), "lacks config.json")
+    assert "./rigid" in run("score", "--help").stdout  # the rule is stated where users look
+
+
+def test_absurd_learning_rate_is_refused_before_training(tmp_path, synthetic):
+    """Issue 14 case 10: `train --learning-rate 1e6` ran and printed nonsense."""
+    from tests.cli import run
+
+    _refused(run("train", str(synthetic), "--out", str(tmp_path / "m"), "--learning-rate", "1e6"),
+             "--learning-rate: 1e+06 cannot train")
+    assert not (tmp_path / "m").exists()
+
+
+def test_score_refuses_an_estimator_that_returns_nan(synthetic, monkeypatch):
+    """The other half of case 7: an estimator (a plugin, say) that returns NaN gets one line
+    naming it and the first insertion, not `rmse nan` with exit 0 or a JSON error."""
+    import numpy as np
+    from typer.testing import CliRunner
+
+    import estimation.registry as registry
+    from estimation import Estimate, Estimator
+    from needle_mj.cli import app
+
+    class NaNAfterTen(Estimator):
+        name = "nan_after_ten"
+
+        def reset(self, m):
+            self.k = 0
+            return self.update(m)
+
+        def update(self, m):
+            self.k += 1
+            theta = m.alpha if self.k < 10 else float("nan")
+            return Estimate(theta, m.position, np.eye(3))
+
+    # offered for this test only (register() would leave it in the registry for the session)
+    real_available, real_make = registry.available, registry.make_estimator
+    monkeypatch.setattr(registry, "available", lambda: real_available() + ["nan_after_ten"])
+    monkeypatch.setattr(registry, "make_estimator", lambda name, model_dir=None, **o: (
+        NaNAfterTen() if name == "nan_after_ten" else real_make(name, model_dir=model_dir, **o)))
+    for extra in ([], ["--json"]):
+        res = CliRunner().invoke(app, ["score", "nan_after_ten", str(synthetic), *extra])
+        assert res.exit_code == 2, res.output
+        assert "nan_after_ten gave non-finite estimates" in res.output and "insertion 0" in res.output

@@ -39,7 +39,8 @@ def _edit(path, fn):
 
 def test_round_trip(model):
     d, res = model
-    assert sorted(p.name for p in d.iterdir()) == ["README.md", "config.json", "ekf.json", "metrics.json", "weights.safetensors"]
+    assert sorted(p.name for p in d.iterdir()) == [
+        ".needle-mj-owned.json", "README.md", "config.json", "ekf.json", "metrics.json", "weights.safetensors"]
     b = load_model_dir(d)
     for k, v in res.members[0].arrays.items():
         np.testing.assert_array_equal(b.members[0][k], v)

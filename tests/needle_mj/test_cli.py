@@ -55,3 +55,57 @@ def test_view_refuses_non_recordings(tmp_path):
     f.write_text("hello")
     assert_refused(run("view", str(f)), "not a rerun recording")
     assert_refused(run("view", str(tmp_path / "missing.rrd")), "not found")
+
+
+# ------------------------------------------------------------ issue 14: regressions
+@pytest.mark.parametrize(
+    "text,fragment",
+    [
+        ("needle = 3\n", "'needle' must be a TOML table"),  # case 9: was a traceback
+        ("length_m = 1000.0\n", "length_m: 1000 m cannot be physical"),  # case 10
+        ("shear_modulus_pa = 1e-30\n", "shear_modulus_pa: 1e-30 Pa cannot be physical"),
+        ("[needle]\nbogus = 1\n", "bogus"),
+    ],
+)
+def test_bad_needle_files_name_the_file_in_one_line(tmp_path, text, fragment):
+    f = tmp_path / "needle.toml"
+    f.write_text(text)
+    res = run("demo", "--needle", str(f), "--out", str(tmp_path / "out"))
+    assert_refused(res, fragment)
+    assert str(f) in res.stderr and "Traceback" not in res.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_non_utf8_needle_file_and_directory_are_named(tmp_path):
+    f = tmp_path / "needle.toml"
+    f.write_bytes(b"length_m = 1.0 # \xff\n")
+    assert_refused(run("demo", "--needle", str(f)), f"malformed needle file {f}: not UTF-8")
+    assert_refused(run("demo", "--needle", str(tmp_path)), "is a directory")
+
+
+def test_absurd_preset_values_are_refused_from_the_command_line(tmp_path):
+    """Issue 14 case 10: friction 1e6 N·m/m and curvature 1e6 /m were listed as if fine."""
+    from needle_mj.config import resources
+
+    text = resources.files("needle_mj.presets").joinpath("gelatin.toml").read_text()
+    for old, new, fragment in [
+        ("coulomb_nm_per_m = 0.0107", "coulomb_nm_per_m = 1e6", "friction.coulomb_nm_per_m: 1e+06 N·m/m cannot be physical"),
+        ("mean_per_m = 5.0", "mean_per_m = 1e6", "curvature.mean_per_m: 1e+06 1/m cannot be physical"),
+    ]:
+        p = tmp_path / "absurd.toml"
+        p.write_text(text.replace(old, new))
+        assert_refused(run("tissues", str(p)), fragment)
+
+
+def test_an_unusual_value_runs_with_one_warning_line(tmp_path):
+    f = tmp_path / "needle.toml"
+    f.write_text("[needle]\nlength_m = 4.0\nn_links = 4\n")
+    res = run("demo", "--needle", str(f), "--insertions", "1", "--depth-mm", "3", "--out", str(tmp_path / "o"))
+    assert res.returncode == 0, res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("warning: needle length_m = 4 m is unusual"), res.stderr
+
+
+def test_view_of_a_directory_says_so(tmp_path):
+    """Issue 14 case 11: `view DIR` said 'not found'."""
+    assert_refused(run("view", str(tmp_path)), "is a directory, not a rerun recording")

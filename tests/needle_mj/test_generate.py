@@ -361,3 +361,147 @@ def test_cli_refuses_a_read_only_parent(tmp_path):
         assert not (ro / "ds").exists()
     finally:
         ro.chmod(0o700)
+
+
+# ------------------------------------------------------------------------------ issue 14: locking, fingerprints, Ray, orphans
+def test_a_locked_output_is_refused_at_once_naming_the_holder(tmp_path):
+    out = tmp_path / "ds"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", f"import sys\nfrom needle_mj.io import output_lock\nwith output_lock({str(out)!r}):\n"
+                               "    print('held', flush=True); sys.stdin.read()"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        res = cli("generate", "--tissue", "gelatin", "--insertions", "1", "--seed", "7", "--out", str(out))
+        assert_refused(res, f"{out} is being written by another needle-mj process (pid {holder.pid})")
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=30)
+    assert not out.exists()
+
+
+@pytest.mark.slow  # two command-line runs at once
+def test_two_runs_started_together_never_leave_a_wrong_dataset(tmp_path):
+    """Issue 14, defect 2: seeds 7 and 8 into one new --out at the same instant once left a
+    manifest of seed 8 over shards of seed 7. Now one of them holds the lock; whatever the
+    interleaving, the result is one consistent dataset and the other run says why it stopped."""
+    out = tmp_path / "race"
+    procs = [subprocess.Popen([sys.executable, "-m", "needle_mj.cli", "generate", "--tissue", "gelatin", "--insertions", "2",
+                               "--seed", str(s), "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for s in (7, 8)]
+    results = [(p.wait(timeout=300), p.stderr.read()) for p in procs]
+    for code, err in results:
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert code == 0 or (code == 2 and len(lines) == 1 and ("being written by another" in lines[0]
+                                                                or "holds a different dataset" in lines[0])), err
+    assert any(code == 0 for code, _ in results)
+    seed = read_manifest(out)["seed"]
+    spec = GenerateSpec.create("gelatin", seed=seed, n_insertions=2)
+    again = generate(spec, out)  # every shard is checked against the manifest's fingerprint
+    assert (again.n_written, again.n_skipped) == (0, 2)
+    ds = read_dataset(out)
+    for i, ins in enumerate(ds.insertions()):
+        assert np.array_equal([ins["target_x"][0], ins["target_y"][0], ins["target_z"][0]], spec.target(i))
+
+
+def test_each_shard_carries_its_specs_fingerprint_and_index(reference):
+    from needle_mj.generate import SHARD_FINGERPRINT_KEY, SHARD_INSERTION_KEY, shard_metadata
+
+    for i in range(N):
+        meta = shard_metadata(reference / "data" / shard_name(i))
+        assert meta[SHARD_FINGERPRINT_KEY] == SPEC.fingerprint().encode() and meta[SHARD_INSERTION_KEY] == str(i).encode()
+    other = GenerateSpec.create("gelatin", seed=SEED + 1, n_insertions=N)
+    assert other.fingerprint() != SPEC.fingerprint()
+    assert GenerateSpec.create("gelatin", seed=SEED, n_insertions=N).fingerprint() == SPEC.fingerprint()
+
+
+def test_a_shard_of_another_request_stops_the_resume(reference, tmp_path):
+    """A shard with this dataset's name and columns but another seed's content is refused."""
+    other = tmp_path / "other"
+    generate(GenerateSpec.create("gelatin", seed=SEED + 1, n_insertions=1), other)
+    out = tmp_path / "mixed"
+    shutil.copytree(reference, out)
+    shutil.copy(other / "data" / shard_name(0), out / "data" / shard_name(0))
+    before = snapshot(out)
+    with pytest.raises(GenerateError, match=f"{shard_name(0)} was written for another request"):
+        generate(SPEC, out)
+    assert snapshot(out) == before
+
+
+def test_a_shard_from_before_fingerprints_is_checked_by_its_target(reference, tmp_path):
+    from needle_mj.dataset import read_shard, write_shard
+
+    out = tmp_path / "legacy"
+    shutil.copytree(reference, out)
+    shard = out / "data" / shard_name(1)
+    write_shard(shard, read_shard(shard))  # the old writer: no metadata
+    assert generate(SPEC, out).n_written == 0  # its target is this seed's: kept
+    cols = read_shard(shard)
+    cols["target_x"] = cols["target_x"] + 1e-3  # as another seed's insertion would have it
+    write_shard(shard, cols)
+    with pytest.raises(GenerateError, match="has no fingerprint and its target is not insertion 1's"):
+        generate(SPEC, out)
+
+
+@pytest.mark.slow  # the TEST-NET address waits out the probe's timeout
+@pytest.mark.parametrize("address,fragment", [
+    ("127.0.0.1:9", "cannot reach the Ray cluster at 127.0.0.1:9"),
+    ("192.0.2.1:6379", "cannot reach the Ray cluster at 192.0.2.1:6379"),  # TEST-NET-1: never answers
+    ("no-port-here", "--address must be auto, HOST:PORT or ray://HOST:PORT"),
+])
+def test_an_unreachable_ray_address_fails_within_seconds(tmp_path, address, fragment):
+    out = tmp_path / "ray"
+    t0 = time.monotonic()
+    res = cli("generate", "--tissue", "gelatin", "--insertions", "1", "--seed", "0", "--out", str(out),
+              "--backend", "ray", "--address", address, timeout=120)
+    assert time.monotonic() - t0 < 60  # it used to retry for more than 10 minutes
+    assert_refused(res, fragment)
+    assert res.returncode == 2
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                kids.append(int(d.name))
+    return kids
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.slow  # a worker pool on the command line
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
+def test_pool_workers_exit_when_the_driver_is_killed(tmp_path):
+    out = tmp_path / "orphans"
+    proc = subprocess.Popen([sys.executable, "-m", "needle_mj.cli", "generate", "--tissue", "gelatin", "--insertions", "6",
+                             "--seed", "1", "--out", str(out), "--workers", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        workers: list[int] = []
+        while len(workers) < 2 or not list((out / "data").glob("insertion_*.parquet")):
+            assert proc.poll() is None and time.monotonic() < deadline, "the run ended before the workers were seen"
+            workers = [k for k in _children(proc.pid) if "spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes().decode(errors="replace")]
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+        deadline = time.monotonic() + 30
+        while any(_alive(k) for k in workers) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        left = [k for k in workers if _alive(k)]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    for k in left:  # do not leave them running even if the test fails
+        os.kill(k, signal.SIGKILL)
+    assert not left, f"workers {left} outlived their killed driver"

@@ -1,0 +1,332 @@
+"""Fault injection (issue 14): make os.replace, os.rename, mkdir or an open-for-writing raise
+at a chosen call, or kill a pool worker, and check that each output is then either its old
+complete state or its new complete state, never a mix; and that the command line reports
+every such OSError as one line naming the path, exit 2.
+
+No root or special mounts: the faults are monkeypatched into this process (the calls are
+counted in a first clean run, then each one is made to fail in turn).
+"""
+
+from __future__ import annotations
+
+import builtins
+import errno
+import io
+import multiprocessing
+import os
+import shutil
+import signal
+
+import pytest
+from typer.testing import CliRunner
+
+from control.evaluate import EvaluateSpec, evaluate
+from needle_mj.dataset import read_manifest, read_shard, shard_name
+from needle_mj.generate import GenerateError, GenerateSpec, generate
+from needle_mj.io import OutputError, Writer, publishing
+
+KINDS = ("replace", "rename", "mkdir", "open-write")
+GEN = GenerateSpec.create("gelatin", seed=3, n_insertions=3)
+
+
+class Faults:
+    """Counts the calls of one kind and makes the `at`-th raise an OSError (ENOSPC, naming
+    the path). at=None only counts."""
+
+    def __init__(self, monkeypatch, kind: str, at: int | None = None, err: int = errno.ENOSPC):
+        self.kind, self.at, self.err, self.calls = kind, at, err, 0
+        if kind in ("replace", "rename"):
+            real = getattr(os, kind)
+
+            def fake(src, dst, *a, **k):
+                self._tick(src, dst)
+                return real(src, dst, *a, **k)
+
+            monkeypatch.setattr(os, kind, fake)
+        elif kind == "mkdir":
+            real_mkdir = os.mkdir
+
+            def fake_mkdir(path, *a, **k):
+                self._tick(path)
+                return real_mkdir(path, *a, **k)
+
+            monkeypatch.setattr(os, "mkdir", fake_mkdir)
+        elif kind == "open-write":
+            real_open = io.open
+
+            def fake_open(file, mode="r", *a, **k):
+                if any(c in mode for c in "wax+"):
+                    self._tick(file)
+                return real_open(file, mode, *a, **k)
+
+            monkeypatch.setattr(io, "open", fake_open)  # pathlib writes through io.open
+            monkeypatch.setattr(builtins, "open", fake_open)
+        else:
+            raise ValueError(kind)
+
+    def _tick(self, path, path2=None) -> None:
+        self.calls += 1
+        if self.calls == self.at:
+            raise OSError(self.err, os.strerror(self.err), os.fspath(path), None, None if path2 is None else os.fspath(path2))
+
+
+def snapshot(d):
+    if not d.exists():
+        return None
+    return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def count_calls(monkeypatch, kind, fn) -> int:
+    with monkeypatch.context() as m:
+        f = Faults(m, kind)
+        fn()
+    return f.calls
+
+
+def each_fault(monkeypatch, kind, prepare, act, check) -> int:
+    """Count `act`'s calls of `kind` on a clean run, then for each call k: `prepare()`,
+    run `act` with call k failing (it may raise, as an OSError or our one-line ValueError
+    family, nothing else), and `check()` the output. Returns the number of calls."""
+    prepare()
+    n = count_calls(monkeypatch, kind, act)
+    for k in range(1, n + 1):
+        prepare()
+        with monkeypatch.context() as m:
+            Faults(m, kind, at=k)
+            try:
+                act()
+            except (OSError, ValueError):
+                pass  # a failure that is handled (e.g. mkdir of an existing parent) need not surface
+        check(k)
+    return n
+
+
+# ------------------------------------------------------------------------------ the publisher
+WRITER = Writer("fault-test", "a fault-test output", may_write=lambda n: n.endswith(".txt"))
+
+
+def _publish(out, files):
+    with publishing(out, WRITER) as tmp:
+        for name, text in files.items():
+            (tmp / name).write_text(text)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_publisher_leaves_the_old_or_the_new_output(tmp_path, monkeypatch, kind):
+    out = tmp_path / "out"
+    old, new = {"a.txt": "old a", "b.txt": "old b"}, {"a.txt": "new a", "c.txt": "new c"}
+    _publish(out, new)
+    new_state = snapshot(out)
+    shutil.rmtree(out)
+    _publish(out, old)
+    old_state = snapshot(out)
+
+    def prepare():
+        if out.exists():
+            shutil.rmtree(out)
+        _publish(out, old)
+
+    def check(k):
+        assert snapshot(out) in (old_state, new_state), f"{kind} call {k} left a mix"
+        assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".") and p.name.endswith(".tmp")]
+
+    n = each_fault(monkeypatch, kind, prepare, lambda: _publish(out, new), check)
+    assert n >= 1 or kind == "mkdir"
+    _publish(out, new)  # and the next run completes
+    assert snapshot(out) == new_state
+
+
+# ------------------------------------------------------------------------------ generate
+@pytest.fixture(scope="module")
+def gen_reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("faults") / "reference"
+    generate(GEN, out)
+    return out, snapshot(out)
+
+
+def _dataset_is_a_valid_prefix(out, reference) -> None:
+    """Whatever a failed run left is part of the uninterrupted dataset: the manifest whole
+    or absent, each shard whole and byte-identical to the reference, nothing else but the
+    data directory."""
+    state = snapshot(out) or {}
+    for name, data in state.items():
+        assert name in reference and reference[name] == data, f"{name} is not the uninterrupted run's"
+    if (out / "data").is_dir():
+        for shard in (out / "data").iterdir():
+            read_shard(shard)
+
+
+@pytest.mark.slow  # several generate runs per fault kind
+@pytest.mark.parametrize("kind", KINDS)
+def test_generate_keeps_whole_shards_and_resumes_to_the_same_bytes(gen_reference, tmp_path, monkeypatch, kind):
+    ref_dir, reference = gen_reference
+    out = tmp_path / "ds"
+
+    def prepare():
+        if out.exists():
+            shutil.rmtree(out)
+
+    def check(k):
+        _dataset_is_a_valid_prefix(out, reference)
+        generate(GEN, out)  # rerunning resumes to the uninterrupted dataset
+        assert snapshot(out) == reference, f"{kind} call {k}"
+
+    each_fault(monkeypatch, kind, prepare, lambda: generate(GEN, out), check)
+
+
+def test_generate_resume_with_a_fault_keeps_the_shards_already_there(gen_reference, tmp_path, monkeypatch):
+    ref_dir, reference = gen_reference
+    out = tmp_path / "ds"
+
+    def prepare():
+        if out.exists():
+            shutil.rmtree(out)
+        shutil.copytree(ref_dir, out)
+        (out / "data" / shard_name(1)).unlink()
+
+    def check(k):
+        state = snapshot(out)
+        assert state == {k2: v for k2, v in reference.items() if k2 != f"data/{shard_name(1)}"} or state == reference
+
+    each_fault(monkeypatch, "replace", prepare, lambda: generate(GEN, out), check)
+
+
+@pytest.mark.slow  # spawns a worker pool twice
+def test_a_dying_worker_stops_the_run_with_one_line_and_the_rerun_completes(gen_reference, tmp_path):
+    ref_dir, reference = gen_reference
+    spec = GenerateSpec.create("gelatin", seed=3, n_insertions=3)
+    out = tmp_path / "ds"
+    killed = []
+
+    def on_progress(done, total, index):
+        if index is not None and not killed:
+            victim = multiprocessing.active_children()[0]
+            os.kill(victim.pid, signal.SIGKILL)
+            killed.append(victim.pid)
+
+    with pytest.raises(GenerateError, match="failed in a worker") as err:
+        generate(spec, out, workers=2, on_progress=on_progress)
+    assert killed and "\n" not in str(err.value)
+    _dataset_is_a_valid_prefix(out, reference)
+    assert read_manifest(out)["seed"] == 3
+    generate(spec, out, workers=2)
+    assert snapshot(out) == reference
+
+
+# ------------------------------------------------------------------------------ train (the model writer)
+@pytest.fixture(scope="module")
+def two_models(tmp_path_factory):
+    from estimation.lstm import Architecture
+    from estimation.training import TrainSettings, load, train
+    from tests.estimation.helpers import synthetic_dataset
+
+    ds_dir = synthetic_dataset(tmp_path_factory.mktemp("faults") / "syn", n_insertions=3, n_steps=30)
+    ds, ins = load(ds_dir)
+    arch = Architecture(hidden_size=4, fc_size=4)
+    return [train(ds, ins, arch, TrainSettings(seed=s, max_epochs=1, patience=1, tune_ekf=False, threads=1)) for s in (0, 1)]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_train_leaves_the_old_model_or_the_new_one(two_models, tmp_path, monkeypatch, kind):
+    from estimation.modeldir import load_model_dir
+    from estimation.training import write_model
+
+    old, new = two_models
+    out = tmp_path / "model"
+    write_model(out, new)
+    new_state = snapshot(out)
+    shutil.rmtree(out)
+
+    def prepare():
+        if out.exists():
+            shutil.rmtree(out)
+        write_model(out, old)
+
+    old_state = (prepare(), snapshot(out))[1]
+
+    def check(k):
+        assert snapshot(out) in (old_state, new_state), f"{kind} call {k} left a mix"
+        load_model_dir(out)
+
+    each_fault(monkeypatch, kind, prepare, lambda: write_model(out, new), check)
+
+
+# ------------------------------------------------------------------------------ evaluate
+@pytest.mark.parametrize("kind", KINDS)
+def test_evaluate_leaves_the_old_evaluation_or_the_new_one(tmp_path, monkeypatch, kind):
+    # without recordings: a .rrd's bytes differ between identical runs (rerun stamps them)
+    spec_old = EvaluateSpec.create("gelatin", seed=0, n_trials=1, estimators=("rigid",), figures=False, recordings=False)
+    spec_new = EvaluateSpec.create("gelatin", seed=1, n_trials=1, estimators=("rigid",), figures=False, recordings=False)
+    out = tmp_path / "eval"
+
+    def state():
+        s = snapshot(out)
+        if s and "results.json" in s:  # wall_s differs between runs: compare what was computed
+            import json
+
+            r = json.loads(s["results.json"])
+            r.pop("wall_s")
+            s["results.json"] = r
+        return s
+
+    evaluate(spec_new, out)
+    new_state = state()
+    shutil.rmtree(out)
+
+    def prepare():
+        if out.exists():
+            shutil.rmtree(out)
+        evaluate(spec_old, out)
+
+    old_state = (prepare(), state())[1]
+
+    def check(k):
+        now = state()
+        assert now in (old_state, new_state), f"{kind} call {k} left a mix"
+
+    each_fault(monkeypatch, kind, prepare, lambda: evaluate(spec_new, out), check)
+
+
+# ------------------------------------------------------------------------------ the command line
+def _cli(*args):
+    from needle_mj.cli import app
+
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+@pytest.mark.parametrize("err,reason", [(errno.ENOSPC, "No space left on device"), (errno.EROFS, "Read-only file system")])
+def test_write_failures_are_one_line_naming_the_path(tmp_path, monkeypatch, err, reason):
+    """Issue 14, defect 4: a full disk or a read-only file system gave a traceback."""
+    import tests.estimation.helpers as h
+
+    syn = h.synthetic_dataset(tmp_path / "syn", n_insertions=3, n_steps=30)
+    partial = tmp_path / "partial"
+    generate(GenerateSpec.create("gelatin", seed=0, n_insertions=2), partial)
+    (partial / "data" / shard_name(1)).unlink()
+    cases = {
+        "generate": ["generate", "--tissue", "gelatin", "--insertions", "1", "--seed", "0", "--out", tmp_path / "g"],
+        "generate resume": ["generate", "--tissue", "gelatin", "--insertions", "2", "--seed", "0", "--out", partial],
+        "reproduce": ["reproduce", "--quick", "--out", tmp_path / "r"],
+        "train": ["train", syn, "--out", tmp_path / "m", "--epochs", "1", "--no-tune-ekf", "--threads", "1",
+                  "--hidden-size", "4"],
+        "evaluate": ["evaluate", "--tissue", "gelatin", "--trials", "1", "--estimators", "rigid", "--no-recordings",
+                     "--no-figures", "--out", tmp_path / "e"],
+        "demo": ["demo", "--insertions", "1", "--depth-mm", "10", "--out", tmp_path / "d"],
+    }
+    for name, args in cases.items():
+        with monkeypatch.context() as m:
+            Faults(m, "replace", at=1, err=err)
+            res = _cli(*args)
+        lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+        assert res.exit_code == 2, (name, res.stderr, res.exception)
+        assert len(lines) == 1 and lines[0].startswith("error:") and reason in lines[0] and str(tmp_path) in lines[0], \
+            (name, res.stderr)
+
+
+def test_an_os_error_before_the_run_is_an_output_error(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(OutputError, match="is a file"):
+        with publishing(blocker / "out", WRITER):
+            pass
+    assert blocker.read_text() == "x"
