@@ -40,9 +40,6 @@ says `_deg`, depths in mm where it says `_mm`.
 from __future__ import annotations
 
 import math
-import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -54,6 +51,7 @@ import numpy as np
 from needle_mj import constants as C
 from needle_mj.config import NeedleParams, NumericsParams, SensorParams, SetupParams, TissuePreset, load_tissue
 from needle_mj.geometry import from_swing_twist
+from needle_mj.io import Writer, prepare_publish, publishing
 from needle_mj.seeding import child
 
 REPLAY_SCHEMA = "needle-mj/replay/1"
@@ -529,6 +527,18 @@ def replay(
 
 
 # ------------------------------------------------------------------------------ the output directory
+REPLAY_FILES = frozenset({RESULTS_FILE, "roll_traces.png", "lag_histogram.png", "dead_band.png", "replay.rrd"})
+
+
+def _legacy_replay_names(d: Path) -> set[str] | None:
+    """A replay directory written before ownership records: the names replay writes."""
+    return {p.name for p in d.iterdir() if p.name in REPLAY_FILES} if is_replay_dir(d) else None
+
+
+REPLAY_WRITER = Writer("replay", "a replay (replay.json)", may_write=REPLAY_FILES.__contains__, legacy=_legacy_replay_names)
+"""What `replay --out` writes (needle_mj.io.Writer): only these files are ever replaced or deleted."""
+
+
 def is_replay_dir(path: str | Path) -> bool:
     import json
 
@@ -539,56 +549,23 @@ def is_replay_dir(path: str | Path) -> bool:
 
 
 def check_out(out: str | Path) -> None:
-    """Refuse an --out that is a file, or a non-empty directory that holds no replay."""
-    out = Path(out)
-    if out.exists():
-        if not out.is_dir():
-            raise ReplayError(f"--out {out} exists and is not a directory")
-        if any(out.iterdir()) and not is_replay_dir(out):
-            raise ReplayError(f"--out {out} is not empty and holds no replay ({RESULTS_FILE}); refusing to write into it")
+    """Refuse, before any work, an --out that cannot be written or that holds anything
+    `replay` did not write (one line, OutputError, a ValueError)."""
+    prepare_publish(out, REPLAY_WRITER, clean=False)
 
 
 def write_outputs(out: str | Path, result: ReplayResult, n_figures: int = 4) -> list[Path]:
-    """Write DIR = `out`: replay.json, figures and replay.rrd, built in a temporary sibling
-    and renamed into place under a lock, so DIR is the previous replay or the new one, whole."""
+    """Write DIR = `out`: replay.json, figures and replay.rrd, built in a temporary sibling and
+    published by `needle_mj.io.publishing` (locked; DIR is the previous replay or the new one,
+    whole; files replay did not write are never touched)."""
     import json
 
-    from filelock import FileLock
-
     out = Path(out)
-    check_out(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with FileLock(str(out.parent / f".{out.name}.lock")):
-        check_out(out)  # again, under the lock
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
-        try:
-            (tmp / RESULTS_FILE).write_text(json.dumps(result.results, indent=2, allow_nan=False) + "\n")
-            files = _figures(tmp, result, n_figures)
-            files.append(_recording(tmp / "replay.rrd", result, n_figures))
-            _publish(tmp, out)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
+    with publishing(out, REPLAY_WRITER) as tmp:
+        (tmp / RESULTS_FILE).write_text(json.dumps(result.results, indent=2, allow_nan=False) + "\n")
+        files = _figures(tmp, result, n_figures)
+        files.append(_recording(tmp / "replay.rrd", result, n_figures))
     return [out / f.name for f in files] + [out / RESULTS_FILE]
-
-
-def _publish(tmp: Path, out: Path) -> None:
-    mask = os.umask(0)
-    os.umask(mask)
-    os.chmod(tmp, 0o777 & ~mask)  # mkdtemp makes 0700 directories
-    for f in tmp.iterdir():
-        os.chmod(f, 0o666 & ~mask)
-    if out.exists():
-        if not any(out.iterdir()):
-            out.rmdir()
-        else:  # an earlier replay: moved aside, replaced, then deleted
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
-            old.rmdir()
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-            return
-    os.replace(tmp, out)
 
 
 def _figures(d: Path, res: ReplayResult, n: int) -> list[Path]:

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from estimation.training import load, score_outputs
+from needle_mj.io import OWNERSHIP_FILE
 from needle_mj.config import NeedleParams, TissueCurvature, TissueFriction, TissuePreset
 from needle_mj.dataset import shard_name, write_manifest, write_shard
 from needle_mj.experiments import replay as rp
@@ -144,7 +145,7 @@ def test_cli_json_contract_and_outputs(sim_dataset, tmp_path):
     for side in ("real", "sim"):
         assert set(r["lag"][side]) == {"mean_deg", "p50_deg", "p95_deg", "max_deg"}
     assert r["lag"]["wasserstein_deg"] == 0.0 and "rigid" in r["baselines"] and "width_rad" in r["baselines"]["backlash"]
-    assert {p.name for p in out.iterdir()} == {"replay.json", "roll_traces.png", "lag_histogram.png", "dead_band.png", "replay.rrd"}
+    assert {p.name for p in out.iterdir()} == {"replay.json", "roll_traces.png", "lag_histogram.png", "dead_band.png", "replay.rrd", OWNERSHIP_FILE}
     # a foreign non-empty --out is refused and left alone
     foreign = tmp_path / "mine"
     foreign.mkdir()
