@@ -91,7 +91,7 @@ def _progress(console, label: str):
 
 def register(app: typer.Typer) -> None:
     from needle_mj.cli import guarded
-    from needle_mj.cli_generate import _int_option
+    from needle_mj.cli import int_option
 
     @app.command()
     @guarded
@@ -112,8 +112,8 @@ def register(app: typer.Typer) -> None:
         from control.evaluate import EvaluateSpec, check_out
         from control.evaluate import evaluate as run_evaluate
 
-        n = _int_option("--trials", trials, 1)
-        s = _int_option("--seed", seed, 0)
+        n = int_option("--trials", trials, 1)
+        s = int_option("--seed", seed, 0)
         if out is None:
             raise UserError("--out is required")
         try:
@@ -172,7 +172,7 @@ def register(app: typer.Typer) -> None:
 
         if out is None:
             raise UserError("--out is required")
-        k = _int_option("--workers", workers, 1)
+        k = int_option("--workers", workers, 1)
         plan = ReproducePlan.quick_sizes() if quick else ReproducePlan.paper_sizes()
         inspect_out(out, plan, force)  # refuse an unusable DIR before drawing anything
         progress = _progress(console, "reproduce")

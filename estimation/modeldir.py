@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
-from estimation.lstm import FEATURE_SPEC, TARGET_SPEC, Architecture, weight_shapes
+from estimation.lstm_spec import FEATURE_SPEC, TARGET_SPEC, Architecture, weight_shapes
 
 MODEL_SCHEMA = "needle-mj/model/1"
 CONFIG_FILE = "config.json"

@@ -66,6 +66,23 @@ def guarded(fn: Callable) -> Callable:
     return wrapper
 
 
+def int_option(name: str, text: str | None, minimum: int, required: bool = True) -> int | None:
+    """An integer option given as text (so a bad value is one line, not click's usage panel):
+    `None` when absent and not required; UserError when absent and required, not an integer, or
+    below `minimum`."""
+    if text is None:
+        if required:
+            raise UserError(f"{name} is required")
+        return None
+    try:
+        value = int(text.strip())
+    except ValueError:
+        raise UserError(f"{name} must be an integer, got {text!r}") from None
+    if value < minimum:
+        raise UserError(f"{name} must be at least {minimum}, got {value}")
+    return value
+
+
 def _finite_positive(name: str, value: float) -> float:
     if not math.isfinite(value) or value <= 0:
         raise UserError(f"{name} must be a positive finite number, got {value}")

@@ -15,24 +15,8 @@ from typing import Annotated
 import typer
 
 
-def _int_option(name: str, text: str | None, minimum: int, required: bool = True) -> int | None:
-    from needle_mj.cli import UserError
-
-    if text is None:
-        if required:
-            raise UserError(f"{name} is required")
-        return None
-    try:
-        value = int(text.strip())
-    except ValueError:
-        raise UserError(f"{name} must be an integer, got {text!r}") from None
-    if value < minimum:
-        raise UserError(f"{name} must be at least {minimum}, got {value}")
-    return value
-
-
 def register(app: typer.Typer) -> None:
-    from needle_mj.cli import guarded
+    from needle_mj.cli import guarded, int_option
 
     @app.command()
     @guarded
@@ -61,9 +45,9 @@ def register(app: typer.Typer) -> None:
 
         if tissue is None:
             raise UserError("--tissue is required")
-        n = _int_option("--insertions", insertions, 1)
-        s = _int_option("--seed", seed, 0)
-        k = _int_option("--workers", workers, 1, required=False)
+        n = int_option("--insertions", insertions, 1)
+        s = int_option("--seed", seed, 0)
+        k = int_option("--workers", workers, 1, required=False)
         if out is None:
             raise UserError("--out is required")
         if backend not in BACKENDS:
