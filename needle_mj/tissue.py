@@ -90,7 +90,6 @@ class TissueRealization:
         seg_dens = self.setup.coulomb_nm_per_m + self.setup.coulomb_curvature_nm * self.channel.curvatures
         ch_cum = np.concatenate([[0.0], np.cumsum(seg_dens * np.diff(self.channel.bounds))])
         object.__setattr__(self, "_grid", grid)
-        object.__setattr__(self, "_tissue_density", dens)
         object.__setattr__(self, "_tissue_cum", cum)
         object.__setattr__(self, "_kappa", kap)
         object.__setattr__(self, "_channel_cum", ch_cum)
@@ -99,10 +98,6 @@ class TissueRealization:
     def tip_curvature(self, depth_m: float) -> float:
         """κ at tissue depth σ = depth (1/m); never negative."""
         return float(np.interp(depth_m, self._grid, self._kappa))
-
-    def tissue_coulomb_density(self, depth_m: np.ndarray) -> np.ndarray:
-        """Coulomb friction density m(σ) in tissue (N·m/m) at depths σ > 0."""
-        return np.interp(depth_m, self._grid, self._tissue_density)
 
     def link_friction(self, bounds_sigma: np.ndarray, tip_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Friction of each link from the path positions of its span boundaries.

@@ -65,10 +65,6 @@ class TorsionChain:
     def tip_roll(self) -> float:
         return float(self.data.qpos[self.qadr[-1]])
 
-    @property
-    def roll_rates(self) -> np.ndarray:
-        return self.data.qvel[self.dof].copy()
-
     # ---------------------------------------------------------------- friction
     def set_friction(
         self,

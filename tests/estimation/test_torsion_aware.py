@@ -17,7 +17,7 @@ from needle_mj.config import NeedleParams, SensorParams, SetupParams, load_tissu
 from needle_mj.demo import run_open_loop
 from needle_mj.simulator import Simulator
 from tests.cli import assert_refused, run as cli
-from tests.needle_mj.mechanics import dead_band, rotate, steady_lag, straight_chain
+from needle_mj.validation import dead_band, rotate, steady_lag, straight_chain
 
 from .helpers import NOISE_FREE
 

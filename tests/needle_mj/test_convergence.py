@@ -11,7 +11,7 @@ from needle_mj.demo import run_open_loop
 from needle_mj.simulator import Simulator
 
 from .helpers import PRESETS
-from .mechanics import dead_band, measured_dead_band, rotate, steady_lag, straight_chain
+from needle_mj.validation import dead_band, measured_dead_band, rotate, steady_lag, straight_chain
 
 
 def lag_trace(tissue, n_links, seeds=(0, 1)):

@@ -8,7 +8,7 @@ import pytest
 
 from needle_mj.config import NeedleParams
 
-from .mechanics import dead_band, measured_dead_band, rotate, steady_lag, straight_chain, tip_twist
+from needle_mj.validation import dead_band, measured_dead_band, rotate, steady_lag, straight_chain, tip_twist
 
 TOL = 0.02  # the 2 %
 

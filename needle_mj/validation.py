@@ -1,5 +1,10 @@
-"""Closed forms and measurement helpers for the torsion tests (a uniform rod of length L,
-torsional rigidity GJ, uniform Coulomb friction m_f per unit length, free tip)."""
+"""The closed forms the torsion chain is validated against, and the helpers that measure the
+chain the same way (a uniform rod of length L, torsional rigidity GJ, uniform Coulomb friction
+m_f per unit length, free tip; docs/literature.md "Standard mechanics").
+
+Used by the tests (tests/needle_mj/test_torsion.py, test_convergence.py), the estimator tests and
+benchmarks/bench_sim.py, so that a benchmark never imports test code.
+"""
 
 from __future__ import annotations
 
@@ -11,14 +16,17 @@ from needle_mj.torsion import TorsionChain
 
 
 def steady_lag(m_f: float, needle: NeedleParams) -> float:
+    """m_f·L²/(2GJ) (rad): base-to-tip lag under constant-rate base rotation."""
     return m_f * needle.length_m**2 / (2 * needle.torsional_rigidity_nm2)
 
 
 def dead_band(m_f: float, needle: NeedleParams) -> float:
+    """m_f·L²/GJ (rad): base rotation after a reversal before the tip moves."""
     return m_f * needle.length_m**2 / needle.torsional_rigidity_nm2
 
 
 def tip_twist(torque_nm: float, needle: NeedleParams) -> float:
+    """T·L/GJ (rad): twist of a frictionless rod under tip torque T."""
     return torque_nm * needle.length_m / needle.torsional_rigidity_nm2
 
 
