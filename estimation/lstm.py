@@ -40,7 +40,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from needle_mj.geometry import from_swing_twist_fast, unwrap_next
+from needle_mj.geometry import from_swing_twist_fast, unwrap_next, wrap_angle
 
 from estimation.base import BatchEstimator, Estimate, Estimator, Measurement
 from needle_mj import constants as C
@@ -231,7 +231,7 @@ def combine(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if y.shape[-2] == 1:
         return th, np.zeros(th.shape)
     dev = np.arctan2(y[..., 0], y[..., 1]) - th[..., None]
-    dev = np.pi - np.mod(np.pi - dev, 2.0 * np.pi)
+    dev = wrap_angle(dev)
     return th, np.sqrt((dev**2).mean(-1))
 
 
@@ -331,7 +331,7 @@ class LSTMBatch(BatchEstimator):
         raw, self.spread_rad = combine(y)
         prev = alpha if self._theta is None else self._theta
         d = raw - prev
-        self._theta = prev + (np.pi - np.mod(np.pi - d, 2.0 * np.pi))
+        self._theta = prev + wrap_angle(d)
         from needle_mj.geometry import from_swing_twist
 
         R = from_swing_twist(axis, self._theta)
@@ -340,7 +340,7 @@ class LSTMBatch(BatchEstimator):
 
 def unwrap_sequence(raw: np.ndarray, alpha0: np.ndarray | float) -> np.ndarray:
     """Unwrap wrapped estimates raw (..., T) along time, the first onto α0's branch."""
-    first = np.asarray(alpha0, dtype=float) + (np.pi - np.mod(np.pi - (raw[..., 0] - alpha0), 2.0 * np.pi))
+    first = np.asarray(alpha0, dtype=float) + wrap_angle(raw[..., 0] - alpha0)
     d = np.diff(raw, axis=-1)
-    d = np.pi - np.mod(np.pi - d, 2.0 * np.pi)
+    d = wrap_angle(d)
     return np.concatenate([first[..., None], first[..., None] + np.cumsum(d, axis=-1)], -1)

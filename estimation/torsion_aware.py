@@ -124,6 +124,7 @@ from needle_mj.geometry import (
     twist_angle_fast,
     unicycle_increment,
     unwrap_next,
+    wrap_angle,
 )
 
 DIM_X = 7  # (δp (3), δφ (3), δs)
@@ -428,8 +429,6 @@ class LumpedChain:
 
 
 # ---------------------------------------------------------------------------- the filter
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
 
 
 def _roll_of(R: np.ndarray) -> np.ndarray:
@@ -468,7 +467,7 @@ class TorsionBatch(BatchEstimator):
         self.sign = np.array([c[2] for c in init], dtype=np.int8)
         self.scale = np.ones(self.n)
         self.alpha = alpha
-        self.theta = b0 + _wrap(_roll_of(self.R) - b0)
+        self.theta = b0 + wrap_angle(_roll_of(self.R) - b0)
         self._held: list[list[Estimate]] = []
         return self._estimates()
 
@@ -483,7 +482,7 @@ class TorsionBatch(BatchEstimator):
         pos = np.array([m.position for m in ms], dtype=float)
         axis = np.array([m.axis for m in ms], dtype=float)
         self._correct(pos, axis, valid)
-        self.theta = self.theta + _wrap(_roll_of(self.R) - self.theta)
+        self.theta = self.theta + wrap_angle(_roll_of(self.R) - self.theta)
         return self._estimates()
 
     # ------------------------------------------------------------------ steps
