@@ -164,7 +164,7 @@ def main() -> None:
         if budget != "–":
             ok = "yes" if p99 <= float(budget.split()[1]) else "**no**"
         print(f"| {name} | {p50:.1f} | {p99:.1f} | {t.mean():.1f} | {budget} | {ok} |")
-    print("\nThe control period is 25 ms: 50 µs is 0.2 % of it (DESIGN.md: well under 1 %).")
+    print("\nThe control period is 25 ms: 50 µs is 0.2 % of it (docs/design.md: well under 1 %).")
 
 
 if __name__ == "__main__":

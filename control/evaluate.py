@@ -40,7 +40,7 @@ Outputs in DIR (written to a temporary sibling, then published by `needle_mj.io.
 under a lock, so DIR is either the previous complete evaluation or the new complete one; it
 records its files in DIR/.needle-mj-owned.json, and a DIR holding anything else, such as
 the model being evaluated or a user's file, is refused before any work):
-- results.json (DESIGN.md "Contract: machine-readable results", plus extra keys);
+- results.json (docs/design.md "Contract", plus extra keys);
 - fig3_angular_error.png, fig4_targeting_error.png, fig6_roll_trial_NNN.png (the paper's
   Figs. 3, 4 and 6; Fig. 6 for the representative trial, see `representative_trial`);
 - trial_NNN.rrd: one rerun recording per trial holding every estimator's run of that trial.

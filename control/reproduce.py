@@ -58,7 +58,7 @@ DATASET_DIR = "dataset"
 MODEL_DIR = "model"
 
 PAPER: dict[str, Any] = {
-    "source": "Emerson et al., ISER 2020 (arXiv 2101.04856); LITERATURE.md",
+    "source": "Emerson et al., ISER 2020 (arXiv 2101.04856); docs/literature.md",
     "n_insertions": 270,
     "split": "240/30",
     "val_rmse": 0.0457,
@@ -72,7 +72,7 @@ PAPER: dict[str, Any] = {
     "lung_collision_free": "2 of 8",
     "lung_note": "lung numbers are from the one collision-free steer per method, in the EM tracker frame (registration error not included)",
 }
-"""The reference paper's numbers (LITERATURE.md, checked against the .tex)."""
+"""The reference paper's numbers (docs/literature.md, checked against the .tex)."""
 
 
 class ReproducePlan(BaseModel):

@@ -48,7 +48,7 @@ filter, say); the other insertions of the batch go on."""
 class InsertionSummary:
     """What one closed-loop insertion achieved. SI units, insertion frame.
 
-    targeting_error_m: ‖p_final − p_target‖ with the *true* final tip position (DESIGN.md).
+    targeting_error_m: ‖p_final − p_target‖ with the *true* final tip position (docs/design.md).
     closest_approach_m: the smallest distance from the target to the true tip path (the
         polyline through the 40 Hz samples), the quantity Rucker et al.'s bound is about.
     reversals: sign changes of the actuator roll command, counted over its nonzero values.

@@ -1,7 +1,7 @@
 """The sliding-mode needle-steering law of Rucker et al. (IEEE T-RO 29(5), 2013).
 
 The controller acts on the *estimated* tip pose (p̃, R̃), so any estimator can sit in the
-loop (DESIGN.md "Control"). Per 40 Hz control period:
+loop (docs/design.md "Estimators and control"). Per 40 Hz control period:
 
     e   = R̃ᵀ(p_target − p̃)                 target in the tip frame (m)
     σ   = atan2(e_x, −e_y)                  angle of the target's projection in the tip
@@ -12,7 +12,7 @@ loop (DESIGN.md "Control"). Per 40 Hz control period:
           λ2·σ/ε   for |σ| ≤ ε              layer ε > 0 it is linear inside |σ| ≤ ε
     stop when e_z ≤ 0                       the target is no longer ahead of the tip
 
-Frames and signs follow the Webster (2006) unicycle of DESIGN.md: the tip curves toward its
+Frames and signs follow the Webster (2006) unicycle of docs/conventions.md: the tip curves toward its
 −y axis, and rolling the tip by +φ about its z axis turns the tip-frame target by −φ, so
 dσ/dt = −u2 and the law drives σ to 0, i.e. it keeps the target in the bending plane on the
 side the needle curves to.

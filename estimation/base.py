@@ -4,7 +4,7 @@ An estimator is reset with the first measurement of an insertion and then update
 40 Hz control step. Each measurement carries the 5-DOF tracker reading (p, η), the
 actuator roll α and the commands applied over the period that just ended. It returns the
 roll estimate θ̃ and the full pose estimate (p̃, R̃); roll-only estimators rebuild
-R̃ = S(η)·Rz(θ̃) from the sensed axis (DESIGN.md "Roll θ").
+R̃ = S(η)·Rz(θ̃) from the sensed axis (docs/conventions.md "Angles").
 
 Frames: insertion frame; R̃ maps tip-frame vectors to it. Units: m, rad, s.
 """

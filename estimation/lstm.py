@@ -1,6 +1,6 @@
 """The paper's learned roll estimator: an LSTM from the sensed 5-DOF state and α to (sin θ, cos θ).
 
-Network (Emerson et al. 2020, "Learned Roll Estimation"; DESIGN.md "LSTM (the paper)"):
+Network (Emerson et al. 2020, "Learned Roll Estimation"; docs/design.md "Estimators and control"):
 
     X (8) → LSTM (30) → fully connected (30) → dropout (0.2) → fully connected (2) = Y
 
@@ -15,14 +15,14 @@ Network (Emerson et al. 2020, "Learned Roll Estimation"; DESIGN.md "LSTM (the pa
   fullyConnectedLayer(numResponses) → regressionLayer), so dropout sits between the two
   fully connected layers and there is no activation between them (`fc_activation="none"`;
   "tanh" and "relu" are options). Dropout p = 0.2 follows the authors' public demo
-  (LITERATURE.md). Initialisation follows MATLAB's defaults: Glorot-uniform input and
+  (docs/literature.md). Initialisation follows MATLAB's defaults: Glorot-uniform input and
   dense weights, orthogonal recurrent weights, zero biases except a unit forget-gate bias.
 - θ̃ = atan2(Y_sin, Y_cos), unwrapped along the insertion (its first value is taken on α's
   branch, as the true roll starts at α); R̃ = S(η)·Rz(θ̃) with the *sensed* axis η; p̃ = p.
 
 Online use (`LSTMEstimator`) steps one sample at a time carrying (h, c), in numpy with the
 exported float32 weights cast to float64: about 10 µs per update on one core, against
-about 40 µs for a torch eager step (TOOLING.md). It equals the torch full-sequence forward
+about 40 µs for a torch eager step (docs/tooling.md). It equals the torch full-sequence forward
 to well within 1e-5 (tests/estimation/test_lstm.py).
 
 Ensembles. A model directory may hold K members trained on different validation folds

@@ -1,4 +1,4 @@
-"""The model directory contract (DESIGN.md "Contract: a model directory"): save, load, validate.
+"""The model directory contract (docs/design.md "Contract"): save, load, validate.
 
     MODEL/config.json          schema_version, kind "lstm", architecture, features (the
                                feature definition incl. z_max and column names), target,

@@ -173,7 +173,7 @@ amount of heading-driven roll correction made the roll worse wherever the shaft 
 right (the EKF, which lives on it, scores 0.92 on the real fit split, worse than θ̃ = α at
 0.52): the 5-DOF heading carries little roll information through the unicycle, its error
 is slow (Gauss–Markov in the simulator), and a real coil rides behind the bevel, so the
-bending answers a roll with a delay in inserted length (DESIGN.md "Sensors"). Hence no
+bending answers a roll with a delay in inserted length (docs/design.md "Sensors"). Hence no
 roll process noise and P0's roll at 1e-3 rad: an insertion starts with θ0 = α0 (−
 coil_roll_offset_rad). Only with a wrong friction model (the shipped preset on the real
 recordings) did the heading's pull help a little (0.338 at P0 0.05 against 0.447).

@@ -1,6 +1,6 @@
 """Training the LSTM, tuning the EKF on the same training split, and scoring any estimator.
 
-Both work on any dataset in the contract schema (DESIGN.md "Contract: a dataset
+Both work on any dataset in the contract schema (docs/design.md "Contract: a dataset
 directory"), whatever made it. They read only contract columns — sensor_pos_*,
 sensor_axis_*, alpha, roll, u_insert, u_roll, insert_len, t, insertion, step and, for the
 angular error, tip_quat_* — plus the optional extras sensor_valid (dropouts) and sensor6_*

@@ -23,10 +23,10 @@ NEEDLE_LENGTH_M = 1.3
 
 NITINOL_SHEAR_MODULUS_PA = 20e9
 """Shear modulus G of superelastic nitinol, 20 GPa. Public continuum-robot codes use
-11–28 GPa, most often about 20–21.5 GPa (shared/reference/LITERATURE.md, "Materials")."""
+11–28 GPa, most often about 20–21.5 GPa (docs/literature.md, "Materials")."""
 
 NITINOL_DENSITY_KG_PER_M3 = 6450.0
-"""Density of nitinol, about 6450 kg/m³ (DESIGN.md; standard NiTi datasheet value)."""
+"""Density of nitinol, about 6450 kg/m³ (docs/design.md; standard NiTi datasheet value)."""
 
 # --------------------------------------------------------------------------------------
 # The paper's experiment.
@@ -53,9 +53,9 @@ WORKSPACE_ARC_RADIUS_M = 0.200
 """The reachable cone is bounded by arcs of 200 mm radius (Emerson et al. 2020)."""
 
 # --------------------------------------------------------------------------------------
-# EM tracking, NDI Aurora class (shared/reference/LITERATURE.md, "EM tracking").
+# EM tracking, NDI Aurora class (docs/literature.md, "EM tracking").
 # Datasheet figures, marked unconfirmed there: 5-DOF ≈ 0.7 mm / 0.2° RMS and
-# 6-DOF ≈ 0.48 mm / 0.3° RMS. They sit inside DESIGN.md's 0.5–0.9 mm, 0.2–0.3° band.
+# 6-DOF ≈ 0.48 mm / 0.3° RMS. They sit inside docs/design.md's 0.5–0.9 mm, 0.2–0.3° band.
 # --------------------------------------------------------------------------------------
 
 AURORA_5DOF_POSITION_RMS_M = 0.7e-3
@@ -65,14 +65,14 @@ AURORA_6DOF_ANGLE_RMS_RAD = math.radians(0.3)
 
 AURORA_JITTER_FRACTION = 0.14 / 0.48
 """Share of the RMS error that is white jitter: Aurora jitter ≈ 0.14 mm against ≈ 0.48 mm
-6-DOF accuracy (LITERATURE.md). The same share is applied to the angular error (no separate
+6-DOF accuracy (docs/literature.md). The same share is applied to the angular error (no separate
 angular jitter figure was found)."""
 
 EM_ERROR_CORRELATION_TIME_S = 2.0
 """Correlation time of the slowly varying part of the EM error. A modelling choice: field
 errors depend on position, and the tip moves at 5 mm/s, so they change over seconds. White
 error at the full accuracy RMS would make the sliding variable chatter at 40 Hz (about 170
-reversals per insertion instead of the ~20 of real steering runs, DESIGN.md)."""
+reversals per insertion instead of the ~20 of real steering runs, docs/design.md)."""
 
 # --------------------------------------------------------------------------------------
 # Numerical model (modelling choices, justified in models/README.md).
@@ -106,13 +106,13 @@ few ms, far inside the 25 ms control period."""
 FRICTION_SOLREF = (0.001, 1.0)
 """solref for the dry-friction constraints. MuJoCo's default (0.02, 1) lets a slipping link
 coast for ~timeconst after the drive reverses (2° of overshoot at 2π rad/s with 0.01) and
-lets a sticking link creep (TOOLING.md). 1 ms, below the 2·timestep that `refsafe` would
+lets a sticking link creep (docs/tooling.md). 1 ms, below the 2·timestep that `refsafe` would
 impose, is why needle.xml disables refsafe; the friction constraint is velocity-level (no
 position error term) and stays stable. Dead band error: −0.3 % (1 rad/s), −0.4 % (2π rad/s)."""
 
 FRICTION_SOLIMP = (0.999, 0.9999, 0.001, 0.5, 2.0)
 """solimp for the dry-friction constraints: impedance close to 1 so that a sticking link
-cancels almost all of the applied torque (TOOLING.md: frictionloss creeps otherwise)."""
+cancels almost all of the applied torque (docs/tooling.md: frictionloss creeps otherwise)."""
 
 # --------------------------------------------------------------------------------------
 # MJCF names. Everything is addressed by these names, never by raw offsets.
@@ -202,7 +202,7 @@ SHEAR_MODULUS_BOUNDS = PlausibleRange(
     reason_below="a tube softer than silicone (0.3 MPa) buckles; nitinol is 11-28 GPa",
 )
 """Diamond (G ≈ 535 GPa) is the stiffest known solid. A tube softer than soft silicone
-(G ≈ 0.3 MPa) buckles before it cuts. Needle metals: nitinol 11-28 GPa (LITERATURE.md),
+(G ≈ 0.3 MPa) buckles before it cuts. Needle metals: nitinol 11-28 GPa (docs/literature.md),
 stainless steel ≈ 77 GPa; polymers and tungsten (161 GPa) lie outside the warn band."""
 
 DENSITY_BOUNDS = PlausibleRange(
@@ -218,7 +218,7 @@ CURVATURE_BOUNDS = PlausibleRange(
     reason="bevel-tip radii are tens to hundreds of mm; under 1 mm no tube bends",
 )
 """Bevel-tip needles curve with radii from tens of mm (flexible, pre-bent or laser-patterned
-tips) to hundreds of mm (LITERATURE.md): κ up to ~50 /m; a bent bronchoscope tip ~100 /m. A
+tips) to hundreds of mm (docs/literature.md): κ up to ~50 /m; a bent bronchoscope tip ~100 /m. A
 radius under 1 mm is below the needle's own diameter scale and would strain nitinol far
 beyond its ~8 % recoverable strain (κ·OD/2 = 0.6 at OD 1.24 mm)."""
 
@@ -227,7 +227,7 @@ COULOMB_FRICTION_BOUNDS = PlausibleRange(
     reason="m = μ·p·π·OD²/2: gelatin 0.011, 0.1 needs p > 100 kPa, μ ≤ 1, p ≤ 1 MPa, OD ≤ 3.2 mm give ≤ 16",
 )
 """Torsional Coulomb friction per length m = μ·p·π·OD²/2 (contact pressure p over the
-circumference, lever OD/2). Gelatin: μ 0.3, p ~ E ~ 15 kPa (LITERATURE.md), OD 1.24 mm gives
+circumference, lever OD/2). Gelatin: μ 0.3, p ~ E ~ 15 kPa (docs/literature.md), OD 1.24 mm gives
 0.011, the calibrated 0.0107. 0.1 needs p > 100 kPa, stiffer than soft tissue; μ ≤ 1, p ≤ 1 MPa
 (beyond soft-tissue failure stress) and OD ≤ 3.2 mm bound it by 16."""
 

@@ -1,4 +1,4 @@
-"""Dataset directories in the contract schema (DESIGN.md "Contract: a dataset directory").
+"""Dataset directories in the contract schema (docs/design.md "Contract").
 
     DIR/manifest.json          schema_version, tissue, seed, n_insertions, rate_hz, generator,
                                params (needle, setup, sensor, tissue, numerics), units

@@ -3,7 +3,7 @@
 Until the closed-loop controller drives the needle, a *steering-like* profile stands in
 for it: insert at λ1 = 5 mm/s while rolling at λ2 = 2π rad/s and reversing the roll at
 seeded random intervals of 0.3–0.9 s (about 20 reversals per 60 mm insertion, as real
-sliding-mode steering runs show; DESIGN.md "Calibration anchors").
+sliding-mode steering runs show; docs/design.md "Calibration anchors").
 """
 
 from __future__ import annotations

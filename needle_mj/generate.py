@@ -14,7 +14,7 @@ its "targets" stream. So the dataset is the same, byte for byte, whatever the wo
 the backend or the order the insertions finish in, and a resumed run equals an
 uninterrupted one.
 
-Output (DESIGN.md "Contract: a dataset directory"): DIR/manifest.json, written first, with
+Output (docs/design.md "Contract"): DIR/manifest.json, written first, with
 the full parameters; then one shard per insertion, DIR/data/insertion_000042.parquet, each
 written atomically by the driver process. A shard therefore either exists whole or not at
 all, and resuming is skipping the shards that exist. A request whose manifest differs from
@@ -184,7 +184,7 @@ class GenerateSpec(BaseModel):
         return self.workspace.sample(rng, 1, accept=lambda p: reachable_mask(p, kappa, lead))[0]
 
     def manifest(self) -> dict[str, Any]:
-        """The dataset manifest (DESIGN.md), with the full parameters of this request."""
+        """The dataset manifest (docs/design.md), with the full parameters of this request."""
         params = {
             "needle": self.needle.model_dump(mode="json"),
             "setup": self.setup.model_dump(mode="json"),

@@ -1,4 +1,4 @@
-"""Rotations, the swing–twist roll of DESIGN.md, and the exact SE(3) step of the bevel-tip
+"""Rotations, the swing–twist roll of docs/conventions.md, and the exact SE(3) step of the bevel-tip
 unicycle (Webster et al. 2006).
 
 Conventions: rotation matrices act on column vectors and map tip-frame coordinates to the

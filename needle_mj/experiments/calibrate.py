@@ -6,7 +6,7 @@
 Split. `needle_mj.experiments.split.holdout_split(ids, seed, holdout)`: every parameter is
 fitted on the fit part only; the held-out part is replayed once at the end, for the report.
 
-What the data identify, and how each parameter is set (DESIGN.md "Calibration anchors"):
+What the data identify, and how each parameter is set (docs/design.md "Calibration anchors"):
 
 - Torsion, from the replay objective (the pooled (sin θ, cos θ) RMSE of the open-loop replay,
   `score`'s definition, on the nominal realization; Nelder–Mead in log space, bounded):
@@ -76,7 +76,7 @@ at half the cost per evaluation."""
 # bounds of the fitted torsion parameters (log10 for the friction values)
 BOUNDS = {
     "channel_scale": (0.05, 5.0),             # × the setup's channel Coulomb (base and curvature terms)
-    "tissue_coulomb_nm_per_m": (1e-4, 0.1),   # gelatin prior 1.07e-2 (μ·p·πOD·OD/2, LITERATURE.md)
+    "tissue_coulomb_nm_per_m": (1e-4, 0.1),   # gelatin prior 1.07e-2 (μ·p·πOD·OD/2, docs/literature.md)
     "tissue_viscous_nms_per_m": (1e-6, 5e-3), # gelatin prior 2.5e-4
     "prewind_rad": (-2 * math.pi, 2 * math.pi),
 }

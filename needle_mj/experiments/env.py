@@ -61,7 +61,7 @@ from collections.abc import Sequence
 from typing import Annotated, Any, NamedTuple
 
 # dm_control picks a GL backend on import and warns (GLFW/X11) on a headless Linux machine;
-# EGL renders headless (TOOLING.md). A user's own MUJOCO_GL, or a display, wins.
+# EGL renders headless (docs/tooling.md). A user's own MUJOCO_GL, or a display, wins.
 if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
     os.environ.setdefault("MUJOCO_GL", "egl")
 

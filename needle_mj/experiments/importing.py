@@ -1,4 +1,4 @@
-"""Real recordings into the dataset schema (DESIGN.md "Contract: a dataset directory"), and
+"""Real recordings into the dataset schema (docs/design.md "Contract"), and
 held-out subsets of any dataset.
 
     recs = read_emerson_mat("pts1to60_v2.mat")                  # or read_ndi_pair(tracker, log)

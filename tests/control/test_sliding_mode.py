@@ -1,4 +1,4 @@
-"""The sliding-mode law of Rucker et al. (2013) as DESIGN.md states it: frames, signs, the
+"""The sliding-mode law of Rucker et al. (2013) as docs/design.md states it: frames, signs, the
 boundary layer, the stop rule, reachability and the error bound."""
 
 import math

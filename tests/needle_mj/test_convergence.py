@@ -1,4 +1,4 @@
-"""Doubling the number of links changes results by less than 2 % (DESIGN.md validation).
+"""Doubling the number of links changes results by less than 2 % (docs/design.md validation).
 
 This is the study that fixes the default N (needle_mj.constants.DEFAULT_N_LINKS)."""
 

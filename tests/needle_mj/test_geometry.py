@@ -1,4 +1,4 @@
-"""Frames and angles of DESIGN.md: swing–twist roll, SE(3) unicycle step, Ω."""
+"""Frames and angles of docs/conventions.md: swing–twist roll, SE(3) unicycle step, Ω."""
 
 import math
 

@@ -1,4 +1,4 @@
-"""The torsion chain against the closed forms of a rod with Coulomb friction (LITERATURE.md,
+"""The torsion chain against the closed forms of a rod with Coulomb friction (docs/literature.md,
 "Standard mechanics"): steady lag m_f·L²/(2GJ), dead band m_f·L²/GJ, twist T·L/GJ."""
 
 import math
