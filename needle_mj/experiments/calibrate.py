@@ -40,10 +40,11 @@ What the data identify, and how each parameter is set (docs/design.md "Calibrati
   variation), the curvature's depth variation, the 6-DOF sensor noise, the jitter share and
   the error correlation time (drift), bias, distortion and dropouts.
 
-The tissue-preset schema holds curvature, tissue friction and sensor; the setup (channel)
-friction and the pre-wind are not part of it. They are written to PRESET.calibration.json
-beside the preset (with the full provenance) and applied by `needle-mj replay
---calibration PRESET.calibration.json`.
+The preset carries everything the simulated world needs: curvature, tissue friction, sensor,
+and the fitted channel friction in its [setup] table, so `--tissue PRESET.toml` alone simulates
+the calibrated set-up. The pre-wind is a property of the recordings (the twist a shaft carries
+from the previous insertion), not of the simulated world: it goes, with the full provenance, to
+PRESET.calibration.json beside the preset, which `needle-mj replay --calibration` applies.
 """
 
 from __future__ import annotations
@@ -386,14 +387,16 @@ def calibrate(
     setup = setup_scaled(base.setup, v["channel_scale"])
     prewind = v.get("prewind_rad", 0.0)
     pname = name or f"{p0.name}-calibrated"
+    # the fitted channel friction is the set-up's: it goes into the preset's [setup] table
+    setup_fit = {**p0.setup, "coulomb_nm_per_m": setup.coulomb_nm_per_m, "coulomb_curvature_nm": setup.coulomb_curvature_nm}
     preset = with_friction(p0, v["tissue_coulomb_nm_per_m"], v["tissue_viscous_nms_per_m"]).model_copy(
-        update={"curvature": cur, "sensor": sensor, "name": pname})
+        update={"curvature": cur, "sensor": sensor, "setup": setup_fit, "name": pname})
     preset = TissuePreset.model_validate(preset.model_dump(by_alias=True))  # re-validated as a whole
 
     # held-out figures: base preset, calibrated, θ = α, backlash fitted on the fit part
     width = rp.fit_play_width(fit)
     base_res = rp.replay(base, held, ds.manifest, realization="nominal", play_width_rad=width, threads=threads)
-    cal_model = rp.ReplayModel(preset, base.needle, setup, preset.sensor_params(), base.numerics, pname)
+    cal_model = rp.ReplayModel(preset, base.needle, preset.setup_params(), preset.sensor_params(), base.numerics, pname)
     cal_res = rp.replay(cal_model, held, ds.manifest, realization="nominal", play_width_rad=width, prewind_rad=prewind,
                         threads=threads)
     cal_fit = rp.replay(cal_model, fit, ds.manifest, realization="nominal", play_width_rad=width, prewind_rad=prewind,
@@ -495,7 +498,8 @@ def preset_toml(preset: TissuePreset, record: Mapping[str, Any]) -> str:
         f"# Fixed at the {record['base_preset']!r} priors: {', '.join(record['fixed_at_prior'])}.",
         f"# Held-out replay RMSE: calibrated {h['calibrated']['rmse']:.4f}, base {h['base']['rmse']:.4f}, "
         f"θ = α {h['rigid']['rmse']:.4f}, backlash {h['backlash']['rmse']:.4f}.",
-        "# The channel friction and pre-wind are not part of this schema: see the .calibration.json beside this file.",
+        "# The pre-wind (the twist the recordings start with) is a property of the recordings, not of the",
+        "# simulated world: it is in the .calibration.json beside this file, which `replay --calibration` applies.",
         "",
     ]
     for key in ("schema", "name", "description"):
@@ -505,7 +509,7 @@ def preset_toml(preset: TissuePreset, record: Mapping[str, Any]) -> str:
     for s in d.get("sources", []):
         lines.append(f"  {_toml_value(s)},")
     lines.append("]")
-    for table in ("curvature", "friction", "sensor", "obstacles", "registration"):
+    for table in ("curvature", "friction", "sensor", "setup", "obstacles", "registration"):
         if table in d and d[table] is not None:
             lines += ["", f"[{table}]"] + [f"{k} = {_toml_value(v)}" for k, v in d[table].items()]
     for seg in d.get("route") or []:

@@ -108,6 +108,9 @@ def test_written_preset_loads_and_replays_with_its_calibration_record(perturbed,
     assert p.sensor_params().roll_offset_rad == report.preset.sensor_params().roll_offset_rad
     assert any("needle-mj calibrate" in s for s in p.sources)
     rec = cal.read_calibration(side)
+    # the fitted channel friction lives in the preset's [setup] table: the preset alone is the calibrated world
+    assert p.setup_params().coulomb_nm_per_m == pytest.approx(rec.setup["coulomb_nm_per_m"], rel=1e-12)
+    assert p.setup_params().coulomb_curvature_nm == pytest.approx(rec.setup["coulomb_curvature_nm"], rel=1e-12)
     assert rec.setup_for(SetupParams()).coulomb_nm_per_m == pytest.approx(SetupParams().coulomb_nm_per_m * report.record["fitted"]["torsion (replay objective)"]["channel_scale"])
     # rewriting our own files is allowed; a file calibrate did not write is refused
     cal.write_calibration(out, report)
