@@ -10,8 +10,8 @@ warm-up, so p99 includes the machine's jitter (it is shared: compare within a ru
 
 Rows: lstm (numpy online step, the estimator itself), its bare numpy LSTM step, the same
 network stepped in torch eager (inference_mode, for reference), an ensemble of 3, the EKF
-(filterpy update + own SE(3) propagation), the EKF vectorised over 30 insertions (cost per
-insertion), the torsion-aware filter (one insertion, and vectorised over 30), and rigid.
+(one insertion: its vectorised filter at a batch of one), the same EKF over 30 insertions in
+lockstep (cost per insertion), the torsion-aware filter (one insertion, and vectorised over 30), and rigid.
 Budgets: ≤ 50 µs (lstm) and ≤ 100 µs (ekf, torsion) at p99.
 Without --model the LSTM has the paper's architecture with MATLAB-initialised weights (the
 latency does not depend on the values).
@@ -122,7 +122,7 @@ def main() -> None:
     rows.append(("lstm ensemble of 3 (numpy online)", time_updates(ens.reset, ens.update, ms, N // 2), "–"))
 
     ekf = EKFEstimator(EKFParams())
-    rows.append(("ekf (filterpy update + SE(3) propagation)", time_updates(ekf.reset, ekf.update, ms, N), "≤ 100 µs"))
+    rows.append(("ekf (one insertion: the vectorised filter at n = 1)", time_updates(ekf.reset, ekf.update, ms, N), "≤ 100 µs"))
 
     nb = 30
     batch = ekf.batch(nb)

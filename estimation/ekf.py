@@ -1,4 +1,4 @@
-"""The model-based baseline: an error-state Extended Kalman Filter on SE(3), built on filterpy.
+"""The model-based baseline: an error-state Extended Kalman Filter on SE(3), vectorised.
 
 This is the paper's EKF (Emerson et al. 2020, "the EKF had knowledge of the same measured
 5-DOF position and axis ... and the control input velocities applied at the actuators"):
@@ -29,8 +29,7 @@ Propagation (one control period dt with u1 = u_insert m/s and u2 = u_roll rad/s 
 with Δs = |u1|·dt the inserted length and |Δα| = |u2|·dt the actuator rotation over the
 period. The noise is scaled by the motion that causes it: curvature and path errors grow
 with insertion, the unmodelled torsion with how far the base has turned; a needle at rest
-accrues none. filterpy 2.0's `ExtendedKalmanFilter.predict()` is linear, so this module
-propagates (R̂, p̂, P) itself and hands the update to filterpy (TOOLING.md).
+accrues none.
 
 Measurement (the 5-DOF reading)
 -------------------------------
@@ -86,13 +85,42 @@ the same way (its best, q_roll = 1, is 0.001 nats per sample better than q_roll 
 Initial covariance: position σ_p, heading σ_a (the first reading's noise), roll 0.05 rad
 (an insertion starts with the tip roll equal to the actuator's, θ0 = α0).
 
-Shapes: the pure functions take a leading batch dimension (n insertions) or none; the
-stateful `EKFEstimator` uses filterpy for the update, `EKFBatch` the vectorised functions
-(they agree to rounding; tests/estimation/test_ekf.py).
+One implementation
+------------------
+The filter is written once, as functions over a leading batch shape (n filters, or none):
+`predict`, `innovation`, `kalman_update` (filterpy's `ExtendedKalmanFilter.update` — gain
+P Hᵀ S⁻¹, Joseph covariance — written for a batch) and `inject`. `EKFBatch` steps n insertions
+in lockstep with them (the closed-loop runner, `score`), `EKFEstimator` is an `EKFBatch` of
+one, and `filter_sequences`/`tune` (the Q search of `needle-mj train`) run them over padded
+whole insertions. tests/estimation/test_ekf.py checks that the three agree to 1e-12 and that
+`kalman_update` equals filterpy's update on the same linearisation to 1e-12.
+
+Why vectorised rather than a filterpy subclass (scratch timing with benchmarks/
+bench_estimators.py's replay and `time_updates`, OMP_NUM_THREADS=1 taskset -c 0, the shared
+2-core machine at load 3.5–4.8, former and present code in one run, p50): the former
+filterpy-based `EKFEstimator` took 44 µs per update; the former vectorised batch 13 µs per
+insertion at n = 30 and 236 µs at n = 1. Filterpy filters step one insertion each, so a
+batch of them costs n × 44 µs per period, and the Q search (150 grid points × every training
+sample) ≈ 10× the vectorised one: on 12 closed-loop gelatin insertions (5 698 samples,
+854 700 filter updates) ≈ 38 s at 44 µs each, against 3.1–3.3 s measured (3.8–3.9 s before).
+This implementation, written for few numpy calls (at 6 × 6 the cost is the number of calls,
+not the arithmetic), takes 6.4–6.9 µs per insertion at n = 30 and 80–85 µs at n = 1 (p90
+98–105 µs): one insertion alone is ~1.9× slower than the former scalar path, whose
+Python-float propagation and filterpy update were the second implementation. p99 on that
+machine is set by preemption, not by the filter: ≈ 0.5 % of the former filter's calls and
+1–2 % of this one's lost a time slice (> 1 ms), so p99 read 150–165 µs before and 2.5–4 ms
+now; at a moment of lower load, 120–150 µs before and 210–260 µs now. Neither meets the
+≤ 100 µs p99 budget on that machine; measure it on an idle core.
+
+Against the former three filters the outputs changed by round-off only: on a 60 mm simulated
+gelatin insertion (single) and 12 closed-loop gelatin insertions (batch, sequence), θ̃ by
+≤ 6e-11 rad, R̃ by ≤ 7e-13, P by ≤ 2e-14; the Q search on those 12 insertions picks the
+same grid point (RMSEs ≤ 5e-13 apart).
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import math
@@ -102,12 +130,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from estimation.base import BatchEstimator, Estimate, Estimator, Measurement
 from needle_mj import constants as C
-from needle_mj.geometry import unicycle_increment, hat, rot_z, se3_exp, so3_exp, so3_exp_fast, swing, twist_angle_fast, unwrap_next
+from needle_mj.geometry import rot_z, swing
 
 DIM_X = 6
 DIM_Z = 5
@@ -117,6 +144,7 @@ H[0:3, 0:3] = np.eye(3)
 H[3, 4] = 1.0   # r_x ≈ +δφ_y
 H[4, 3] = -1.0  # r_y ≈ −δφ_x
 """Measurement Jacobian of h(δ) = (δp, r) at δ = 0 (constant in this chart)."""
+_HT = H.T.copy()
 
 POSITION_STD_FLOOR_M = 1e-6
 AXIS_STD_FLOOR_RAD = 1e-6
@@ -191,21 +219,78 @@ def load_params(path: str | Path) -> tuple[EKFParams, dict[str, Any]]:
         raise ValueError(f"{p}: invalid EKF parameters: {msg}") from None
 
 
-# ------------------------------------------------------------------------ pure functions
+# ------------------------------------------------------------------------ the one filter
+# Every function below takes a leading batch shape (...) or none; the batch of one is the
+# scalar case. Written for few numpy calls: at 6×6 the cost is the number of calls, not
+# the arithmetic (the ≤ 100 µs per-update budget of a single insertion).
+
+_I6 = np.eye(DIM_X)
+_I3 = np.eye(3)
+_E_Z = np.array([0.0, 0.0, 1.0])
+_HAT = np.array([
+    [0, 0, 0, 0, 0, -1, 0, 1, 0],
+    [0, 0, 1, 0, 0, 0, -1, 0, 0],
+    [0, -1, 0, 1, 0, 0, 0, 0, 0],
+], dtype=float)
+"""w @ _HAT is [w]× flattened row-major: exact (each entry is ±one component of w)."""
+_HAT_X, _HAT_Z = _HAT[0].reshape(3, 3), _HAT[2].reshape(3, 3)
+
+
+def _hat(w: np.ndarray) -> np.ndarray:
+    return (w @ _HAT).reshape(w.shape[:-1] + (3, 3))
+
+
+def _rodrigues(K: np.ndarray, th2: np.ndarray):
+    """exp(K) for K = [w]× (..., 3, 3) with θ² = |w|² given: (R (..., 3, 3), K², b, θ, sin θ),
+    b = (1 − cos θ)/θ² (..., ), the rest for the SE(3) exponential's V (see `predict`).
+
+    No small-angle branch: (1 − cos θ)/θ² is written 2·sin²(θ/2)/θ², which has no
+    cancellation, and θ is floored at 1e-150 so that θ = 0 gives I.
+    """
+    th = np.sqrt(np.maximum(th2, 1e-300))
+    sn = np.sin(th)
+    h = np.sin(0.5 * th) / th
+    b = 2.0 * h * h
+    K2 = K @ K
+    return _I3 + (sn / th)[..., None, None] * K + b[..., None, None] * K2, K2, b, th, sn
+
+
 def process_noise(u_insert: np.ndarray | float, u_roll: np.ndarray | float, dt: np.ndarray | float,
                   params: EKFParams, q: tuple | None = None) -> np.ndarray:
     """Diagonal of Q (..., 6) for one period: see the module docstring.
 
     q = (q_roll, q_bend, q_pos), each broadcastable to the batch, overrides the params' values
     per filter (used by `tune` to run a whole grid at once)."""
-    q_roll, q_bend, q_pos = q if q is not None else (
-        params.q_roll_rad2_per_rad, params.q_bend_rad2_per_m, params.q_pos_m2_per_m)
-    ds = np.abs(np.asarray(u_insert, dtype=float)) * dt
-    da = np.abs(np.asarray(u_roll, dtype=float)) * dt
+    return _q_diag(np.abs(u_insert) * dt, np.abs(u_roll) * dt, params, q)
+
+
+def _q_diag(ds, da, params: EKFParams, q: tuple | None):
+    """Q's diagonal (..., 6) from the inserted length ds (...,) m and actuator turn da (...,) rad."""
+    if q is None:
+        q = (params.q_roll_rad2_per_rad, params.q_bend_rad2_per_m, params.q_pos_m2_per_m)
+    q_roll, q_bend, q_pos = q
     ds, da = np.broadcast_arrays(ds, da)
     qp = q_pos * ds
     qb = q_bend * ds
     return np.stack([qp, qp, qp, qb, qb, q_roll * da], -1)
+
+
+def _q_matrix(ds, da, params: EKFParams, q: tuple | None):
+    """Q (..., 6, 6) from the inserted length ds (...,) m and actuator turn da (...,) rad."""
+    if q is not None:
+        return _q_diag(ds, da, params, q)[..., None] * _I6
+    # the module's parameters: ds·Q_s + da·Q_a with two constant diagonal matrices, fewer numpy
+    # calls than the stack, the same bits (each diagonal entry has one non-zero term)
+    Qs, Qa = _q_basis(params.q_pos_m2_per_m, params.q_bend_rad2_per_m, params.q_roll_rad2_per_rad)
+    return ds[..., None, None] * Qs + da[..., None, None] * Qa
+
+
+@functools.lru_cache(maxsize=64)
+def _q_basis(q_pos: float, q_bend: float, q_roll: float) -> tuple[np.ndarray, np.ndarray]:
+    Qs = np.diag([q_pos] * 3 + [q_bend] * 2 + [0.0])
+    Qa = np.diag([0.0] * 5 + [q_roll])
+    Qs.flags.writeable = Qa.flags.writeable = False  # shared through the cache
+    return Qs, Qa
 
 
 def predict(R: np.ndarray, p: np.ndarray, P: np.ndarray, u_insert, u_roll, dt, params: EKFParams,
@@ -216,32 +301,34 @@ def predict(R: np.ndarray, p: np.ndarray, P: np.ndarray, u_insert, u_roll, dt, p
     dt (...,) s, kappa_per_m (...,) 1/m (default params.kappa_per_m); q per-filter process
     noise (see `process_noise`). Returns (R', p', P').
     """
+    kap = params.kappa_per_m if kappa_per_m is None else np.asarray(kappa_per_m, dtype=float)
     u1 = np.asarray(u_insert, dtype=float)
     u2 = np.asarray(u_roll, dtype=float)
     dt = np.asarray(dt, dtype=float)
-    kap = params.kappa_per_m if kappa_per_m is None else np.asarray(kappa_per_m, dtype=float)
-    u1, u2, dt = np.broadcast_arrays(u1, u2, dt)
-    z = np.zeros(u1.shape)
-    dR, dp = se3_exp(np.stack([z, z, u1 * dt], -1), np.stack([kap * u1 * dt, z, u2 * dt], -1))
-    R_new = R @ dR
-    p_new = p + (R @ dp[..., None])[..., 0]
-    F = np.zeros(u1.shape + (6, 6))
-    F[..., 0:3, 0:3] = np.eye(3)
-    F[..., 0:3, 3:6] = -R @ hat(dp)
-    F[..., 3:6, 3:6] = np.swapaxes(dR, -1, -2)
-    qd = process_noise(u1, u2, dt, params, q)
-    P_new = F @ P @ np.swapaxes(F, -1, -2)
-    P_new[..., range(6), range(6)] += qd
-    return R_new, p_new, P_new
+    vz = u1 * dt  # the body twist over the period: v = (0, 0, u1)·dt, ω = (κ·u1, 0, u2)·dt
+    wx = kap * vz
+    wz = u2 * dt
+    K = wx[..., None, None] * _HAT_X + wz[..., None, None] * _HAT_Z
+    dR, K2, b, th, sn = _rodrigues(K, wx * wx + wz * wz)
+    # dp = V·(0, 0, vz) with V = I + b·K + c·K²: the third columns. c = (θ − sin θ)/θ³ loses digits
+    # for small θ but multiplies K²·e_z = O(θ²), so its error stays ~1e-16·|dp|
+    c = (th - sn) / th / (th * th)  # in this order: θ³ would underflow at the floor θ = 1e-150
+    dp = vz[..., None] * (_E_Z + b[..., None] * K[..., :, 2] + c[..., None] * K2[..., :, 2])
+    F = np.empty(dR.shape[:-2] + (6, 6))
+    F[...] = _I6
+    F[..., 0:3, 3:6] = R @ _hat(-dp)  # −R·[dp]×
+    F[..., 3:6, 3:6] = dR.mT
+    # |u1|·dt = |u1·dt| exactly (dt ≥ 0): the inserted length and the actuator turn of the period
+    P_new = F @ P @ F.mT + _q_matrix(np.abs(vz), np.abs(wz), params, q)
+    return R @ dR, p + (R @ dp[..., None])[..., 0], P_new
 
 
 def axis_tangent(R: np.ndarray, axis: np.ndarray) -> np.ndarray:
     """r (..., 2): the measured axis (..., 3) in the tangent plane of the predicted tip frame
     R (..., 3, 3) at e_z, by the log map of the sphere (exact, not a projection)."""
-    v = (np.swapaxes(R, -1, -2) @ np.asarray(axis, dtype=float)[..., None])[..., 0]
+    v = (np.asarray(axis, dtype=float)[..., None, :] @ R)[..., 0, :]  # ηᵀR = (Rᵀη)ᵀ
     s = np.hypot(v[..., 0], v[..., 1])
-    psi = np.arctan2(s, v[..., 2])
-    f = np.where(s > 1e-12, psi / np.where(s > 1e-12, s, 1.0), 1.0)
+    f = np.arctan2(s, v[..., 2]) / np.maximum(s, 1e-300)  # ψ/s; at s = 0, v_xy = 0 and r = 0
     return v[..., :2] * f[..., None]
 
 
@@ -251,35 +338,57 @@ def innovation(R: np.ndarray, p: np.ndarray, z_position: np.ndarray, z_axis: np.
 
 
 def inject(R: np.ndarray, p: np.ndarray, P: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Move the nominal state by the estimated error δ (..., 6) and re-centre P on it."""
-    R_new = R @ so3_exp(delta[..., 3:6])
-    p_new = p + delta[..., 0:3]
-    G = np.zeros(delta.shape[:-1] + (6, 6))
-    G[..., range(6), range(6)] = 1.0
-    G[..., 3:6, 3:6] -= 0.5 * hat(delta[..., 3:6])
-    return R_new, p_new, G @ P @ np.swapaxes(G, -1, -2)
+    """Move the nominal state by the estimated error δ (..., 6) and re-centre P on it with the
+    reset Jacobian G = blkdiag(I, I − ½[δφ]×)."""
+    dphi = delta[..., 3:6]
+    K = _hat(dphi)
+    G = np.empty(delta.shape[:-1] + (6, 6))
+    G[...] = _I6
+    G[..., 3:6, 3:6] -= 0.5 * K
+    dR = _rodrigues(K, (dphi * dphi).sum(-1))[0]
+    return R @ dR, p + delta[..., 0:3], G @ P @ G.mT
+
+
+def kalman_update(P: np.ndarray, y: np.ndarray, R_meas: np.ndarray, valid: np.ndarray | bool = True,
+                  likelihood: bool = True):
+    """The linear Kalman update of the error state at δ = 0, in filterpy's form
+    (`ExtendedKalmanFilter.update`: K = P Hᵀ S⁻¹, Joseph covariance update).
+
+    P (..., 6, 6), y (..., 5) the innovation, R_meas (5, 5) diagonal. Returns (δ (..., 6),
+    P⁺ (..., 6, 6), S (..., 5, 5), log-likelihood (...,) or None without `likelihood`).
+    Where `valid` is False (a sensor dropout) δ = 0, P⁺ = P and the log-likelihood is 0.
+    """
+    PHt = P @ _HT
+    S = H @ PHt + R_meas
+    Si = np.linalg.inv(S)
+    K = PHt @ Si
+    v = np.asarray(valid, dtype=bool)
+    if valid is not True and not v.all():  # a dropout: K = 0, so δ = 0 and the Joseph form returns P itself
+        K = K * v[..., None, None]
+    delta = (K @ y[..., None])[..., 0]
+    IKH = _I6 - K @ H
+    # K·R·Kᵀ with R diagonal: K * diag(R) has the bits of K @ R (the other terms are exact zeros)
+    P_post = IKH @ P @ IKH.mT + (K * R_meas.diagonal()) @ K.mT
+    loglik = None
+    if likelihood:
+        maha = (y[..., None, :] @ Si @ y[..., None])[..., 0, 0]
+        loglik = np.where(v, -0.5 * (maha + np.linalg.slogdet(S)[1] + DIM_Z * math.log(2.0 * math.pi)), 0.0)
+    return delta, P_post, S, loglik
 
 
 def update(R: np.ndarray, p: np.ndarray, P: np.ndarray, z_position: np.ndarray, z_axis: np.ndarray,
-           params: EKFParams, valid: np.ndarray | bool = True):
-    """Kalman update with the 5-DOF reading, batched: Joseph form, as filterpy does.
+           params: EKFParams, valid: np.ndarray | bool = True, likelihood: bool = True):
+    """Kalman update with the 5-DOF reading, batched (`kalman_update`, then `inject`).
 
-    Returns (R', p', P', y (..., 5), S (..., 5, 5), log_likelihood (...,)). Where `valid`
-    is False (a sensor dropout) nothing changes and the log-likelihood is 0.
+    Returns (R', p', P', y (..., 5), S (..., 5, 5), log_likelihood (...,) or None without
+    `likelihood`). Where `valid` is False nothing changes and the log-likelihood is 0.
     """
-    Rm = params.measurement_cov()
+    return _update(R, p, P, z_position, z_axis, params.measurement_cov(), valid, likelihood)
+
+
+def _update(R, p, P, z_position, z_axis, R_meas, valid, likelihood):
     y = innovation(R, p, z_position, z_axis)
-    PHt = P @ H.T
-    S = H @ PHt + Rm
-    K = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, -1, -2)), -1, -2)  # P Hᵀ S⁻¹ (S symmetric)
-    v = np.asarray(valid, dtype=bool)
-    K = K * v[..., None, None]
-    delta = (K @ y[..., None])[..., 0]
-    IKH = np.eye(DIM_X) - K @ H
-    P_post = IKH @ P @ np.swapaxes(IKH, -1, -2) + K @ Rm @ np.swapaxes(K, -1, -2)
-    maha = (y[..., None, :] @ np.linalg.solve(S, y[..., None]))[..., 0, 0]
-    _, logdet = np.linalg.slogdet(S)
-    loglik = np.where(v, -0.5 * (maha + logdet + DIM_Z * math.log(2.0 * math.pi)), 0.0)
+    delta, P_post, S, loglik = kalman_update(P, y, R_meas, valid, likelihood)
     R_new, p_new, P_new = inject(R, p, P_post, delta)
     return R_new, p_new, P_new, y, S, loglik
 
@@ -288,13 +397,25 @@ def error_state(R_est: np.ndarray, p_est: np.ndarray, R_true: np.ndarray, p_true
     """The true error δ (..., 6) in the filter's chart: (p − p̂, Log(R̂ᵀR))."""
     from needle_mj.geometry import so3_log
 
-    return np.concatenate([p_true - p_est, so3_log(np.swapaxes(R_est, -1, -2) @ R_true)], -1)
+    return np.concatenate([p_true - p_est, so3_log(R_est.mT @ R_true)], -1)
 
 
 def roll_of(R: np.ndarray) -> np.ndarray:
     """Swing–twist roll θ of R (..., 3, 3), wrapped: 2·atan2(q_z, q_w) written in R's entries
     (4w·z = R10 − R01, 4w² = 1 + tr R; a common factor of either sign changes 2·atan2 by 2π)."""
     return 2.0 * np.arctan2(R[..., 1, 0] - R[..., 0, 1], 1.0 + R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2])
+
+
+_ROLL = np.zeros((9, 2))
+_ROLL[[3, 1], 0] = (1.0, -1.0)  # R10 − R01
+_ROLL[[0, 4, 8], 1] = 1.0       # tr R
+"""R (..., 9) @ _ROLL = (R10 − R01, tr R): `roll_of`'s two arguments in one numpy call."""
+
+
+def _unwrap(prev: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """The roll of R (..., 3, 3) (`roll_of`, to round-off) unwrapped to the nearest of prev (...,)."""
+    yx = R.reshape(R.shape[:-2] + (9,)) @ _ROLL
+    return prev + _wrap(2.0 * np.arctan2(yx[..., 0], 1.0 + yx[..., 1]) - prev)
 
 
 def initial_state(position: np.ndarray, axis: np.ndarray, alpha, params: EKFParams):
@@ -305,120 +426,38 @@ def initial_state(position: np.ndarray, axis: np.ndarray, alpha, params: EKFPara
     return R0, p0, P0
 
 
-# ------------------------------------------------------------------------ stateful filter
-def _h_jacobian(x: np.ndarray) -> np.ndarray:
-    return H
-
-
-def _hx(x: np.ndarray) -> np.ndarray:
-    return H @ x
-
-
-class EKFEstimator(Estimator):
-    """The EKF behind the estimator interface; filterpy's `ExtendedKalmanFilter` does the update.
-
-    Attributes after each call: `R` (3, 3), `p` (3,) m, `P` (6, 6) over (δp, δφ), `kf` (the
-    filterpy object: its `y`, `S`, `K`, `log_likelihood` describe the last update).
-    """
-
-    name = "ekf"
-
-    def __init__(self, params: EKFParams | None = None):
-        self.params = params or EKFParams()
-        self._Rm = self.params.measurement_cov()
-        self._F = np.eye(DIM_X)  # work buffers: only their off-identity blocks change
-        self._G = np.eye(DIM_X)
-        self.kf: ExtendedKalmanFilter | None = None
-
-    def reset(self, m: Measurement) -> Estimate:
-        p = self.params
-        self.R, self.p, self.P = initial_state(m.position, m.axis, m.alpha, p)
-        kf = ExtendedKalmanFilter(dim_x=DIM_X, dim_z=DIM_Z)
-        kf.x = np.zeros(DIM_X)
-        kf.R = self._Rm.copy()
-        kf.P = self.P.copy()
-        self.kf = kf
-        self._theta = unwrap_next(float(m.alpha), twist_angle_fast(self.R))
-        return Estimate(self._theta, self.p.copy(), self.R.copy())
-
-    def _predict(self, u_insert: float, u_roll: float, dt: float) -> None:
-        # Scalar fast path of `predict` (the same maths, tests check it): Python floats for the
-        # twist exponential and one numpy array per matrix, because at 6×6 the cost is the
-        # number of numpy calls, not the arithmetic (the ≤ 100 µs per-update budget).
-        pr = self.params
-        dR, dp = unicycle_increment(u_insert, u_roll, pr.kappa_per_m, dt)
-        dpx, dpy, dpz = dp.tolist()
-        R = self.R
-        F = self._F
-        F[0:3, 3:6] = R @ np.array((0.0, dpz, -dpy, -dpz, 0.0, dpx, dpy, -dpx, 0.0)).reshape(3, 3)  # −R·[dp]×
-        F[3:6, 3:6] = dR.T
-        P = F @ self.P @ F.T
-        ds, da = abs(u_insert) * dt, abs(u_roll) * dt
-        qp, qb = pr.q_pos_m2_per_m * ds, pr.q_bend_rad2_per_m * ds
-        P.flat[::7] += (qp, qp, qp, qb, qb, pr.q_roll_rad2_per_rad * da)  # the diagonal of the 6×6
-        self.p = self.p + R @ np.array((dpx, dpy, dpz))
-        self.R = R @ dR
-        self.P = P
-
-    def _correct(self, position: np.ndarray, axis: np.ndarray) -> None:
-        R = self.R
-        vx, vy, vz = (R.T @ axis).tolist()
-        s = math.hypot(vx, vy)
-        f = math.atan2(s, vz) / s if s > 1e-12 else 1.0
-        px, py, pz = self.p.tolist()
-        qx, qy, qz = position.tolist()
-        z = np.array((qx - px, qy - py, qz - pz, vx * f, vy * f))
-        kf = self.kf
-        kf.x = np.zeros(DIM_X)  # the error state is re-centred after every update
-        kf.P = self.P
-        kf.update(z, _h_jacobian, _hx)
-        d0, d1, d2, d3, d4, d5 = kf.x.tolist()
-        self.p = np.array((px + d0, py + d1, pz + d2))
-        self.R = R @ so3_exp_fast(d3, d4, d5)
-        G = self._G
-        G[3:6, 3:6] = np.array((1.0, 0.5 * d5, -0.5 * d4, -0.5 * d5, 1.0, 0.5 * d3, 0.5 * d4, -0.5 * d3, 1.0)).reshape(3, 3)
-        self.P = G @ kf.P @ G.T
-
-    def update(self, m: Measurement) -> Estimate:
-        if self.kf is None:
-            raise RuntimeError("call reset() with the first measurement before update()")
-        self._predict(float(m.u_insert), float(m.u_roll), float(m.dt))
-        if m.valid:
-            self._correct(np.asarray(m.position, dtype=float), np.asarray(m.axis, dtype=float))
-        self._theta = unwrap_next(self._theta, twist_angle_fast(self.R))
-        return Estimate(self._theta, self.p.copy(), self.R.copy())
-
-    def batch(self, n: int) -> "EKFBatch":
-        return EKFBatch(self.params, n)
-
-
+# ------------------------------------------------------------------------ the estimator interface
 class EKFBatch(BatchEstimator):
-    """n independent EKFs stepped in lockstep with the vectorised pure functions."""
+    """n independent EKFs stepped in lockstep (the closed-loop runner, `score`).
+
+    Attributes after each call: `R` (n, 3, 3), `p` (n, 3) m, `P` (n, 6, 6) over (δp, δφ),
+    `theta` (n,) rad unwrapped.
+    """
 
     def __init__(self, params: EKFParams, n: int):
         self.params = params
         self.n = n
+        self._R_meas = params.measurement_cov()
+        self.theta: np.ndarray | None = None
 
     def reset(self, ms: Sequence[Measurement]) -> list[Estimate]:
         self._check(ms)
-        pos = np.array([m.position for m in ms], dtype=float)
-        axis = np.array([m.axis for m in ms], dtype=float)
+        reading = np.array([(m.position, m.axis) for m in ms], dtype=float)  # (n, 2, 3)
         alpha = np.array([m.alpha for m in ms], dtype=float)
-        self.R, self.p, self.P = initial_state(pos, axis, alpha, self.params)
-        self.theta = alpha + _wrap(roll_of(self.R) - alpha)
+        self.R, self.p, self.P = initial_state(reading[:, 0], reading[:, 1], alpha, self.params)
+        self.theta = _unwrap(alpha, self.R)
         return self._estimates()
 
     def update(self, ms: Sequence[Measurement]) -> list[Estimate]:
+        if self.theta is None:
+            raise RuntimeError("call reset() with the first measurements before update()")
         self._check(ms)
-        u1 = np.array([m.u_insert for m in ms], dtype=float)
-        u2 = np.array([m.u_roll for m in ms], dtype=float)
-        dt = np.array([m.dt for m in ms], dtype=float)
-        R, p, P = predict(self.R, self.p, self.P, u1, u2, dt, self.params)
-        valid = np.array([m.valid for m in ms], dtype=bool)
-        pos = np.array([m.position for m in ms], dtype=float)
-        axis = np.array([m.axis for m in ms], dtype=float)
-        self.R, self.p, self.P, *_ = update(R, p, P, pos, axis, self.params, valid)
-        self.theta = self.theta + _wrap(roll_of(self.R) - self.theta)
+        u = np.array([(m.u_insert, m.u_roll, m.dt) for m in ms], dtype=float)  # (n, 3)
+        reading = np.array([(m.position, m.axis) for m in ms], dtype=float)
+        valid = True if all(m.valid for m in ms) else np.array([m.valid for m in ms], dtype=bool)
+        R, p, P = predict(self.R, self.p, self.P, u[:, 0], u[:, 1], u[:, 2], self.params)
+        self.R, self.p, self.P, *_ = _update(R, p, P, reading[:, 0], reading[:, 1], self._R_meas, valid, False)
+        self.theta = _unwrap(self.theta, self.R)
         return self._estimates()
 
     def _check(self, ms: Sequence[Measurement]) -> None:
@@ -426,7 +465,41 @@ class EKFBatch(BatchEstimator):
             raise ValueError(f"this batch holds {self.n} insertions, got {len(ms)} measurements")
 
     def _estimates(self) -> list[Estimate]:
-        return [Estimate(float(self.theta[i]), self.p[i].copy(), self.R[i].copy()) for i in range(self.n)]
+        return [Estimate(th, p, R) for th, p, R in zip(self.theta.tolist(), self.p.copy(), self.R.copy())]
+
+
+class EKFEstimator(Estimator):
+    """The EKF of one insertion: an `EKFBatch` of one (the same code, the same bits).
+
+    Attributes after each call: `R` (3, 3), `p` (3,) m, `P` (6, 6) over (δp, δφ).
+    """
+
+    name = "ekf"
+
+    def __init__(self, params: EKFParams | None = None):
+        self.params = params or EKFParams()
+        self._one = EKFBatch(self.params, 1)
+
+    def reset(self, m: Measurement) -> Estimate:
+        return self._one.reset((m,))[0]
+
+    def update(self, m: Measurement) -> Estimate:
+        return self._one.update((m,))[0]
+
+    @property
+    def R(self) -> np.ndarray:
+        return self._one.R[0]
+
+    @property
+    def p(self) -> np.ndarray:
+        return self._one.p[0]
+
+    @property
+    def P(self) -> np.ndarray:
+        return self._one.P[0]
+
+    def batch(self, n: int) -> EKFBatch:
+        return EKFBatch(self.params, n)
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -485,14 +558,15 @@ def _steps(inputs: SequenceInputs, params: EKFParams, q: tuple | None = None, ka
         R, p, P = initial_state(inputs.position[:, 0], inputs.axis[:, 0], inputs.alpha[:, 0], params)
     else:
         R, p, P = (np.array(a, dtype=float) for a in initial)
-    th = inputs.alpha[:, 0] + _wrap(roll_of(R) - inputs.alpha[:, 0])
+    th = _unwrap(inputs.alpha[:, 0], R)
     lk = np.zeros(len(th))
     yield 0, th, R, p, P, lk
+    R_meas = params.measurement_cov()
     for k in range(1, inputs.alpha.shape[1]):
         R, p, P = predict(R, p, P, inputs.u_insert[:, k], inputs.u_roll[:, k], inputs.dt[:, k], params,
                           kappa_per_m=kappa_per_m, q=q)
-        R, p, P, _, _, lk = update(R, p, P, inputs.position[:, k], inputs.axis[:, k], params, inputs.valid[:, k])
-        th = th + _wrap(roll_of(R) - th)
+        R, p, P, _, _, lk = _update(R, p, P, inputs.position[:, k], inputs.axis[:, k], R_meas, inputs.valid[:, k], True)
+        th = _unwrap(th, R)
         yield k, th, R, p, P, lk
 
 

@@ -1,12 +1,15 @@
-"""The error-state EKF: its linearisation, its filterpy and vectorised forms, convergence
-where its model is true, covariance consistency (NEES) and Q tuning on training data."""
+"""The error-state EKF: its linearisation, its one implementation (single, batch and sequence
+agree; its Kalman step equals filterpy's), convergence where its model is true, covariance
+consistency (NEES) and Q tuning on training data."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
+from filterpy.kalman import ExtendedKalmanFilter
 from filterpy.stats import NEES
 from scipy.stats import chi2
 
@@ -20,8 +23,11 @@ from estimation.ekf import (
     error_state,
     filter_sequences,
     initial_state,
+    inject,
     innovation,
+    kalman_update,
     predict,
+    process_noise,
     roll_of,
     tune,
     update,
@@ -135,26 +141,117 @@ def test_update_with_an_invalid_reading_changes_nothing():
     assert ll[1] == 0.0 and not np.allclose(p1[0], p[0])
 
 
-# ----------------------------------------------------------------------------- filterpy vs vectorised
-def test_filterpy_estimator_equals_the_vectorised_batch(gel_test):
+# ----------------------------------------------------------------------------- one implementation
+def test_single_batch_and_sequence_filters_agree(gel_test):
+    """EKFEstimator (a batch of one), EKFBatch (lockstep) and filter_sequences (padded whole
+    insertions) run the same code: the same θ̃, p̃, R̃ and P to round-off, dropouts included."""
     from needle_mj.dataset import read_dataset
 
     ins = list(read_dataset(gel_test).insertions())[:3]
+    for i, c in enumerate(ins):  # sensor dropouts at different samples in each insertion
+        c["sensor_valid"] = np.ones(len(c["t"]), dtype=bool)
+        c["sensor_valid"][[20 + 7 * i, 21 + 7 * i, 90]] = False
     params = EKFParams(q_roll_rad2_per_rad=0.1, q_bend_rad2_per_m=1e-4, q_pos_m2_per_m=1e-8)
-    seq = filter_sequences(SequenceInputs.from_insertions(ins), params)
-    batch = EKFBatch(params, len(ins))
-    mss = [measurements(c) for c in ins]
+    seq = filter_sequences(SequenceInputs.from_insertions(ins), params, keep_cov=True)
+    mss = [[dataclasses.replace(m, valid=bool(v)) for m, v in zip(measurements(c), c["sensor_valid"])] for c in ins]
     T = min(len(m) for m in mss)
-    for i, c in enumerate(ins):
+    batch = EKFBatch(params, len(ins))
+    rows = [batch.reset([m[0] for m in mss])] + [batch.update([m[k] for m in mss]) for k in range(1, T)]
+    for i in range(len(ins)):
         est = EKFEstimator(params)
-        th = [est.reset(mss[i][0]).theta] + [est.update(m).theta for m in mss[i][1:]]
-        np.testing.assert_allclose(th, seq["theta"][i, : len(th)], atol=1e-9)
-        np.testing.assert_allclose(est.R, seq["rotation"][i, len(th) - 1], atol=1e-9)
-        np.testing.assert_allclose(est.P, est.P.T, atol=1e-18)
-    out = [batch.reset([m[0] for m in mss])] + [batch.update([m[k] for m in mss]) for k in range(1, T)]
-    np.testing.assert_allclose([[e.theta for e in row] for row in out], seq["theta"][:, :T].T, atol=1e-9)
-    # and through the registry, `batch(n)` is the vectorised form
+        one = [est.reset(mss[i][0])] + [est.update(m) for m in mss[i][1:]]
+        L = len(one)
+        np.testing.assert_allclose([e.theta for e in one], seq["theta"][i, :L], rtol=0, atol=1e-12)
+        np.testing.assert_allclose([e.position for e in one], seq["position"][i, :L], rtol=0, atol=1e-15)
+        np.testing.assert_allclose([e.rotation for e in one], seq["rotation"][i, :L], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(est.P, seq["cov"][i, L - 1], rtol=1e-12, atol=0)
+        np.testing.assert_allclose([r[i].theta for r in rows], seq["theta"][i, :T], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(batch.P[i], seq["cov"][i, T - 1], rtol=1e-12, atol=0)
+    assert not np.allclose(seq["theta"][0, :T], seq["theta"][1, :T])  # three different insertions
+    # and through the registry, `batch(n)` is the lockstep form of the same filter
     assert isinstance(make_estimator("ekf").batch(2), EKFBatch)
+
+
+def test_update_before_reset_is_refused():
+    with pytest.raises(RuntimeError, match="reset"):
+        EKFEstimator().update(None)
+
+
+def test_per_filter_process_noise_equals_the_params_path():
+    """`tune` passes Q per filter (q); the filters without it read the params: the same bits."""
+    rng = np.random.default_rng(6)
+    params = EKFParams(q_roll_rad2_per_rad=0.3, q_bend_rad2_per_m=1e-5, q_pos_m2_per_m=1e-9)
+    R, p = _random_rotation(rng, 4), rng.normal(size=(4, 3)) * 0.01
+    A = rng.normal(size=(4, 6, 6)) * 1e-3
+    P = A @ A.mT
+    u1, u2, dt = np.array([5e-3, 0.0, 2e-3, 5e-3]), np.array([2.0, 0.0, -6.0, 0.0]), np.full(4, 0.025)
+    q = tuple(np.full(4, v) for v in (params.q_roll_rad2_per_rad, params.q_bend_rad2_per_m, params.q_pos_m2_per_m))
+    a = predict(R, p, P, u1, u2, dt, params)
+    b = predict(R, p, P, u1, u2, dt, params, q=q)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    # and P' − F P Fᵀ is Q: predict with P = 0 returns diag(process_noise) (a needle at rest: 0)
+    _, _, Q = predict(R, p, np.zeros((4, 6, 6)), u1, u2, dt, params)
+    np.testing.assert_array_equal(Q, process_noise(u1, u2, dt, params)[..., None] * np.eye(6))
+    assert np.all(Q[1] == 0) and Q[3, 5, 5] == 0 and Q[2, 5, 5] == pytest.approx(0.3 * 6.0 * 0.025, rel=1e-15)
+
+
+def _random_spd(rng, n, dim, scale):
+    A = rng.normal(size=(n, dim, dim)) * scale
+    return A @ A.mT + np.eye(dim) * scale**2 * 0.1
+
+
+def test_kalman_update_equals_filterpy_on_the_same_linearisation():
+    """The batched Kalman step against filterpy's ExtendedKalmanFilter.update, one filter at a
+    time, with H, R and the innovation of this chart (x = δ = 0, h(δ) = H·δ)."""
+    rng = np.random.default_rng(7)
+    n = 16
+    params = EKFParams()
+    Rm = params.measurement_cov()
+    P = _random_spd(rng, n, DIM_X, 1e-3)
+    y = rng.normal(size=(n, 5)) * np.sqrt(Rm.diagonal()) * 3.0
+    valid = np.ones(n, dtype=bool)
+    valid[[3, 11]] = False
+    delta, P_post, S, ll = kalman_update(P, y, Rm, valid)
+    for i in range(n):
+        if not valid[i]:  # a dropout: filterpy is not called, nothing moves
+            assert np.all(delta[i] == 0) and np.array_equal(P_post[i], P[i]) and ll[i] == 0
+            continue
+        kf = ExtendedKalmanFilter(dim_x=DIM_X, dim_z=5)
+        kf.x, kf.P, kf.R = np.zeros(DIM_X), P[i].copy(), Rm
+        kf.update(y[i], lambda x: H, lambda x: H @ x)
+        np.testing.assert_allclose(S[i], kf.S, rtol=1e-12, atol=0)
+        np.testing.assert_allclose(delta[i], kf.x, rtol=0, atol=1e-12 * np.abs(kf.x).max())
+        np.testing.assert_allclose(P_post[i], kf.P, rtol=0, atol=1e-12 * np.abs(kf.P).max())
+        assert ll[i] == pytest.approx(kf.log_likelihood, rel=1e-12)
+    # unbatched shapes are the batch of one
+    d1, P1, _, l1 = kalman_update(P[0], y[0], Rm)
+    np.testing.assert_allclose(d1, delta[0], rtol=0, atol=1e-15 * np.abs(delta[0]).max())
+    np.testing.assert_allclose(P1, P_post[0], rtol=1e-13, atol=0)
+
+
+def test_filter_equals_a_filterpy_driven_filter_over_an_insertion(gel_test):
+    """End to end: the same propagation and re-centring, but filterpy doing every Kalman step
+    (the former EKFEstimator's arrangement), gives the same θ̃ over a whole insertion."""
+    from needle_mj.dataset import read_dataset
+
+    c = next(iter(read_dataset(gel_test).insertions()))
+    ms = measurements(c)
+    params = EKFParams(q_roll_rad2_per_rad=0.3)
+    est = EKFEstimator(params)
+    theta = [est.reset(ms[0]).theta] + [est.update(m).theta for m in ms[1:]]
+    R, p, P = initial_state(ms[0].position, ms[0].axis, ms[0].alpha, params)
+    ref = [roll_of(R)]
+    kf = ExtendedKalmanFilter(dim_x=DIM_X, dim_z=5)
+    kf.R = params.measurement_cov()
+    for m in ms[1:]:
+        R, p, P = predict(R, p, P, m.u_insert, m.u_roll, m.dt, params)
+        kf.x, kf.P = np.zeros(DIM_X), P
+        kf.update(innovation(R, p, m.position, m.axis), lambda x: H, lambda x: H @ x)
+        R, p, P = inject(R, p, kf.P, kf.x)
+        ref.append(ref[-1] + (roll_of(R) - ref[-1] + math.pi) % (2 * math.pi) - math.pi)
+    assert np.ptp(theta) > 1.0  # the roll turns
+    np.testing.assert_allclose(theta, ref, rtol=0, atol=1e-10)
 
 
 # ----------------------------------------------------------------------------- where the model is true
