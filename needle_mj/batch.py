@@ -65,9 +65,9 @@ from mujoco.batch import Batch
 
 from needle_mj import constants as C
 from needle_mj.geometry import mat_to_quat, twist_angle_fast_rows, unwrap_next_rows
-from needle_mj.model import build_spec
+from needle_mj.model import build_spec, node_positions_m
 from needle_mj.sensors import Reading5, Reading6
-from needle_mj.simulator import Observation, Simulator
+from needle_mj.simulator import Observation, Simulator, coil_pose
 from needle_mj.tissue import _MAX_DEPTH_M
 
 NOISE_BLOCK = 64
@@ -283,6 +283,11 @@ class BatchSimulator:
         self._dropout = p.dropout_probability
         self._ga, self._gb, self._slow, self._jit = tr._a, tr._b, tr._slow, tr._jit
         self._sig5, self._sig6 = tr._sig5, tr._sig6
+        self._roll_offset = p.roll_offset_rad
+        self._setback = p.coil_setback_m
+        self._qadr = ch.qadr
+        self._node_s = node_positions_m(s0.needle)
+        self._act_latency = s0.setup.actuator_latency_steps
         n = s0.needle.n_links
         self._kinetic = np.zeros((B, n))
         self._extra = np.zeros((B, n))
@@ -340,6 +345,13 @@ class BatchSimulator:
         self._R = np.array([s._R for s in self.sims], dtype=float)
         self._theta = np.array([s._theta for s in self.sims], dtype=float)
         self._last = list(first)
+        # roll commands not yet executed (Simulator._pending_roll as a ring: slot k % L is the oldest)
+        La = max(self._act_latency, 1)
+        self._pend = np.zeros((B, La))
+        self._pend_k = np.zeros(B, dtype=np.int64)
+        for i, s in enumerate(self.sims):
+            if self._act_latency:
+                self._pend[i] = list(s._pending_roll)
 
         # the path the tips cut (TissuePath's storage, batched; grown on demand)
         cap = 512
@@ -413,6 +425,13 @@ class BatchSimulator:
         if (tip > _MAX_DEPTH_M).any():
             raise ValueError(f"insertion depth {tip.max():.3f} m is beyond the modelled {_MAX_DEPTH_M} m of tissue")
         self._synced[sel] = False
+        if self._act_latency:  # the actuator executes the command of `latency` periods ago
+            rows = self._all[sel]
+            slot = self._pend_k[rows] % self._act_latency
+            executed = self._pend[rows, slot]
+            self._pend[rows, slot] = u2
+            self._pend_k[rows] += 1
+            u2 = executed
         T = C.CONTROL_PERIOD_S
         dofs = self._dofs
 
@@ -477,7 +496,16 @@ class BatchSimulator:
         # 4. roll and sensors
         theta = unwrap_next_rows(self._theta[sel], twist_angle_fast_rows(R))
         self._theta[sel] = theta
-        r5, r6 = self._measure(sel, ilist, p, R)
+        if self._setback > 0.0:  # the coil behind the tip: the Simulator's own function, per insertion
+            seen_p, seen_R = np.empty_like(p), np.empty_like(R)
+            for j, i in enumerate(ilist):
+                self._attach_path(i)
+                sim = self.sims[i]
+                seen_p[j], seen_R[j] = coil_pose(float(ins[j]), self._setback, sim.tissue_path, sim.channel,
+                                                 self._node_s, self._qpos[i, self._qadr], self._L)
+            r5, r6 = self._measure(sel, ilist, seen_p, seen_R)
+        else:
+            r5, r6 = self._measure(sel, ilist, p, R)
         k = self._step[sel]
         out = []
         last = self._last
@@ -600,7 +628,11 @@ class BatchSimulator:
         axis = axis / np.sqrt(np.matmul(axis[:, None, :], axis[:, :, None])[:, 0])
         p5 = seen + e5[:, :3]
         p6 = seen + e6[:, :3]
-        R6 = R @ S[b:]
+        if self._roll_offset != 0.0:  # EMTracker: the coil frame's mounting roll R·Rz(δ), then the noise
+            c, s = math.cos(self._roll_offset), math.sin(self._roll_offset)
+            R6 = (R @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])) @ S[b:]
+        else:
+            R6 = R @ S[b:]
         r5s, r6s = [], []
         last5, last6 = self._last5, self._last6
         dropped = (uf < self._dropout).tolist() if self._dropout > 0 else [False] * b
@@ -645,6 +677,9 @@ class BatchSimulator:
             sim._R = self._R[i].copy()
             sim._theta = float(self._theta[i])
             sim._last = self._last[i]
+            if self._act_latency:
+                La, k0 = self._act_latency, int(self._pend_k[i])
+                sim._pending_roll = deque(float(self._pend[i, (k0 + j) % La]) for j in range(La))
             n = int(self._path_n[i])
             tp = sim.tissue_path
             cap = max(4096, n)

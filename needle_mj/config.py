@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import math
 import tomllib
+import warnings
+from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_serializer, model_validator
 
 from needle_mj import constants as C
 
@@ -30,6 +32,30 @@ class ConfigError(ValueError):
     """A configuration value or file that cannot be used. Its message is one line."""
 
 
+class PlausibilityWarning(UserWarning):
+    """A value that is physically possible but unusual for this model (one line)."""
+
+
+def check_plausible(value: float, bound: C.PlausibleRange, what: str) -> float:
+    """Refuse (ValueError) a value beyond `bound`'s refuse limits; warn (PlausibilityWarning)
+    beyond its warn limits; return it unchanged. Messages are one line and give the reason."""
+    u = "" if bound.unit == "-" else f" {bound.unit}"
+    if bound.refuse_below is not None and value < bound.refuse_below:
+        raise ValueError(f"{value:g}{u} cannot be physical (below {bound.refuse_below:g}{u}: {bound.reason_below})")
+    if bound.refuse_above is not None and value > bound.refuse_above:
+        raise ValueError(f"{value:g}{u} cannot be physical (above {bound.refuse_above:g}{u}: {bound.reason})")
+    low = bound.warn_below is not None and value < bound.warn_below
+    if low or (bound.warn_above is not None and value > bound.warn_above):
+        limit = f"below {bound.warn_below:g}{u}: {bound.reason_below}" if low else f"above {bound.warn_above:g}{u}: {bound.reason}"
+        warnings.warn(PlausibilityWarning(f"{what} = {value:g}{u} is unusual ({limit})"))
+    return value
+
+
+def _plausible(bound: C.PlausibleRange, what: str) -> AfterValidator:
+    check: Callable[[float], float] = lambda v: check_plausible(v, bound, what)  # noqa: E731
+    return AfterValidator(check)
+
+
 class _Frozen(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -42,11 +68,14 @@ class _Frozen(BaseModel):
 class NeedleParams(_Frozen):
     """A nitinol tube needle. Defaults: the paper's needle (see `needle_mj.constants`)."""
 
-    outer_diameter_m: PositiveFloat = C.NEEDLE_OUTER_DIAMETER_M
+    outer_diameter_m: Annotated[PositiveFloat, _plausible(C.NEEDLE_OUTER_DIAMETER_BOUNDS, "needle outer_diameter_m")] = (
+        C.NEEDLE_OUTER_DIAMETER_M)
     inner_diameter_m: NonNegFloat = C.NEEDLE_INNER_DIAMETER_M
-    length_m: PositiveFloat = C.NEEDLE_LENGTH_M
-    shear_modulus_pa: PositiveFloat = C.NITINOL_SHEAR_MODULUS_PA
-    density_kg_per_m3: PositiveFloat = C.NITINOL_DENSITY_KG_PER_M3
+    length_m: Annotated[PositiveFloat, _plausible(C.NEEDLE_LENGTH_BOUNDS, "needle length_m")] = C.NEEDLE_LENGTH_M
+    shear_modulus_pa: Annotated[PositiveFloat, _plausible(C.SHEAR_MODULUS_BOUNDS, "needle shear_modulus_pa")] = (
+        C.NITINOL_SHEAR_MODULUS_PA)
+    density_kg_per_m3: Annotated[PositiveFloat, _plausible(C.DENSITY_BOUNDS, "needle density_kg_per_m3")] = (
+        C.NITINOL_DENSITY_KG_PER_M3)
     n_links: Annotated[int, Field(ge=2, le=512)] = C.DEFAULT_N_LINKS
 
     @model_validator(mode="after")
@@ -87,7 +116,7 @@ class ChannelSegment(_Frozen):
     """
 
     length_m: PositiveFloat
-    curvature_per_m: NonNegFloat = 0.0
+    curvature_per_m: Annotated[NonNegFloat, _plausible(C.CURVATURE_BOUNDS, "channel curvature_per_m")] = 0.0
     plane_angle_rad: FiniteFloat = 0.0
 
 
@@ -113,9 +142,20 @@ class SetupParams(_Frozen):
     """
 
     route: tuple[ChannelSegment, ...] = Field(default_factory=default_route)
-    coulomb_nm_per_m: NonNegFloat = 2.4e-3
+    coulomb_nm_per_m: Annotated[NonNegFloat, _plausible(C.COULOMB_FRICTION_BOUNDS, "channel coulomb_nm_per_m")] = 2.4e-3
     coulomb_curvature_nm: NonNegFloat = 7.5e-4
-    viscous_nms_per_m: NonNegFloat = 2.0e-5
+    viscous_nms_per_m: Annotated[NonNegFloat, _plausible(C.VISCOUS_FRICTION_BOUNDS, "channel viscous_nms_per_m")] = 2.0e-5
+    actuator_latency_steps: Annotated[int, Field(ge=0, le=40)] = 0
+    """Control periods between a roll command and the roll actuator executing it (controller,
+    communication and motor-drive delay); α = ∫ of the executed rate."""
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: Any) -> dict[str, Any]:
+        # left out at its default, so manifests written before the field existed still match
+        out = handler(self)
+        if self.actuator_latency_steps == 0:
+            out.pop("actuator_latency_steps", None)
+        return out
 
     @model_validator(mode="after")
     def _route(self) -> "SetupParams":
@@ -192,6 +232,32 @@ class SensorParams(_Frozen):
     """Std of the entries of a per-insertion linear field-distortion matrix D: p̂ = (I + D)p."""
     latency_steps: Annotated[int, Field(ge=0, le=400)] = 0
     dropout_probability: Fraction = 0.0
+    roll_offset_rad: FiniteFloat = 0.0
+    """Mounting roll of the 6-DOF coil frame about the needle axis against the bevel frame:
+    the 6-DOF reading is R·Rz(δ). Position and axis (the 5-DOF reading) do not change."""
+    roll_rms_6dof_rad: NonNegFloat | None = None
+    """RMS of the 6-DOF reading's rotation error about the coil axis (its roll), when it differs
+    from the tilt's (`angle_rms_6dof_rad`/√3 per component otherwise): a needle-sized 6-DOF
+    sensor resolves its roll from a second, small coil and reads it far noisier than its axis
+    (pts1to60: roll jitter ~15× the axis jitter). Same jitter/drift split as the rest."""
+    coil_setback_m: Annotated[float, Field(ge=0, le=0.05, allow_inf_nan=False)] = 0.0
+    """Distance d of the EM coil behind the bevel tip, along the needle. A property of how the
+    sensor is built into the needle, kept with the sensor so that a preset's [sensor] table
+    carries it. Under follow-the-leader insertion the coil rides the cut path, so the readings
+    are the path's pose at σ_tip − d with the shaft's roll there; the reported position is that
+    plus d·η_coil (the tracker's pivot-calibrated tip offset). 0: the readings see the tip."""
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: Any) -> dict[str, Any]:
+        # left out at its default, so manifests written before the field existed still match
+        out = handler(self)
+        if self.roll_offset_rad == 0.0:
+            out.pop("roll_offset_rad", None)
+        if self.coil_setback_m == 0.0:
+            out.pop("coil_setback_m", None)
+        if self.roll_rms_6dof_rad is None:
+            out.pop("roll_rms_6dof_rad", None)
+        return out
 
     @model_validator(mode="after")
     def _rate(self) -> "SensorParams":
@@ -209,7 +275,7 @@ class SensorParams(_Frozen):
 
 
 class TissueCurvature(_Frozen):
-    mean_per_m: PositiveFloat
+    mean_per_m: Annotated[PositiveFloat, _plausible(C.CURVATURE_BOUNDS, "curvature.mean_per_m")]
     """Mean bevel-tip path curvature κ (1/m)."""
     spread_per_m: NonNegFloat = 0.0
     """Std of κ between insertions."""
@@ -219,14 +285,14 @@ class TissueCurvature(_Frozen):
 
 
 class TissueFriction(_Frozen):
-    coulomb_nm_per_m: NonNegFloat
+    coulomb_nm_per_m: Annotated[NonNegFloat, _plausible(C.COULOMB_FRICTION_BOUNDS, "friction.coulomb_nm_per_m")]
     """Coulomb torsional friction per unit inserted length (N·m/m)."""
     coulomb_spread: NonNegFloat = 0.0
     """Log-normal sigma of the per-insertion scale of the Coulomb friction."""
     depth_variation: NonNegFloat = 0.0
     """Relative std of the Coulomb friction along depth."""
     correlation_length_m: PositiveFloat = 0.01
-    viscous_nms_per_m: NonNegFloat = 0.0
+    viscous_nms_per_m: Annotated[NonNegFloat, _plausible(C.VISCOUS_FRICTION_BOUNDS, "friction.viscous_nms_per_m")] = 0.0
     """Viscous torsional friction per unit length (N·m·s/rad per m)."""
     stick_slip_ratio: Annotated[float, Field(ge=1.0, allow_inf_nan=False)] = 1.0
     """Static over kinetic friction; 1 disables stick–slip."""
@@ -261,6 +327,9 @@ class TissuePreset(_Frozen):
     """Overrides of `SensorParams` fields: the sensing conditions of this tissue's setup."""
     route: tuple[ChannelSegment, ...] | None = None
     """Optional deployment route through the channel for this scenario."""
+    setup: dict[str, Any] = Field(default_factory=dict)
+    """Overrides of `SetupParams` fields other than the route (channel friction, actuator
+    latency): what the scenario's deployment hardware is."""
     obstacles: ObstacleParams | None = None
     registration: RegistrationParams | None = None
 
@@ -270,22 +339,50 @@ class TissuePreset(_Frozen):
     def _check(self) -> "TissuePreset":
         if self.schema_ != TISSUE_SCHEMA:
             raise ValueError(f"schema must be {TISSUE_SCHEMA!r}, got {self.schema_!r}")
-        SensorParams(**self.sensor)  # validate the overrides now, not at first use
+        try:  # validate the overrides now, not at first use; name the table in the error
+            SensorParams(**self.sensor)
+        except ValidationError as err:
+            raise ValueError(_one_line(err, "", prefix="sensor")) from None
+        if "route" in self.setup:
+            raise ValueError("setup.route: give the route as [[route]] tables")
+        try:
+            SetupParams(**self.setup)
+        except ValidationError as err:
+            raise ValueError(_one_line(err, "", prefix="setup")) from None
         return self
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: Any) -> dict[str, Any]:
+        out = handler(self)  # an empty [setup] is left out: manifests written before it still match
+        if not self.setup:
+            out.pop("setup", None)
+        return out
 
     def sensor_params(self) -> SensorParams:
         return SensorParams(**self.sensor)
 
     def setup_params(self) -> SetupParams:
-        return SetupParams(route=self.route) if self.route is not None else SetupParams()
+        route = {} if self.route is None else {"route": self.route}
+        return SetupParams(**route, **self.setup)
 
 
-def _one_line(err: ValidationError, what: str) -> str:
+def _loc_part(part: Any) -> str:
+    """A key of an error location as text; quoted (escaped) unless it is a plain name, so a
+    user's key with a newline or a dot cannot break the one line or fake a path."""
+    text = str(part)
+    return text if text and all(c.isalnum() or c in "_-" for c in text) else repr(text)
+
+
+def _one_line(err: ValidationError, what: str, prefix: str = "") -> str:
+    """One line for a pydantic error: "invalid WHAT: table.key: message (+n more)". A
+    model-level check (empty location) carries its own field names in its message; `prefix`
+    names the table the model was read from; an empty `what` leaves out "invalid WHAT: "."""
     first = err.errors()[0]
-    loc = ".".join(str(p) for p in first["loc"]) or "value"
+    loc = ".".join([prefix] * bool(prefix) + [_loc_part(p) for p in first["loc"]])
     msg = first["msg"].removeprefix("Value error, ")
     more = f" (+{err.error_count() - 1} more)" if err.error_count() > 1 else ""
-    return f"invalid {what}: {loc}: {msg}{more}"
+    head = f"invalid {what}: " if what else ""
+    return f"{head}{loc}: {msg}{more}" if loc else f"{head}{msg}{more}"
 
 
 def validated(cls: type[BaseModel], what: str, /, **values: Any) -> Any:
@@ -312,10 +409,17 @@ def load_tissue(name_or_path: str | Path) -> TissuePreset:
         text = resources.files("needle_mj.presets").joinpath(f"{name_or_path}.toml").read_text()
         origin = f"preset {name_or_path!r}"
     elif p.suffix == ".toml" or p.exists():
+        if p.is_dir():
+            raise ConfigError(f"tissue preset {p} is a directory, not a .toml file")
         if not p.is_file():
             raise ConfigError(f"tissue preset file not found: {p}")
-        text = p.read_text()
         origin = f"tissue preset {p}"
+        try:
+            text = p.read_bytes().decode("utf-8")
+        except UnicodeDecodeError as err:
+            raise ConfigError(f"malformed {origin}: not UTF-8 text (byte {err.start}); TOML files are UTF-8") from None
+        except OSError as err:
+            raise ConfigError(f"cannot read {origin}: {err.strerror or err}") from None
     else:
         raise ConfigError(
             f"unknown tissue {str(name_or_path)!r}: choose one of {', '.join(preset_names())} "

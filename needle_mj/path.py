@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from needle_mj.config import ChannelSegment
-from needle_mj.geometry import rot_z, se3_exp
+from needle_mj.geometry import rot_z, se3_exp, so3_exp_fast, so3_log
 
 _SAMPLE_M = 1e-3  # channel centreline sampling for poses (display and collisions only)
 
@@ -132,6 +132,23 @@ class TissuePath:
         pos = np.stack([np.interp(s, sig, self._pos[: self._n, j]) for j in range(3)], -1)
         idx = np.clip(np.searchsorted(sig, s), 0, self._n - 1)
         return pos, self._frames[idx]
+
+    def pose_at(self, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+        """Position (3,) and frame (3, 3) at one σ (clipped to 0 … σ_tip), interpolated
+        between the recorded samples: position linearly, the frame along the geodesic
+        F_j·exp(t·log(F_jᵀF_{j+1})). For what rides the cut path between samples (the EM
+        coil behind the tip), where the nearest sample's frame would be off by a period's
+        turn of the heading."""
+        sig = self.sigma
+        s = min(max(float(sigma), float(sig[0])), float(sig[-1]))
+        j = int(np.searchsorted(sig, s, side="right")) - 1
+        if j >= self._n - 1:
+            return self._pos[self._n - 1].copy(), self._frames[self._n - 1].copy()
+        t = (s - sig[j]) / (sig[j + 1] - sig[j])
+        pos = self._pos[j] + t * (self._pos[j + 1] - self._pos[j])
+        F0 = self._frames[j]
+        w = t * so3_log(F0.T @ self._frames[j + 1])
+        return pos, F0 @ so3_exp_fast(float(w[0]), float(w[1]), float(w[2]))
 
 
 def link_frames_to_quat(frames: np.ndarray, rolls: np.ndarray) -> np.ndarray:

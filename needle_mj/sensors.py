@@ -19,7 +19,7 @@ import numpy as np
 
 from needle_mj import constants as C
 from needle_mj.config import SensorParams
-from needle_mj.geometry import so3_exp_fast
+from needle_mj.geometry import rot_z_fast, so3_exp_fast
 
 
 @dataclass(frozen=True)
@@ -53,6 +53,8 @@ class EMTracker:
         # per-component standard deviations: 5-DOF (x, y, z, two axis tilts), 6-DOF (x, y, z, 3 rotations)
         self._sig5 = np.array([params.position_rms_5dof_m / np.sqrt(3.0)] * 3 + [params.angle_rms_5dof_rad / np.sqrt(2.0)] * 2)
         self._sig6 = np.array([params.position_rms_6dof_m / np.sqrt(3.0)] * 3 + [params.angle_rms_6dof_rad / np.sqrt(3.0)] * 3)
+        if params.roll_rms_6dof_rad is not None:  # the body-frame rotation noise's z component is the roll
+            self._sig6[5] = params.roll_rms_6dof_rad
         f = params.jitter_fraction
         self._jit, self._slow = f, math.sqrt(max(0.0, 1.0 - f * f))
         self._a = math.exp(-C.CONTROL_PERIOD_S / params.error_correlation_time_s)
@@ -100,6 +102,8 @@ class EMTracker:
             w = R[:, 0] * n5a[0] + R[:, 1] * n5a[1]
             axis = so3_exp_fast(w[0], w[1], w[2]) @ R[:, 2]
             r5 = Reading5(seen + n5p, axis / math.sqrt(axis @ axis), True)
-            r6 = Reading6(seen + n6p, R @ so3_exp_fast(n6a[0], n6a[1], n6a[2]), True)
+            # a mounting roll δ of the coil frame: R·Rz(δ) (skipped at δ = 0, keeping those bits)
+            R6 = R if p.roll_offset_rad == 0.0 else R @ rot_z_fast(p.roll_offset_rad)
+            r6 = Reading6(seen + n6p, R6 @ so3_exp_fast(n6a[0], n6a[1], n6a[2]), True)
             self._last5, self._last6 = r5, r6
         return r5, r6

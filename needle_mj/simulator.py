@@ -13,12 +13,14 @@ Each period:
    default);
 3. the tip advances along Webster's unicycle by the exact SE(3) exponential, with
    u1 = the insertion command and u2 = the *simulated* tip-link roll rate over the period;
-4. the EM tracker and encoders are read.
+4. the EM tracker and encoders are read; with a coil setback d > 0 (`SensorParams.coil_setback_m`)
+   the tracker sees the coil d behind the tip (`coil_pose`), not the tip itself.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,7 +52,9 @@ class Observation:
     """Everything known after a control period. SI units; frames as in DESIGN.md.
 
     tip_rotation maps tip-frame vectors to the insertion frame; tip_quat is its (w, x, y, z).
-    roll is the true swing–twist θ, unwrapped; alpha is the actuator roll α = ∫u_roll dt.
+    roll is the true swing–twist θ, unwrapped; alpha is the actuator roll α = ∫u_roll dt, and
+    u_roll the rate the actuator executed this period (the command of
+    `SetupParams.actuator_latency_steps` periods ago; the command itself when that is 0).
     """
 
     step: int
@@ -71,6 +75,35 @@ class Observation:
     @property
     def tip_quat(self) -> np.ndarray:
         return mat_to_quat(self.tip_rotation)
+
+
+def coil_pose(
+    tip_sigma_m: float,
+    setback_m: float,
+    tissue_path: TissuePath,
+    channel: ChannelPath,
+    node_s_m: np.ndarray,
+    rolls_rad: np.ndarray,
+    length_m: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """What the tracker reports for an EM coil d = setback_m behind the bevel tip.
+
+    Follow the leader: the coil rides the path the tip has cut, so it sits at path position
+    σ_c = σ_tip − d with the path's frame there (the channel's while σ_c < 0), rolled by the
+    shaft's roll at material coordinate L − d (linear between the roll nodes, node_s_m (N,),
+    rolls_rad (N,)). Its heading is therefore the heading the tip had d of insertion ago.
+    The tracker's pivot-calibrated tool tip lies d ahead along the coil axis, so the
+    reported position is p_coil + d·η_coil. Returns position (3,) m and rotation (3, 3)
+    coil→insertion frame."""
+    sc = tip_sigma_m - setback_m
+    if sc >= 0.0:
+        pos, F = tissue_path.pose_at(sc)
+    else:
+        p_ch, F_ch = channel.pose(np.array([sc]))
+        pos, F = p_ch[0], F_ch[0]
+    q = float(np.interp(length_m - setback_m, node_s_m, rolls_rad))
+    R = F @ rot_z_fast(q)
+    return pos + setback_m * R[:, 2], R
 
 
 class Simulator:
@@ -111,6 +144,8 @@ class Simulator:
         )
         self.chain = TorsionChain(self.model, self.needle, self.numerics)
         self.tracker = EMTracker(self.sensor_params)
+        self._setback = self.sensor_params.coil_setback_m
+        self._act_latency = self.setup.actuator_latency_steps
 
         spans = link_spans_m(self.needle)
         # contiguous material boundaries of the links, base to tip: (N+1,)
@@ -166,6 +201,8 @@ class Simulator:
         self.tissue_path = TissuePath()
         self.tissue_path.append(0.0, self._p, self._R)
         self._ratio = self.preset.friction.stick_slip_ratio
+        # roll commands not yet executed by the actuator (SetupParams.actuator_latency_steps)
+        self._pending_roll = deque([0.0] * self._act_latency)
         self._last = self._observe(0.0, 0.0)
         return self._last
 
@@ -179,6 +216,9 @@ class Simulator:
             raise ValueError(f"commands must be finite, got u_insert={u_insert}, u_roll={u_roll}")
         if u_insert < 0:
             raise ValueError(f"u_insert must be ≥ 0 (no retraction), got {u_insert}")
+        if self._act_latency:  # the actuator executes the command of `latency` periods ago
+            self._pending_roll.append(u_roll)
+            u_roll = self._pending_roll.popleft()
         T = C.CONTROL_PERIOD_S
         L = self.needle.length_m
         tip_sigma = self._insert_len
@@ -209,7 +249,10 @@ class Simulator:
 
     def _observe(self, u_insert: float, u_roll: float, contacts: tuple[int, ...] = ()) -> Observation:
         self._theta = unwrap_next(self._theta, twist_angle_fast(self._R))
-        r5, r6 = self.tracker.measure(self._p, self._R)
+        if self._setback > 0.0:
+            r5, r6 = self.tracker.measure(*self.coil_pose())
+        else:
+            r5, r6 = self.tracker.measure(self._p, self._R)
         return Observation(
             step=self._step,
             t=self._step * C.CONTROL_PERIOD_S,
@@ -267,6 +310,14 @@ class Simulator:
     @property
     def insert_len(self) -> float:
         return self._insert_len
+
+    def coil_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """The pose the tracker sees now: reported position (3,) m and coil rotation (3, 3)
+        (module function `coil_pose`; the tip pose itself when the setback is 0)."""
+        if self._setback == 0.0:
+            return self._p.copy(), self._R.copy()
+        return coil_pose(self._insert_len, self._setback, self.tissue_path, self.channel, self._node_s,
+                         self.chain.rolls, self.needle.length_m)
 
     @property
     def link_lengths_m(self) -> np.ndarray:

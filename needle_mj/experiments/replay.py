@@ -116,9 +116,13 @@ class ReplayModel:
         return ReplayModel(preset, self.needle, self.setup, self.sensor, self.numerics, self.label)
 
     def simulator(self):
+        """The simulator that replays: the recorded α is what the actuator executed, so the
+        set-up's actuator latency (a delay between a roll command and its execution) must
+        not delay it a second time."""
         from needle_mj.simulator import Simulator
 
-        return Simulator(self.preset, needle=self.needle, setup=self.setup, sensor=self.sensor, numerics=self.numerics)
+        setup = self.setup.model_copy(update={"actuator_latency_steps": 0})
+        return Simulator(self.preset, needle=self.needle, setup=setup, sensor=self.sensor, numerics=self.numerics)
 
 
 def nominal_preset(preset: TissuePreset) -> TissuePreset:

@@ -233,3 +233,20 @@ def test_the_vectorised_oracle_is_the_oracle():
             assert x.theta == y.theta
             np.testing.assert_array_equal(x.rotation, y.rotation)
             np.testing.assert_array_equal(x.position, y.position)
+
+
+def test_coil_setback_and_roll_offset_with_latency():
+    # the coil 1.5 mm behind the tip (its pose from each insertion's cut path, and the channel
+    # for the first periods), a mounting roll of the 6-DOF frame, and a latency line holding coil poses
+    sensor = SensorParams(coil_setback_m=1.5e-3, roll_offset_rad=0.05, latency_steps=2)
+    _, obs = check_against_single(lambda: Simulator("gelatin", sensor=sensor), [4, 5, 6], [200, 90, 3])
+    assert not np.array_equal(obs[0][-1].sensor5.position, obs[0][-1].tip_position)
+
+
+def test_actuator_latency():
+    from needle_mj.config import SetupParams
+
+    setup = SetupParams(actuator_latency_steps=3)
+    sims, _ = check_against_single(lambda: Simulator("gelatin", setup=setup), [7, 8, 9], [150, 60, 2])
+    ref, _ = run_single(lambda: Simulator("gelatin", setup=setup), 7, 150)
+    assert list(sims[0]._pending_roll) == list(ref._pending_roll) != [0.0] * 3  # the handed-back queue: the last commands

@@ -112,3 +112,114 @@ def test_malformed_user_preset_refused(tmp_path, text, msg):
 def test_missing_preset_file(tmp_path):
     with pytest.raises(ConfigError, match="not found"):
         load_tissue(tmp_path / "nope.toml")
+
+
+# ------------------------------------------------------------ issue 14: bounds, messages
+import warnings  # noqa: E402
+
+from needle_mj import constants as C  # noqa: E402
+from needle_mj.config import (  # noqa: E402
+    ChannelSegment,
+    PlausibilityWarning,
+    SetupParams,
+    TissueCurvature,
+    TissueFriction,
+    check_plausible,
+)
+
+BOUNDED = [  # (model, field, bound, other required fields)
+    (NeedleParams, "length_m", C.NEEDLE_LENGTH_BOUNDS, {}),
+    (NeedleParams, "outer_diameter_m", C.NEEDLE_OUTER_DIAMETER_BOUNDS, {"inner_diameter_m": 0.0}),
+    (NeedleParams, "shear_modulus_pa", C.SHEAR_MODULUS_BOUNDS, {}),
+    (NeedleParams, "density_kg_per_m3", C.DENSITY_BOUNDS, {}),
+    (TissueCurvature, "mean_per_m", C.CURVATURE_BOUNDS, {}),
+    (ChannelSegment, "curvature_per_m", C.CURVATURE_BOUNDS, {"length_m": 0.1}),
+    (TissueFriction, "coulomb_nm_per_m", C.COULOMB_FRICTION_BOUNDS, {}),
+    (TissueFriction, "viscous_nms_per_m", C.VISCOUS_FRICTION_BOUNDS, {"coulomb_nm_per_m": 0.01}),
+    (SetupParams, "coulomb_nm_per_m", C.COULOMB_FRICTION_BOUNDS, {}),
+    (SetupParams, "viscous_nms_per_m", C.VISCOUS_FRICTION_BOUNDS, {}),
+]
+
+
+@pytest.mark.parametrize("model,field,bound,other", BOUNDED, ids=lambda v: getattr(v, "__name__", None))
+def test_each_bound_refuses_beyond_and_warns_between(model, field, bound, other):
+    """Issue 14 case 10: absurd values ran and printed nonsense. Just inside a refuse limit
+    warns; beyond it is refused naming the field; inside the warn band is silent."""
+    assert bound.reason and bound.reason_below and "\n" not in bound.reason + bound.reason_below
+    sides = [(bound.refuse_above, bound.warn_above, 1.01), (bound.refuse_below, bound.warn_below, 0.99)]
+    for refuse, warn, nudge in sides:
+        if refuse is not None:
+            with pytest.raises(ConfigError) as err:
+                validated(model, "x", **other, **{field: refuse * nudge})
+            assert f"{field}: " in str(err.value) and "cannot be physical" in str(err.value)
+            assert (bound.reason if nudge > 1 else bound.reason_below) in str(err.value)  # the side's reason
+            assert "\n" not in str(err.value)
+        if warn is not None:
+            inside = refuse / nudge if refuse is not None else warn * nudge
+            with pytest.warns(PlausibilityWarning, match=field):
+                model(**other, **{field: inside})
+    typical = {
+        "length_m": 1.3, "outer_diameter_m": 1.24e-3, "shear_modulus_pa": 20e9, "density_kg_per_m3": 6450.0,
+        "mean_per_m": 5.0, "curvature_per_m": 8.0, "coulomb_nm_per_m": 0.0107, "viscous_nms_per_m": 2.5e-4,
+    }[field]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model(**other, **{field: typical})
+
+
+def test_the_issue_examples_are_refused():
+    for model, kw in [
+        (TissueFriction, {"coulomb_nm_per_m": 1e6}),
+        (TissueCurvature, {"mean_per_m": 1e6}),
+        (NeedleParams, {"length_m": 1000.0}),
+        (NeedleParams, {"shear_modulus_pa": 1e-30}),
+    ]:
+        with pytest.raises(ConfigError, match="cannot be physical"):
+            validated(model, "x", **kw)
+    with pytest.raises(ValueError, match="cannot be physical"):
+        check_plausible(1e6, C.LEARNING_RATE_BOUNDS, "learning rate")
+
+
+def test_shipped_presets_and_defaults_are_inside_every_warn_band():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for name in PRESETS:
+            t = load_tissue(name)
+            t.setup_params()
+        NeedleParams(), SetupParams()
+
+
+def test_unknown_key_in_the_sensor_table_names_the_table(tmp_path):
+    """Issue 14 case 11: '[sensor] bogus = 1' said 'bogus: …' without 'sensor.'."""
+    p = tmp_path / "s.toml"
+    p.write_text(GOOD + "\n[sensor]\nbogus = 1\n")
+    with pytest.raises(ConfigError, match=r"invalid tissue preset .*s.toml: sensor\.bogus: Extra inputs"):
+        load_tissue(p)
+    p.write_text(GOOD + "\n[friction.x]\ny = 1\n")
+    with pytest.raises(ConfigError, match=r"friction\.x: "):
+        load_tissue(p)
+
+
+def test_a_key_with_a_newline_stays_on_one_line(tmp_path):
+    """Found by the preset property test: a quoted TOML key holding a newline split the message."""
+    p = tmp_path / "nl.toml"
+    p.write_text(GOOD.replace("[friction]", '[friction]\n"bad\\nkey" = 1'))
+    with pytest.raises(ConfigError) as err:
+        load_tissue(p)
+    assert "\n" not in str(err.value) and "friction.'bad\\nkey': Extra inputs" in str(err.value)
+
+
+def test_non_utf8_preset_names_the_file(tmp_path):
+    """Issue 14 case 11: a non-UTF-8 preset gave the codec's message and no file name."""
+    p = tmp_path / "latin1.toml"
+    p.write_bytes(GOOD.replace('"liver"', '"f\xf6ie"').encode("latin-1"))
+    with pytest.raises(ConfigError) as err:
+        load_tissue(p)
+    assert str(p) in str(err.value) and "not UTF-8" in str(err.value)
+
+
+def test_a_directory_given_as_preset_is_named_as_such(tmp_path):
+    d = tmp_path / "dir.toml"
+    d.mkdir()
+    with pytest.raises(ConfigError, match="is a directory"):
+        load_tissue(d)

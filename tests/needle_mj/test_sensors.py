@@ -105,3 +105,58 @@ def test_same_streams_same_readings():
     a = [tracker(5).measure(p, R)[0].position for p, R in poses(5)]
     b = [tracker(5).measure(p, R)[0].position for p, R in poses(5)]
     assert np.array_equal(a, b)
+
+
+def test_roll_offset_rotates_only_the_6dof_frame_about_the_axis():
+    """A coil mounted at roll δ: the noise-free 6-DOF reading is R·Rz(δ), so its swing–twist
+    roll is θ + δ; position and the 5-DOF axis are those of the bevel frame; δ = 0 is the
+    default and leaves every reading as it was."""
+    from needle_mj.geometry import from_swing_twist, rot_z, twist_angle
+
+    quiet = dict(position_rms_5dof_m=0, angle_rms_5dof_rad=0, position_rms_6dof_m=0, angle_rms_6dof_rad=0)
+    delta = 0.7
+    t = tracker(**quiet, roll_offset_rad=delta)
+    t0 = tracker(**quiet)
+    for p, _ in poses(5):
+        R = from_swing_twist(np.array([0.1, -0.2, 1.0]) / math.sqrt(1.05), 0.4)
+        r5, r6 = t.measure(p, R)
+        q5, q6 = t0.measure(p, R)
+        np.testing.assert_allclose(r6.rotation, R @ rot_z(delta), atol=1e-15)
+        assert twist_angle(r6.rotation) == pytest.approx(0.4 + delta, abs=1e-12)
+        np.testing.assert_array_equal(r5.axis, q5.axis)
+        np.testing.assert_array_equal(r6.position, q6.position)
+        np.testing.assert_array_equal(q6.rotation, R)
+    assert SensorParams().roll_offset_rad == 0.0
+    assert "roll_offset_rad" not in SensorParams().model_dump()  # manifests written before it still match
+    assert SensorParams(roll_offset_rad=delta).model_dump()["roll_offset_rad"] == delta
+
+
+def test_6dof_roll_noise_is_set_apart_from_the_tilt():
+    """With roll_rms_6dof_rad the 6-DOF error about the coil axis has that RMS, the tilt keeps
+    angle_rms_6dof_rad/√3 per component, and the 5-DOF reading does not change."""
+    roll, ang = math.radians(2.4), math.radians(0.3)
+    kw = dict(angle_rms_6dof_rad=ang, jitter_fraction=1.0)
+    R = so3_exp(np.array([0.3, -0.2, 1.0]))
+    twist, tilt = [], []
+    for seed in range(40):
+        t, t0 = tracker(seed, roll_rms_6dof_rad=roll, **kw), tracker(seed, **kw)
+        for _ in range(100):
+            (r5, r6), (q5, _) = t.measure(np.zeros(3), R), t0.measure(np.zeros(3), R)
+            np.testing.assert_array_equal(r5.position, q5.position)
+            np.testing.assert_array_equal(r5.axis, q5.axis)
+            E = R.T @ r6.rotation  # body-frame error
+            twist.append(math.atan2(E[1, 0], E[0, 0]))
+            tilt.append(E[0, 2])
+    assert np.sqrt(np.mean(np.square(twist))) == pytest.approx(roll, rel=0.06)
+    assert np.sqrt(np.mean(np.square(tilt))) == pytest.approx(ang / math.sqrt(3), rel=0.06)
+    assert "roll_rms_6dof_rad" not in SensorParams().model_dump()  # manifests written before it still match
+
+
+def test_second_difference_jitter_has_its_closed_form():
+    """The jitter a recording shows (σ from second differences, var(Δ²e) = 6σ_eq²) is
+    σ_eq² = σ²(f² + (1−f²)(1−a)(3−a)/3) per component (Δ² of an AR(1) g: 2(1−a)(3−a)): what the gelatin preset is set to."""
+    sig, f, tau = 0.2e-3, 0.29, 2.0
+    t = tracker(5, position_rms_6dof_m=sig * math.sqrt(3), jitter_fraction=f, error_correlation_time_s=tau)
+    x = np.array([t.measure(np.zeros(3), np.eye(3))[1].position[1] for _ in range(40000)])
+    a = math.exp(-0.025 / tau)
+    assert np.var(np.diff(x, 2)) / 6 == pytest.approx(sig**2 * (f**2 + (1 - f**2) * (1 - a) * (3 - a) / 3), rel=0.05)

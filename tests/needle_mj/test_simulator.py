@@ -164,3 +164,111 @@ def test_stick_slip_without_tissue_friction_changes_nothing():
     a = steer(Simulator(preset(coulomb=0.0, stick=1.0)), 5, 300)
     b = steer(Simulator(preset(coulomb=0.0, stick=1.5)), 5, 300)
     np.testing.assert_array_equal([o.tip_link_roll for o in a], [o.tip_link_roll for o in b])
+
+
+# ------------------------------------------------------------------ the EM coil behind the tip
+def _noise_free(**kw):
+    from needle_mj.config import SensorParams
+
+    return SensorParams(position_rms_5dof_m=0.0, angle_rms_5dof_rad=0.0, position_rms_6dof_m=0.0,
+                        angle_rms_6dof_rad=0.0, **kw)
+
+
+def _roll_step_run(setback_m, n=240, k_step=80, k_end=84):
+    """Frictionless needle (θ follows α), constant insertion; a 90° roll step over periods
+    k_step…k_end−1, nothing else. Returns the observations."""
+    sim = Simulator(preset(coulomb=0.0, kappa=8.0), setup=frictionless_setup(), sensor=_noise_free(coil_setback_m=setback_m))
+    obs = [sim.reset(0)]
+    rate = (math.pi / 2) / ((k_end - k_step) * C.CONTROL_PERIOD_S)
+    for k in range(n):
+        obs.append(sim.step(C.INSERTION_SPEED_M_PER_S, rate if k_step <= k < k_end else 0.0))
+    return obs
+
+
+@pytest.mark.parametrize("m", [4, 12])
+def test_coil_setback_delays_the_sensed_heading_by_exactly_the_setback(m):
+    d = m * C.INSERTION_SPEED_M_PER_S * C.CONTROL_PERIOD_S  # a whole number of periods of insertion
+    obs = _roll_step_run(d)
+    for k in range(m, len(obs)):
+        now, then = obs[k], obs[k - m]
+        # the coil's axis is the heading the tip had d of insertion ago (closed form: follow the leader)
+        np.testing.assert_allclose(now.sensor5.axis, then.tip_rotation[:, 2], atol=1e-9)
+        # the reported tool tip: the coil's position (the tip's then) plus d along the coil axis
+        np.testing.assert_allclose(now.sensor5.position, then.tip_position + d * then.tip_rotation[:, 2], atol=1e-12)
+        # the 6-DOF frame is the cut path's frame there with the shaft's roll now: θ_coil − θ_then = q_now − q_then
+        rel = then.tip_rotation.T @ now.sensor6.rotation
+        np.testing.assert_allclose(rel[:, 2], [0.0, 0.0, 1.0], atol=1e-9)
+        # (up to the frictionless chain's transient twist over the last d of shaft, < 1e-6 rad)
+        assert math.atan2(rel[1, 0], rel[0, 0]) == pytest.approx(
+            math.remainder(now.tip_link_roll - then.tip_link_roll, 2 * math.pi), abs=1e-6)
+    # the bending direction of the sensed heading turns m periods after the tip's does
+    # (direction of Δη in the insertion frame's x–y plane; the step turns it by 90°)
+    def first_turn(axes):
+        d_eta = np.diff(axes, axis=0)
+        bend = np.arctan2(d_eta[:, 1], d_eta[:, 0])
+        k0 = 2 * m + 5  # both on the arc cut before the step
+        return k0 + int(np.flatnonzero(np.abs(bend[k0:] - bend[k0]) > 0.1)[0])
+    tip_turn = first_turn(np.array([o.tip_rotation[:, 2] for o in obs]))
+    assert tip_turn == 80  # the period the roll step starts
+    assert first_turn(np.array([o.sensor5.axis for o in obs])) - tip_turn == m
+
+
+def test_zero_setback_reads_the_tip_itself():
+    obs = _roll_step_run(0.0, n=120)
+    for o in obs:
+        np.testing.assert_array_equal(o.sensor5.position, o.tip_position)
+        np.testing.assert_array_equal(o.sensor6.rotation, o.tip_rotation)
+    from needle_mj.config import SensorParams
+    assert "coil_setback_m" not in SensorParams().model_dump()  # manifests written before it still match
+
+
+def test_coil_in_the_channel_reads_the_channel_straight_behind_the_entry():
+    d = 0.004
+    sim = Simulator(preset(coulomb=0.0), setup=frictionless_setup(), sensor=_noise_free(coil_setback_m=d))
+    o = sim.reset(0)  # tip at the entry point: the coil d back in the (straight, distal) channel
+    np.testing.assert_allclose(o.sensor5.axis, [0.0, 0.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(o.sensor5.position, [0.0, 0.0, 0.0], atol=1e-12)  # −d·e_z + d·e_z
+
+
+# ------------------------------------------------------------------ actuator latency
+def test_actuator_latency_executes_each_roll_command_that_many_periods_later():
+    """With k periods of latency the rollout is, bit for bit, the latency-free rollout of the
+    commands shifted by k (zeros first); u_roll reports the executed rate."""
+    k, n = 3, 160
+    u = steering_profile(np.random.default_rng(4), n)
+    late = Simulator("gelatin", setup=SetupParams(actuator_latency_steps=k))
+    now = Simulator("gelatin")
+    a, b = [late.reset(7)], [now.reset(7)]
+    shifted = np.concatenate([np.zeros(k), u[:-k]])
+    for j in range(n):
+        a.append(late.step(C.INSERTION_SPEED_M_PER_S, u[j]))
+        b.append(now.step(C.INSERTION_SPEED_M_PER_S, shifted[j]))
+    for x, y in zip(a, b):
+        assert (x.alpha, x.roll, x.u_roll, x.tip_link_roll) == (y.alpha, y.roll, y.u_roll, y.tip_link_roll)
+        np.testing.assert_array_equal(x.sensor6.rotation, y.sensor6.rotation)
+    assert [o.u_roll for o in a[1:]] == shifted.tolist()
+
+
+def test_a_preset_setup_table_sets_the_channel_and_the_actuator(tmp_path):
+    from needle_mj.config import ConfigError, load_tissue, preset_names
+
+    text = """schema = "needle-mj/tissue/1"
+name = "t"
+[curvature]
+mean_per_m = 5.0
+[friction]
+coulomb_nm_per_m = 0.01
+[setup]
+coulomb_nm_per_m = 0.0009
+actuator_latency_steps = 2
+"""
+    (tmp_path / "t.toml").write_text(text)
+    sim = Simulator(tmp_path / "t.toml")
+    assert sim.setup.coulomb_nm_per_m == 0.0009 and sim.setup.actuator_latency_steps == 2
+    assert sim.setup.route == SetupParams().route  # the route stays the default one
+    (tmp_path / "bad.toml").write_text(text.replace("= 2\n", "= -1\n"))
+    with pytest.raises(ConfigError, match="setup.actuator_latency_steps"):
+        load_tissue(tmp_path / "bad.toml")
+    for name in preset_names():  # an absent [setup] is left out of the dump (manifests written before it match)
+        t = load_tissue(name)
+        assert ("setup" in t.model_dump(by_alias=True)) == bool(t.setup)
