@@ -40,7 +40,7 @@ r = (δφ_y, −δφ_x), so h(δ) = H·δ with H = [[I₃, 0], [0, (0 1 0; −1 
 
 R = diag(σ_p²·I₃, σ_a²·I₂) from the sensor model (`needle_mj.sensors.EMTracker`): the
 3-D position RMS spread over three axes, σ_p = rms_p/√3, and the total axis-angle RMS over
-the two tilt axes, σ_a = rms_a/√2. Aurora 5-DOF defaults (DESIGN.md, constants.py):
+the two tilt axes, σ_a = rms_a/√2. Aurora 5-DOF defaults (docs/design.md, constants.py):
 rms_p = 0.7 mm, rms_a = 0.2° → σ_p = 0.404 mm, σ_a = 2.47e-3 rad. A dataset's own sensor
 parameters (its manifest) replace these when present. A noise-free sensor gets the floors
 1e-6 m and 1e-6 rad so that S stays invertible. R treats the error as white, as the paper's

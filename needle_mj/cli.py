@@ -54,9 +54,9 @@ def guarded(fn: Callable) -> Callable:
         except (UserError, ConfigError, ValueError, FileNotFoundError, PermissionError, IsADirectoryError) as err:
             msg = str(err).splitlines()[0] if str(err) else type(err).__name__
             if isinstance(err, ValidationError):
-                from needle_mj.config import _one_line
+                from needle_mj.config import validation_error_line
 
-                msg = _one_line(err, "parameter")
+                msg = validation_error_line(err, "parameter")
             fail(msg)
         except OSError as err:  # read-only file system, full disk, a path under a file, ...: one line naming the path
             from needle_mj.io import os_error_line

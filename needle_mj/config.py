@@ -215,7 +215,7 @@ class SensorParams(_Frozen):
     jitter (`jitter_fraction` of the RMS) and a slowly varying first-order Gauss–Markov
     error with correlation time `error_correlation_time_s` (the rest): an EM tracker's
     accuracy is dominated by field errors that change only as the sensor moves, while its
-    jitter is small (LITERATURE.md: jitter ≈ 0.14 mm against ≈ 0.48 mm accuracy)."""
+    jitter is small (docs/literature.md: jitter ≈ 0.14 mm against ≈ 0.48 mm accuracy)."""
 
     rate_hz: PositiveFloat = C.CONTROL_RATE_HZ
     position_rms_5dof_m: NonNegFloat = C.AURORA_5DOF_POSITION_RMS_M
@@ -342,13 +342,13 @@ class TissuePreset(_Frozen):
         try:  # validate the overrides now, not at first use; name the table in the error
             SensorParams(**self.sensor)
         except ValidationError as err:
-            raise ValueError(_one_line(err, "", prefix="sensor")) from None
+            raise ValueError(validation_error_line(err, "", prefix="sensor")) from None
         if "route" in self.setup:
             raise ValueError("setup.route: give the route as [[route]] tables")
         try:
             SetupParams(**self.setup)
         except ValidationError as err:
-            raise ValueError(_one_line(err, "", prefix="setup")) from None
+            raise ValueError(validation_error_line(err, "", prefix="setup")) from None
         return self
 
     @model_serializer(mode="wrap")
@@ -373,7 +373,7 @@ def _loc_part(part: Any) -> str:
     return text if text and all(c.isalnum() or c in "_-" for c in text) else repr(text)
 
 
-def _one_line(err: ValidationError, what: str, prefix: str = "") -> str:
+def validation_error_line(err: ValidationError, what: str, prefix: str = "") -> str:
     """One line for a pydantic error: "invalid WHAT: table.key: message (+n more)". A
     model-level check (empty location) carries its own field names in its message; `prefix`
     names the table the model was read from; an empty `what` leaves out "invalid WHAT: "."""
@@ -390,7 +390,7 @@ def validated(cls: type[BaseModel], what: str, /, **values: Any) -> Any:
     try:
         return cls(**values)
     except ValidationError as err:
-        raise ConfigError(_one_line(err, what)) from None
+        raise ConfigError(validation_error_line(err, what)) from None
 
 
 def preset_names() -> list[str]:
@@ -432,4 +432,4 @@ def load_tissue(name_or_path: str | Path) -> TissuePreset:
     try:
         return TissuePreset.model_validate(raw)
     except ValidationError as err:
-        raise ConfigError(_one_line(err, origin)) from None
+        raise ConfigError(validation_error_line(err, origin)) from None

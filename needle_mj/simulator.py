@@ -49,7 +49,7 @@ from needle_mj.torsion import TorsionChain
 
 @dataclass(frozen=True)
 class Observation:
-    """Everything known after a control period. SI units; frames as in DESIGN.md.
+    """Everything known after a control period. SI units; frames as in docs/conventions.md.
 
     tip_rotation maps tip-frame vectors to the insertion frame; tip_quat is its (w, x, y, z).
     roll is the true swing–twist θ, unwrapped; alpha is the actuator roll α = ∫u_roll dt, and
