@@ -63,9 +63,17 @@ def register(app: typer.Typer) -> None:
                     task.append(bar.add_task("runs", total=total, info=""))
                 bar.update(task[0], completed=done, info=info)
 
+            pre: list[int] = []
+
+            def on_pretrain_epoch(ev: dict) -> None:
+                if not pre:
+                    pre.append(bar.add_task("pretraining", total=ev["max_epochs"], info=""))
+                bar.update(pre[0], completed=ev["epoch"], info=f"pretraining: val {ev['val_rmse']:.4f}, best {ev['best_val_rmse']:.4f}")
+
             curve = learning_curve(real, sim, out, sizes=sizes, draws=draws, settings=settings, heldout=heldout,
                                    sim_insertions=sim_insertions, sim_seed=sim_seed, workers=workers,
-                                   progress=on_progress, note=lambda m: console.print(m, highlight=False))
+                                   progress=on_progress, note=lambda m: console.print(m, highlight=False),
+                                   pretrain_progress=on_pretrain_epoch)
         b = curve["baselines"]
         table = Table(title=escape(f"held-out RMSE on {curve['n_heldout']} real insertions ({curve['draws']} draw(s); mean [min–max])"))
         for col in ("n", "from scratch", "sim-pretrained + fine-tuned"):

@@ -27,7 +27,8 @@ d), "split")`) and size n takes its first n, so one draw's sizes grow by adding 
 
 --sim is one of
 - a model directory: the pretrained model, used as it is (cheapest);
-- a dataset directory: pretrained into DIR/sim/model (`train` defaults, seed --sim-seed, 2 threads);
+- a dataset directory: pretrained into DIR/sim/model (`train` defaults but the curve's --epochs and
+  --patience; seed --sim-seed; 2 threads);
 - a preset name or .toml: --sim-insertions insertions generated with seed --sim-seed into
   DIR/sim/data (`needle-mj generate`), then pretrained into DIR/sim/model.
 
@@ -48,10 +49,12 @@ Workers: processes (spawn), one torch thread each, so a result is the same for a
 count. RMSE is that of `score`: of (sin θ̃, cos θ̃) against (sin θ, cos θ), pooled over all
 held-out samples.
 
-Cost. The default run (sizes 5, 10, 20, 40; 3 draws; 24 runs; --sim a model directory) took
-8 min 24 s wall on pts1to60 (41 fitting / 17 held-out insertions) with 2 workers on a 2-core
-machine shared with other jobs (load ≈ 6). A preset --sim adds generation and pretraining
-(about 4 min for 270 insertions).
+Cost. The default run (sizes 5, 10, 20, 40; 3 draws; 24 runs; --sim a model directory) on
+pts1to60 (41 fitting / 17 held-out insertions), 2 workers on 2 cores: 1 min 43 s on a quiet
+machine, 8 min 24 s when it was shared with other jobs (load ≈ 6); the same numbers both
+times. A preset --sim adds generation and pretraining:
+for 270 gelatin insertions, 12 s + 144 s of LSTM training on 2 threads of a quiet machine, but
+1 min + 28 min when the 2 cores were shared at load ≈ 10.
 """
 
 from __future__ import annotations
@@ -218,8 +221,10 @@ def classify_sim(sim: str, sim_insertions: int, sim_seed: int) -> SimSource:
 
 
 def pretrained_model(src: SimSource, sim: str, out: Path, sim_insertions: int, sim_seed: int,
-                     workers: int, note: Callable[[str], None]) -> Path:
-    """The pretrained model directory: --sim itself, or trained (and generated) under out/sim."""
+                     workers: int, note: Callable[[str], None], settings: CurveSettings,
+                     epoch_progress: Callable[[dict[str, Any]], None] | None = None) -> Path:
+    """The pretrained model directory: --sim itself, or trained (and generated) under out/sim
+    with `train`'s defaults except the curve's epoch budget (max_epochs, patience)."""
     from estimation.modeldir import is_model_dir
 
     if src.kind == "model":
@@ -237,7 +242,8 @@ def pretrained_model(src: SimSource, sim: str, out: Path, sim_insertions: int, s
 
         note(f"pretraining on {data} into {model}")
         ds, ins = load(data)
-        write_model(model, train(ds, ins, None, TrainSettings(seed=sim_seed, tune_ekf=False, threads=2)))
+        ts = TrainSettings(seed=sim_seed, max_epochs=settings.max_epochs, patience=settings.patience, tune_ekf=False, threads=2)
+        write_model(model, train(ds, ins, None, ts, progress=epoch_progress))
     return model
 
 
@@ -291,6 +297,8 @@ def run_one(job: Mapping[str, Any]) -> dict[str, Any]:
         "epochs": [m.epochs for m in res.members], "best_epoch": [m.best_epoch for m in res.members],
         "heldout": score, "wall_s": time.perf_counter() - t0,
     }
+    if warm is not None:
+        out["base_model"] = {"path": str(Path(_WORKER["base"]).resolve()), **dict(warm.base_fingerprint or {})}
     if s.ensemble > 1:
         core = NumpyEnsemble(arch, [m.arrays for m in res.members])
         spread = []
@@ -395,8 +403,10 @@ def learning_curve(
     draws: int = DEFAULT_DRAWS, settings: CurveSettings | None = None, heldout: str | Path | None = None,
     sim_insertions: int = 270, sim_seed: int = 0, workers: int = 1,
     progress: ProgressFn | None = None, note: Callable[[str], None] | None = None,
+    pretrain_progress: Callable[[dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
-    """Run (or resume) the learning curve into `out`; returns curve.json's object."""
+    """Run (or resume) the learning curve into `out`; returns curve.json's object.
+    `pretrain_progress` gets `train`'s per-epoch events while a sim model is pretrained."""
     from filelock import FileLock, Timeout
 
     settings = settings or CurveSettings()
@@ -445,7 +455,7 @@ def learning_curve(
                 raise CurveError(f"{out} holds a learning curve of another request ({diff}); use another --out")
         else:
             write_json_atomic(req_file, {**request, "fingerprint": fp})
-        base = pretrained_model(src, sim, out, sim_insertions, sim_seed, workers, note)
+        base = pretrained_model(src, sim, out, sim_insertions, sim_seed, workers, note, settings, pretrain_progress)
         jobs = []
         for n in n_sizes:
             for d in range(draws):

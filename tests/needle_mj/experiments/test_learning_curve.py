@@ -11,6 +11,7 @@ import shutil
 
 import pytest
 
+from estimation.finetune import file_sha256
 from estimation.lstm import Architecture
 from estimation.training import TrainSettings, load, train, write_model
 from needle_mj.experiments.learning_curve import (
@@ -145,3 +146,20 @@ def test_cli_with_workers_and_an_ensemble_and_its_refusals(world, tmp_path):
     assert (occupied / "notes.txt").read_text() == "mine"
     assert_refused(run("learning-curve", str(world["real"]), "--sim", str(tmp_path), "--out", str(tmp_path / "x"), "--sizes", "3"),
                    "neither a model nor a dataset")
+
+
+def test_a_sim_dataset_is_pretrained_into_the_output_directory(world, tmp_path):
+    out = tmp_path / "from_data"
+    epochs = []
+    c = learning_curve(world["real"], str(world["dir"] / "sim"), out, sizes="3", draws=1, settings=FAST,
+                       pretrain_progress=lambda ev: epochs.append(ev["epoch"]))
+    model = out / "sim" / "model"
+    cfg = json.loads((model / "config.json").read_text())
+    assert cfg["dataset"]["path"] == str((world["dir"] / "sim").resolve())
+    assert cfg["training"]["max_epochs"] == FAST.max_epochs and epochs[-1] <= FAST.max_epochs
+    assert c["sim"]["kind"] == "dataset" and c["sim"]["model"] == str(model.resolve())
+    assert c["sim"]["weights_sha256"] == file_sha256(model / "weights.safetensors")
+    # the fine-tuned arm starts from that model, and its runs record it; the scratch arm has no base
+    base = json.loads(run_path(out, "finetuned", 3, 0).read_text())["base_model"]
+    assert base["path"] == str(model.resolve()) and base["weights_sha256"] == c["sim"]["weights_sha256"]
+    assert "base_model" not in json.loads(run_path(out, "scratch", 3, 0).read_text())
