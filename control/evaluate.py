@@ -488,7 +488,8 @@ def recording_name(trial: int) -> str:
 def record_trial(path: str | Path, spec: EvaluateSpec, outcome: TrialOutcome, sim: Simulator) -> Path:
     """Write trial `outcome` to a rerun recording at `path` (atomically), all estimators'
     runs in one file (TrialSink). Each run is replayed on `sim` (reset with the trial's seed,
-    stepped with the run's recorded commands) for the link poses; the replay must reproduce
+    stepped with the run's recorded, executed roll rates, so without the set-up's actuator
+    latency) for the link poses; the replay must reproduce
     the recorded tip path (to 1 µm; it is bit-identical with the same simulator), else
     RuntimeError."""
     import rerun as rr
@@ -496,6 +497,10 @@ def record_trial(path: str | Path, spec: EvaluateSpec, outcome: TrialOutcome, si
     from needle_mj.viz import TrialSink
 
     s = outcome.setup
+    if sim.setup.actuator_latency_steps:
+        # the recorded u_roll is the rate the actuator executed: replay it without the latency
+        sim = Simulator(sim.preset, needle=sim.needle, setup=sim.setup.model_copy(update={"actuator_latency_steps": 0}),
+                        sensor=sim.sensor_params, numerics=sim.numerics)
     names = list(outcome.records)
     stride = max(1, int(round(C.CONTROL_RATE_HZ / spec.record_3d_hz)))
     lengths = sim.link_lengths_m

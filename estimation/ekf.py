@@ -134,7 +134,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from estimation.base import BatchEstimator, Estimate, Estimator, Measurement
 from needle_mj import constants as C
-from needle_mj.geometry import rot_z, swing
+from needle_mj.geometry import rot_z, swing, wrap_angle
 
 DIM_X = 6
 DIM_Z = 5
@@ -415,7 +415,7 @@ _ROLL[[0, 4, 8], 1] = 1.0       # tr R
 def _unwrap(prev: np.ndarray, R: np.ndarray) -> np.ndarray:
     """The roll of R (..., 3, 3) (`roll_of`, to round-off) unwrapped to the nearest of prev (...,)."""
     yx = R.reshape(R.shape[:-2] + (9,)) @ _ROLL
-    return prev + _wrap(2.0 * np.arctan2(yx[..., 0], 1.0 + yx[..., 1]) - prev)
+    return prev + wrap_angle(2.0 * np.arctan2(yx[..., 0], 1.0 + yx[..., 1]) - prev)
 
 
 def initial_state(position: np.ndarray, axis: np.ndarray, alpha, params: EKFParams):
@@ -502,8 +502,6 @@ class EKFEstimator(Estimator):
         return EKFBatch(self.params, n)
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
 
 
 # ------------------------------------------------------------------------ whole sequences

@@ -19,6 +19,7 @@ from control.evaluate import (
     summarise,
     trial_setup,
 )
+from needle_mj import constants as C
 from needle_mj.config import RegistrationParams, load_tissue
 from needle_mj.io import OWNERSHIP_FILE, OutputError
 
@@ -64,8 +65,13 @@ def test_results_json_holds_exactly_the_contract_keys(gel_eval):
         assert s["targeting_error_m"]["max"] == pytest.approx(max(errs))
         oms = [r["mean_angular_error_rad"] for r in res["trials"] if r["estimator"] == name]
         assert s["mean_angular_error_rad"] == pytest.approx(np.mean(oms))
-    # the oracle's 6-DOF estimate is within the sensor's noise of the truth; rigid is not
-    assert np.degrees(res["summary"]["oracle"]["mean_angular_error_rad"]) < 2.0
+    # the oracle's 6-DOF estimate is off the truth by at most what the tracker's latency lets the
+    # tip turn (≤ λ2) plus a few noise σ; rigid is far worse
+    sensor = load_tissue("gelatin").sensor_params()
+    roll_rms = sensor.roll_rms_6dof_rad if sensor.roll_rms_6dof_rad is not None else sensor.angle_rms_6dof_rad
+    bound = sensor.latency_steps * C.CONTROL_PERIOD_S * C.ROLL_SPEED_RAD_PER_S + 3 * roll_rms + np.radians(2.0)
+    assert res["summary"]["oracle"]["mean_angular_error_rad"] < bound
+    assert res["summary"]["oracle"]["mean_angular_error_rad"] < 0.5 * res["summary"]["rigid"]["mean_angular_error_rad"]
     assert np.degrees(res["summary"]["rigid"]["mean_angular_error_rad"]) > 10.0
 
 
@@ -153,13 +159,21 @@ def test_every_estimator_of_a_trial_meets_the_same_tissue_target_and_noise(tissu
     # distortion p̂ = (I + D)p (entries of D ~ 1 %) is one field for all, evaluated where
     # each run's tip is, so there the errors differ by D·Δp, a small fraction of the
     # distance between the runs' tips; unshared noise would differ by ~1 mm from the start.
+    # With the coil a setback d behind the bevel, the reading is the coil pose extrapolated by
+    # d along its axis: its geometric part differs from the tip by at most ~κ·d²/2 (a few µm),
+    # which differs between runs by up to κ·d², still far below unshared noise.
+    # A tracker latency of L periods reports the pose of L periods ago: the error is taken
+    # against that pose (the first L readings repeat the start).
     recs = list(outcome.records.values())
     n = min(len(r.observations) for r in recs)
-    tip = [np.array([o.tip_position for o in r.observations[:n]]) for r in recs]
+    lat = sims[ALL[0]].sensor_params.latency_steps
+    tip = [np.array([r.observations[max(0, k - lat)].tip_position for k in range(n)]) for r in recs]
     err = [np.array([o.sensor5.position for o in r.observations[:n]]) - t for r, t in zip(recs, tip)]
     for e, t in zip(err[1:], tip[1:]):
         gap = np.linalg.norm(e - err[0], axis=1)
-        bound = 1e-15 if tissue == "gelatin" else 0.1 * np.linalg.norm(t - tip[0], axis=1) + 1e-15
+        d = sims[ALL[0]].sensor_params.coil_setback_m
+        setback = 2.0 * sims[ALL[0]].preset.curvature.mean_per_m * d * d
+        bound = (1e-15 if tissue == "gelatin" else 0.1 * np.linalg.norm(t - tip[0], axis=1) + 1e-15) + setback
         assert np.all(gap <= bound)
     tissues = [sims[n].tissue for n in ALL]
     grid = np.linspace(0.0, 0.08, 41)
@@ -203,7 +217,9 @@ def test_without_fiducial_noise_the_registration_is_exact(tmp_path):
 
 
 def test_registration_error_enters_the_targeting_error_but_not_the_tracker_frame_error(tmp_path):
-    res = evaluate(EvaluateSpec.create(_lung(0.004), seed=4, n_trials=3, estimators=("oracle",), **_no_figures()), tmp_path / "e").results
+    # fiducial noise large enough that the registration error, not the steering error, sets the
+    # targeting error (the statement below is about means over three trials)
+    res = evaluate(EvaluateSpec.create(_lung(0.008), seed=4, n_trials=3, estimators=("oracle",), **_no_figures()), tmp_path / "e").results
     for r in res["trials"]:
         tre = np.linalg.norm(np.subtract(r["commanded_target_m"], r["target_m"]))
         assert r["tre_m"] == pytest.approx(tre) and r["tre_m"] > 1e-4 and r["fre_m"] > 1e-4

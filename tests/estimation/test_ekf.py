@@ -337,10 +337,17 @@ def test_nees_is_within_chi_square_bounds_when_R_matches_the_sensor(noisy_fricti
 
 
 # ----------------------------------------------------------------------------- tuning
-def test_tune_picks_the_grid_minimum_and_beats_the_untuned_filter_on_its_training_data(gel24):
+def test_tune_picks_the_grid_minimum_and_beats_the_untuned_filter_on_its_training_data(tmp_path):
+    from needle_mj.config import load_tissue
     from needle_mj.dataset import read_dataset
 
-    ins = list(read_dataset(gel24).insertions())[:8]
+    from .helpers import open_loop_dataset
+
+    # a coil at the bevel with no tracker latency: the world the EKF's kinematics describe, where
+    # tuning must make it beat θ = α (with the calibrated gelatin's 1.5 mm setback it cannot:
+    # the paper's finding, measured in the closing note, not asserted here)
+    sensor = load_tissue("gelatin").sensor_params().model_copy(update={"coil_setback_m": 0.0, "latency_steps": 0})
+    ins = list(read_dataset(open_loop_dataset(tmp_path / "d", 8, seed=0, sensor=sensor)).insertions())
     inp = SequenceInputs.from_insertions(ins)
     roll = np.zeros(inp.alpha.shape)
     for i, c in enumerate(ins):

@@ -10,6 +10,8 @@ import pytest
 from estimation.base import RigidEstimator
 from estimation.registry import make_estimator
 from estimation.training import load, score_estimator
+from needle_mj import constants as C
+from needle_mj.config import SensorParams
 from needle_mj.dataset import DatasetError
 
 from .helpers import synthetic_dataset
@@ -70,8 +72,15 @@ def test_the_oracle_needs_6dof_columns(synthetic, gel_test):
     _, ins = load(synthetic)
     with pytest.raises(ValueError, match="sensor6_quat_w"):
         score_estimator(make_estimator("oracle"), ins)
-    _, ins = load(gel_test)
-    assert score_estimator(make_estimator("oracle"), ins).mean_angular_error_rad < math.radians(1.0)
+    ds, ins = load(gel_test)
+    # the oracle is the 6-DOF reading: off the truth by at most what the tracker's latency lets
+    # the tip turn (at most λ2 per second) plus a few noise σ, and far closer than θ = α
+    sensor = SensorParams(**ds.manifest["params"]["sensor"])
+    roll_rms = sensor.roll_rms_6dof_rad if sensor.roll_rms_6dof_rad is not None else sensor.angle_rms_6dof_rad
+    bound = sensor.latency_steps * C.CONTROL_PERIOD_S * C.ROLL_SPEED_RAD_PER_S + 3 * roll_rms + math.radians(1.0)
+    oracle = score_estimator(make_estimator("oracle"), ins).mean_angular_error_rad
+    assert oracle < bound
+    assert oracle < 0.5 * score_estimator(make_estimator("rigid"), ins).mean_angular_error_rad
 
 
 def test_every_registered_model_free_estimator_scores_a_generated_set(gel_test):

@@ -157,7 +157,7 @@ def _mismatch_case(k: float):
     preset's, the sensor noise-free."""
     g = load_tissue("gelatin")
     fr = g.friction.model_copy(update={"coulomb_spread": 0.0, "depth_variation": 0.0, "stick_slip_ratio": 1.0})
-    nominal = g.model_copy(update={"friction": fr})
+    nominal = g.model_copy(update={"friction": fr, "setup": {}})  # the channel at SetupParams' defaults, as below
     true = nominal.model_copy(update={"friction": fr.model_copy(update={"coulomb_nm_per_m": fr.coulomb_nm_per_m * k})})
     d = SetupParams()
     setup = SetupParams(coulomb_nm_per_m=d.coulomb_nm_per_m * k, coulomb_curvature_nm=d.coulomb_curvature_nm * k)

@@ -1,5 +1,6 @@
 """The command line as a user meets it: exit codes, one-line errors, outputs."""
 
+import re
 
 import pytest
 
@@ -88,12 +89,17 @@ def test_absurd_preset_values_are_refused_from_the_command_line(tmp_path):
     from needle_mj.config import resources
 
     text = resources.files("needle_mj.presets").joinpath("gelatin.toml").read_text()
-    for old, new, fragment in [
-        ("coulomb_nm_per_m = 0.0107", "coulomb_nm_per_m = 1e6", "friction.coulomb_nm_per_m: 1e+06 N·m/m cannot be physical"),
-        ("mean_per_m = 5.0", "mean_per_m = 1e6", "curvature.mean_per_m: 1e+06 1/m cannot be physical"),
+    for table, key, new, fragment in [
+        ("friction", "coulomb_nm_per_m", "1e6", "friction.coulomb_nm_per_m: 1e+06 N·m/m cannot be physical"),
+        ("curvature", "mean_per_m", "1e6", "curvature.mean_per_m: 1e+06 1/m cannot be physical"),
     ]:
+        # replace the value of `key` inside [table] of the shipped preset, whatever it is now
+        head, _, rest = text.partition(f"[{table}]")
+        body, sep, tail = rest.partition("\n[")
+        body, n = re.subn(rf"(?m)^{key} = .*$", f"{key} = {new}", body)
+        assert n == 1
         p = tmp_path / "absurd.toml"
-        p.write_text(text.replace(old, new))
+        p.write_text(head + f"[{table}]" + body + sep + tail)
         assert_refused(run("tissues", str(p)), fragment)
 
 

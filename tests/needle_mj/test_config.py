@@ -26,7 +26,9 @@ def test_preset_is_complete_and_cited(name):
 def test_presets_differ_where_the_tissues_do():
     gel, brain, lung = (load_tissue(n) for n in ("gelatin", "brain", "lung"))
     assert gel.friction.coulomb_nm_per_m > brain.friction.coulomb_nm_per_m > lung.friction.coulomb_nm_per_m
-    assert brain.friction.viscous_nms_per_m > gel.friction.viscous_nms_per_m
+    # brain is lubricated and viscous, gelatin sticky: viscous against Coulomb torque
+    ratio = {t.name: t.friction.viscous_nms_per_m / t.friction.coulomb_nm_per_m for t in (gel, brain)}
+    assert ratio["brain"] > ratio["gelatin"]
     assert lung.friction.depth_variation > brain.friction.depth_variation > gel.friction.depth_variation
     assert lung.obstacles is not None and lung.registration is not None and lung.route is not None
     assert gel.obstacles is None and brain.registration is None

@@ -86,7 +86,8 @@ def test_manifest_holds_the_full_parameters(reference):
     ctl = p["controller"]
     assert ctl["insertion_speed_m_per_s"] == 0.005 and ctl["roll_speed_rad_per_s"] == 2 * math.pi and ctl["rate_hz"] == 40.0
     assert p["estimator"] == "oracle"
-    assert p["targets"]["curvature_floor_per_m"] == pytest.approx(5.0 - 2 * 0.15)
+    cur = load_tissue("gelatin").curvature  # the floor is the needle's κ two spreads below the mean
+    assert p["targets"]["curvature_floor_per_m"] == pytest.approx(cur.mean_per_m - 2 * cur.spread_per_m)
 
 
 def test_shards_hold_the_contract_columns_and_closed_loop_insertions(reference):
@@ -225,7 +226,8 @@ def test_a_killed_generation_resumes_to_the_uninterrupted_dataset(tmp_path):
         (dict(tissue="brain"), "tissue"),
         (dict(n_insertions=N + 1), "n_insertions"),
         (dict(controller=SlidingModeConfig(boundary_layer_rad=0.1)), "params.controller.boundary_layer_rad"),
-        (dict(sensor=SensorParams(position_rms_6dof_m=1e-3)), "params.sensor.position_rms_6dof_m"),
+        (dict(sensor=load_tissue("gelatin").sensor_params().model_copy(update={"position_rms_6dof_m": 1e-3})),
+         "params.sensor.position_rms_6dof_m"),
     ],
 )
 def test_a_different_request_is_refused_and_nothing_is_touched(reference, change, fragment):

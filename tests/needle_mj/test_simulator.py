@@ -237,7 +237,7 @@ def test_actuator_latency_executes_each_roll_command_that_many_periods_later():
     k, n = 3, 160
     u = steering_profile(np.random.default_rng(4), n)
     late = Simulator("gelatin", setup=SetupParams(actuator_latency_steps=k))
-    now = Simulator("gelatin")
+    now = Simulator("gelatin", setup=SetupParams())
     a, b = [late.reset(7)], [now.reset(7)]
     shifted = np.concatenate([np.zeros(k), u[:-k]])
     for j in range(n):

@@ -53,7 +53,7 @@ def test_json_keys_and_table(bench):
     md = (out / "benchmark.md").read_text()
     assert "protocol test (non-standard sizes)" in md and "| **rigid** |" in md and "| oracle |" in md
     # the oracle reads the 6-DOF sensor: far better offline than the rigid assumption
-    assert doc["results"]["oracle"]["offline"]["gelatin"]["rmse"] < 0.1 < doc["results"]["rigid"]["offline"]["gelatin"]["rmse"]
+    assert doc["results"]["oracle"]["offline"]["gelatin"]["rmse"] < 0.5 * doc["results"]["rigid"]["offline"]["gelatin"]["rmse"]
 
 
 def test_figures_equal_score_and_evaluate(bench):
