@@ -85,14 +85,19 @@ gelatin recordings, pts1to60_v2.mat; LSTM trained on 270 simulated gelatin inser
     simulated gelatin                        0.027     0.442   0.036   0.651
     simulated brain                          0.016     0.464   0.087   0.607
     simulated lung                           0.011     0.536   0.201   0.751
-    real gelatin, shipped gelatin preset     0.440     0.924   0.431   0.515
+    real gelatin, former literature preset   0.440     0.924   0.431   0.515
     real gelatin, calibrated on the fit part 0.111     0.914 (κ 7.8)
+    real gelatin, today's shipped preset     0.253     0.924   0.266*  0.515
+
+(*the LSTM trained on 270 insertions simulated with today's preset.) The simulated rows and
+the first two real rows were measured with the former gelatin preset; today's preset adds the
+1.5 mm coil setback and the latencies, under which the heading tells the filter even less.
 
 In simulation the reduced chain is the simulator's own physics with nominal friction, so it
 is nearly exact (an inverse crime, stated): with the channel friction 0.7× or 1.4× the
 assumed value its RMSE rises to 0.22/0.27 (open loop, 10 insertions), and `scale_std=0.3`
-brings it back to 0.12/0.10. On the recordings the shipped preset's friction is wrong and
-the filter only matches the LSTM; with the calibration (`score --preset CAL.toml
+brings it back to 0.12/0.10. On the recordings the former preset's friction was wrong and
+the filter only matched the LSTM; with the calibration (`score --preset CAL.toml
 --calibration CAL.calibration.json`) it is 4× better.
 
 Frames and units: insertion frame, SI (m, rad, s, N·m). Shapes: batch arrays lead with the
@@ -167,8 +172,9 @@ insertions). Pooled RMSE of (sin θ, cos θ):
     real fit split, calibrated preset*          0.397      0.298         0.107         0.104
     real fit split, shipped gelatin preset      0.338      0.334         0.447         0.459
 
-(*/work/scratch/rc gelatin_calibrated.toml + .calibration.json from `needle-mj calibrate`
-on the same fit split: channel friction, pre-wind, coil offset, tracker latency.) Every
+(*the preset and .calibration.json that `needle-mj calibrate` wrote on the same fit split:
+channel friction, pre-wind, coil offset, tracker latency. "Shipped gelatin preset" here is
+the literature preset shipped before gelatin was recalibrated to these recordings.) Every
 amount of heading-driven roll correction made the roll worse wherever the shaft model is
 right (the EKF, which lives on it, scores 0.92 on the real fit split, worse than θ̃ = α at
 0.52): the 5-DOF heading carries little roll information through the unicycle, its error
