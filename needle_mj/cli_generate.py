@@ -1,7 +1,7 @@
 """`needle-mj generate`: steer N insertions with the oracle estimator and write a dataset.
 
     needle-mj generate --tissue T --insertions N --seed S --out DIR
-                       [--workers K] [--backend local|ray] [--address ADDR]
+                       [--workers K] [--backend local|ray] [--address ADDR] [--randomize]
 
 Numbers are taken as text and parsed here, so that every bad value is reported as one line
 (as all commands do) rather than as click's multi-line usage panel.
@@ -32,6 +32,10 @@ def register(app: typer.Typer) -> None:
         address: Annotated[
             str | None, typer.Option(help="Ray cluster to join (e.g. auto, host:6379, ray://host:10001); default: start a local one.", metavar="ADDR")
         ] = None,
+        randomize: Annotated[
+            bool, typer.Option("--randomize", help="Draw each insertion's friction, sensor noise, coil setback and "
+                               "actuator latency from the preset's randomize table (its own seeded stream).")
+        ] = False,
     ) -> None:
         """Steer N insertions with the oracle estimator in the loop and write a dataset
         (manifest.json + data/*.parquet); resumable, identical for any worker count or backend."""
@@ -54,7 +58,7 @@ def register(app: typer.Typer) -> None:
             raise UserError(f"--backend must be local or ray, got {backend!r}")
         if address is not None and backend != "ray":
             raise UserError("--address needs --backend ray")
-        spec = GenerateSpec.create(tissue, seed=s, n_insertions=n)
+        spec = GenerateSpec.create(tissue, seed=s, n_insertions=n, randomize=randomize)
 
         # the bar starts with the first progress call, i.e. after the request and the output
         # directory have been checked, so a refused request prints only its error line
@@ -62,7 +66,7 @@ def register(app: typer.Typer) -> None:
             TextColumn("[bold]generate[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
             TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), console=console, transient=False,
         )
-        task = progress.add_task(f"{spec.tissue.name} seed {s}", total=n)
+        task = progress.add_task(f"{spec.tissue.name} seed {s}{' randomized' if randomize else ''}", total=n)
 
         started = []
 

@@ -316,6 +316,49 @@ class RegistrationParams(_Frozen):
     fiducial_spread_m: PositiveFloat = 0.05
 
 
+RANDOMIZE_SCALE_LIMITS = (0.25, 4.0)
+"""Widest range a `[randomize]` scale may span: beyond ×4 either way the draw no longer
+describes the same needle and phantom but another scenario (give another preset instead)."""
+
+
+class RandomizeRanges(_Frozen):
+    """A preset's `[randomize]` table: the per-insertion ranges that `generate --randomize`
+    draws from (docs: models/README.md). Each entry is [low, high] or absent (not drawn).
+    Scales are drawn log-uniform, offsets and integers uniform, one draw per insertion.
+
+    friction_scale: × the tissue's and the channel's Coulomb friction (the friction/GJ ratio
+        that sets the shaft's wind-up and so the roll lag).
+    sensor_noise_scale: × every tracker RMS (position, axis, roll; both sensors).
+    coil_setback_m: the EM coil's distance behind the bevel (`SensorParams.coil_setback_m`).
+    actuator_latency_steps: control periods of actuator delay (`SetupParams`), inclusive.
+    """
+
+    friction_scale: tuple[PositiveFloat, PositiveFloat] | None = None
+    sensor_noise_scale: tuple[PositiveFloat, PositiveFloat] | None = None
+    coil_setback_m: tuple[NonNegFloat, NonNegFloat] | None = None
+    actuator_latency_steps: tuple[Annotated[int, Field(ge=0, le=40)], Annotated[int, Field(ge=0, le=40)]] | None = None
+
+    @model_validator(mode="after")
+    def _ranges(self) -> "RandomizeRanges":
+        lo_s, hi_s = RANDOMIZE_SCALE_LIMITS
+        for name in type(self).model_fields:
+            r = getattr(self, name)
+            if r is None:
+                continue
+            if r[0] > r[1]:
+                raise ValueError(f"{name} = [{r[0]:g}, {r[1]:g}]: the low end must not exceed the high end")
+            if name.endswith("_scale") and (r[0] < lo_s or r[1] > hi_s):
+                raise ValueError(f"{name} = [{r[0]:g}, {r[1]:g}] is not a plausible spread of one needle and "
+                                 f"phantom (scales must lie in {lo_s:g}–{hi_s:g})")
+        if self.coil_setback_m is not None:
+            SensorParams(coil_setback_m=self.coil_setback_m[1])  # its own bound (≤ 50 mm)
+        return self
+
+    def declared(self) -> dict[str, tuple[float, float]]:
+        """The declared ranges, in field order (the order they are drawn in)."""
+        return {k: getattr(self, k) for k in type(self).model_fields if getattr(self, k) is not None}
+
+
 class TissuePreset(_Frozen):
     schema_: str = Field(alias="schema", default=TISSUE_SCHEMA)
     name: Annotated[str, Field(min_length=1)]
@@ -332,6 +375,10 @@ class TissuePreset(_Frozen):
     latency): what the scenario's deployment hardware is."""
     obstacles: ObstacleParams | None = None
     registration: RegistrationParams | None = None
+    randomize: RandomizeRanges | None = None
+    """Per-insertion ranges for `generate --randomize`: a generation option, not a property of
+    the tissue, so it is left out of the preset's dump (manifests and fingerprints of runs
+    without --randomize do not change; a randomized dataset records its ranges itself)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True)
 
@@ -356,6 +403,7 @@ class TissuePreset(_Frozen):
         out = handler(self)  # an empty [setup] is left out: manifests written before it still match
         if not self.setup:
             out.pop("setup", None)
+        out.pop("randomize", None)
         return out
 
     def sensor_params(self) -> SensorParams:

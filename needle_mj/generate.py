@@ -29,6 +29,13 @@ this manifest's (a shard written before fingerprints existed is checked by its t
 Pool workers exit when the driver dies (`exit_with_parent`), and a Ray address that does
 not answer is refused within `RAY_PROBE_TIMEOUT_S`.
 
+Domain randomization (`randomize=True`, `--randomize`). Insertion i also draws its own
+friction scale, sensor-noise scale, coil setback and actuator latency from the ranges of
+the preset's `[randomize]` table (`GenerateSpec.draws`, the "randomize" stream of
+`child(seed, i)`, so no other stream changes). The manifest then records the ranges and
+each shard its draws (`SHARD_RANDOMIZE_KEY`); off, nothing changes, byte for byte. Each
+randomized insertion builds its own Simulator and steps alone (its model differs).
+
 Batches. Each worker steps a batch of up to `BATCH_INSERTIONS` insertions together
 (`simulate_batch`: lockstep closed loop, MuJoCo batched in C, vectorised friction,
 kinematics and sensors); the driver writes their shards as each batch comes back.
@@ -56,7 +63,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from control.runner import InsertionSummary, count_reversals, run_batch
 from control.sliding_mode import SlidingModeConfig, SlidingModeController
@@ -65,12 +72,15 @@ from estimation.base import OracleEstimator
 from needle_mj import __version__
 from needle_mj import constants as C
 from needle_mj.config import (
+    ConfigError,
     NeedleParams,
     NumericsParams,
+    RandomizeRanges,
     SensorParams,
     SetupParams,
     TissuePreset,
     load_tissue,
+    validation_error_line,
 )
 from needle_mj.dataset import (
     COLUMN_UNITS,
@@ -122,6 +132,9 @@ class GenerateSpec(BaseModel):
     controller: SlidingModeConfig
     workspace: Workspace = Workspace()
     curvature_margin_sigmas: Annotated[float, Field(ge=0, le=10, allow_inf_nan=False)] = 2.0
+    randomize: RandomizeRanges | None = None
+    """Domain randomization (`generate --randomize`): the ranges each insertion draws its own
+    physical parameters from (`draws`); None: every insertion has the spec's parameters."""
 
     @classmethod
     def create(
@@ -137,11 +150,18 @@ class GenerateSpec(BaseModel):
         controller: SlidingModeConfig | None = None,
         workspace: Workspace | None = None,
         curvature_margin_sigmas: float = 2.0,
+        randomize: bool = False,
     ) -> "GenerateSpec":
         """Resolve the defaults as `Simulator` does: setup and sensor from the tissue preset's
-        scenario, the paper's needle and controller gains. Raises ConfigError / ValueError
+        scenario, the paper's needle and controller gains. randomize: draw each insertion's
+        parameters from the preset's `[randomize]` ranges. Raises ConfigError / ValueError
         with one line on a bad value."""
         preset = tissue if isinstance(tissue, TissuePreset) else load_tissue(tissue)
+        ranges = preset.randomize
+        if randomize and ranges is None:
+            raise GenerateError(f"tissue {preset.name!r} declares no randomize ranges; "
+                                "add a randomize table to the preset or leave out --randomize")
+        preset = preset.model_copy(update={"randomize": None})  # the ranges live in the spec
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise GenerateError(f"seed must be a non-negative integer, got {seed!r}")
         if isinstance(n_insertions, bool) or not isinstance(n_insertions, (int, np.integer)) or not (
@@ -159,7 +179,16 @@ class GenerateSpec(BaseModel):
             controller=controller or SlidingModeConfig(),
             workspace=workspace or Workspace(),
             curvature_margin_sigmas=curvature_margin_sigmas,
-        )
+            randomize=ranges if randomize else None,
+        )._checked_ranges()
+
+    def _checked_ranges(self) -> "GenerateSpec":
+        # both ends of every range must give valid, plausible parameters: refuse now, in one
+        # line, rather than in a worker halfway through the run
+        if self.randomize is not None:
+            for end in (0, 1):
+                self._randomized({k: v[end] for k, v in self.randomize.declared().items()})
+        return self
 
     # ---------------------------------------------------------------- derived
     @property
@@ -170,8 +199,55 @@ class GenerateSpec(BaseModel):
     def alignment_lead_m(self) -> float:
         return self.controller.alignment_lead_m
 
-    def simulator(self) -> Simulator:
-        return Simulator(self.tissue, needle=self.needle, setup=self.setup, sensor=self.sensor, numerics=self.numerics)
+    def simulator(self, index: int | None = None) -> Simulator:
+        """A Simulator with the spec's parameters, or (randomized) with insertion `index`'s."""
+        tissue, setup, sensor = (self.tissue, self.setup, self.sensor) if index is None or self.randomize is None else (
+            self._randomized(self.draws(index)))
+        return Simulator(tissue, needle=self.needle, setup=setup, sensor=sensor, numerics=self.numerics)
+
+    def draws(self, index: int) -> dict[str, float | int]:
+        """Insertion `index`'s randomized parameters ({} when off), from the "randomize"
+        stream of `child(seed, index)`: scales log-uniform, the setback uniform, the latency
+        a uniform integer in [low, high]; drawn in the order the ranges are declared."""
+        if self.randomize is None:
+            return {}
+        rng = stream(self.insertion_seed(index), "randomize")
+        out: dict[str, float | int] = {}
+        for name, (lo, hi) in self.randomize.declared().items():
+            if name.endswith("_scale"):
+                out[name] = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+            elif name == "actuator_latency_steps":
+                out[name] = int(rng.integers(lo, hi + 1))
+            else:
+                out[name] = float(rng.uniform(lo, hi))
+        return out
+
+    def _randomized(self, values: dict[str, float | int]) -> tuple[TissuePreset, SetupParams, SensorParams]:
+        """(tissue, setup, sensor) with `values` (`draws`' keys) applied to the spec's."""
+        fr, st, se = self.tissue.friction.model_dump(), self.setup.model_dump(), self.sensor.model_dump()
+        if "friction_scale" in values:
+            k = values["friction_scale"]
+            fr["coulomb_nm_per_m"] *= k
+            st["coulomb_nm_per_m"] *= k
+            st["coulomb_curvature_nm"] *= k
+        if "sensor_noise_scale" in values:
+            k = values["sensor_noise_scale"]
+            for key in ("position_rms_5dof_m", "angle_rms_5dof_rad", "position_rms_6dof_m", "angle_rms_6dof_rad"):
+                se[key] *= k
+            if self.sensor.roll_rms_6dof_rad is not None:
+                se["roll_rms_6dof_rad"] = self.sensor.roll_rms_6dof_rad * k
+        if "coil_setback_m" in values:
+            se["coil_setback_m"] = values["coil_setback_m"]
+        if "actuator_latency_steps" in values:
+            st["actuator_latency_steps"] = values["actuator_latency_steps"]
+        st["route"] = self.setup.route
+        try:
+            tissue = TissuePreset.model_validate({**self.tissue.model_dump(by_alias=True), "friction": fr})
+            return tissue, SetupParams(**st), SensorParams(**{**se, "roll_rms_6dof_rad": se.get("roll_rms_6dof_rad")})
+        except ValidationError as err:
+            raise GenerateError("--randomize: " + validation_error_line(err, "", prefix="randomize")) from None
+        except ConfigError as err:
+            raise GenerateError(f"--randomize: {err}") from None
 
     def insertion_seed(self, index: int) -> np.random.SeedSequence:
         return child(self.seed, index)
@@ -205,6 +281,14 @@ class GenerateSpec(BaseModel):
             },
             "estimator": ESTIMATOR,
         }
+        if self.randomize is not None:  # only when on, so that manifests without it still match
+            params["randomize"] = {
+                "ranges": {k: list(v) for k, v in self.randomize.declared().items()},
+                "distribution": "per insertion, from the 'randomize' stream of its SeedSequence: scales "
+                "log-uniform, coil_setback_m uniform, actuator_latency_steps uniform integer (inclusive)",
+                "applies": "friction_scale x tissue and channel Coulomb friction; sensor_noise_scale x every "
+                "tracker RMS; coil_setback_m and actuator_latency_steps replace the sensor's and setup's",
+            }
         return make_manifest(
             tissue=self.tissue.name,
             seed=self.seed,
@@ -236,7 +320,7 @@ batch (needle_mj/batch.py)."""
 def simulate_insertion(spec: GenerateSpec, index: int, sim: Simulator | None = None) -> tuple[dict[str, np.ndarray], InsertionSummary]:
     """Run insertion `index` of `spec` and return its shard columns and summary. `sim`, if
     given, must have been built from the same spec; it is reset here (a reused simulator
-    gives the same result as a fresh one)."""
+    gives the same result as a fresh one). A randomized spec builds the insertion's own."""
     return simulate_batch(spec, [index], None if sim is None else [sim])[0]
 
 
@@ -251,7 +335,11 @@ def simulate_batch(
     for index in indices:
         if not 0 <= index < spec.n_insertions:
             raise IndexError(f"insertion {index} is outside 0–{spec.n_insertions - 1}")
-    if sims is None:
+    if spec.randomize is not None:
+        # every insertion has its own parameters and so its own model: `run_batch` then steps
+        # each Simulator alone (BatchSimulator needs equal parameters); the given ones are unused
+        sims = [spec.simulator(i) for i in indices]
+    elif sims is None:
         sims = [spec.simulator() for _ in indices]
     elif len(sims) < len(indices):
         raise ValueError(f"need {len(indices)} simulators, got {len(sims)}")
@@ -314,7 +402,7 @@ def exit_with_parent(parent_pid: int) -> None:
 
 def _worker_run(indices: list[int]) -> list[tuple[int, dict[str, np.ndarray], InsertionSummary]]:
     spec, sims = _WORKER["spec"], _WORKER["sims"]
-    while len(sims) < len(indices):
+    while spec.randomize is None and len(sims) < len(indices):
         sims.append(spec.simulator())
     return [(i, cols, summary) for i, (cols, summary) in zip(indices, simulate_batch(spec, indices, sims))]
 
@@ -389,6 +477,15 @@ SHARD_FINGERPRINT_KEY = b"needle_mj.fingerprint"
 SHARD_INSERTION_KEY = b"needle_mj.insertion"
 """Parquet key-value metadata of every shard `generate` writes: the spec's fingerprint and
 the insertion index, checked on resume."""
+SHARD_RANDOMIZE_KEY = b"needle_mj.randomize"
+"""Parquet metadata of a randomized shard only: its insertion's drawn parameters as JSON
+(`GenerateSpec.draws`, SI units), checked on resume."""
+
+
+def shard_draws(path: str | Path) -> dict[str, float | int]:
+    """The randomized parameters a shard was generated with ({} for an unrandomized one)."""
+    raw = shard_metadata(path).get(SHARD_RANDOMIZE_KEY)
+    return {} if raw is None else json.loads(raw)
 
 
 def shard_metadata(path: str | Path) -> dict[bytes, bytes]:
@@ -398,10 +495,11 @@ def shard_metadata(path: str | Path) -> dict[bytes, bytes]:
     return dict(pq.read_schema(path).metadata or {})
 
 
-def write_generated_shard(path: Path, cols: dict[str, np.ndarray], index: int, fingerprint: str) -> None:
+def write_generated_shard(path: Path, cols: dict[str, np.ndarray], index: int, fingerprint: str,
+                          draws: dict[str, float | int] | None = None) -> None:
     """Write one shard atomically, with the fingerprint of its spec and its insertion index
-    in the Parquet metadata. The bytes depend only on the columns and the spec, so they are
-    the same for any worker count or backend."""
+    (and, randomized, its drawn parameters) in the Parquet metadata. The bytes depend only on
+    the columns and the spec, so they are the same for any worker count or backend."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -409,6 +507,7 @@ def write_generated_shard(path: Path, cols: dict[str, np.ndarray], index: int, f
     table = table.replace_schema_metadata({
         **(table.schema.metadata or {}),
         SHARD_FINGERPRINT_KEY: fingerprint.encode(), SHARD_INSERTION_KEY: str(int(index)).encode(),
+        **({SHARD_RANDOMIZE_KEY: json.dumps(draws, sort_keys=True).encode()} if draws else {}),
     })
     with atomic_path(path) as tmp:
         try:
@@ -431,6 +530,9 @@ def _check_shard_belongs(spec: GenerateSpec, fingerprint: str, shard: Path, inde
         if meta.get(SHARD_INSERTION_KEY) != str(index).encode():
             raise GenerateError(f"{shard} holds insertion {meta.get(SHARD_INSERTION_KEY, b'?').decode(errors='replace')}, "
                                 f"not {index}; {hint}")
+        want = json.dumps(spec.draws(index), sort_keys=True).encode() if spec.randomize is not None else None
+        if meta.get(SHARD_RANDOMIZE_KEY) != want:
+            raise GenerateError(f"{shard} was generated with other randomized parameters than insertion {index}'s; {hint}")
         return
     want = spec.target(index)
     got = np.array([cols["target_x"][0], cols["target_y"][0], cols["target_z"][0]])
@@ -567,7 +669,7 @@ def _generate_locked(spec: GenerateSpec, out: Path, workers: int | None, backend
 
     def emit(index: int, cols: dict[str, np.ndarray], summary: InsertionSummary) -> None:
         nonlocal done
-        write_generated_shard(plan.out / "data" / shard_name(index), cols, index, fingerprint)
+        write_generated_shard(plan.out / "data" / shard_name(index), cols, index, fingerprint, spec.draws(index))
         summaries[index] = summary
         done += 1
         if on_progress:
@@ -770,5 +872,6 @@ def dataset_stats(ds: Dataset) -> DatasetStats:
 
 __all__ = [
     "BACKENDS", "BATCH_INSERTIONS", "DatasetStats", "ESTIMATOR", "GenerateError", "GenerateReport", "GenerateSpec",
-    "OutputPlan", "chunk_indices", "dataset_stats", "generate", "plan_output", "simulate_batch", "simulate_insertion",
+    "OutputPlan", "chunk_indices", "dataset_stats", "generate", "plan_output", "shard_draws", "simulate_batch",
+    "simulate_insertion",
 ]

@@ -20,6 +20,7 @@ PURPOSES = (
     "split",         # train/validation split
     "init",          # network initialisation
     "holdout",       # calibration/held-out split of recorded insertions
+    "randomize",     # per-insertion physical parameters (generate --randomize)
 )
 
 

@@ -225,3 +225,29 @@ def test_a_directory_given_as_preset_is_named_as_such(tmp_path):
     d.mkdir()
     with pytest.raises(ConfigError, match="is a directory"):
         load_tissue(d)
+
+
+def test_gelatin_randomize_ranges_bracket_its_calibrated_values():
+    t = load_tissue("gelatin")
+    r = t.randomize
+    assert r is not None and r.friction_scale[0] < 1 < r.friction_scale[1] and r.sensor_noise_scale[0] < 1 < r.sensor_noise_scale[1]
+    assert r.coil_setback_m[0] < t.sensor_params().coil_setback_m < r.coil_setback_m[1]
+    lo, hi = r.actuator_latency_steps
+    assert lo < t.setup_params().actuator_latency_steps < hi
+    assert "randomize" not in t.model_dump()  # a generation option: no part of the tissue's identity in manifests
+    assert all(load_tissue(n).randomize is None for n in ("brain", "lung"))
+
+
+@pytest.mark.parametrize("table,msg", [
+    ("friction_scale = [1.3, 0.9]", "low end must not exceed"),
+    ("sensor_noise_scale = [0.1, 1.0]", "not a plausible spread"),
+    ("coil_setback_m = [-0.001, 0.002]", "coil_setback_m"),
+    ("actuator_latency_steps = [1.5, 3]", "actuator_latency_steps"),
+    ("friction_scale = [0.9]", "friction_scale"),
+])
+def test_malformed_randomize_table_refused(tmp_path, table, msg):
+    p = tmp_path / "bad.toml"
+    p.write_text(GOOD + "\n[randomize]\n" + table + "\n")
+    with pytest.raises(ConfigError) as err:
+        load_tissue(p)
+    assert msg in str(err.value) and "randomize" in str(err.value) and "\n" not in str(err.value)

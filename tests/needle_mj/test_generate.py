@@ -27,7 +27,17 @@ from needle_mj.dataset import (
     read_manifest,
     shard_name,
 )
-from needle_mj.generate import GenerateError, GenerateSpec, dataset_stats, generate, plan_output, simulate_insertion
+from needle_mj.generate import (
+    SHARD_RANDOMIZE_KEY,
+    GenerateError,
+    GenerateSpec,
+    dataset_stats,
+    generate,
+    plan_output,
+    shard_draws,
+    shard_metadata,
+    simulate_insertion,
+)
 
 SEED, N = 3, 4
 SPEC = GenerateSpec.create("gelatin", seed=SEED, n_insertions=N)
@@ -79,7 +89,9 @@ def test_manifest_holds_the_full_parameters(reference):
     assert m["generator"] == {"name": "needle-mj", "version": __version__}
     assert m["units"] == {**COLUMN_UNITS, **EXTRA_COLUMN_UNITS}
     p = m["params"]
-    assert TissuePreset.model_validate(p["tissue"]) == load_tissue("gelatin")
+    # the preset's [randomize] ranges are a generation option, recorded only when used
+    assert TissuePreset.model_validate(p["tissue"]) == load_tissue("gelatin").model_copy(update={"randomize": None})
+    assert "randomize" not in p and "randomize" not in p["tissue"]
     assert p["needle"] == SPEC.needle.model_dump(mode="json")
     assert p["sensor"] == load_tissue("gelatin").sensor_params().model_dump(mode="json")
     assert p["setup"] == SPEC.setup.model_dump(mode="json") and p["numerics"] == SPEC.numerics.model_dump(mode="json")
@@ -507,3 +519,131 @@ def test_pool_workers_exit_when_the_driver_is_killed(tmp_path):
     for k in left:  # do not leave them running even if the test fails
         os.kill(k, signal.SIGKILL)
     assert not left, f"workers {left} outlived their killed driver"
+
+
+# ------------------------------------------------------------------------------ domain randomization
+RSPEC = GenerateSpec.create("gelatin", seed=SEED, n_insertions=3, randomize=True)
+GEL_RANGES = load_tissue("gelatin").randomize
+
+
+def test_randomized_draws_are_seeded_within_the_ranges_and_differ():
+    draws = [RSPEC.draws(i) for i in range(200)]
+    assert draws == [GenerateSpec.create("gelatin", seed=SEED, n_insertions=3, randomize=True).draws(i) for i in range(200)]
+    assert draws[0] != GenerateSpec.create("gelatin", seed=SEED + 1, n_insertions=3, randomize=True).draws(0)
+    ranges = GEL_RANGES.declared()
+    assert set(draws[0]) == set(ranges) == {"friction_scale", "sensor_noise_scale", "coil_setback_m", "actuator_latency_steps"}
+    for name, (lo, hi) in ranges.items():
+        v = np.array([d[name] for d in draws], dtype=float)
+        assert lo <= v.min() and v.max() <= hi and len(set(v)) > 1
+    assert {d["actuator_latency_steps"] for d in draws} == {2, 3, 4}  # inclusive integer range
+    for name in ("friction_scale", "sensor_noise_scale"):  # log-uniform: log v uniform on [log lo, log hi]
+        lo, hi = np.log(ranges[name])
+        u = (np.log([d[name] for d in draws]) - lo) / (hi - lo)
+        assert abs(u.mean() - 0.5) < 4 * np.sqrt(1 / 12 / len(u))
+    # the new stream leaves every other one alone: targets are the unrandomized spec's
+    assert np.array_equal(RSPEC.target(1), GenerateSpec.create("gelatin", seed=SEED, n_insertions=3).target(1))
+
+
+def test_a_randomized_insertion_simulates_with_its_drawn_parameters():
+    base, d = GenerateSpec.create("gelatin", seed=SEED, n_insertions=3), RSPEC.draws(2)
+    sim = RSPEC.simulator(2)
+    k, n = d["friction_scale"], d["sensor_noise_scale"]
+    assert sim.preset.friction.coulomb_nm_per_m == pytest.approx(base.tissue.friction.coulomb_nm_per_m * k)
+    assert sim.setup.coulomb_nm_per_m == pytest.approx(base.setup.coulomb_nm_per_m * k)
+    assert sim.setup.coulomb_curvature_nm == pytest.approx(base.setup.coulomb_curvature_nm * k)
+    assert sim.setup.actuator_latency_steps == d["actuator_latency_steps"] and sim.setup.route == base.setup.route
+    for key in ("position_rms_5dof_m", "angle_rms_6dof_rad", "roll_rms_6dof_rad"):
+        assert getattr(sim.sensor_params, key) == pytest.approx(getattr(base.sensor, key) * n)
+    assert sim.sensor_params.coil_setback_m == d["coil_setback_m"]
+    assert sim.sensor_params.latency_steps == base.sensor.latency_steps  # undeclared: unchanged
+    assert sim.preset.curvature == base.tissue.curvature
+
+
+def test_without_randomize_the_preset_table_changes_nothing():
+    plain = GenerateSpec.create("gelatin", seed=SEED, n_insertions=N)
+    bare = GenerateSpec.create(load_tissue("gelatin").model_copy(update={"randomize": None}), seed=SEED, n_insertions=N)
+    assert plain.randomize is None and plain.draws(0) == {}
+    assert plain.fingerprint() == bare.fingerprint() == SPEC.fingerprint()
+    assert RSPEC.fingerprint() != GenerateSpec.create("gelatin", seed=SEED, n_insertions=3).fingerprint()
+
+
+def test_a_randomized_dataset_is_reproducible_records_its_draws_and_resumes(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    generate(RSPEC, a, workers=1)
+    m = read_manifest(a)
+    assert m["params"]["randomize"]["ranges"] == {k: list(v) for k, v in GEL_RANGES.declared().items()}
+    ds = read_dataset(a)  # the reader takes the randomized shards as they are
+    assert ds.manifest["n_insertions"] == 3
+    for i in range(3):
+        assert shard_draws(a / "data" / shard_name(i)) == pytest.approx(RSPEC.draws(i))
+    assert len({shard_draws(a / "data" / shard_name(i))["friction_scale"] for i in range(3)}) == 3
+    # the same request elsewhere, interrupted after one shard and resumed: the same bytes
+    generate(GenerateSpec.create("gelatin", seed=SEED, n_insertions=3, randomize=True), b, workers=1)
+    (b / "data" / shard_name(1)).unlink()
+    (b / "data" / shard_name(2)).unlink()
+    report = generate(RSPEC, b, workers=1)
+    assert (report.n_skipped, report.n_written) == (1, 2)
+    assert contents(a) == contents(b)
+    # an unrandomized request for the same seed is another dataset
+    with pytest.raises(GenerateError, match="different dataset"):
+        plan_output(GenerateSpec.create("gelatin", seed=SEED, n_insertions=3), a)
+
+
+def test_a_shard_with_other_draws_stops_the_resume(tmp_path):
+    import pyarrow.parquet as pq
+
+    out = tmp_path / "r"
+    generate(RSPEC.model_copy(update={"n_insertions": 1}), out, workers=1)
+    shard = out / "data" / shard_name(0)
+    table = pq.read_table(shard)
+    meta = dict(table.schema.metadata)
+    meta[SHARD_RANDOMIZE_KEY] = json.dumps({**RSPEC.draws(0), "friction_scale": 1.0}, sort_keys=True).encode()
+    pq.write_table(table.replace_schema_metadata(meta), shard, compression="zstd")
+    assert shard_draws(shard)["friction_scale"] == 1.0 != RSPEC.draws(0)["friction_scale"]
+    before = contents(out)
+    with pytest.raises(GenerateError, match="other randomized parameters"):
+        generate(RSPEC.model_copy(update={"n_insertions": 1}), out, workers=1)
+    assert contents(out) == before
+
+
+BARE = """schema = "needle-mj/tissue/1"
+name = "phantom"
+[curvature]
+mean_per_m = 6.0
+[friction]
+coulomb_nm_per_m = 0.01
+"""
+
+
+@pytest.mark.parametrize("table,fragment", [
+    ("friction_scale = [1.2, 0.8]", "low end must not exceed"),
+    ("friction_scale = [0.5, 10.0]", "not a plausible spread"),
+    ("sensor_noise_scale = [0.0, 1.0]", "sensor_noise_scale"),
+    ("coil_setback_m = [0.0, 0.2]", "coil_setback_m"),
+    ("actuator_latency_steps = [2, 90]", "actuator_latency_steps"),
+    ("friction_scale = 1.2", "friction_scale"),
+    ("curvature_scale = [0.9, 1.1]", "curvature_scale"),
+])
+def test_cli_refuses_bad_randomize_ranges_with_one_line(tmp_path, table, fragment):
+    p = tmp_path / "phantom.toml"
+    p.write_text(BARE + "[randomize]\n" + table + "\n")
+    out = tmp_path / "never"
+    assert_refused(cli("generate", "--tissue", str(p), "--insertions", "2", "--seed", "0", "--randomize", "--out", str(out)), fragment)
+    assert not out.exists()
+
+
+def test_randomize_needs_the_presets_ranges(tmp_path):
+    out = tmp_path / "never"
+    assert_refused(cli("generate", "--tissue", "brain", "--insertions", "2", "--seed", "0", "--randomize", "--out", str(out)),
+                   "declares no randomize ranges")
+    assert not out.exists()
+    with pytest.raises(GenerateError, match="declares no"):
+        GenerateSpec.create("lung", seed=0, n_insertions=1, randomize=True)
+
+
+@pytest.mark.filterwarnings("ignore::needle_mj.config.PlausibilityWarning")  # the low end: unusual, not refused
+def test_a_range_whose_end_is_implausible_is_refused_before_running():
+    preset = load_tissue("gelatin").model_copy(update={"randomize": GEL_RANGES.model_copy(update={"friction_scale": (1.0, 4.0)})})
+    preset = preset.model_copy(update={"friction": preset.friction.model_copy(update={"coulomb_nm_per_m": 6.0})})
+    with pytest.raises(GenerateError, match="cannot be physical"):  # 6 × 4 = 24 N·m/m > the 20 N·m/m bound
+        GenerateSpec.create(preset, seed=0, n_insertions=1, randomize=True)
