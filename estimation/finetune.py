@@ -34,7 +34,6 @@ sample changes it.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -45,6 +44,7 @@ import numpy as np
 
 from estimation.lstm import Architecture, module_from_arrays
 from estimation.modeldir import CONFIG_FILE, WEIGHTS_FILE, ModelBundle, ModelDirError, is_model_dir, load_model_dir
+from needle_mj.dataset import dataset_fingerprint, file_sha256  # noqa: F401  (re-exported for the lineage's users)
 
 FREEZE_GROUPS: tuple[str, ...] = ("lstm", "fc", "out")
 """Layer groups that can be frozen, named as the network's attributes."""
@@ -62,24 +62,6 @@ class InitError(ModelDirError):
 
 
 # ------------------------------------------------------------------------------ fingerprints
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def dataset_fingerprint(directory: str | Path) -> str:
-    """SHA-256 over a dataset directory's manifest.json and data/*.parquet (names and bytes)."""
-    d = Path(directory)
-    h = hashlib.sha256()
-    for f in [d / "manifest.json", *sorted((d / "data").glob("*.parquet"))]:
-        h.update(f.relative_to(d).as_posix().encode() + b"\0")
-        h.update(file_sha256(f).encode())
-    return h.hexdigest()
-
-
 def model_fingerprint(directory: str | Path) -> dict[str, str]:
     """SHA-256 of a model directory's weights and of its config.json."""
     d = Path(directory)

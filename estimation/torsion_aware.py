@@ -133,6 +133,17 @@ from needle_mj.geometry import (
 )
 
 DIM_X = 7  # (δp (3), δφ (3), δs)
+
+
+def report_late(held: list, now, lag: int):
+    """The output `lag` samples late: `now` is queued in `held` (kept at lag + 1 entries) and
+    the oldest is returned, so the first output is held until the queue fills."""
+    if not lag:
+        return now
+    held.append(now)
+    if len(held) > lag + 1:
+        held.pop(0)
+    return held[0]
 DIM_Z = 5
 
 _H = np.zeros((DIM_Z, DIM_X))
@@ -558,13 +569,7 @@ class TorsionBatch(BatchEstimator):
         d = self.params.coil_roll_offset_rad
         R = self.R @ rot_z(d) if d else self.R
         now = [Estimate(float(self.theta[i] + d), self.p[i].copy(), R[i].copy()) for i in range(self.n)]
-        lag = self.params.output_latency_steps
-        if not lag:
-            return now
-        self._held.append(now)  # report the estimate `lag` samples late (the first one held)
-        if len(self._held) > lag + 1:
-            self._held.pop(0)
-        return self._held[0]
+        return report_late(self._held, now, self.params.output_latency_steps)
 
     @property
     def model_tip_roll(self) -> np.ndarray:
@@ -686,13 +691,7 @@ class TorsionEstimator(Estimator):
     def _output(self) -> Estimate:
         d = self.params.coil_roll_offset_rad
         now = Estimate(self.theta + d, self.p.copy(), self.R @ rot_z_fast(d) if d else self.R.copy())
-        lag = self.params.output_latency_steps
-        if not lag:
-            return now
-        self._held.append(now)  # report the estimate `lag` samples late (the first one held)
-        if len(self._held) > lag + 1:
-            self._held.pop(0)
-        return self._held[0]
+        return report_late(self._held, now, self.params.output_latency_steps)
 
     def _predict(self, u1: float, dt: float, alpha: float, insert_len: float) -> None:
         pr = self.params

@@ -15,6 +15,7 @@ matched by name, so their order in a shard does not matter.
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
 import os
 import re
@@ -428,3 +429,23 @@ def _validate_table(table: pa.Table, shard: Path) -> dict[str, np.ndarray]:
                 raise DatasetError(f"shard {shard}: {prefix}_* is not a unit quaternion (norm {q[k]:.3g} in row {k})")
     return out
 
+
+# ------------------------------------------------------------------------------ fingerprints
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 (hex) of a file's bytes, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def dataset_fingerprint(directory: str | Path) -> str:
+    """SHA-256 over a dataset's manifest.json and its shards (names and bytes), in name order:
+    the same content gives the same fingerprint wherever the directory lies."""
+    d = Path(directory)
+    h = hashlib.sha256()
+    h.update(b"manifest.json\0" + (d / "manifest.json").read_bytes())
+    for shard in sorted((d / "data").glob("*.parquet")):
+        h.update(shard.name.encode() + b"\0" + bytes.fromhex(file_sha256(shard)))
+    return h.hexdigest()

@@ -77,9 +77,11 @@ import numpy as np
 
 from needle_mj import __version__
 from needle_mj import constants as C
-from needle_mj.dataset import (
+from needle_mj.dataset import (  # dataset_fingerprint is re-exported: the subset's parent record
     COLUMN_UNITS,
     DatasetError,
+    dataset_fingerprint,
+    file_sha256,
     make_manifest,
     manifest_difference,
     read_dataset,
@@ -203,14 +205,6 @@ def check_units_consistent(rec: "Recording", where: str) -> None:
         raise ImportFormatError(
             f"{where}: the tip moved {travel * 1e3:.3g} mm while the insertion length spans {span * 1e3:.3g} mm; "
             "check the units of the insertion and position columns")
-
-
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 # ------------------------------------------------------------------------------ emerson-mat
@@ -557,7 +551,7 @@ def read_sources(fmt: str, sources: Sequence[str | Path], frame_rate_hz: float |
 def source_record(fmt: str, sources: Sequence[str | Path], frame_rate_hz: float | None, read: SourceRead) -> dict[str, Any]:
     """The manifest's `source`: format, files (name, SHA-256, bytes), the fingerprint (format,
     importer version, frame rate and the files' hashes, in order), notes, per-insertion labels."""
-    files = [{"name": Path(s).name, "sha256": sha256_file(s), "bytes": Path(s).stat().st_size} for s in sources]
+    files = [{"name": Path(s).name, "sha256": file_sha256(s), "bytes": Path(s).stat().st_size} for s in sources]
     h = hashlib.sha256()
     for part in (fmt, IMPORTER_VERSION, repr(frame_rate_hz), *(f["sha256"] for f in files)):
         h.update(part.encode() + b"\0")
@@ -690,16 +684,6 @@ def import_recordings(fmt: str, sources: Sequence[str | Path], out: str | Path, 
 
 # ------------------------------------------------------------------------------ subsets
 PARTS = ("fit", "heldout")
-
-
-def dataset_fingerprint(directory: str | Path) -> str:
-    """SHA-256 over a dataset's manifest.json and its shards (names and bytes), in name order."""
-    d = Path(directory)
-    h = hashlib.sha256()
-    h.update(b"manifest.json\0" + (d / "manifest.json").read_bytes())
-    for shard in sorted((d / "data").glob("*.parquet")):
-        h.update(shard.name.encode() + b"\0" + bytes.fromhex(sha256_file(shard)))
-    return h.hexdigest()
 
 
 def subset_manifest(parent: Mapping[str, Any], parent_fp: str, part: str, seed: int, fraction: float,

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
 
 from needle_mj.config import (
     ChannelSegment,
@@ -42,3 +47,19 @@ def scaled_friction(name: str, factor: float) -> TissuePreset:
     t = load_tissue(name)
     f = t.friction.model_copy(update={"coulomb_nm_per_m": t.friction.coulomb_nm_per_m * factor})
     return t.model_copy(update={"friction": f, "name": f"{name}x{factor}"})
+
+
+@contextlib.contextmanager
+def lock_held_by_another_process(out: Path) -> Iterator[subprocess.Popen]:
+    """A second Python process holding `needle_mj.io.output_lock(out)` until the block ends;
+    yields that process (its pid is what a refused writer must name)."""
+    holder = subprocess.Popen(
+        [sys.executable, "-c", f"import sys\nfrom needle_mj.io import output_lock\nwith output_lock({str(out)!r}):\n"
+                               "    print('held', flush=True); sys.stdin.read()"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        yield holder
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=30)

@@ -39,6 +39,8 @@ from needle_mj.generate import (
     simulate_insertion,
 )
 
+from .helpers import lock_held_by_another_process
+
 SEED, N = 3, 4
 SPEC = GenerateSpec.create("gelatin", seed=SEED, n_insertions=N)
 
@@ -380,17 +382,9 @@ def test_cli_refuses_a_read_only_parent(tmp_path):
 # ------------------------------------------------------------------------------ issue 14: locking, fingerprints, Ray, orphans
 def test_a_locked_output_is_refused_at_once_naming_the_holder(tmp_path):
     out = tmp_path / "ds"
-    holder = subprocess.Popen(
-        [sys.executable, "-c", f"import sys\nfrom needle_mj.io import output_lock\nwith output_lock({str(out)!r}):\n"
-                               "    print('held', flush=True); sys.stdin.read()"],
-        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout.readline().strip() == "held"
+    with lock_held_by_another_process(out) as holder:
         res = cli("generate", "--tissue", "gelatin", "--insertions", "1", "--seed", "7", "--out", str(out))
         assert_refused(res, f"{out} is being written by another needle-mj process (pid {holder.pid})")
-    finally:
-        holder.stdin.close()
-        holder.wait(timeout=30)
     assert not out.exists()
 
 

@@ -24,6 +24,8 @@ from needle_mj.io import (
     publishing,
 )
 
+from .helpers import lock_held_by_another_process
+
 WRITER = Writer("demo-writer", "a demo output", may_write=lambda n: n.endswith(".txt"))
 
 
@@ -167,18 +169,10 @@ def test_a_killed_runs_leftovers_are_cleaned_and_the_old_output_put_back(tmp_pat
 # ------------------------------------------------------------------------------ locking
 def test_a_second_writer_fails_at_once_naming_the_holders_pid(tmp_path):
     out = tmp_path / "out"
-    holder = subprocess.Popen(
-        [sys.executable, "-c", f"import sys\nfrom needle_mj.io import output_lock\nwith output_lock({str(out)!r}):\n"
-                               "    print('held', flush=True); sys.stdin.read()"],
-        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout.readline().strip() == "held"
+    with lock_held_by_another_process(out) as holder:
         with pytest.raises(OutputError, match=rf"{out} is being written by another needle-mj process \(pid {holder.pid}\)"):
             with output_lock(out):
                 pass
-    finally:
-        holder.stdin.close()
-        holder.wait(timeout=30)
     with output_lock(out):  # released when the holder ended
         pass
     assert not lock_file_for(out).exists()
