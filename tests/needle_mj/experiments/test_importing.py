@@ -113,7 +113,7 @@ def test_emerson_round_trip_recovers_pose_roll_alpha_exactly(tmp_path):
 def test_emerson_ids_continue_across_files_and_name_the_element(tmp_path):
     a, b = tmp_path / "a.mat", tmp_path / "b.mat"
     write_emerson(a, [emerson_element(emerson_truth(40)), None, emerson_element(emerson_truth(41))])
-    write_emerson(b, [None, emerson_element(emerson_truth(42))], name="pts61to120")
+    write_emerson(b, [None, emerson_element(emerson_truth(42))], name="second_batch")  # any struct name
     rep = import_recordings("emerson-mat", [a, b], tmp_path / "ds")
     ds = read_dataset(tmp_path / "ds")
     assert [int(i) for i in ds.insertion_ids] == [0, 2, 4]  # b's elements follow a's three
