@@ -38,9 +38,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from needle_mj import constants as C  # noqa: E402
 from needle_mj.batch import BatchSimulator  # noqa: E402
 from needle_mj.config import NeedleParams  # noqa: E402
-from needle_mj.demo import steering_profile  # noqa: E402
+from needle_mj.experiments.demo import steering_profile  # noqa: E402
 from needle_mj.seeding import stream  # noqa: E402
 from needle_mj.simulator import Simulator  # noqa: E402
+from needle_mj.torsion import stick_slip_frictionloss  # noqa: E402
 
 PERIODS = 480
 T = C.CONTROL_PERIOD_S
@@ -91,10 +92,12 @@ def run_plain(make, seeds, u2) -> float:
 
     def advance(u_roll, n_substeps):
         ch.data.ctrl[ch.act_id] = u_roll
-        qvel = ch.data.qvel[ch._dofs]
+        qvel = ch.data.qvel[ch.dofs]
+        fs = ch.friction_state  # (the chain's public friction state; constant within the period)
         for _ in range(n_substeps):
-            if ch._static_extra.any():
-                ch._frictionloss[:] = ch._kinetic + (np.abs(qvel) < ch._stick_velocity) * ch._static_extra
+            if fs.static_extra_nm.any():
+                ch.model.dof_frictionloss[ch.dofs] = stick_slip_frictionloss(
+                    fs.kinetic_nm, fs.static_extra_nm, qvel, fs.stick_velocity_rad_per_s)
             mujoco.mj_step(ch.model, ch.data)
 
     ch.advance = advance
@@ -190,11 +193,13 @@ def section_physics(repeats: int, B: int) -> list[str]:
 
         def advance(u_roll, n, ch=ch, rec=rec):
             ch.data.ctrl[ch.act_id] = u_roll
-            qvel = ch.data.qvel[ch._dofs]
+            qvel = ch.data.qvel[ch.dofs]
             fs = []
+            st = ch.friction_state
             for _ in range(n):
-                if ch._static_extra.any():
-                    ch._frictionloss[:] = ch._kinetic + (np.abs(qvel) < ch._stick_velocity) * ch._static_extra
+                if st.static_extra_nm.any():
+                    ch.model.dof_frictionloss[ch.dofs] = stick_slip_frictionloss(
+                        st.kinetic_nm, st.static_extra_nm, qvel, st.stick_velocity_rad_per_s)
                 fs.append(ch.model.dof_frictionloss.copy())
                 mujoco.mj_step(ch.model, ch.data)
             rec.append((np.array(fs), ch.model.dof_damping.copy()))
@@ -315,7 +320,7 @@ def section_insertions(repeats: int, sizes) -> list[str]:
 
 def section_closed_loop(repeats: int, sizes) -> list[str]:
     """What `generate` does per worker: closed-loop insertions with the oracle, columns out."""
-    from needle_mj.generate import GenerateSpec, simulate_batch
+    from needle_mj.experiments.generate import GenerateSpec, simulate_batch
 
     pin(1)
     n = max(sizes)

@@ -97,7 +97,7 @@ def main() -> None:
 
     from estimation.base import Measurement
 
-    ms = [Measurement(position=np.array([0.0, 0.001 * i, 0.01]), axis=np.array([0.0, 0.0, 1.0]), alpha=0.01 * i)
+    ms = [Measurement(position_m=np.array([0.0, 0.001 * i, 0.01]), axis=np.array([0.0, 0.0, 1.0]), alpha_rad=0.01 * i)
           for i in range(1024)]
     est.reset(ms[0])
 

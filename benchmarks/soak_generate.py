@@ -31,30 +31,13 @@ import sys
 import time
 from pathlib import Path
 
+from needle_mj import proctable
+from needle_mj.proctable import child_pids, is_alive
+
 
 def generate_cmd(out: Path, args) -> list[str]:
     return [sys.executable, "-m", "needle_mj.cli", "generate", "--tissue", args.tissue, "--insertions", str(args.insertions),
             "--seed", str(args.seed), "--out", str(out), "--workers", str(args.workers)]
-
-
-def children(pid: int) -> list[int]:
-    kids = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid:
-                kids.append(int(d.name))
-    return kids
-
-
-def alive(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
 
 
 def n_shards(out: Path) -> int:
@@ -79,7 +62,7 @@ def main() -> int:
     ap.add_argument("--results", type=Path, help="also write the markdown block here")
     ap.add_argument("--clean", action="store_true", help="delete both datasets at the end")
     args = ap.parse_args()
-    if not Path("/proc/self/stat").exists():
+    if not proctable.available():
         print("needs Linux /proc", file=sys.stderr)
         return 2
     rng = random.Random(args.rng_seed)
@@ -107,11 +90,11 @@ def main() -> int:
         # the clock of a kill starts once this start has written a shard of its own, so that
         # every kill lands mid-run (on a loaded machine the start-up alone can take seconds)
         while proc.poll() is None and n_shards(soak) <= have:
-            workers |= set(children(proc.pid))
+            workers |= set(child_pids(proc.pid))
             time.sleep(0.05)
         deadline = time.monotonic() + (rng.uniform(*args.kill_after) if kills < args.kills else float("inf"))
         while proc.poll() is None and time.monotonic() < deadline:
-            workers |= set(children(proc.pid))
+            workers |= set(child_pids(proc.pid))
             time.sleep(0.05)
         if proc.poll() is not None:
             err = proc.stderr.read()
@@ -119,16 +102,16 @@ def main() -> int:
                 print(f"run {restarts} failed (exit {proc.returncode}): {err.strip()}", file=sys.stderr)
                 return 1
             break
-        workers |= set(children(proc.pid))
+        workers |= set(child_pids(proc.pid))
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         proc.stderr.close()
         kills += 1
         at_kill.append(n_shards(soak))
         grace = time.monotonic() + 15
-        while any(alive(w) for w in workers) and time.monotonic() < grace:
+        while any(is_alive(w) for w in workers) and time.monotonic() < grace:
             time.sleep(0.1)
-        left = [w for w in workers if alive(w)]
+        left = [w for w in workers if is_alive(w)]
         orphans += len(left)
         for w in left:  # never leave them running, whatever the outcome
             os.kill(w, signal.SIGKILL)

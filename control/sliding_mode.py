@@ -25,12 +25,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_serializer, model_validator
 
 from needle_mj import constants as C
+from needle_mj.config import without_fixed_rate
 
 _PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 _NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -41,7 +42,6 @@ class SlidingModeConfig(BaseModel):
 
     insertion_speed_m_per_s: λ1, the constant insertion speed u1 (5 mm/s).
     roll_speed_rad_per_s: λ2, the magnitude of the actuator roll rate u_α (2π rad/s).
-    rate_hz: controller rate; it must equal the simulator's control rate (40 Hz).
     boundary_layer_rad: ε. 0 gives the pure switching law u_α = λ2·sign(σ), as in the paper.
         A positive ε makes u_α = λ2·σ/ε for |σ| ≤ ε. In discrete time σ_{k+1} = σ_k − T·u_α,
         so ε = λ2·T (0.157 rad at the defaults) makes the layer dead-beat on a rigid needle,
@@ -52,28 +52,35 @@ class SlidingModeConfig(BaseModel):
         after it, so the tip stops on the target's plane (as estimated). Off, u1 = λ1 always
         and the loop stops at the first sample with e_z ≤ 0.
     max_insertion_m: safety limit on the insertion length; the loop ends there whatever e_z.
+
+    The controller runs once per control period, C.CONTROL_PERIOD_S (40 Hz): not a setting.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     insertion_speed_m_per_s: _PositiveFloat = C.INSERTION_SPEED_M_PER_S
     roll_speed_rad_per_s: _PositiveFloat = C.ROLL_SPEED_RAD_PER_S
-    rate_hz: _PositiveFloat = C.CONTROL_RATE_HZ
     boundary_layer_rad: Annotated[float, Field(ge=0, le=math.pi, allow_inf_nan=False)] = 0.0
     terminal_step: bool = True
     max_insertion_m: _PositiveFloat = 0.15
 
-    @model_validator(mode="after")
-    def _rate(self) -> "SlidingModeConfig":
-        if abs(self.rate_hz - C.CONTROL_RATE_HZ) > 1e-9:
-            raise ValueError(
-                f"rate_hz ({self.rate_hz}) must equal the simulator's control rate ({C.CONTROL_RATE_HZ} Hz)"
-            )
-        return self
+    @model_validator(mode="before")
+    @classmethod
+    def _fixed_rate(cls, data: Any) -> Any:
+        return without_fixed_rate(data, "the controller acts once per control period")
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: Any) -> dict[str, Any]:
+        # rate_hz where it was a field (after the speeds): manifests and results record the
+        # controller's rate, byte for byte as before it became a constant
+        out = handler(self)
+        keys = list(out)
+        cut = keys.index("roll_speed_rad_per_s") + 1 if "roll_speed_rad_per_s" in out else 0
+        return {**{k: out[k] for k in keys[:cut]}, "rate_hz": C.CONTROL_RATE_HZ, **{k: out[k] for k in keys[cut:]}}
 
     @property
     def period_s(self) -> float:
-        return 1.0 / self.rate_hz
+        return C.CONTROL_PERIOD_S
 
     @property
     def alignment_lead_m(self) -> float:

@@ -19,51 +19,52 @@ from typing import ClassVar
 import numpy as np
 
 from needle_mj import constants as C
-from needle_mj.geometry import from_swing_twist_fast, twist_angle_fast, twist_angle_fast_rows, unwrap_next_rows
+from needle_mj.geometry import from_swing_twist_scalar, twist_angle_scalar, twist_angle_rows, unwrap_next
 
 
 @dataclass(frozen=True)
 class Measurement:
     """What an estimator sees at one control step.
 
-    position (3,) m and axis (3,) unit: the 5-DOF reading (held values when `valid` is False).
-    alpha: actuator roll α (rad), from the encoder.
-    u_insert (m/s), u_roll (rad/s): commands applied over the period ending at this sample
-    (zero at reset). rotation6 (3, 3): the 6-DOF reading, given only to the oracle.
+    position_m (3,) and axis (3,) unit: the 5-DOF reading (held values when `valid` is False).
+    alpha_rad: actuator roll α, from the encoder. insert_len_m: the insertion length.
+    u_insert_m_per_s, u_roll_rad_per_s: commands applied over the period ending at this sample
+    (zero at reset). dt_s: the period. rotation6 (3, 3) and position6_m (3,): the 6-DOF reading,
+    given only to the oracle.
     """
 
-    position: np.ndarray
+    position_m: np.ndarray
     axis: np.ndarray
-    alpha: float
-    u_insert: float = 0.0
-    u_roll: float = 0.0
-    insert_len: float = 0.0
+    alpha_rad: float
+    u_insert_m_per_s: float = 0.0
+    u_roll_rad_per_s: float = 0.0
+    insert_len_m: float = 0.0
     valid: bool = True
-    dt: float = C.CONTROL_PERIOD_S
+    dt_s: float = C.CONTROL_PERIOD_S
     rotation6: np.ndarray | None = None
-    position6: np.ndarray | None = None
+    position6_m: np.ndarray | None = None
 
     @classmethod
     def from_observation(cls, obs, with_6dof: bool = False) -> "Measurement":
         return cls(
-            position=obs.sensor5.position,
+            position_m=obs.sensor5.position_m,
             axis=obs.sensor5.axis,
-            alpha=obs.alpha,
-            u_insert=obs.u_insert,
-            u_roll=obs.u_roll,
-            insert_len=obs.insert_len,
+            alpha_rad=obs.alpha_rad,
+            u_insert_m_per_s=obs.u_insert_m_per_s,
+            u_roll_rad_per_s=obs.u_roll_rad_per_s,
+            insert_len_m=obs.insert_len_m,
             valid=obs.sensor5.valid,
             rotation6=obs.sensor6.rotation if with_6dof else None,
-            position6=obs.sensor6.position if with_6dof else None,
+            position6_m=obs.sensor6.position_m if with_6dof else None,
         )
 
 
 @dataclass(frozen=True)
 class Estimate:
-    """θ̃ (rad, unwrapped where the estimator tracks it), p̃ (3,) m and R̃ (3, 3)."""
+    """theta_rad θ̃ (unwrapped where the estimator tracks it), position_m p̃ (3,) and rotation R̃ (3, 3)."""
 
-    theta: float
-    position: np.ndarray
+    theta_rad: float
+    position_m: np.ndarray
     rotation: np.ndarray
 
 
@@ -122,13 +123,13 @@ class OracleEstimator(Estimator):
         return self.update(m)
 
     def update(self, m: Measurement) -> Estimate:
-        if m.rotation6 is None or m.position6 is None:
+        if m.rotation6 is None or m.position6_m is None:
             raise ValueError("the oracle needs the 6-DOF reading (Measurement.rotation6/position6)")
-        raw = twist_angle_fast(m.rotation6)
-        from needle_mj.geometry import unwrap_next
+        raw = twist_angle_scalar(m.rotation6)
+        from needle_mj.geometry import unwrap_next_scalar
 
-        self._theta = unwrap_next(self._theta, raw)
-        return Estimate(self._theta, m.position6, m.rotation6)
+        self._theta = unwrap_next_scalar(self._theta, raw)
+        return Estimate(self._theta, m.position6_m, m.rotation6)
 
     def batch(self, n: int) -> "OracleBatch":
         return OracleBatch(n)
@@ -136,7 +137,7 @@ class OracleEstimator(Estimator):
 
 class OracleBatch(BatchEstimator):
     """n oracles in lockstep: the same bits as n `OracleEstimator`s (the swing–twist roll of
-    the 6-DOF readings, vectorised with `twist_angle_fast_rows`), at a fraction of the cost
+    the 6-DOF readings, vectorised with `twist_angle_rows`), at a fraction of the cost
     per insertion (the closed loop of `needle-mj generate`)."""
 
     needs_6dof = True
@@ -151,10 +152,10 @@ class OracleBatch(BatchEstimator):
     def update(self, ms: Sequence[Measurement]) -> list[Estimate]:
         if len(ms) != self.n:
             raise ValueError(f"this batch holds {self.n} insertions, got {len(ms)} measurements")
-        if any(m.rotation6 is None or m.position6 is None for m in ms):
+        if any(m.rotation6 is None or m.position6_m is None for m in ms):
             raise ValueError("the oracle needs the 6-DOF reading (Measurement.rotation6/position6)")
-        self._theta = unwrap_next_rows(self._theta, twist_angle_fast_rows(np.array([m.rotation6 for m in ms])))
-        return [Estimate(th, m.position6, m.rotation6) for th, m in zip(self._theta.tolist(), ms)]
+        self._theta = unwrap_next(self._theta, twist_angle_rows(np.array([m.rotation6 for m in ms])))
+        return [Estimate(th, m.position6_m, m.rotation6) for th, m in zip(self._theta.tolist(), ms)]
 
 
 class RigidEstimator(Estimator):
@@ -166,4 +167,4 @@ class RigidEstimator(Estimator):
         return self.update(m)
 
     def update(self, m: Measurement) -> Estimate:
-        return Estimate(m.alpha, m.position, from_swing_twist_fast(m.axis, m.alpha))
+        return Estimate(m.alpha_rad, m.position_m, from_swing_twist_scalar(m.axis, m.alpha_rad))

@@ -38,7 +38,7 @@ def _looks_like_path(arg: str) -> bool:
 def _check_learning_rate(value: float, option: str) -> None:
     """Refuse a learning rate that cannot train (constants.LEARNING_RATE_BOUNDS); warn on an unusual one."""
     from needle_mj import constants as C
-    from needle_mj.cli import UserError
+    from needle_mj.experiments.cli_support import UserError
     from needle_mj.config import check_plausible
 
     try:
@@ -48,7 +48,7 @@ def _check_learning_rate(value: float, option: str) -> None:
 
 
 def register(app: typer.Typer) -> None:
-    from needle_mj.cli import UserError, console, guarded
+    from needle_mj.experiments.cli_support import UserError, console, guarded
 
     @app.command()
     @guarded

@@ -438,26 +438,26 @@ class EKFBatch(BatchEstimator):
         self.params = params
         self.n = n
         self._R_meas = params.measurement_cov()
-        self.theta: np.ndarray | None = None
+        self.theta_rad: np.ndarray | None = None
 
     def reset(self, ms: Sequence[Measurement]) -> list[Estimate]:
         self._check(ms)
-        reading = np.array([(m.position, m.axis) for m in ms], dtype=float)  # (n, 2, 3)
-        alpha = np.array([m.alpha for m in ms], dtype=float)
+        reading = np.array([(m.position_m, m.axis) for m in ms], dtype=float)  # (n, 2, 3)
+        alpha = np.array([m.alpha_rad for m in ms], dtype=float)
         self.R, self.p, self.P = initial_state(reading[:, 0], reading[:, 1], alpha, self.params)
-        self.theta = _unwrap(alpha, self.R)
+        self.theta_rad = _unwrap(alpha, self.R)
         return self._estimates()
 
     def update(self, ms: Sequence[Measurement]) -> list[Estimate]:
-        if self.theta is None:
+        if self.theta_rad is None:
             raise RuntimeError("call reset() with the first measurements before update()")
         self._check(ms)
-        u = np.array([(m.u_insert, m.u_roll, m.dt) for m in ms], dtype=float)  # (n, 3)
-        reading = np.array([(m.position, m.axis) for m in ms], dtype=float)
+        u = np.array([(m.u_insert_m_per_s, m.u_roll_rad_per_s, m.dt_s) for m in ms], dtype=float)  # (n, 3)
+        reading = np.array([(m.position_m, m.axis) for m in ms], dtype=float)
         valid = True if all(m.valid for m in ms) else np.array([m.valid for m in ms], dtype=bool)
         R, p, P = predict(self.R, self.p, self.P, u[:, 0], u[:, 1], u[:, 2], self.params)
         self.R, self.p, self.P, *_ = _update(R, p, P, reading[:, 0], reading[:, 1], self._R_meas, valid, False)
-        self.theta = _unwrap(self.theta, self.R)
+        self.theta_rad = _unwrap(self.theta_rad, self.R)
         return self._estimates()
 
     def _check(self, ms: Sequence[Measurement]) -> None:
@@ -465,7 +465,7 @@ class EKFBatch(BatchEstimator):
             raise ValueError(f"this batch holds {self.n} insertions, got {len(ms)} measurements")
 
     def _estimates(self) -> list[Estimate]:
-        return [Estimate(th, p, R) for th, p, R in zip(self.theta.tolist(), self.p.copy(), self.R.copy())]
+        return [Estimate(th, p, R) for th, p, R in zip(self.theta_rad.tolist(), self.p.copy(), self.R.copy())]
 
 
 class EKFEstimator(Estimator):
@@ -509,16 +509,16 @@ class EKFEstimator(Estimator):
 class SequenceInputs:
     """n insertions padded to T samples (row-major in time), everything the EKF reads.
 
-    position, axis (n, T, 3); alpha, u_insert, u_roll, dt (n, T); valid (n, T) bool;
+    position_m, axis (n, T, 3); alpha_rad, u_insert_m_per_s, u_roll_rad_per_s, dt_s (n, T); valid (n, T) bool;
     lengths (n,). Padded samples have valid False and zero commands.
     """
 
-    position: np.ndarray
+    position_m: np.ndarray
     axis: np.ndarray
-    alpha: np.ndarray
-    u_insert: np.ndarray
-    u_roll: np.ndarray
-    dt: np.ndarray
+    alpha_rad: np.ndarray
+    u_insert_m_per_s: np.ndarray
+    u_roll_rad_per_s: np.ndarray
+    dt_s: np.ndarray
     valid: np.ndarray
     lengths: np.ndarray
 
@@ -530,20 +530,20 @@ class SequenceInputs:
         lengths = np.array([len(c["t"]) for c in insertions], dtype=int)
         T = int(lengths.max()) if n else 0
         out = {
-            "position": np.zeros((n, T, 3)), "axis": np.zeros((n, T, 3)), "alpha": np.zeros((n, T)),
-            "u_insert": np.zeros((n, T)), "u_roll": np.zeros((n, T)), "dt": np.zeros((n, T)),
+            "position_m": np.zeros((n, T, 3)), "axis": np.zeros((n, T, 3)), "alpha_rad": np.zeros((n, T)),
+            "u_insert_m_per_s": np.zeros((n, T)), "u_roll_rad_per_s": np.zeros((n, T)), "dt_s": np.zeros((n, T)),
             "valid": np.zeros((n, T), dtype=bool),
         }
         out["axis"][..., 2] = 1.0
         for i, c in enumerate(insertions):
             L = lengths[i]
-            out["position"][i, :L] = np.stack([c[f"sensor_pos_{a}"] for a in "xyz"], -1)
+            out["position_m"][i, :L] = np.stack([c[f"sensor_pos_{a}"] for a in "xyz"], -1)
             out["axis"][i, :L] = np.stack([c[f"sensor_axis_{a}"] for a in "xyz"], -1)
-            out["alpha"][i, :L] = c["alpha"]
-            out["alpha"][i, L:] = c["alpha"][-1]
-            out["u_insert"][i, :L] = c["u_insert"]
-            out["u_roll"][i, :L] = c["u_roll"]
-            out["dt"][i, 1:L] = np.diff(np.asarray(c["t"], dtype=float))
+            out["alpha_rad"][i, :L] = c["alpha"]
+            out["alpha_rad"][i, L:] = c["alpha"][-1]
+            out["u_insert_m_per_s"][i, :L] = c["u_insert"]
+            out["u_roll_rad_per_s"][i, :L] = c["u_roll"]
+            out["dt_s"][i, 1:L] = np.diff(np.asarray(c["t"], dtype=float))
             out["valid"][i, :L] = np.asarray(c["sensor_valid"], dtype=bool) if "sensor_valid" in c else True
         return cls(lengths=lengths, **out)
 
@@ -553,17 +553,17 @@ def _steps(inputs: SequenceInputs, params: EKFParams, q: tuple | None = None, ka
     sample k of the padded insertions (k = 0 is the reset, from `initial` = (R0, p0, P0) if
     given, else from the first reading)."""
     if initial is None:
-        R, p, P = initial_state(inputs.position[:, 0], inputs.axis[:, 0], inputs.alpha[:, 0], params)
+        R, p, P = initial_state(inputs.position_m[:, 0], inputs.axis[:, 0], inputs.alpha_rad[:, 0], params)
     else:
         R, p, P = (np.array(a, dtype=float) for a in initial)
-    th = _unwrap(inputs.alpha[:, 0], R)
+    th = _unwrap(inputs.alpha_rad[:, 0], R)
     lk = np.zeros(len(th))
     yield 0, th, R, p, P, lk
     R_meas = params.measurement_cov()
-    for k in range(1, inputs.alpha.shape[1]):
-        R, p, P = predict(R, p, P, inputs.u_insert[:, k], inputs.u_roll[:, k], inputs.dt[:, k], params,
+    for k in range(1, inputs.alpha_rad.shape[1]):
+        R, p, P = predict(R, p, P, inputs.u_insert_m_per_s[:, k], inputs.u_roll_rad_per_s[:, k], inputs.dt_s[:, k], params,
                           kappa_per_m=kappa_per_m, q=q)
-        R, p, P, _, _, lk = _update(R, p, P, inputs.position[:, k], inputs.axis[:, k], R_meas, inputs.valid[:, k], True)
+        R, p, P, _, _, lk = _update(R, p, P, inputs.position_m[:, k], inputs.axis[:, k], R_meas, inputs.valid[:, k], True)
         th = _unwrap(th, R)
         yield k, th, R, p, P, lk
 
@@ -578,7 +578,7 @@ def filter_sequences(inputs: SequenceInputs, params: EKFParams, keep_rotation: b
     Values past an insertion's length are padding (the filter coasts with zero commands).
     `initial` = (R0 (n, 3, 3), p0 (n, 3), P0 (n, 6, 6)) replaces the reset from the first reading.
     """
-    n, T = inputs.alpha.shape
+    n, T = inputs.alpha_rad.shape
     theta = np.empty((n, T))
     pos = np.empty((n, T, 3))
     rot = np.empty((n, T, 3, 3)) if keep_rotation else None
@@ -627,7 +627,7 @@ def tune(
     axes = [tuple(grid.get(k, (getattr(base, k),))) for k in names]
     combos = np.array(list(itertools.product(*axes)), dtype=float)  # (m, 3)
     n = len(inputs.lengths)
-    T = inputs.alpha.shape[1]
+    T = inputs.alpha_rad.shape[1]
     mask = np.arange(T)[None, :] < inputs.lengths[:, None]
     n_samples = int(mask.sum())
     per_chunk = max(1, max_filters // max(n, 1))

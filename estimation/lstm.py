@@ -40,7 +40,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from needle_mj.geometry import from_swing_twist_fast, unwrap_next, wrap_angle
+from needle_mj.geometry import from_swing_twist_scalar, unwrap_next_scalar, wrap_angle, wrap_angle_scalar
 
 from estimation.base import BatchEstimator, Estimate, Estimator, Measurement
 from needle_mj import constants as C
@@ -235,11 +235,6 @@ def combine(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return th, np.sqrt((dev**2).mean(-1))
 
 
-def swing_twist_fast(ex: float, ey: float, ez: float, theta: float) -> np.ndarray:
-    """R̃ = S(η)·Rz(θ) for a unit axis η = (ex, ey, ez) (`geometry.from_swing_twist_fast`)."""
-    return from_swing_twist_fast((ex, ey, ez), theta)
-
-
 # ---------------------------------------------------------------------------- estimators
 class LSTMEstimator(Estimator):
     """The trained network behind the estimator interface (numpy online stepping).
@@ -275,9 +270,9 @@ class LSTMEstimator(Estimator):
         return self.update(m)
 
     def update(self, m: Measurement) -> Estimate:
-        px, py, pz = np.asarray(m.position, dtype=float).tolist()
+        px, py, pz = np.asarray(m.position_m, dtype=float).tolist()
         ex, ey, ez = np.asarray(m.axis, dtype=float).tolist()
-        al = float(m.alpha)
+        al = float(m.alpha_rad)
         zm = self.z_max_m
         x = np.array((px / zm, py / zm, pz / zm, ex, ey, ez, math.sin(al), math.cos(al)))
         core, hs, cs = self.core, self._h, self._c
@@ -294,11 +289,11 @@ class LSTMEstimator(Estimator):
                 ys.append(y.tolist())
             # `combine` in Python floats (numpy calls on 2-vectors cost more than the maths)
             raw = math.atan2(sum(v[0] for v in ys), sum(v[1] for v in ys))
-            dev = [math.remainder(math.atan2(v[0], v[1]) - raw, 2.0 * math.pi) for v in ys]
+            dev = [wrap_angle_scalar(math.atan2(v[0], v[1]) - raw) for v in ys]
             self.spread_rad = math.sqrt(sum(d * d for d in dev) / len(dev))
         # unwrap along the insertion; the first estimate goes on α's branch (θ starts at α)
-        self._theta = unwrap_next(al if self._theta is None else self._theta, raw)
-        return Estimate(self._theta, np.array((px, py, pz)), swing_twist_fast(ex, ey, ez, self._theta))
+        self._theta = unwrap_next_scalar(al if self._theta is None else self._theta, raw)
+        return Estimate(self._theta, np.array((px, py, pz)), from_swing_twist_scalar((ex, ey, ez), self._theta))
 
     def batch(self, n: int) -> "LSTMBatch":
         return LSTMBatch(self, n)
@@ -324,9 +319,9 @@ class LSTMBatch(BatchEstimator):
     def update(self, ms: Sequence[Measurement]) -> list[Estimate]:
         if len(ms) != self.n:
             raise ValueError(f"this batch holds {self.n} insertions, got {len(ms)} measurements")
-        pos = np.array([m.position for m in ms], dtype=float)
+        pos = np.array([m.position_m for m in ms], dtype=float)
         axis = np.array([m.axis for m in ms], dtype=float)
-        alpha = np.array([m.alpha for m in ms], dtype=float)
+        alpha = np.array([m.alpha_rad for m in ms], dtype=float)
         y, self._h, self._c = self.core.step(features(pos, axis, alpha, self.z_max_m), self._h, self._c)
         raw, self.spread_rad = combine(y)
         prev = alpha if self._theta is None else self._theta

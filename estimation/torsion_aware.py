@@ -118,17 +118,17 @@ from estimation.base import BatchEstimator, Estimate, Estimator, Measurement
 from needle_mj import constants as C
 from needle_mj.config import NeedleParams, SensorParams, SetupParams, TissuePreset, load_tissue
 from needle_mj.geometry import (
-    from_swing_twist_fast,
+    from_swing_twist_scalar,
     hat,
     rot_z,
-    rot_z_fast,
+    rot_z_scalar,
     se3_exp,
     so3_exp,
-    so3_exp_fast,
+    so3_exp_scalar,
     swing,
-    twist_angle_fast,
-    unicycle_increment,
-    unwrap_next,
+    twist_angle_scalar,
+    unicycle_increment_scalar,
+    unwrap_next_scalar,
     wrap_angle,
 )
 
@@ -471,35 +471,35 @@ class TorsionBatch(BatchEstimator):
     def reset(self, ms: Sequence[Measurement]) -> list[Estimate]:
         self._check(ms)
         pr = self.params
-        pos = np.array([m.position for m in ms], dtype=float)
+        pos = np.array([m.position_m for m in ms], dtype=float)
         axis = np.array([m.axis for m in ms], dtype=float)
-        alpha = np.array([m.alpha for m in ms], dtype=float)
+        alpha = np.array([m.alpha_rad for m in ms], dtype=float)
         b0 = alpha - pr.coil_roll_offset_rad  # the bevel's roll when the coil reads α0
         self.R = swing(axis) @ rot_z(b0)
         self.p = pos
         self.P = np.broadcast_to(pr.initial_cov(), (self.n, DIM_X, DIM_X)).copy()
-        init = [self.model.prewound(float(a), float(m.insert_len)) for a, m in zip(alpha, ms)]
+        init = [self.model.prewound(float(a), float(m.insert_len_m)) for a, m in zip(alpha, ms)]
         self.chain = np.array([c[0] for c in init])
         self.tangent = np.array([c[1] for c in init])
         self.sign = np.array([c[2] for c in init], dtype=np.int8)
         self.scale = np.ones(self.n)
-        self.alpha = alpha
-        self.theta = b0 + wrap_angle(_roll_of(self.R) - b0)
+        self.alpha_rad = alpha
+        self.theta_rad = b0 + wrap_angle(_roll_of(self.R) - b0)
         self._held: list[list[Estimate]] = []
         return self._estimates()
 
     def update(self, ms: Sequence[Measurement]) -> list[Estimate]:
         self._check(ms)
-        u1 = np.array([m.u_insert for m in ms], dtype=float)
-        dt = np.array([m.dt for m in ms], dtype=float)
-        alpha = np.array([m.alpha for m in ms], dtype=float)
-        L = np.array([m.insert_len for m in ms], dtype=float)
+        u1 = np.array([m.u_insert_m_per_s for m in ms], dtype=float)
+        dt = np.array([m.dt_s for m in ms], dtype=float)
+        alpha = np.array([m.alpha_rad for m in ms], dtype=float)
+        L = np.array([m.insert_len_m for m in ms], dtype=float)
         valid = np.array([m.valid for m in ms], dtype=bool)
         self._predict(u1, dt, alpha, L)
-        pos = np.array([m.position for m in ms], dtype=float)
+        pos = np.array([m.position_m for m in ms], dtype=float)
         axis = np.array([m.axis for m in ms], dtype=float)
         self._correct(pos, axis, valid)
-        self.theta = self.theta + wrap_angle(_roll_of(self.R) - self.theta)
+        self.theta_rad = self.theta_rad + wrap_angle(_roll_of(self.R) - self.theta_rad)
         return self._estimates()
 
     # ------------------------------------------------------------------ steps
@@ -515,8 +515,8 @@ class TorsionBatch(BatchEstimator):
             self.chain, self.tangent, self.sign, alpha, c, extra, v, dt, self.scale)
         dq = self.chain[:, -1] - q_tip0
         dJ = self.tangent[:, -1] - J_tip0
-        dwind = (alpha - self.alpha) - dq
-        self.alpha = alpha
+        dwind = (alpha - self.alpha_rad) - dq
+        self.alpha_rad = alpha
         z = np.zeros(self.n)
         dR, dp = se3_exp(np.stack([z, z, u1 * dt], -1), np.stack([pr.kappa_per_m * u1 * dt, z, dq], -1))
         R = self.R
@@ -568,7 +568,7 @@ class TorsionBatch(BatchEstimator):
     def _estimates(self) -> list[Estimate]:
         d = self.params.coil_roll_offset_rad
         R = self.R @ rot_z(d) if d else self.R
-        now = [Estimate(float(self.theta[i] + d), self.p[i].copy(), R[i].copy()) for i in range(self.n)]
+        now = [Estimate(float(self.theta_rad[i] + d), self.p[i].copy(), R[i].copy()) for i in range(self.n)]
         return report_late(self._held, now, self.params.output_latency_steps)
 
     @property
@@ -665,16 +665,16 @@ class TorsionEstimator(Estimator):
         self._started = False
 
     def reset(self, m: Measurement) -> Estimate:
-        a = float(m.alpha)
+        a = float(m.alpha_rad)
         b0 = a - self.params.coil_roll_offset_rad  # the bevel's roll when the coil reads α0
-        self.R = from_swing_twist_fast(np.asarray(m.axis, dtype=float), b0)
-        self.p = np.array(m.position, dtype=float)
+        self.R = from_swing_twist_scalar(np.asarray(m.axis, dtype=float), b0)
+        self.p = np.array(m.position_m, dtype=float)
         self.P = self._P0.copy()
-        q, J, sign = self.model.prewound(a, float(m.insert_len))
+        q, J, sign = self.model.prewound(a, float(m.insert_len_m))
         self.chain, self.tangent, self.sign = q.tolist(), J.tolist(), [int(x) for x in sign]
         self.scale = 1.0
-        self.alpha = a
-        self.theta = unwrap_next(b0, twist_angle_fast(self.R))
+        self.alpha_rad = a
+        self.theta_rad = unwrap_next_scalar(b0, twist_angle_scalar(self.R))
         self._started = True
         self._held: list[Estimate] = []
         return self._output()
@@ -682,15 +682,15 @@ class TorsionEstimator(Estimator):
     def update(self, m: Measurement) -> Estimate:
         if not self._started:
             raise RuntimeError("call reset() with the first measurement before update()")
-        self._predict(float(m.u_insert), float(m.dt), float(m.alpha), float(m.insert_len))
+        self._predict(float(m.u_insert_m_per_s), float(m.dt_s), float(m.alpha_rad), float(m.insert_len_m))
         if m.valid:
-            self._correct(np.asarray(m.position, dtype=float), np.asarray(m.axis, dtype=float))
-        self.theta = unwrap_next(self.theta, twist_angle_fast(self.R))
+            self._correct(np.asarray(m.position_m, dtype=float), np.asarray(m.axis, dtype=float))
+        self.theta_rad = unwrap_next_scalar(self.theta_rad, twist_angle_scalar(self.R))
         return self._output()
 
     def _output(self) -> Estimate:
         d = self.params.coil_roll_offset_rad
-        now = Estimate(self.theta + d, self.p.copy(), self.R @ rot_z_fast(d) if d else self.R.copy())
+        now = Estimate(self.theta_rad + d, self.p.copy(), self.R @ rot_z_scalar(d) if d else self.R.copy())
         return report_late(self._held, now, self.params.output_latency_steps)
 
     def _predict(self, u1: float, dt: float, alpha: float, insert_len: float) -> None:
@@ -709,10 +709,10 @@ class TorsionEstimator(Estimator):
             self.chain, self.tangent, self.sign, alpha, f, thr, fu, vd, 2 * len(f) + 4, self._tangent)
         dq = self.chain[-1] - q_tip0
         dJ = self.tangent[-1] - J_tip0
-        dwind = (alpha - self.alpha) - dq
-        self.alpha = alpha
+        dwind = (alpha - self.alpha_rad) - dq
+        self.alpha_rad = alpha
         # the increment depends on u1·dt and dq only: written with dt = 1
-        dR, dp = unicycle_increment(u1 * dt, dq, pr.kappa_per_m, 1.0)
+        dR, dp = unicycle_increment_scalar(u1 * dt, dq, pr.kappa_per_m, 1.0)
         R = self.R
         dpx, dpy, dpz = dp.tolist()
         F = _EYE.copy()
@@ -744,7 +744,7 @@ class TorsionEstimator(Estimator):
         IKH = _EYE - K @ _H
         P = IKH @ P @ IKH.T + K @ self._Rm @ K.T
         self.p = np.array((px + d[0], py + d[1], pz + d[2]))
-        self.R = R @ so3_exp_fast(d[3], d[4], d[5])
+        self.R = R @ so3_exp_scalar(d[3], d[4], d[5])
         new_scale = min(max(self.scale + d[6], SCALE_BOUNDS[0]), SCALE_BOUNDS[1])
         dsc = new_scale - self.scale
         self.scale = new_scale

@@ -135,9 +135,9 @@ def measurements(cols: Mapping[str, np.ndarray], with_6dof: bool = False) -> lis
     alpha, u1, u2, L = (np.asarray(cols[k], dtype=float) for k in ("alpha", "u_insert", "u_roll", "insert_len"))
     return [
         Measurement(
-            position=pos[k], axis=axis[k], alpha=float(alpha[k]), u_insert=float(u1[k]), u_roll=float(u2[k]),
-            insert_len=float(L[k]), valid=bool(valid[k]), dt=float(dt[k]),
-            rotation6=None if rot6 is None else rot6[k], position6=None if pos6 is None else pos6[k],
+            position_m=pos[k], axis=axis[k], alpha_rad=float(alpha[k]), u_insert_m_per_s=float(u1[k]), u_roll_rad_per_s=float(u2[k]),
+            insert_len_m=float(L[k]), valid=bool(valid[k]), dt_s=float(dt[k]),
+            rotation6=None if rot6 is None else rot6[k], position6_m=None if pos6 is None else pos6[k],
         )
         for k in range(len(t))
     ]
@@ -573,7 +573,7 @@ def run_estimator(estimator: Estimator, insertions: Sequence[Mapping[str, np.nda
             ests = b.reset(ms) if k == 0 else b.update(ms)
             for i, e in enumerate(ests):
                 if k < lengths[i]:
-                    theta[i][k] = e.theta
+                    theta[i][k] = e.theta_rad
                     rot[i][k] = e.rotation
         out.extend(zip(theta, rot))
     return out
@@ -582,7 +582,7 @@ def run_estimator(estimator: Estimator, insertions: Sequence[Mapping[str, np.nda
 def _hold(m: Measurement) -> Measurement:
     import dataclasses
 
-    return dataclasses.replace(m, u_insert=0.0, u_roll=0.0)
+    return dataclasses.replace(m, u_insert_m_per_s=0.0, u_roll_rad_per_s=0.0)
 
 
 def score_outputs(insertions: Sequence[Mapping[str, np.ndarray]], outputs: Sequence[tuple[np.ndarray, np.ndarray]]) -> ScoreResult:

@@ -8,10 +8,16 @@
        which the stiff twist elements (GJ/Δs) need at the 25/3 ms step. Gravity plays no part
        in the roll dynamics; contacts are enabled only in scenes with obstacles.
        The timestep and the friction solref/solimp are NOT set here: the builder
-       (needle_mj/model.py) sets them from NumericsParams, whose defaults live in constants.py.
-       refsafe off: the friction solref (1 ms) is below 2·timestep on purpose. -->
-  <option integrator="discrete" gravity="0 0 0" solver="Newton" jacobian="sparse">
-    <flag contact="disable" refsafe="disable"/>
+       (needle_mj/model.py) sets them from NumericsParams, whose defaults live in constants.py;
+       every other solver option is set here, once.
+       refsafe off: the friction solref (1 ms) is below 2·timestep on purpose.
+       jacobian dense and island off are speed settings only (the same Newton solve; the
+       trajectory equals the sparse, island-splitting one within the Newton tolerance,
+       tests/needle_mj/test_convergence.py): with nv = N = 16 roll DOFs and one chain that
+       every constraint couples, the sparse bookkeeping and the island search cost more than
+       they save (mj_step −15 to −20 %, models/README.md). -->
+  <option integrator="discrete" gravity="0 0 0" solver="Newton" jacobian="dense">
+    <flag contact="disable" refsafe="disable" island="disable"/>
   </option>
 
   <default>

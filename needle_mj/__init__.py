@@ -7,8 +7,9 @@ Public API (kept stable; see README):
     read_dataset, Dataset            dataset directories in the contract schema
     read_manifest, read_shard        (validating) parts of a dataset
     write_shard, write_manifest, make_manifest, observations_to_columns   dataset writing
-The controller and closed-loop runner are in `control`, the estimators in `estimation`,
-dataset generation (`GenerateSpec`, `generate`) in `needle_mj.generate`.
+The controller is in `control`, the estimators in `estimation`; the experiments that join
+them (closed-loop runner, dataset generation `GenerateSpec`/`generate`, evaluation, ...) in
+`needle_mj.experiments`.
 """
 
 __version__ = "0.1.0"

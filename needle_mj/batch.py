@@ -8,55 +8,43 @@ stepping each `Simulator` on its own.
     obs = batch.step(u_insert[:3], u_roll[:3], ids=[0, 4, 9])   # only some insertions
     batch.sync()                                      # the Simulators now hold the final state
 
-What is batched, and why the result is the same bits as `Simulator.step`:
-
-- MuJoCo. One `mujoco.batch.Batch` holds the B torsion chains as state rows (qpos, qvel,
-  act, warm start, mocap poses, ...) of one model, with `dof_frictionloss` and
-  `dof_damping` expanded to per-insertion values; each period is one C call (three, one
-  per substep, for insertions whose stick–slip friction is re-evaluated every substep), on
-  `nthread` threads, with no Python between substeps. MuJoCo documents, and
+Structure: this module only sequences a period; the physics is the components'. Each
+component exposes a public state and kernels that broadcast over a batch axis, and the
+Simulator's one-insertion path and this batch use the same ones (where the Simulator has a
+faster scalar form, a `_rows` twin of it with the same bits, tested bitwise):
+- MuJoCo: one `mujoco.batch.Batch` holds the B torsion chains as state rows of one model
+  (`dof_frictionloss`, `dof_damping` expanded per insertion); each period is one C call
+  (three, one per substep, for rows whose stick–slip friction is re-evaluated every
+  substep: `torsion.stick_slip_frictionloss`). MuJoCo documents, and
   tests/needle_mj/test_batch.py checks, that a row steps exactly as an MjData would. The
-  batch steps the Simulator's model without its geoms and lights (`_physics_model`): with
-  explicit link inertias and contacts off they only cost kinematics time in every
-  substep (about 5 % of it); the dynamics never read them.
-- Friction, tip kinematics, roll and sensors are the `Simulator`'s formulas evaluated over
-  the batch with numpy, in the same operation order. Elementwise IEEE arithmetic and sqrt
-  give the same bits in numpy as in Python floats. Three things need care:
-  * small matrix products go through BLAS, which fuses multiply–adds (FMA), so they are
-    done with stacked `np.matmul`, which calls the same BLAS routine on every 3×3 slice as
-    the 2-D product does in the Simulator (never with einsum or written-out sums);
-  * sin, cos and atan2 are evaluated with `math` element by element, because numpy's own
-    SIMD transcendentals may differ from libm in the last bit on some CPUs;
-  * `np.interp` with a different table per insertion is replaced by `interp_rows`, which
-    performs numpy's interpolation arithmetic exactly (checked against np.interp).
-- Randomness. Each insertion keeps its own Generators (drawn by `Simulator.reset` from
-  its own seed). Noise is drawn in blocks of `NOISE_BLOCK` periods per insertion; numpy's
-  Generators fill a block with the same values as that many single draws, so no value
-  depends on the batch or on the block size.
-- Everything else (tissue draw, obstacles, the first reading) is `Simulator.reset` itself.
-  The lung's obstacle contact query is the Simulator's: the link frames from its path
-  functions (the shared channel's for all insertions in one call, elementwise), then each
-  insertion's own `mj_kinematics` and `Simulator._collide` on its model and data.
+  batch steps the model without its geoms and lights (`_physics_model`): with explicit link
+  inertias and contacts off they only cost kinematics time; the dynamics never read them.
+- friction: `tissue.friction_from_tables` on the insertions' public tables, with
+  `tissue.interp_rows` (numpy's interpolation arithmetic on per-row tables) as the lookup;
+- tip kinematics, roll: `geometry`'s `_rows` functions, the bits of the Simulator's
+  `_scalar` ones (see the naming rule there);
+- the cut path: `path.PathRows` (the rule of `TissuePath.append`, `path.append_slot`), and
+  its lookups over rows: the coil pose (`simulator.coil_pose_rows`, `PathRows.pose_at`) and
+  the lung's link frames (`PathRows.pose_quat_rows`, one cached quaternion per sample);
+- sensors: `sensors.TrackerRows` (the kernel and noise blocks of `EMTracker`);
+- everything else (tissue draw, obstacles, the first reading) is `Simulator.reset` itself,
+  and the lung's contact query is each insertion's `Simulator.contacts_at`.
+State passes through public accessors only: `Simulator.state` (`InsertionState`),
+`TorsionChain.friction_state`, `EMTracker.state` (`TrackerState`), the tissue path. `reset`
+resets the Simulators and takes their states over; `sync` (run_batch calls it at the end)
+writes them back, so that each Simulator is afterwards as if it had been stepped by itself
+(MjData's derived fields, which no step reads, are not recomputed) and can go on alone.
 
 So an insertion's trajectory depends only on its seed, target and commands, never on the
 batch it ran in, its position in it, the thread count or when other insertions stopped.
 
-The Simulators are the per-insertion state holders: `reset` resets them, the batch then
-owns the state while it steps, and `sync` (run_batch calls it at the end) writes the state
-back, so that each Simulator is afterwards as if it had been stepped by itself (its RNGs
-included: a block's unused draws are undone; MjData's derived fields, which no step reads,
-are not recomputed). A Simulator can then go on stepping alone from exactly there.
-
 Cost (benchmarks/bench_batch.py): the MuJoCo step of the default needle is most of a
-period, so one core tops out near 25 ms / 53 µs ≈ 470× real time however the Python side
-is arranged; the batch's fixed cost per period (a few hundred small numpy calls) pays off
-from about four insertions (`control.runner.MIN_BATCH`), and 16–64 is the useful range.
+period; the batch's fixed cost per period (a few hundred small numpy calls) pays off from
+about four insertions (`MIN_BATCH` of the closed-loop runner), and 16–64 is the useful range.
 """
 
 from __future__ import annotations
 
-import math
-from collections import deque
 from collections.abc import Sequence
 
 import mujoco
@@ -64,117 +52,15 @@ import numpy as np
 from mujoco.batch import Batch
 
 from needle_mj import constants as C
-from needle_mj.geometry import mat_to_quat, twist_angle_fast_rows, unwrap_next_rows
+from needle_mj.geometry import mat_vec_rows, rot_z_rows, twist_angle_rows, unicycle_increment_rows, unwrap_next
 from needle_mj.model import build_spec, node_positions_m
-from needle_mj.sensors import Reading5, Reading6
-from needle_mj.simulator import Observation, Simulator, coil_pose
-from needle_mj.tissue import _MAX_DEPTH_M
-
-NOISE_BLOCK = 64
-"""Periods of sensor noise drawn per insertion at a time (any value gives the same bits)."""
+from needle_mj.path import PathRows
+from needle_mj.sensors import NOISE_BLOCK, TrackerRows
+from needle_mj.simulator import InsertionState, Observation, Simulator, coil_pose_rows
+from needle_mj.tissue import MAX_DEPTH_M, friction_from_tables, interp_rows
+from needle_mj.torsion import FrictionState, stick_slip_frictionloss
 
 _INTEGRATION = int(mujoco.mjtState.mjSTATE_INTEGRATION)
-
-
-# ------------------------------------------------------------------------------ exact helpers
-def interp_rows(x: np.ndarray, xp: np.ndarray, fp_flat: np.ndarray, row_offset: np.ndarray) -> np.ndarray:
-    """`np.interp(x[r], xp, fp[r])` for every row r at once, with numpy's arithmetic.
-
-    x: (b, M) query points. xp: (G,) increasing sample points shared by all rows. fp_flat:
-    the (B·G,) raveled per-insertion tables fp (B, G); row_offset: (b,) index of each row's
-    table start in fp_flat (insertion index · G). Returns (b, M).
-
-    numpy computes slope·(x − xp[j]) + fp[j] with slope = (fp[j+1] − fp[j])/(xp[j+1] −
-    xp[j]) for xp[j] ≤ x < xp[j+1], fp[j] when x equals xp[j], and the end values outside
-    (tests/needle_mj/test_batch.py checks the bits against np.interp). Its fallback for a
-    NaN result (infinite slopes) is not reproduced; the tables here are finite.
-    """
-    G = len(xp)
-    j = np.searchsorted(xp, x, side="right") - 1
-    left, right = j < 0, j >= G - 1
-    jc = np.clip(j, 0, G - 2)
-    base = row_offset[:, None] + jc
-    f0, f1 = fp_flat[base], fp_flat[base + 1]
-    x0 = xp[jc]
-    slope = (f1 - f0) / (xp[jc + 1] - x0)
-    out = slope * (x - x0) + f0
-    out = np.where(x == x0, f0, out)
-    out = np.where(left, fp_flat[row_offset][:, None], out)
-    return np.where(right, fp_flat[row_offset + G - 1][:, None], out)
-
-
-def _sin(v: np.ndarray) -> np.ndarray:
-    return np.fromiter(map(math.sin, v.tolist()), float, len(v))
-
-
-def _cos(v: np.ndarray) -> np.ndarray:
-    return np.fromiter(map(math.cos, v.tolist()), float, len(v))
-
-
-def _atan2(y: np.ndarray, x: np.ndarray) -> np.ndarray:
-    return np.fromiter(map(math.atan2, y.tolist(), x.tolist()), float, len(y))
-
-
-def _so3_exp(wx: np.ndarray, wy: np.ndarray, wz: np.ndarray) -> np.ndarray:
-    """`geometry.so3_exp_fast` over arrays (b,) → (b, 3, 3), the same operations in order."""
-    th2 = wx * wx + wy * wy + wz * wz
-    small = th2 < 1e-16
-    a = 1.0 - th2 / 6.0
-    b = 0.5 - th2 / 24.0
-    big = ~small
-    if big.any():
-        th = np.sqrt(th2[big])
-        a[big] = _sin(th) / th
-        b[big] = (1.0 - _cos(th)) / th2[big]
-    bx, by = b * wx, b * wy
-    R = np.empty(wx.shape + (3, 3))
-    R[:, 0, 0] = 1.0 - b * (wy * wy + wz * wz)
-    R[:, 0, 1] = bx * wy - a * wz
-    R[:, 0, 2] = bx * wz + a * wy
-    R[:, 1, 0] = bx * wy + a * wz
-    R[:, 1, 1] = 1.0 - b * (wx * wx + wz * wz)
-    R[:, 1, 2] = by * wz - a * wx
-    R[:, 2, 0] = bx * wz - a * wy
-    R[:, 2, 1] = by * wz + a * wx
-    R[:, 2, 2] = 1.0 - b * (wx * wx + wy * wy)
-    return R
-
-
-def _unicycle_increment(u1: np.ndarray, u2: np.ndarray, kappa: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """`geometry.unicycle_increment` over arrays (b,) → dR (b, 3, 3), dp (b, 3)."""
-    wx, wz, vz = kappa * u1 * dt, u2 * dt, u1 * dt
-    th2 = wx * wx + wz * wz
-    a = 1.0 - th2 / 6.0
-    b = 0.5 - th2 / 24.0
-    c = 1.0 / 6.0 - th2 / 120.0
-    big = ~(th2 < 1e-12)
-    if big.any():
-        t2 = th2[big]
-        th = np.sqrt(t2)
-        sn, cs = _sin(th), _cos(th)
-        a[big], b[big], c[big] = sn / th, (1.0 - cs) / t2, (th - sn) / (t2 * th)
-    # the products associate left to right, as in the scalar code: (b·wz)·wz, (vz·c)·wx·wz
-    bwz, awz, awx, bwx = b * wz, a * wz, a * wx, b * wx
-    dR = np.empty(wx.shape + (3, 3))
-    dR[:, 0, 0] = 1.0 - bwz * wz
-    dR[:, 0, 1] = -a * wz
-    dR[:, 0, 2] = bwx * wz
-    dR[:, 1, 0] = awz
-    dR[:, 1, 1] = 1.0 - b * th2
-    dR[:, 1, 2] = -a * wx
-    dR[:, 2, 0] = bwx * wz
-    dR[:, 2, 1] = awx
-    dR[:, 2, 2] = 1.0 - bwx * wx
-    dp = np.empty(wx.shape + (3,))
-    dp[:, 0] = vz * c * wx * wz
-    dp[:, 1] = -vz * b * wx
-    dp[:, 2] = vz * (1.0 - c * wx * wx)
-    return dR, dp
-
-
-def _mv(A: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """A (b, 3, 3) @ v (b, 3) → (b, 3) through BLAS gemv per slice, as `A[i] @ v[i]` is."""
-    return np.matmul(A, v[..., None])[..., 0]
 
 
 _PHYSICS_MODELS: dict[tuple[str, ...], mujoco.MjModel] = {}  # by configuration; Batch copies what it is given
@@ -196,7 +82,7 @@ def _physics_model(sim: Simulator) -> mujoco.MjModel:
         _PHYSICS_MODELS.clear()
     op = sim.preset.obstacles
     spec = build_spec(
-        sim.needle, sim.numerics, sim.channel, sim._n_obstacles,
+        sim.needle, sim.numerics, sim.channel, sim.n_obstacles,
         obstacle_max_radius_m=op.radius_range_m[1] if op else 0.005,
         obstacle_half_length_m=op.length_m / 2 if op else 0.04,
     )
@@ -252,41 +138,32 @@ class BatchSimulator:
         self.sims = sims
         self.n = B = len(sims)
         s0 = sims[0]
-        self._s0 = s0
         self.model = m = _physics_model(s0)
         self.nthread = int(nthread)
         # non-persistent: one MjData per thread, state in rows (faster here than one MjData
         # per insertion, and the same bits)
-        self._batch = Batch(m, B, nthread=self.nthread)
-        b = self._batch
+        self._batch = b = Batch(m, B, nthread=self.nthread)
         self._state = b.state
         self._qpos, self._qvel = b.bind("qpos"), b.bind("qvel")
         self._ctrl, self._act = b.bind("ctrl"), b.bind("act")
         self._mocap_pos, self._mocap_quat = b.bind("mocap_pos"), b.bind("mocap_quat")
         self._fl, self._damp = b.expand("dof_frictionloss"), b.expand("dof_damping")
         ch = s0.chain
-        self._dofs = ch._dofs
-        self._tip_q = int(ch.qadr[-1])
+        self._dofs, self._tip_q, self._qadr = ch.dofs, ch.tip_qadr, ch.qadr
         self._act_id, self._act_adr = ch.act_id, ch.act_adr
         self._L = s0.needle.length_m
-        self._bounds_s = s0._bounds_s
+        self._bounds_s = s0.link_bounds_m
+        self._node_s = node_positions_m(s0.needle)
+        self._mocap = s0.link_mocap_ids
+        self._channel = s0.channel
         self._substeps = s0.numerics.substeps
         fr = s0.preset.friction
         self._ratio = fr.stick_slip_ratio
         self._stick_v = fr.stick_velocity_rad_per_s
         self._visc_setup = s0.setup.viscous_nms_per_m
         self._visc_tissue = fr.viscous_nms_per_m
-        self._obstacles = s0._n_obstacles > 0
-        tr = s0.tracker
-        p = tr.params
-        self._latency = p.latency_steps
-        self._dropout = p.dropout_probability
-        self._ga, self._gb, self._slow, self._jit = tr._a, tr._b, tr._slow, tr._jit
-        self._sig5, self._sig6 = tr._sig5, tr._sig6
-        self._roll_offset = p.roll_offset_rad
-        self._setback = p.coil_setback_m
-        self._qadr = ch.qadr
-        self._node_s = node_positions_m(s0.needle)
+        self._obstacles = s0.n_obstacles > 0
+        self._setback = s0.sensor_params.coil_setback_m
         self._act_latency = s0.setup.actuator_latency_steps
         n = s0.needle.n_links
         self._kinetic = np.zeros((B, n))
@@ -316,7 +193,7 @@ class BatchSimulator:
             raise ValueError(f"need one seed per insertion ({B}), got {len(seeds)}")
         tg = [None] * B if targets is None else list(np.asarray(targets, dtype=float).reshape(B, 3))
         first = [sim.reset(seed, target=t) for sim, seed, t in zip(self.sims, seeds, tg)]
-        s0, m = self._s0, self.model
+        m = self.model
         for i, sim in enumerate(self.sims):
             mujoco.mj_getState(m, sim.chain.data, self._state[i], _INTEGRATION)
             self._fl[i] = sim.model.dof_frictionloss
@@ -327,65 +204,35 @@ class BatchSimulator:
         self._had_static[:] = False
 
         # tissue tables: the channel's is the setup's (shared), the tissue's per insertion
-        t0 = s0.tissue
-        self._grid = t0._grid
-        self._ch_bounds, self._ch_cum = t0.channel.bounds, t0._channel_cum
-        for sim in self.sims[1:]:
-            if not (np.array_equal(sim.tissue._grid, self._grid) and np.array_equal(sim.tissue._channel_cum, self._ch_cum)):
-                raise ValueError("the Simulators of a batch must share the channel and the tissue grid")
-        G = len(self._grid)
-        self._cum_flat = np.concatenate([s.tissue._tissue_cum for s in self.sims])
-        self._kappa_flat = np.concatenate([s.tissue._kappa for s in self.sims])
-        self._row0 = np.arange(B) * G
+        tissues = [s.tissue for s in self.sims]
+        t0 = tissues[0]
+        self._grid, self._ch_bounds, self._ch_cum = t0.grid_m, t0.channel.bounds, t0.channel_cum_nm
+        if not all(np.array_equal(t.grid_m, self._grid) and np.array_equal(t.channel_cum_nm, self._ch_cum) for t in tissues):
+            raise ValueError("the Simulators of a batch must share the channel and the tissue grid")
+        self._cum_flat = np.concatenate([t.tissue_cum_nm for t in tissues])
+        self._kappa_flat = np.concatenate([t.kappa_per_m for t in tissues])
+        self._row0 = np.arange(B) * len(self._grid)
 
         # kinematic state
-        self._step = np.array([s._step for s in self.sims], dtype=np.int64)
-        self._ins = np.array([s._insert_len for s in self.sims], dtype=float)
-        self._p = np.array([s._p for s in self.sims], dtype=float)
-        self._R = np.array([s._R for s in self.sims], dtype=float)
-        self._theta = np.array([s._theta for s in self.sims], dtype=float)
+        st = [s.state for s in self.sims]
+        self._step = np.array([x.step for x in st], dtype=np.int64)
+        self._ins = np.array([x.insert_len_m for x in st], dtype=float)
+        self._p = np.array([x.tip_position_m for x in st], dtype=float)
+        self._R = np.array([x.tip_rotation for x in st], dtype=float)
+        self._theta = np.array([x.roll_rad for x in st], dtype=float)
         self._last = list(first)
-        # roll commands not yet executed (Simulator._pending_roll as a ring: slot k % L is the oldest)
-        La = max(self._act_latency, 1)
-        self._pend = np.zeros((B, La))
+        # roll commands not yet executed (as a ring: slot k % L is the oldest)
+        self._pend = np.zeros((B, max(self._act_latency, 1)))
         self._pend_k = np.zeros(B, dtype=np.int64)
-        for i, s in enumerate(self.sims):
-            if self._act_latency:
-                self._pend[i] = list(s._pending_roll)
+        if self._act_latency:
+            self._pend[:] = [x.pending_roll_rad_per_s for x in st]
 
-        # the path the tips cut (TissuePath's storage, batched; grown on demand)
-        cap = 512
-        self._path_sig = np.zeros((B, cap))
-        self._path_pos = np.zeros((B, cap, 3))
-        self._path_frm = np.zeros((B, cap, 3, 3))
-        self._path_n = np.zeros(B, dtype=np.int64)
+        # the cut paths and the sensors, batched by their own modules
+        self._paths = PathRows(B)
+        self._sensors = TrackerRows(self.sims[0].sensor_params, B)
         for i, s in enumerate(self.sims):
-            k = s.tissue_path._n
-            self._path_sig[i, :k] = s.tissue_path.sigma
-            self._path_pos[i, :k] = s.tissue_path._pos[:k]
-            self._path_frm[i, :k] = s.tissue_path._frames[:k]
-            self._path_n[i] = k
-
-        # sensors: per-insertion distortion, bias and Gauss–Markov state; the latency line
-        trs = [s.tracker for s in self.sims]
-        self._bias = np.array([t.bias_m for t in trs])
-        self._dist = np.array([t.distortion for t in trs])
-        self._g5 = np.array([t._g5 for t in trs])
-        self._g6 = np.array([t._g6 for t in trs])
-        L1 = self._latency + 1
-        self._line_p = np.zeros((B, L1, 3))
-        self._line_R = np.zeros((B, L1, 3, 3))
-        for i, t in enumerate(trs):  # after reset the line holds the first sample only
-            (pos, R), = t._delay
-            self._line_p[i, 0], self._line_R[i, 0] = pos, R
-        self._last5 = [t._last5 for t in trs]
-        self._last6 = [t._last6 for t in trs]
-        # noise blocks, drawn lazily; the RNG states before each block, to undo unused draws
-        self._w5 = np.zeros((B, NOISE_BLOCK, 10))
-        self._w6 = np.zeros((B, NOISE_BLOCK, 12))
-        self._uf = np.zeros((B, NOISE_BLOCK))
-        self._cursor = np.full(B, NOISE_BLOCK, dtype=np.int64)
-        self._rng_saved: list[tuple | None] = [None] * B
+            self._paths.load(i, s.tissue_path)
+            self._sensors.load(i, s.tracker)
         self._is_reset = True
         self._synced = np.zeros(B, dtype=bool)
         return first
@@ -422,8 +269,8 @@ class BatchSimulator:
         if (u1 < 0).any():
             raise ValueError(f"u_insert must be ≥ 0 (no retraction), got {u1[u1 < 0][0]}")
         tip = self._ins[sel].copy()  # (a slice gives a view; the state changes below)
-        if (tip > _MAX_DEPTH_M).any():
-            raise ValueError(f"insertion depth {tip.max():.3f} m is beyond the modelled {_MAX_DEPTH_M} m of tissue")
+        if (tip > MAX_DEPTH_M).any():
+            raise ValueError(f"insertion depth {tip.max():.3f} m is beyond the modelled {MAX_DEPTH_M} m of tissue")
         self._synced[sel] = False
         if self._act_latency:  # the actuator executes the command of `latency` periods ago
             rows = self._all[sel]
@@ -436,18 +283,15 @@ class BatchSimulator:
         dofs = self._dofs
 
         # 1. friction from where each link's material is now (TissueRealization.link_friction)
-        bnd = self._bounds_s - (self._L - tip)[:, None]
-        cum_ch = np.interp(bnd, self._ch_bounds, self._ch_cum)  # one table for all: np.interp itself
-        in_tis = np.minimum(np.maximum(bnd, 0.0), tip[:, None])
-        cum_t = interp_rows(in_tis, self._grid, self._cum_flat, self._row0[sel])
-        in_ch = np.minimum(np.maximum(bnd, self._ch_bounds[0]), 0.0)
-        tis = cum_t[:, 1:] - cum_t[:, :-1]
-        coulomb = (cum_ch[:, 1:] - cum_ch[:, :-1]) + tis
-        self._damp[sel, dofs] = (
-            self._visc_setup * (in_ch[:, 1:] - in_ch[:, :-1]) + self._visc_tissue * (in_tis[:, 1:] - in_tis[:, :-1])
+        row0 = self._row0[sel]
+        coulomb, tis, visc = friction_from_tables(  # (links first: (N, b))
+            self._bounds_s[:, None] - (self._L - tip), tip, self._ch_bounds, self._ch_cum, self._visc_setup,
+            self._visc_tissue, interp_rows, self._grid, self._cum_flat, row0,
         )
-        # TorsionChain.set_friction: the kinetic level always; with stick–slip the static
-        # extra on top for sticking links, re-evaluated every substep
+        coulomb, tis = coulomb.T, tis.T
+        self._damp[sel, dofs] = visc.T
+        # Simulator.step → TorsionChain.set_friction: the kinetic level always; with
+        # stick–slip the static extra on top for sticking links, re-evaluated every substep
         self._kinetic[sel] = coulomb
         self._fl[sel, dofs] = coulomb
         if self._ratio > 1.0:
@@ -470,52 +314,45 @@ class BatchSimulator:
         if ss.any():
             whole = full and ss.all()
             J = slice(None) if whole else I[ss]
-            kin, ext = coulomb[ss] if not whole else coulomb, extra[ss] if not whole else extra
+            kin, ext = (coulomb, extra) if whole else (coulomb[ss], extra[ss])
             for _ in range(self._substeps):
-                sticking = np.abs(self._qvel[J, dofs]) < self._stick_v
-                self._fl[J, dofs] = kin + sticking * ext
+                self._fl[J, dofs] = stick_slip_frictionloss(kin, ext, self._qvel[J, dofs], self._stick_v)
                 self._batch_step(None if whole else J, 1)
         q1 = self._qpos[sel, self._tip_q].copy()
 
         # 3. tip kinematics with the simulated tip roll rate
-        kappa = interp_rows((tip + 0.5 * u1 * T)[:, None], self._grid, self._kappa_flat, self._row0[sel])[:, 0]
-        dR, dp = _unicycle_increment(u1, (q1 - q0) / T, kappa, T)
+        kappa = interp_rows(tip + 0.5 * u1 * T, self._grid, self._kappa_flat, row0)
+        dR, dp = unicycle_increment_rows(u1, (q1 - q0) / T, kappa, T)
         R = self._R[sel]
-        p = self._p[sel] + _mv(R, dp)
+        p = self._p[sel] + mat_vec_rows(R, dp)
         R = R @ dR
         ins = tip + u1 * T
         self._p[sel], self._R[sel], self._ins[sel] = p, R, ins
-        rz = np.zeros((len(I), 3, 3))  # geometry.rot_z_fast(−q1)
-        c, s = _cos(-q1), _sin(-q1)
-        rz[:, 0, 0], rz[:, 0, 1], rz[:, 1, 0], rz[:, 1, 1], rz[:, 2, 2] = c, -s, s, c, 1.0
-        self._path_append(sel, ins, p, R @ rz)
+        self._paths.append(sel, ins, p, R @ rot_z_rows(-q1))
         self._step[sel] += 1
         ilist = I.tolist()
         contacts = self._contacts(sel, ilist, ins) if self._obstacles else [()] * len(I)
 
         # 4. roll and sensors
-        theta = unwrap_next_rows(self._theta[sel], twist_angle_fast_rows(R))
+        theta = unwrap_next(self._theta[sel], twist_angle_rows(R))
         self._theta[sel] = theta
-        if self._setback > 0.0:  # the coil behind the tip: the Simulator's own function, per insertion
-            seen_p, seen_R = np.empty_like(p), np.empty_like(R)
-            for j, i in enumerate(ilist):
-                self._attach_path(i)
-                sim = self.sims[i]
-                seen_p[j], seen_R[j] = coil_pose(float(ins[j]), self._setback, sim.tissue_path, sim.channel,
-                                                 self._node_s, self._qpos[i, self._qadr], self._L)
-            r5, r6 = self._measure(sel, ilist, seen_p, seen_R)
+        if self._setback > 0.0:  # the coil behind the tip: the Simulator's `coil_pose`, over the rows
+            seen_p, seen_R = coil_pose_rows(ins, self._setback, self._paths, sel, self._channel, self._node_s,
+                                            self._qpos[sel][:, self._qadr], self._L)
+            r5, r6 = self._sensors.measure(sel, seen_p, seen_R)
         else:
-            r5, r6 = self._measure(sel, ilist, p, R)
+            r5, r6 = self._sensors.measure(sel, p, R)
         k = self._step[sel]
-        out = []
-        last = self._last
-        for j, (i, kk, tt, a, il, v1, v2, th, q) in enumerate(zip(
-            ilist, k.tolist(), (k * T).tolist(), self._act[sel, self._act_adr].tolist(), ins.tolist(),
-            u1.tolist(), u2.tolist(), theta.tolist(), q1.tolist(),
-        )):
-            o = Observation(kk, tt, a, il, v1, v2, p[j], R[j], th, q, r5[j], r6[j], contacts[j])
-            last[i] = o
-            out.append(o)
+        # (map over the columns: the same Observations, the rows of p and R as views, without a loop body)
+        out = list(map(
+            Observation, k.tolist(), (k * T).tolist(), self._act[sel, self._act_adr].tolist(), ins.tolist(),
+            u1.tolist(), u2.tolist(), p, R, theta.tolist(), q1.tolist(), r5, r6, contacts,
+        ))
+        if full:
+            self._last = out.copy()
+        else:
+            for i, o in zip(ilist, out):
+                self._last[i] = o
         return out
 
     def _batch_step(self, ids: np.ndarray | None, nstep: int) -> None:
@@ -524,191 +361,52 @@ class BatchSimulator:
             return
         self._batch.step(ids=None if ids is None else ids.astype(np.int32), nstep=nstep)
 
-    def _path_append(self, sel, sigma: np.ndarray, pos: np.ndarray, frames: np.ndarray) -> None:
-        """`TissuePath.append` for the insertions `sel` (a slice or sorted indices)."""
-        n = self._path_n[sel].copy()
-        if (n >= self._path_sig.shape[1]).any():
-            grow = self._path_sig.shape[1]
-            B = self.n
-            self._path_sig = np.concatenate([self._path_sig, np.zeros((B, grow))], 1)
-            self._path_pos = np.concatenate([self._path_pos, np.zeros((B, grow, 3))], 1)
-            self._path_frm = np.concatenate([self._path_frm, np.zeros((B, grow, 3, 3))], 1)
-        rows = self._all[sel]
-        prev = self._path_sig[rows, np.maximum(n - 1, 0)]
-        n = n - ((n > 0) & (sigma <= prev))  # no new length cut: the latest sample replaces the last
-        self._path_sig[rows, n] = sigma
-        self._path_pos[rows, n] = pos
-        self._path_frm[rows, n] = frames
-        self._path_n[sel] = n + 1
-
     def _contacts(self, sel, ilist: list[int], ins: np.ndarray) -> list[tuple[int, ...]]:
         """`Simulator._obstacle_contacts` for the insertions `sel`: the link frames are moved
         to the path poses under them (the channel's part for all insertions in one call),
         written into the batch's mocap state too (the next period's dynamics run from them,
-        as in the unbatched Simulator), then each insertion's own model and data answer the
-        contact query with the batch's rolls."""
-        s0 = self._s0
-        sig = ins[:, None] - (self._L - s0._node_s)  # Simulator.link_sigma, (b, N)
+        as in the unbatched Simulator), then each insertion's own Simulator answers the
+        contact query (`contacts_at`) with the batch's rolls."""
+        sig = ins[:, None] - (self._L - self._node_s)  # Simulator.link_sigma, (b, N)
         inside = sig > 0
         pos = np.empty(sig.shape + (3,))
-        frames = np.empty(sig.shape + (3, 3))
+        quat = np.empty(sig.shape + (4,))  # (mat_to_quat of the path frames, cached per path sample)
         if not inside.all():  # the channel is shared: elementwise, one call for all
-            pos[~inside], frames[~inside] = s0.channel.pose(sig[~inside])
-        for j in np.flatnonzero(inside.any(axis=1)).tolist():  # each insertion's own tissue path
-            self._attach_path(ilist[j])
-            pos[j, inside[j]], frames[j, inside[j]] = self.sims[ilist[j]].tissue_path.pose(sig[j, inside[j]])
-        quat = mat_to_quat(frames)
+            pos[~inside], quat[~inside] = self._channel.pose_quat(sig[~inside])
         rows = self._all[sel]
-        mocap = s0._mocap
-        self._mocap_pos[rows[:, None], mocap] = pos
-        self._mocap_quat[rows[:, None], mocap] = quat
-        out = []
-        for j, i in enumerate(ilist):
-            sim = self.sims[i]
-            d = sim.chain.data
-            d.qpos[:] = self._qpos[i]
-            d.mocap_pos[mocap] = pos[j]
-            d.mocap_quat[mocap] = quat[j]
-            mujoco.mj_kinematics(sim.model, d)
-            out.append(sim._collide())
-        return out
-
-    def _attach_path(self, i: int) -> None:
-        tp = self.sims[i].tissue_path
-        tp._sigma, tp._pos, tp._frames = self._path_sig[i], self._path_pos[i], self._path_frm[i]
-        tp._n = int(self._path_n[i])
-
-    # ------------------------------------------------------------------ sensors
-    def _noise(self, sel, ilist: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """This period's w5 (b, 10), w6 (b, 12) and dropout uniforms (b,), from each
-        insertion's own Generators."""
-        rows = self._all[sel]
-        k = self._cursor[rows]
-        if (k >= NOISE_BLOCK).any():
-            for i in rows[k >= NOISE_BLOCK].tolist():
-                tr = self.sims[i].tracker
-                self._rng_saved[i] = (
-                    tr._rng5.bit_generator.state, tr._rng6.bit_generator.state, tr._rngf.bit_generator.state,
-                )
-                self._w5[i] = tr._rng5.standard_normal((NOISE_BLOCK, 10))
-                self._w6[i] = tr._rng6.standard_normal((NOISE_BLOCK, 12))
-                if self._dropout > 0:
-                    self._uf[i] = tr._rngf.random(NOISE_BLOCK)
-                self._cursor[i] = 0
-            k = self._cursor[rows]
-        self._cursor[rows] = k + 1
-        return self._w5[rows, k], self._w6[rows, k], self._uf[rows, k]
-
-    def _measure(self, sel, ilist: list[int], position: np.ndarray, rotation: np.ndarray) -> tuple[list[Reading5], list[Reading6]]:
-        """`EMTracker.measure` for the insertions `sel`, whose true tip poses are (b, 3), (b, 3, 3)."""
-        if self._latency == 0:
-            pos, R = position, rotation
-        else:
-            L1 = self._latency + 1
-            rows = self._all[sel]
-            k = self._step[sel]  # sample index of this reading
-            self._line_p[rows, k % L1] = position
-            self._line_R[rows, k % L1] = rotation
-            oldest = np.where(k >= self._latency, (k + 1) % L1, 0)
-            pos, R = self._line_p[rows, oldest], self._line_R[rows, oldest]
-        seen = _mv(self._dist[sel], pos) + self._bias[sel]
-        w5, w6, uf = self._noise(sel, ilist)
-        g5 = self._ga * self._g5[sel] + self._gb * w5[:, :5]
-        g6 = self._ga * self._g6[sel] + self._gb * w6[:, :6]
-        self._g5[sel], self._g6[sel] = g5, g6
-        e5 = self._sig5 * (self._slow * g5 + self._jit * w5[:, 5:])
-        e6 = self._sig6 * (self._slow * g6 + self._jit * w6[:, 6:])
-        # axis noise: a rotation about an axis perpendicular to η (tip x/y); both sensors'
-        # rotation noise in one call
-        b = len(ilist)
-        w = R[:, :, 0] * e5[:, 3:4] + R[:, :, 1] * e5[:, 4:5]
-        rv = np.concatenate([w, e6[:, 3:]])
-        S = _so3_exp(rv[:, 0], rv[:, 1], rv[:, 2])
-        axis = np.matmul(S[:b], R[:, :, 2:3])[..., 0]
-        axis = axis / np.sqrt(np.matmul(axis[:, None, :], axis[:, :, None])[:, 0])
-        p5 = seen + e5[:, :3]
-        p6 = seen + e6[:, :3]
-        if self._roll_offset != 0.0:  # EMTracker: the coil frame's mounting roll R·Rz(δ), then the noise
-            c, s = math.cos(self._roll_offset), math.sin(self._roll_offset)
-            R6 = (R @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])) @ S[b:]
-        else:
-            R6 = R @ S[b:]
-        r5s, r6s = [], []
-        last5, last6 = self._last5, self._last6
-        dropped = (uf < self._dropout).tolist() if self._dropout > 0 else [False] * b
-        for j, i in enumerate(ilist):
-            if dropped[j] and last5[i] is not None:
-                l5, l6 = last5[i], last6[i]
-                r5, r6 = Reading5(l5.position, l5.axis, False), Reading6(l6.position, l6.rotation, False)
-            else:
-                r5, r6 = Reading5(p5[j], axis[j], True), Reading6(p6[j], R6[j], True)
-                last5[i], last6[i] = r5, r6
-            r5s.append(r5)
-            r6s.append(r6)
-        return r5s, r6s
+        if inside.any():  # each insertion's own tissue path, all in one lookup
+            pos[inside], quat[inside] = self._paths.pose_quat_rows(np.broadcast_to(rows[:, None], sig.shape)[inside], sig[inside])
+        self._mocap_pos[rows[:, None], self._mocap] = pos
+        self._mocap_quat[rows[:, None], self._mocap] = quat
+        return [self.sims[i].contacts_at(self._qpos[i], pos[j], quat[j]) for j, i in enumerate(ilist)]
 
     # ------------------------------------------------------------------ state out
     def sync(self, ids: Sequence[int] | np.ndarray | None = None) -> None:
         """Write the batch's state of insertions `ids` (all if None) back into their
         Simulators: afterwards each is as if it had been stepped on its own (MuJoCo state,
-        friction, tip pose, path, sensor state and RNG positions, collisions)."""
+        friction, tip pose, path, sensor state and noise position, collisions)."""
         if not self._is_reset:
             return
         I = range(self.n) if ids is None else [int(i) for i in ids]
-        m = self.model
+        m, dofs, La = self.model, self._dofs, self._act_latency
         for i in I:
             if self._synced[i]:
                 continue
             sim = self.sims[i]
-            mujoco.mj_setState(m, sim.chain.data, self._state[i], _INTEGRATION)
+            data = sim.chain.data
+            mujoco.mj_setState(m, data, self._state[i], _INTEGRATION)
             for w in range(self._batch.warning.shape[1]):
-                sim.chain.data.warning[w].lastinfo = int(self._batch.warning[i, w, 0])
-                sim.chain.data.warning[w].number = int(self._batch.warning[i, w, 1])
-            ch = sim.chain
-            ch._frictionloss[:] = self._fl[i, self._dofs]
-            ch._damping[:] = self._damp[i, self._dofs]
-            ch._kinetic[:] = self._kinetic[i]
-            ch._static_extra[:] = self._extra[i]
-            if self._had_static[i]:
-                ch._stick_velocity = self._stick_v
-            sim._step = int(self._step[i])
-            sim._insert_len = float(self._ins[i])
-            sim._p = self._p[i].copy()
-            sim._R = self._R[i].copy()
-            sim._theta = float(self._theta[i])
-            sim._last = self._last[i]
-            if self._act_latency:
-                La, k0 = self._act_latency, int(self._pend_k[i])
-                sim._pending_roll = deque(float(self._pend[i, (k0 + j) % La]) for j in range(La))
-            n = int(self._path_n[i])
-            tp = sim.tissue_path
-            cap = max(4096, n)
-            tp._sigma, tp._pos, tp._frames = np.zeros(cap), np.zeros((cap, 3)), np.zeros((cap, 3, 3))
-            tp._sigma[:n], tp._pos[:n], tp._frames[:n] = self._path_sig[i, :n], self._path_pos[i, :n], self._path_frm[i, :n]
-            tp._n = n
-            tr = sim.tracker
-            tr._g5, tr._g6 = self._g5[i].copy(), self._g6[i].copy()
-            tr._last5, tr._last6 = self._last5[i], self._last6[i]
-            L1 = self._latency + 1
-            k = int(self._step[i])
-            if self._latency == 0:
-                tr._delay = deque([(self._p[i].copy(), self._R[i].copy())], maxlen=1)
-            else:
-                tr._delay = deque(
-                    ((self._line_p[i, j % L1].copy(), self._line_R[i, j % L1].copy())
-                     for j in range(max(0, k - self._latency), k + 1)),
-                    maxlen=L1,
-                )
-            saved = self._rng_saved[i]
-            if saved is not None:  # undo the block's unused draws: redraw the used ones
-                used = int(self._cursor[i])
-                tr._rng5.bit_generator.state, tr._rng6.bit_generator.state, tr._rngf.bit_generator.state = saved
-                tr._rng5.standard_normal((used, 10))
-                tr._rng6.standard_normal((used, 12))
-                if self._dropout > 0:
-                    tr._rngf.random(used)
-                self._rng_saved[i] = None
-                self._cursor[i] = NOISE_BLOCK
+                data.warning[w].lastinfo = int(self._batch.warning[i, w, 0])
+                data.warning[w].number = int(self._batch.warning[i, w, 1])
+            stick_v = self._stick_v if self._had_static[i] else sim.chain.friction_state.stick_velocity_rad_per_s
+            sim.chain.friction_state = FrictionState(self._fl[i, dofs], self._damp[i, dofs], self._kinetic[i], self._extra[i], stick_v)
+            k0 = int(self._pend_k[i])
+            sim.state = InsertionState(
+                int(self._step[i]), float(self._ins[i]), self._p[i], self._R[i], float(self._theta[i]), self._last[i],
+                tuple(float(self._pend[i, (k0 + j) % La]) for j in range(La)),
+            )
+            sim.tissue_path = self._paths.path(i)
+            self._sensors.store(i)
             self._synced[i] = True
 
     # ------------------------------------------------------------------ queries
@@ -718,7 +416,7 @@ class BatchSimulator:
         return list(self._last)
 
     @property
-    def insert_len(self) -> np.ndarray:
+    def insert_len_m(self) -> np.ndarray:
         """(B,) insertion lengths, m."""
         return self._ins.copy()
 

@@ -207,6 +207,19 @@ class NumericsParams(_Frozen):
 # --------------------------------------------------------------------------------------
 
 
+def without_fixed_rate(data: Any, why: str) -> Any:
+    """`data` (a model's input) without its "rate_hz" key. The rate is not a setting: every
+    rate is the one control rate, C.CONTROL_RATE_HZ. Dumps still record it (manifests keep
+    their keys), so a dump given back may carry it at that value; any other value is refused
+    (ValueError naming rate_hz and `why`)."""
+    if not isinstance(data, dict) or "rate_hz" not in data:
+        return data
+    rate = data["rate_hz"]
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or abs(rate - C.CONTROL_RATE_HZ) > 1e-9:
+        raise ValueError(f"rate_hz cannot be set: it is the control rate, {C.CONTROL_RATE_HZ:g} Hz ({why}); got {rate!r}")
+    return {k: v for k, v in data.items() if k != "rate_hz"}
+
+
 class SensorParams(_Frozen):
     """EM tracker (NDI Aurora class) and encoders.
 
@@ -217,7 +230,6 @@ class SensorParams(_Frozen):
     accuracy is dominated by field errors that change only as the sensor moves, while its
     jitter is small (docs/literature.md: jitter ≈ 0.14 mm against ≈ 0.48 mm accuracy)."""
 
-    rate_hz: PositiveFloat = C.CONTROL_RATE_HZ
     position_rms_5dof_m: NonNegFloat = C.AURORA_5DOF_POSITION_RMS_M
     angle_rms_5dof_rad: NonNegFloat = C.AURORA_5DOF_ANGLE_RMS_RAD
     position_rms_6dof_m: NonNegFloat = C.AURORA_6DOF_POSITION_RMS_M
@@ -247,10 +259,17 @@ class SensorParams(_Frozen):
     are the path's pose at σ_tip − d with the shaft's roll there; the reported position is that
     plus d·η_coil (the tracker's pivot-calibrated tip offset). 0: the readings see the tip."""
 
+    @model_validator(mode="before")
+    @classmethod
+    def _fixed_rate(cls, data: Any) -> Any:
+        return without_fixed_rate(data, "the tracker is sampled once per control period")
+
     @model_serializer(mode="wrap")
     def _dump(self, handler: Any) -> dict[str, Any]:
-        # left out at its default, so manifests written before the field existed still match
-        out = handler(self)
+        # rate_hz first, where it was a field: manifests record the sampling rate, byte for byte
+        # as before it became a constant; left out at their defaults, so that manifests written
+        # before those fields existed still match
+        out = {"rate_hz": C.CONTROL_RATE_HZ, **handler(self)}
         if self.roll_offset_rad == 0.0:
             out.pop("roll_offset_rad", None)
         if self.coil_setback_m == 0.0:
@@ -258,15 +277,6 @@ class SensorParams(_Frozen):
         if self.roll_rms_6dof_rad is None:
             out.pop("roll_rms_6dof_rad", None)
         return out
-
-    @model_validator(mode="after")
-    def _rate(self) -> "SensorParams":
-        if abs(self.rate_hz - C.CONTROL_RATE_HZ) > 1e-9:
-            raise ValueError(
-                f"rate_hz ({self.rate_hz}) must equal the control rate ({C.CONTROL_RATE_HZ} Hz): "
-                "the tracker is sampled once per control period"
-            )
-        return self
 
 
 # --------------------------------------------------------------------------------------
@@ -298,6 +308,22 @@ class TissueFriction(_Frozen):
     """Static over kinetic friction; 1 disables stick–slip."""
     stick_velocity_rad_per_s: PositiveFloat = 0.05
     """Below this link roll rate a link counts as sticking."""
+    presliding_rad: Annotated[float, Field(ge=0, le=math.pi, allow_inf_nan=False)] = 0.0
+    """Elastic tissue grip (pre-sliding): how far the shaft turns against the tissue, elastically,
+    before the tissue's Coulomb friction lets it slip. The tissue around the shaft is a torsional
+    spring in series with the Coulomb contact; a rigid cylinder turned by φ in an elastic medium of
+    shear modulus G_t is held with 4π·G_t·r²·φ per unit length, so the grip reaches the Coulomb
+    density m at φ_p = m/(4π·G_t·r²). Both scale with the contact length, so φ_p is the same for
+    every link (`TorsionChain.set_grip`: stiffness F_i/φ_p). 0: rigid grip, pure Coulomb at the
+    shaft, and the model without the grip's collars. models/README.md "Elastic tissue grip"."""
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: Any) -> dict[str, Any]:
+        # left out at its default, so manifests written before the field existed still match
+        out = handler(self)
+        if self.presliding_rad == 0.0:
+            out.pop("presliding_rad", None)
+        return out
 
 
 class ObstacleParams(_Frozen):

@@ -83,10 +83,15 @@ DEFAULT_N_LINKS = 16
 doubling 16 → 32 changes the lag statistics under steering by < 0.2 % and the roll trajectory
 by < 1 % of the mean lag, while 16 links keep one insertion above 200× real time."""
 
-DEFAULT_TIMESTEP_S = 0.025 / 3
-"""MuJoCo timestep: 3 substeps per 25 ms control period, the largest step that keeps the
-dead band at 2π rad/s within about 1 % of m_f·L²/GJ with the `discrete` integrator; 5 ms
-halves that error at 5/3 the cost (models/README.md, benchmarks/RESULTS.md)."""
+DEFAULT_TIMESTEP_S = CONTROL_PERIOD_S / 3
+"""MuJoCo timestep: 3 substeps per 25 ms control period (25/3 ms), the largest step that keeps
+every validation inside its margin with the `discrete` integrator: dead band −0.32 % (1 rad/s)
+and −0.40 % (2π rad/s) of m_f·L²/GJ, and a frictionless tip within 0.42 mrad of α through
+rate steps (tolerance 2 mrad, tests/needle_mj/test_simulator.py); halving it changes the
+steering lag by < 1 % of its mean (tests/needle_mj/test_convergence.py). 2 substeps would cut
+the MuJoCo cost by about 30 % (measured 2026-12-17) but double the 1 rad/s dead band error
+(−0.69 %) and let the frictionless tip trail α by up to 4.7 mrad after a rate step, 11× more
+(models/README.md)."""
 
 TWIST_DAMPING_TIME_S = 0.001
 """Kelvin–Voigt time constant τ of the twist elements (damping = τ·GJ/Δs). It acts only on
@@ -113,6 +118,15 @@ position error term) and stays stable. Dead band error: −0.3 % (1 rad/s), −0
 FRICTION_SOLIMP = (0.999, 0.9999, 0.001, 0.5, 2.0)
 """solimp for the dry-friction constraints: impedance close to 1 so that a sticking link
 cancels almost all of the applied torque (docs/tooling.md: frictionloss creeps otherwise)."""
+
+CHANNEL_RADIUS_M = 1.4e-3
+"""Display radius of the bronchoscope working channel: 2.8 mm channels are common (therapeutic
+bronchoscopes have 2.0-3.2 mm). Drawing only: the channel acts through its friction, not a geom."""
+
+CHANNEL_DISPLAY_SEGMENT_M = 0.02
+"""Length of the capsules that draw the channel centreline in the MJCF scene: the default
+route's tightest bend (κ = 8 /m) deviates from a 20 mm chord by κ·l²/8 = 0.4 mm, well inside the
+channel radius. Drawing only."""
 
 # --------------------------------------------------------------------------------------
 # MJCF names. Everything is addressed by these names, never by raw offsets.
@@ -147,6 +161,7 @@ ROLL_DRIVE_ACTUATOR = "roll_drive"
 """Integrated-velocity servo: its activation is α and its gain is the first twist element."""
 
 TISSUE_GEOM = "tissue_block"
+"""The tissue block geom of models/scene.xml (its size and position are set there, once)."""
 CHANNEL_GEOM_PREFIX = "channel_seg_"
 OBSTACLE_GEOM_PREFIX = "obstacle_"
 OBSTACLE_BODY_PREFIX = "obstacle_body_"

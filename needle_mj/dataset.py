@@ -29,6 +29,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from pydantic import BaseModel, ConfigDict, Field, StrictInt, StrictStr, ValidationError
 
+from needle_mj import constants as C
 from needle_mj.geometry import mat_to_quat
 from needle_mj.io import atomic_path
 
@@ -159,24 +160,24 @@ def observations_to_columns(insertion: int, observations: list, target: np.ndarr
     cols: dict[str, np.ndarray] = {
         "insertion": np.full(n, insertion, dtype=np.int64),
         "step": np.array([o.step for o in observations], dtype=np.int64),
-        "t": np.array([o.t for o in observations]),
-        "alpha": np.array([o.alpha for o in observations]),
-        "insert_len": np.array([o.insert_len for o in observations]),
-        "u_insert": np.array([o.u_insert for o in observations]),
-        "u_roll": np.array([o.u_roll for o in observations]),
+        "t": np.array([o.t_s for o in observations]),
+        "alpha": np.array([o.alpha_rad for o in observations]),
+        "insert_len": np.array([o.insert_len_m for o in observations]),
+        "u_insert": np.array([o.u_insert_m_per_s for o in observations]),
+        "u_roll": np.array([o.u_roll_rad_per_s for o in observations]),
     }
-    pos = np.array([o.tip_position for o in observations])
+    pos = np.array([o.tip_position_m for o in observations])
     # one batched conversion (bit-identical to each Observation.tip_quat, and much cheaper)
     quat = mat_to_quat(np.array([o.tip_rotation for o in observations]))
-    s5p = np.array([o.sensor5.position for o in observations])
+    s5p = np.array([o.sensor5.position_m for o in observations])
     s5a = np.array([o.sensor5.axis for o in observations])
-    s6p = np.array([o.sensor6.position for o in observations])
+    s6p = np.array([o.sensor6.position_m for o in observations])
     s6q = mat_to_quat(np.array([o.sensor6.rotation for o in observations]))
     for j, ax in enumerate("xyz"):
         cols[f"tip_pos_{ax}"] = pos[:, j]
     for j, ax in enumerate("wxyz"):
         cols[f"tip_quat_{ax}"] = quat[:, j]
-    cols["roll"] = np.array([o.roll for o in observations])
+    cols["roll"] = np.array([o.roll_rad for o in observations])
     for j, ax in enumerate("xyz"):
         cols[f"sensor_pos_{ax}"] = s5p[:, j]
     for j, ax in enumerate("xyz"):
@@ -188,7 +189,7 @@ def observations_to_columns(insertion: int, observations: list, target: np.ndarr
         cols[f"sensor6_pos_{ax}"] = s6p[:, j]
     for j, ax in enumerate("wxyz"):
         cols[f"sensor6_quat_{ax}"] = s6q[:, j]
-    cols["tip_link_roll"] = np.array([o.tip_link_roll for o in observations])
+    cols["tip_link_roll"] = np.array([o.tip_link_roll_rad for o in observations])
     return cols
 
 
@@ -226,7 +227,7 @@ def write_manifest(directory: str | Path, manifest: Mapping[str, Any]) -> None:
 
 def make_manifest(
     *, tissue: str, seed: int, n_insertions: int, params: Mapping[str, Any], generator_version: str,
-    rate_hz: float = 40.0, extra: Mapping[str, Any] | None = None,
+    rate_hz: float = C.CONTROL_RATE_HZ, extra: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     return {
         "schema_version": SCHEMA_VERSION,
@@ -403,7 +404,8 @@ def _validate_table(table: pa.Table, shard: Path) -> dict[str, np.ndarray]:
                 raise DatasetError(f"shard {shard}: column {name!r} has {col.null_count} missing values")
             arr = col.to_numpy()
             if name in _INT_COLUMNS:
-                if pa.types.is_floating(col.type) and not np.all(arr == np.round(arr)):
+                # inf equals its own rounding: refuse it here, before a cast would turn it into garbage
+                if pa.types.is_floating(col.type) and not np.all(np.isfinite(arr) & (arr == np.round(arr))):
                     raise DatasetError(f"shard {shard}: column {name!r} must hold whole numbers")
                 arr = arr.astype(np.int64)
             else:

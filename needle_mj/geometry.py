@@ -2,8 +2,18 @@
 unicycle (Webster et al. 2006).
 
 Conventions: rotation matrices act on column vectors and map tip-frame coordinates to the
-insertion (world) frame. Quaternions are MuJoCo's (w, x, y, z). All functions accept a
-leading batch dimension where noted.
+insertion (world) frame. Quaternions are MuJoCo's (w, x, y, z).
+
+Naming, one rule for every function here:
+- `f`: numpy, over any leading batch axes (one value is the batch of none). The reference.
+- `f_scalar`: one value in Python floats and `math`, for the once-per-period hot paths of a
+  single insertion (numpy's per-call overhead would dominate there).
+- `f_rows`: a stack (n, ...) with exactly the bits of `f_scalar` on every row (the same
+  elementwise IEEE operations in the same order, transcendentals from `math`, since numpy's
+  SIMD sin/cos/atan2 may differ from libm in the last bit), for the batched simulator.
+  It exists where `f` itself does not give `f_scalar`'s bits.
+tests/needle_mj/test_geometry.py checks every `_rows` and `unwrap_next` bitwise against the
+`_scalar` twin.
 """
 
 from __future__ import annotations
@@ -59,6 +69,30 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     return f[..., None] * v
 
 
+def so3_log_scalar(R: np.ndarray) -> tuple[float, float, float]:
+    """`so3_log` of one rotation (3, 3) as three floats, with its bits: the same operations,
+    and its transcendentals through the same numpy ufuncs (on floats, not `math`, since
+    numpy's arccos and sin may be SIMD kernels that differ from libm in the last bit)."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    cos = min(max((r00 + r11 + r22 - 1.0) / 2.0, -1.0), 1.0)
+    th = float(np.arccos(cos))
+    f = 0.5 + th * th / 12.0 if th < 1e-8 else th / (2.0 * float(np.sin(th)))
+    return f * (r21 - r12), f * (r02 - r20), f * (r10 - r01)
+
+
+def so3_log_rows(R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`so3_log_scalar` of each rotation of a stack (n, 3, 3) → three arrays (n,), with its
+    bits: the same operations, and numpy's arccos and sin on the whole column (numpy gives
+    every element the bits it gives that element alone; tests/needle_mj/test_geometry.py)."""
+    cos = np.minimum(np.maximum((R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0) / 2.0, -1.0), 1.0)
+    th = np.arccos(cos)
+    small = th < 1e-8
+    f = th / (2.0 * np.sin(np.where(small, 1.0, th)))
+    if small.any():
+        f[small] = 0.5 + th[small] * th[small] / 12.0
+    return f * (R[:, 2, 1] - R[:, 1, 2]), f * (R[:, 0, 2] - R[:, 2, 0]), f * (R[:, 1, 0] - R[:, 0, 1])
+
+
 def se3_exp(v: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """exp of the body twist (v, w) held for unit time: returns (R, p) with p = V·v.
 
@@ -100,7 +134,7 @@ def unicycle_step(
     return R @ dR, p + (R @ dp[..., None])[..., 0]
 
 
-def unicycle_increment(u1: float, u2: float, kappa: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+def unicycle_increment_scalar(u1: float, u2: float, kappa: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Scalar fast path of one unicycle step: the body-frame increment (dR, dp) such that
     R_{k+1} = R_k·dR and p_{k+1} = p_k + R_k·dp. Same maths as `unicycle_step`, written out
     for ω = (wx, 0, wz), v = (0, 0, vz)."""
@@ -125,11 +159,11 @@ def unicycle_increment(u1: float, u2: float, kappa: float, dt: float) -> tuple[n
 
 
 _HALF_TURN_W = 1e-6
-"""Quaternion w below which `twist_angle_fast` falls back to `twist_angle`: 100× the rounding
+"""Quaternion w below which `twist_angle_scalar` falls back to `twist_angle`: 100× the rounding
 floor of w = √(1 + tr R)/2 (≈ 1e-8), so the fast ratio's error stays below ~1e-10 rad."""
 
 
-def twist_angle_fast(R: np.ndarray) -> float:
+def twist_angle_scalar(R: np.ndarray) -> float:
     """Scalar `twist_angle`: θ = 2·atan2(q_z, q_w) of R's quaternion. For R = S(η)·Rz(θ)
     the swing quaternion has no z part, so the product's z/w ratio is tan(θ/2)."""
     w = math.sqrt(max(0.0, 1.0 + R[0, 0] + R[1, 1] + R[2, 2])) / 2.0
@@ -139,8 +173,8 @@ def twist_angle_fast(R: np.ndarray) -> float:
     return 2.0 * math.atan2(z_times_4w, 4.0 * w * w) if w > _HALF_TURN_W else float(twist_angle(R[None])[0])
 
 
-def twist_angle_fast_rows(R: np.ndarray) -> np.ndarray:
-    """`twist_angle_fast` of each of R (n, 3, 3) → (n,), with the same bits: the same
+def twist_angle_rows(R: np.ndarray) -> np.ndarray:
+    """`twist_angle_scalar` of each of R (n, 3, 3) → (n,), with the same bits: the same
     operations elementwise, and atan2 from `math` (numpy's SIMD transcendentals may differ
     from libm in the last bit on some CPUs)."""
     R = np.asarray(R, dtype=float)
@@ -152,19 +186,20 @@ def twist_angle_fast_rows(R: np.ndarray) -> np.ndarray:
     return out
 
 
-def unwrap_next_rows(prev: np.ndarray, raw: np.ndarray) -> np.ndarray:
-    """`unwrap_next` elementwise over arrays, with the same bits."""
+def unwrap_next(prev: np.ndarray, raw: np.ndarray) -> np.ndarray:
+    """The unwrapped angle nearest to `prev` that equals `raw` modulo 2π, elementwise; the bits
+    of `unwrap_next_scalar` (floor is exact, the rest elementwise IEEE arithmetic)."""
     d = np.asarray(raw, dtype=float) - prev
     return prev + (d - 2.0 * math.pi * np.floor((d + math.pi) / (2.0 * math.pi)))
 
 
-def rot_z_fast(theta: float) -> np.ndarray:
+def rot_z_scalar(theta: float) -> np.ndarray:
     """Scalar Rz(θ)."""
     c, s = math.cos(theta), math.sin(theta)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def so3_exp_fast(wx: float, wy: float, wz: float) -> np.ndarray:
+def so3_exp_scalar(wx: float, wy: float, wz: float) -> np.ndarray:
     """Scalar `so3_exp` for one rotation vector (Rodrigues, written out)."""
     th2 = wx * wx + wy * wy + wz * wz
     if th2 < 1e-16:
@@ -179,6 +214,84 @@ def so3_exp_fast(wx: float, wy: float, wz: float) -> np.ndarray:
             [b * wx * wz - a * wy, b * wy * wz + a * wx, 1.0 - b * (wx * wx + wy * wy)],
         ]
     )
+
+
+def _math_rows(f, v: np.ndarray) -> np.ndarray:
+    """f from `math` on every element of the 1-D array v (libm's bits, see the module docstring)."""
+    return np.fromiter(map(f, v.tolist()), float, len(v))
+
+
+def mat_vec_rows(A: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """A[i] @ v[i] for A (n, 3, 3), v (n, 3) → (n, 3), with the bits of the 2-D product: a
+    stacked np.matmul calls the same BLAS routine on every slice (einsum or written-out sums
+    round differently, BLAS fuses multiply–adds)."""
+    return np.matmul(A, v[..., None])[..., 0]
+
+
+def rot_z_rows(theta: np.ndarray) -> np.ndarray:
+    """`rot_z_scalar` of each θ (n,) → (n, 3, 3), with the same bits."""
+    theta = np.asarray(theta, dtype=float)
+    c, s = _math_rows(math.cos, theta), _math_rows(math.sin, theta)
+    out = np.zeros(theta.shape + (3, 3))
+    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1], out[:, 2, 2] = c, -s, s, c, 1.0
+    return out
+
+
+def so3_exp_rows(wx: np.ndarray, wy: np.ndarray, wz: np.ndarray) -> np.ndarray:
+    """`so3_exp_scalar` of each rotation vector (wx, wy, wz), arrays (n,) → (n, 3, 3), with the
+    same bits (the scalar's products associate left to right: (b·wx)·wy)."""
+    th2 = wx * wx + wy * wy + wz * wz
+    a = 1.0 - th2 / 6.0
+    b = 0.5 - th2 / 24.0
+    big = ~(th2 < 1e-16)
+    if big.any():
+        th = np.sqrt(th2[big])
+        a[big] = _math_rows(math.sin, th) / th
+        b[big] = (1.0 - _math_rows(math.cos, th)) / th2[big]
+    bx, by = b * wx, b * wy
+    R = np.empty(wx.shape + (3, 3))
+    R[:, 0, 0] = 1.0 - b * (wy * wy + wz * wz)
+    R[:, 0, 1] = bx * wy - a * wz
+    R[:, 0, 2] = bx * wz + a * wy
+    R[:, 1, 0] = bx * wy + a * wz
+    R[:, 1, 1] = 1.0 - b * (wx * wx + wz * wz)
+    R[:, 1, 2] = by * wz - a * wx
+    R[:, 2, 0] = bx * wz - a * wy
+    R[:, 2, 1] = by * wz + a * wx
+    R[:, 2, 2] = 1.0 - b * (wx * wx + wy * wy)
+    return R
+
+
+def unicycle_increment_rows(u1: np.ndarray, u2: np.ndarray, kappa: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """`unicycle_increment_scalar` over arrays (n,) → dR (n, 3, 3), dp (n, 3), with the same bits."""
+    wx, wz, vz = kappa * u1 * dt, u2 * dt, u1 * dt
+    th2 = wx * wx + wz * wz
+    a = 1.0 - th2 / 6.0
+    b = 0.5 - th2 / 24.0
+    c = 1.0 / 6.0 - th2 / 120.0
+    big = ~(th2 < 1e-12)
+    if big.any():
+        t2 = th2[big]
+        th = np.sqrt(t2)
+        sn, cs = _math_rows(math.sin, th), _math_rows(math.cos, th)
+        a[big], b[big], c[big] = sn / th, (1.0 - cs) / t2, (th - sn) / (t2 * th)
+    # the products associate left to right, as in the scalar code: (b·wz)·wz, (vz·c)·wx·wz
+    bwz, awz, awx, bwx = b * wz, a * wz, a * wx, b * wx
+    dR = np.empty(wx.shape + (3, 3))
+    dR[:, 0, 0] = 1.0 - bwz * wz
+    dR[:, 0, 1] = -a * wz
+    dR[:, 0, 2] = bwx * wz
+    dR[:, 1, 0] = awz
+    dR[:, 1, 1] = 1.0 - b * th2
+    dR[:, 1, 2] = -a * wx
+    dR[:, 2, 0] = bwx * wz
+    dR[:, 2, 1] = awx
+    dR[:, 2, 2] = 1.0 - bwx * wx
+    dp = np.empty(wx.shape + (3,))
+    dp[:, 0] = vz * c * wx * wz
+    dp[:, 1] = -vz * b * wx
+    dp[:, 2] = vz * (1.0 - c * wx * wx)
+    return dR, dp
 
 
 def swing(eta: np.ndarray) -> np.ndarray:
@@ -198,8 +311,13 @@ def swing(eta: np.ndarray) -> np.ndarray:
 
 
 def frame_with_z(z: np.ndarray) -> np.ndarray:
-    """A rotation whose third column is the unit vector z (any completion): S(z)."""
-    return swing(np.asarray(z, dtype=float)[None])[0] if z[2] > -0.999999 else np.diag([1.0, -1.0, -1.0])
+    """A rotation whose third column is the unit vector z (any completion): S(z), batched over
+    (..., 3); a half turn about e_x, diag(1, −1, −1), within 1e-6 of z = −e_z."""
+    z = np.asarray(z, dtype=float)
+    flat = z.reshape(-1, 3)
+    out = swing(flat)
+    out[flat[:, 2] <= -0.999999] = np.diag([1.0, -1.0, -1.0])
+    return out.reshape(z.shape[:-1] + (3, 3))
 
 
 def heading(R: np.ndarray) -> np.ndarray:
@@ -224,7 +342,7 @@ def from_swing_twist(eta: np.ndarray, theta: np.ndarray | float) -> np.ndarray:
     return swing(eta) @ rot_z(theta)
 
 
-def from_swing_twist_fast(eta: np.ndarray, theta: float) -> np.ndarray:
+def from_swing_twist_scalar(eta: np.ndarray, theta: float) -> np.ndarray:
     """Scalar `from_swing_twist`: R̃ = S(η)·Rz(θ) for one unit axis η with η_z > −1, in closed
     form: S(η) = [[1 − ηx²/(1+ηz), −ηxηy/(1+ηz), ηx], [−ηxηy/(1+ηz), 1 − ηy²/(1+ηz), ηy],
     [−ηx, −ηy, ηz]]."""
@@ -248,8 +366,13 @@ def wrap_angle(a: np.ndarray | float) -> np.ndarray:
     return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2.0 * np.pi)
 
 
-def unwrap_next(prev: float, raw: float) -> float:
-    """The unwrapped angle nearest to `prev` that equals `raw` modulo 2π."""
+def wrap_angle_scalar(a: float) -> float:
+    """Scalar `wrap_angle` (Python's float % is numpy's floor-mod, so the bits agree)."""
+    return math.pi - (math.pi - a) % (2.0 * math.pi)
+
+
+def unwrap_next_scalar(prev: float, raw: float) -> float:
+    """Scalar `unwrap_next`."""
     d = raw - prev
     return prev + (d - 2.0 * math.pi * math.floor((d + math.pi) / (2.0 * math.pi)))
 
@@ -265,30 +388,82 @@ def mat_to_quat(R: np.ndarray) -> np.ndarray:
     """Rotation matrix → unit quaternion (w, x, y, z) with w ≥ 0, batched.
 
     Shepperd's method, vectorised: each matrix uses the branch of its largest of
-    (trace, R00, R11, R22), which keeps the square root well conditioned.
+    (trace, R00, R11, R22), which keeps the square root well conditioned. Branch b's
+    component b is s/4 with s = 2·√(its diagonal term), the others a sum or difference of
+    two off-diagonal entries over s. All four branches share those six numerators, so they
+    are formed once and each row picks its branch's (a few array calls whatever the mix of
+    branches, which is what the per-period link frames of the lung cost).
     """
     R = np.asarray(R, dtype=float)
     shape = R.shape[:-2]
     m = R.reshape(-1, 3, 3)
+    n = m.shape[0]
     m00, m11, m22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
-    tr = m00 + m11 + m22
-    branch = np.argmax(np.stack([tr, m00, m11, m22], 1), 1)
-    q = np.empty((m.shape[0], 4))
-    k = branch == 0
-    s = 2.0 * np.sqrt(np.maximum(tr[k] + 1.0, 1e-300))
-    q[k] = np.stack([0.25 * s, (m[k, 2, 1] - m[k, 1, 2]) / s, (m[k, 0, 2] - m[k, 2, 0]) / s, (m[k, 1, 0] - m[k, 0, 1]) / s], 1)
-    k = branch == 1
-    s = 2.0 * np.sqrt(np.maximum(1.0 + m00[k] - m11[k] - m22[k], 1e-300))
-    q[k] = np.stack([(m[k, 2, 1] - m[k, 1, 2]) / s, 0.25 * s, (m[k, 0, 1] + m[k, 1, 0]) / s, (m[k, 0, 2] + m[k, 2, 0]) / s], 1)
-    k = branch == 2
-    s = 2.0 * np.sqrt(np.maximum(1.0 + m11[k] - m00[k] - m22[k], 1e-300))
-    q[k] = np.stack([(m[k, 0, 2] - m[k, 2, 0]) / s, (m[k, 0, 1] + m[k, 1, 0]) / s, 0.25 * s, (m[k, 1, 2] + m[k, 2, 1]) / s], 1)
-    k = branch == 3
-    s = 2.0 * np.sqrt(np.maximum(1.0 + m22[k] - m00[k] - m11[k], 1e-300))
-    q[k] = np.stack([(m[k, 1, 0] - m[k, 0, 1]) / s, (m[k, 0, 2] + m[k, 2, 0]) / s, (m[k, 1, 2] + m[k, 2, 1]) / s, 0.25 * s], 1)
+    # (columns written into np.empty rather than np.stack: the same values, fewer Python calls)
+    cand = np.empty((n, 4))
+    cand[:, 0] = tr = m00 + m11 + m22
+    cand[:, 1], cand[:, 2], cand[:, 3] = m00, m11, m22
+    branch = np.argmax(cand, 1)
+    diag = np.empty((n, 4))
+    diag[:, 0] = tr + 1.0
+    diag[:, 1] = 1.0 + m00 - m11 - m22
+    diag[:, 2] = 1.0 + m11 - m00 - m22
+    diag[:, 3] = 1.0 + m22 - m00 - m11
+    rows = np.arange(n)
+    s = 2.0 * np.sqrt(np.maximum(diag[rows, branch], 1e-300))
+    num = np.empty((n, 6))  # 0 = m21 − m12, 1 = m02 − m20, 2 = m10 − m01, 3 = m01 + m10, 4 = m02 + m20, 5 = m12 + m21
+    num[:, 0] = m[:, 2, 1] - m[:, 1, 2]
+    num[:, 1] = m[:, 0, 2] - m[:, 2, 0]
+    num[:, 2] = m[:, 1, 0] - m[:, 0, 1]
+    num[:, 3] = m[:, 0, 1] + m[:, 1, 0]
+    num[:, 4] = m[:, 0, 2] + m[:, 2, 0]
+    num[:, 5] = m[:, 1, 2] + m[:, 2, 1]
+    q = num[rows[:, None], _SHEPPERD[branch]] / s[:, None]
+    q[rows, branch] = 0.25 * s
     q *= np.where(q[:, :1] < 0, -1.0, 1.0)
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q /= np.sqrt(np.add.reduce(q * q, axis=1, keepdims=True))  # np.linalg.norm's own arithmetic, without its wrapper
     return q.reshape(shape + (4,))
+
+
+_SHEPPERD = np.array([[0, 0, 1, 2], [0, 0, 3, 4], [1, 3, 0, 5], [2, 4, 5, 0]])
+"""For each branch of `mat_to_quat`, the numerator of every quaternion component (the
+branch's own component, s/4, is overwritten)."""
+
+
+def mat_to_quat_scalar(R: np.ndarray) -> tuple[float, float, float, float]:
+    """`mat_to_quat` of one rotation (3, 3) as four floats, with its bits: the same branch
+    (the first of the largest of trace, R00, R11, R22, as np.argmax picks), the same
+    operations, and the norm summed left to right as numpy's reduction over four elements
+    does (tests/needle_mj/test_geometry.py). For caching one quaternion per path sample."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
+    tr = m00 + m11 + m22
+    branch, best = 0, tr
+    if m00 > best:
+        branch, best = 1, m00
+    if m11 > best:
+        branch, best = 2, m11
+    if m22 > best:
+        branch = 3
+    if branch == 0:
+        d = tr + 1.0
+    elif branch == 1:
+        d = 1.0 + m00 - m11 - m22
+    elif branch == 2:
+        d = 1.0 + m11 - m00 - m22
+    else:
+        d = 1.0 + m22 - m00 - m11
+    s = 2.0 * math.sqrt(max(d, 1e-300))
+    num = (m21 - m12, m02 - m20, m10 - m01, m01 + m10, m02 + m20, m12 + m21)
+    q = [num[k] / s for k in _SHEPPERD_ROWS[branch]]
+    q[branch] = 0.25 * s
+    if q[0] < 0:
+        q = [-x for x in q]
+    w, x, y, z = q
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    return w / norm, x / norm, y / norm, z / norm
+
+
+_SHEPPERD_ROWS = tuple(tuple(int(k) for k in row) for row in _SHEPPERD)
 
 
 def quat_to_mat(q: np.ndarray) -> np.ndarray:

@@ -25,10 +25,6 @@ from needle_mj.config import NeedleParams, NumericsParams
 from needle_mj.geometry import mat_to_quat
 from needle_mj.path import ChannelPath
 
-CHANNEL_RADIUS_M = 1.4e-3
-"""Display radius of the bronchoscope working channel (2.8 mm channels are common)."""
-
-
 def models_dir() -> Path:
     """The MJCF asset directory, from an installed wheel or from a checkout."""
     try:
@@ -55,6 +51,16 @@ def link_spans_m(needle: NeedleParams) -> np.ndarray:
     return np.stack([s - h / 2, np.minimum(s + h / 2, needle.length_m)], -1)
 
 
+def collar_joint(i: int) -> str:
+    """Hinge of link i's tissue collar (elastic grip): it carries the link's tissue friction."""
+    return f"collar_{i}"
+
+
+def grip_tendon(i: int) -> str:
+    """Fixed tendon q_i − c_i: the tissue's elastic hold between link i and its collar."""
+    return f"grip_{i}"
+
+
 def build_spec(
     needle: NeedleParams,
     numerics: NumericsParams,
@@ -62,9 +68,18 @@ def build_spec(
     n_obstacles: int = 0,
     obstacle_max_radius_m: float = 0.005,
     obstacle_half_length_m: float = 0.04,
+    elastic_grip: bool = False,
 ) -> mujoco.MjSpec:
     """The scene spec with N links appended, and `n_obstacles` obstacle capsules
     (`obstacle_{j}`) whose pose and size the simulator sets per trial.
+
+    elastic_grip: also append one collar per link (`collar_i`, after every link so that the roll
+    DOFs stay the first N, in order) and a grip tendon q_i − c_i (`grip_i`). The collar stands
+    for the tissue next to the shaft: the tissue's Coulomb and viscous friction act on it
+    (against the world) and the grip tendon, whose stiffness the simulator sets every period to
+    F_i/φ_p (`TissueFriction.presliding_rad`, `TorsionChain.set_grip`), is the tissue's elastic
+    hold. Its axis is irrelevant: the roll dynamics are 1-D, coupled by tendons only. Off
+    (the default) the model is unchanged.
 
     Collision filtering: links have contype 1, obstacles conaffinity 1, nothing else
     collides. Contacts stay disabled during stepping (they must not act on the roll); the
@@ -114,6 +129,21 @@ def build_spec(
         t.wrap_joint(C.roll_joint(i), 1.0)
         t.wrap_joint(C.roll_joint(i - 1), -1.0)
 
+    if elastic_grip:
+        for i in range(1, n + 1):
+            length = float(spans[i - 1, 1] - spans[i - 1, 0])
+            # a world body away from the scene; negligible mass, and the link's armature (the
+            # same regularisation of the friction constraint it now carries)
+            collar = spec.worldbody.add_body(name=f"collar_body_{i}", pos=[0.0, 0.0, -2.0 - 0.01 * i])
+            collar.explicitinertial = True
+            collar.mass = 1e-9
+            collar.inertia = [1e-15, 1e-15, 1e-15]
+            collar.add_joint(default=needle_cls, name=collar_joint(i), armature=numerics.armature_kg_m2_per_m * length)
+        for i in range(1, n + 1):
+            t = spec.add_tendon(name=grip_tendon(i), stiffness=[0.0, 0, 0], damping=[0.0, 0, 0])
+            t.wrap_joint(C.roll_joint(i), 1.0)
+            t.wrap_joint(collar_joint(i), -1.0)
+
     spec.add_actuator(
         name=C.ROLL_DRIVE_ACTUATOR,
         target=C.roll_joint(1),
@@ -128,7 +158,7 @@ def build_spec(
     )
 
     if channel is not None:
-        stride = max(1, int(round(0.02 / np.diff(channel.sigma).mean())))
+        stride = max(1, int(round(C.CHANNEL_DISPLAY_SEGMENT_M / np.diff(channel.sigma).mean())))
         pts = channel.positions[::stride]
         if not np.allclose(pts[-1], channel.positions[-1]):
             pts = np.vstack([pts, channel.positions[-1]])
@@ -136,7 +166,7 @@ def build_spec(
             spec.worldbody.add_geom(
                 name=f"{C.CHANNEL_GEOM_PREFIX}{j}", default=spec.find_default("channel"),
                 type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=np.concatenate([pts[j], pts[j + 1]]),
-                size=[CHANNEL_RADIUS_M, 0, 0],
+                size=[C.CHANNEL_RADIUS_M, 0, 0],
             )
 
     # Each obstacle is a capsule on its own mocap body, compiled at its largest size: MuJoCo's
@@ -159,8 +189,10 @@ def build_model(
     n_obstacles: int = 0,
     obstacle_max_radius_m: float = 0.005,
     obstacle_half_length_m: float = 0.04,
+    elastic_grip: bool = False,
 ) -> mujoco.MjModel:
-    return build_spec(needle, numerics, channel, n_obstacles, obstacle_max_radius_m, obstacle_half_length_m).compile()
+    return build_spec(needle, numerics, channel, n_obstacles, obstacle_max_radius_m, obstacle_half_length_m,
+                      elastic_grip).compile()
 
 
-__all__ = ["build_model", "build_spec", "link_spans_m", "models_dir", "node_positions_m"]
+__all__ = ["build_model", "build_spec", "collar_joint", "grip_tendon", "link_spans_m", "models_dir", "node_positions_m"]

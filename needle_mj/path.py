@@ -15,9 +15,41 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from needle_mj.config import ChannelSegment
-from needle_mj.geometry import rot_z, se3_exp, so3_exp_fast, so3_log
+from needle_mj.geometry import (
+    mat_to_quat,
+    mat_to_quat_scalar,
+    rot_z,
+    se3_exp,
+    so3_exp_rows,
+    so3_exp_scalar,
+    so3_log_rows,
+    so3_log_scalar,
+)
 
 _SAMPLE_M = 1e-3  # channel centreline sampling for poses (display and collisions only)
+
+
+def _interp_nearest(xp: np.ndarray, fp: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For s (k,) within [xp[0], xp[-1]] (xp (n,) increasing, fp (n, 3)): np.interp(s, xp,
+    fp[:, c]) for every column c at once, and the nearest-frame index min(searchsorted(xp, s),
+    n − 1), from one search. The arithmetic is np.interp's (as in `tissue.interp_rows`):
+    slope·(s − xp[j]) + fp[j], slope = (fp[j+1] − fp[j]) / (xp[j+1] − xp[j]) for
+    xp[j] ≤ s < xp[j+1], and fp[j] itself where s equals xp[j]. Three np.interp calls and a
+    second search cost a lung period ~15 µs more for the same bits."""
+    n = len(xp)
+    j = xp.searchsorted(s, side="right") - 1
+    if n == 1:
+        return fp[j], j
+    first = xp.searchsorted(s)  # = j where s equals xp[j], else j + 1
+    jc = np.minimum(j, n - 2)
+    jn = jc + 1
+    x0 = xp.take(jc)  # (take: fancy indexing's result, at half its cost)
+    P0 = fp.take(jc, 0)
+    pos = (fp.take(jn, 0) - P0) / (xp.take(jn) - x0)[:, None] * (s - x0)[:, None] + P0
+    at = first == j
+    if at.any():
+        pos[at] = fp[j[at]]
+    return pos, np.minimum(first, n - 1)
 
 
 @dataclass(frozen=True)
@@ -31,6 +63,11 @@ class ChannelPath:
     frames: np.ndarray = field(repr=False)  # (M, 3, 3)
     bounds: np.ndarray = field(repr=False)  # (K+1,) segment boundaries in σ
     curvatures: np.ndarray = field(repr=False)  # (K,)
+    quats: np.ndarray = field(repr=False, default=None)  # (M, 4): mat_to_quat(frames), filled in if not given
+
+    def __post_init__(self):
+        if self.quats is None:  # (frozen: set once, here)
+            object.__setattr__(self, "quats", mat_to_quat(self.frames))
 
     @classmethod
     def from_route(cls, route: tuple[ChannelSegment, ...]) -> "ChannelPath":
@@ -82,15 +119,34 @@ class ChannelPath:
     def pose(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions (n, 3) and frames (n, 3, 3) for σ ≤ 0. Proximal of the channel the path
         continues straight back along the channel's entry tangent."""
-        sigma = np.asarray(sigma, dtype=float)
-        s = np.clip(sigma, self.sigma[0], self.sigma[-1])
-        pos = np.stack([np.interp(s, self.sigma, self.positions[:, j]) for j in range(3)], -1)
+        pos, idx = self._lookup(sigma)
+        return pos, self.frames[idx]
+
+    def pose_quat(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`pose` with the frames as quaternions (n, 4) (w, x, y, z): mat_to_quat of them,
+        with its bits, from the per-sample cache."""
+        pos, idx = self._lookup(sigma)
+        return pos, self.quats[idx]
+
+    def _lookup(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (n, 3) and the frame index (n,) of every σ (1-D)."""
+        sigma = np.asarray(sigma, dtype=float).reshape(-1)
+        # (np.minimum/np.maximum are np.clip's definition, without its Python-level overhead,
+        # which the lung pays every period for every link)
+        s = np.minimum(np.maximum(sigma, self.sigma[0]), self.sigma[-1])
+        pos, idx = _interp_nearest(self.sigma, self.positions, s)
         before = sigma < self.sigma[0]
-        if np.any(before):
+        if before.any():
             t0 = self.frames[0][:, 2]
             pos[before] = self.positions[0] + (sigma[before] - self.sigma[0])[:, None] * t0
-        idx = np.clip(np.searchsorted(self.sigma, s), 0, len(self.sigma) - 1)
-        return pos, self.frames[idx]
+        return pos, idx
+
+
+def append_slot(n, last_sigma, sigma):
+    """Where a sample at σ goes in a path of n samples whose last is at last_sigma: slot n,
+    or n − 1 when it cuts no new length (pure roll: the latest frame replaces the last
+    sample). Works on Python numbers and elementwise on arrays alike."""
+    return n - ((n > 0) & (sigma <= last_sigma))
 
 
 class TissuePath:
@@ -101,21 +157,45 @@ class TissuePath:
         self._sigma = np.zeros(capacity)
         self._pos = np.zeros((capacity, 3))
         self._frames = np.zeros((capacity, 3, 3))
-        self._n = 0
+        self._quats = np.zeros((capacity, 4))  # mat_to_quat of the frames, valid for the first _nq samples
+        self._n = self._nq = 0
+
+    @classmethod
+    def from_arrays(cls, sigma: np.ndarray, positions: np.ndarray, frames: np.ndarray, copy: bool = True) -> "TissuePath":
+        """A path holding the samples sigma (n,), positions (n, 3), frames (n, 3, 3). With
+        copy=False it reads the given arrays themselves (a view for queries; an append then
+        writes into them, or into new storage once they are full)."""
+        path = cls(0)
+        if copy:
+            cap = max(4096, len(sigma))
+            path._sigma, path._pos, path._frames = np.zeros(cap), np.zeros((cap, 3)), np.zeros((cap, 3, 3))
+            n = len(sigma)
+            path._sigma[:n], path._pos[:n], path._frames[:n] = sigma, positions, frames
+        else:
+            path._sigma, path._pos, path._frames = sigma, positions, frames
+        path._quats = np.zeros((len(path._sigma), 4))
+        path._n, path._nq = len(sigma), 0
+        return path
+
+    def __len__(self) -> int:
+        return self._n
 
     def append(self, sigma: float, position: np.ndarray, frame: np.ndarray) -> None:
         if self._n == len(self._sigma):
-            grow = len(self._sigma)
+            grow = max(len(self._sigma), 1)
             self._sigma = np.concatenate([self._sigma, np.zeros(grow)])
             self._pos = np.concatenate([self._pos, np.zeros((grow, 3))])
             self._frames = np.concatenate([self._frames, np.zeros((grow, 3, 3))])
-        if self._n and sigma <= self._sigma[self._n - 1]:
-            # no new length cut (pure roll): the latest frame replaces the last sample
-            self._n -= 1
-        self._sigma[self._n] = sigma
-        self._pos[self._n] = position
-        self._frames[self._n] = frame
-        self._n += 1
+            self._quats = np.concatenate([self._quats, np.zeros((grow, 4))])
+        n = self._n
+        if n:  # (Python numbers: numpy scalars would cost this per-period call ~2 µs)
+            n = append_slot(n, float(self._sigma[n - 1]), float(sigma))
+        self._sigma[n] = sigma
+        self._pos[n] = position
+        self._frames[n] = frame
+        self._n = n + 1
+        if self._nq > n:  # the sample's quaternion is stale
+            self._nq = n
 
     @property
     def sigma(self) -> np.ndarray:
@@ -125,13 +205,31 @@ class TissuePath:
     def positions(self) -> np.ndarray:
         return self._pos[: self._n]
 
+    @property
+    def frames(self) -> np.ndarray:
+        return self._frames[: self._n]
+
     def pose(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions and frames for 0 ≤ σ ≤ σ_tip (linear in position, nearest frame)."""
-        sig = self.sigma
-        s = np.clip(np.asarray(sigma, dtype=float), sig[0], sig[-1])
-        pos = np.stack([np.interp(s, sig, self._pos[: self._n, j]) for j in range(3)], -1)
-        idx = np.clip(np.searchsorted(sig, s), 0, self._n - 1)
+        pos, idx = self._lookup(sigma)
         return pos, self._frames[idx]
+
+    def pose_quat(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`pose` with the frames as quaternions (n, 4) (w, x, y, z): mat_to_quat of them,
+        with its bits, one per sample, converted once (`mat_to_quat_scalar`) when first asked
+        for (a lung period asks for all 16 links' frames)."""
+        pos, idx = self._lookup(sigma)
+        if self._nq < self._n:
+            q, F = self._quats, self._frames
+            for k in range(self._nq, self._n):
+                q[k] = mat_to_quat_scalar(F[k])
+            self._nq = self._n
+        return pos, self._quats[idx]
+
+    def _lookup(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        sig = self._sigma[: self._n]
+        s = np.minimum(np.maximum(np.asarray(sigma, dtype=float).reshape(-1), sig[0]), sig[-1])  # np.clip, as in ChannelPath.pose
+        return _interp_nearest(sig, self._pos[: self._n], s)
 
     def pose_at(self, sigma: float) -> tuple[np.ndarray, np.ndarray]:
         """Position (3,) and frame (3, 3) at one σ (clipped to 0 … σ_tip), interpolated
@@ -139,16 +237,137 @@ class TissuePath:
         F_j·exp(t·log(F_jᵀF_{j+1})). For what rides the cut path between samples (the EM
         coil behind the tip), where the nearest sample's frame would be off by a period's
         turn of the heading."""
-        sig = self.sigma
-        s = min(max(float(sigma), float(sig[0])), float(sig[-1]))
-        j = int(np.searchsorted(sig, s, side="right")) - 1
-        if j >= self._n - 1:
-            return self._pos[self._n - 1].copy(), self._frames[self._n - 1].copy()
-        t = (s - sig[j]) / (sig[j + 1] - sig[j])
-        pos = self._pos[j] + t * (self._pos[j + 1] - self._pos[j])
-        F0 = self._frames[j]
-        w = t * so3_log(F0.T @ self._frames[j + 1])
-        return pos, F0 @ so3_exp_fast(float(w[0]), float(w[1]), float(w[2]))
+        n, sg = self._n, self._sigma
+        s = min(max(float(sigma), float(sg[0])), float(sg[n - 1]))
+        j = int(sg[:n].searchsorted(s, side="right")) - 1
+        if j >= n - 1:
+            return self._pos[n - 1].copy(), self._frames[n - 1].copy()
+        # (Python floats: the same IEEE operations, elementwise, as numpy's on these 3-vectors, cheaper)
+        s0, s1 = sg[j : j + 2].tolist()
+        t = (s - s0) / (s1 - s0)
+        (ax, ay, az), (bx, by, bz) = self._pos[j : j + 2].tolist()
+        pos = np.array((ax + t * (bx - ax), ay + t * (by - ay), az + t * (bz - az)))
+        F0, F1 = self._frames[j : j + 2]
+        lx, ly, lz = so3_log_scalar(F0.T @ F1)
+        return pos, F0 @ so3_exp_scalar(t * lx, t * ly, t * lz)
+
+
+class PathRows:
+    """B tissue paths stored as rows (σ (B, cap), positions (B, cap, 3), frames (B, cap, 3, 3),
+    counts n (B,)), appended to together by the batched simulator with `append_slot`, the
+    rule of `TissuePath.append`; grown on demand. The unused σ slots hold +inf, so a row
+    stays sorted over its whole capacity and `pose_at` counts without a mask."""
+
+    def __init__(self, n: int, capacity: int = 512):
+        self.sigma = np.full((n, capacity), np.inf)
+        self.positions = np.zeros((n, capacity, 3))
+        self.frames = np.zeros((n, capacity, 3, 3))
+        self.n = np.zeros(n, dtype=np.int64)
+        self._quats = np.zeros((n, capacity, 4))  # as TissuePath's: mat_to_quat of the frames, valid for the first _nq[i]
+        self._nq = np.zeros(n, dtype=np.int64)
+        self._all = np.arange(n)
+
+    def load(self, i: int, path: TissuePath) -> None:
+        k = len(path)
+        while k > self.sigma.shape[1]:
+            self._grow()
+        self.sigma[i, :k], self.positions[i, :k], self.frames[i, :k] = path.sigma, path.positions, path.frames
+        self.sigma[i, k:] = np.inf
+        self.n[i] = k
+        self._nq[i] = 0
+
+    def path(self, i: int, copy: bool = True) -> TissuePath:
+        """Row i as a TissuePath: its own copy, or (copy=False) a view for queries."""
+        k = int(self.n[i])
+        return TissuePath.from_arrays(self.sigma[i, :k], self.positions[i, :k], self.frames[i, :k], copy=copy)
+
+    def _grow(self) -> None:
+        grow, B = self.sigma.shape[1], len(self.n)
+        self.sigma = np.concatenate([self.sigma, np.full((B, grow), np.inf)], 1)
+        self.positions = np.concatenate([self.positions, np.zeros((B, grow, 3))], 1)
+        self.frames = np.concatenate([self.frames, np.zeros((B, grow, 3, 3))], 1)
+        self._quats = np.concatenate([self._quats, np.zeros((B, grow, 4))], 1)
+
+    def append(self, sel, sigma: np.ndarray, positions: np.ndarray, frames: np.ndarray) -> None:
+        """`TissuePath.append` on the rows `sel` (a slice or sorted indices): sigma (b,),
+        positions (b, 3), frames (b, 3, 3)."""
+        n = self.n[sel].copy()
+        if (n >= self.sigma.shape[1]).any():
+            self._grow()
+        rows = self._all[sel]
+        n = append_slot(n, self.sigma[rows, np.maximum(n - 1, 0)], sigma)
+        self.sigma[rows, n] = sigma
+        self.positions[rows, n] = positions
+        self.frames[rows, n] = frames
+        self.n[sel] = n + 1
+        self._nq[sel] = np.minimum(self._nq[sel], n)  # a replaced sample's quaternion is stale
+
+    def pose_quat_rows(self, rows: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`pose_quat` of many (row, σ) pairs at once: rows (m,) int, sigma (m,) with 0 < σ ≤
+        σ_tip of their row (the links inside the tissue; each row then has ≥ 2 samples) →
+        positions (m, 3), quaternions (m, 4), with the bits of `TissuePath.pose_quat`.
+
+        The row-wise searchsorted is a bisection over all pairs together (exact: it counts
+        the samples ≤ σ, as np.searchsorted(side="right") does); the interpolation is
+        `_interp_nearest`'s arithmetic, elementwise."""
+        cap = self.sigma.shape[1]
+        n = self.n[rows]
+        flat = self.sigma.reshape(-1)
+        base = rows * cap
+        s = np.minimum(np.maximum(sigma, flat[base]), flat[base + n - 1])
+        lo, hi = np.zeros_like(n), n.copy()
+        while True:
+            open_ = lo < hi
+            if not open_.any():
+                break
+            mid = (lo + hi) >> 1
+            go = open_ & (flat[base + np.minimum(mid, cap - 1)] <= s)
+            lo = np.where(go, mid + 1, lo)
+            hi = np.where(open_ & ~go, mid, hi)
+        j = lo - 1  # the last sample ≤ s
+        jc = np.minimum(j, n - 2)
+        x0, x1 = flat[base + jc], flat[base + jc + 1]
+        P = self.positions.reshape(-1, 3)
+        P0 = P[base + jc]
+        pos = (P[base + jc + 1] - P0) / (x1 - x0)[:, None] * (s - x0)[:, None] + P0
+        at = s == flat[base + j]
+        if at.any():
+            pos[at] = P[(base + j)[at]]
+        idx = np.where(at, j, np.minimum(j + 1, n - 1))
+        # the quaternions of samples not converted yet, in one call (mat_to_quat is row-wise)
+        ur = np.unique(rows)
+        stale = ur[self._nq[ur] < self.n[ur]]
+        if len(stale):
+            counts = self.n[stale] - self._nq[stale]
+            rr = np.repeat(stale, counts)
+            kk = np.arange(len(rr)) - np.repeat(np.cumsum(counts) - counts, counts) + np.repeat(self._nq[stale], counts)
+            self._quats[rr, kk] = mat_to_quat(self.frames[rr, kk])
+            self._nq[stale] = self.n[stale]
+        return pos, self._quats[rows, idx]
+
+    def pose_at(self, sel, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`TissuePath.pose_at` on the rows `sel` (a slice or sorted indices) at sigma (b,):
+        positions (b, 3) and frames (b, 3, 3), with its bits (the same elementwise operations;
+        the geodesic through `so3_log_rows`/`so3_exp_rows`, the `_scalar` functions' twins;
+        stacked matmul, which runs the 2-D product's routine on every slice)."""
+        rows = self._all[sel]
+        n = self.n[sel]
+        last = n - 1
+        s = np.minimum(np.maximum(sigma, self.sigma[rows, 0]), self.sigma[rows, last])
+        # searchsorted(σ_row, s, side="right") − 1: the count of samples ≤ s (the +inf tail never counts)
+        j = (self.sigma[sel, : int(n.max())] <= s[:, None]).sum(1) - 1
+        end = j >= last
+        j1 = np.minimum(j + 1, last)
+        s0 = self.sigma[rows, j]
+        t = (s - s0) / np.where(end, 1.0, self.sigma[rows, j1] - s0)
+        P0 = self.positions[rows, j]
+        pos = P0 + t[:, None] * (self.positions[rows, j1] - P0)
+        F0 = self.frames[rows, j]
+        lx, ly, lz = so3_log_rows(F0.transpose(0, 2, 1) @ self.frames[rows, j1])
+        F = F0 @ so3_exp_rows(t * lx, t * ly, t * lz)
+        if end.any():  # at the last sample: its pose itself
+            pos[end], F[end] = P0[end], F0[end]
+        return pos, F
 
 
 def link_frames_to_quat(frames: np.ndarray, rolls: np.ndarray) -> np.ndarray:
@@ -156,4 +375,4 @@ def link_frames_to_quat(frames: np.ndarray, rolls: np.ndarray) -> np.ndarray:
     return frames @ rot_z(rolls)
 
 
-__all__ = ["ChannelPath", "TissuePath", "link_frames_to_quat"]
+__all__ = ["ChannelPath", "PathRows", "TissuePath", "append_slot", "link_frames_to_quat"]

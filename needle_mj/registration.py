@@ -90,7 +90,9 @@ def simulate_registration(
     """Draw a CT→tracker transform and fiducials around the workspace, localise them with
     noise and register. The fiducial noise is split equally between the CT and the tracker
     (each with 3-D RMS fiducial_noise_m/√2), so the total FLE RMS is fiducial_noise_m."""
+    # default centre: the tissue block's (models/scene.xml), around the 40-75 mm targets
     centre = np.array([0.0, 0.0, 0.05]) if centre_tracker is None else np.asarray(centre_tracker, float)
+    # the CT frame in any orientation, offset by ~10 cm: a scanner's origin is not the tracker's
     R_true = so3_exp(rng.normal(0.0, 1.0, 3))
     t_true = rng.normal(0.0, 0.1, 3)
     # fiducials on a shell around the workspace centre (glued on the lung surface)

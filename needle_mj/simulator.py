@@ -15,6 +15,12 @@ Each period:
    u1 = the insertion command and u2 = the *simulated* tip-link roll rate over the period;
 4. the EM tracker and encoders are read; with a coil setback d > 0 (`SensorParams.coil_setback_m`)
    the tracker sees the coil d behind the tip (`coil_pose`), not the tip itself.
+
+Structure: the Simulator composes the components (TorsionChain, TissueRealization,
+TissuePath, EMTracker), each of which owns its state and kernels and exposes both
+publicly; the Simulator's own per-insertion state is `InsertionState` (`state` gets and
+sets it). `needle_mj.batch.BatchSimulator` steps many insertions with the same kernels over
+a leading batch axis, taking the states over through these public accessors.
 """
 
 from __future__ import annotations
@@ -37,10 +43,19 @@ from needle_mj.config import (
     TissuePreset,
     load_tissue,
 )
-from needle_mj.geometry import frame_with_z, mat_to_quat, rot_z, rot_z_fast, twist_angle_fast, unicycle_increment, unwrap_next
+from needle_mj.geometry import (
+    frame_with_z,
+    mat_to_quat,
+    rot_z,
+    rot_z_rows,
+    rot_z_scalar,
+    twist_angle_scalar,
+    unicycle_increment_scalar,
+    unwrap_next_scalar,
+)
 from needle_mj.model import build_model, link_spans_m, node_positions_m
 from needle_mj.obstacles import Capsule, generate_obstacles
-from needle_mj.path import ChannelPath, TissuePath
+from needle_mj.path import ChannelPath, PathRows, TissuePath
 from needle_mj.seeding import as_seed_sequence, stream
 from needle_mj.sensors import EMTracker, Reading5, Reading6
 from needle_mj.tissue import TissueRealization
@@ -49,24 +64,25 @@ from needle_mj.torsion import TorsionChain
 
 @dataclass(frozen=True)
 class Observation:
-    """Everything known after a control period. SI units; frames as in docs/conventions.md.
+    """Everything known after a control period. SI units, each in its field's name (the
+    rule of docs/conventions.md); frames as there.
 
     tip_rotation maps tip-frame vectors to the insertion frame; tip_quat is its (w, x, y, z).
-    roll is the true swing–twist θ, unwrapped; alpha is the actuator roll α = ∫u_roll dt, and
-    u_roll the rate the actuator executed this period (the command of
+    roll_rad is the true swing–twist θ, unwrapped; alpha_rad is the actuator roll α = ∫u_roll dt,
+    and u_roll_rad_per_s the rate the actuator executed this period (the command of
     `SetupParams.actuator_latency_steps` periods ago; the command itself when that is 0).
     """
 
     step: int
-    t: float
-    alpha: float
-    insert_len: float
-    u_insert: float
-    u_roll: float
-    tip_position: np.ndarray
+    t_s: float
+    alpha_rad: float
+    insert_len_m: float
+    u_insert_m_per_s: float
+    u_roll_rad_per_s: float
+    tip_position_m: np.ndarray
     tip_rotation: np.ndarray
-    roll: float
-    tip_link_roll: float
+    roll_rad: float
+    tip_link_roll_rad: float
     sensor5: Reading5
     sensor6: Reading6
     obstacle_contacts: tuple[int, ...] = ()
@@ -75,6 +91,22 @@ class Observation:
     @property
     def tip_quat(self) -> np.ndarray:
         return mat_to_quat(self.tip_rotation)
+
+
+@dataclass(frozen=True)
+class InsertionState:
+    """The Simulator's own per-insertion state (its components hold theirs): the period
+    count, the insertion length (m), the true tip pose (position (3,) m, rotation (3, 3)),
+    the unwrapped roll θ (rad), the latest observation, and the roll commands the actuator
+    has not executed yet (rad/s, oldest first; `SetupParams.actuator_latency_steps` long)."""
+
+    step: int
+    insert_len_m: float
+    tip_position_m: np.ndarray
+    tip_rotation: np.ndarray
+    roll_rad: float
+    observation: Observation
+    pending_roll_rad_per_s: tuple[float, ...] = ()
 
 
 def coil_pose(
@@ -101,9 +133,50 @@ def coil_pose(
     else:
         p_ch, F_ch = channel.pose(np.array([sc]))
         pos, F = p_ch[0], F_ch[0]
-    q = float(np.interp(length_m - setback_m, node_s_m, rolls_rad))
-    R = F @ rot_z_fast(q)
+    q = float(_interp_at(length_m - setback_m, node_s_m, rolls_rad))
+    R = F @ rot_z_scalar(q)
     return pos + setback_m * R[:, 2], R
+
+
+def _interp_at(x: float, xp: np.ndarray, fp: np.ndarray):
+    """np.interp(x, xp, fp[..., :]) at one point x for tables fp (..., n) on the last axis,
+    with its arithmetic: slope·(x − xp[j]) + fp[j], slope = (fp[j+1] −
+    fp[j]) / (xp[j+1] − xp[j]) for xp[j] < x < xp[j+1], fp[j] where x equals xp[j], the end
+    values outside. One search serves every row (the coil's roll: one x, one node table)."""
+    j = int(xp.searchsorted(x, side="right")) - 1
+    n = len(xp)
+    if j < 0:
+        return fp[..., 0]
+    if j >= n - 1:
+        return fp[..., n - 1]
+    x0, x1 = xp[j : j + 2].tolist()
+    f0 = fp[..., j]
+    if x0 == x:
+        return f0
+    return (fp[..., j + 1] - f0) / (x1 - x0) * (x - x0) + f0
+
+
+def coil_pose_rows(
+    tip_sigma_m: np.ndarray,
+    setback_m: float,
+    paths: PathRows,
+    sel,
+    channel: ChannelPath,
+    node_s_m: np.ndarray,
+    rolls_rad: np.ndarray,
+    length_m: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """`coil_pose` of the batch's rows `sel` of `paths` at once, with its bits: tip_sigma_m
+    (b,), rolls_rad (b, N) → positions (b, 3) m, rotations (b, 3, 3) (`PathRows.pose_at`;
+    the channel's pose elementwise; the roll by `interp_rows`, np.interp's arithmetic)."""
+    sc = tip_sigma_m - setback_m
+    pos, F = paths.pose_at(sel, sc)
+    behind = sc < 0.0
+    if behind.any():
+        pos[behind], F[behind] = channel.pose(sc[behind])
+    q = _interp_at(length_m - setback_m, node_s_m, rolls_rad)
+    R = F @ rot_z_rows(q)
+    return pos + setback_m * R[:, :, 2], R
 
 
 class Simulator:
@@ -135,10 +208,10 @@ class Simulator:
                 f"({self.needle.length_m:.3f} m)"
             )
         self.channel = ChannelPath.from_route(self.setup.route)
-        self._n_obstacles = self.preset.obstacles.count if self.preset.obstacles else 0
+        self.n_obstacles = self.preset.obstacles.count if self.preset.obstacles else 0
         obs_params = self.preset.obstacles
         self.model: mujoco.MjModel = build_model(
-            self.needle, self.numerics, self.channel, self._n_obstacles,
+            self.needle, self.numerics, self.channel, self.n_obstacles,
             obstacle_max_radius_m=obs_params.radius_range_m[1] if obs_params else 0.005,
             obstacle_half_length_m=obs_params.length_m / 2 if obs_params else 0.04,
         )
@@ -152,20 +225,21 @@ class Simulator:
         self._bounds_s = np.concatenate([spans[:, 0], spans[-1:, 1]])
         self._link_len = spans[:, 1] - spans[:, 0]
         self._node_s = node_positions_m(self.needle)
+        assert (np.diff(self._node_s) > 0).all(), "roll nodes must rise base to tip (sync_mujoco splits the links at σ = 0)"
         self._mocap = np.array(
             [self.model.body(C.link_frame_body(i)).mocapid[0] for i in range(1, self.needle.n_links + 1)]
         )
         self._obstacle_geoms = np.array(
-            [self.model.geom(f"{C.OBSTACLE_GEOM_PREFIX}{j}").id for j in range(self._n_obstacles)], dtype=int
+            [self.model.geom(f"{C.OBSTACLE_GEOM_PREFIX}{j}").id for j in range(self.n_obstacles)], dtype=int
         )
         self._obstacle_mocap = np.array(
-            [self.model.body(f"{C.OBSTACLE_BODY_PREFIX}{j}").mocapid[0] for j in range(self._n_obstacles)], dtype=int
+            [self.model.body(f"{C.OBSTACLE_BODY_PREFIX}{j}").mocapid[0] for j in range(self.n_obstacles)], dtype=int
         )
         self._obstacle_max_size = (
             (obs_params.radius_range_m[1], obs_params.length_m / 2) if obs_params else (0.0, 0.0)
         )
         self._obstacle_index = np.full(self.model.ngeom, -1, dtype=int)  # geom id → obstacle index
-        self._obstacle_index[self._obstacle_geoms] = np.arange(self._n_obstacles)
+        self._obstacle_index[self._obstacle_geoms] = np.arange(self.n_obstacles)
         self.tissue: TissueRealization | None = None
         self.target: np.ndarray | None = None
         self.obstacles: list[Capsule] = []
@@ -189,7 +263,7 @@ class Simulator:
         self.target = target
         self.chain.reset()
         self.collided = set()
-        if self._n_obstacles:
+        if self.n_obstacles:
             keep = [target] if target is not None else []
             self.obstacles = generate_obstacles(self.preset.obstacles, stream(ss, "obstacles"), keep)
             self._place_obstacles()
@@ -237,36 +311,26 @@ class Simulator:
 
         # 3. tip kinematics with the simulated tip roll rate
         kappa = self.tissue.tip_curvature(tip_sigma + 0.5 * u_insert * T)
-        dR, dp = unicycle_increment(u_insert, (q1 - q0) / T, kappa, T)
+        dR, dp = unicycle_increment_scalar(u_insert, (q1 - q0) / T, kappa, T)
         self._p = self._p + self._R @ dp
         self._R = self._R @ dR
         self._insert_len = tip_sigma + u_insert * T
-        self.tissue_path.append(self._insert_len, self._p, self._R @ rot_z_fast(-q1))
+        self.tissue_path.append(self._insert_len, self._p, self._R @ rot_z_scalar(-q1))
         self._step += 1
-        contacts = self._obstacle_contacts() if self._n_obstacles else ()
+        contacts = self._obstacle_contacts() if self.n_obstacles else ()
         self._last = self._observe(u_insert, u_roll, contacts)
         return self._last
 
     def _observe(self, u_insert: float, u_roll: float, contacts: tuple[int, ...] = ()) -> Observation:
-        self._theta = unwrap_next(self._theta, twist_angle_fast(self._R))
+        self._theta = unwrap_next_scalar(self._theta, twist_angle_scalar(self._R))
         if self._setback > 0.0:
             r5, r6 = self.tracker.measure(*self.coil_pose())
         else:
             r5, r6 = self.tracker.measure(self._p, self._R)
-        return Observation(
-            step=self._step,
-            t=self._step * C.CONTROL_PERIOD_S,
-            alpha=self.chain.alpha,
-            insert_len=self._insert_len,
-            u_insert=u_insert,
-            u_roll=u_roll,
-            tip_position=self._p.copy(),
-            tip_rotation=self._R.copy(),
-            roll=self._theta,
-            tip_link_roll=self.chain.tip_roll,
-            sensor5=r5,
-            sensor6=r6,
-            obstacle_contacts=contacts,
+        ch = self.chain
+        return Observation(  # (positional, in field order: keywords cost this per-period call ~0.5 µs)
+            self._step, self._step * C.CONTROL_PERIOD_S, ch.alpha_rad, self._insert_len, u_insert, u_roll,
+            self._p.copy(), self._R.copy(), self._theta, ch.tip_roll, r5, r6, contacts,
         )
 
     # ------------------------------------------------------------------ obstacles
@@ -285,9 +349,20 @@ class Simulator:
         """Which obstacles a link touches now. Contacts are enabled only for this query, so
         they never act on the roll dynamics."""
         self.sync_mujoco()
-        return self._collide()
+        return self.collide()
 
-    def _collide(self) -> tuple[int, ...]:
+    def contacts_at(self, qpos: np.ndarray, link_pos: np.ndarray, link_quat: np.ndarray) -> tuple[int, ...]:
+        """The obstacle contact query for the roll state qpos (nq,) and the link frames at
+        link_pos (N, 3), link_quat (N, 4) (w, x, y, z): written into this Simulator's MjData,
+        then its kinematics and `collide` (for a batch that steps the dynamics elsewhere)."""
+        d = self.chain.data
+        d.qpos[:] = qpos
+        d.mocap_pos[self._mocap] = link_pos
+        d.mocap_quat[self._mocap] = link_quat
+        mujoco.mj_kinematics(self.model, d)
+        return self.collide()
+
+    def collide(self) -> tuple[int, ...]:
         """The contact query on the kinematics in MjData (`sync_mujoco` computed them)."""
         m, d = self.model, self.chain.data
         m.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
@@ -302,13 +377,42 @@ class Simulator:
         self.collided |= hit
         return tuple(sorted(hit))
 
+    # ------------------------------------------------------------------ state
+    @property
+    def state(self) -> InsertionState:
+        return InsertionState(self._step, self._insert_len, self._p.copy(), self._R.copy(), self._theta, self._last,
+                              tuple(self._pending_roll))
+
+    @state.setter
+    def state(self, s: InsertionState) -> None:
+        if len(s.pending_roll_rad_per_s) != self._act_latency:
+            raise ValueError(f"need {self._act_latency} pending roll commands, got {len(s.pending_roll_rad_per_s)}")
+        self._step, self._insert_len, self._theta, self._last = int(s.step), float(s.insert_len_m), float(s.roll_rad), s.observation
+        self._p, self._R = np.array(s.tip_position_m, dtype=float), np.array(s.tip_rotation, dtype=float)
+        self._pending_roll = deque(float(u) for u in s.pending_roll_rad_per_s)
+
     # ------------------------------------------------------------------ queries
     @property
     def observation(self) -> Observation:
         return self._last
 
     @property
-    def insert_len(self) -> float:
+    def link_bounds_m(self) -> np.ndarray:
+        """Contiguous material boundaries of the links, base to tip (N+1,), m from the base."""
+        return self._bounds_s.copy()
+
+    @property
+    def link_mocap_ids(self) -> np.ndarray:
+        """The mocap index of every link's path frame (N,), base to tip."""
+        return self._mocap.copy()
+
+    @property
+    def node_positions_m(self) -> np.ndarray:
+        """Material coordinate of every roll node (N,), m from the base."""
+        return self._node_s.copy()
+
+    @property
+    def insert_len_m(self) -> float:
         return self._insert_len
 
     def coil_pose(self) -> tuple[np.ndarray, np.ndarray]:
@@ -349,10 +453,18 @@ class Simulator:
     def sync_mujoco(self) -> None:
         """Move the link frames in MjData to the current path poses (for rendering or
         collision queries; the roll dynamics do not depend on them)."""
-        pos, frames = self._path_poses()
-        self.chain.data.mocap_pos[self._mocap] = pos
-        self.chain.data.mocap_quat[self._mocap] = mat_to_quat(frames)
-        mujoco.mj_kinematics(self.model, self.chain.data)
+        sig = self.link_sigma()
+        pos = np.empty((len(sig), 3))
+        quat = np.empty((len(sig), 4))
+        k = int(sig.searchsorted(0.0, side="right"))  # σ rises base to tip: links k… are in the tissue (σ > 0)
+        if k > 0:
+            pos[:k], quat[:k] = self.channel.pose_quat(sig[:k])
+        if k < len(sig):
+            pos[k:], quat[k:] = self.tissue_path.pose_quat(sig[k:])
+        d = self.chain.data
+        d.mocap_pos[self._mocap] = pos
+        d.mocap_quat[self._mocap] = quat  # (mat_to_quat of the path frames, cached per path sample)
+        mujoco.mj_kinematics(self.model, d)
 
     def mujoco_warnings(self) -> dict[str, int]:
         return self.chain.warnings()

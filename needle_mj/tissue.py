@@ -38,7 +38,67 @@ class SmoothField:
 
 
 _GRID_M = 1e-4        # tissue cumulative-friction table resolution
-_MAX_DEPTH_M = 0.30   # tables cover this depth; beyond it the last density holds
+MAX_DEPTH_M = 0.30
+"""Depth the tissue tables cover (m); an insertion deeper than this is refused."""
+
+
+def interp_rows(x: np.ndarray, xp: np.ndarray, fp_flat: np.ndarray, row_offset: np.ndarray) -> np.ndarray:
+    """`np.interp(x[..., r], xp, fp[r])` for every insertion r at once, with numpy's
+    arithmetic: the batched simulator's lookup in per-insertion tables.
+
+    x: (..., b) query points, the insertions on the last axis. xp: (G,) increasing sample
+    points shared by all insertions. fp_flat: the (B·G,) raveled per-insertion tables fp
+    (B, G); row_offset: (b,) index of each insertion's table start in fp_flat (insertion
+    index · G). Returns x's shape.
+
+    numpy computes slope·(x − xp[j]) + fp[j] with slope = (fp[j+1] − fp[j])/(xp[j+1] −
+    xp[j]) for xp[j] ≤ x < xp[j+1], fp[j] when x equals xp[j], and the end values outside
+    (tests/needle_mj/test_batch.py checks the bits against np.interp). Its fallback for a
+    NaN result (infinite slopes) is not reproduced; the tables here are finite.
+    """
+    G = len(xp)
+    j = np.searchsorted(xp, x, side="right") - 1
+    left, right = j < 0, j >= G - 1
+    jc = np.minimum(np.maximum(j, 0), G - 2)  # np.clip's definition, without its ~5 µs of Python overhead
+    base = row_offset + jc
+    f0, f1 = fp_flat[base], fp_flat[base + 1]
+    x0 = xp[jc]
+    slope = (f1 - f0) / (xp[jc + 1] - x0)
+    out = slope * (x - x0) + f0
+    out = np.where(x == x0, f0, out)
+    out = np.where(left, fp_flat[row_offset], out)
+    return np.where(right, fp_flat[row_offset + G - 1], out)
+
+
+def friction_from_tables(
+    bounds_sigma: np.ndarray,
+    tip_sigma: np.ndarray | float,
+    channel_bounds: np.ndarray,
+    channel_cum_nm: np.ndarray,
+    viscous_setup_nms_per_m: float,
+    viscous_tissue_nms_per_m: float,
+    lookup,
+    *tables,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The link friction kernel, for one insertion or a batch (trailing axes).
+
+    bounds_sigma (N+1, ...): σ of the link boundaries, base to tip, the links on the first
+    axis (so one slice rule serves both); tip_sigma: σ of the tip, broadcasting against a
+    row of bounds_sigma (a float, or (b,)); channel_bounds, channel_cum_nm: the channel's
+    segment boundaries and cumulative Coulomb table (one for all insertions);
+    lookup(σ, *tables): the cumulative tissue Coulomb table M(σ) (np.interp with one
+    insertion's grid and table, or `interp_rows` with a batch's). Returns (coulomb_nm,
+    tissue_coulomb_nm, viscous_nms), each (N, ...): the links' kinetic Coulomb torques, their
+    tissue part, and their viscous coefficients."""
+    b = bounds_sigma
+    cum_ch = np.interp(b, channel_bounds, channel_cum_nm)  # 0 proximal of the channel, total distal
+    in_tis = np.minimum(np.maximum(b, 0.0), tip_sigma)
+    cum_t = lookup(in_tis, *tables)
+    in_ch = np.minimum(np.maximum(b, channel_bounds[0]), 0.0)
+    chan = cum_ch[1:] - cum_ch[:-1]
+    tis = cum_t[1:] - cum_t[:-1]
+    visc = viscous_setup_nms_per_m * (in_ch[1:] - in_ch[:-1]) + viscous_tissue_nms_per_m * (in_tis[1:] - in_tis[:-1])
+    return chan + tis, tis, visc
 
 
 @dataclass(frozen=True)
@@ -48,6 +108,10 @@ class TissueRealization:
     Friction enters the chain as the integral of the density over each link's material
     span. Both regions are tabulated as cumulative integrals M(σ) = ∫ m, so a link's torque
     is M(b) − M(a): exact for the piecewise-constant channel and to 0.1 mm for the tissue.
+
+    Tables (set at construction): grid_m (G,) tissue depths 0…MAX_DEPTH_M; tissue_cum_nm
+    (G,) cumulative tissue Coulomb friction N·m; kappa_per_m (G,) curvature; channel_cum_nm
+    (K+1,) cumulative channel Coulomb friction at `channel.bounds`.
     """
 
     preset: TissuePreset
@@ -78,7 +142,7 @@ class TissueRealization:
 
     def __post_init__(self) -> None:
         f, c = self.preset.friction, self.preset.curvature
-        grid = np.arange(0.0, _MAX_DEPTH_M + _GRID_M / 2, _GRID_M)
+        grid = np.arange(0.0, MAX_DEPTH_M + _GRID_M / 2, _GRID_M)
         dens = np.full_like(grid, f.coulomb_nm_per_m * self.coulomb_scale)
         if f.depth_variation > 0:
             dens *= np.maximum(0.0, 1.0 + f.depth_variation * self.coulomb_field(grid))
@@ -89,15 +153,16 @@ class TissueRealization:
         # channel: density base + curvature term per segment, integrated exactly
         seg_dens = self.setup.coulomb_nm_per_m + self.setup.coulomb_curvature_nm * self.channel.curvatures
         ch_cum = np.concatenate([[0.0], np.cumsum(seg_dens * np.diff(self.channel.bounds))])
-        object.__setattr__(self, "_grid", grid)
-        object.__setattr__(self, "_tissue_cum", cum)
-        object.__setattr__(self, "_kappa", kap)
-        object.__setattr__(self, "_channel_cum", ch_cum)
+        # the public tables (read by the batched simulator; never written after this)
+        object.__setattr__(self, "grid_m", grid)
+        object.__setattr__(self, "tissue_cum_nm", cum)
+        object.__setattr__(self, "kappa_per_m", kap)
+        object.__setattr__(self, "channel_cum_nm", ch_cum)
 
     # ------------------------------------------------------------------ profiles
     def tip_curvature(self, depth_m: float) -> float:
         """κ at tissue depth σ = depth (1/m); never negative."""
-        return float(np.interp(depth_m, self._grid, self._kappa))
+        return float(np.interp(depth_m, self.grid_m, self.kappa_per_m))
 
     def link_friction(self, bounds_sigma: np.ndarray, tip_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Friction of each link from the path positions of its span boundaries.
@@ -106,18 +171,9 @@ class TissueRealization:
         Returns (coulomb_nm, tissue_coulomb_nm, viscous_nms), each (N,): the link's total
         kinetic Coulomb torque, the part of it from tissue, and its viscous coefficient.
         """
-        if tip_sigma > _MAX_DEPTH_M:
-            raise ValueError(f"insertion depth {tip_sigma:.3f} m is beyond the modelled {_MAX_DEPTH_M} m of tissue")
-        b = bounds_sigma
-        ch = self.channel.bounds
-        cum_ch = np.interp(b, ch, self._channel_cum)  # 0 proximal of the channel, total distal
-        in_tis = np.minimum(np.maximum(b, 0.0), tip_sigma)
-        cum_t = np.interp(in_tis, self._grid, self._tissue_cum)
-        in_ch = np.minimum(np.maximum(b, ch[0]), 0.0)
-        chan = cum_ch[1:] - cum_ch[:-1]
-        tis = cum_t[1:] - cum_t[:-1]
-        visc = (
-            self.setup.viscous_nms_per_m * (in_ch[1:] - in_ch[:-1])
-            + self.preset.friction.viscous_nms_per_m * (in_tis[1:] - in_tis[:-1])
+        if tip_sigma > MAX_DEPTH_M:
+            raise ValueError(f"insertion depth {tip_sigma:.3f} m is beyond the modelled {MAX_DEPTH_M} m of tissue")
+        return friction_from_tables(
+            bounds_sigma, tip_sigma, self.channel.bounds, self.channel_cum_nm, self.setup.viscous_nms_per_m,
+            self.preset.friction.viscous_nms_per_m, np.interp, self.grid_m, self.tissue_cum_nm,
         )
-        return chan + tis, tis, visc

@@ -9,6 +9,8 @@ come out of MuJoCo's dry-friction constraints and the twist tendons; nothing imp
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import mujoco
 import numpy as np
 
@@ -16,10 +18,34 @@ from needle_mj import constants as C
 from needle_mj.config import NeedleParams, NumericsParams
 
 
+def stick_slip_frictionloss(kinetic_nm: np.ndarray, static_extra_nm: np.ndarray, qvel_rad_per_s: np.ndarray,
+                            stick_velocity_rad_per_s: float) -> np.ndarray:
+    """The substep's dry-friction level of every link (any leading axes): a link (nearly) at
+    rest, |q̇| < stick velocity, resists with the static level kinetic + extra; one that
+    slides with the kinetic level."""
+    return kinetic_nm + (np.abs(qvel_rad_per_s) < stick_velocity_rad_per_s) * static_extra_nm
+
+
+@dataclass(frozen=True)
+class FrictionState:
+    """The chain's friction for the coming period (all (N,), per link): the model's
+    dof_frictionloss (N·m) and dof_damping (N·m·s/rad) on the roll DOFs, the kinetic level,
+    the static extra of a sticking link, and the stick velocity (rad/s; inf until stick–slip
+    is first set)."""
+
+    frictionloss_nm: np.ndarray
+    damping_nms: np.ndarray
+    kinetic_nm: np.ndarray
+    static_extra_nm: np.ndarray
+    stick_velocity_rad_per_s: float
+
+
 class TorsionChain:
     """N roll DOFs coupled by twist tendons and driven at the base.
 
-    Attributes are addressed by MJCF name once, at construction.
+    Attributes are addressed by MJCF name once, at construction. Public addresses: `dofs`
+    (the roll DOFs as one slice of qvel/dof arrays), `qadr` (their qpos addresses, base to
+    tip), `tip_qadr`, `act_id`/`act_adr` (the drive's actuator id and activation address).
     """
 
     def __init__(self, model: mujoco.MjModel, needle: NeedleParams, numerics: NumericsParams):
@@ -33,9 +59,10 @@ class TorsionChain:
         self.qadr = np.array([model.joint(C.roll_joint(i)).qposadr[0] for i in range(1, n + 1)])
         # the roll DOFs are the model's only DOFs, in order: address them as one slice
         assert np.array_equal(self.dof, np.arange(self.dof[0], self.dof[0] + n)), "roll DOFs not contiguous"
-        self._dofs = slice(int(self.dof[0]), int(self.dof[0]) + n)
-        self._frictionloss = model.dof_frictionloss[self._dofs]  # views into the model
-        self._damping = model.dof_damping[self._dofs]
+        self.dofs = slice(int(self.dof[0]), int(self.dof[0]) + n)
+        self.tip_qadr = int(self.qadr[-1])
+        self._frictionloss = model.dof_frictionloss[self.dofs]  # views into the model
+        self._damping = model.dof_damping[self.dofs]
         act = model.actuator(C.ROLL_DRIVE_ACTUATOR)
         self.act_id = int(act.id)
         self.act_adr = int(model.actuator_actadr[act.id])
@@ -52,18 +79,29 @@ class TorsionChain:
         self._kinetic[:] = 0.0
 
     @property
-    def alpha(self) -> float:
+    def friction_state(self) -> FrictionState:
+        return FrictionState(self._frictionloss.copy(), self._damping.copy(), self._kinetic.copy(),
+                             self._static_extra.copy(), self._stick_velocity)
+
+    @friction_state.setter
+    def friction_state(self, s: FrictionState) -> None:
+        self._frictionloss[:], self._damping[:] = s.frictionloss_nm, s.damping_nms
+        self._kinetic[:], self._static_extra[:] = s.kinetic_nm, s.static_extra_nm
+        self._stick_velocity = s.stick_velocity_rad_per_s
+
+    @property
+    def alpha_rad(self) -> float:
         """Actuator roll α (rad): the drive's integrated roll command."""
         return float(self.data.act[self.act_adr])
 
     @property
     def rolls(self) -> np.ndarray:
         """Absolute link rolls q_i (rad), base to tip, shape (N,)."""
-        return self.data.qpos[self.qadr].copy()
+        return self.data.qpos[self.qadr]  # (fancy indexing: already a copy)
 
     @property
     def tip_roll(self) -> float:
-        return float(self.data.qpos[self.qadr[-1]])
+        return float(self.data.qpos[self.tip_qadr])
 
     # ---------------------------------------------------------------- friction
     def set_friction(
@@ -101,10 +139,9 @@ class TorsionChain:
             mujoco.mj_step(self.model, self.data, nstep=n_substeps)
             return
         # stick–slip: a link that is (nearly) at rest resists with the static level
-        qvel = self.data.qvel[self._dofs]
+        qvel = self.data.qvel[self.dofs]
         for _ in range(n_substeps):
-            sticking = np.abs(qvel) < self._stick_velocity
-            self._frictionloss[:] = self._kinetic + sticking * self._static_extra
+            self._frictionloss[:] = stick_slip_frictionloss(self._kinetic, self._static_extra, qvel, self._stick_velocity)
             mujoco.mj_step(self.model, self.data)
 
     def warnings(self) -> dict[str, int]:

@@ -46,7 +46,7 @@ def rotate(chain: TorsionChain, u: float, duration_s: float) -> np.ndarray:
     out = np.empty((n, 2))
     for k in range(n):
         chain.advance(u, 1)
-        out[k] = chain.alpha, chain.tip_roll
+        out[k] = chain.alpha_rad, chain.tip_roll
     return out
 
 

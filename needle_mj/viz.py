@@ -107,7 +107,7 @@ def log_static_scene(
         )
     rec.log(
         "world/channel",
-        rr.LineStrips3D([sim.channel.positions], radii=[1.4e-3], colors=[_CHANNEL + (90,)]),
+        rr.LineStrips3D([sim.channel.positions], radii=[C.CHANNEL_RADIUS_M], colors=[_CHANNEL + (90,)]),
         static=True,
     )
     labels = obstacle_labels or {}
@@ -141,9 +141,11 @@ def log_needle(
     link_rotations: np.ndarray,
     link_lengths: np.ndarray | None = None,
     tip_colour: tuple[int, int, int] = _TIP,
+    radius_m: float = C.NEEDLE_OUTER_DIAMETER_M / 2,
 ) -> None:
     """The N links as capsules: link_positions (N, 3) m and link_rotations (N, 3, 3) of the
-    roll nodes (`Simulator.link_poses`); link_lengths (N,) m, default the node spacing.
+    roll nodes (`Simulator.link_poses`); link_lengths (N,) m, default the node spacing;
+    radius_m the tube's outer radius (default: the paper's needle).
     Capsule i is centred on its node; the tip link ends at the tip node."""
     n = len(link_positions)
     if link_lengths is None:
@@ -157,7 +159,7 @@ def log_needle(
     rec.log(
         entity,
         rr.Capsules3D(
-            lengths=link_lengths, radii=np.full(n, 0.62e-3), translations=starts,
+            lengths=link_lengths, radii=np.full(n, radius_m), translations=starts,
             quaternions=_xyzw(link_rotations), colors=colours,
         ),
     )
@@ -221,16 +223,16 @@ class RerunSink:
         estimates: name → (p̃ (3,), R̃ (3, 3), θ̃ rad, Ω rad).
         """
         rec = self.rec
-        rec.set_time(self.timeline, duration=float(obs.t))
+        rec.set_time(self.timeline, duration=float(obs.t_s))
         log_needle(rec, "world/needle/links", link_positions, link_rotations, link_lengths)
-        self._trajectory.append(obs.tip_position.copy())
+        self._trajectory.append(obs.tip_position_m.copy())
         if len(self._trajectory) > 1:
             rec.log("world/needle/trajectory", rr.LineStrips3D([np.array(self._trajectory)], radii=[3e-4], colors=[_TIP]))
-        rec.log("world/tip", rr.Transform3D(translation=obs.tip_position, quaternion=_xyzw(obs.tip_rotation)))
+        rec.log("world/tip", rr.Transform3D(translation=obs.tip_position_m, quaternion=_xyzw(obs.tip_rotation)))
         rec.log("world/tip", rr.TransformAxes3D(axis_length=6e-3))
-        rec.log("plots/roll/theta", rr.Scalars(np.degrees(obs.roll)))
-        rec.log("plots/roll/alpha", rr.Scalars(np.degrees(obs.alpha)))
-        rec.log("plots/lag/theta_minus_alpha", rr.Scalars(np.degrees(obs.roll - obs.alpha)))
+        rec.log("plots/roll/theta", rr.Scalars(np.degrees(obs.roll_rad)))
+        rec.log("plots/roll/alpha", rr.Scalars(np.degrees(obs.alpha_rad)))
+        rec.log("plots/lag/theta_minus_alpha", rr.Scalars(np.degrees(obs.roll_rad - obs.alpha_rad)))
         for name, (p_est, R_est, theta_est, omega) in (estimates or {}).items():
             rec.log(f"world/estimates/{name}", rr.Transform3D(translation=p_est, quaternion=_xyzw(R_est)))
             rec.log(f"world/estimates/{name}", rr.TransformAxes3D(axis_length=4e-3))
@@ -312,16 +314,16 @@ class TrialSink:
         Callers may log every sample or a thinned subset; the trajectory joins the logged
         samples."""
         rec = self.rec
-        rec.set_time(self.timeline, duration=float(obs.t))
+        rec.set_time(self.timeline, duration=float(obs.t_s))
         p_est, R_est = estimate[0], estimate[1]
         base = f"world/runs/{name}"
         col = self.colours[name]
         traj = self._trajectory[name]
-        traj.append(obs.tip_position.copy())
+        traj.append(obs.tip_position_m.copy())
         log_needle(rec, f"{base}/needle/links", link_positions, link_rotations, link_lengths, tip_colour=col)
         if len(traj) > 1:
             rec.log(f"{base}/trajectory", rr.LineStrips3D([np.array(traj)], radii=[3e-4], colors=[col]))
-        rec.log(f"{base}/tip", rr.Transform3D(translation=obs.tip_position, quaternion=_xyzw(obs.tip_rotation)))
+        rec.log(f"{base}/tip", rr.Transform3D(translation=obs.tip_position_m, quaternion=_xyzw(obs.tip_rotation)))
         rec.log(f"{base}/tip", rr.TransformAxes3D(axis_length=6e-3))
         rec.log(f"{base}/estimate", rr.Transform3D(translation=p_est, quaternion=_xyzw(R_est)))
         rec.log(f"{base}/estimate", rr.TransformAxes3D(axis_length=4e-3))

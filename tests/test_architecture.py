@@ -5,13 +5,12 @@ Layers, lowest first:
 0. the simulation core: every `needle_mj` module not listed below;
 1. `estimation` (the estimators) and `control` (the controller and targets), which may import
    the core only, and not each other;
-2. the experiment layer: `needle_mj.experiments.*` and the experiment modules that still sit
-   in older places (`EXPERIMENTS` below), which may import layers 0–1;
-3. the CLI (`CLI` below), on top.
+2. the experiment layer: `needle_mj.experiments.*` (closed-loop runner, generate, evaluate,
+   reproduce, figures, demo, import, replay, calibrate, ...), which may import layers 0–1;
+3. the CLI, on top: the app `needle_mj.cli` and the command modules (`needle_mj.experiments.cli_*`,
+   `estimation.cli`) that it finds through entry points; nothing imports the app.
 
-Every import counts, also those inside functions, except the PEP 562 lazy re-exports of a
-package's module-level `__getattr__` (`control` exposes its runner that way, so importing the
-controller does not load the experiment layer).
+Every import counts, also those inside functions and `importlib.import_module("...")` calls.
 """
 
 from __future__ import annotations
@@ -24,18 +23,15 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("needle_mj", "estimation", "control")
 
-EXPERIMENTS = {
-    # experiment modules outside needle_mj/experiments/ (moving them is open work of issue 11)
-    "needle_mj.generate", "needle_mj.demo",
-    "control.runner", "control.evaluate", "control.reproduce", "control.figures",
+APP = "needle_mj.cli"
+CLI = {APP, "estimation.cli"}  # and every needle_mj.experiments.cli_* module
+MOVED_TO_EXPERIMENTS = {
+    # where the experiments sat before issue 11; they live in needle_mj/experiments/ now
+    "needle_mj.generate", "needle_mj.demo", "needle_mj.cli_generate",
+    "control.runner", "control.evaluate", "control.reproduce", "control.figures", "control.cli",
 }
-CLI = {"needle_mj.cli", "needle_mj.cli_generate", "estimation.cli", "control.cli"}
 
-PRIVATE_ACCESS_ALLOWED = {
-    # the batched simulator mirrors Simulator's internals to stay bit-identical; giving the
-    # components public, vectorisable state is open work of issue 11
-    "needle_mj/batch.py",
-}
+PRIVATE_ACCESS_ALLOWED: set[str] = set()  # no module is excused
 PRIVATE_ATTRIBUTES_OF_MODULES = {"os._exit", "sys._getframe"}  # the standard library's own API
 
 
@@ -52,29 +48,21 @@ MODULES = _modules()
 
 
 def layer(name: str) -> int:
-    if name in CLI or (name.startswith("needle_mj.experiments.cli")):
+    if name in CLI or name.startswith("needle_mj.experiments.cli"):
         return 3
-    if name in EXPERIMENTS or name == "needle_mj.experiments" or name.startswith("needle_mj.experiments."):
+    if name == "needle_mj.experiments" or name.startswith("needle_mj.experiments."):
         return 2
     if name.split(".")[0] in ("estimation", "control"):
         return 1
     return 0
 
 
-def _lazy_getattr_nodes(tree: ast.Module) -> set[int]:
-    return {id(n) for top in tree.body if isinstance(top, ast.FunctionDef) and top.name == "__getattr__"
-            for n in ast.walk(top)}
-
-
 def imports_of(name: str, path: Path) -> set[str]:
     """The project modules `name` imports (module level or inside functions)."""
     tree = ast.parse(path.read_text())
-    lazy = _lazy_getattr_nodes(tree)
     is_pkg = path.name == "__init__.py"
     found: set[str] = set()
     for node in ast.walk(tree):
-        if id(node) in lazy:
-            continue
         if isinstance(node, ast.Import):
             found.update(a.name for a in node.names)
         elif isinstance(node, ast.ImportFrom):
@@ -101,9 +89,36 @@ def test_the_graph_sees_the_packages():
     # guards the reader itself: a broken walk would make every rule below pass vacuously
     assert len(MODULES) > 40
     assert "needle_mj.simulator" in GRAPH["needle_mj.experiments.replay"]
-    assert "estimation.base" in GRAPH["control.runner"]
+    assert "estimation.base" in GRAPH["needle_mj.experiments.runner"]
+    assert "needle_mj.experiments.cli_support" in GRAPH["estimation.cli"]
     assert layer("needle_mj.simulator") == 0 and layer("estimation.ekf") == 1 and layer("control.sliding_mode") == 1
     assert layer("needle_mj.experiments.replay") == 2 and layer("needle_mj.experiments.cli_replay") == 3
+    assert layer("needle_mj.experiments.generate") == 2 and layer("needle_mj.experiments.runner") == 2
+    assert layer(APP) == 3 and layer("estimation.cli") == 3 and layer("needle_mj.experiments.cli_support") == 3
+
+
+def test_the_experiments_left_the_core_and_the_controller():
+    assert not MOVED_TO_EXPERIMENTS & set(MODULES), sorted(MOVED_TO_EXPERIMENTS & set(MODULES))
+    # control/ holds the controller only; needle_mj/ at the top level the core and the app
+    assert {m for m in MODULES if m.split(".")[0] == "control"} == {"control", "control.sliding_mode", "control.targets"}
+    top = {m for m in MODULES if m.startswith("needle_mj.") and m.count(".") == 1} - {"needle_mj.experiments"}
+    assert {m for m in top if layer(m) != 0} == {APP}
+
+
+def test_nothing_imports_the_app():
+    # command modules take their helpers from cli_support; the app imports them (entry points)
+    importers = sorted(m for m, deps in GRAPH.items() if APP in deps)
+    assert not importers, f"{importers} import {APP}: a cycle through the app"
+
+
+def test_every_command_entry_point_is_a_cli_module():
+    import tomllib
+
+    eps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"]["needle_mj.commands"]
+    assert len(eps) >= 8
+    for name, value in eps.items():
+        module, _, attr = value.partition(":")
+        assert module in MODULES and layer(module) == 3 and attr == "register", (name, value)
 
 
 @pytest.mark.parametrize("name", sorted(MODULES))
@@ -126,21 +141,22 @@ def test_importing_the_controller_loads_no_estimator():
     code = ("import sys, control; from control import SlidingModeController; "
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('estimation', 'control') and m != 'control'))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT).stdout
-    assert "estimation" not in out and "control.runner" not in out, out
+    assert "estimation" not in out and "experiments" not in out, out
 
 
-def test_no_import_cycle():
+def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each sorted."""
     index: dict[str, int] = {}
     low: dict[str, int] = {}
     stack: list[str] = []
     on_stack: set[str] = set()
     cycles: list[list[str]] = []
 
-    def visit(v: str) -> None:  # Tarjan's strongly connected components
+    def visit(v: str) -> None:
         index[v] = low[v] = len(index)
         stack.append(v)
         on_stack.add(v)
-        for w in sorted(GRAPH[v]):
+        for w in sorted(graph[v]):
             if w not in index:
                 visit(w)
                 low[v] = min(low[v], low[w])
@@ -157,10 +173,26 @@ def test_no_import_cycle():
             if len(comp) > 1:
                 cycles.append(sorted(comp))
 
-    for v in sorted(GRAPH):
+    for v in sorted(graph):
         if v not in index:
             visit(v)
+    return cycles
+
+
+def test_no_import_cycle():
+    cycles = import_cycles(GRAPH)
     assert not cycles, f"import cycles: {cycles}"
+
+
+def test_the_import_checks_can_fail(tmp_path):
+    # a cycle, and an upward import (core -> experiment layer) read from a source file
+    assert import_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    f = tmp_path / "fake.py"
+    f.write_text("def f():\n    from needle_mj.experiments.runner import run_batch\n"
+                 "import importlib\nimportlib.import_module('needle_mj.cli')\n")
+    found = imports_of("needle_mj.fake", f)
+    assert found == {"needle_mj.experiments.runner", APP}
+    assert all(layer(m) > layer("needle_mj.fake") for m in found)
 
 
 def _private_uses(path: Path) -> list[str]:

@@ -80,6 +80,7 @@ BOUNDS = {
     "tissue_coulomb_nm_per_m": (1e-4, 0.1),   # gelatin prior 1.07e-2 (μ·p·πOD·OD/2, docs/literature.md)
     "tissue_viscous_nms_per_m": (1e-6, 5e-3), # gelatin prior 2.5e-4
     "prewind_rad": (-2 * math.pi, 2 * math.pi),
+    "presliding_rad": (0.01, math.pi),          # fitted only where the base preset has the grip on (> 0)
 }
 
 
@@ -210,8 +211,11 @@ def setup_scaled(setup: SetupParams, scale: float) -> SetupParams:
                                     "coulomb_curvature_nm": setup.coulomb_curvature_nm * scale})
 
 
-def with_friction(preset: TissuePreset, coulomb: float, viscous: float) -> TissuePreset:
-    f = preset.friction.model_copy(update={"coulomb_nm_per_m": float(coulomb), "viscous_nms_per_m": float(viscous)})
+def with_friction(preset: TissuePreset, coulomb: float, viscous: float, presliding: float | None = None) -> TissuePreset:
+    update = {"coulomb_nm_per_m": float(coulomb), "viscous_nms_per_m": float(viscous)}
+    if presliding is not None:
+        update["presliding_rad"] = float(presliding)
+    f = preset.friction.model_copy(update=update)
     return preset.model_copy(update={"friction": f})
 
 
@@ -235,8 +239,11 @@ def fit_torsion(
     threads: int = 1,
     on_eval: Callable[[int, int, float], None] | None = None,
 ) -> TorsionFit:
-    """Minimise the replay RMSE over (channel scale, tissue Coulomb, tissue viscous[, pre-wind])
-    by bounded Nelder–Mead in log space from the base preset's values (deterministic)."""
+    """Minimise the replay RMSE over (channel scale, tissue Coulomb, tissue viscous[, pre-wind]
+    [, pre-sliding angle]) by bounded Nelder–Mead in log space from the base preset's values
+    (deterministic). The pre-sliding angle of the elastic tissue grip is fitted (log space)
+    only where the base preset has the grip on: off stays off (a rigid grip is a limit, not a
+    value the optimizer can reach)."""
     from scipy.optimize import minimize
 
     # nominal always: the calibrated preset predicts insertions whose realization is unknown
@@ -254,6 +261,13 @@ def fit_torsion(
         lo.append(BOUNDS["prewind_rad"][0])
         hi.append(BOUNDS["prewind_rad"][1])
         step.append(1.0)
+    fit_grip = fr.presliding_rad > 0.0
+    if fit_grip:
+        names.append("presliding_rad")
+        x0.append(math.log10(min(max(fr.presliding_rad, BOUNDS["presliding_rad"][0]), BOUNDS["presliding_rad"][1])))
+        lo.append(math.log10(BOUNDS["presliding_rad"][0]))
+        hi.append(math.log10(BOUNDS["presliding_rad"][1]))
+        step.append(0.15)
     x0 = np.clip(np.array(x0), lo, hi)
     rolls = [np.asarray(c["roll"], dtype=float) for c in insertions]
     lat_range = range(MAX_LATENCY_STEPS + 1) if fit_latency else [0]
@@ -264,16 +278,19 @@ def fit_torsion(
         v = {n: float(f"{10.0 ** x[i]:.6g}") for i, n in enumerate(names[:3])}
         if fit_prewind:
             v["prewind_rad"] = float(x[3])
+        if fit_grip:
+            v["presliding_rad"] = float(f"{10.0 ** x[-1]:.6g}")
         return v
 
     def objective(x: np.ndarray) -> float:
         x = np.clip(x, lo, hi)
         v = decode(x)
-        model = rp.ReplayModel(with_friction(base.preset, v["tissue_coulomb_nm_per_m"], v["tissue_viscous_nms_per_m"]),
+        model = rp.ReplayModel(with_friction(base.preset, v["tissue_coulomb_nm_per_m"], v["tissue_viscous_nms_per_m"],
+                                             v.get("presliding_rad")),
                                base.needle, setup_scaled(base.setup, v["channel_scale"]), base.sensor, base.numerics, base.label)
         reps = rp.simulate(model, insertions, seeds, nominal=real == "nominal", prewind_rad=v.get("prewind_rad", 0.0),
                            threads=threads)
-        scores = [(rp.replay_rmse(insertions, [rp.delayed(r.theta, lat) for r in reps]), lat) for lat in lat_range]
+        scores = [(rp.replay_rmse(insertions, [rp.delayed(r.theta_rad, lat) for r in reps]), lat) for lat in lat_range]
         rmse, lat = min(scores)
         history.append({**v, "latency_steps": lat, "rmse": rmse})
         if rmse < best[0]:
@@ -389,7 +406,7 @@ def calibrate(
     pname = name or f"{p0.name}-calibrated"
     # the fitted channel friction is the set-up's: it goes into the preset's [setup] table
     setup_fit = {**p0.setup, "coulomb_nm_per_m": setup.coulomb_nm_per_m, "coulomb_curvature_nm": setup.coulomb_curvature_nm}
-    preset = with_friction(p0, v["tissue_coulomb_nm_per_m"], v["tissue_viscous_nms_per_m"]).model_copy(
+    preset = with_friction(p0, v["tissue_coulomb_nm_per_m"], v["tissue_viscous_nms_per_m"], v.get("presliding_rad")).model_copy(
         update={"curvature": cur, "sensor": sensor, "setup": setup_fit, "name": pname})
     preset = TissuePreset.model_validate(preset.model_dump(by_alias=True))  # re-validated as a whole
 
@@ -426,6 +443,7 @@ def calibrate(
                 "channel_scale": v["channel_scale"],
                 "friction.coulomb_nm_per_m": v["tissue_coulomb_nm_per_m"],
                 "friction.viscous_nms_per_m": v["tissue_viscous_nms_per_m"],
+                **({"friction.presliding_rad": v["presliding_rad"]} if "presliding_rad" in v else {}),
                 **({"prewind_rad": prewind, "sensor.latency_steps": tor.latency_steps} if sensed else {}),
             },
             "tip path (closed form)": {"curvature.mean_per_m": geo["kappa_per_m"], "curvature.spread_per_m": geo["spread_per_m"],

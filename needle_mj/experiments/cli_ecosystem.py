@@ -15,7 +15,7 @@ EXPORT_FORMATS = ("onnx",)
 
 
 def register(app: typer.Typer) -> None:
-    from needle_mj.cli import UserError, console, guarded
+    from needle_mj.experiments.cli_support import UserError, console, guarded
 
     @app.command()
     @guarded

@@ -17,7 +17,7 @@ import typer
 
 
 def register(app: typer.Typer) -> None:
-    from needle_mj.cli import UserError, console, guarded
+    from needle_mj.experiments.cli_support import UserError, console, guarded
 
     @app.command(name="import")
     @guarded

@@ -16,7 +16,7 @@ import typer
 
 def register(app: typer.Typer) -> None:
     from estimation.finetune import DEFAULT_FINETUNE_LR
-    from needle_mj.cli import guarded
+    from needle_mj.experiments.cli_support import guarded
 
     @app.command("learning-curve")
     @guarded
@@ -44,7 +44,7 @@ def register(app: typer.Typer) -> None:
         from rich.table import Table
 
         from estimation.finetune import parse_freeze
-        from needle_mj.cli import UserError, console
+        from needle_mj.experiments.cli_support import UserError, console
         from needle_mj.config import validated
         from needle_mj.experiments.learning_curve import CurveSettings, learning_curve
 

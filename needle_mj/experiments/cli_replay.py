@@ -27,7 +27,7 @@ def _load(path: Path, what: str):
 
 
 def register(app: typer.Typer) -> None:
-    from needle_mj.cli import UserError, console, guarded
+    from needle_mj.experiments.cli_support import UserError, console, guarded
 
     @app.command()
     @guarded

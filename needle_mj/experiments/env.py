@@ -77,7 +77,7 @@ from control.targets import Workspace, needle_curvature_floor_per_m, reachable_m
 from estimation.base import Estimate, Estimator, Measurement  # noqa: E402
 from needle_mj import constants as C  # noqa: E402
 from needle_mj.config import NeedleParams  # noqa: E402
-from needle_mj.geometry import from_swing_twist_fast  # noqa: E402
+from needle_mj.geometry import from_swing_twist_scalar  # noqa: E402
 from needle_mj.seeding import as_seed_sequence, child, stream  # noqa: E402
 from needle_mj.simulator import Observation, Simulator  # noqa: E402
 
@@ -165,20 +165,20 @@ def observation_keys(with_estimate: bool) -> dict[str, tuple[int, ...]]:
 
 def observe(obs: Observation, target: np.ndarray, estimate: Estimate | None) -> collections.OrderedDict:
     """The observation dict (see the module docstring) of one simulator observation."""
-    p, eta = obs.sensor5.position, obs.sensor5.axis
+    p, eta = obs.sensor5.position_m, obs.sensor5.axis
     d = target - p
-    S = from_swing_twist_fast(eta, 0.0)
+    S = from_swing_twist_scalar(eta, 0.0)
     out = collections.OrderedDict(
         position_m=np.array(p, dtype=float),
         axis=np.array(eta, dtype=float),
-        alpha_rad=np.array([obs.alpha]),
-        alpha_sincos=np.array([math.sin(obs.alpha), math.cos(obs.alpha)]),
-        insert_len_m=np.array([obs.insert_len]),
+        alpha_rad=np.array([obs.alpha_rad]),
+        alpha_sincos=np.array([math.sin(obs.alpha_rad), math.cos(obs.alpha_rad)]),
+        insert_len_m=np.array([obs.insert_len_m]),
         target_swing_m=S.T @ d,
     )
     if estimate is not None:
-        out["roll_estimate_sincos"] = np.array([math.sin(estimate.theta), math.cos(estimate.theta)])
-        out["target_tip_m"] = estimate.rotation.T @ (target - estimate.position)
+        out["roll_estimate_sincos"] = np.array([math.sin(estimate.theta_rad), math.cos(estimate.theta_rad)])
+        out["target_tip_m"] = estimate.rotation.T @ (target - estimate.position_m)
     return out
 
 
@@ -263,7 +263,7 @@ class SteeringTask(control.Task):
         self.estimate = None if self._est is None else self._est.reset(Measurement.from_observation(obs, self._needs6))
         self.obs = obs
         self.steps = 0
-        self.distance_m = float(np.linalg.norm(obs.tip_position - self.target))
+        self.distance_m = float(np.linalg.norm(obs.tip_position_m - self.target))
         self._progress = 0.0
         self.end: str | None = None
         self.collisions: set[int] = set()
@@ -300,15 +300,15 @@ class SteeringTask(control.Task):
         self.steps += 1
         if self._est is not None:
             self.estimate = self._est.update(Measurement.from_observation(obs, self._needs6))
-        d = float(np.linalg.norm(obs.tip_position - self.target))
+        d = float(np.linalg.norm(obs.tip_position_m - self.target))
         self._progress = self.distance_m - d
         self.distance_m = d
         self.collisions.update(obs.obstacle_contacts)
-        ez = float(obs.tip_rotation[:, 2] @ (self.target - obs.tip_position))
+        ez = float(obs.tip_rotation[:, 2] @ (self.target - obs.tip_position_m))
         self.e_z_m = ez
         if ez <= 0.0:
             self.end = END_TARGET_PLANE
-        elif obs.insert_len >= self.config.max_insertion_m - 1e-12:
+        elif obs.insert_len_m >= self.config.max_insertion_m - 1e-12:
             self.end = END_INSERTION_LIMIT
         elif self.steps >= self.config.max_steps:
             self.end = END_TIME_LIMIT
@@ -330,7 +330,7 @@ class SteeringTask(control.Task):
 
     def info(self) -> dict[str, Any]:
         return {"distance_m": self.distance_m, "steps": self.steps, "end": self.end, "episode_index": self.episode - 1,
-                "target_m": self.target.copy(), "roll_rad": self.obs.roll, "collisions": len(self.collisions)}
+                "target_m": self.target.copy(), "roll_rad": self.obs.roll_rad, "collisions": len(self.collisions)}
 
     # -------------------------------------------------------------- dm_control interface
     def get_observation(self, physics: NeedlePhysics) -> collections.OrderedDict:

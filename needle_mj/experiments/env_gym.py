@@ -20,7 +20,7 @@ the needle with dm_control's MuJoCo renderer (headless through EGL).
 period (bit-identical to stepping each Simulator) and gymnasium's next-step autoreset.
 The batch resets all of its insertions together, so an insertion that autoresets
 continues on its own Simulator; the others stay batched until fewer than
-`control.runner.MIN_BATCH` remain, and a full `reset()` batches all again. Results never
+`needle_mj.experiments.runner.MIN_BATCH` remain, and a full `reset()` batches all again. Results never
 depend on which path stepped an insertion.
 
 Gymnasium 1.x no longer loads environments from a package entry-point group, so the id is
@@ -162,7 +162,7 @@ class SteerEnv(gym.Env):
         sim.sync_mujoco()
         if self._camera is None:
             self._camera = MovableCamera(self.physics, *self.render_size)
-        tip = sim.observation.tip_position
+        tip = sim.observation.tip_position_m
         self._camera.set_pose(lookat=0.5 * tip, distance=max(0.1, 1.5 * float(np.linalg.norm(tip))), azimuth=90.0,
                               elevation=-15.0)
         return self._camera.render()
@@ -219,7 +219,7 @@ class SteerVectorEnv(VectorEnv):
         task.initialize_episode(phys)
 
     def _drop_small_batch(self) -> None:
-        from control.runner import MIN_BATCH
+        from needle_mj.experiments.runner import MIN_BATCH
 
         if self._engine is not None and 0 < self._in_engine.sum() < MIN_BATCH:
             self._engine.sync(np.flatnonzero(self._in_engine))
@@ -227,7 +227,7 @@ class SteerVectorEnv(VectorEnv):
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        from control.runner import MIN_BATCH
+        from needle_mj.experiments.runner import MIN_BATCH
         from needle_mj.batch import BatchSimulator
         from needle_mj.seeding import child
 

@@ -212,7 +212,7 @@ def classify_sim(sim: str, sim_insertions: int, sim_seed: int) -> SimSource:
         return SimSource("dataset", p, {"kind": "dataset", "fingerprint": dataset_fingerprint(p), "seed": sim_seed})
     if p.is_dir():
         raise CurveError(f"--sim {sim} is a directory but neither a model nor a dataset directory")
-    from needle_mj.generate import GenerateSpec
+    from needle_mj.experiments.generate import GenerateSpec
 
     spec = GenerateSpec.create(sim, seed=sim_seed, n_insertions=sim_insertions)  # a bad preset: one line
     digest = hashlib.sha256(spec.model_dump_json().encode()).hexdigest()
@@ -232,7 +232,7 @@ def pretrained_model(src: SimSource, sim: str, out: Path, sim_insertions: int, s
     data = src.path if src.kind == "dataset" else out / "sim" / "data"
     model = out / "sim" / "model"
     if src.kind == "preset":
-        from needle_mj.generate import GenerateSpec, generate
+        from needle_mj.experiments.generate import GenerateSpec, generate
 
         spec = GenerateSpec.create(sim, seed=sim_seed, n_insertions=sim_insertions)
         note(f"generating {sim_insertions} simulated insertions ({spec.tissue.name}, seed {sim_seed}) into {data}")

@@ -160,8 +160,8 @@ class Drive:
     """One insertion's open-loop commands: u_insert (P,) m/s and u_roll (P,) rad/s per 25 ms
     period, and `sample_period` (n,): the period after which sample k is taken (0 = reset)."""
 
-    u_insert: np.ndarray
-    u_roll: np.ndarray
+    u_insert_m_per_s: np.ndarray
+    u_roll_rad_per_s: np.ndarray
     sample_period: np.ndarray
     own_commands: bool
 
@@ -196,9 +196,9 @@ class Replayed:
     offset to the recording's first roll), α (n,) rad and insertion length (n,) m."""
 
     insertion: int
-    theta: np.ndarray
-    alpha: np.ndarray
-    insert_len: np.ndarray
+    theta_rad: np.ndarray
+    alpha_rad: np.ndarray
+    insert_len_m: np.ndarray
     own_commands: bool
 
 
@@ -237,7 +237,7 @@ def simulate(
         T = C.CONTROL_PERIOD_S
         n_pre = int(math.ceil(abs(prewind_rad) / (2.0 * math.pi * T) - 1e-9))
         pre_u = np.full(n_pre, prewind_rad / (n_pre * T))
-        drives = [Drive(np.concatenate([np.zeros(n_pre), d.u_insert]), np.concatenate([pre_u, d.u_roll]),
+        drives = [Drive(np.concatenate([np.zeros(n_pre), d.u_insert_m_per_s]), np.concatenate([pre_u, d.u_roll_rad_per_s]),
                         d.sample_period + n_pre, False) for d in drives]
     for cols, d in zip(insertions, drives):
         L = float(np.max(cols["insert_len"]) - cols["insert_len"][0])
@@ -247,18 +247,18 @@ def simulate(
     sims = [model.simulator() for _ in range(B)]
     batch = BatchSimulator(sims, nthread=threads)
     first = batch.reset(list(seeds))
-    P = np.array([len(d.u_roll) for d in drives])
+    P = np.array([len(d.u_roll_rad_per_s) for d in drives])
     theta = [np.empty(p + 1) for p in P]
     alpha = [np.empty(p + 1) for p in P]
     length = [np.empty(p + 1) for p in P]
     for i, o in enumerate(first):
-        theta[i][0], alpha[i][0], length[i][0] = o.roll, o.alpha, o.insert_len
+        theta[i][0], alpha[i][0], length[i][0] = o.roll_rad, o.alpha_rad, o.insert_len_m
     total = int(P.max())
     for p in range(total):
         ids = np.flatnonzero(P > p)
-        obs = batch.step(np.array([drives[i].u_insert[p] for i in ids]), np.array([drives[i].u_roll[p] for i in ids]), ids)
+        obs = batch.step(np.array([drives[i].u_insert_m_per_s[p] for i in ids]), np.array([drives[i].u_roll_rad_per_s[p] for i in ids]), ids)
         for i, o in zip(ids.tolist(), obs):
-            theta[i][p + 1], alpha[i][p + 1], length[i][p + 1] = o.roll, o.alpha, o.insert_len
+            theta[i][p + 1], alpha[i][p + 1], length[i][p + 1] = o.roll_rad, o.alpha_rad, o.insert_len_m
         if on_period is not None:
             on_period(p + 1, total)
     out = []
@@ -467,10 +467,10 @@ def replay(
     reps = simulate(model, insertions, insertion_seeds(manifest, ids, real), nominal=real == "nominal",
                     prewind_rad=prewind_rad, threads=threads, on_period=on_period)
     latency = model.sensor.latency_steps if sensed else 0
-    theta_sim = [delayed(r.theta, latency) for r in reps]
+    theta_sim = [delayed(r.theta_rad, latency) for r in reps]
     alphas = [np.asarray(c["alpha"], dtype=float) for c in insertions]
     rolls = [np.asarray(c["roll"], dtype=float) for c in insertions]
-    max_alpha_err = max(float(np.max(np.abs(r.alpha - a))) for r, a in zip(reps, alphas))
+    max_alpha_err = max(float(np.max(np.abs(r.alpha_rad - a))) for r, a in zip(reps, alphas))
 
     if play_width_rad is not None:
         width, source, in_sample = float(play_width_rad), "given", False

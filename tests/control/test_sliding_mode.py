@@ -206,15 +206,28 @@ def test_config_defaults_are_the_papers():
     cfg = SlidingModeConfig()
     assert cfg.insertion_speed_m_per_s == 5e-3
     assert cfg.roll_speed_rad_per_s == 2 * math.pi
-    assert cfg.rate_hz == 40.0
     assert cfg.boundary_layer_rad == 0.0
     assert cfg.alignment_lead_m == pytest.approx(2.5e-3)
+
+
+def test_the_rate_is_the_control_rate_not_a_setting():
+    cfg = SlidingModeConfig()
+    assert "rate_hz" not in SlidingModeConfig.model_fields
+    assert cfg.period_s == C.CONTROL_PERIOD_S == 1 / 40
+    # dumps still record it where it was a field (manifests keep their bytes), and read back
+    dump = cfg.model_dump(mode="json")
+    assert list(dump)[:3] == ["insertion_speed_m_per_s", "roll_speed_rad_per_s", "rate_hz"] and dump["rate_hz"] == 40.0
+    assert SlidingModeConfig(**dump) == cfg
+    assert validated(SlidingModeConfig, "controller", rate_hz=40) == cfg
+    with pytest.raises(ConfigError, match=r"rate_hz cannot be set: it is the control rate, 40 Hz.*got 50\.0"):
+        validated(SlidingModeConfig, "controller", rate_hz=50.0)
 
 
 @pytest.mark.parametrize(
     "kw,fragment",
     [
         ({"rate_hz": 50.0}, "rate_hz"),
+        ({"rate_hz": "40"}, "rate_hz"),
         ({"insertion_speed_m_per_s": 0.0}, "insertion_speed_m_per_s"),
         ({"roll_speed_rad_per_s": float("nan")}, "roll_speed_rad_per_s"),
         ({"boundary_layer_rad": -0.1}, "boundary_layer_rad"),

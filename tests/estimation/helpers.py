@@ -1,7 +1,7 @@
 """Small datasets for the estimator tests, made through the public simulator API.
 
 `generate`'s closed-loop datasets come from another package; these tests only need data in
-the contract schema, so they steer open loop with `needle_mj.demo.run_open_loop` (insert at
+the contract schema, so they steer open loop with `needle_mj.experiments.demo.run_open_loop` (insert at
 5 mm/s while rolling ±2π rad/s with random reversals) to a seeded depth in 40–75 mm.
 """
 
@@ -21,7 +21,7 @@ from needle_mj.dataset import (
     write_manifest,
     write_shard,
 )
-from needle_mj.demo import run_open_loop
+from needle_mj.experiments.demo import run_open_loop
 from needle_mj.geometry import from_swing_twist, mat_to_quat
 from needle_mj.seeding import child, stream
 from needle_mj.simulator import Simulator
@@ -45,7 +45,7 @@ def open_loop_dataset(
         ss = child(seed, i)
         depth = float(stream(ss, "targets").uniform(*depth_range_m))
         obs = run_open_loop(sim, ss, depth)
-        cols = observations_to_columns(i, obs, obs[-1].tip_position)
+        cols = observations_to_columns(i, obs, obs[-1].tip_position_m)
         write_shard(out / "data" / shard_name(i), cols)
     params = {
         "tissue": sim.preset.model_dump(mode="json", by_alias=True),

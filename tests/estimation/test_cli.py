@@ -193,8 +193,8 @@ def test_score_refuses_an_estimator_that_returns_nan(synthetic, monkeypatch):
 
         def update(self, m):
             self.k += 1
-            theta = m.alpha if self.k < 10 else float("nan")
-            return Estimate(theta, m.position, np.eye(3))
+            theta = m.alpha_rad if self.k < 10 else float("nan")
+            return Estimate(theta, m.position_m, np.eye(3))
 
     # offered for this test only (register() would leave it in the registry for the session)
     real_available, real_make = registry.available, registry.make_estimator

@@ -35,7 +35,7 @@ from estimation.ekf import (
 from estimation.registry import make_estimator
 from estimation.training import measurements
 from needle_mj.dataset import observations_to_columns
-from needle_mj.demo import run_open_loop
+from needle_mj.experiments.demo import run_open_loop
 from needle_mj.geometry import quat_to_mat, rot_z, so3_exp, twist_angle, unicycle_step
 from needle_mj.simulator import Simulator
 from tests.needle_mj.helpers import frictionless_setup, preset
@@ -57,7 +57,7 @@ def _frictionless_insertions(n, seed0, sensor=None, depth_m=0.05):
     out = []
     for i in range(n):
         obs = run_open_loop(sim, seed0 + i, depth_m)
-        out.append(observations_to_columns(i, obs, obs[-1].tip_position))
+        out.append(observations_to_columns(i, obs, obs[-1].tip_position_m))
     return out
 
 
@@ -161,11 +161,11 @@ def test_single_batch_and_sequence_filters_agree(gel_test):
         est = EKFEstimator(params)
         one = [est.reset(mss[i][0])] + [est.update(m) for m in mss[i][1:]]
         L = len(one)
-        np.testing.assert_allclose([e.theta for e in one], seq["theta"][i, :L], rtol=0, atol=1e-12)
-        np.testing.assert_allclose([e.position for e in one], seq["position"][i, :L], rtol=0, atol=1e-15)
+        np.testing.assert_allclose([e.theta_rad for e in one], seq["theta"][i, :L], rtol=0, atol=1e-12)
+        np.testing.assert_allclose([e.position_m for e in one], seq["position"][i, :L], rtol=0, atol=1e-15)
         np.testing.assert_allclose([e.rotation for e in one], seq["rotation"][i, :L], rtol=0, atol=1e-12)
         np.testing.assert_allclose(est.P, seq["cov"][i, L - 1], rtol=1e-12, atol=0)
-        np.testing.assert_allclose([r[i].theta for r in rows], seq["theta"][i, :T], rtol=0, atol=1e-12)
+        np.testing.assert_allclose([r[i].theta_rad for r in rows], seq["theta"][i, :T], rtol=0, atol=1e-12)
         np.testing.assert_allclose(batch.P[i], seq["cov"][i, T - 1], rtol=1e-12, atol=0)
     assert not np.allclose(seq["theta"][0, :T], seq["theta"][1, :T])  # three different insertions
     # and through the registry, `batch(n)` is the lockstep form of the same filter
@@ -239,15 +239,15 @@ def test_filter_equals_a_filterpy_driven_filter_over_an_insertion(gel_test):
     ms = measurements(c)
     params = EKFParams(q_roll_rad2_per_rad=0.3)
     est = EKFEstimator(params)
-    theta = [est.reset(ms[0]).theta] + [est.update(m).theta for m in ms[1:]]
-    R, p, P = initial_state(ms[0].position, ms[0].axis, ms[0].alpha, params)
+    theta = [est.reset(ms[0]).theta_rad] + [est.update(m).theta_rad for m in ms[1:]]
+    R, p, P = initial_state(ms[0].position_m, ms[0].axis, ms[0].alpha_rad, params)
     ref = [roll_of(R)]
     kf = ExtendedKalmanFilter(dim_x=DIM_X, dim_z=5)
     kf.R = params.measurement_cov()
     for m in ms[1:]:
-        R, p, P = predict(R, p, P, m.u_insert, m.u_roll, m.dt, params)
+        R, p, P = predict(R, p, P, m.u_insert_m_per_s, m.u_roll_rad_per_s, m.dt_s, params)
         kf.x, kf.P = np.zeros(DIM_X), P
-        kf.update(innovation(R, p, m.position, m.axis), lambda x: H, lambda x: H @ x)
+        kf.update(innovation(R, p, m.position_m, m.axis), lambda x: H, lambda x: H @ x)
         R, p, P = inject(R, p, kf.P, kf.x)
         ref.append(ref[-1] + (roll_of(R) - ref[-1] + math.pi) % (2 * math.pi) - math.pi)
     assert np.ptp(theta) > 1.0  # the roll turns
@@ -263,7 +263,7 @@ def test_noise_free_frictionless_roll_error_converges_to_zero(roll_offset_rad):
     inp = SequenceInputs.from_insertions(ins)
     params = EKFParams.from_sensor(0.0, 0.0, kappa_per_m=KAPPA, q_roll_rad2_per_rad=0.0, q_bend_rad2_per_m=0.0,
                                    q_pos_m2_per_m=0.0, init_roll_std_rad=max(abs(roll_offset_rad), 0.05))
-    R0, p0, P0 = initial_state(inp.position[:, 0], inp.axis[:, 0], inp.alpha[:, 0], params)
+    R0, p0, P0 = initial_state(inp.position_m[:, 0], inp.axis[:, 0], inp.alpha_rad[:, 0], params)
     R0 = R0 @ rot_z(np.full(len(ins), roll_offset_rad))
     out = filter_sequences(inp, params, initial=(R0, p0, P0))
     _, _, roll = _truth(ins)
@@ -280,7 +280,7 @@ def test_noise_free_frictionless_reading_reset_tracks_alpha_through_turns():
     est = make_estimator("ekf", kappa_per_m=KAPPA)
     for c in ins:
         ms = measurements(c)
-        th = [est.reset(ms[0]).theta] + [est.update(m).theta for m in ms[1:]]
+        th = [est.reset(ms[0]).theta_rad] + [est.update(m).theta_rad for m in ms[1:]]
         assert np.ptp(c["alpha"]) > 2.0
         np.testing.assert_allclose(th, c["roll"], atol=math.radians(0.5))
 
@@ -305,7 +305,7 @@ def noisy_frictionless():
 def _nees(ins, params, rng):
     inp = SequenceInputs.from_insertions(ins)
     M = len(ins)
-    R0, p0, P0 = initial_state(inp.position[:, 0], inp.axis[:, 0], inp.alpha[:, 0], params)
+    R0, p0, P0 = initial_state(inp.position_m[:, 0], inp.axis[:, 0], inp.alpha_rad[:, 0], params)
     # Monte-Carlo consistency needs the initial error drawn from P0: the reading-based reset
     # already carries the sensor's position and heading errors; the roll part is drawn here.
     R0 = R0 @ rot_z(rng.normal(size=M) * params.init_roll_std_rad)
@@ -349,7 +349,7 @@ def test_tune_picks_the_grid_minimum_and_beats_the_untuned_filter_on_its_trainin
     sensor = load_tissue("gelatin").sensor_params().model_copy(update={"coil_setback_m": 0.0, "latency_steps": 0})
     ins = list(read_dataset(open_loop_dataset(tmp_path / "d", 8, seed=0, sensor=sensor)).insertions())
     inp = SequenceInputs.from_insertions(ins)
-    roll = np.zeros(inp.alpha.shape)
+    roll = np.zeros(inp.alpha_rad.shape)
     for i, c in enumerate(ins):
         roll[i, : len(c["roll"])] = c["roll"]
     grid = {"q_roll_rad2_per_rad": [0.0, 0.01, 1.0], "q_bend_rad2_per_m": [1e-6, 1e-3], "q_pos_m2_per_m": [1e-9]}
@@ -362,5 +362,5 @@ def test_tune_picks_the_grid_minimum_and_beats_the_untuned_filter_on_its_trainin
     mask = np.arange(roll.shape[1])[None] < inp.lengths[:, None]
     rmse = math.sqrt(np.mean(2 * np.sin(0.5 * (one - roll))[mask] ** 2))
     assert rmse == pytest.approx(rec["best_rmse"], rel=1e-9)
-    rigid = math.sqrt(np.mean(2 * np.sin(0.5 * (inp.alpha - roll))[mask] ** 2))
+    rigid = math.sqrt(np.mean(2 * np.sin(0.5 * (inp.alpha_rad - roll))[mask] ** 2))
     assert rec["best_rmse"] < rigid  # tuned, the EKF beats the rigid guess on its training data

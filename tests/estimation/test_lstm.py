@@ -21,7 +21,6 @@ from estimation.lstm import (
     features_from_columns,
     module_from_arrays,
     module_to_arrays,
-    swing_twist_fast,
     torch_module,
     unwrap_sequence,
     weight_shapes,
@@ -51,8 +50,8 @@ def _insertion(gel_test):
 
 def _measurements(cols):
     return [
-        Measurement(position=np.array([cols[f"sensor_pos_{a}"][k] for a in "xyz"]),
-                    axis=np.array([cols[f"sensor_axis_{a}"][k] for a in "xyz"]), alpha=float(cols["alpha"][k]))
+        Measurement(position_m=np.array([cols[f"sensor_pos_{a}"][k] for a in "xyz"]),
+                    axis=np.array([cols[f"sensor_axis_{a}"][k] for a in "xyz"]), alpha_rad=float(cols["alpha"][k]))
         for k in range(len(cols["t"]))
     ]
 
@@ -106,14 +105,14 @@ def test_online_numpy_step_equals_the_torch_full_sequence_forward(gel_test, hidd
     got = [est.reset(ms[0])] + [est.update(m) for m in ms[1:]]
     th_full, spread_full = combine(full)
     want = unwrap_sequence(th_full, cols["alpha"][0])
-    np.testing.assert_allclose([e.theta for e in got], want, atol=1e-4)  # atan2 of outputs equal to 1e-5
+    np.testing.assert_allclose([e.theta_rad for e in got], want, atol=1e-4)  # atan2 of outputs equal to 1e-5
     assert est.spread_rad == pytest.approx(spread_full[-1], abs=1e-4)
     assert (est.spread_rad > 0) == (members > 1)
     # 4. the batch: two copies of the insertion in lockstep give the same as one
     b = est.batch(2)
     assert isinstance(b, LSTMBatch)
     out = [b.reset([ms[0], ms[0]])] + [b.update([m, m]) for m in ms[1:]]
-    np.testing.assert_allclose([[e.theta for e in row] for row in out], np.stack([want, want], 1), atol=1e-4)
+    np.testing.assert_allclose([[e.theta_rad for e in row] for row in out], np.stack([want, want], 1), atol=1e-4)
 
 
 def test_estimate_rebuilds_R_from_the_sensed_axis(gel_test):
@@ -124,19 +123,8 @@ def test_estimate_rebuilds_R_from_the_sensed_axis(gel_test):
         est.update(ms[0])
     for k, m in enumerate(ms):
         e = est.update(m) if k else est.reset(m)
-        np.testing.assert_allclose(e.rotation, from_swing_twist(m.axis, e.theta), atol=1e-12)
-        np.testing.assert_allclose(e.position, m.position)
-
-
-def test_swing_twist_fast_equals_the_reference():
-    rng = np.random.default_rng(0)
-    for _ in range(200):
-        eta = rng.normal(size=3)
-        eta /= np.linalg.norm(eta)
-        if eta[2] < -0.99:
-            continue
-        th = rng.uniform(-10, 10)
-        np.testing.assert_allclose(swing_twist_fast(*eta, th), from_swing_twist(eta, th), atol=1e-12)
+        np.testing.assert_allclose(e.rotation, from_swing_twist(m.axis, e.theta_rad), atol=1e-12)
+        np.testing.assert_allclose(e.position_m, m.position_m)
 
 
 def test_first_estimate_is_on_alphas_branch_and_then_continuous():

@@ -79,7 +79,7 @@ def test_onnxruntime_matches_numpy_step_over_whole_insertions(tmp_path, insertio
             y, h, c = est.core.step(x[None], h, c)
             ref.append(y[0].mean(0))
         ref = np.array(ref)
-        theta_np = np.array([est.reset(ms[0]).theta] + [est.update(m).theta for m in ms[1:]])
+        theta_np = np.array([est.reset(ms[0]).theta_rad] + [est.update(m).theta_rad for m in ms[1:]])
         ys, theta_onnx = onnx_theta(step, X, float(cols["alpha"][0]))
         assert np.max(np.abs(ys - ref)) < 1e-5
         assert np.max(np.abs(theta_onnx - theta_np)) < 1e-5

@@ -30,7 +30,7 @@ from .helpers import synthetic_dataset
 PLUGIN_MODULE = '''
 import numpy as np
 from estimation.base import Estimate, Estimator
-from needle_mj.geometry import from_swing_twist_fast
+from needle_mj.geometry import from_swing_twist_scalar
 
 
 class Offset(Estimator):
@@ -45,8 +45,8 @@ class Offset(Estimator):
         return self.update(m)
 
     def update(self, m):
-        th = m.alpha + self.offset_rad
-        return Estimate(th, np.asarray(m.position, dtype=float), from_swing_twist_fast(m.axis, th))
+        th = m.alpha_rad + self.offset_rad
+        return Estimate(th, np.asarray(m.position_m, dtype=float), from_swing_twist_scalar(m.axis, th))
 
 
 def factory(model_dir=None, offset_rad=0.3, **_):
@@ -125,7 +125,7 @@ def test_broken_plugin_is_one_line_and_leaves_builtins_alone(plugin_dir):
     assert "\n" not in msg and "'broken'" in msg and "needle_missing_module_xyz:factory" in msg
     assert "needle_offset_plugin 0.1" in msg and "ModuleNotFoundError" in msg
     assert isinstance(make_estimator("rigid").reset(
-        Measurement(position=np.zeros(3), axis=np.array([0.0, 0.0, 1.0]), alpha=0.2)).theta, float)
+        Measurement(position_m=np.zeros(3), axis=np.array([0.0, 0.0, 1.0]), alpha_rad=0.2)).theta_rad, float)
     assert "offset" in available()
 
 
@@ -162,7 +162,7 @@ def test_cli_score_uses_the_plugin(plugin_dir, offset_data, monkeypatch):
 
 
 def test_evaluate_spec_accepts_a_plugin_name(plugin_dir):
-    from control.evaluate import EvaluateSpec, build_estimators
+    from needle_mj.experiments.evaluate import EvaluateSpec, build_estimators
 
     spec = EvaluateSpec.create("gelatin", seed=0, n_trials=1, estimators=("offset", "rigid"), recordings=False, figures=False)
     ests = build_estimators(spec)

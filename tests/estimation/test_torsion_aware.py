@@ -14,7 +14,7 @@ from estimation import make_estimator
 from estimation.base import Measurement
 from estimation.torsion_aware import LumpedChain, TorsionEstimator, TorsionParams, options_from_manifest
 from needle_mj.config import NeedleParams, SensorParams, SetupParams, load_tissue
-from needle_mj.demo import run_open_loop
+from needle_mj.experiments.demo import run_open_loop
 from needle_mj.simulator import Simulator
 from tests.cli import assert_refused, run as cli
 from needle_mj.validation import dead_band, rotate, steady_lag, straight_chain
@@ -100,7 +100,7 @@ def test_estimator_internal_prediction_tracks_the_closed_forms():
     axis = np.array([0.0, 0.0, 1.0])
     tip = []
     for k, a in enumerate(alpha):
-        m = Measurement(position=np.zeros(3), axis=axis, alpha=float(a), u_roll=SPEED, insert_len=0.0)
+        m = Measurement(position_m=np.zeros(3), axis=axis, alpha_rad=float(a), u_roll_rad_per_s=SPEED, insert_len_m=0.0)
         est.reset(m) if k == 0 else est.update(m)
         tip.append(est.model_tip_roll)
     lag, band = lag_and_dead_band(alpha, np.array(tip), n)
@@ -139,12 +139,12 @@ def test_converges_on_a_frictionless_needle():
     tissue, setup = _frictionless()
     obs = run_open_loop(Simulator(tissue, setup=setup, sensor=NOISE_FREE), 7, 0.06)
     # the case is what it says (up to the swing–twist geometric phase of the curving path)
-    np.testing.assert_allclose([o.roll - o.alpha for o in obs], 0.0, atol=0.01)
+    np.testing.assert_allclose([o.roll_rad - o.alpha_rad for o in obs], 0.0, atol=0.01)
     offset = 0.6
-    ms = [dataclasses.replace(Measurement.from_observation(o), alpha=o.alpha + offset) for o in obs]
+    ms = [dataclasses.replace(Measurement.from_observation(o), alpha_rad=o.alpha_rad + offset) for o in obs]
     est = TorsionEstimator(TorsionParams.from_preset(tissue, setup=setup, sensor=SensorParams(), init_roll_std_rad=1.0))
-    theta = np.array([est.reset(ms[0]).theta] + [est.update(m).theta for m in ms[1:]])
-    err = np.abs(theta - np.array([o.roll for o in obs]))
+    theta = np.array([est.reset(ms[0]).theta_rad] + [est.update(m).theta_rad for m in ms[1:]])
+    err = np.abs(theta - np.array([o.roll_rad for o in obs]))
     assert err[0] == pytest.approx(offset, abs=1e-3)
     n = len(err)
     assert err[3 * n // 4:].max() < math.radians(3.0)
@@ -167,8 +167,8 @@ def _mismatch_case(k: float):
 
 def _run(est, obs):
     ms = [Measurement.from_observation(o) for o in obs]
-    theta = np.array([est.reset(ms[0]).theta] + [est.update(m).theta for m in ms[1:]])
-    return np.abs(theta - np.array([o.roll for o in obs]))
+    theta = np.array([est.reset(ms[0]).theta_rad] + [est.update(m).theta_rad for m in ms[1:]])
+    return np.abs(theta - np.array([o.roll_rad for o in obs]))
 
 
 def test_friction_scale_is_recovered_from_the_bending():
@@ -194,22 +194,22 @@ def test_degrades_gracefully_under_dropouts():
     ms = [Measurement.from_observation(o) for o in obs]
     lo, hi = 200, 280
     nan = np.full(3, np.nan)
-    dropped = [dataclasses.replace(m, valid=False, position=nan, axis=nan) if lo <= k < hi else m
+    dropped = [dataclasses.replace(m, valid=False, position_m=nan, axis=nan) if lo <= k < hi else m
                for k, m in enumerate(ms)]
-    truth = np.array([o.roll for o in obs])
+    truth = np.array([o.roll_rad for o in obs])
     outs = []
     for seq in (ms, dropped):
         est = make_estimator("torsion", tissue="gelatin")
         es = [est.reset(seq[0])] + [est.update(m) for m in seq[1:]]
         outs.append(es)
-    theta = np.array([e.theta for e in outs[1]])
-    pos = np.array([e.position for e in outs[1]])
+    theta = np.array([e.theta_rad for e in outs[1]])
+    pos = np.array([e.position_m for e in outs[1]])
     assert np.isfinite(theta).all() and np.isfinite(pos).all()
     assert all(np.isfinite(e.rotation).all() for e in outs[1])
-    err_ok = np.abs(np.array([e.theta for e in outs[0]]) - truth)
+    err_ok = np.abs(np.array([e.theta_rad for e in outs[0]]) - truth)
     err = np.abs(theta - truth)
     assert err[lo:hi].max() < err_ok.max() + math.radians(5.0)  # bounded: no drift during the gap
-    true_pos = np.array([o.tip_position for o in obs])
+    true_pos = np.array([o.tip_position_m for o in obs])
     gap_drift = np.linalg.norm(pos[lo:hi] - true_pos[lo:hi], axis=1).max()
     assert gap_drift < 3e-3  # dead reckoning over 10 mm of insertion
     after = np.linalg.norm(pos[hi + 40:] - true_pos[hi + 40:], axis=1)
@@ -224,10 +224,10 @@ def test_batch_equals_single_insertions():
     single = []
     for s in seqs:
         est.reset(s[0])
-        single.append([est.update(m).theta for m in s[1:T]])
+        single.append([est.update(m).theta_rad for m in s[1:T]])
     b = est.batch(3)
     b.reset([s[0] for s in seqs])
-    batched = np.array([[e.theta for e in b.update([s[k] for s in seqs])] for k in range(1, T)]).T
+    batched = np.array([[e.theta_rad for e in b.update([s[k] for s in seqs])] for k in range(1, T)]).T
     np.testing.assert_allclose(batched, np.array(single), atol=1e-9)
 
 
@@ -292,8 +292,8 @@ def test_coil_frame_and_tracker_latency():
         one = not hasattr(est, "n")
         es = [est.reset(ms[0]) if one else est.reset(ms[:1])[0]]
         es += [est.update(m) if one else est.update([m])[0] for m in ms[1:]]
-        theta = np.array([e.theta for e in es])
-        alpha = np.array([m.alpha for m in ms])
+        theta = np.array([e.theta_rad for e in es])
+        alpha = np.array([m.alpha_rad for m in ms])
         np.testing.assert_allclose(theta[:3], alpha[0], atol=1e-9)
         np.testing.assert_allclose(theta[2:], alpha[:-2], atol=0.02)
         np.testing.assert_allclose(twist_angle(np.array([e.rotation for e in es])), (theta + np.pi) % (2 * np.pi) - np.pi,

@@ -2,16 +2,19 @@
 lung has obstacles and dropouts), with sensor latency, for a batch of one, for insertions
 that stop at different periods, on two threads, and after handing the state back."""
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 from needle_mj import constants as C
-from needle_mj.batch import NOISE_BLOCK, BatchSimulator, interp_rows
+from needle_mj.batch import BatchSimulator
+from needle_mj.sensors import NOISE_BLOCK, Reading5, Reading6
+from needle_mj.tissue import interp_rows
 from needle_mj.config import NeedleParams, SensorParams
-from needle_mj.demo import steering_profile
-from needle_mj.generate import GenerateSpec, simulate_batch, simulate_insertion
+from needle_mj.experiments.demo import steering_profile
+from needle_mj.experiments.generate import GenerateSpec, simulate_batch, simulate_insertion
 from needle_mj.seeding import stream
 from needle_mj.simulator import Simulator
 
@@ -21,15 +24,17 @@ V = C.INSERTION_SPEED_M_PER_S
 
 
 def assert_obs_equal(a, b, where=""):
-    for f in ("step", "t", "alpha", "insert_len", "u_insert", "u_roll", "roll", "tip_link_roll", "obstacle_contacts"):
-        assert getattr(a, f) == getattr(b, f), f"{where}: {f}"
-    for f in ("tip_position", "tip_rotation"):
-        np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f"{where}: {f}")
-    for s in ("sensor5", "sensor6"):
-        ra, rb = getattr(a, s), getattr(b, s)
-        assert ra.valid == rb.valid, f"{where}: {s}.valid"
-        for f in ("position", "axis") if s == "sensor5" else ("position", "rotation"):
-            np.testing.assert_array_equal(getattr(ra, f), getattr(rb, f), err_msg=f"{where}: {s}.{f}")
+    """Every field of the two Observations (and of their readings) has the same bits."""
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, (Reading5, Reading6)):
+            assert x.valid == y.valid, f"{where}: {f.name}.valid"
+            for g in dataclasses.fields(x):
+                np.testing.assert_array_equal(getattr(x, g.name), getattr(y, g.name), err_msg=f"{where}: {f.name}.{g.name}")
+        elif isinstance(x, np.ndarray):
+            np.testing.assert_array_equal(x, y, err_msg=f"{where}: {f.name}")
+        else:
+            assert x == y, f"{where}: {f.name}"
 
 
 def assert_state_equal(x: Simulator, y: Simulator, where=""):
@@ -39,26 +44,34 @@ def assert_state_equal(x: Simulator, y: Simulator, where=""):
         np.testing.assert_array_equal(getattr(dx, f), getattr(dy, f), err_msg=f"{where}: data.{f}")
     for f in ("dof_frictionloss", "dof_damping"):
         np.testing.assert_array_equal(getattr(x.model, f), getattr(y.model, f), err_msg=f"{where}: model.{f}")
-    np.testing.assert_array_equal(x.chain._kinetic, y.chain._kinetic)
-    np.testing.assert_array_equal(x.chain._static_extra, y.chain._static_extra)
-    assert x.chain._stick_velocity == y.chain._stick_velocity
-    assert (x._step, x._insert_len, x._theta) == (y._step, y._insert_len, y._theta), where
-    np.testing.assert_array_equal(x._p, y._p)
-    np.testing.assert_array_equal(x._R, y._R)
+    fx, fy = x.chain.friction_state, y.chain.friction_state
+    np.testing.assert_array_equal(fx.kinetic_nm, fy.kinetic_nm)
+    np.testing.assert_array_equal(fx.static_extra_nm, fy.static_extra_nm)
+    assert fx.stick_velocity_rad_per_s == fy.stick_velocity_rad_per_s
+    sx, sy = x.state, y.state
+    assert (sx.step, sx.insert_len_m, sx.roll_rad) == (sy.step, sy.insert_len_m, sy.roll_rad), where
+    assert sx.pending_roll_rad_per_s == sy.pending_roll_rad_per_s, where
+    np.testing.assert_array_equal(sx.tip_position_m, sy.tip_position_m)
+    np.testing.assert_array_equal(sx.tip_rotation, sy.tip_rotation)
     assert_obs_equal(x.observation, y.observation, where)
     np.testing.assert_array_equal(x.tissue_path.sigma, y.tissue_path.sigma)
     np.testing.assert_array_equal(x.tissue_path.positions, y.tissue_path.positions)
+    np.testing.assert_array_equal(x.tissue_path.frames, y.tissue_path.frames)
     np.testing.assert_array_equal(x.link_poses()[1], y.link_poses()[1])
     assert x.collided == y.collided and x.mujoco_warnings() == y.mujoco_warnings()
-    tx, ty = x.tracker, y.tracker
-    np.testing.assert_array_equal(tx._g5, ty._g5)
-    np.testing.assert_array_equal(tx._g6, ty._g6)
-    assert len(tx._delay) == len(ty._delay)
-    for (pa, ra), (pb, rb) in zip(tx._delay, ty._delay):
+    tx, ty = x.tracker.state, y.tracker.state
+    np.testing.assert_array_equal(tx.g5, ty.g5)
+    np.testing.assert_array_equal(tx.g6, ty.g6)
+    assert len(tx.delay) == len(ty.delay)
+    for (pa, ra), (pb, rb) in zip(tx.delay, ty.delay):
         np.testing.assert_array_equal(pa, pb)
         np.testing.assert_array_equal(ra, rb)
-    for r in ("_rng5", "_rng6", "_rngf"):  # the streams stand at the same place
-        assert getattr(tx, r).bit_generator.state == getattr(ty, r).bit_generator.state, f"{where}: {r}"
+    assert tx.noise_used == ty.noise_used, where  # the same place in the same noise block
+    if tx.noise_used < NOISE_BLOCK:
+        for f in ("w5", "w6", "uf"):
+            np.testing.assert_array_equal(getattr(tx.noise, f), getattr(ty.noise, f), err_msg=f"{where}: noise.{f}")
+    for gx, gy in zip(x.tracker.generators, y.tracker.generators):  # the streams stand at the same place
+        assert gx.bit_generator.state == gy.bit_generator.state, where
 
 
 def commands(seed: int, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -150,7 +163,7 @@ def test_noise_blocks_longer_than_a_block_and_independent_of_the_batch():
 def test_a_synced_insertion_goes_on_in_its_own_simulator():
     """run_batch hands the last few insertions back to their Simulators mid-run."""
     make = lambda: Simulator("gelatin")  # noqa: E731
-    seeds, n, cut = [7, 8], 150, NOISE_BLOCK + 5  # mid noise block: the unused draws are undone
+    seeds, n, cut = [7, 8], 150, NOISE_BLOCK + 5  # mid noise block: the block's rest is handed back
     sims = [make() for _ in seeds]
     batch = BatchSimulator(sims)
     batch.reset(seeds)
@@ -174,7 +187,7 @@ def test_interp_rows_is_numpys_interpolation_bit_for_bit():
     x = np.concatenate([rng.uniform(-0.01, 0.31, (4, 50)), xp[rng.integers(0, len(xp), (4, 10))],
                         np.full((4, 1), xp[-1]), np.full((4, 1), xp[0]), np.full((4, 1), -0.0)], 1)
     rows = np.array([2, 0, 3, 1])
-    got = interp_rows(x, xp, fp.ravel(), rows * len(xp))
+    got = interp_rows(x.T, xp, fp.ravel(), rows * len(xp)).T  # (insertions on the last axis)
     want = np.array([np.interp(x[j], xp, fp[r]) for j, r in enumerate(rows)])
     np.testing.assert_array_equal(got, want)
 
@@ -230,9 +243,9 @@ def test_the_vectorised_oracle_is_the_oracle():
         ms = [Measurement.from_observation(o[k], with_6dof=True) for o in obs]
         a, b = (loop.reset(ms), vec.reset(ms)) if k == 0 else (loop.update(ms), vec.update(ms))
         for x, y in zip(a, b):
-            assert x.theta == y.theta
+            assert x.theta_rad == y.theta_rad
             np.testing.assert_array_equal(x.rotation, y.rotation)
-            np.testing.assert_array_equal(x.position, y.position)
+            np.testing.assert_array_equal(x.position_m, y.position_m)
 
 
 def test_coil_setback_and_roll_offset_with_latency():
@@ -240,7 +253,7 @@ def test_coil_setback_and_roll_offset_with_latency():
     # for the first periods), a mounting roll of the 6-DOF frame, and a latency line holding coil poses
     sensor = SensorParams(coil_setback_m=1.5e-3, roll_offset_rad=0.05, latency_steps=2)
     _, obs = check_against_single(lambda: Simulator("gelatin", sensor=sensor), [4, 5, 6], [200, 90, 3])
-    assert not np.array_equal(obs[0][-1].sensor5.position, obs[0][-1].tip_position)
+    assert not np.array_equal(obs[0][-1].sensor5.position_m, obs[0][-1].tip_position_m)
 
 
 def test_actuator_latency():
@@ -249,4 +262,5 @@ def test_actuator_latency():
     setup = SetupParams(actuator_latency_steps=3)
     sims, _ = check_against_single(lambda: Simulator("gelatin", setup=setup), [7, 8, 9], [150, 60, 2])
     ref, _ = run_single(lambda: Simulator("gelatin", setup=setup), 7, 150)
-    assert list(sims[0]._pending_roll) == list(ref._pending_roll) != [0.0] * 3  # the handed-back queue: the last commands
+    pending = sims[0].state.pending_roll_rad_per_s
+    assert pending == ref.state.pending_roll_rad_per_s != (0.0,) * 3  # the handed-back queue: the last commands

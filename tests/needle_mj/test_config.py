@@ -64,8 +64,15 @@ def test_bad_numerics_and_sensor_refused():
         validated(NumericsParams, "numerics", timestep_s=0.007)
     with pytest.raises(ConfigError, match="dropout_probability"):
         validated(SensorParams, "sensor", dropout_probability=1.5)
-    with pytest.raises(ConfigError, match="rate_hz"):
+    with pytest.raises(ConfigError, match="rate_hz cannot be set: it is the control rate, 40 Hz"):
         validated(SensorParams, "sensor", rate_hz=100.0)
+
+
+def test_the_sensor_rate_is_the_control_rate_not_a_setting():
+    assert "rate_hz" not in SensorParams.model_fields
+    dump = SensorParams().model_dump(mode="json")
+    assert next(iter(dump)) == "rate_hz" and dump["rate_hz"] == 40.0  # manifests keep the key, first
+    assert SensorParams(**dump) == SensorParams() == validated(SensorParams, "sensor", rate_hz=40.0)
 
 
 def test_unknown_tissue_lists_the_choices():
@@ -101,6 +108,7 @@ def test_user_preset_from_file(tmp_path):
         (GOOD + "\nbogus = 1\n", "bogus"),
         (GOOD.replace("needle-mj/tissue/1", "v0"), "schema"),
         (GOOD + "\n[sensor]\ndropout_probability = 2.0\n", "dropout_probability"),
+        (GOOD + "\n[sensor]\nrate_hz = 100.0\n", "rate_hz cannot be set"),  # the control rate is no setting
     ],
 )
 def test_malformed_user_preset_refused(tmp_path, text, msg):

@@ -25,7 +25,7 @@ from needle_mj.dataset import (
     write_manifest,
     write_shard,
 )
-from needle_mj.demo import run_open_loop
+from needle_mj.experiments.demo import run_open_loop
 from needle_mj.simulator import Simulator
 
 
@@ -56,7 +56,7 @@ def test_columns_are_the_observations(observations):
     assert all(len(v) == n for v in cols.values()) and np.all(cols["insertion"] == 7)
     quat = np.stack([cols[f"tip_quat_{a}"] for a in "wxyz"], -1)
     np.testing.assert_array_equal(quat, [o.tip_quat for o in observations])  # batched = one by one
-    np.testing.assert_array_equal(cols["roll"], [o.roll for o in observations])
+    np.testing.assert_array_equal(cols["roll"], [o.roll_rad for o in observations])
     np.testing.assert_array_equal(cols["sensor_axis_y"], [o.sensor5.axis[1] for o in observations])
 
 
@@ -211,3 +211,12 @@ def test_a_directory_named_like_a_shard_is_named_as_a_directory(dataset):
     (dataset / "data" / shard_name(2)).mkdir()
     with pytest.raises(DatasetError, match=r"insertion_000002.parquet is a directory, not a Parquet file"):
         read_dataset(dataset)
+
+
+def test_an_infinite_step_is_refused_not_cast_to_garbage(dataset):
+    """A float `step` column holding inf passed the whole-number check (inf == round(inf)) and was
+    cast to int64 (a RuntimeWarning and an arbitrary integer)."""
+    s0 = dataset / "data" / shard_name(0)
+    _rewrite(s0, lambda t: _set(t, "step", np.where(np.arange(len(t)) == 2, np.inf, t.column("step").to_numpy().astype(float))))
+    with pytest.raises(DatasetError, match="column 'step' must hold whole numbers"):
+        read_shard(s0)

@@ -20,9 +20,9 @@ import signal
 import pytest
 from typer.testing import CliRunner
 
-from control.evaluate import EvaluateSpec, evaluate
+from needle_mj.experiments.evaluate import EvaluateSpec, evaluate
 from needle_mj.dataset import read_manifest, read_shard, shard_name
-from needle_mj.generate import GenerateError, GenerateSpec, generate
+from needle_mj.experiments.generate import GenerateError, GenerateSpec, generate
 from needle_mj.io import OutputError, Writer, publishing
 
 KINDS = ("replace", "rename", "mkdir", "open-write")

@@ -22,7 +22,7 @@ def test_swing_twist_round_trip():
     R = random_rotations(200)
     eta, theta = g.heading(R), g.twist_angle(R)
     np.testing.assert_allclose(g.from_swing_twist(eta, theta), R, atol=1e-12)
-    np.testing.assert_allclose([g.twist_angle_fast(r) for r in R], theta, atol=1e-12)
+    np.testing.assert_allclose([g.twist_angle_scalar(r) for r in R], theta, atol=1e-12)
 
 
 def test_swing_is_minimal_and_twist_free():
@@ -76,12 +76,12 @@ def test_fast_paths_match_batched():
     rng = np.random.default_rng(4)
     for _ in range(50):
         u1, u2, k = rng.uniform(0, 0.01), rng.normal() * 6, rng.uniform(0, 10)
-        dR, dp = g.unicycle_increment(u1, u2, k, 0.025)
+        dR, dp = g.unicycle_increment_scalar(u1, u2, k, 0.025)
         R2, p2 = g.unicycle_step(np.eye(3), np.zeros(3), u1, u2, k, 0.025)
         np.testing.assert_allclose(dR, R2, atol=1e-15)
         np.testing.assert_allclose(dp, p2, atol=1e-17)
         w = rng.normal(size=3)
-        np.testing.assert_allclose(g.so3_exp_fast(*w), g.so3_exp(w), atol=1e-15)
+        np.testing.assert_allclose(g.so3_exp_scalar(*w), g.so3_exp(w), atol=1e-15)
 
 
 def test_quaternion_round_trip():
@@ -95,7 +95,7 @@ def test_unwrap_keeps_roll_continuous():
     prev = 0.0
     truth = np.linspace(0, 40, 2000)
     for t in truth[1:]:
-        prev = g.unwrap_next(prev, float(g.wrap_angle(t)))
+        prev = g.unwrap_next_scalar(prev, float(g.wrap_angle(t)))
     assert prev == pytest.approx(truth[-1], abs=1e-9)
 
 
@@ -104,4 +104,118 @@ def test_scalar_swing_twist_matches_batched():
     R = random_rotations(100, seed=6)
     theta = rng.normal(size=100) * 3
     for r, th in zip(R, theta):
-        np.testing.assert_allclose(g.from_swing_twist_fast(r[:, 2], th), g.from_swing_twist(r[:, 2], th), atol=1e-12)
+        np.testing.assert_allclose(g.from_swing_twist_scalar(r[:, 2], th), g.from_swing_twist(r[:, 2], th), atol=1e-12)
+
+
+def test_rows_versions_have_the_scalar_bits():
+    """geometry's naming rule: every `f_rows` (and `unwrap_next`) gives `f_scalar`'s bits on each
+    row, including the small-angle branches and the half-turn fallback of the twist angle."""
+    rng = np.random.default_rng(7)
+    n = 400
+    u1 = np.concatenate([rng.uniform(0, 0.01, n - 3), [0.0, 0.0, 1e-9]])
+    u2 = np.concatenate([rng.normal(size=n - 3) * 6, [0.0, 1e-7, 0.0]])  # th² below 1e-12 in the last rows
+    kappa = rng.uniform(0, 10, n)
+    dR, dp = g.unicycle_increment_rows(u1, u2, kappa, 0.025)
+    for i in range(n):
+        a, b = g.unicycle_increment_scalar(float(u1[i]), float(u2[i]), float(kappa[i]), 0.025)
+        np.testing.assert_array_equal(dR[i], a)
+        np.testing.assert_array_equal(dp[i], b)
+    w = np.concatenate([rng.normal(size=(n - 2, 3)) * rng.uniform(0, 3, (n - 2, 1)), [[0.0, 0.0, 0.0], [1e-9, 0.0, 0.0]]])
+    S = g.so3_exp_rows(w[:, 0], w[:, 1], w[:, 2])
+    theta = rng.normal(size=n) * 4
+    Z = g.rot_z_rows(theta)
+    for i in range(n):
+        np.testing.assert_array_equal(S[i], g.so3_exp_scalar(*w[i].tolist()))
+        np.testing.assert_array_equal(Z[i], g.rot_z_scalar(float(theta[i])))
+    R = np.concatenate([random_rotations(n - 2, seed=8, max_tilt=math.pi), g.rot_z(np.array([math.pi, -math.pi]))])
+    tw = g.twist_angle_rows(R)
+    np.testing.assert_array_equal(tw, [g.twist_angle_scalar(r) for r in R])
+    prev = rng.normal(size=n) * 20
+    np.testing.assert_array_equal(g.unwrap_next(prev, tw), [g.unwrap_next_scalar(float(a), float(b)) for a, b in zip(prev, tw)])
+    v = rng.normal(size=(n, 3))
+    np.testing.assert_array_equal(g.mat_vec_rows(R, v), [r @ x for r, x in zip(R, v)])
+
+
+def test_frame_with_z_is_batched_and_keeps_the_half_turn_at_minus_z():
+    z = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, 0.0, -1.0], [1e-7, 0.0, -1.0]])
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    F = g.frame_with_z(z)
+    for zi, Fi in zip(z, F):
+        np.testing.assert_array_equal(g.frame_with_z(zi), Fi)
+        np.testing.assert_allclose(Fi[:, 2], zi, atol=1e-6)
+        np.testing.assert_allclose(Fi.T @ Fi, np.eye(3), atol=1e-12)
+    np.testing.assert_array_equal(F[2], np.diag([1.0, -1.0, -1.0]))
+
+
+def test_so3_log_scalar_has_so3_logs_bits():
+    rng = np.random.default_rng(9)
+    w = np.concatenate([rng.normal(size=(500, 3)) * rng.uniform(0, 3, (500, 1)), [[0.0, 0.0, 0.0], [1e-9, 0.0, 2e-9]],
+                        rng.normal(size=(50, 3)) * 1e-4])
+    for R in g.so3_exp(w):
+        np.testing.assert_array_equal(g.so3_log_scalar(R), g.so3_log(R))
+
+
+def _mat_to_quat_by_masked_branches(R):
+    """Shepperd's method as first written (each branch on its own rows): the reference whose
+    bits `mat_to_quat`'s one-pass form must keep (the link frames' MuJoCo poses depend on them)."""
+    m = R.reshape(-1, 3, 3)
+    m00, m11, m22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
+    tr = m00 + m11 + m22
+    branch = np.argmax(np.stack([tr, m00, m11, m22], 1), 1)
+    q = np.empty((m.shape[0], 4))
+    k = branch == 0
+    s = 2.0 * np.sqrt(np.maximum(tr[k] + 1.0, 1e-300))
+    q[k] = np.stack([0.25 * s, (m[k, 2, 1] - m[k, 1, 2]) / s, (m[k, 0, 2] - m[k, 2, 0]) / s, (m[k, 1, 0] - m[k, 0, 1]) / s], 1)
+    k = branch == 1
+    s = 2.0 * np.sqrt(np.maximum(1.0 + m00[k] - m11[k] - m22[k], 1e-300))
+    q[k] = np.stack([(m[k, 2, 1] - m[k, 1, 2]) / s, 0.25 * s, (m[k, 0, 1] + m[k, 1, 0]) / s, (m[k, 0, 2] + m[k, 2, 0]) / s], 1)
+    k = branch == 2
+    s = 2.0 * np.sqrt(np.maximum(1.0 + m11[k] - m00[k] - m22[k], 1e-300))
+    q[k] = np.stack([(m[k, 0, 2] - m[k, 2, 0]) / s, (m[k, 0, 1] + m[k, 1, 0]) / s, 0.25 * s, (m[k, 1, 2] + m[k, 2, 1]) / s], 1)
+    k = branch == 3
+    s = 2.0 * np.sqrt(np.maximum(1.0 + m22[k] - m00[k] - m11[k], 1e-300))
+    q[k] = np.stack([(m[k, 1, 0] - m[k, 0, 1]) / s, (m[k, 0, 2] + m[k, 2, 0]) / s, (m[k, 1, 2] + m[k, 2, 1]) / s, 0.25 * s], 1)
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return q
+
+
+def test_mat_to_quat_keeps_the_bits_of_the_branchwise_form():
+    R = np.concatenate([random_rotations(4000, seed=10, max_tilt=math.pi),
+                        g.rot_z(np.array([0.0, math.pi, -math.pi / 2])), np.diag([1.0, -1, -1])[None],
+                        np.diag([-1.0, 1, -1])[None], np.diag([-1.0, -1, 1])[None]])
+    branches = np.argmax(np.stack([np.trace(R, axis1=1, axis2=2), R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]], 1), 1)
+    assert set(branches.tolist()) == {0, 1, 2, 3}
+    np.testing.assert_array_equal(g.mat_to_quat(R), _mat_to_quat_by_masked_branches(R))
+    np.testing.assert_array_equal(g.mat_to_quat(R[7]), _mat_to_quat_by_masked_branches(R[7])[0])
+
+
+def _bits(a):
+    return np.asarray(a, dtype=float).view(np.int64)
+
+
+def test_so3_log_rows_and_mat_to_quat_scalar_have_their_twins_bits():
+    """The cached-quaternion and batched-geodesic twins: `so3_log_rows` gives `so3_log_scalar`'s
+    bits on every row (small-angle branch included), `mat_to_quat_scalar` gives `mat_to_quat`'s
+    (all four Shepperd branches, half turns and the identity), compared as raw bits (−0.0 too)."""
+    rng = np.random.default_rng(11)
+    w = np.concatenate([rng.normal(size=(500, 3)) * rng.uniform(0, 3, (500, 1)), [[0.0, 0.0, 0.0], [1e-9, 0.0, 2e-9]],
+                        rng.normal(size=(50, 3)) * 1e-4])
+    R = g.so3_exp(w)
+    rows = np.stack(g.so3_log_rows(R), 1)
+    np.testing.assert_array_equal(_bits(rows), _bits([g.so3_log_scalar(r) for r in R]))
+    Rq = np.concatenate([random_rotations(3000, seed=12, max_tilt=math.pi), R,
+                         g.rot_z(np.array([0.0, math.pi, -math.pi / 2])), np.diag([1.0, -1, -1])[None],
+                         np.diag([-1.0, 1, -1])[None], np.diag([-1.0, -1, 1])[None]])
+    branches = np.argmax(np.stack([np.trace(Rq, axis1=1, axis2=2), Rq[:, 0, 0], Rq[:, 1, 1], Rq[:, 2, 2]], 1), 1)
+    assert set(branches.tolist()) == {0, 1, 2, 3}
+    np.testing.assert_array_equal(_bits([g.mat_to_quat_scalar(r) for r in Rq]), _bits(g.mat_to_quat(Rq)))
+
+
+def test_wrap_angle_scalar_has_wrap_angles_bits():
+    rng = np.random.default_rng(3)
+    a = np.concatenate([rng.uniform(-50, 50, 5000), np.pi * np.arange(-6, 7), [0.0, -0.0, 1e-300, -1e-300]])
+    got = np.array([g.wrap_angle_scalar(float(x)) for x in a])
+    assert np.array_equal(got.view(np.uint64), g.wrap_angle(a).view(np.uint64))
+    assert np.all((got > -np.pi) & (got <= np.pi))
+

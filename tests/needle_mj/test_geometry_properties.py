@@ -14,17 +14,17 @@ from hypothesis import strategies as st
 from needle_mj.geometry import (
     angular_error,
     from_swing_twist,
-    from_swing_twist_fast,
+    from_swing_twist_scalar,
     heading,
     mat_to_quat,
     quat_to_mat,
     rot_z,
     swing,
     twist_angle,
-    twist_angle_fast,
-    unicycle_increment,
+    twist_angle_scalar,
+    unicycle_increment_scalar,
     unicycle_step,
-    unwrap_next,
+    unwrap_next_scalar,
     wrap_angle,
 )
 
@@ -62,7 +62,7 @@ def test_swing_is_the_minimal_rotation_taking_ez_to_eta(v):
 @given(axes, angles)
 @example(np.array([0.0, 0.0, -1.0]), 0.3)
 @example(np.array([0.0, 0.0, 1.0]), math.pi)
-@example(np.array([0.5, 1.0, 0.25]), math.pi)  # found by hypothesis: twist_angle_fast was 0.64 rad off
+@example(np.array([0.5, 1.0, 0.25]), math.pi)  # found by hypothesis: twist_angle_scalar was 0.64 rad off
 def test_swing_twist_round_trip(v, theta):
     eta = unit(v)
     R = from_swing_twist(eta, theta)
@@ -73,9 +73,9 @@ def test_swing_twist_round_trip(v, theta):
     assert abs(wrap_angle(back - theta)) < 1e-6
     np.testing.assert_allclose(from_swing_twist(heading(R), back), R, atol=1e-8)
     if eta[2] > -1 + 1e-6:  # the fast forms' stated domain
-        np.testing.assert_allclose(from_swing_twist_fast(eta, theta), R, atol=1e-9)
+        np.testing.assert_allclose(from_swing_twist_scalar(eta, theta), R, atol=1e-9)
         # the fast form at a roll of exactly π used to return noise (up to 2 rad off)
-        assert abs(wrap_angle(twist_angle_fast(R) - theta)) < 1e-8
+        assert abs(wrap_angle(twist_angle_scalar(R) - theta)) < 1e-8
 
 
 @SETTINGS
@@ -110,7 +110,7 @@ def test_angular_error_is_a_metric_on_rolls(v, a, b):
 def test_wrap_and_unwrap(prev, raw):
     w = float(wrap_angle(raw))
     assert -math.pi < w <= math.pi and abs(math.sin(w - raw)) < 1e-9 and abs(math.cos(w - raw) - 1) < 1e-9
-    u = unwrap_next(prev, raw)
+    u = unwrap_next_scalar(prev, raw)
     assert abs(u - prev) <= math.pi + 1e-9
     assert abs(math.remainder(u - raw, 2 * math.pi)) < 1e-9
 
@@ -120,7 +120,7 @@ def test_wrap_and_unwrap(prev, raw):
 @example(0.0, 0.0, 0.0, 0.025)
 @example(0.005, 0.0, 0.0, 0.025)
 def test_unicycle_increment_matches_the_exact_step_and_the_arc(u1, u2, kappa, dt):
-    dR, dp = unicycle_increment(u1, u2, kappa, dt)
+    dR, dp = unicycle_increment_scalar(u1, u2, kappa, dt)
     assert is_rotation(dR)
     R, p = unicycle_step(np.eye(3), np.zeros(3), u1, u2, kappa, dt)
     np.testing.assert_allclose(dR, R, atol=1e-12)

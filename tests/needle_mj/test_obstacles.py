@@ -5,7 +5,7 @@ import pytest
 
 from needle_mj import constants as C
 from needle_mj.config import ObstacleParams
-from needle_mj.demo import run_open_loop
+from needle_mj.experiments.demo import run_open_loop
 from needle_mj.obstacles import Capsule, generate_obstacles, point_segment_distance
 from needle_mj.simulator import Simulator
 
@@ -33,9 +33,9 @@ def test_crossing_obstacle_is_detected_where_geometry_says():
     for _ in range(480):
         o = sim.step(C.INSERTION_SPEED_M_PER_S, 0.0)
         # the tip link's surface reaches the obstacle when the tip is within r + OD/2 of its axis
-        gap = point_segment_distance(o.tip_position, sim.obstacles[0].a, sim.obstacles[0].b) - r - 0.62e-3
+        gap = point_segment_distance(o.tip_position_m, sim.obstacles[0].a, sim.obstacles[0].b) - r - 0.62e-3
         if o.obstacle_contacts:
-            first = first or o.insert_len
+            first = first or o.insert_len_m
             assert o.obstacle_contacts == (0,)
         else:
             assert gap > -1e-3 or first is not None
@@ -50,7 +50,7 @@ def test_obstacles_do_not_change_the_roll_dynamics():
     assert lung.collided  # this seed does hit something
     plain = Simulator(lung.preset.model_copy(update={"obstacles": None}))
     b = run_open_loop(plain, 4, depth_m=0.07)
-    np.testing.assert_array_equal([o.roll for o in a], [o.roll for o in b])
+    np.testing.assert_array_equal([o.roll_rad for o in a], [o.roll_rad for o in b])
 
 
 def test_collisions_are_seeded():

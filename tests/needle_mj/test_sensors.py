@@ -34,9 +34,9 @@ def test_noise_rms_matches_datasheet_figures(pos_rms, ang_rms, jitter_fraction):
         t = tracker(seed, **kw)
         for p, R in ps:
             r5, r6 = t.measure(p, R)
-            e5p.append(np.linalg.norm(r5.position - p))
+            e5p.append(np.linalg.norm(r5.position_m - p))
             e5a.append(math.acos(np.clip(r5.axis @ R[:, 2], -1, 1)))
-            e6p.append(np.linalg.norm(r6.position - p))
+            e6p.append(np.linalg.norm(r6.position_m - p))
             e6a.append(math.acos(np.clip((np.trace(R.T @ r6.rotation) - 1) / 2, -1, 1)))
             assert np.linalg.norm(r5.axis) == pytest.approx(1.0, abs=1e-12)
     for e, target in [(e5p, pos_rms), (e5a, ang_rms), (e6p, pos_rms), (e6a, ang_rms)]:
@@ -51,7 +51,7 @@ def test_error_splits_into_jitter_and_gauss_markov_drift(tau):
     t = tracker(3, position_rms_5dof_m=sig * math.sqrt(3), angle_rms_5dof_rad=0, position_rms_6dof_m=0,
                 angle_rms_6dof_rad=0, jitter_fraction=f, error_correlation_time_s=tau)
     p, R = np.zeros(3), np.eye(3)
-    x = np.array([t.measure(p, R)[0].position[0] for _ in range(40000)])
+    x = np.array([t.measure(p, R)[0].position_m[0] for _ in range(40000)])
     a = math.exp(-0.025 / tau)
     assert np.var(np.diff(x)) == pytest.approx(2 * sig**2 * (f**2 + (1 - f**2) * (1 - a)), rel=0.05)
     k = 40
@@ -64,7 +64,7 @@ def test_noise_free_reading_is_exact_plus_bias():
     t = tracker(position_rms_5dof_m=0, angle_rms_5dof_rad=0, position_rms_6dof_m=0, angle_rms_6dof_rad=0, bias_m=bias)
     for p, R in poses(20):
         r5, r6 = t.measure(p, R)
-        np.testing.assert_allclose(r5.position, p + bias, atol=1e-15)
+        np.testing.assert_allclose(r5.position_m, p + bias, atol=1e-15)
         np.testing.assert_allclose(r5.axis, R[:, 2], atol=1e-15)
         np.testing.assert_allclose(r6.rotation, R, atol=1e-15)
 
@@ -72,7 +72,7 @@ def test_noise_free_reading_is_exact_plus_bias():
 def test_latency_delays_by_whole_periods():
     t = tracker(position_rms_5dof_m=0, angle_rms_5dof_rad=0, position_rms_6dof_m=0, angle_rms_6dof_rad=0, latency_steps=3)
     ps = poses(12)
-    out = [t.measure(p, R)[0].position for p, R in ps]
+    out = [t.measure(p, R)[0].position_m for p, R in ps]
     for k in range(3, 12):
         np.testing.assert_allclose(out[k], ps[k - 3][0])
     np.testing.assert_allclose(out[0], ps[0][0])  # before any history, the first sample
@@ -86,7 +86,7 @@ def test_dropouts_hold_the_last_reading_at_the_set_rate():
         r5, _ = t.measure(p, R)
         valid.append(r5.valid)
         if not r5.valid:
-            np.testing.assert_array_equal(r5.position, last.position)
+            np.testing.assert_array_equal(r5.position_m, last.position_m)
             held += 1
         else:
             last = r5
@@ -98,12 +98,12 @@ def test_distortion_is_a_per_insertion_linear_map():
     D = t.distortion
     assert not np.allclose(D, np.eye(3))
     for p, R in poses(10):
-        np.testing.assert_allclose(t.measure(p, R)[0].position, D @ p, atol=1e-15)
+        np.testing.assert_allclose(t.measure(p, R)[0].position_m, D @ p, atol=1e-15)
 
 
 def test_same_streams_same_readings():
-    a = [tracker(5).measure(p, R)[0].position for p, R in poses(5)]
-    b = [tracker(5).measure(p, R)[0].position for p, R in poses(5)]
+    a = [tracker(5).measure(p, R)[0].position_m for p, R in poses(5)]
+    b = [tracker(5).measure(p, R)[0].position_m for p, R in poses(5)]
     assert np.array_equal(a, b)
 
 
@@ -124,7 +124,7 @@ def test_roll_offset_rotates_only_the_6dof_frame_about_the_axis():
         np.testing.assert_allclose(r6.rotation, R @ rot_z(delta), atol=1e-15)
         assert twist_angle(r6.rotation) == pytest.approx(0.4 + delta, abs=1e-12)
         np.testing.assert_array_equal(r5.axis, q5.axis)
-        np.testing.assert_array_equal(r6.position, q6.position)
+        np.testing.assert_array_equal(r6.position_m, q6.position_m)
         np.testing.assert_array_equal(q6.rotation, R)
     assert SensorParams().roll_offset_rad == 0.0
     assert "roll_offset_rad" not in SensorParams().model_dump()  # manifests written before it still match
@@ -142,7 +142,7 @@ def test_6dof_roll_noise_is_set_apart_from_the_tilt():
         t, t0 = tracker(seed, roll_rms_6dof_rad=roll, **kw), tracker(seed, **kw)
         for _ in range(100):
             (r5, r6), (q5, _) = t.measure(np.zeros(3), R), t0.measure(np.zeros(3), R)
-            np.testing.assert_array_equal(r5.position, q5.position)
+            np.testing.assert_array_equal(r5.position_m, q5.position_m)
             np.testing.assert_array_equal(r5.axis, q5.axis)
             E = R.T @ r6.rotation  # body-frame error
             twist.append(math.atan2(E[1, 0], E[0, 0]))
@@ -157,6 +157,64 @@ def test_second_difference_jitter_has_its_closed_form():
     σ_eq² = σ²(f² + (1−f²)(1−a)(3−a)/3) per component (Δ² of an AR(1) g: 2(1−a)(3−a)): what the gelatin preset is set to."""
     sig, f, tau = 0.2e-3, 0.29, 2.0
     t = tracker(5, position_rms_6dof_m=sig * math.sqrt(3), jitter_fraction=f, error_correlation_time_s=tau)
-    x = np.array([t.measure(np.zeros(3), np.eye(3))[1].position[1] for _ in range(40000)])
+    x = np.array([t.measure(np.zeros(3), np.eye(3))[1].position_m[1] for _ in range(40000)])
     a = math.exp(-0.025 / tau)
     assert np.var(np.diff(x, 2)) / 6 == pytest.approx(sig**2 * (f**2 + (1 - f**2) * (1 - a) * (3 - a) / 3), rel=0.05)
+
+
+def test_the_noise_block_size_changes_no_reading(monkeypatch):
+    """Noise is drawn NOISE_BLOCK periods at a time; a block of one (a draw per period, as the
+    tracker once did) gives the same readings, dropouts and latency included."""
+    import needle_mj.sensors as S
+
+    kw = dict(latency_steps=2, dropout_probability=0.3, bias_spread_m=1e-3, distortion_per_m=0.02)
+    ps = poses(S.NOISE_BLOCK * 2 + 7)
+
+    def readings():
+        t = tracker(5, **kw)
+        return [t.measure(p, R) for p, R in ps]
+
+    a = readings()
+    monkeypatch.setattr(S, "NOISE_BLOCK", 1)
+    b = readings()
+    for (a5, a6), (b5, b6) in zip(a, b):
+        assert a5.valid == b5.valid and a6.valid == b6.valid
+        np.testing.assert_array_equal(a5.position_m, b5.position_m)
+        np.testing.assert_array_equal(a5.axis, b5.axis)
+        np.testing.assert_array_equal(a6.rotation, b6.rotation)
+    assert not all(r5.valid for r5, _ in a)
+
+
+def test_a_state_handed_over_reads_on_the_same():
+    """`EMTracker.state` is all a tracker's next readings depend on besides its Generators:
+    a second tracker given the first one's state and Generators reads what the first would."""
+    kw = dict(latency_steps=3, dropout_probability=0.2)
+    ps = poses(150)
+    ref = tracker(9, **kw)
+    want = [ref.measure(p, R) for p, R in ps]
+    a = tracker(9, **kw)
+    for p, R in ps[:70]:  # mid noise block, with the latency line full
+        a.measure(p, R)
+    b = tracker(0, **kw)  # another insertion, then made the first one's
+    for g, h in zip(b.generators, a.generators):
+        g.bit_generator.state = h.bit_generator.state
+    b.bias_m, b.distortion = a.bias_m, a.distortion
+    b.state = a.state
+    got = [b.measure(p, R) for p, R in ps[70:]]
+    for (g5, g6), (w5, w6) in zip(got, want[70:]):
+        np.testing.assert_array_equal(g5.position_m, w5.position_m)
+        np.testing.assert_array_equal(g6.rotation, w6.rotation)
+        assert g5.valid == w5.valid
+
+
+def test_the_noise_kernel_broadcasts_over_a_batch():
+    from needle_mj.sensors import NoiseModel
+
+    nm = NoiseModel.from_params(SensorParams(jitter_fraction=0.3, error_correlation_time_s=2.0))
+    assert nm.a == math.exp(-0.025 / 2.0) and nm.b == math.sqrt(1 - nm.a**2) and nm.jitter == 0.3
+    rng = np.random.default_rng(0)
+    g5, g6, w5, w6 = rng.normal(size=(7, 5)), rng.normal(size=(7, 6)), rng.normal(size=(7, 10)), rng.normal(size=(7, 12))
+    out = nm.step(g5, g6, w5, w6)
+    for i in range(7):
+        for x, y in zip(nm.step(g5[i], g6[i], w5[i], w6[i]), out):
+            np.testing.assert_array_equal(x, y[i])

@@ -7,7 +7,7 @@ import pytest
 
 from needle_mj import constants as C
 from needle_mj.config import ChannelSegment, NeedleParams, SetupParams
-from needle_mj.demo import run_open_loop, steering_profile
+from needle_mj.experiments.demo import run_open_loop, steering_profile
 from needle_mj.simulator import Simulator
 
 from .helpers import PRESETS, frictionless_setup, preset, scaled_friction, tortuous_route
@@ -25,12 +25,12 @@ def steer(sim, seed, n, u_insert=C.INSERTION_SPEED_M_PER_S):
 def test_frictionless_curved_channel_tip_tracks_alpha(n_links):
     sim = Simulator(preset(coulomb=0.0), needle=NeedleParams(n_links=n_links), setup=frictionless_setup(tortuous_route()))
     obs = steer(sim, 0, 400)
-    alpha = np.array([o.alpha for o in obs])
-    q_tip = np.array([o.tip_link_roll for o in obs])
+    alpha = np.array([o.alpha_rad for o in obs])
+    q_tip = np.array([o.tip_link_roll_rad for o in obs])
     assert np.ptp(alpha) > 2.0  # it really rolled back and forth
     # exact up to the sub-period transient of a 2λ2 rate step (torsional modes settle in ~τ)
     np.testing.assert_allclose(q_tip, alpha, atol=2e-3)
-    u = np.array([o.u_roll for o in obs])
+    u = np.array([o.u_roll_rad_per_s for o in obs])
     settled = np.ones(len(obs), bool)
     for k in np.flatnonzero(np.diff(u[1:]) != 0) + 2:  # index of the first period after a reversal
         settled[k : k + 3] = False
@@ -41,7 +41,7 @@ def test_frictionless_curved_channel_tip_tracks_alpha(n_links):
 def test_frictionless_roll_only_gives_theta_equal_alpha():
     sim = Simulator(preset(coulomb=0.0), setup=frictionless_setup(tortuous_route()))
     obs = steer(sim, 1, 200, u_insert=0.0)
-    np.testing.assert_allclose([o.roll for o in obs], [o.alpha for o in obs], atol=2e-3)
+    np.testing.assert_allclose([o.roll_rad for o in obs], [o.alpha_rad for o in obs], atol=2e-3)
 
 
 @pytest.mark.parametrize("kappa", [3.0, 5.0, 8.0])
@@ -51,10 +51,10 @@ def test_unrolled_tip_cuts_a_circular_arc_toward_minus_y(kappa):
     centre = np.array([0.0, -1.0 / kappa, 0.0])
     for _ in range(480):
         o = sim.step(C.INSERTION_SPEED_M_PER_S, 0.0)
-        assert o.tip_link_roll == 0.0
-        assert np.linalg.norm(o.tip_position - centre) == pytest.approx(1.0 / kappa, rel=1e-9)
-    assert o.tip_position[1] < -1e-3 and abs(o.tip_position[0]) < 1e-12
-    assert o.insert_len == pytest.approx(0.06)
+        assert o.tip_link_roll_rad == 0.0
+        assert np.linalg.norm(o.tip_position_m - centre) == pytest.approx(1.0 / kappa, rel=1e-9)
+    assert o.tip_position_m[1] < -1e-3 and abs(o.tip_position_m[0]) < 1e-12
+    assert o.insert_len_m == pytest.approx(0.06)
 
 
 def test_lag_of_channel_friction_matches_partial_rod():
@@ -69,7 +69,7 @@ def test_lag_of_channel_friction_matches_partial_rod():
     expected = m * (a * L_ch + L_ch**2 / 2) / needle.torsional_rigidity_nm2
     for _ in range(int((2 * expected / (2 * math.pi) + 0.5) / C.CONTROL_PERIOD_S)):
         o = sim.step(0.0, 2 * math.pi)
-    assert (o.alpha - o.roll) == pytest.approx(expected, rel=0.02)
+    assert (o.alpha_rad - o.roll_rad) == pytest.approx(expected, rel=0.02)
 
 
 @pytest.mark.parametrize("tissue", PRESETS)
@@ -77,15 +77,15 @@ def test_whole_insertion_has_no_mujoco_warning(tissue):
     sim = Simulator(tissue)
     obs = run_open_loop(sim, seed=3, depth_m=C.TARGET_DEPTH_RANGE_M[1])
     assert sim.mujoco_warnings() == {}
-    assert obs[-1].insert_len == pytest.approx(0.075)
-    assert all(np.isfinite(o.roll) and np.all(np.isfinite(o.tip_position)) for o in obs)
+    assert obs[-1].insert_len_m == pytest.approx(0.075)
+    assert all(np.isfinite(o.roll_rad) and np.all(np.isfinite(o.tip_position_m)) for o in obs)
 
 
 def _rollout_arrays(sim, seed):
     obs = run_open_loop(sim, seed, depth_m=0.03)
     return np.array(
-        [np.concatenate([[o.alpha, o.roll, o.insert_len], o.tip_position, o.tip_rotation.ravel(),
-                         o.sensor5.position, o.sensor5.axis, o.sensor6.position, o.sensor6.rotation.ravel()]) for o in obs]
+        [np.concatenate([[o.alpha_rad, o.roll_rad, o.insert_len_m], o.tip_position_m, o.tip_rotation.ravel(),
+                         o.sensor5.position_m, o.sensor5.axis, o.sensor6.position_m, o.sensor6.rotation.ravel()]) for o in obs]
     )
 
 
@@ -106,9 +106,9 @@ def test_lag_grows_with_inserted_length():
     lags = {}
     for k in range(int(0.06 / (C.INSERTION_SPEED_M_PER_S * C.CONTROL_PERIOD_S))):
         o = sim.step(C.INSERTION_SPEED_M_PER_S, 2 * math.pi)
-        depth_mm = round(o.insert_len * 1e3, 6)
+        depth_mm = round(o.insert_len_m * 1e3, 6)
         if depth_mm in (10.0, 35.0, 60.0):
-            lags[depth_mm] = o.alpha - o.roll
+            lags[depth_mm] = o.alpha_rad - o.roll_rad
     assert lags[10.0] < lags[35.0] < lags[60.0]
     # the growth is the tissue torque m_t·d acting over the shaft: Δlag ≈ m_t·Δd·L/GJ
     f = sim.preset.friction
@@ -121,14 +121,14 @@ def test_lag_grows_with_inserted_length():
 def test_lag_grows_with_friction(tissue):
     def mean_lag(t):
         obs = run_open_loop(Simulator(t), seed=2, depth_m=0.05)
-        return np.mean([abs(o.roll - o.alpha) for o in obs])
+        return np.mean([abs(o.roll_rad - o.alpha_rad) for o in obs])
 
     base, more = mean_lag(tissue), mean_lag(scaled_friction(tissue, 3.0))
     assert more > base * 1.005
     setup = Simulator(tissue).setup
     stiffer = setup.model_copy(update={"coulomb_nm_per_m": 1.5 * setup.coulomb_nm_per_m})
     obs = run_open_loop(Simulator(tissue, setup=stiffer), seed=2, depth_m=0.05)
-    assert np.mean([abs(o.roll - o.alpha) for o in obs]) > base * 1.1
+    assert np.mean([abs(o.roll_rad - o.alpha_rad) for o in obs]) > base * 1.1
 
 
 def test_step_refuses_bad_commands():
@@ -146,7 +146,7 @@ def test_link_poses_follow_channel_then_tissue():
     obs = run_open_loop(sim, seed=0, depth_m=0.06)
     pos, rot = sim.link_poses()
     # the tip node is at the tip, nodes inside the tissue lie on the cut path
-    np.testing.assert_allclose(pos[-1], obs[-1].tip_position, atol=1e-9)
+    np.testing.assert_allclose(pos[-1], obs[-1].tip_position_m, atol=1e-9)
     np.testing.assert_allclose(rot[-1], obs[-1].tip_rotation, atol=1e-9)
     sig = sim.link_sigma()
     assert np.all(pos[sig < 0, 2] < 1e-9)  # channel part lies behind the entry plane
@@ -155,7 +155,7 @@ def test_link_poses_follow_channel_then_tissue():
     assert np.all(spacing >= 0.97 * sim.needle.link_length_m)
     sim.sync_mujoco()
     tip_body = sim.model.body("link_16").id
-    np.testing.assert_allclose(sim.chain.data.xpos[tip_body], obs[-1].tip_position, atol=1e-9)
+    np.testing.assert_allclose(sim.chain.data.xpos[tip_body], obs[-1].tip_position_m, atol=1e-9)
 
 
 def test_stick_slip_without_tissue_friction_changes_nothing():
@@ -163,7 +163,7 @@ def test_stick_slip_without_tissue_friction_changes_nothing():
     rollout as ratio 1 (the channel friction keeps following the sliding shaft)."""
     a = steer(Simulator(preset(coulomb=0.0, stick=1.0)), 5, 300)
     b = steer(Simulator(preset(coulomb=0.0, stick=1.5)), 5, 300)
-    np.testing.assert_array_equal([o.tip_link_roll for o in a], [o.tip_link_roll for o in b])
+    np.testing.assert_array_equal([o.tip_link_roll_rad for o in a], [o.tip_link_roll_rad for o in b])
 
 
 # ------------------------------------------------------------------ the EM coil behind the tip
@@ -194,13 +194,13 @@ def test_coil_setback_delays_the_sensed_heading_by_exactly_the_setback(m):
         # the coil's axis is the heading the tip had d of insertion ago (closed form: follow the leader)
         np.testing.assert_allclose(now.sensor5.axis, then.tip_rotation[:, 2], atol=1e-9)
         # the reported tool tip: the coil's position (the tip's then) plus d along the coil axis
-        np.testing.assert_allclose(now.sensor5.position, then.tip_position + d * then.tip_rotation[:, 2], atol=1e-12)
+        np.testing.assert_allclose(now.sensor5.position_m, then.tip_position_m + d * then.tip_rotation[:, 2], atol=1e-12)
         # the 6-DOF frame is the cut path's frame there with the shaft's roll now: θ_coil − θ_then = q_now − q_then
         rel = then.tip_rotation.T @ now.sensor6.rotation
         np.testing.assert_allclose(rel[:, 2], [0.0, 0.0, 1.0], atol=1e-9)
         # (up to the frictionless chain's transient twist over the last d of shaft, < 1e-6 rad)
         assert math.atan2(rel[1, 0], rel[0, 0]) == pytest.approx(
-            math.remainder(now.tip_link_roll - then.tip_link_roll, 2 * math.pi), abs=1e-6)
+            math.remainder(now.tip_link_roll_rad - then.tip_link_roll_rad, 2 * math.pi), abs=1e-6)
     # the bending direction of the sensed heading turns m periods after the tip's does
     # (direction of Δη in the insertion frame's x–y plane; the step turns it by 90°)
     def first_turn(axes):
@@ -216,7 +216,7 @@ def test_coil_setback_delays_the_sensed_heading_by_exactly_the_setback(m):
 def test_zero_setback_reads_the_tip_itself():
     obs = _roll_step_run(0.0, n=120)
     for o in obs:
-        np.testing.assert_array_equal(o.sensor5.position, o.tip_position)
+        np.testing.assert_array_equal(o.sensor5.position_m, o.tip_position_m)
         np.testing.assert_array_equal(o.sensor6.rotation, o.tip_rotation)
     from needle_mj.config import SensorParams
     assert "coil_setback_m" not in SensorParams().model_dump()  # manifests written before it still match
@@ -227,7 +227,7 @@ def test_coil_in_the_channel_reads_the_channel_straight_behind_the_entry():
     sim = Simulator(preset(coulomb=0.0), setup=frictionless_setup(), sensor=_noise_free(coil_setback_m=d))
     o = sim.reset(0)  # tip at the entry point: the coil d back in the (straight, distal) channel
     np.testing.assert_allclose(o.sensor5.axis, [0.0, 0.0, 1.0], atol=1e-12)
-    np.testing.assert_allclose(o.sensor5.position, [0.0, 0.0, 0.0], atol=1e-12)  # −d·e_z + d·e_z
+    np.testing.assert_allclose(o.sensor5.position_m, [0.0, 0.0, 0.0], atol=1e-12)  # −d·e_z + d·e_z
 
 
 # ------------------------------------------------------------------ actuator latency
@@ -244,9 +244,9 @@ def test_actuator_latency_executes_each_roll_command_that_many_periods_later():
         a.append(late.step(C.INSERTION_SPEED_M_PER_S, u[j]))
         b.append(now.step(C.INSERTION_SPEED_M_PER_S, shifted[j]))
     for x, y in zip(a, b):
-        assert (x.alpha, x.roll, x.u_roll, x.tip_link_roll) == (y.alpha, y.roll, y.u_roll, y.tip_link_roll)
+        assert (x.alpha_rad, x.roll_rad, x.u_roll_rad_per_s, x.tip_link_roll_rad) == (y.alpha_rad, y.roll_rad, y.u_roll_rad_per_s, y.tip_link_roll_rad)
         np.testing.assert_array_equal(x.sensor6.rotation, y.sensor6.rotation)
-    assert [o.u_roll for o in a[1:]] == shifted.tolist()
+    assert [o.u_roll_rad_per_s for o in a[1:]] == shifted.tolist()
 
 
 def test_a_preset_setup_table_sets_the_channel_and_the_actuator(tmp_path):
@@ -272,3 +272,44 @@ actuator_latency_steps = 2
     for name in preset_names():  # an absent [setup] is left out of the dump (manifests written before it match)
         t = load_tissue(name)
         assert ("setup" in t.model_dump(by_alias=True)) == bool(t.setup)
+
+
+def test_coil_pose_rows_has_coil_poses_bits_in_the_channel_and_the_tissue():
+    """The batch's coil pose (all rows at once) is `coil_pose` of each row, as raw bits: coils
+    still in the channel (σ_tip < setback), at the tip's own sample and between samples."""
+    from needle_mj.config import default_route
+    from needle_mj.geometry import rot_z_scalar, so3_exp
+    from needle_mj.model import node_positions_m
+    from needle_mj.path import ChannelPath, PathRows, TissuePath
+    from needle_mj.simulator import coil_pose, coil_pose_rows
+
+    rng = np.random.default_rng(4)
+    needle = NeedleParams()
+    node_s = node_positions_m(needle)
+    channel = ChannelPath.from_route(default_route())
+    B, d = 6, 1.5e-3
+    paths = []
+    for i in range(B):
+        tp, s = TissuePath(), 0.0
+        tp.append(0.0, np.zeros(3), np.eye(3))
+        for _ in range(5 + 12 * i):
+            s += 0.0 if rng.random() < 0.2 else 1.25e-4
+            tp.append(s, rng.normal(size=3) * 1e-3, so3_exp(rng.normal(size=3) * 0.1))
+        paths.append(tp)
+    rows = PathRows(B, capacity=8)
+    for i, tp in enumerate(paths):
+        rows.load(i, tp)
+    tip = np.array([float(tp.sigma[-1]) for tp in paths])
+    assert (tip < d).any() and (tip > d).any()
+    rolls = rng.normal(size=(B, len(node_s)))
+    pos, R = coil_pose_rows(tip, d, rows, slice(None), channel, node_s, rolls, needle.length_m)
+    for i, tp in enumerate(paths):
+        p1, R1 = coil_pose(float(tip[i]), d, tp, channel, node_s, rolls[i], needle.length_m)
+        np.testing.assert_array_equal(pos[i].view(np.int64), p1.view(np.int64))
+        np.testing.assert_array_equal(R[i].view(np.int64), R1.view(np.int64))
+        # and coil_pose is its definition: the path pose behind the tip, rolled by np.interp of the node rolls
+        sc = float(tip[i]) - d
+        pc, F = tp.pose_at(sc) if sc >= 0 else (channel.pose(np.array([sc]))[0][0], channel.pose(np.array([sc]))[1][0])
+        Rr = F @ rot_z_scalar(float(np.interp(needle.length_m - d, node_s, rolls[i])))
+        np.testing.assert_array_equal(R1.view(np.int64), Rr.view(np.int64))
+        np.testing.assert_array_equal(p1.view(np.int64), (pc + d * Rr[:, 2]).view(np.int64))

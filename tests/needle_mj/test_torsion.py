@@ -79,3 +79,30 @@ def test_below_breakaway_the_tip_does_not_move():
     rows = rotate(chain, 0.0, 1.0)  # hold: no creep under the sustained twist
     assert abs(rows[-1, 1]) < 1e-3 * small
     assert rows[-1, 0] == pytest.approx(small, rel=0.01)
+
+
+def test_stick_slip_rule_and_friction_state_hand_over():
+    """A link below the stick velocity gets kinetic + static extra, one above the kinetic
+    level; a chain given another's friction state and MuJoCo state steps on identically."""
+    import mujoco
+
+    from needle_mj.simulator import Simulator
+    from needle_mj.torsion import stick_slip_frictionloss
+
+    got = stick_slip_frictionloss(np.array([1.0, 1.0, 2.0]), np.array([0.5, 0.5, 0.5]), np.array([0.0, -0.2, 0.05]), 0.1)
+    np.testing.assert_array_equal(got, [1.5, 1.0, 2.5])
+    a, b = Simulator("gelatin"), Simulator("gelatin")
+    a.reset(1)
+    b.reset(2)
+    for _ in range(30):
+        a.step(0.005, 3.0)
+    fs = a.chain.friction_state
+    assert fs.static_extra_nm.any() and fs.stick_velocity_rad_per_s < np.inf  # gelatin sticks and slips
+    b.chain.friction_state = fs
+    state = np.empty(mujoco.mj_stateSize(a.model, mujoco.mjtState.mjSTATE_INTEGRATION))
+    mujoco.mj_getState(a.model, a.chain.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+    mujoco.mj_setState(b.model, b.chain.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+    for ch in (a.chain, b.chain):
+        ch.advance(-2.0, 3)
+    np.testing.assert_array_equal(a.chain.rolls, b.chain.rolls)
+    np.testing.assert_array_equal(a.model.dof_frictionloss, b.model.dof_frictionloss)

@@ -36,12 +36,12 @@ def test_a_trial_recording_holds_the_scene_and_each_run(tissue, tmp_path):
     sink = TrialSink(rec, names)
     true_target = target + 1e-3
     sink.log_scene(sim, target, true_target, {0: "obstacle 0 hit by a"} if sim.obstacles else None)
-    theta = np.array([o.roll for o in obs])
+    theta = np.array([o.roll_rad for o in obs])
     for i, n in enumerate(names):
         est = theta + 0.1 * (i + 1)
-        sink.log_series(n, np.array([o.t for o in obs]), theta, est, np.array([o.alpha for o in obs]), np.full(len(obs), 0.1 * (i + 1)))
+        sink.log_series(n, np.array([o.t_s for o in obs]), theta, est, np.array([o.alpha_rad for o in obs]), np.full(len(obs), 0.1 * (i + 1)))
         pos, rot = sim.link_poses()
-        sink.log_step(n, obs[-1], (obs[-1].sensor5.position, obs[-1].tip_rotation), pos, rot, sim.link_lengths_m)
+        sink.log_step(n, obs[-1], (obs[-1].sensor5.position_m, obs[-1].tip_rotation), pos, rot, sim.link_lengths_m)
     rec.flush(timeout_sec=30)
     rec.disconnect()
 
@@ -64,7 +64,7 @@ def test_a_trial_recording_holds_the_scene_and_each_run(tissue, tmp_path):
 
 
 def test_the_single_run_sink_still_records_a_demo(tmp_path):
-    from needle_mj.demo import record_demo
+    from needle_mj.experiments.demo import record_demo
 
     path = tmp_path / "d.rrd"
     record_demo(Simulator("gelatin"), 0, path, depth_m=0.004)

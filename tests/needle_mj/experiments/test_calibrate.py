@@ -74,7 +74,7 @@ def test_calibration_recovers_the_identifiable_parameters_within_10_percent(pert
 
 def test_closed_form_fit_is_exact_on_a_noise_free_unicycle_with_offset_and_tilt():
     """Frames along Webster's unicycle, seen through a coil rolled by δ and tilted by ε."""
-    from needle_mj.geometry import mat_to_quat, so3_exp, unicycle_increment
+    from needle_mj.geometry import mat_to_quat, so3_exp, unicycle_increment_scalar
 
     kappa, delta, tilt = 6.0, -0.8, np.array([0.01, -0.02])
     E = so3_exp(np.array([tilt[1], -tilt[0], 0.0]))  # z → z + (ε_x, ε_y) to first order
@@ -86,7 +86,7 @@ def test_closed_form_fit_is_exact_on_a_noise_free_unicycle_with_offset_and_tilt(
             u2 = rng.choice([-2 * math.pi, 2 * math.pi])
         Rs = R @ E @ so3_exp(np.array([0.0, 0.0, delta]))
         rows.append((mat_to_quat(Rs), L, th))
-        dR, _ = unicycle_increment(0.005, u2, kappa, 0.025)
+        dR, _ = unicycle_increment_scalar(0.005, u2, kappa, 0.025)
         R, L, th = R @ dR, L + 0.005 * 0.025, th + u2 * 0.025
     q = np.array([r[0] for r in rows])
     cols = {f"tip_quat_{a}": q[:, j] for j, a in enumerate("wxyz")}

@@ -82,7 +82,7 @@ def test_seeding_is_deterministic():
 def test_episode_is_evaluate_trial_and_dm_physics_is_the_simulator():
     """Episode k of seed s has evaluate's trial-k target, and stepping through dm_control
     gives the bits of stepping the Simulator by hand with the same commands."""
-    from control.evaluate import EvaluateSpec, trial_setup
+    from needle_mj.experiments.evaluate import EvaluateSpec, trial_setup
 
     spec = EvaluateSpec.create("gelatin", seed=5, n_trials=2, estimators=("oracle",), recordings=False, figures=False)
     env = make_dm_env(SteerConfig(estimator="oracle"), seed=5)
@@ -102,8 +102,8 @@ def test_episode_is_evaluate_trial_and_dm_physics_is_the_simulator():
     ref = [sim.reset(child(5, 1), target=trial_setup(spec, 1).target_m)]
     ref += [sim.step(u1, ua) for u1, ua in cmds]
     for o, r in zip(obs, ref):
-        assert np.array_equal(o.tip_position, r.tip_position) and o.alpha == r.alpha
-        assert np.array_equal(o.sensor5.position, r.sensor5.position)
+        assert np.array_equal(o.tip_position_m, r.tip_position_m) and o.alpha_rad == r.alpha_rad
+        assert np.array_equal(o.sensor5.position_m, r.sensor5.position_m)
 
 
 def test_sliding_mode_with_oracle_observation_reaches_the_target():
@@ -235,7 +235,7 @@ def test_lstm_in_the_loop_observes_its_own_estimate(tmp_path):
     e = ref.reset(Measurement.from_observation(env.task.obs))
     rng = np.random.default_rng(1)
     for _ in range(40):
-        assert np.array_equal(obs["roll_estimate_sincos"], [np.sin(e.theta), np.cos(e.theta)])
-        assert np.allclose(obs["target_tip_m"], e.rotation.T @ (env.task.target - e.position), rtol=0, atol=1e-15)
+        assert np.array_equal(obs["roll_estimate_sincos"], [np.sin(e.theta_rad), np.cos(e.theta_rad)])
+        assert np.allclose(obs["target_tip_m"], e.rotation.T @ (env.task.target - e.position_m), rtol=0, atol=1e-15)
         obs, *_ = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
         e = ref.update(Measurement.from_observation(env.task.obs))

@@ -28,7 +28,7 @@ def small_preset(**friction) -> TissuePreset:
 
 def make_dataset(path: Path, preset: TissuePreset, n: int, seed: int = 3, setup=None, sensor=None, links: int = LINKS) -> Path:
     """A dataset exactly as `needle-mj generate` writes it (closed loop, oracle in the loop)."""
-    from needle_mj.generate import GenerateSpec, simulate_batch
+    from needle_mj.experiments.generate import GenerateSpec, simulate_batch
 
     spec = GenerateSpec.create(preset, seed, n, needle=NeedleParams(n_links=links), setup=setup, sensor=sensor)
     for i, (cols, _) in enumerate(simulate_batch(spec, list(range(n)))):
@@ -65,8 +65,8 @@ def test_replay_from_encoders_alone_reproduces_the_roll(sim_dataset):
     assert not rp.drive_from_encoders(shifted[0]).own_commands
     reps = rp.simulate(rp.ReplayModel.from_manifest(ds.manifest), shifted, rp.insertion_seeds(ds.manifest, [0, 1, 2], "seeds"))
     for c, r in zip(ins, reps):
-        np.testing.assert_allclose(r.alpha, c["alpha"], rtol=0, atol=1e-9)
-        np.testing.assert_allclose(r.theta, c["roll"], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(r.alpha_rad, c["alpha"], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(r.theta_rad, c["roll"], rtol=0, atol=1e-9)
 
 
 def test_scores_are_the_score_commands_definition(sim_dataset):

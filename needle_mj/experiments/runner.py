@@ -19,7 +19,7 @@ for simulators that share their parameters, one `BatchSimulator` step (MuJoCo in
 the insertions, vectorised friction, kinematics and sensors) per period for all running
 insertions. Per-insertion results do not depend on the batch they ran in: each insertion's
 randomness comes only from its own seed, and the batched simulator is bit-identical to
-stepping each Simulator (tests/needle_mj/test_batch.py, tests/control/test_runner.py).
+stepping each Simulator (tests/needle_mj/test_batch.py, tests/needle_mj/experiments/test_runner.py).
 """
 
 from __future__ import annotations
@@ -177,7 +177,7 @@ def run_batch(
 
         while running.any():
             idx = np.flatnonzero(running)
-            P = np.array([est[i][-1].position for i in idx], dtype=float)
+            P = np.array([est[i][-1].position_m for i in idx], dtype=float)
             R = np.array([est[i][-1].rotation for i in idx], dtype=float)
             bad = ~(np.isfinite(P).all(axis=1) & np.isfinite(R).all(axis=(1, 2)))
             if bad.any():
@@ -187,7 +187,7 @@ def run_batch(
                 idx, P, R = idx[~bad], P[~bad], R[~bad]
                 if not len(idx):
                     continue
-            cmd = ctl.command(P, R, targets[idx], np.array([obs[i][-1].insert_len for i in idx]))
+            cmd = ctl.command(P, R, targets[idx], np.array([obs[i][-1].insert_len_m for i in idx]))
             go = np.flatnonzero(~cmd.stop)
             running[idx[cmd.stop]] = False
             ids = idx[go]
@@ -220,7 +220,7 @@ def run_batch(
     limit = ctl.config.max_insertion_m - 1e-9
     for i in range(n):
         if reason[i] is None:
-            reason[i] = STOP_INSERTION_LIMIT if obs[i][-1].insert_len >= limit else STOP_TARGET_PLANE
+            reason[i] = STOP_INSERTION_LIMIT if obs[i][-1].insert_len_m >= limit else STOP_TARGET_PLANE
     return [_record(obs[i], est[i], targets[i], reason[i]) for i in range(n)]
 
 
@@ -237,21 +237,21 @@ def run_insertion(
 
 
 def _record(observations: list[Observation], estimates: list[Estimate], target: np.ndarray, stop_reason: str) -> InsertionRecord:
-    tip = np.array([o.tip_position for o in observations])
+    tip = np.array([o.tip_position_m for o in observations])
     R_true = np.array([o.tip_rotation for o in observations])
     R_est = np.array([e.rotation for e in estimates])
-    p_est = np.array([e.position for e in estimates])
+    p_est = np.array([e.position_m for e in estimates])
     sigma = sliding_variable(tip_frame_error(target, p_est, R_est))
-    lag = np.abs(np.array([o.roll - o.alpha for o in observations]))
+    lag = np.abs(np.array([o.roll_rad - o.alpha_rad for o in observations]))
     last = observations[-1]
     summary = InsertionSummary(
         target_m=target.copy(),
-        final_tip_position_m=last.tip_position.copy(),
-        targeting_error_m=float(np.linalg.norm(last.tip_position - target)),
+        final_tip_position_m=last.tip_position_m.copy(),
+        targeting_error_m=float(np.linalg.norm(last.tip_position_m - target)),
         closest_approach_m=closest_approach_m(tip, target),
-        reversals=count_reversals([o.u_roll for o in observations[1:]]),
+        reversals=count_reversals([o.u_roll_rad_per_s for o in observations[1:]]),
         steps=last.step,
-        insert_len_m=last.insert_len,
+        insert_len_m=last.insert_len_m,
         stop_reason=stop_reason,
         mean_angular_error_rad=float(np.mean(angular_error(R_est, R_true))),
         mean_abs_lag_rad=float(lag.mean()),

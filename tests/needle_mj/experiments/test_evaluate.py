@@ -9,7 +9,7 @@ import shutil
 import numpy as np
 import pytest
 
-from control.evaluate import (
+from needle_mj.experiments.evaluate import (
     EvaluateError,
     EvaluateSpec,
     build_estimators,
@@ -149,7 +149,7 @@ def test_every_estimator_of_a_trial_meets_the_same_tissue_target_and_noise(tissu
     outcome = run_trial(spec, 0, est, sims)
     firsts = [rec.observations[0] for rec in outcome.records.values()]
     for o in firsts[1:]:
-        assert np.array_equal(o.sensor5.position, firsts[0].sensor5.position)
+        assert np.array_equal(o.sensor5.position_m, firsts[0].sensor5.position_m)
         assert np.array_equal(o.sensor5.axis, firsts[0].sensor5.axis)
         assert np.array_equal(o.sensor6.rotation, firsts[0].sensor6.rotation)
     for rec in outcome.records.values():
@@ -167,8 +167,8 @@ def test_every_estimator_of_a_trial_meets_the_same_tissue_target_and_noise(tissu
     recs = list(outcome.records.values())
     n = min(len(r.observations) for r in recs)
     lat = sims[ALL[0]].sensor_params.latency_steps
-    tip = [np.array([r.observations[max(0, k - lat)].tip_position for k in range(n)]) for r in recs]
-    err = [np.array([o.sensor5.position for o in r.observations[:n]]) - t for r, t in zip(recs, tip)]
+    tip = [np.array([r.observations[max(0, k - lat)].tip_position_m for k in range(n)]) for r in recs]
+    err = [np.array([o.sensor5.position_m for o in r.observations[:n]]) - t for r, t in zip(recs, tip)]
     for e, t in zip(err[1:], tip[1:]):
         gap = np.linalg.norm(e - err[0], axis=1)
         d = sims[ALL[0]].sensor_params.coil_setback_m
@@ -310,7 +310,7 @@ def test_a_foreign_output_directory_is_refused_and_left_alone(tmp_path):
 
 
 def test_a_failed_evaluation_leaves_the_previous_one_in_place(tmp_path, monkeypatch):
-    import control.evaluate as ev
+    import needle_mj.experiments.evaluate as ev
 
     out = tmp_path / "e"
     spec = EvaluateSpec.create("gelatin", seed=0, n_trials=2, estimators=("rigid",), figures=False)

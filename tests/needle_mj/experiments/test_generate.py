@@ -18,6 +18,8 @@ from control.sliding_mode import SlidingModeConfig
 from control.targets import Workspace, reachable_mask
 from needle_mj import __version__
 from needle_mj import constants as C
+from needle_mj import proctable
+from needle_mj.proctable import child_pids, cmdline, is_alive
 from needle_mj.config import SensorParams, TissuePreset, load_tissue
 from needle_mj.dataset import (
     COLUMN_UNITS,
@@ -27,7 +29,7 @@ from needle_mj.dataset import (
     read_manifest,
     shard_name,
 )
-from needle_mj.generate import (
+from needle_mj.experiments.generate import (
     SHARD_RANDOMIZE_KEY,
     GenerateError,
     GenerateSpec,
@@ -39,7 +41,7 @@ from needle_mj.generate import (
     simulate_insertion,
 )
 
-from .helpers import lock_held_by_another_process
+from tests.needle_mj.helpers import lock_held_by_another_process
 
 SEED, N = 3, 4
 SPEC = GenerateSpec.create("gelatin", seed=SEED, n_insertions=N)
@@ -413,7 +415,7 @@ def test_two_runs_started_together_never_leave_a_wrong_dataset(tmp_path):
 
 
 def test_each_shard_carries_its_specs_fingerprint_and_index(reference):
-    from needle_mj.generate import SHARD_FINGERPRINT_KEY, SHARD_INSERTION_KEY, shard_metadata
+    from needle_mj.experiments.generate import SHARD_FINGERPRINT_KEY, SHARD_INSERTION_KEY, shard_metadata
 
     for i in range(N):
         meta = shard_metadata(reference / "data" / shard_name(i))
@@ -467,29 +469,8 @@ def test_an_unreachable_ray_address_fails_within_seconds(tmp_path, address, frag
     assert res.returncode == 2
 
 
-def _children(pid: int) -> list[int]:
-    kids = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid:
-                kids.append(int(d.name))
-    return kids
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
-
-
 @pytest.mark.slow  # a worker pool on the command line
-@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
+@pytest.mark.skipif(not proctable.available(), reason="reads the process table from /proc")
 def test_pool_workers_exit_when_the_driver_is_killed(tmp_path):
     out = tmp_path / "orphans"
     proc = subprocess.Popen([sys.executable, "-m", "needle_mj.cli", "generate", "--tissue", "gelatin", "--insertions", "6",
@@ -499,14 +480,14 @@ def test_pool_workers_exit_when_the_driver_is_killed(tmp_path):
         workers: list[int] = []
         while len(workers) < 2 or not list((out / "data").glob("insertion_*.parquet")):
             assert proc.poll() is None and time.monotonic() < deadline, "the run ended before the workers were seen"
-            workers = [k for k in _children(proc.pid) if "spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes().decode(errors="replace")]
+            workers = [k for k in child_pids(proc.pid) if "spawn_main" in cmdline(k)]
             time.sleep(0.05)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
         deadline = time.monotonic() + 30
-        while any(_alive(k) for k in workers) and time.monotonic() < deadline:
+        while any(is_alive(k) for k in workers) and time.monotonic() < deadline:
             time.sleep(0.1)
-        left = [k for k in workers if _alive(k)]
+        left = [k for k in workers if is_alive(k)]
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -3,11 +3,11 @@
     result = reproduce(ReproducePlan.paper_sizes(), "runs/repro")      # or ReproducePlan.quick_sizes()
 
 Stages, each under DIR:
-1. dataset/   `needle_mj.generate`: the paper's 270 gelatin insertions, oracle (6-DOF) in the
+1. dataset/   `needle_mj.experiments.generate`: the paper's 270 gelatin insertions, oracle (6-DOF) in the
               loop, seed 0;
 2. model/     `estimation.training`: the paper's LSTM on a seeded 240/30 split by insertion
               (and the EKF's Q tuned on the same 240 training insertions, model/ekf.json);
-3. <tissue>/  `control.evaluate`: paired closed-loop trials of lstm, ekf, rigid and oracle:
+3. <tissue>/  `needle_mj.experiments.evaluate`: paired closed-loop trials of lstm, ekf, rigid and oracle:
               30 in gelatin, 10 in brain, 8 in lung (the brief's counts; the paper ran 10
               and 5 per method in gelatin and brain and 8 steers in lung). Evaluation seeds
               differ from the dataset's, so no trial repeats a training insertion;
@@ -47,7 +47,7 @@ from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from control.evaluate import EVALUATION_WRITER, RESULTS_FILE, EvaluateSpec, evaluate
+from needle_mj.experiments.evaluate import EVALUATION_WRITER, RESULTS_FILE, EvaluateSpec, evaluate
 from needle_mj import __version__
 from needle_mj.io import atomic_path, is_simple_name, output_lock, remove_owned, write_json_atomic
 
@@ -214,7 +214,7 @@ def prepare_out(out: str | Path, plan: ReproducePlan, force: bool) -> str:
         remove_stale_temporaries(out, plan)
     if action == "redo":
         from estimation.training import MODEL_WRITER
-        from needle_mj.generate import remove_dataset
+        from needle_mj.experiments.generate import remove_dataset
 
         left: list[str] = []
         for name, remove in [(DATASET_DIR, remove_dataset), (MODEL_DIR, lambda p: remove_owned(p, MODEL_WRITER)),
@@ -280,7 +280,7 @@ def _write_marker(out: Path, plan: ReproducePlan, stages: list[StageRecord], com
 
 # ------------------------------------------------------------------------------ stages
 def _stage_dataset(out: Path, plan: ReproducePlan, workers: int, rep: Reporter) -> StageRecord:
-    from needle_mj.generate import GenerateSpec, generate
+    from needle_mj.experiments.generate import GenerateSpec, generate
 
     t0 = time.perf_counter()
     spec = GenerateSpec.create(plan.dataset_tissue, seed=plan.dataset_seed, n_insertions=plan.n_insertions)

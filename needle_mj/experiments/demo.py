@@ -1,9 +1,11 @@
-"""Open-loop steering-like insertions and their lag statistics.
+"""Open-loop steering-like insertions and their lag statistics (`needle-mj demo`).
 
-Until the closed-loop controller drives the needle, a *steering-like* profile stands in
-for it: insert at λ1 = 5 mm/s while rolling at λ2 = 2π rad/s and reversing the roll at
-seeded random intervals of 0.3–0.9 s (about 20 reversals per 60 mm insertion, as real
-sliding-mode steering runs show; docs/design.md "Calibration anchors").
+The demo, the physics tests and the benchmarks exercise the needle without an estimator,
+a controller or a target (the closed loop is `needle_mj.experiments.runner`): a
+*steering-like* profile stands in for sliding-mode steering. It inserts at λ1 = 5 mm/s
+while rolling at λ2 = 2π rad/s and reverses the roll at seeded random intervals of
+0.3–0.9 s, about 20 reversals per 60 mm insertion, as real sliding-mode steering runs show
+(docs/design.md "Calibration anchors").
 """
 
 from __future__ import annotations
@@ -77,8 +79,8 @@ def lag_statistics(sim: Simulator, seeds: list[int], depth_m: float = 0.060) -> 
     lags, reversals = [], []
     for seed in seeds:
         obs = run_open_loop(sim, seed, depth_m)
-        lags.append([o.roll - o.alpha for o in obs])
-        u = np.array([o.u_roll for o in obs[1:]])
+        lags.append([o.roll_rad - o.alpha_rad for o in obs])
+        u = np.array([o.u_roll_rad_per_s for o in obs[1:]])
         reversals.append(int(np.sum(np.sign(u[1:]) != np.sign(u[:-1]))))
     return LagStats.of(np.concatenate(lags), float(np.mean(reversals)))
 

@@ -60,14 +60,13 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, ClassVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import Field, ValidationError
 
-from control.runner import InsertionSummary, count_reversals, run_batch
 from control.sliding_mode import SlidingModeConfig, SlidingModeController
-from control.targets import Workspace, needle_curvature_floor_per_m, reachable_mask
+from control.targets import Workspace
 from estimation.base import OracleEstimator
 from needle_mj import __version__
 from needle_mj import constants as C
@@ -79,7 +78,6 @@ from needle_mj.config import (
     SensorParams,
     SetupParams,
     TissuePreset,
-    load_tissue,
     validation_error_line,
 )
 from needle_mj.dataset import (
@@ -95,8 +93,10 @@ from needle_mj.dataset import (
     shard_name,
     write_manifest,
 )
+from needle_mj.experiments.runner import InsertionSummary, count_reversals, run_batch
+from needle_mj.experiments.runspec import DEFAULT_CURVATURE_MARGIN_SIGMAS, RunSpec
 from needle_mj.io import OutputError, atomic_path, check_output_path, output_lock
-from needle_mj.seeding import child, stream
+from needle_mj.seeding import stream
 from needle_mj.simulator import Simulator
 
 ESTIMATOR = "oracle"
@@ -111,27 +111,15 @@ class GenerateError(ValueError):
 
 
 # ------------------------------------------------------------------------------ the request
-class GenerateSpec(BaseModel):
+class GenerateSpec(RunSpec):
     """Everything that determines a dataset's content (and nothing that does not: worker
-    count and backend are not here). Build it with `GenerateSpec.create`.
+    count and backend are not here): the shared run fields (`RunSpec`: tissue, seed, needle,
+    setup, sensor, numerics, controller, workspace, curvature margin), the count and the
+    randomization. Build it with `GenerateSpec.create`."""
 
-    curvature_margin_sigmas: targets must be reachable by a needle of curvature
-        mean − margin·spread of the preset (see `control.targets.needle_curvature_floor_per_m`),
-        after the controller's worst-case alignment lead λ1·π/λ2.
-    """
+    Error: ClassVar[type[ValueError]] = GenerateError
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    tissue: TissuePreset
-    seed: Annotated[int, Field(ge=0)]
     n_insertions: Annotated[int, Field(ge=1, le=MAX_INSERTIONS)]
-    needle: NeedleParams
-    setup: SetupParams
-    sensor: SensorParams
-    numerics: NumericsParams
-    controller: SlidingModeConfig
-    workspace: Workspace = Workspace()
-    curvature_margin_sigmas: Annotated[float, Field(ge=0, le=10, allow_inf_nan=False)] = 2.0
     randomize: RandomizeRanges | None = None
     """Domain randomization (`generate --randomize`): the ranges each insertion draws its own
     physical parameters from (`draws`); None: every insertion has the spec's parameters."""
@@ -149,38 +137,24 @@ class GenerateSpec(BaseModel):
         numerics: NumericsParams | None = None,
         controller: SlidingModeConfig | None = None,
         workspace: Workspace | None = None,
-        curvature_margin_sigmas: float = 2.0,
+        curvature_margin_sigmas: float = DEFAULT_CURVATURE_MARGIN_SIGMAS,
         randomize: bool = False,
     ) -> "GenerateSpec":
-        """Resolve the defaults as `Simulator` does: setup and sensor from the tissue preset's
-        scenario, the paper's needle and controller gains. randomize: draw each insertion's
+        """Resolve the defaults (`RunSpec.shared_fields`). randomize: draw each insertion's
         parameters from the preset's `[randomize]` ranges. Raises ConfigError / ValueError
         with one line on a bad value."""
-        preset = tissue if isinstance(tissue, TissuePreset) else load_tissue(tissue)
+        preset = cls.load_preset(tissue)
         ranges = preset.randomize
         if randomize and ranges is None:
             raise GenerateError(f"tissue {preset.name!r} declares no randomize ranges; "
                                 "add a randomize table to the preset or leave out --randomize")
         preset = preset.model_copy(update={"randomize": None})  # the ranges live in the spec
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise GenerateError(f"seed must be a non-negative integer, got {seed!r}")
-        if isinstance(n_insertions, bool) or not isinstance(n_insertions, (int, np.integer)) or not (
-            1 <= n_insertions <= MAX_INSERTIONS
-        ):
-            raise GenerateError(f"the number of insertions must be an integer in 1–{MAX_INSERTIONS}, got {n_insertions!r}")
-        return cls(
-            tissue=preset,
-            seed=int(seed),
-            n_insertions=int(n_insertions),
-            needle=needle or NeedleParams(),
-            setup=setup or preset.setup_params(),
-            sensor=sensor or preset.sensor_params(),
-            numerics=numerics or NumericsParams(),
-            controller=controller or SlidingModeConfig(),
-            workspace=workspace or Workspace(),
-            curvature_margin_sigmas=curvature_margin_sigmas,
-            randomize=ranges if randomize else None,
-        )._checked_ranges()
+        seed = cls.checked_seed(seed)
+        n_insertions = cls.checked_count(n_insertions, "insertions", MAX_INSERTIONS)
+        shared = cls.shared_fields(preset, seed, needle=needle, setup=setup, sensor=sensor, numerics=numerics,
+                                   controller=controller, workspace=workspace,
+                                   curvature_margin_sigmas=curvature_margin_sigmas)
+        return cls(**shared, n_insertions=n_insertions, randomize=ranges if randomize else None)._checked_ranges()
 
     def _checked_ranges(self) -> "GenerateSpec":
         # both ends of every range must give valid, plausible parameters: refuse now, in one
@@ -191,18 +165,11 @@ class GenerateSpec(BaseModel):
         return self
 
     # ---------------------------------------------------------------- derived
-    @property
-    def curvature_floor_per_m(self) -> float:
-        return needle_curvature_floor_per_m(self.tissue, self.curvature_margin_sigmas)
-
-    @property
-    def alignment_lead_m(self) -> float:
-        return self.controller.alignment_lead_m
-
     def simulator(self, index: int | None = None) -> Simulator:
         """A Simulator with the spec's parameters, or (randomized) with insertion `index`'s."""
-        tissue, setup, sensor = (self.tissue, self.setup, self.sensor) if index is None or self.randomize is None else (
-            self._randomized(self.draws(index)))
+        if index is None or self.randomize is None:
+            return super().simulator()
+        tissue, setup, sensor = self._randomized(self.draws(index))
         return Simulator(tissue, needle=self.needle, setup=setup, sensor=sensor, numerics=self.numerics)
 
     def draws(self, index: int) -> dict[str, float | int]:
@@ -249,16 +216,6 @@ class GenerateSpec(BaseModel):
         except ConfigError as err:
             raise GenerateError(f"--randomize: {err}") from None
 
-    def insertion_seed(self, index: int) -> np.random.SeedSequence:
-        return child(self.seed, index)
-
-    def target(self, index: int) -> np.ndarray:
-        """Insertion `index`'s target (3,) m: uniform in the workspace, reachable by the
-        preset's needle; drawn from the "targets" stream of `child(seed, index)`."""
-        kappa, lead = self.curvature_floor_per_m, self.alignment_lead_m
-        rng = stream(self.insertion_seed(index), "targets")
-        return self.workspace.sample(rng, 1, accept=lambda p: reachable_mask(p, kappa, lead))[0]
-
     def manifest(self) -> dict[str, Any]:
         """The dataset manifest (docs/design.md), with the full parameters of this request."""
         params = {
@@ -269,11 +226,7 @@ class GenerateSpec(BaseModel):
             "numerics": self.numerics.model_dump(mode="json"),
             "controller": {"law": "sliding_mode_rucker2013", **self.controller.model_dump(mode="json")},
             "targets": {
-                "workspace": {
-                    "arc_radius_m": self.workspace.arc_radius_m,
-                    "depth_min_m": self.workspace.depth_min_m,
-                    "depth_max_m": self.workspace.depth_max_m,
-                },
+                "workspace": self.workspace_record(),
                 "distribution": "uniform in volume in the workspace, rejected unless reachable",
                 "curvature_margin_sigmas": self.curvature_margin_sigmas,
                 "curvature_floor_per_m": self.curvature_floor_per_m,

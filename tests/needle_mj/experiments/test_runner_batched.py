@@ -4,12 +4,12 @@ alone gives, whatever the batch, its order, the thread count or the mix of prese
 import numpy as np
 import pytest
 
-from control.runner import MIN_BATCH, run_batch, run_insertion
+from needle_mj.experiments.runner import MIN_BATCH, run_batch, run_insertion
 from estimation.base import OracleEstimator, RigidEstimator
-from needle_mj.generate import GenerateSpec
+from needle_mj.experiments.generate import GenerateSpec
 from needle_mj.simulator import Simulator
 
-from ..needle_mj.test_batch import assert_obs_equal, assert_state_equal
+from tests.needle_mj.test_batch import assert_obs_equal, assert_state_equal
 
 
 def assert_records_equal(a, b):
@@ -17,8 +17,8 @@ def assert_records_equal(a, b):
     for x, y in zip(a.observations, b.observations):
         assert_obs_equal(x, y)
     for x, y in zip(a.estimates, b.estimates):
-        assert x.theta == y.theta
-        np.testing.assert_array_equal(x.position, y.position)
+        assert x.theta_rad == y.theta_rad
+        np.testing.assert_array_equal(x.position_m, y.position_m)
         np.testing.assert_array_equal(x.rotation, y.rotation)
     np.testing.assert_array_equal(a.sigma_rad, b.sigma_rad)
     sa, sb = a.summary, b.summary

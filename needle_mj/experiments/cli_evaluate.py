@@ -18,7 +18,7 @@ import typer
 
 
 def _estimator_list(text: str) -> tuple[str, ...]:
-    from needle_mj.cli import UserError
+    from needle_mj.experiments.cli_support import UserError
 
     names = tuple(n.strip() for n in text.split(","))
     if not text.strip() or any(not n for n in names):
@@ -51,7 +51,7 @@ def _summary_table(results: dict, title: str):
 
 
 class _RichReporter:
-    """Draws `control.reproduce.Reporter` events as rich progress bars, one per stage."""
+    """Draws `needle_mj.experiments.reproduce.Reporter` events as rich progress bars, one per stage."""
 
     def __init__(self, progress, console):
         self.progress = progress
@@ -90,8 +90,7 @@ def _progress(console, label: str):
 
 
 def register(app: typer.Typer) -> None:
-    from needle_mj.cli import guarded
-    from needle_mj.cli import int_option
+    from needle_mj.experiments.cli_support import guarded, int_option
 
     @app.command()
     @guarded
@@ -108,9 +107,9 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Closed-loop paired trials (same tissue, target and noise for each estimator):
         results.json, figures (PNG) and one rerun recording per trial."""
-        from needle_mj.cli import UserError, console, fail
-        from control.evaluate import EvaluateSpec, check_out
-        from control.evaluate import evaluate as run_evaluate
+        from needle_mj.experiments.cli_support import UserError, console, fail
+        from needle_mj.experiments.evaluate import EvaluateSpec, check_out
+        from needle_mj.experiments.evaluate import evaluate as run_evaluate
 
         n = int_option("--trials", trials, 1)
         s = int_option("--seed", seed, 0)
@@ -166,9 +165,9 @@ def register(app: typer.Typer) -> None:
         lstm/ekf/rigid/oracle in gelatin, brain and lung, and write DIR/report.md."""
         from rich.table import Table
 
-        from needle_mj.cli import UserError, console, fail
-        from control.reproduce import ReproducePlan, inspect_out, table_columns
-        from control.reproduce import reproduce as run_reproduce
+        from needle_mj.experiments.cli_support import UserError, console, fail
+        from needle_mj.experiments.reproduce import ReproducePlan, inspect_out, table_columns
+        from needle_mj.experiments.reproduce import reproduce as run_reproduce
 
         if out is None:
             raise UserError("--out is required")

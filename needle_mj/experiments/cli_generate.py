@@ -16,7 +16,7 @@ import typer
 
 
 def register(app: typer.Typer) -> None:
-    from needle_mj.cli import guarded, int_option
+    from needle_mj.experiments.cli_support import guarded, int_option
 
     @app.command()
     @guarded
@@ -42,10 +42,10 @@ def register(app: typer.Typer) -> None:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
         from rich.table import Table
 
-        from needle_mj.cli import UserError, console, fail
+        from needle_mj.experiments.cli_support import UserError, console, fail
         from needle_mj.dataset import read_dataset
-        from needle_mj.generate import BACKENDS, GenerateSpec, dataset_stats
-        from needle_mj.generate import generate as run_generate
+        from needle_mj.experiments.generate import BACKENDS, GenerateSpec, dataset_stats
+        from needle_mj.experiments.generate import generate as run_generate
 
         if tissue is None:
             raise UserError("--tissue is required")

@@ -15,9 +15,10 @@ the differences between their results come from the estimator alone. Trials are
 independent: trial k's results do not depend on the number of trials or on which other
 estimators ran.
 
-Targets. As in the paper's data collection (and `needle_mj.generate`): uniform in volume in
-the trumpet-shaped workspace (200 mm arcs, 40–75 mm deep), rejected unless reachable by the
-preset's needle (curvature floor mean − 2 spreads, after the worst-case alignment lead).
+Targets. As in the paper's data collection (and `needle_mj.experiments.generate`; both
+draw them with `RunSpec.target`): uniform in volume in the trumpet-shaped workspace (200 mm
+arcs, 40–75 mm deep), rejected unless reachable by the preset's needle (curvature floor
+mean − 2 spreads, after the worst-case alignment lead).
 
 The lung scenario (presets with [registration]). The target is picked in a simulated CT
 frame and mapped to the tracker frame through a registration estimated from noisy
@@ -66,22 +67,23 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, ClassVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from control.runner import InsertionRecord, closest_approach_m, run_batch
 from control.sliding_mode import SlidingModeConfig, SlidingModeController
-from control.targets import Workspace, needle_curvature_floor_per_m, reachable_mask
+from control.targets import Workspace
 from estimation.base import Estimator
 from needle_mj import __version__
 from needle_mj import constants as C
-from needle_mj.config import NeedleParams, NumericsParams, SensorParams, SetupParams, TissuePreset, load_tissue
+from needle_mj.config import NeedleParams, NumericsParams, SensorParams, SetupParams, TissuePreset
+from needle_mj.experiments.runner import InsertionRecord, closest_approach_m, run_batch
+from needle_mj.experiments.runspec import DEFAULT_CURVATURE_MARGIN_SIGMAS, RunSpec
 from needle_mj.geometry import angular_error
 from needle_mj.io import Writer, atomic_path, prepare_publish, publishing
 from needle_mj.registration import Registration, simulate_registration
-from needle_mj.seeding import child, stream
+from needle_mj.seeding import stream
 from needle_mj.simulator import Simulator
 
 RESULTS_SCHEMA = "needle-mj/results/1"
@@ -96,8 +98,17 @@ class EvaluateError(ValueError):
 
 
 # ------------------------------------------------------------------------------ the request
-class EvaluateSpec(BaseModel):
-    """Everything that determines an evaluation's results. Build it with `create`.
+PARAMS_ORDER = (
+    "tissue", "seed", "n_trials", "estimators", "model_dir", "needle", "setup", "sensor", "numerics", "controller",
+    "workspace", "curvature_margin_sigmas", "recordings", "record_3d_hz", "figures",
+)
+"""The order of results.json's `params` keys, as written before the shared fields moved to
+`RunSpec` (whose fields now come first in the model), so results stay byte-identical."""
+
+
+class EvaluateSpec(RunSpec):
+    """Everything that determines an evaluation's results: the shared run fields (`RunSpec`)
+    and the fields below. Build it with `create`.
 
     estimators: names registered in `estimation.registry`, run in this order in every trial.
     model_dir: the model directory for "lstm" (weights) and "ekf" (tuned Q in ekf.json; the
@@ -105,23 +116,13 @@ class EvaluateSpec(BaseModel):
     recordings: write one .rrd per trial. record_3d_hz: rate of the 3-D entities in them
         (needle links, trajectory, frames); the plots keep every 40 Hz sample.
     figures: write the PNG figures.
-    curvature_margin_sigmas: reachability margin of the targets (as `GenerateSpec`).
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    Error: ClassVar[type[ValueError]] = EvaluateError
 
-    tissue: TissuePreset
-    seed: Annotated[int, Field(ge=0)]
     n_trials: Annotated[int, Field(ge=1, le=MAX_TRIALS)]
     estimators: Annotated[tuple[str, ...], Field(min_length=1)]
     model_dir: str | None = None
-    needle: NeedleParams
-    setup: SetupParams
-    sensor: SensorParams
-    numerics: NumericsParams
-    controller: SlidingModeConfig
-    workspace: Workspace = Workspace()
-    curvature_margin_sigmas: Annotated[float, Field(ge=0, le=10, allow_inf_nan=False)] = 2.0
     recordings: bool = True
     record_3d_hz: Annotated[float, Field(gt=0, le=C.CONTROL_RATE_HZ, allow_inf_nan=False)] = 10.0
     figures: bool = True
@@ -141,22 +142,20 @@ class EvaluateSpec(BaseModel):
         numerics: NumericsParams | None = None,
         controller: SlidingModeConfig | None = None,
         workspace: Workspace | None = None,
-        curvature_margin_sigmas: float = 2.0,
+        curvature_margin_sigmas: float = DEFAULT_CURVATURE_MARGIN_SIGMAS,
         recordings: bool = True,
         record_3d_hz: float = 10.0,
         figures: bool = True,
     ) -> "EvaluateSpec":
-        """Resolve the defaults as `Simulator` does (setup and sensor from the preset's
-        scenario) and check the request: raises EvaluateError / ConfigError (one line) for
-        an unknown or repeated estimator, a bad trial count or seed, a missing model for the
-        LSTM, or a model directory this code cannot use (e.g. another feature definition)."""
+        """Resolve the defaults (`RunSpec.shared_fields`) and check the request: raises
+        EvaluateError / ConfigError (one line) for an unknown or repeated estimator, a bad
+        trial count or seed, a missing model for the LSTM, or a model directory this code
+        cannot use (e.g. another feature definition)."""
         from estimation.registry import available
 
-        preset = tissue if isinstance(tissue, TissuePreset) else load_tissue(tissue)
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise EvaluateError(f"seed must be a non-negative integer, got {seed!r}")
-        if isinstance(n_trials, bool) or not isinstance(n_trials, (int, np.integer)) or not 1 <= n_trials <= MAX_TRIALS:
-            raise EvaluateError(f"the number of trials must be an integer in 1–{MAX_TRIALS}, got {n_trials!r}")
+        preset = cls.load_preset(tissue)
+        seed = cls.checked_seed(seed)
+        n_trials = cls.checked_count(n_trials, "trials", MAX_TRIALS)
         names = tuple(str(n).strip() for n in estimators)
         if not names or any(not n for n in names):
             raise EvaluateError("give at least one estimator, e.g. lstm,ekf,rigid,oracle (no empty names)")
@@ -171,46 +170,33 @@ class EvaluateSpec(BaseModel):
             check_model_dir(model_dir)
         elif "lstm" in names:
             raise EvaluateError("the lstm estimator needs a trained model: pass --model MODEL (train one with `needle-mj train`)")
+        shared = cls.shared_fields(preset, seed, needle=needle, setup=setup, sensor=sensor, numerics=numerics,
+                                   controller=controller, workspace=workspace,
+                                   curvature_margin_sigmas=curvature_margin_sigmas)
         return cls(
-            tissue=preset,
-            seed=int(seed),
-            n_trials=int(n_trials),
+            **shared,
+            n_trials=n_trials,
             estimators=names,
             model_dir=None if model_dir is None else str(Path(model_dir)),
-            needle=needle or NeedleParams(),
-            setup=setup or preset.setup_params(),
-            sensor=sensor or preset.sensor_params(),
-            numerics=numerics or NumericsParams(),
-            controller=controller or SlidingModeConfig(),
-            workspace=workspace or Workspace(),
-            curvature_margin_sigmas=curvature_margin_sigmas,
             recordings=recordings,
             record_3d_hz=record_3d_hz,
             figures=figures,
         )
 
     # ---------------------------------------------------------------- derived
-    def simulator(self) -> Simulator:
-        return Simulator(self.tissue, needle=self.needle, setup=self.setup, sensor=self.sensor, numerics=self.numerics)
-
-    def trial_seed(self, trial: int) -> np.random.SeedSequence:
-        return child(self.seed, trial)
-
     @property
     def kappa_nominal_per_m(self) -> float:
         """The tissue's mean curvature: the κ the EKF's kinematic model assumes."""
         return self.tissue.curvature.mean_per_m
 
     def params(self) -> dict[str, Any]:
-        """The full parameters as JSON-ready data (SI units)."""
-        d = self.model_dump(mode="json", by_alias=True)
-        d["workspace"] = {
-            "arc_radius_m": self.workspace.arc_radius_m,
-            "depth_min_m": self.workspace.depth_min_m,
-            "depth_max_m": self.workspace.depth_max_m,
-        }
-        d["target_curvature_floor_per_m"] = needle_curvature_floor_per_m(self.tissue, self.curvature_margin_sigmas)
-        d["alignment_lead_m"] = self.controller.alignment_lead_m
+        """The full parameters as JSON-ready data (SI units), keys in PARAMS_ORDER first."""
+        dump = self.model_dump(mode="json", by_alias=True)
+        d = {k: dump.pop(k) for k in PARAMS_ORDER if k in dump}
+        d.update(dump)  # a field not (yet) in PARAMS_ORDER is still recorded, after them
+        d["workspace"] = self.workspace_record()
+        d["target_curvature_floor_per_m"] = self.curvature_floor_per_m
+        d["alignment_lead_m"] = self.alignment_lead_m
         d["ekf_kappa_per_m"] = self.kappa_nominal_per_m
         has_q = self.model_dir is not None and (Path(self.model_dir) / "ekf.json").is_file()
         d["ekf_q_source"] = "model directory ekf.json (tuned on its training split)" if has_q else "estimation.ekf module defaults"
@@ -293,10 +279,8 @@ def trial_setup(spec: EvaluateSpec, trial: int) -> TrialSetup:
     """Trial `trial`'s seed, targets and registration (see the module docstring)."""
     if not 0 <= trial < spec.n_trials:
         raise IndexError(f"trial {trial} is outside 0–{spec.n_trials - 1}")
-    ss = spec.trial_seed(trial)
-    kappa = needle_curvature_floor_per_m(spec.tissue, spec.curvature_margin_sigmas)
-    lead = spec.controller.alignment_lead_m
-    true = spec.workspace.sample(stream(ss, "targets"), 1, accept=lambda p: reachable_mask(p, kappa, lead))[0]
+    ss = spec.insertion_seed(trial)
+    true = spec.target(trial)
     if spec.tissue.registration is None:
         return TrialSetup(trial, ss, true, true.copy())
     reg = simulate_registration(spec.tissue.registration, stream(ss, "registration"))
@@ -321,10 +305,10 @@ class RunSeries:
         R_true = np.array([o.tip_rotation for o in obs])
         R_est = np.array([e.rotation for e in est])
         return cls(
-            t_s=np.array([o.t for o in obs]),
-            theta_rad=np.array([o.roll for o in obs]),
-            alpha_rad=np.array([o.alpha for o in obs]),
-            theta_est_rad=np.array([e.theta for e in est], dtype=float),
+            t_s=np.array([o.t_s for o in obs]),
+            theta_rad=np.array([o.roll_rad for o in obs]),
+            alpha_rad=np.array([o.alpha_rad for o in obs]),
+            theta_est_rad=np.array([e.theta_rad for e in est], dtype=float),
             omega_rad=angular_error(R_est, R_true),
         )
 
@@ -370,7 +354,7 @@ def trial_rows(outcome: TrialOutcome, recording: str | None = None) -> list[dict
     rows = []
     for name, rec in outcome.records.items():
         sm = rec.summary
-        path = np.array([o.tip_position for o in rec.observations])
+        path = np.array([o.tip_position_m for o in rec.observations])
         hit = sorted({j for o in rec.observations for j in o.obstacle_contacts})
         row: dict[str, Any] = {
             "trial": s.trial,
@@ -382,7 +366,7 @@ def trial_rows(outcome: TrialOutcome, recording: str | None = None) -> list[dict
             "closest_approach_m": closest_approach_m(path, s.target_m),
             # where the estimator believed the tip was at the end: the controller stops on the
             # target plane *as estimated*, so this error passes into the targeting error
-            "final_position_estimate_error_m": float(np.linalg.norm(rec.estimates[-1].position - sm.final_tip_position_m)),
+            "final_position_estimate_error_m": float(np.linalg.norm(rec.estimates[-1].position_m - sm.final_tip_position_m)),
             "tre_m": s.tre_m,
             "fre_m": None if s.registration is None else s.registration.fre_m,
             "obstacles_hit": hit,
@@ -524,8 +508,8 @@ def record_trial(path: str | Path, spec: EvaluateSpec, outcome: TrialOutcome, si
             sink.log_series(name, series.t_s, series.theta_rad, series.theta_est_rad, series.alpha_rad, series.omega_rad)
             last = len(record.observations) - 1
             for k, o_rec in enumerate(record.observations):
-                o = sim.observation if k == 0 else sim.step(o_rec.u_insert, o_rec.u_roll)
-                if not np.allclose(o.tip_position, o_rec.tip_position, rtol=0.0, atol=1e-6):
+                o = sim.observation if k == 0 else sim.step(o_rec.u_insert_m_per_s, o_rec.u_roll_rad_per_s)
+                if not np.allclose(o.tip_position_m, o_rec.tip_position_m, rtol=0.0, atol=1e-6):
                     raise RuntimeError(
                         f"replaying trial {s.trial} ({name}) for its recording diverged from the closed-loop run at "
                         f"sample {k}: the simulator did not reproduce its own rollout"
@@ -533,7 +517,7 @@ def record_trial(path: str | Path, spec: EvaluateSpec, outcome: TrialOutcome, si
                 if k % stride == 0 or k == last:
                     e = record.estimates[k]
                     pos, rot = sim.link_poses()
-                    sink.log_step(name, o_rec, (e.position, e.rotation), pos, rot, lengths)
+                    sink.log_step(name, o_rec, (e.position_m, e.rotation), pos, rot, lengths)
         try:
             stream_.flush(timeout_sec=60.0)
         except RuntimeError as err:  # rerun's file writer failed (full disk, I/O error): an OSError naming the file
@@ -610,7 +594,7 @@ def evaluate(spec: EvaluateSpec, out: str | Path, *, on_progress: ProgressFn | N
 
     Raises EvaluateError (one line) for an unusable `out` before any work; on any failure
     or interrupt the temporary directory is removed and `out` is left as it was."""
-    from control import figures as figs
+    from needle_mj.experiments import figures as figs
 
     t0 = time.perf_counter()
     out = Path(out)

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from control.runner import (
+from needle_mj.experiments.runner import (
     STOP_ESTIMATE_NOT_FINITE,
     STOP_INSERTION_LIMIT,
     STOP_TARGET_PLANE,
@@ -24,7 +24,7 @@ from needle_mj.config import SensorParams
 from needle_mj.seeding import child
 from needle_mj.simulator import Simulator
 
-from ..needle_mj.helpers import PRESETS, frictionless_setup, preset
+from tests.needle_mj.helpers import PRESETS, frictionless_setup, preset
 
 NOISELESS = SensorParams(position_rms_5dof_m=0.0, angle_rms_5dof_rad=0.0, position_rms_6dof_m=0.0, angle_rms_6dof_rad=0.0)
 LAMBDA1, LAMBDA2, T = C.INSERTION_SPEED_M_PER_S, C.ROLL_SPEED_RAD_PER_S, C.CONTROL_PERIOD_S
@@ -81,7 +81,7 @@ def test_without_the_terminal_step_the_closest_approach_meets_the_bound(kappa):
     for rec in records:
         assert rec.summary.closest_approach_m < bound
         assert rec.summary.targeting_error_m < bound + LAMBDA1 * T
-        assert np.all([o.u_insert in (0.0, LAMBDA1) for o in rec.observations])
+        assert np.all([o.u_insert_m_per_s in (0.0, LAMBDA1) for o in rec.observations])
 
 
 # ------------------------------------------------------------------------------ signs in the loop
@@ -91,14 +91,14 @@ def test_controller_rolls_the_simulated_tip_toward_a_target_on_plus_x():
     rec = run_insertion(sim, OracleEstimator(), target, seed=0)
     obs, sigma = rec.observations, rec.sigma_rad
     assert sigma[0] == pytest.approx(math.pi / 2)
-    assert obs[1].u_roll == pytest.approx(LAMBDA2)
-    assert obs[1].roll == pytest.approx(LAMBDA2 * T, abs=2e-3)  # the tip rolled positive
+    assert obs[1].u_roll_rad_per_s == pytest.approx(LAMBDA2)
+    assert obs[1].roll_rad == pytest.approx(LAMBDA2 * T, abs=2e-3)  # the tip rolled positive
     k = int(np.argmax(np.abs(sigma) < LAMBDA2 * T))
     assert k > 0 and np.all(np.diff(sigma[: k + 1]) < 0)  # σ fell monotonically to the surface
     # dσ/dt = −u2, up to the needle's own bending meanwhile (κλ1 = λ2/250 tilts the tip by
     # 0.6 mrad a period, which moves a target 60 mm ahead and 3 mm aside by up to 0.01 rad)
-    np.testing.assert_allclose(np.diff(sigma[:k]), -np.diff([o.roll for o in obs[:k]]), atol=0.015)
-    np.testing.assert_allclose(np.diff([o.roll for o in obs[:k]]), LAMBDA2 * T, atol=2e-3)
+    np.testing.assert_allclose(np.diff(sigma[:k]), -np.diff([o.roll_rad for o in obs[:k]]), atol=0.015)
+    np.testing.assert_allclose(np.diff([o.roll_rad for o in obs[:k]]), LAMBDA2 * T, atol=2e-3)
     assert rec.summary.targeting_error_m < rucker_error_bound_m(5.0)
 
 
@@ -129,10 +129,10 @@ def test_runner_feeds_any_estimator_the_5dof_measurement_and_the_commands():
     assert kinds[0] == "reset" and kinds.count("reset") == 1
     assert len(est.seen) == len(rec.observations) == len(rec.estimates)
     for (_, m), o in zip(est.seen, rec.observations):
-        assert m.rotation6 is None and m.position6 is None  # no 6-DOF for a 5-DOF estimator
-        np.testing.assert_array_equal(m.position, o.sensor5.position)
-        assert (m.alpha, m.u_insert, m.u_roll) == (o.alpha, o.u_insert, o.u_roll)
-    assert est.seen[0][1].u_insert == 0.0
+        assert m.rotation6 is None and m.position6_m is None  # no 6-DOF for a 5-DOF estimator
+        np.testing.assert_array_equal(m.position_m, o.sensor5.position_m)
+        assert (m.alpha_rad, m.u_insert_m_per_s, m.u_roll_rad_per_s) == (o.alpha_rad, o.u_insert_m_per_s, o.u_roll_rad_per_s)
+    assert est.seen[0][1].u_insert_m_per_s == 0.0
     # θ = α on this needle, so the rigid estimate steers as well as the oracle
     assert rec.summary.targeting_error_m < rucker_error_bound_m(5.0)
 
@@ -145,9 +145,9 @@ def test_lockstep_batch_equals_insertions_run_one_by_one():
         one = run_insertion(Simulator("gelatin"), OracleEstimator(), targets[k], seeds[k])
         assert len(one.observations) == len(batch[k].observations)
         for a, b in zip(one.observations, batch[k].observations):
-            assert a.alpha == b.alpha and a.roll == b.roll and a.u_roll == b.u_roll
-            np.testing.assert_array_equal(a.tip_position, b.tip_position)
-            np.testing.assert_array_equal(a.sensor6.position, b.sensor6.position)
+            assert a.alpha_rad == b.alpha_rad and a.roll_rad == b.roll_rad and a.u_roll_rad_per_s == b.u_roll_rad_per_s
+            np.testing.assert_array_equal(a.tip_position_m, b.tip_position_m)
+            np.testing.assert_array_equal(a.sensor6.position_m, b.sensor6.position_m)
     assert len({len(r.observations) for r in batch}) > 1  # they finished at different times
 
 
@@ -179,7 +179,7 @@ def test_a_batch_estimator_is_always_updated_with_every_member():
     assert b.calls == max(r.summary.steps for r in via_batch)
     for x, y in zip(via_batch, via_list):
         assert x.summary.targeting_error_m == y.summary.targeting_error_m
-        assert [e.theta for e in x.estimates] == [e.theta for e in y.estimates]
+        assert [e.theta_rad for e in x.estimates] == [e.theta_rad for e in y.estimates]
 
 
 # ------------------------------------------------------------------------------ tissues
@@ -213,7 +213,7 @@ class DivergingRigid(RecordingRigid):
     def update(self, m):
         est = super().update(m)
         if len(self.seen) > 20:
-            return type(est)(math.nan, est.position * math.nan, est.rotation)
+            return type(est)(math.nan, est.position_m * math.nan, est.rotation)
         return est
 
 

@@ -125,7 +125,7 @@ def roll_timeseries(runs: Mapping[str, Any], title: str, path: Path) -> Path:
     """One trial's roll time series (Fig. 6): for each estimator's run, the true tip roll θ,
     its estimate θ̃ and the actuator roll α (unwrapped, degrees); below, Ω of every run with
     its mean dashed. runs: name → an object with t_s, theta_rad, alpha_rad, theta_est_rad and
-    omega_rad arrays (`control.evaluate.RunSeries`). In paired trials each estimator steers
+    omega_rad arrays (`needle_mj.experiments.evaluate.RunSeries`). In paired trials each estimator steers
     its own run, so θ and α differ between the panels."""
     names = list(runs)
     fig, axes = plt.subplots(

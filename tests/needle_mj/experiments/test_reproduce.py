@@ -10,7 +10,7 @@ import threading
 
 import pytest
 
-from control.reproduce import (
+from needle_mj.experiments.reproduce import (
     PAPER,
     ReproduceError,
     ReproducePlan,
