@@ -58,7 +58,7 @@ from needle_mj.path import PathRows
 from needle_mj.sensors import NOISE_BLOCK, TrackerRows
 from needle_mj.simulator import InsertionState, Observation, Simulator, coil_pose_rows
 from needle_mj.tissue import MAX_DEPTH_M, friction_from_tables, interp_rows
-from needle_mj.torsion import FrictionState, stick_slip_frictionloss
+from needle_mj.torsion import FrictionState, GripState, grip_stiffness, stick_slip_frictionloss, tissue_viscous_share
 
 _INTEGRATION = int(mujoco.mjtState.mjSTATE_INTEGRATION)
 
@@ -85,6 +85,7 @@ def _physics_model(sim: Simulator) -> mujoco.MjModel:
         sim.needle, sim.numerics, sim.channel, sim.n_obstacles,
         obstacle_max_radius_m=op.radius_range_m[1] if op else 0.005,
         obstacle_half_length_m=op.length_m / 2 if op else 0.04,
+        elastic_grip=sim.chain.elastic_grip,
     )
     for g in list(spec.geoms):
         spec.delete(g)
@@ -165,8 +166,15 @@ class BatchSimulator:
         self._obstacles = s0.n_obstacles > 0
         self._setback = s0.sensor_params.coil_setback_m
         self._act_latency = s0.setup.actuator_latency_steps
+        # the elastic tissue grip (TorsionChain.set_grip): tissue friction on the collars
+        self._phi = fr.presliding_rad
+        if self._phi > 0.0:
+            self._collars, self._grips = ch.collar_dofs, ch.grip_tendons
+            self._gk, self._gd = b.expand("tendon_stiffness"), b.expand("tendon_damping")
+            self._grip_tau = s0.numerics.twist_damping_time_s
         n = s0.needle.n_links
         self._kinetic = np.zeros((B, n))
+        self._held = np.zeros((B, n))
         self._extra = np.zeros((B, n))
         self._had_static = np.zeros(B, dtype=bool)
         self._all = np.arange(B)
@@ -198,8 +206,12 @@ class BatchSimulator:
             mujoco.mj_getState(m, sim.chain.data, self._state[i], _INTEGRATION)
             self._fl[i] = sim.model.dof_frictionloss
             self._damp[i] = sim.model.dof_damping
+            if self._phi > 0.0:
+                self._gk[i] = sim.model.tendon_stiffness
+                self._gd[i] = sim.model.tendon_damping
         self._batch.warning[...] = 0
         self._kinetic[:] = 0.0
+        self._held[:] = 0.0
         self._extra[:] = 0.0
         self._had_static[:] = False
 
@@ -294,6 +306,20 @@ class BatchSimulator:
         # stick–slip the static extra on top for sticking links, re-evaluated every substep
         self._kinetic[sel] = coulomb
         self._fl[sel, dofs] = coulomb
+        grip = self._phi > 0.0
+        if grip:  # Simulator.step → TorsionChain.set_grip, in its operation order
+            cols = self._collars
+            held_v = tissue_viscous_share(self._bounds_s[:, None] - (self._L - tip), tip, self._visc_tissue).T
+            link_c = self._kinetic[sel] - tis
+            self._fl[sel, dofs] = link_c
+            self._kinetic[sel] = link_c
+            self._damp[sel, dofs] = self._damp[sel, dofs] - held_v
+            self._held[sel] = tis
+            self._fl[sel, cols] = tis
+            self._damp[sel, cols] = held_v
+            k = grip_stiffness(self._held[sel], self._phi)
+            self._gk[sel, self._grips] = k
+            self._gd[sel, self._grips] = self._grip_tau * k
         if self._ratio > 1.0:
             static = tip > 0
             extra = (self._ratio - 1.0) * tis
@@ -314,9 +340,11 @@ class BatchSimulator:
         if ss.any():
             whole = full and ss.all()
             J = slice(None) if whole else I[ss]
-            kin, ext = (coulomb, extra) if whole else (coulomb[ss], extra[ss])
+            base = tis if grip else coulomb  # with the grip, the tissue's friction sits on the collars
+            kin, ext = (base, extra) if whole else (base[ss], extra[ss])
+            sd = self._collars if grip else dofs
             for _ in range(self._substeps):
-                self._fl[J, dofs] = stick_slip_frictionloss(kin, ext, self._qvel[J, dofs], self._stick_v)
+                self._fl[J, sd] = stick_slip_frictionloss(kin, ext, self._qvel[J, sd], self._stick_v)
                 self._batch_step(None if whole else J, 1)
         q1 = self._qpos[sel, self._tip_q].copy()
 
@@ -400,6 +428,9 @@ class BatchSimulator:
                 data.warning[w].number = int(self._batch.warning[i, w, 1])
             stick_v = self._stick_v if self._had_static[i] else sim.chain.friction_state.stick_velocity_rad_per_s
             sim.chain.friction_state = FrictionState(self._fl[i, dofs], self._damp[i, dofs], self._kinetic[i], self._extra[i], stick_v)
+            if self._phi > 0.0:
+                sim.chain.grip_state = GripState(self._fl[i, self._collars], self._damp[i, self._collars], self._held[i],
+                                                 self._gk[i, self._grips], self._gd[i, self._grips])
             k0 = int(self._pend_k[i])
             sim.state = InsertionState(
                 int(self._step[i]), float(self._ins[i]), self._p[i], self._R[i], float(self._theta[i]), self._last[i],

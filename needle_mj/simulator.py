@@ -59,7 +59,7 @@ from needle_mj.path import ChannelPath, PathRows, TissuePath
 from needle_mj.seeding import as_seed_sequence, stream
 from needle_mj.sensors import EMTracker, Reading5, Reading6
 from needle_mj.tissue import TissueRealization
-from needle_mj.torsion import TorsionChain
+from needle_mj.torsion import TorsionChain, tissue_viscous_share
 
 
 @dataclass(frozen=True)
@@ -214,6 +214,7 @@ class Simulator:
             self.needle, self.numerics, self.channel, self.n_obstacles,
             obstacle_max_radius_m=obs_params.radius_range_m[1] if obs_params else 0.005,
             obstacle_half_length_m=obs_params.length_m / 2 if obs_params else 0.04,
+            elastic_grip=self.preset.friction.presliding_rad > 0.0,
         )
         self.chain = TorsionChain(self.model, self.needle, self.numerics)
         self.tracker = EMTracker(self.sensor_params)
@@ -303,6 +304,10 @@ class Simulator:
         self.chain.set_friction(
             coulomb_nm, viscous, static_extra, self.preset.friction.stick_velocity_rad_per_s
         )
+        phi = self.preset.friction.presliding_rad
+        if phi > 0.0:  # the tissue's share through its elastic grip (TorsionChain.set_grip)
+            held_v = tissue_viscous_share(self._bounds_s - (L - tip_sigma), tip_sigma, self.preset.friction.viscous_nms_per_m)
+            self.chain.set_grip(tissue_nm, held_v, phi)
 
         # 2. torsion physics
         q0 = self.chain.tip_roll

@@ -16,6 +16,7 @@ import numpy as np
 
 from needle_mj import constants as C
 from needle_mj.config import NeedleParams, NumericsParams
+from needle_mj.model import collar_joint, grip_tendon
 
 
 def stick_slip_frictionloss(kinetic_nm: np.ndarray, static_extra_nm: np.ndarray, qvel_rad_per_s: np.ndarray,
@@ -40,12 +41,43 @@ class FrictionState:
     stick_velocity_rad_per_s: float
 
 
+def tissue_viscous_share(bounds_sigma: np.ndarray, tip_sigma: np.ndarray | float, viscous_tissue_nms_per_m: float) -> np.ndarray:
+    """The tissue's part of each link's viscous coefficient (N·m·s/rad), links on the first
+    axis as in `tissue.friction_from_tables` (the same arithmetic as its tissue term): what
+    the elastic grip moves onto the collars with the tissue's Coulomb friction."""
+    in_tis = np.minimum(np.maximum(bounds_sigma, 0.0), tip_sigma)
+    return viscous_tissue_nms_per_m * (in_tis[1:] - in_tis[:-1])
+
+
+def grip_stiffness(held_coulomb_nm: np.ndarray, presliding_rad: float) -> np.ndarray:
+    """The elastic tissue grip of every link (any leading axes), N·m/rad: the tissue holds the
+    link's collar with F_i/φ_p, so that the grip carries the Coulomb limit F_i at the pre-sliding
+    angle φ_p (`TissueFriction.presliding_rad`)."""
+    return held_coulomb_nm / presliding_rad
+
+
+@dataclass(frozen=True)
+class GripState:
+    """The elastic grip's part of the chain's friction (all (N,), per link): the collars'
+    dof_frictionloss (N·m) and dof_damping (N·m·s/rad), their kinetic level, and the grip
+    tendons' stiffness (N·m/rad) and damping (N·m·s/rad)."""
+
+    frictionloss_nm: np.ndarray
+    damping_nms: np.ndarray
+    kinetic_nm: np.ndarray
+    stiffness_nm_per_rad: np.ndarray
+    damping_nms_per_rad: np.ndarray
+
+
 class TorsionChain:
     """N roll DOFs coupled by twist tendons and driven at the base.
 
     Attributes are addressed by MJCF name once, at construction. Public addresses: `dofs`
     (the roll DOFs as one slice of qvel/dof arrays), `qadr` (their qpos addresses, base to
     tip), `tip_qadr`, `act_id`/`act_adr` (the drive's actuator id and activation address).
+    With an elastic tissue grip (`model.build_spec(elastic_grip=True)`; `elastic_grip` True):
+    `collar_dofs` (the collars' DOFs as one slice, after the roll DOFs), `collar_qadr` and
+    `grip_tendons` (the grip tendons as one slice of the tendon arrays); None without.
     """
 
     def __init__(self, model: mujoco.MjModel, needle: NeedleParams, numerics: NumericsParams):
@@ -63,6 +95,22 @@ class TorsionChain:
         self.tip_qadr = int(self.qadr[-1])
         self._frictionloss = model.dof_frictionloss[self.dofs]  # views into the model
         self._damping = model.dof_damping[self.dofs]
+        # elastic tissue grip: one collar per link after the links, tied by a grip tendon
+        self.elastic_grip = collar_joint(1) in {model.joint(j).name for j in range(model.njnt)}
+        self.collar_dofs = self.collar_qadr = self.grip_tendons = None
+        if self.elastic_grip:
+            cd = np.array([model.joint(collar_joint(i)).dofadr[0] for i in range(1, n + 1)])
+            gt = np.array([model.tendon(grip_tendon(i)).id for i in range(1, n + 1)])
+            assert np.array_equal(cd, np.arange(cd[0], cd[0] + n)), "collar DOFs not contiguous"
+            assert np.array_equal(gt, np.arange(gt[0], gt[0] + n)), "grip tendons not contiguous"
+            self.collar_dofs = slice(int(cd[0]), int(cd[0]) + n)
+            self.collar_qadr = np.array([model.joint(collar_joint(i)).qposadr[0] for i in range(1, n + 1)])
+            self.grip_tendons = slice(int(gt[0]), int(gt[0]) + n)
+            self._held_frictionloss = model.dof_frictionloss[self.collar_dofs]  # views into the model
+            self._held_damping = model.dof_damping[self.collar_dofs]
+            self._grip_k = model.tendon_stiffness[self.grip_tendons]
+            self._grip_d = model.tendon_damping[self.grip_tendons]
+        self._held_kinetic = np.zeros(n)
         act = model.actuator(C.ROLL_DRIVE_ACTUATOR)
         self.act_id = int(act.id)
         self.act_adr = int(model.actuator_actadr[act.id])
@@ -77,6 +125,27 @@ class TorsionChain:
         self._damping[:] = 0.0
         self._static_extra[:] = 0.0
         self._kinetic[:] = 0.0
+        self._rigid_grip()
+
+    def _rigid_grip(self) -> None:
+        self._held_kinetic[:] = 0.0
+        if self.elastic_grip:
+            self._held_frictionloss[:] = 0.0
+            self._held_damping[:] = 0.0
+            self._grip_k[:] = 0.0
+            self._grip_d[:] = 0.0
+
+    @property
+    def grip_state(self) -> GripState | None:
+        if not self.elastic_grip:
+            return None
+        return GripState(self._held_frictionloss.copy(), self._held_damping.copy(), self._held_kinetic.copy(),
+                         self._grip_k.copy(), self._grip_d.copy())
+
+    @grip_state.setter
+    def grip_state(self, s: GripState) -> None:
+        self._held_frictionloss[:], self._held_damping[:], self._held_kinetic[:] = s.frictionloss_nm, s.damping_nms, s.kinetic_nm
+        self._grip_k[:], self._grip_d[:] = s.stiffness_nm_per_rad, s.damping_nms_per_rad
 
     @property
     def friction_state(self) -> FrictionState:
@@ -121,11 +190,29 @@ class TorsionChain:
         self._damping[:] = viscous_nms
         # the kinetic level always; with stick–slip, advance() raises sticking links per substep
         self._frictionloss[:] = coulomb_nm
+        self._rigid_grip()  # until set_grip() moves the tissue's share onto the collars
         if static_extra_nm is None:
             self._static_extra[:] = 0.0
         else:
             self._static_extra[:] = static_extra_nm
             self._stick_velocity = stick_velocity_rad_per_s
+
+    def set_grip(self, held_coulomb_nm: np.ndarray, held_viscous_nms: np.ndarray, presliding_rad: float) -> None:
+        """Move the tissue's share of each link's friction (set by `set_friction` in the same
+        period, which this follows) onto the link's collar, held by a grip tendon of stiffness
+        `grip_stiffness` (F_i/φ_p) with Kelvin–Voigt damping τ·k as on the twist tendons. The
+        stick–slip static extra, a tissue property, then acts on the collars. The channel's
+        share stays on the links. Needs a model built with elastic_grip=True."""
+        if not self.elastic_grip:
+            raise ValueError("set_grip needs a model built with elastic_grip=True")
+        self._frictionloss[:] = self._kinetic - held_coulomb_nm
+        self._kinetic[:] = self._frictionloss
+        self._damping[:] = self._damping - held_viscous_nms
+        self._held_kinetic[:] = held_coulomb_nm
+        self._held_frictionloss[:] = held_coulomb_nm
+        self._held_damping[:] = held_viscous_nms
+        self._grip_k[:] = grip_stiffness(self._held_kinetic, presliding_rad)
+        self._grip_d[:] = self.numerics.twist_damping_time_s * self._grip_k
 
     def apply_tip_torque(self, torque_nm: float) -> None:
         """External torque on the tip link about its axis (N·m), held until changed."""
@@ -138,10 +225,14 @@ class TorsionChain:
         if not self._static_extra.any():
             mujoco.mj_step(self.model, self.data, nstep=n_substeps)
             return
-        # stick–slip: a link that is (nearly) at rest resists with the static level
-        qvel = self.data.qvel[self.dofs]
+        # stick–slip: a link that is (nearly) at rest resists with the static level; with the
+        # elastic grip on, the tissue's friction and so its static extra sit on the collars
+        if self.elastic_grip and self._held_kinetic.any():
+            qvel, fl, kin = self.data.qvel[self.collar_dofs], self._held_frictionloss, self._held_kinetic
+        else:
+            qvel, fl, kin = self.data.qvel[self.dofs], self._frictionloss, self._kinetic
         for _ in range(n_substeps):
-            self._frictionloss[:] = stick_slip_frictionloss(self._kinetic, self._static_extra, qvel, self._stick_velocity)
+            fl[:] = stick_slip_frictionloss(kin, self._static_extra, qvel, self._stick_velocity)
             mujoco.mj_step(self.model, self.data)
 
     def warnings(self) -> dict[str, int]:

@@ -146,3 +146,22 @@ def test_cli_refusals(perturbed_dataset, tmp_path, args, fragment):
     res = run(*[a.format(ds=perturbed_dataset, tmp=tmp_path) for a in args])
     assert_refused(res, fragment)
     assert not (tmp_path / "x.toml").exists()
+
+
+@pytest.mark.slow
+def test_calibration_recovers_the_presliding_angle(tmp_path):
+    """With the elastic tissue grip on in the base preset, `calibrate` fits its pre-sliding
+    angle too: a dataset made with φ_p = 0.4 rad is recovered from a base at 0.2 rad."""
+    truth = truth_preset()
+    truth = truth.model_copy(update={"friction": truth.friction.model_copy(update={"presliding_rad": 0.4})})
+    path = make_dataset(tmp_path / "ds", truth, 5, seed=11)
+    ds, ins = load(path)
+    report = cal.calibrate(ds, ins, seed=0, holdout=0.4, base_tissue=small_preset(presliding_rad=0.2), max_evals=80,
+                           needle=NeedleParams(n_links=LINKS), fit_links=LINKS, dataset_label=str(path))
+    tor = report.record["fitted"]["torsion (replay objective)"]
+    assert tor["friction.presliding_rad"] == pytest.approx(0.4, rel=0.10)
+    assert report.preset.friction.presliding_rad == tor["friction.presliding_rad"]
+    # a base preset without the grip fits no grip (off stays off)
+    assert "friction.presliding_rad" not in cal.calibrate(
+        ds, ins, seed=0, holdout=0.4, base_tissue=small_preset(), max_evals=8, needle=NeedleParams(n_links=LINKS),
+        fit_links=LINKS, dataset_label=str(path)).record["fitted"]["torsion (replay objective)"]
