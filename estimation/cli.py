@@ -1,6 +1,6 @@
 """`needle-mj train` and `needle-mj score` (registered on the main app by `register(app)`).
 
-    needle-mj train DATASET --out MODEL [--seed S] [--epochs E] [...]
+    needle-mj train DATASET --out MODEL [--seed S] [--epochs E] [--target roll|tracker] [...]
     needle-mj score MODEL DATASET [--json] [--model-dir DIR] [--kappa-per-m K]
 
 `score`'s MODEL is a model directory (the LSTM) or the name of a registered estimator
@@ -68,6 +68,9 @@ def register(app: typer.Typer) -> None:
         init: Annotated[Path | None, typer.Option("--init", help="Warm-start from this model directory and fine-tune (its lineage is recorded).")] = None,
         freeze: Annotated[str | None, typer.Option("--freeze", help="With --init: layer groups to keep frozen, comma-separated (lstm, fc, out).")] = None,
         finetune_lr: Annotated[float | None, typer.Option("--finetune-lr", help="With --init: Adam learning rate for fine-tuning (default 1e-3).")] = None,
+        target: Annotated[str, typer.Option("--target", help=(
+            "Training label: roll (the dataset's roll column) or tracker (the 6-DOF tracker's roll from sensor6_quat_*, "
+            "relative to its first reading, as a real recording's roll is made). Recorded in config.json training.target."))] = "roll",
     ) -> None:
         """Train the paper's LSTM roll estimator (split by insertion, ~89/11, seeded); with
         --init, fine-tune a trained model on DATASET instead."""
@@ -82,6 +85,10 @@ def register(app: typer.Typer) -> None:
         _check_learning_rate(learning_rate, "--learning-rate")
         if not (0.0 <= dropout < 1.0):
             raise UserError(f"--dropout must be in [0, 1), got {dropout}")
+        from estimation.lstm_spec import TRAINING_TARGETS
+
+        if target not in TRAINING_TARGETS:
+            raise UserError(f"--target must be one of {', '.join(TRAINING_TARGETS)}, got {target!r}")
         check_out(out)  # fail before any work
         arch = validated(Architecture, "architecture", hidden_size=hidden_size, dropout=dropout, n_members=ensemble)
         warm = None
@@ -100,12 +107,12 @@ def register(app: typer.Typer) -> None:
                           highlight=False)
         settings = validated(
             TrainSettings, "training settings", seed=seed, max_epochs=epochs, patience=patience, batch_size=batch_size,
-            learning_rate=learning_rate, threads=threads, tune_ekf=tune_ekf,
+            learning_rate=learning_rate, threads=threads, tune_ekf=tune_ekf, target=target,
         )
         ds, insertions = load(dataset)
         console.print(
             f"training on {dataset} ({len(insertions)} insertions, {sum(len(c['t']) for c in insertions)} samples), "
-            f"seed {seed}, {ensemble} member(s), {threads} thread(s)",
+            f"seed {seed}, {ensemble} member(s), {threads} thread(s)" + (", target: the tracker's roll" if target == "tracker" else ""),
             highlight=False,
         )
         with Progress(

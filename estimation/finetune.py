@@ -22,7 +22,8 @@ split, as for training from scratch; the base weights themselves (epoch 0) are a
 so a fine-tuned model is never worse than its base on that split.
 
 Lineage (config.json "lineage"): the base model (resolved path, SHA-256 of its weights and
-of its config.json, architecture, metrics, its own dataset provenance and lineage), the
+of its config.json, architecture, training target ("roll" for a base written before
+training.target), metrics, its own dataset provenance and lineage), the
 fingerprint of the dataset the base was trained on (from the base's record, else computed
 from its recorded path if it is still there, else null), the fingerprint of the fine-tuning
 dataset, and the fine-tuning settings.
@@ -43,7 +44,15 @@ from typing import Any
 import numpy as np
 
 from estimation.lstm import Architecture, module_from_arrays
-from estimation.modeldir import CONFIG_FILE, WEIGHTS_FILE, ModelBundle, ModelDirError, is_model_dir, load_model_dir
+from estimation.modeldir import (
+    CONFIG_FILE,
+    WEIGHTS_FILE,
+    ModelBundle,
+    ModelDirError,
+    is_model_dir,
+    load_model_dir,
+    training_target,
+)
 from needle_mj.dataset import dataset_fingerprint, file_sha256  # noqa: F401  (re-exported for the lineage's users)
 
 FREEZE_GROUPS: tuple[str, ...] = ("lstm", "fc", "out")
@@ -156,6 +165,7 @@ class WarmStart:
                 "path": str(Path(self.base.path).resolve()),
                 **base_fp,
                 "architecture": self.base.architecture.model_dump(),
+                "target": training_target(cfg),
                 "metrics": {k: self.base.metrics.get(k) for k in ("val_rmse", "train_rmse", "epochs", "n_train", "n_val")},
                 "dataset": base_ds,
                 "lineage": cfg.get("lineage"),
@@ -166,7 +176,7 @@ class WarmStart:
                 "freeze": list(self.freeze),
                 "trainable": [g for g in FREEZE_GROUPS if g not in self.freeze],
                 "member_init": f"member k starts from base member k mod {self.n_base_members}",
-                **{k: settings[k] for k in ("learning_rate", "max_epochs", "patience", "batch_size", "seed") if k in settings},
+                **{k: settings[k] for k in ("learning_rate", "max_epochs", "patience", "batch_size", "seed", "target") if k in settings},
             },
         }
 

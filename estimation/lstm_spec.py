@@ -34,6 +34,20 @@ TARGET_SPEC: dict[str, Any] = {
     "column": "roll",
 }
 
+TRAINING_TARGETS: dict[str, str] = {
+    "roll": "the dataset's roll column (a simulation's exact θ; a recording's tracker roll)",
+    "tracker": (
+        "needle_mj.geometry.relative_roll of the sensor6_quat_* columns: the 6-DOF tracker's roll "
+        "relative to its first reading, unwrapped, as the importer makes a recording's roll"
+    ),
+}
+"""Where θ of Y comes from in training (config.json training.target; `train --target`). Scoring
+always uses the roll column. A real recording's roll is the tracker's reading, so "tracker"
+trains a simulated dataset on the label a real recording carries (latency and noise included)."""
+
+DEFAULT_TRAINING_TARGET = "roll"
+"""The target of a model whose config.json has no training.target (written before the key)."""
+
 N_FEATURES = 8
 N_OUTPUTS = 2
 

@@ -3,7 +3,8 @@
     MODEL/config.json          schema_version, kind "lstm", architecture, features (the
                                feature definition incl. z_max and column names), target,
                                split (which insertion ids trained and validated each member),
-                               training settings, dataset provenance, metrics
+                               training settings (training.target: where θ came from,
+                               "roll" when absent), dataset provenance, metrics
     MODEL/weights.safetensors  every member's tensors, named "member{k}.<tensor>" (float32)
     MODEL/metrics.json         val_rmse, train_rmse, epochs, n_train, n_val, ... (+ history)
     MODEL/ekf.json             optional: the EKF's Q tuned on the same training split
@@ -27,7 +28,7 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
-from estimation.lstm_spec import FEATURE_SPEC, TARGET_SPEC, Architecture, weight_shapes
+from estimation.lstm_spec import DEFAULT_TRAINING_TARGET, FEATURE_SPEC, TARGET_SPEC, TRAINING_TARGETS, Architecture, weight_shapes
 
 MODEL_SCHEMA = "needle-mj/model/1"
 CONFIG_FILE = "config.json"
@@ -194,6 +195,11 @@ def _check_config(d: Path, cfg: dict[str, Any]) -> Architecture:
         raise ModelDirError(f"{where}: wrong feature definition: unknown key(s) {names}")
     if cfg["target"] != TARGET_SPEC:
         raise ModelDirError(f"{where}: wrong target definition {cfg['target']!r}, expected {TARGET_SPEC!r}")
+    if not isinstance(cfg["training"], dict):
+        raise ModelDirError(f"{where}: training must be an object")
+    target = cfg["training"].get("target", DEFAULT_TRAINING_TARGET)
+    if target not in TRAINING_TARGETS:
+        raise ModelDirError(f"{where}: training.target {target!r} is not one of {', '.join(TRAINING_TARGETS)}")
     split = cfg["split"]
     if not isinstance(split, dict) or not isinstance(split.get("members"), list) or len(split["members"]) != arch.n_members:
         raise ModelDirError(f"{where}: split.members must list the train/val insertion ids of each of the {arch.n_members} member(s)")
@@ -252,6 +258,13 @@ def load_model_dir(directory: str | Path) -> ModelBundle:
         except ValueError as err:
             raise ModelDirError(str(err)) from None
     return ModelBundle(path=d, config=cfg, architecture=arch, members=members, metrics=metrics)
+
+
+def training_target(config: dict[str, Any]) -> str:
+    """The training target of a model's config.json (lstm_spec.TRAINING_TARGETS): its
+    training.target, or "roll" for a model written before that key existed."""
+    training = config.get("training")
+    return training.get("target", DEFAULT_TRAINING_TARGET) if isinstance(training, dict) else DEFAULT_TRAINING_TARGET
 
 
 def validate_model_dir(directory: str | Path) -> None:

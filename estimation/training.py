@@ -18,6 +18,10 @@ Training (`train`)
 - Deterministic for a seed on CPU: torch.manual_seed from the seed's "init" stream, the
   mini-batch order from a Generator of the same stream, `torch.use_deterministic_algorithms`,
   and a fixed thread count (results are bit-identical for the same seed and thread count).
+- Target (`TrainSettings.target`, `train --target`): θ of Y is the dataset's roll column
+  ("roll", the default) or the 6-DOF tracker's roll made from sensor6_quat_* as the importer
+  makes a recording's roll ("tracker", `training_roll`). The validation RMSE and the EKF's
+  tuning use the same θ; `score` always uses the roll column.
 - Fine-tuning (`train(..., warm=...)`, estimation.finetune): each member starts from a base
   model's weights, frozen groups are left out of Adam, the base itself is the epoch-0
   candidate of early stopping, and config.json records the lineage.
@@ -46,13 +50,14 @@ import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from estimation.base import Estimator, Measurement
 from estimation.finetune import WarmStart
+from estimation.lstm_spec import TRAINING_TARGETS
 from estimation.lstm import (
     FEATURE_SPEC,
     TARGET_SPEC,
@@ -64,7 +69,7 @@ from estimation.lstm import (
 )
 from needle_mj import constants as C
 from needle_mj.dataset import Dataset, read_dataset
-from needle_mj.geometry import angular_error, quat_to_mat
+from needle_mj.geometry import angular_error, quat_to_mat, relative_roll
 from needle_mj.seeding import child, stream
 
 VAL_FRACTION = 30.0 / 270.0
@@ -91,6 +96,9 @@ class TrainSettings(BaseModel):
     """torch threads (the project's machines share 2 cores)."""
     tune_ekf: bool = True
     """Also tune the EKF's Q on the training split and write ekf.json."""
+    target: Literal["roll", "tracker"] = "roll"
+    """Where the training θ comes from (lstm_spec.TRAINING_TARGETS; `training_roll`), for the
+    LSTM and the EKF's tuning alike. Validation RMSE is against the same θ."""
 
 
 # ------------------------------------------------------------------------------ data
@@ -152,6 +160,32 @@ def padded(arrays: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         out[i, : len(a)] = a
         mask[i, : len(a)] = True
     return out, mask
+
+
+# ------------------------------------------------------------------------------ target
+SENSOR6_QUAT_COLUMNS = tuple(f"sensor6_quat_{a}" for a in "wxyz")
+
+
+def training_roll(cols: Mapping[str, np.ndarray], target: str = "roll") -> np.ndarray:
+    """θ (T,) that training fits for one insertion: the roll column ("roll"), or the 6-DOF
+    tracker's roll made from sensor6_quat_* exactly as the importer makes a recording's roll
+    ("tracker": geometry.relative_roll, every sample, dropped ones as held). Raises ValueError
+    (one line) for an unknown target or a dataset without the 6-DOF columns."""
+    if target == "roll":
+        return np.asarray(cols["roll"], dtype=float)
+    if target != "tracker":
+        raise ValueError(f"unknown training target {target!r} (targets: {', '.join(TRAINING_TARGETS)})")
+    missing = [c for c in SENSOR6_QUAT_COLUMNS if c not in cols]
+    if missing:
+        raise ValueError(f"--target tracker needs the 6-DOF tracker columns; the dataset lacks {', '.join(missing)}")
+    return relative_roll(np.stack([np.asarray(cols[c], dtype=float) for c in SENSOR6_QUAT_COLUMNS], -1))
+
+
+def training_targets(insertions: Sequence[Mapping[str, np.ndarray]], target: str = "roll") -> list[np.ndarray]:
+    """Y (T_i, 2) float32 per insertion for `target`; "roll" is exactly `targets_from_columns`."""
+    if target == "roll":
+        return [targets_from_columns(c) for c in insertions]
+    return [targets_from_columns({TARGET_SPEC["column"]: training_roll(c, target)}) for c in insertions]
 
 
 # ------------------------------------------------------------------------------ split
@@ -396,8 +430,8 @@ def train(
     t0 = time.perf_counter()
     ids = [int(c["insertion"][0]) for c in insertions]
     folds = split_folds(ids, settings.seed, arch.n_members, settings.val_fraction)
+    Y = training_targets(insertions, settings.target)  # first: a missing tracker column fails before any work
     X = [features_from_columns(c) for c in insertions]
-    Y = [targets_from_columns(c) for c in insertions]
     members = []
     with torch_determinism(settings.threads):
         for k, fold in enumerate(folds):
@@ -406,7 +440,8 @@ def train(
     t_ekf = time.perf_counter()
     if settings.tune_ekf:
         train_set = set(folds[0]["train"])
-        ekf_record = tune_ekf([c for c in insertions if int(c["insertion"][0]) in train_set], ds.manifest, ekf_progress)
+        ekf_record = tune_ekf([c for c in insertions if int(c["insertion"][0]) in train_set], ds.manifest, ekf_progress,
+                              target=settings.target)
     ekf_wall = time.perf_counter() - t_ekf if settings.tune_ekf else 0.0
     m = ds.manifest
     provenance = {
@@ -461,12 +496,13 @@ def ekf_params(base: Any = None, kappa_per_m: float | None = None, position_rms_
 
 
 def tune_ekf(insertions: Sequence[Mapping[str, np.ndarray]], manifest: Mapping[str, Any],
-             progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
-    """Tune the EKF's Q on these (training) insertions; returns the ekf.json record."""
+             progress: Callable[[int, int], None] | None = None, target: str = "roll") -> dict[str, Any]:
+    """Tune the EKF's Q on these (training) insertions against `target`'s θ (`training_roll`);
+    returns the ekf.json record."""
     from estimation.ekf import SequenceInputs, tune
 
     inputs = SequenceInputs.from_insertions(insertions)
-    roll, _ = padded([np.asarray(c["roll"], dtype=float)[:, None] for c in insertions])
+    roll, _ = padded([training_roll(c, target)[:, None] for c in insertions])
     opts = manifest_ekf_options(manifest)
     base = ekf_params(None, **opts)
     _, record = tune(inputs, roll[..., 0], base, progress=progress)

@@ -166,6 +166,7 @@ class BatchSimulator:
         self._obstacles = s0.n_obstacles > 0
         self._setback = s0.sensor_params.coil_setback_m
         self._act_latency = s0.setup.actuator_latency_steps
+        self._prewound = s0.setup.prewind_rad > 0.0  # α then measured from InsertionState.alpha_ref_rad
         # the elastic tissue grip (TorsionChain.set_grip): tissue friction on the collars
         self._phi = fr.presliding_rad
         if self._phi > 0.0:
@@ -218,7 +219,7 @@ class BatchSimulator:
         # tissue tables: the channel's is the setup's (shared), the tissue's per insertion
         tissues = [s.tissue for s in self.sims]
         t0 = tissues[0]
-        self._grid, self._ch_bounds, self._ch_cum = t0.grid_m, t0.channel.bounds, t0.channel_cum_nm
+        self._grid, self._ch_bounds, self._ch_cum = t0.grid_m, t0.channel.bounds_m, t0.channel_cum_nm
         if not all(np.array_equal(t.grid_m, self._grid) and np.array_equal(t.channel_cum_nm, self._ch_cum) for t in tissues):
             raise ValueError("the Simulators of a batch must share the channel and the tissue grid")
         self._cum_flat = np.concatenate([t.tissue_cum_nm for t in tissues])
@@ -232,6 +233,7 @@ class BatchSimulator:
         self._p = np.array([x.tip_position_m for x in st], dtype=float)
         self._R = np.array([x.tip_rotation for x in st], dtype=float)
         self._theta = np.array([x.roll_rad for x in st], dtype=float)
+        self._alpha0 = np.array([x.alpha_ref_rad for x in st], dtype=float)
         self._last = list(first)
         # roll commands not yet executed (as a ring: slot k % L is the oldest)
         self._pend = np.zeros((B, max(self._act_latency, 1)))
@@ -371,9 +373,12 @@ class BatchSimulator:
         else:
             r5, r6 = self._sensors.measure(sel, p, R)
         k = self._step[sel]
+        alpha = self._act[sel, self._act_adr]
+        if self._prewound:  # Simulator._observe: measured from the first sample
+            alpha = alpha - self._alpha0[sel]
         # (map over the columns: the same Observations, the rows of p and R as views, without a loop body)
         out = list(map(
-            Observation, k.tolist(), (k * T).tolist(), self._act[sel, self._act_adr].tolist(), ins.tolist(),
+            Observation, k.tolist(), (k * T).tolist(), alpha.tolist(), ins.tolist(),
             u1.tolist(), u2.tolist(), p, R, theta.tolist(), q1.tolist(), r5, r6, contacts,
         ))
         if full:
@@ -434,7 +439,7 @@ class BatchSimulator:
             k0 = int(self._pend_k[i])
             sim.state = InsertionState(
                 int(self._step[i]), float(self._ins[i]), self._p[i], self._R[i], float(self._theta[i]), self._last[i],
-                tuple(float(self._pend[i, (k0 + j) % La]) for j in range(La)),
+                tuple(float(self._pend[i, (k0 + j) % La]) for j in range(La)), float(self._alpha0[i]),
             )
             sim.tissue_path = self._paths.path(i)
             self._sensors.store(i)

@@ -133,6 +133,12 @@ def default_route() -> tuple[ChannelSegment, ...]:
     )
 
 
+PREWIND_MAX_RAD = 4.0 * math.pi
+"""Largest `SetupParams.prewind_rad`: two turns. Winding a Coulomb-held shaft further only adds
+rigid rotation once the twist has reached its steady lag m_f·L²/(2GJ) (validation.py; about
+1.7 rad for the gelatin setup), so more buys nothing but reset time."""
+
+
 class SetupParams(_Frozen):
     """The deployment setup: channel route and the channel's torsional friction.
 
@@ -148,13 +154,20 @@ class SetupParams(_Frozen):
     actuator_latency_steps: Annotated[int, Field(ge=0, le=40)] = 0
     """Control periods between a roll command and the roll actuator executing it (controller,
     communication and motor-drive delay); α = ∫ of the executed rate."""
+    prewind_rad: Annotated[NonNegFloat, Field(le=PREWIND_MAX_RAD)] = 0.0
+    """Twist the needle carries into the insertion (rad): before the first sample the drive turns
+    the base by this much with the tip at the entry point, the shaft comes to rest, and θ and α
+    are then measured from there (a recording's convention: both read 0 at its first sample
+    while the shaft still holds the previous insertion's wind-up). `Simulator.reset`; 0: none."""
 
     @model_serializer(mode="wrap")
     def _dump(self, handler: Any) -> dict[str, Any]:
-        # left out at its default, so manifests written before the field existed still match
+        # left out at their defaults, so manifests written before the fields existed still match
         out = handler(self)
         if self.actuator_latency_steps == 0:
             out.pop("actuator_latency_steps", None)
+        if self.prewind_rad == 0.0:
+            out.pop("prewind_rad", None)
         return out
 
     @model_validator(mode="after")
@@ -357,12 +370,15 @@ class RandomizeRanges(_Frozen):
     sensor_noise_scale: × every tracker RMS (position, axis, roll; both sensors).
     coil_setback_m: the EM coil's distance behind the bevel (`SensorParams.coil_setback_m`).
     actuator_latency_steps: control periods of actuator delay (`SetupParams`), inclusive.
+    prewind_rad: the twist the needle carries into the insertion (`SetupParams.prewind_rad`),
+        drawn uniform.
     """
 
     friction_scale: tuple[PositiveFloat, PositiveFloat] | None = None
     sensor_noise_scale: tuple[PositiveFloat, PositiveFloat] | None = None
     coil_setback_m: tuple[NonNegFloat, NonNegFloat] | None = None
     actuator_latency_steps: tuple[Annotated[int, Field(ge=0, le=40)], Annotated[int, Field(ge=0, le=40)]] | None = None
+    prewind_rad: tuple[NonNegFloat, NonNegFloat] | None = None
 
     @model_validator(mode="after")
     def _ranges(self) -> "RandomizeRanges":
@@ -378,6 +394,8 @@ class RandomizeRanges(_Frozen):
                                  f"phantom (scales must lie in {lo_s:g}–{hi_s:g})")
         if self.coil_setback_m is not None:
             SensorParams(coil_setback_m=self.coil_setback_m[1])  # its own bound (≤ 50 mm)
+        if self.prewind_rad is not None:
+            SetupParams(prewind_rad=self.prewind_rad[1])  # its own bound (PREWIND_MAX_RAD)
         return self
 
     def declared(self) -> dict[str, tuple[float, float]]:

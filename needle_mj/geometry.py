@@ -337,6 +337,22 @@ def twist_angle(R: np.ndarray) -> np.ndarray:
     return th + 2.0 * np.pi * (th <= -np.pi)  # atan2(−0, −1) = −π: keep the documented (−π, π]
 
 
+def relative_roll(quat_wxyz: np.ndarray) -> np.ndarray:
+    """The roll a 6-DOF tracker reports over one insertion: θ_k = twist_angle(R_0ᵀ·R_k) of the
+    readings (T, 4) (w, x, y, z) relative to the first one, unwrapped along k, so θ_0 = 0.
+
+    This is how a real recording's `roll` column is made (needle_mj.experiments.importing), so
+    a simulated dataset's sensor6_quat_* give, through it, the label a real recording carries
+    (the tracker's latency and noise included). A fixed tracker frame G (readings G·R_k)
+    cancels exactly, and so does a coil mounting roll Rz(δ) (readings R_k·Rz(δ)): R_0ᵀR_k is
+    then conjugated by Rz(δ), which keeps its quaternion's w and z, hence its twist. Dropped
+    samples are not special: the reading held (simulator) or interpolated (importer) there is
+    used as it is, as the importer does.
+    """
+    R = quat_to_mat(np.asarray(quat_wxyz, dtype=float))
+    return np.unwrap(twist_angle(R[0].T @ R))
+
+
 def from_swing_twist(eta: np.ndarray, theta: np.ndarray | float) -> np.ndarray:
     """R̃ = S(η)·Rz(θ): the full orientation rebuilt from a heading and a roll."""
     return swing(eta) @ rot_z(theta)

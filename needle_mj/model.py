@@ -158,10 +158,10 @@ def build_spec(
     )
 
     if channel is not None:
-        stride = max(1, int(round(C.CHANNEL_DISPLAY_SEGMENT_M / np.diff(channel.sigma).mean())))
-        pts = channel.positions[::stride]
-        if not np.allclose(pts[-1], channel.positions[-1]):
-            pts = np.vstack([pts, channel.positions[-1]])
+        stride = max(1, int(round(C.CHANNEL_DISPLAY_SEGMENT_M / np.diff(channel.sigma_m).mean())))
+        pts = channel.positions_m[::stride]
+        if not np.allclose(pts[-1], channel.positions_m[-1]):
+            pts = np.vstack([pts, channel.positions_m[-1]])
         for j in range(len(pts) - 1):
             spec.worldbody.add_geom(
                 name=f"{C.CHANNEL_GEOM_PREFIX}{j}", default=spec.find_default("channel"),

@@ -22,10 +22,10 @@ _CLEARANCE_M = 0.002
 
 @dataclass(frozen=True)
 class Capsule:
-    """A capsule from `a` to `b` (m, insertion frame) of radius `radius_m`."""
+    """A capsule from `a_m` to `b_m` (insertion frame) of radius `radius_m`."""
 
-    a: np.ndarray
-    b: np.ndarray
+    a_m: np.ndarray
+    b_m: np.ndarray
     radius_m: float
 
 

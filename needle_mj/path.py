@@ -58,11 +58,11 @@ class ChannelPath:
     frame. Built from constant-curvature segments listed proximal to distal."""
 
     route: tuple[ChannelSegment, ...]
-    sigma: np.ndarray = field(repr=False)  # (M,) sample arc lengths, −L_ch … 0
-    positions: np.ndarray = field(repr=False)  # (M, 3)
+    sigma_m: np.ndarray = field(repr=False)  # (M,) sample arc lengths, −L_ch … 0
+    positions_m: np.ndarray = field(repr=False)  # (M, 3)
     frames: np.ndarray = field(repr=False)  # (M, 3, 3)
-    bounds: np.ndarray = field(repr=False)  # (K+1,) segment boundaries in σ
-    curvatures: np.ndarray = field(repr=False)  # (K,)
+    bounds_m: np.ndarray = field(repr=False)  # (K+1,) segment boundaries in σ
+    curvatures_per_m: np.ndarray = field(repr=False)  # (K,)
     quats: np.ndarray = field(repr=False, default=None)  # (M, 4): mat_to_quat(frames), filled in if not given
 
     def __post_init__(self):
@@ -98,23 +98,23 @@ class ChannelPath:
             sig.extend(bounds[k] + seg.length_m * np.arange(1, n + 1) / n)
         return cls(
             route=route,
-            sigma=np.array(sig),
-            positions=positions,
+            sigma_m=np.array(sig),
+            positions_m=positions,
             frames=frames,
-            bounds=bounds,
-            curvatures=np.array([seg.curvature_per_m for seg in route]),
+            bounds_m=bounds,
+            curvatures_per_m=np.array([seg.curvature_per_m for seg in route]),
         )
 
     @property
     def length_m(self) -> float:
-        return float(-self.bounds[0])
+        return float(-self.bounds_m[0])
 
     def curvature(self, sigma: np.ndarray) -> np.ndarray:
         """Centreline curvature κ(σ) (1/m) for σ in the channel; 0 outside it."""
         sigma = np.asarray(sigma)
-        k = np.searchsorted(self.bounds, sigma, side="right") - 1
-        inside = (k >= 0) & (k < len(self.curvatures)) & (sigma <= 0.0)
-        return np.where(inside, self.curvatures[np.clip(k, 0, len(self.curvatures) - 1)], 0.0)
+        k = np.searchsorted(self.bounds_m, sigma, side="right") - 1
+        inside = (k >= 0) & (k < len(self.curvatures_per_m)) & (sigma <= 0.0)
+        return np.where(inside, self.curvatures_per_m[np.clip(k, 0, len(self.curvatures_per_m) - 1)], 0.0)
 
     def pose(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions (n, 3) and frames (n, 3, 3) for σ ≤ 0. Proximal of the channel the path
@@ -133,12 +133,12 @@ class ChannelPath:
         sigma = np.asarray(sigma, dtype=float).reshape(-1)
         # (np.minimum/np.maximum are np.clip's definition, without its Python-level overhead,
         # which the lung pays every period for every link)
-        s = np.minimum(np.maximum(sigma, self.sigma[0]), self.sigma[-1])
-        pos, idx = _interp_nearest(self.sigma, self.positions, s)
-        before = sigma < self.sigma[0]
+        s = np.minimum(np.maximum(sigma, self.sigma_m[0]), self.sigma_m[-1])
+        pos, idx = _interp_nearest(self.sigma_m, self.positions_m, s)
+        before = sigma < self.sigma_m[0]
         if before.any():
             t0 = self.frames[0][:, 2]
-            pos[before] = self.positions[0] + (sigma[before] - self.sigma[0])[:, None] * t0
+            pos[before] = self.positions_m[0] + (sigma[before] - self.sigma_m[0])[:, None] * t0
         return pos, idx
 
 
@@ -198,11 +198,11 @@ class TissuePath:
             self._nq = n
 
     @property
-    def sigma(self) -> np.ndarray:
+    def sigma_m(self) -> np.ndarray:
         return self._sigma[: self._n]
 
     @property
-    def positions(self) -> np.ndarray:
+    def positions_m(self) -> np.ndarray:
         return self._pos[: self._n]
 
     @property
@@ -259,8 +259,8 @@ class PathRows:
     stays sorted over its whole capacity and `pose_at` counts without a mask."""
 
     def __init__(self, n: int, capacity: int = 512):
-        self.sigma = np.full((n, capacity), np.inf)
-        self.positions = np.zeros((n, capacity, 3))
+        self.sigma_m = np.full((n, capacity), np.inf)
+        self.positions_m = np.zeros((n, capacity, 3))
         self.frames = np.zeros((n, capacity, 3, 3))
         self.n = np.zeros(n, dtype=np.int64)
         self._quats = np.zeros((n, capacity, 4))  # as TissuePath's: mat_to_quat of the frames, valid for the first _nq[i]
@@ -269,22 +269,22 @@ class PathRows:
 
     def load(self, i: int, path: TissuePath) -> None:
         k = len(path)
-        while k > self.sigma.shape[1]:
+        while k > self.sigma_m.shape[1]:
             self._grow()
-        self.sigma[i, :k], self.positions[i, :k], self.frames[i, :k] = path.sigma, path.positions, path.frames
-        self.sigma[i, k:] = np.inf
+        self.sigma_m[i, :k], self.positions_m[i, :k], self.frames[i, :k] = path.sigma_m, path.positions_m, path.frames
+        self.sigma_m[i, k:] = np.inf
         self.n[i] = k
         self._nq[i] = 0
 
     def path(self, i: int, copy: bool = True) -> TissuePath:
         """Row i as a TissuePath: its own copy, or (copy=False) a view for queries."""
         k = int(self.n[i])
-        return TissuePath.from_arrays(self.sigma[i, :k], self.positions[i, :k], self.frames[i, :k], copy=copy)
+        return TissuePath.from_arrays(self.sigma_m[i, :k], self.positions_m[i, :k], self.frames[i, :k], copy=copy)
 
     def _grow(self) -> None:
-        grow, B = self.sigma.shape[1], len(self.n)
-        self.sigma = np.concatenate([self.sigma, np.full((B, grow), np.inf)], 1)
-        self.positions = np.concatenate([self.positions, np.zeros((B, grow, 3))], 1)
+        grow, B = self.sigma_m.shape[1], len(self.n)
+        self.sigma_m = np.concatenate([self.sigma_m, np.full((B, grow), np.inf)], 1)
+        self.positions_m = np.concatenate([self.positions_m, np.zeros((B, grow, 3))], 1)
         self.frames = np.concatenate([self.frames, np.zeros((B, grow, 3, 3))], 1)
         self._quats = np.concatenate([self._quats, np.zeros((B, grow, 4))], 1)
 
@@ -292,12 +292,12 @@ class PathRows:
         """`TissuePath.append` on the rows `sel` (a slice or sorted indices): sigma (b,),
         positions (b, 3), frames (b, 3, 3)."""
         n = self.n[sel].copy()
-        if (n >= self.sigma.shape[1]).any():
+        if (n >= self.sigma_m.shape[1]).any():
             self._grow()
         rows = self._all[sel]
-        n = append_slot(n, self.sigma[rows, np.maximum(n - 1, 0)], sigma)
-        self.sigma[rows, n] = sigma
-        self.positions[rows, n] = positions
+        n = append_slot(n, self.sigma_m[rows, np.maximum(n - 1, 0)], sigma)
+        self.sigma_m[rows, n] = sigma
+        self.positions_m[rows, n] = positions
         self.frames[rows, n] = frames
         self.n[sel] = n + 1
         self._nq[sel] = np.minimum(self._nq[sel], n)  # a replaced sample's quaternion is stale
@@ -310,9 +310,9 @@ class PathRows:
         The row-wise searchsorted is a bisection over all pairs together (exact: it counts
         the samples ≤ σ, as np.searchsorted(side="right") does); the interpolation is
         `_interp_nearest`'s arithmetic, elementwise."""
-        cap = self.sigma.shape[1]
+        cap = self.sigma_m.shape[1]
         n = self.n[rows]
-        flat = self.sigma.reshape(-1)
+        flat = self.sigma_m.reshape(-1)
         base = rows * cap
         s = np.minimum(np.maximum(sigma, flat[base]), flat[base + n - 1])
         lo, hi = np.zeros_like(n), n.copy()
@@ -327,7 +327,7 @@ class PathRows:
         j = lo - 1  # the last sample ≤ s
         jc = np.minimum(j, n - 2)
         x0, x1 = flat[base + jc], flat[base + jc + 1]
-        P = self.positions.reshape(-1, 3)
+        P = self.positions_m.reshape(-1, 3)
         P0 = P[base + jc]
         pos = (P[base + jc + 1] - P0) / (x1 - x0)[:, None] * (s - x0)[:, None] + P0
         at = s == flat[base + j]
@@ -353,15 +353,15 @@ class PathRows:
         rows = self._all[sel]
         n = self.n[sel]
         last = n - 1
-        s = np.minimum(np.maximum(sigma, self.sigma[rows, 0]), self.sigma[rows, last])
+        s = np.minimum(np.maximum(sigma, self.sigma_m[rows, 0]), self.sigma_m[rows, last])
         # searchsorted(σ_row, s, side="right") − 1: the count of samples ≤ s (the +inf tail never counts)
-        j = (self.sigma[sel, : int(n.max())] <= s[:, None]).sum(1) - 1
+        j = (self.sigma_m[sel, : int(n.max())] <= s[:, None]).sum(1) - 1
         end = j >= last
         j1 = np.minimum(j + 1, last)
-        s0 = self.sigma[rows, j]
-        t = (s - s0) / np.where(end, 1.0, self.sigma[rows, j1] - s0)
-        P0 = self.positions[rows, j]
-        pos = P0 + t[:, None] * (self.positions[rows, j1] - P0)
+        s0 = self.sigma_m[rows, j]
+        t = (s - s0) / np.where(end, 1.0, self.sigma_m[rows, j1] - s0)
+        P0 = self.positions_m[rows, j]
+        pos = P0 + t[:, None] * (self.positions_m[rows, j1] - P0)
         F0 = self.frames[rows, j]
         lx, ly, lz = so3_log_rows(F0.transpose(0, 2, 1) @ self.frames[rows, j1])
         F = F0 @ so3_exp_rows(t * lx, t * ly, t * lz)

@@ -68,17 +68,17 @@ class Registration:
     """One trial's registration: true and estimated CT→tracker transforms and the fiducials."""
 
     R_true: np.ndarray
-    t_true: np.ndarray
+    t_true_m: np.ndarray
     R_est: np.ndarray
-    t_est: np.ndarray
+    t_est_m: np.ndarray
     fiducials_ct: np.ndarray
     fre_m: float
 
     def to_tracker_true(self, p_ct: np.ndarray) -> np.ndarray:
-        return self.R_true @ np.asarray(p_ct) + self.t_true
+        return self.R_true @ np.asarray(p_ct) + self.t_true_m
 
     def to_tracker_est(self, p_ct: np.ndarray) -> np.ndarray:
-        return self.R_est @ np.asarray(p_ct) + self.t_est
+        return self.R_est @ np.asarray(p_ct) + self.t_est_m
 
     def tre_m(self, p_ct: np.ndarray) -> float:
         return float(np.linalg.norm(self.to_tracker_est(p_ct) - self.to_tracker_true(p_ct)))
@@ -105,6 +105,6 @@ def simulate_registration(
     seen_tracker = fid_tracker + rng.normal(0.0, sigma, fid_tracker.shape)
     R_est, t_est = register_points(seen_ct, seen_tracker)
     return Registration(
-        R_true=R_true, t_true=t_true, R_est=R_est, t_est=t_est, fiducials_ct=fid_ct,
+        R_true=R_true, t_true_m=t_true, R_est=R_est, t_est_m=t_est, fiducials_ct=fid_ct,
         fre_m=fiducial_registration_error(R_est, t_est, seen_ct, seen_tracker),
     )

@@ -68,8 +68,9 @@ class Observation:
     rule of docs/conventions.md); frames as there.
 
     tip_rotation maps tip-frame vectors to the insertion frame; tip_quat is its (w, x, y, z).
-    roll_rad is the true swing–twist θ, unwrapped; alpha_rad is the actuator roll α = ∫u_roll dt,
-    and u_roll_rad_per_s the rate the actuator executed this period (the command of
+    roll_rad is the true swing–twist θ, unwrapped; alpha_rad is the actuator roll α = ∫u_roll dt
+    since the first sample (the drive's activation less `InsertionState.alpha_ref_rad`, the twist
+    a pre-wound needle carries in: `SetupParams.prewind_rad`), and u_roll_rad_per_s the rate the actuator executed this period (the command of
     `SetupParams.actuator_latency_steps` periods ago; the command itself when that is 0).
     """
 
@@ -98,7 +99,10 @@ class InsertionState:
     """The Simulator's own per-insertion state (its components hold theirs): the period
     count, the insertion length (m), the true tip pose (position (3,) m, rotation (3, 3)),
     the unwrapped roll θ (rad), the latest observation, and the roll commands the actuator
-    has not executed yet (rad/s, oldest first; `SetupParams.actuator_latency_steps` long)."""
+    has not executed yet (rad/s, oldest first; `SetupParams.actuator_latency_steps` long), and
+    the encoder's reference alpha_ref_rad: the drive's activation at the first sample, which
+    `Observation.alpha_rad` is measured from (the carried twist of a pre-wound start, ≥ 0;
+    0 otherwise)."""
 
     step: int
     insert_len_m: float
@@ -107,6 +111,7 @@ class InsertionState:
     roll_rad: float
     observation: Observation
     pending_roll_rad_per_s: tuple[float, ...] = ()
+    alpha_ref_rad: float = 0.0
 
 
 def coil_pose(
@@ -177,6 +182,16 @@ def coil_pose_rows(
     q = _interp_at(length_m - setback_m, node_s_m, rolls_rad)
     R = F @ rot_z_rows(q)
     return pos + setback_m * R[:, :, 2], R
+
+
+PREWIND_RATE_RAD_PER_S = 2.0 * math.pi
+"""Fastest base rotation while pre-winding (rad/s): one turn a second, the gelatin recordings'
+roll rate (their |u_roll| ≤ 2π rad/s), so the shaft winds as it does in an insertion."""
+
+PREWIND_REST_PERIODS = 8
+"""Control periods at 0 rad/s after pre-winding (0.2 s): the twist relaxes with the tendons'
+damping time (`NumericsParams.twist_damping_time_s`, ms) onto the channel's Coulomb hold, so
+the shaft is at rest well before (tests/needle_mj/test_prewind.py checks the rest)."""
 
 
 class Simulator:
@@ -250,6 +265,9 @@ class Simulator:
     def reset(self, seed: int | np.random.SeedSequence, target: np.ndarray | None = None) -> Observation:
         """Start an insertion at the entry point: tip at the origin, heading +z, α = θ = 0.
 
+        With `SetupParams.prewind_rad` > 0 the shaft is first wound at the entry point
+        (`_prewind`) and carries that twist in; α and θ are still 0 at the first sample.
+
         The seed fixes the tissue realization and every sensor noise stream, so resetting
         with the same seed (and stepping with the same commands) is bit-identical.
         """
@@ -278,8 +296,37 @@ class Simulator:
         self._ratio = self.preset.friction.stick_slip_ratio
         # roll commands not yet executed by the actuator (SetupParams.actuator_latency_steps)
         self._pending_roll = deque([0.0] * self._act_latency)
+        self._alpha0 = 0.0
+        if self.setup.prewind_rad > 0.0:
+            self._alpha0 = self._prewind(self.setup.prewind_rad)
         self._last = self._observe(0.0, 0.0)
         return self._last
+
+    def _prewind(self, prewind_rad: float) -> float:
+        """Wind the shaft by prewind_rad before the first sample (`SetupParams.prewind_rad`):
+        the base turns at ≤ `PREWIND_RATE_RAD_PER_S` with the tip at the entry point (σ = 0:
+        the channel's friction, as `step` sets it there), then rests for `PREWIND_REST_PERIODS`;
+        every roll (links, collars, the drive's activation) is then shifted by −(tip roll), so
+        that θ = 0 at the first sample as a recording measures it, and the chain starts at rest.
+        Returns the drive's activation after the shift: the twist carried in (rad)."""
+        T = C.CONTROL_PERIOD_S
+        n_wind = max(1, math.ceil(prewind_rad / (PREWIND_RATE_RAD_PER_S * T)))
+        rate = prewind_rad / (n_wind * T)
+        ch, n_sub = self.chain, self.numerics.substeps
+        for k in range(n_wind + PREWIND_REST_PERIODS):
+            self._set_friction(0.0)
+            ch.advance(rate if k < n_wind else 0.0, n_sub)
+        c = ch.tip_roll
+        d = ch.data
+        d.qpos[ch.qadr] -= c
+        if ch.elastic_grip:  # keep each grip's stretch q_i − c_i
+            d.qpos[ch.collar_qadr] -= c
+        d.act[ch.act_adr] -= c
+        d.qvel[:] = 0.0
+        d.qacc_warmstart[:] = 0.0
+        d.ctrl[:] = 0.0
+        d.time = 0.0
+        return float(d.act[ch.act_adr])
 
     def step(self, u_insert: float, u_roll: float) -> Observation:
         """Advance one control period (25 ms) with insertion speed u_insert (m/s, ≥ 0) and
@@ -295,19 +342,10 @@ class Simulator:
             self._pending_roll.append(u_roll)
             u_roll = self._pending_roll.popleft()
         T = C.CONTROL_PERIOD_S
-        L = self.needle.length_m
         tip_sigma = self._insert_len
 
         # 1. friction from where each link's material is now
-        coulomb_nm, tissue_nm, viscous = self.tissue.link_friction(self._bounds_s - (L - tip_sigma), tip_sigma)
-        static_extra = (self._ratio - 1.0) * tissue_nm if self._ratio > 1.0 and tip_sigma > 0 else None
-        self.chain.set_friction(
-            coulomb_nm, viscous, static_extra, self.preset.friction.stick_velocity_rad_per_s
-        )
-        phi = self.preset.friction.presliding_rad
-        if phi > 0.0:  # the tissue's share through its elastic grip (TorsionChain.set_grip)
-            held_v = tissue_viscous_share(self._bounds_s - (L - tip_sigma), tip_sigma, self.preset.friction.viscous_nms_per_m)
-            self.chain.set_grip(tissue_nm, held_v, phi)
+        self._set_friction(tip_sigma)
 
         # 2. torsion physics
         q0 = self.chain.tip_roll
@@ -326,6 +364,20 @@ class Simulator:
         self._last = self._observe(u_insert, u_roll, contacts)
         return self._last
 
+    def _set_friction(self, tip_sigma: float) -> None:
+        """Every link's friction from where its material is with the tip at path position
+        tip_sigma (m): channel, the insertion's tissue realization, the elastic grip."""
+        L = self.needle.length_m
+        coulomb_nm, tissue_nm, viscous = self.tissue.link_friction(self._bounds_s - (L - tip_sigma), tip_sigma)
+        static_extra = (self._ratio - 1.0) * tissue_nm if self._ratio > 1.0 and tip_sigma > 0 else None
+        self.chain.set_friction(
+            coulomb_nm, viscous, static_extra, self.preset.friction.stick_velocity_rad_per_s
+        )
+        phi = self.preset.friction.presliding_rad
+        if phi > 0.0:  # the tissue's share through its elastic grip (TorsionChain.set_grip)
+            held_v = tissue_viscous_share(self._bounds_s - (L - tip_sigma), tip_sigma, self.preset.friction.viscous_nms_per_m)
+            self.chain.set_grip(tissue_nm, held_v, phi)
+
     def _observe(self, u_insert: float, u_roll: float, contacts: tuple[int, ...] = ()) -> Observation:
         self._theta = unwrap_next_scalar(self._theta, twist_angle_scalar(self._R))
         if self._setback > 0.0:
@@ -333,8 +385,11 @@ class Simulator:
         else:
             r5, r6 = self.tracker.measure(self._p, self._R)
         ch = self.chain
+        alpha = ch.alpha_rad
+        if self._alpha0:  # measured from the first sample (a pre-wound start)
+            alpha -= self._alpha0
         return Observation(  # (positional, in field order: keywords cost this per-period call ~0.5 µs)
-            self._step, self._step * C.CONTROL_PERIOD_S, ch.alpha_rad, self._insert_len, u_insert, u_roll,
+            self._step, self._step * C.CONTROL_PERIOD_S, alpha, self._insert_len, u_insert, u_roll,
             self._p.copy(), self._R.copy(), self._theta, ch.tip_roll, r5, r6, contacts,
         )
 
@@ -342,9 +397,9 @@ class Simulator:
     def _place_obstacles(self) -> None:
         m, d = self.model, self.chain.data
         for gid, mid, cap in zip(self._obstacle_geoms, self._obstacle_mocap, self.obstacles):
-            axis = cap.b - cap.a
+            axis = cap.b_m - cap.a_m
             length = float(np.linalg.norm(axis))
-            d.mocap_pos[mid] = 0.5 * (cap.a + cap.b)
+            d.mocap_pos[mid] = 0.5 * (cap.a_m + cap.b_m)
             d.mocap_quat[mid] = mat_to_quat(frame_with_z(axis / length))
             # never larger than compiled (the collision bounds were built for that size)
             m.geom_size[gid, 0] = min(cap.radius_m, self._obstacle_max_size[0])
@@ -386,7 +441,7 @@ class Simulator:
     @property
     def state(self) -> InsertionState:
         return InsertionState(self._step, self._insert_len, self._p.copy(), self._R.copy(), self._theta, self._last,
-                              tuple(self._pending_roll))
+                              tuple(self._pending_roll), self._alpha0)
 
     @state.setter
     def state(self, s: InsertionState) -> None:
@@ -395,6 +450,7 @@ class Simulator:
         self._step, self._insert_len, self._theta, self._last = int(s.step), float(s.insert_len_m), float(s.roll_rad), s.observation
         self._p, self._R = np.array(s.tip_position_m, dtype=float), np.array(s.tip_rotation, dtype=float)
         self._pending_roll = deque(float(u) for u in s.pending_roll_rad_per_s)
+        self._alpha0 = float(s.alpha_ref_rad)
 
     # ------------------------------------------------------------------ queries
     @property

@@ -22,19 +22,19 @@ _N_MODES = 16
 class SmoothField:
     """g(σ) = √(2/K)·Σ cos(ω_k σ + φ_k): zero mean, unit variance, correlation length ℓ."""
 
-    omega: np.ndarray
-    phase: np.ndarray
+    omega_per_m: np.ndarray
+    phase_rad: np.ndarray
 
     @classmethod
     def draw(cls, rng: np.random.Generator, correlation_length_m: float) -> "SmoothField":
         return cls(
-            omega=rng.normal(0.0, 1.0 / correlation_length_m, _N_MODES),
-            phase=rng.uniform(0.0, 2.0 * np.pi, _N_MODES),
+            omega_per_m=rng.normal(0.0, 1.0 / correlation_length_m, _N_MODES),
+            phase_rad=rng.uniform(0.0, 2.0 * np.pi, _N_MODES),
         )
 
     def __call__(self, sigma: np.ndarray) -> np.ndarray:
         s = np.asarray(sigma, dtype=float)[..., None]
-        return np.sqrt(2.0 / _N_MODES) * np.cos(self.omega * s + self.phase).sum(-1)
+        return np.sqrt(2.0 / _N_MODES) * np.cos(self.omega_per_m * s + self.phase_rad).sum(-1)
 
 
 _GRID_M = 1e-4        # tissue cumulative-friction table resolution
@@ -151,8 +151,8 @@ class TissueRealization:
         if c.depth_variation > 0:
             kap *= np.maximum(0.0, 1.0 + c.depth_variation * self.curvature_field(grid))
         # channel: density base + curvature term per segment, integrated exactly
-        seg_dens = self.setup.coulomb_nm_per_m + self.setup.coulomb_curvature_nm * self.channel.curvatures
-        ch_cum = np.concatenate([[0.0], np.cumsum(seg_dens * np.diff(self.channel.bounds))])
+        seg_dens = self.setup.coulomb_nm_per_m + self.setup.coulomb_curvature_nm * self.channel.curvatures_per_m
+        ch_cum = np.concatenate([[0.0], np.cumsum(seg_dens * np.diff(self.channel.bounds_m))])
         # the public tables (read by the batched simulator; never written after this)
         object.__setattr__(self, "grid_m", grid)
         object.__setattr__(self, "tissue_cum_nm", cum)
@@ -174,6 +174,6 @@ class TissueRealization:
         if tip_sigma > MAX_DEPTH_M:
             raise ValueError(f"insertion depth {tip_sigma:.3f} m is beyond the modelled {MAX_DEPTH_M} m of tissue")
         return friction_from_tables(
-            bounds_sigma, tip_sigma, self.channel.bounds, self.channel_cum_nm, self.setup.viscous_nms_per_m,
+            bounds_sigma, tip_sigma, self.channel.bounds_m, self.channel_cum_nm, self.setup.viscous_nms_per_m,
             self.preset.friction.viscous_nms_per_m, np.interp, self.grid_m, self.tissue_cum_nm,
         )

@@ -107,17 +107,17 @@ def log_static_scene(
         )
     rec.log(
         "world/channel",
-        rr.LineStrips3D([sim.channel.positions], radii=[C.CHANNEL_RADIUS_M], colors=[_CHANNEL + (90,)]),
+        rr.LineStrips3D([sim.channel.positions_m], radii=[C.CHANNEL_RADIUS_M], colors=[_CHANNEL + (90,)]),
         static=True,
     )
     labels = obstacle_labels or {}
     for j, cap in enumerate(getattr(sim, "obstacles", [])):
-        axis = np.asarray(cap.b) - np.asarray(cap.a)
+        axis = np.asarray(cap.b_m) - np.asarray(cap.a_m)
         hit = j in labels
         rec.log(
             f"world/obstacles/{j}",
             rr.Capsules3D(
-                lengths=[float(np.linalg.norm(axis))], radii=[cap.radius_m], translations=[cap.a],
+                lengths=[float(np.linalg.norm(axis))], radii=[cap.radius_m], translations=[cap.a_m],
                 quaternions=[_xyzw(_capsule_frame(axis))],
                 colors=[(235, 30, 40, 200) if hit else (200, 40, 50, 110)],
                 labels=[labels[j]] if hit else None,

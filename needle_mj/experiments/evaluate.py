@@ -284,7 +284,7 @@ def trial_setup(spec: EvaluateSpec, trial: int) -> TrialSetup:
     if spec.tissue.registration is None:
         return TrialSetup(trial, ss, true, true.copy())
     reg = simulate_registration(spec.tissue.registration, stream(ss, "registration"))
-    p_ct = reg.R_true.T @ (true - reg.t_true)
+    p_ct = reg.R_true.T @ (true - reg.t_true_m)
     return TrialSetup(trial, ss, true, reg.to_tracker_est(p_ct), p_ct, reg)
 
 

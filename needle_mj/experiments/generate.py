@@ -30,7 +30,8 @@ Pool workers exit when the driver dies (`exit_with_parent`), and a Ray address t
 not answer is refused within `RAY_PROBE_TIMEOUT_S`.
 
 Domain randomization (`randomize=True`, `--randomize`). Insertion i also draws its own
-friction scale, sensor-noise scale, coil setback and actuator latency from the ranges of
+friction scale, sensor-noise scale, coil setback, actuator latency and carried twist
+(pre-wind) from the ranges of
 the preset's `[randomize]` table (`GenerateSpec.draws`, the "randomize" stream of
 `child(seed, i)`, so no other stream changes). The manifest then records the ranges and
 each shard its draws (`SHARD_RANDOMIZE_KEY`); off, nothing changes, byte for byte. Each
@@ -174,7 +175,7 @@ class GenerateSpec(RunSpec):
 
     def draws(self, index: int) -> dict[str, float | int]:
         """Insertion `index`'s randomized parameters ({} when off), from the "randomize"
-        stream of `child(seed, index)`: scales log-uniform, the setback uniform, the latency
+        stream of `child(seed, index)`: scales log-uniform, the setback and pre-wind uniform, the latency
         a uniform integer in [low, high]; drawn in the order the ranges are declared."""
         if self.randomize is None:
             return {}
@@ -207,6 +208,8 @@ class GenerateSpec(RunSpec):
             se["coil_setback_m"] = values["coil_setback_m"]
         if "actuator_latency_steps" in values:
             st["actuator_latency_steps"] = values["actuator_latency_steps"]
+        if "prewind_rad" in values:
+            st["prewind_rad"] = values["prewind_rad"]
         st["route"] = self.setup.route
         try:
             tissue = TissuePreset.model_validate({**self.tissue.model_dump(by_alias=True), "friction": fr})
@@ -235,13 +238,16 @@ class GenerateSpec(RunSpec):
             "estimator": ESTIMATOR,
         }
         if self.randomize is not None:  # only when on, so that manifests without it still match
-            params["randomize"] = {
+            rz = params["randomize"] = {
                 "ranges": {k: list(v) for k, v in self.randomize.declared().items()},
                 "distribution": "per insertion, from the 'randomize' stream of its SeedSequence: scales "
                 "log-uniform, coil_setback_m uniform, actuator_latency_steps uniform integer (inclusive)",
                 "applies": "friction_scale x tissue and channel Coulomb friction; sensor_noise_scale x every "
                 "tracker RMS; coil_setback_m and actuator_latency_steps replace the sensor's and setup's",
             }
+            if self.randomize.prewind_rad is not None:  # (only then: earlier randomized manifests still match)
+                rz["distribution"] += "; prewind_rad uniform"
+                rz["applies"] += "; prewind_rad replaces the setup's (the twist carried into the insertion)"
         return make_manifest(
             tissue=self.tissue.name,
             seed=self.seed,

@@ -6,7 +6,7 @@ held-out subsets of any dataset.
     write_subset("data/pts1to60", "data/pts1to60_heldout", part="heldout", seed=0, fraction=0.3)
 
 Truth. The recorded 6-DOF tip pose, re-expressed relative to the first tip pose (the insertion
-frame: p ← R0ᵀ(p − p0), R ← R0ᵀR). Roll θ is its swing–twist angle (geometry.twist_angle),
+frame: p ← R0ᵀ(p − p0), R ← R0ᵀR). Roll θ is its swing–twist angle (geometry.relative_roll),
 unwrapped from the first sample, so θ0 = 0 like α0 = 0. The 5-DOF columns (sensor_pos_*,
 sensor_axis_* = R·e_z) and the oracle's 6-DOF extras (sensor6_*) are that same pose with no
 added noise: the recording already carries the tracker's noise. sensor_valid marks tracker
@@ -93,7 +93,7 @@ from needle_mj.dataset import (  # dataset_fingerprint is re-exported: the subse
     write_shard,
 )
 from needle_mj.experiments.split import holdout_split
-from needle_mj.geometry import mat_to_quat, quat_to_mat, twist_angle
+from needle_mj.geometry import mat_to_quat, quat_to_mat, relative_roll
 from needle_mj.io import atomic_path
 
 FORMATS = ("emerson-mat", "ndi-csv")
@@ -470,7 +470,7 @@ def recording_columns(insertion: int, rec: Recording, rate_hz: float = RATE_HZ) 
     R_rel = R0.T @ R
     p_rel = (rec.position_m - p0) @ R0  # rows of R0ᵀ(p − p0)
     quat = mat_to_quat(R_rel)
-    roll = np.unwrap(twist_angle(R_rel))
+    roll = relative_roll(rec.quat_wxyz)  # the one definition of a tracker's roll (also `train --target tracker`)
     eta = R_rel[:, :, 2]
     if rec.target_m is None:
         target = p_rel[-1]

@@ -162,7 +162,7 @@ class Drive:
 
     u_insert_m_per_s: np.ndarray
     u_roll_rad_per_s: np.ndarray
-    sample_period: np.ndarray
+    sample_period_s: np.ndarray
     own_commands: bool
 
 
@@ -238,7 +238,7 @@ def simulate(
         n_pre = int(math.ceil(abs(prewind_rad) / (2.0 * math.pi * T) - 1e-9))
         pre_u = np.full(n_pre, prewind_rad / (n_pre * T))
         drives = [Drive(np.concatenate([np.zeros(n_pre), d.u_insert_m_per_s]), np.concatenate([pre_u, d.u_roll_rad_per_s]),
-                        d.sample_period + n_pre, False) for d in drives]
+                        d.sample_period_s + n_pre, False) for d in drives]
     for cols, d in zip(insertions, drives):
         L = float(np.max(cols["insert_len"]) - cols["insert_len"][0])
         if L > 0.30:
@@ -263,7 +263,7 @@ def simulate(
             on_period(p + 1, total)
     out = []
     for i, (cols, d) in enumerate(zip(insertions, drives)):
-        k = d.sample_period
+        k = d.sample_period_s
         th0 = float(np.asarray(cols["roll"], dtype=float)[0]) - theta[i][k[0]]
         a0 = float(np.asarray(cols["alpha"], dtype=float)[0]) - alpha[i][k[0]]
         l0 = float(np.asarray(cols["insert_len"], dtype=float)[0])

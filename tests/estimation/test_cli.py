@@ -82,6 +82,8 @@ def test_score_baselines_by_name(gel_test, synthetic):
         (["train", "{missing_alpha}", "--out", "{tmp}/m"], "lacks required column 'alpha'"),
         (["train", "{syn}", "--out", "{tmp}/occupied"], "exists and is not a model directory"),
         (["train", "{syn}", "--out", "{tmp}/m", "--learning-rate", "nan"], "--learning-rate"),
+        (["train", "{syn}", "--out", "{tmp}/m", "--target", "truth"], "--target must be one of roll, tracker, got 'truth'"),
+        (["train", "{syn}", "--out", "{tmp}/m", "--target", "tracker"], "--target tracker needs the 6-DOF tracker columns"),
     ],
 )
 def test_bad_input_gives_one_error_line_and_exit_2(tmp_path, synthetic, args, match):
@@ -205,3 +207,15 @@ def test_score_refuses_an_estimator_that_returns_nan(synthetic, monkeypatch):
         res = CliRunner().invoke(app, ["score", "nan_after_ten", str(synthetic), *extra])
         assert res.exit_code == 2, res.output
         assert "nan_after_ten gave non-finite estimates" in res.output and "insertion 0" in res.output
+
+
+def test_train_target_tracker_is_recorded_in_config(tmp_path):
+    """`--target tracker` on a dataset with the 6-DOF columns trains and says so in training.target."""
+    from .helpers import synthetic_dataset
+
+    data = _with_sensor6(synthetic_dataset(tmp_path / "syn6", n_insertions=3, n_steps=40))
+    out = tmp_path / "m"
+    proc = cli("train", data, "--out", out, "--target", "tracker", "--epochs", 1, "--hidden-size", 4, "--no-tune-ekf",
+               "--threads", 1)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads((out / "config.json").read_text())["training"]["target"] == "tracker"

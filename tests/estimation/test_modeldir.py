@@ -135,6 +135,7 @@ def test_mismatched_weight_shapes_are_refused(copy, edit, match):
         ("config.json", lambda c: c.update(kind="gru"), "kind"),
         ("config.json", lambda c: c.pop("split"), "lacks key"),
         ("config.json", lambda c: c["architecture"].update(input_size=5), "architecture.input_size"),
+        ("config.json", lambda c: c["training"].update(target="truth"), "training.target 'truth' is not one of roll, tracker"),
         ("metrics.json", lambda c: c.pop("val_rmse"), "lacks key.*val_rmse"),
         ("ekf.json", lambda c: c["params"].update(kappa_per_m=-1), "invalid EKF parameters"),
     ],

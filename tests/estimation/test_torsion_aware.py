@@ -153,10 +153,11 @@ def test_converges_on_a_frictionless_needle():
 
 
 def _mismatch_case(k: float):
-    """Gelatin without spread or stick–slip; the true channel and tissue friction are k× the
-    preset's, the sensor noise-free."""
+    """Gelatin without spread, stick–slip or elastic grip (the filter's model is a Coulomb shaft);
+    the true channel and tissue friction are k× the preset's, the sensor noise-free."""
     g = load_tissue("gelatin")
-    fr = g.friction.model_copy(update={"coulomb_spread": 0.0, "depth_variation": 0.0, "stick_slip_ratio": 1.0})
+    fr = g.friction.model_copy(update={"coulomb_spread": 0.0, "depth_variation": 0.0, "stick_slip_ratio": 1.0,
+                                       "presliding_rad": 0.0})
     nominal = g.model_copy(update={"friction": fr, "setup": {}})  # the channel at SetupParams' defaults, as below
     true = nominal.model_copy(update={"friction": fr.model_copy(update={"coulomb_nm_per_m": fr.coulomb_nm_per_m * k})})
     d = SetupParams()

@@ -51,11 +51,12 @@ def assert_state_equal(x: Simulator, y: Simulator, where=""):
     sx, sy = x.state, y.state
     assert (sx.step, sx.insert_len_m, sx.roll_rad) == (sy.step, sy.insert_len_m, sy.roll_rad), where
     assert sx.pending_roll_rad_per_s == sy.pending_roll_rad_per_s, where
+    assert sx.alpha_ref_rad == sy.alpha_ref_rad, where
     np.testing.assert_array_equal(sx.tip_position_m, sy.tip_position_m)
     np.testing.assert_array_equal(sx.tip_rotation, sy.tip_rotation)
     assert_obs_equal(x.observation, y.observation, where)
-    np.testing.assert_array_equal(x.tissue_path.sigma, y.tissue_path.sigma)
-    np.testing.assert_array_equal(x.tissue_path.positions, y.tissue_path.positions)
+    np.testing.assert_array_equal(x.tissue_path.sigma_m, y.tissue_path.sigma_m)
+    np.testing.assert_array_equal(x.tissue_path.positions_m, y.tissue_path.positions_m)
     np.testing.assert_array_equal(x.tissue_path.frames, y.tissue_path.frames)
     np.testing.assert_array_equal(x.link_poses()[1], y.link_poses()[1])
     assert x.collided == y.collided and x.mujoco_warnings() == y.mujoco_warnings()
@@ -264,3 +265,18 @@ def test_actuator_latency():
     ref, _ = run_single(lambda: Simulator("gelatin", setup=setup), 7, 150)
     pending = sims[0].state.pending_roll_rad_per_s
     assert pending == ref.state.pending_roll_rad_per_s != (0.0,) * 3  # the handed-back queue: the last commands
+
+
+def test_a_prewound_start():
+    # the shaft wound before the first sample (Simulator.reset): the batch takes over the wound
+    # state and the encoder reference, measures α from it, and hands both back
+    from needle_mj.config import SetupParams, load_tissue
+
+    pre = load_tissue("gelatin")
+    assert pre.friction.presliding_rad > 0.0  # the collars are shifted with the links
+    setup = SetupParams.model_validate({**pre.setup_params().model_dump(), "prewind_rad": 1.2, "actuator_latency_steps": 2})
+    make = lambda: Simulator(pre, setup=setup)  # noqa: E731
+    sims, obs = check_against_single(make, [3, 4], [120, 40])
+    a0 = sims[0].state.alpha_ref_rad
+    assert a0 > 0.3 and obs[0][0].alpha_rad == 0.0
+    assert obs[0][-1].alpha_rad == sims[0].chain.alpha_rad - a0  # the same subtraction, the same bits

@@ -219,3 +219,25 @@ def test_wrap_angle_scalar_has_wrap_angles_bits():
     assert np.array_equal(got.view(np.uint64), g.wrap_angle(a).view(np.uint64))
     assert np.all((got > -np.pi) & (got <= np.pi))
 
+
+
+def test_relative_roll_is_the_twist_since_the_first_reading_unwrapped_in_any_tracker_and_coil_frame():
+    """Known case: readings G·S(η_k)·Rz(φ_k)·Rz(δ) with η_0 = e_z (the insertion starts along z),
+    a fixed tracker frame G, a coil mounting roll δ and a roll φ that runs more than a turn each
+    way (past +2π, then past −2π): the relative roll is exactly φ_k − φ_0, continuous, whatever
+    the quaternion signs."""
+    n = 400
+    s = np.linspace(0.0, 1.0, n)
+    phi = 0.9 + 3.4 * np.pi * np.sin(np.pi * s) - 2.1 * np.pi * s  # φ_0 = 0.9; steps ≪ π
+    tilt = np.radians(55.0) * np.sin(0.5 * np.pi * s) ** 2  # 0 at k = 0
+    az = 0.3 + 4.0 * s
+    eta = np.stack([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], -1)
+    G = g.so3_exp(np.array([0.4, -1.1, 2.3]))
+    R = G @ g.from_swing_twist(eta, phi) @ g.rot_z(0.7)
+    q = g.mat_to_quat(R) * np.where(np.random.default_rng(3).random(n) < 0.5, -1.0, 1.0)[:, None]
+    theta = g.relative_roll(q)
+    assert abs(theta[0]) < 1e-12
+    np.testing.assert_allclose(theta, phi - phi[0], atol=1e-9)
+    assert theta.max() > 2 * np.pi and theta.min() < -2 * np.pi  # really unwrapped, past ±2π both ways
+    # and it is the importer's roll: twist of R_0ᵀR_k, unwrapped
+    np.testing.assert_array_equal(theta, np.unwrap(g.twist_angle(g.quat_to_mat(q)[0].T @ g.quat_to_mat(q))))

@@ -15,10 +15,10 @@ def test_obstacles_keep_clear_of_target_and_entry():
     obs = generate_obstacles(ObstacleParams(count=40), np.random.default_rng(0), [target])
     assert len(obs) == 40
     for c in obs:
-        assert point_segment_distance(target, c.a, c.b) >= c.radius_m + 0.002
-        assert point_segment_distance(np.zeros(3), c.a, c.b) >= c.radius_m + 0.002
+        assert point_segment_distance(target, c.a_m, c.b_m) >= c.radius_m + 0.002
+        assert point_segment_distance(np.zeros(3), c.a_m, c.b_m) >= c.radius_m + 0.002
         assert 0.001 <= c.radius_m <= 0.004
-        assert np.linalg.norm(c.b - c.a) == pytest.approx(0.08)
+        assert np.linalg.norm(c.b_m - c.a_m) == pytest.approx(0.08)
 
 
 def test_crossing_obstacle_is_detected_where_geometry_says():
@@ -33,7 +33,7 @@ def test_crossing_obstacle_is_detected_where_geometry_says():
     for _ in range(480):
         o = sim.step(C.INSERTION_SPEED_M_PER_S, 0.0)
         # the tip link's surface reaches the obstacle when the tip is within r + OD/2 of its axis
-        gap = point_segment_distance(o.tip_position_m, sim.obstacles[0].a, sim.obstacles[0].b) - r - 0.62e-3
+        gap = point_segment_distance(o.tip_position_m, sim.obstacles[0].a_m, sim.obstacles[0].b_m) - r - 0.62e-3
         if o.obstacle_contacts:
             first = first or o.insert_len_m
             assert o.obstacle_contacts == (0,)
@@ -58,4 +58,4 @@ def test_collisions_are_seeded():
     run_open_loop(s1, 2, 0.07)
     run_open_loop(s2, 2, 0.07)
     assert s1.collided == s2.collided
-    np.testing.assert_array_equal([c.a for c in s1.obstacles], [c.a for c in s2.obstacles])
+    np.testing.assert_array_equal([c.a_m for c in s1.obstacles], [c.a_m for c in s2.obstacles])

@@ -25,10 +25,10 @@ def test_pose_at_a_sample_is_the_sample_and_beyond_the_ends_is_clipped():
     tp = arc_path(8.0, 1e-4, 50)
     for k in (0, 7, 50):
         p, F = tp.pose_at(k * 1e-4)
-        np.testing.assert_allclose(p, tp.positions[k], atol=1e-15)
+        np.testing.assert_allclose(p, tp.positions_m[k], atol=1e-15)
         np.testing.assert_allclose(F, tp.pose(np.array([k * 1e-4]))[1][0], atol=1e-15)
-    np.testing.assert_allclose(tp.pose_at(1.0)[0], tp.positions[-1])
-    np.testing.assert_allclose(tp.pose_at(-1.0)[0], tp.positions[0])
+    np.testing.assert_allclose(tp.pose_at(1.0)[0], tp.positions_m[-1])
+    np.testing.assert_allclose(tp.pose_at(-1.0)[0], tp.positions_m[0])
 
 
 @pytest.mark.parametrize("t", [0.25, 0.5, 0.9])
@@ -73,8 +73,8 @@ def test_path_rows_append_as_tissue_paths_do():
     for i, p in enumerate(paths):
         for q in (rows.path(i), rows.path(i, copy=False)):
             assert len(q) == len(p) < n
-            np.testing.assert_array_equal(q.sigma, p.sigma)
-            np.testing.assert_array_equal(q.positions, p.positions)
+            np.testing.assert_array_equal(q.sigma_m, p.sigma_m)
+            np.testing.assert_array_equal(q.positions_m, p.positions_m)
             np.testing.assert_array_equal(q.frames, p.frames)
     copy = rows.path(0)
     copy.append(1.0, np.ones(3), np.eye(3))  # a copy is the Simulator's own
@@ -88,7 +88,7 @@ def _bits(a):
 def _random_path(rng, n, path):
     """Append n random samples going on from the path's end (about a third of them pure rolls,
     which replace the last sample)."""
-    sig = float(path.sigma[-1]) if len(path) else 0.0
+    sig = float(path.sigma_m[-1]) if len(path) else 0.0
     for k in range(n):
         sig += 0.0 if rng.random() < 0.3 else float(rng.uniform(1e-5, 2e-4))
         path.append(sig, rng.normal(size=3) * 1e-2, so3_exp(rng.normal(size=3)))
@@ -108,11 +108,11 @@ def test_pose_is_np_interp_with_the_nearest_frame_and_pose_quat_its_cached_quate
     tp = TissuePath(4)
     for k in range(80):
         _random_path(rng, 1, tp) if k else tp.append(0.0, np.zeros(3), np.eye(3))
-        sig = tp.sigma
+        sig = tp.sigma_m
         s = np.concatenate([sig, rng.uniform(0, sig[-1], 5), [-1.0, sig[-1] + 1.0]])
         pos, F = tp.pose(s)
         sc = np.clip(s, sig[0], sig[-1])
-        ref = np.stack([np.interp(sc, sig, tp.positions[:, c]) for c in range(3)], 1)
+        ref = np.stack([np.interp(sc, sig, tp.positions_m[:, c]) for c in range(3)], 1)
         np.testing.assert_array_equal(_bits(pos), _bits(ref))
         np.testing.assert_array_equal(F, tp.frames[np.minimum(np.searchsorted(sig, sc), len(sig) - 1)])
         if k % 3 == 0:  # (not every period: the cache then fills several samples at once)
@@ -121,13 +121,13 @@ def test_pose_is_np_interp_with_the_nearest_frame_and_pose_quat_its_cached_quate
             np.testing.assert_array_equal(_bits(q), _bits(mat_to_quat(F)))
 
     ch = ChannelPath.from_route(default_route())
-    s = np.concatenate([ch.sigma[::7], rng.uniform(ch.sigma[0], 0.0, 50), [ch.sigma[0] - 0.01, 0.0]])
+    s = np.concatenate([ch.sigma_m[::7], rng.uniform(ch.sigma_m[0], 0.0, 50), [ch.sigma_m[0] - 0.01, 0.0]])
     pos, F = ch.pose(s)
-    sc = np.clip(s, ch.sigma[0], ch.sigma[-1])
-    ref = np.stack([np.interp(sc, ch.sigma, ch.positions[:, c]) for c in range(3)], 1)
-    ref[-2] = ch.positions[0] + (s[-2] - ch.sigma[0]) * ch.frames[0][:, 2]
+    sc = np.clip(s, ch.sigma_m[0], ch.sigma_m[-1])
+    ref = np.stack([np.interp(sc, ch.sigma_m, ch.positions_m[:, c]) for c in range(3)], 1)
+    ref[-2] = ch.positions_m[0] + (s[-2] - ch.sigma_m[0]) * ch.frames[0][:, 2]
     np.testing.assert_array_equal(_bits(pos), _bits(ref))
-    np.testing.assert_array_equal(F, ch.frames[np.minimum(np.searchsorted(ch.sigma, sc), len(ch.sigma) - 1)])
+    np.testing.assert_array_equal(F, ch.frames[np.minimum(np.searchsorted(ch.sigma_m, sc), len(ch.sigma_m) - 1)])
     pq, q = ch.pose_quat(s)
     np.testing.assert_array_equal(_bits(pq), _bits(pos))
     np.testing.assert_array_equal(_bits(q), _bits(mat_to_quat(F)))
@@ -156,7 +156,7 @@ def test_path_rows_pose_at_and_pose_quat_rows_have_the_tissue_paths_bits():
             paths[i].append(float(sig[i]), pos[j], fr[j])
         rows.append(ids, sig[ids], pos, fr)
         # coil lookups: a sample, between samples, beyond both ends
-        q = np.array([paths[i].sigma[rng.integers(len(paths[i]))] if k % 4 == 0 else
+        q = np.array([paths[i].sigma_m[rng.integers(len(paths[i]))] if k % 4 == 0 else
                       rng.uniform(-1e-4, sig[i] + 1e-4) for i in ids])
         p_rows, F_rows = rows.pose_at(ids, q)
         for j, i in enumerate(ids):
@@ -168,7 +168,7 @@ def test_path_rows_pose_at_and_pose_quat_rows_have_the_tissue_paths_bits():
             r = np.repeat(np.arange(B), 4)
             s = np.array([sig[i] * u for i, u in zip(r, np.where(rng.random(len(r)) < 0.3, rng.uniform(0.05, 1.0, len(r)),
                                                                    rng.uniform(0.97, 1.0, len(r))))])
-            s[::4] = [paths[i].sigma[-1] for i in r[::4]]
+            s[::4] = [paths[i].sigma_m[-1] for i in r[::4]]
             pq, qq = rows.pose_quat_rows(r, s)
             for m, i in enumerate(r):
                 p1, q1 = paths[i].pose_quat(s[m : m + 1])

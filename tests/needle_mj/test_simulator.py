@@ -299,7 +299,7 @@ def test_coil_pose_rows_has_coil_poses_bits_in_the_channel_and_the_tissue():
     rows = PathRows(B, capacity=8)
     for i, tp in enumerate(paths):
         rows.load(i, tp)
-    tip = np.array([float(tp.sigma[-1]) for tp in paths])
+    tip = np.array([float(tp.sigma_m[-1]) for tp in paths])
     assert (tip < d).any() and (tip > d).any()
     rolls = rng.normal(size=(B, len(node_s)))
     pos, R = coil_pose_rows(tip, d, rows, slice(None), channel, node_s, rolls, needle.length_m)

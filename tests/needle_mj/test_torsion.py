@@ -83,7 +83,8 @@ def test_below_breakaway_the_tip_does_not_move():
 
 def test_stick_slip_rule_and_friction_state_hand_over():
     """A link below the stick velocity gets kinetic + static extra, one above the kinetic
-    level; a chain given another's friction state and MuJoCo state steps on identically."""
+    level; a chain given another's friction state (and grip state, where the tissue grips) and
+    MuJoCo state steps on identically."""
     import mujoco
 
     from needle_mj.simulator import Simulator
@@ -99,6 +100,8 @@ def test_stick_slip_rule_and_friction_state_hand_over():
     fs = a.chain.friction_state
     assert fs.static_extra_nm.any() and fs.stick_velocity_rad_per_s < np.inf  # gelatin sticks and slips
     b.chain.friction_state = fs
+    if a.chain.grip_state is not None:  # gelatin's elastic grip: its collars' friction and springs too
+        b.chain.grip_state = a.chain.grip_state
     state = np.empty(mujoco.mj_stateSize(a.model, mujoco.mjtState.mjSTATE_INTEGRATION))
     mujoco.mj_getState(a.model, a.chain.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
     mujoco.mj_setState(b.model, b.chain.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)

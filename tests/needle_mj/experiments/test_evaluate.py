@@ -182,7 +182,7 @@ def test_every_estimator_of_a_trial_meets_the_same_tissue_target_and_noise(tissu
         assert np.array_equal(t.curvature_field(grid), tissues[0].curvature_field(grid))
         assert np.array_equal(t.coulomb_field(grid), tissues[0].coulomb_field(grid))
     if tissue == "lung":
-        caps = [[(c.a.tolist(), c.b.tolist(), c.radius_m) for c in sims[n].obstacles] for n in ALL]
+        caps = [[(c.a_m.tolist(), c.b_m.tolist(), c.radius_m) for c in sims[n].obstacles] for n in ALL]
         assert caps[0] and all(c == caps[0] for c in caps)
     # the closed loops themselves differ: each estimator steers its own run
     finals = {tuple(r.summary.final_tip_position_m) for r in outcome.records.values()}
