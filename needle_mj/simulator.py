@@ -70,8 +70,9 @@ class Observation:
     tip_rotation maps tip-frame vectors to the insertion frame; tip_quat is its (w, x, y, z).
     roll_rad is the true swing–twist θ, unwrapped; alpha_rad is the actuator roll α = ∫u_roll dt
     since the first sample (the drive's activation less `InsertionState.alpha_ref_rad`, the twist
-    a pre-wound needle carries in: `SetupParams.prewind_rad`), and u_roll_rad_per_s the rate the actuator executed this period (the command of
-    `SetupParams.actuator_latency_steps` periods ago; the command itself when that is 0).
+    a pre-wound needle carries in: `SetupParams.prewind_rad`), and u_roll_rad_per_s the rate the
+    actuator executed this period (the command of `SetupParams.actuator_latency_steps` periods
+    ago; the command itself when that is 0).
     """
 
     step: int
