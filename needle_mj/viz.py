@@ -36,7 +36,9 @@ own closed-loop run is logged beside the others on the same `time` timeline:
 
 from __future__ import annotations
 
+import errno
 from collections.abc import Iterable, Mapping
+from pathlib import Path
 
 import numpy as np
 import rerun as rr
@@ -51,6 +53,16 @@ _CHANNEL = (60, 115, 215)
 _TISSUE = (240, 205, 180)
 _TARGET = (40, 200, 80)
 _ESTIMATOR_COLOURS = [(30, 120, 230), (220, 50, 50), (140, 80, 200), (20, 170, 170), (200, 160, 20)]
+
+
+def close_recording(rec: rr.RecordingStream, path: str | Path, timeout_sec: float = 60.0) -> None:
+    """Flush a recording saved to `path` and disconnect it. A failure of rerun's file writer
+    (full disk, I/O error) becomes an OSError naming the file, which the CLI reports in one line."""
+    try:
+        rec.flush(timeout_sec=timeout_sec)
+    except RuntimeError as err:
+        raise OSError(errno.EIO, f"rerun could not write the recording ({err})", str(path)) from None
+    rec.disconnect()
 
 
 def _xyzw(R: np.ndarray) -> np.ndarray:

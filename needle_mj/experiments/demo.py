@@ -10,7 +10,6 @@ while rolling at λ2 = 2π rad/s and reverses the roll at seeded random interval
 
 from __future__ import annotations
 
-import errno
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -90,7 +89,7 @@ def record_demo(sim: Simulator, seed: int, path: Path, depth_m: float = 0.060) -
     import rerun as rr
 
     from needle_mj.io import atomic_path
-    from needle_mj.viz import RerunSink
+    from needle_mj.viz import RerunSink, close_recording
 
     with atomic_path(path) as tmp:
         rec = rr.RecordingStream("needle-mj", recording_id=f"demo-{sim.preset.name}-{seed}")
@@ -107,9 +106,5 @@ def record_demo(sim: Simulator, seed: int, path: Path, depth_m: float = 0.060) -
             sink.log_step(o, pos, rot, lengths)
 
         obs = run_open_loop(sim, seed, depth_m, on_step=log)
-        try:
-            rec.flush(timeout_sec=30.0)
-        except RuntimeError as err:  # rerun's file writer failed (full disk, I/O error): an OSError naming the file
-            raise OSError(errno.EIO, f"rerun could not write the recording ({err})", str(path)) from None
-        rec.disconnect()
+        close_recording(rec, path, timeout_sec=30.0)
     return obs

@@ -58,7 +58,6 @@ Units: SI throughout (m, rad, s); figures and console output show mm and degrees
 
 from __future__ import annotations
 
-import errno
 import hashlib
 import json
 import math
@@ -478,7 +477,7 @@ def record_trial(path: str | Path, spec: EvaluateSpec, outcome: TrialOutcome, si
     RuntimeError."""
     import rerun as rr
 
-    from needle_mj.viz import TrialSink
+    from needle_mj.viz import TrialSink, close_recording
 
     s = outcome.setup
     if sim.setup.actuator_latency_steps:
@@ -518,11 +517,7 @@ def record_trial(path: str | Path, spec: EvaluateSpec, outcome: TrialOutcome, si
                     e = record.estimates[k]
                     pos, rot = sim.link_poses()
                     sink.log_step(name, o_rec, (e.position_m, e.rotation), pos, rot, lengths)
-        try:
-            stream_.flush(timeout_sec=60.0)
-        except RuntimeError as err:  # rerun's file writer failed (full disk, I/O error): an OSError naming the file
-            raise OSError(errno.EIO, f"rerun could not write the recording ({err})", str(path)) from None
-        stream_.disconnect()
+        close_recording(stream_, path, timeout_sec=60.0)
     return path
 
 

@@ -632,6 +632,8 @@ def _recording(path: Path, res: ReplayResult, n: int) -> Path:
     import rerun as rr
     import rerun.blueprint as rrb
 
+    from needle_mj.viz import close_recording
+
     k = min(n, len(res.insertions))
     names = [f"ins_{int(c['insertion'][0])}" for c in res.insertions[:k]]
     bp = rrb.Blueprint(rrb.Horizontal(
@@ -650,6 +652,5 @@ def _recording(path: Path, res: ReplayResult, n: int) -> Path:
             rec.send_columns(f"plots/{nm}/{ent}", indexes=times, columns=rr.Scalars.columns(scalars=np.degrees(np.asarray(v, dtype=float))))
         pts = np.stack([np.asarray(c[f"tip_pos_{a}"], dtype=float) for a in "xyz"], -1)
         rec.log(f"world/{nm}", rr.LineStrips3D([pts], radii=[3e-4]), static=True)
-    rec.flush(timeout_sec=60.0)
-    rec.disconnect()
+    close_recording(rec, path, timeout_sec=60.0)
     return path

@@ -71,3 +71,24 @@ def test_the_single_run_sink_still_records_a_demo(tmp_path):
     paths = set(RrdReader(path).store().schema().entity_paths())
     assert {"/world/needle/links", "/world/tip", "/plots/roll/theta", "/plots/roll/alpha", "/world/tissue"} <= paths
     assert RerunSink.blueprint(["x"]) is not None
+
+
+def test_close_recording_names_the_file_when_rerun_cannot_write(tmp_path):
+    import errno
+
+    from needle_mj.viz import close_recording
+
+    class Failing:
+        disconnected = False
+
+        def flush(self, timeout_sec):
+            raise RuntimeError("disk full")
+
+        def disconnect(self):
+            self.disconnected = True
+
+    rec, path = Failing(), tmp_path / "x.rrd"
+    with pytest.raises(OSError) as err:
+        close_recording(rec, path)
+    assert err.value.errno == errno.EIO and err.value.filename == str(path) and "disk full" in str(err.value)
+    assert not rec.disconnected
