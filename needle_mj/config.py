@@ -260,6 +260,14 @@ class SensorParams(_Frozen):
     roll_offset_rad: FiniteFloat = 0.0
     """Mounting roll of the 6-DOF coil frame about the needle axis against the bevel frame:
     the 6-DOF reading is R·Rz(δ). Position and axis (the 5-DOF reading) do not change."""
+    axis_tilt_rad: tuple[Annotated[float, Field(ge=-0.2, le=0.2, allow_inf_nan=False)],
+                         Annotated[float, Field(ge=-0.2, le=0.2, allow_inf_nan=False)]] = (0.0, 0.0)
+    """Tilt (ε_x, ε_y) of the coil's axis from the needle's tangent, in the coil frame's x and y
+    (rad): the coil axis reads t + ε_x·x_c + ε_y·y_c to first order, t the tangent. A coil set
+    askew in the tip, so its axis precesses about the tangent as the needle rolls. It tilts the
+    6-DOF frame and the 5-DOF axis (one coil); the position (the tracker's pivot-calibrated tip)
+    does not change. The mount is R_c = R·Rz(δ)·exp([−ε_y, ε_x, 0]×). Bounded at ±0.2 rad: a
+    coil several mm long in a needle's sub-mm bore cannot sit more askew."""
     roll_rms_6dof_rad: NonNegFloat | None = None
     """RMS of the 6-DOF reading's rotation error about the coil axis (its roll), when it differs
     from the tilt's (`angle_rms_6dof_rad`/√3 per component otherwise): a needle-sized 6-DOF
@@ -285,6 +293,8 @@ class SensorParams(_Frozen):
         out = {"rate_hz": C.CONTROL_RATE_HZ, **handler(self)}
         if self.roll_offset_rad == 0.0:
             out.pop("roll_offset_rad", None)
+        if tuple(self.axis_tilt_rad) == (0.0, 0.0):
+            out.pop("axis_tilt_rad", None)
         if self.coil_setback_m == 0.0:
             out.pop("coil_setback_m", None)
         if self.roll_rms_6dof_rad is None:
@@ -372,6 +382,8 @@ class RandomizeRanges(_Frozen):
     actuator_latency_steps: control periods of actuator delay (`SetupParams`), inclusive.
     prewind_rad: the twist the needle carries into the insertion (`SetupParams.prewind_rad`),
         drawn uniform.
+    roll_offset_rad: the roll between the coil frame and the bevel's bending direction
+        (`SensorParams.roll_offset_rad`), drawn uniform.
     """
 
     friction_scale: tuple[PositiveFloat, PositiveFloat] | None = None
@@ -379,6 +391,8 @@ class RandomizeRanges(_Frozen):
     coil_setback_m: tuple[NonNegFloat, NonNegFloat] | None = None
     actuator_latency_steps: tuple[Annotated[int, Field(ge=0, le=40)], Annotated[int, Field(ge=0, le=40)]] | None = None
     prewind_rad: tuple[NonNegFloat, NonNegFloat] | None = None
+    roll_offset_rad: tuple[Annotated[float, Field(ge=-math.pi, le=math.pi, allow_inf_nan=False)],
+                           Annotated[float, Field(ge=-math.pi, le=math.pi, allow_inf_nan=False)]] | None = None
 
     @model_validator(mode="after")
     def _ranges(self) -> "RandomizeRanges":

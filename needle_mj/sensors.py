@@ -99,6 +99,27 @@ class NoiseModel:
         return g5, g6, e5, e6
 
 
+def coil_mount(params: SensorParams) -> np.ndarray | None:
+    """The coil's mounting rotation M (3, 3), so that the coil frame is R·M for a tip frame R:
+    M = Rz(δ)·exp([−ε_y, ε_x, 0]×) with δ = `roll_offset_rad` and (ε_x, ε_y) = `axis_tilt_rad`
+    (the tilt's rotation vector is chosen so that Mᵀ·e_z, the tangent seen from the coil, is
+    e_z − (ε_x, ε_y, 0) to first order). None for a coaxial coil with no roll offset, which
+    the trackers skip (keeping those bits)."""
+    ex, ey = (float(v) for v in params.axis_tilt_rad)
+    if params.roll_offset_rad == 0.0 and ex == 0.0 and ey == 0.0:
+        return None
+    M = rot_z_scalar(params.roll_offset_rad)
+    return M if ex == 0.0 and ey == 0.0 else M @ so3_exp_scalar(-ey, ex, 0.0)
+
+
+def coil_mount_angle_rad(params: SensorParams) -> float:
+    """The rotation angle of `coil_mount` (rad, 0 for a coaxial coil): how far the 6-DOF reading
+    is turned from the bevel frame before noise and latency (with the shipped presets' mount,
+    0.585 rad)."""
+    M = coil_mount(params)
+    return 0.0 if M is None else math.acos(max(-1.0, min(1.0, (float(np.trace(M)) - 1.0) / 2.0)))
+
+
 @dataclass(frozen=True)
 class NoiseBlock:
     """`NOISE_BLOCK` periods of one tracker's white noise: w5 (n, 10), w6 (n, 12) standard
@@ -130,6 +151,7 @@ class EMTracker:
     def __init__(self, params: SensorParams):
         self.params = params
         self.noise_model = NoiseModel.from_params(params)
+        self.mount = coil_mount(params)
 
     def reset(
         self,
@@ -195,15 +217,15 @@ class EMTracker:
             r6 = Reading6(self._last6.position_m, self._last6.rotation, False)
         else:
             # (the 3-vector sums in Python floats: the same elementwise operations as numpy's)
-            (r00, r01, _), (r10, r11, _), (r20, r21, _) = R.tolist()
+            # the coil frame R·M (`coil_mount`: roll offset and axis tilt; skipped when coaxial)
+            Rc = R if self.mount is None else R @ self.mount
+            (r00, r01, _), (r10, r11, _), (r20, r21, _) = Rc.tolist()
             sx, sy, sz = seen.tolist()
-            # axis noise: a rotation about an axis perpendicular to η (tip x/y): w = R[:, 0]·n_x + R[:, 1]·n_y
+            # axis noise: a rotation about an axis perpendicular to η (coil x/y): w = Rc[:, 0]·n_x + Rc[:, 1]·n_y
             nx, ny = e5[3], e5[4]
-            axis = so3_exp_scalar(r00 * nx + r01 * ny, r10 * nx + r11 * ny, r20 * nx + r21 * ny) @ R[:, 2]
+            axis = so3_exp_scalar(r00 * nx + r01 * ny, r10 * nx + r11 * ny, r20 * nx + r21 * ny) @ Rc[:, 2]
             r5 = Reading5(np.array((sx + e5[0], sy + e5[1], sz + e5[2])), axis / math.sqrt(axis @ axis), True)
-            # a mounting roll δ of the coil frame: R·Rz(δ) (skipped at δ = 0, keeping those bits)
-            R6 = R if p.roll_offset_rad == 0.0 else R @ rot_z_scalar(p.roll_offset_rad)
-            r6 = Reading6(np.array((sx + e6[0], sy + e6[1], sz + e6[2])), R6 @ so3_exp_scalar(e6[3], e6[4], e6[5]), True)
+            r6 = Reading6(np.array((sx + e6[0], sy + e6[1], sz + e6[2])), Rc @ so3_exp_scalar(e6[3], e6[4], e6[5]), True)
             self._last5, self._last6 = r5, r6
         return r5, r6
 
@@ -232,8 +254,7 @@ class TrackerRows:
         self._used = np.full(n, NOISE_BLOCK, dtype=np.int64)
         self._last5: list[Reading5 | None] = [None] * n
         self._last6: list[Reading6 | None] = [None] * n
-        c, s = math.cos(params.roll_offset_rad), math.sin(params.roll_offset_rad)
-        self._mount = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])  # rot_z_scalar(δ)
+        self._mount = coil_mount(params)
 
     def load(self, i: int, tracker: EMTracker) -> None:
         st = tracker.state
@@ -284,17 +305,18 @@ class TrackerRows:
         w5, w6, uf = self._noise(rows)
         g5, g6, e5, e6 = self.model.step(self._g5[sel], self._g6[sel], w5, w6)
         self._g5[sel], self._g6[sel] = g5, g6
-        # axis noise: a rotation about an axis perpendicular to η (tip x/y); both sensors'
+        # axis noise: a rotation about an axis perpendicular to η (coil x/y); both sensors'
         # rotation noise in one call
         b = len(rows)
-        w = R[:, :, 0] * e5[:, 3:4] + R[:, :, 1] * e5[:, 4:5]
+        Rc = R if self._mount is None else R @ self._mount  # the coil frame (`coil_mount`)
+        w = Rc[:, :, 0] * e5[:, 3:4] + Rc[:, :, 1] * e5[:, 4:5]
         rv = np.concatenate([w, e6[:, 3:]])
         S = so3_exp_rows(rv[:, 0], rv[:, 1], rv[:, 2])
-        axis = np.matmul(S[:b], R[:, :, 2:3])[..., 0]
+        axis = np.matmul(S[:b], Rc[:, :, 2:3])[..., 0]
         axis = axis / np.sqrt(np.matmul(axis[:, None, :], axis[:, :, None])[:, 0])
         p5 = seen + e5[:, :3]
         p6 = seen + e6[:, :3]
-        R6 = ((R @ self._mount) if self.params.roll_offset_rad != 0.0 else R) @ S[b:]
+        R6 = Rc @ S[b:]
         last5, last6 = self._last5, self._last6
         dropout = self.params.dropout_probability
         if dropout <= 0:  # no dropouts: every reading is new (map: the same objects, without a Python loop body)
@@ -320,4 +342,4 @@ class TrackerRows:
         return r5s, r6s
 
 
-__all__ = ["NOISE_BLOCK", "EMTracker", "NoiseBlock", "NoiseModel", "Reading5", "Reading6", "TrackerRows", "TrackerState"]
+__all__ = ["NOISE_BLOCK", "EMTracker", "coil_mount", "coil_mount_angle_rad", "NoiseBlock", "NoiseModel", "Reading5", "Reading6", "TrackerRows", "TrackerState"]

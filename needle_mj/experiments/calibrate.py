@@ -23,13 +23,17 @@ What the data identify, and how each parameter is set (docs/design.md "Calibrati
   values for that G.
 - Sensor latency (recordings only): the integer delay of the tracker's roll against the
   encoders, chosen inside the objective (0–`MAX_LATENCY_STEPS` samples).
-- Curvature mean and spread, and the roll offset δ between the 6-DOF sensor frame and the
-  bevel, in closed form from the tip path: under the unicycle the heading obeys
+- Curvature mean and spread, the roll offset δ between the 6-DOF sensor frame and the
+  bevel, the tilt (ε_x, ε_y) of the sensor's axis from the needle's tangent, and the coil
+  setback, in closed form from the tip path: under the unicycle the heading obeys
   dη/ds = −κ·y_bevel, and y_bevel = sin δ·x_s + cos δ·y_s in the sensor frame, so a linear
   least-squares fit of Δη on the sensor frame's x and y columns (times Δs) gives
-  (κ sin δ, κ cos δ). Per insertion it gives κ_i; the spread is their standard deviation less
-  the fits' own noise. Fitted separately for positive and negative tip roll rates it also
-  tells whether the heading lags the roll (δ₊ ≠ δ₋), reported as a diagnostic.
+  (κ sin δ, κ cos δ); two more columns take the tilted axis's precession as the needle rolls
+  (ε_x, ε_y). A coil d behind the bevel reads a heading the bevel set d of insertion earlier,
+  so the bending columns are taken k periods back, for k = 0…`MAX_SETBACK_STEPS`, and the k
+  with the least residual gives d = k·Δs. Per insertion it gives κ_i (and δ_i); the spread is
+  their standard deviation less the fits' own noise. Fitted separately for positive and
+  negative tip roll rates it also tells whether a delay is left (δ₊ ≠ δ₋), a diagnostic.
 - Sensor jitter, in closed form from high-frequency residuals: the second difference of the
   sensed position across the axis (the path itself contributes κ·Δs², ~1e-7 m) and of the
   sensed axis. With the tracker's error model (`needle_mj.sensors.EMTracker`: white share f
@@ -64,11 +68,14 @@ from needle_mj import constants as C
 from needle_mj.config import NeedleParams, SetupParams, TissuePreset, load_tissue
 from needle_mj.experiments import replay as rp
 from needle_mj.experiments.split import holdout_split
-from needle_mj.geometry import quat_to_mat
+from needle_mj.geometry import quat_to_mat, relative_roll
 
 CALIBRATION_SCHEMA = "needle-mj/calibration/1"
 MARKER = "# written by needle-mj calibrate"
 MAX_LATENCY_STEPS = 6
+MAX_SETBACK_STEPS = 16
+"""Longest heading delay the closed-form fit tries, in control periods of insertion (2 mm at
+5 mm/s and 40 Hz: a coil further back than that would not be "in the tip")."""
 FIT_LINKS = 8
 """Links of the needle while optimizing (the final held-out replay uses the full needle):
 the lag statistics change by well under 2 % from 8 to 16 links (tests/needle_mj/test_convergence.py)
@@ -92,22 +99,31 @@ class CalibrationError(ValueError):
 def _frames(cols: Mapping[str, np.ndarray]) -> np.ndarray:
     """The 6-DOF sensor orientation (n, 3, 3): sensor6_quat_* where present, else tip_quat_*
     (a recording's truth is its 6-DOF sensor)."""
+    return quat_to_mat(_quats(cols))
+
+
+def _quats(cols: Mapping[str, np.ndarray]) -> np.ndarray:
     pre = "sensor6_quat" if all(f"sensor6_quat_{a}" in cols for a in "wxyz") else "tip_quat"
-    return quat_to_mat(np.stack([np.asarray(cols[f"{pre}_{a}"], dtype=float) for a in "wxyz"], -1))
+    return np.stack([np.asarray(cols[f"{pre}_{a}"], dtype=float) for a in "wxyz"], -1)
 
 
-def _bending_terms(cols: Mapping[str, np.ndarray], sign: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def _bending_terms(cols: Mapping[str, np.ndarray], sign: int = 0, lag: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """(Δη (m, 3), regressors (m, 4, 3)) of the heading fit Δη ≈ Σ_j c_j·g_j with
-    g = (−x̄·Δs, −ȳ·Δs, ȳ·Δθ, −x̄·Δθ): the bending term (sensor frame columns at the period
-    midpoint; coefficients κ sin δ, κ cos δ) and the precession of a sensor axis tilted by
-    (ε_x, ε_y) from the needle's tangent as the needle rolls by Δθ (η = τ + ε turns by
-    Δθ·τ × ε = Δθ·(ε_x ȳ − ε_y x̄)). Without the tilt term a tilt of a fraction of a degree
-    reads as tens of 1/m of curvature at 2π rad/s and 5 mm/s. sign ±1 keeps only periods
-    whose roll rate has that sign (beyond 0.5 rad/s)."""
-    R = _frames(cols)
+    g = (−x̄'·Δs, −ȳ'·Δs, ȳ·Δθ, −x̄·Δθ): the bending term (coefficients κ sin δ, κ cos δ) and
+    the precession of a sensor axis tilted by (ε_x, ε_y) from the needle's tangent as the
+    needle rolls by Δθ (η = τ + ε turns by Δθ·τ × ε = Δθ·(ε_x ȳ − ε_y x̄)). x̄, ȳ are the
+    sensor frame's columns at the period midpoint; x̄', ȳ' the same `lag` periods earlier:
+    with the coil a distance d behind the bevel, the heading it reads was set by the bevel
+    d of insertion earlier (`SensorParams.coil_setback_m`). Without the tilt term a tilt of a
+    fraction of a degree reads as tens of 1/m of curvature at 2π rad/s and 5 mm/s. Δθ is the
+    sensor frame's own roll (`geometry.relative_roll` of the same readings), so the precession
+    and the frames share the tracker's latency and noise. sign ±1 keeps only periods whose roll
+    rate has that sign (beyond 0.5 rad/s)."""
+    q = _quats(cols)
+    R = quat_to_mat(q)
     L = np.asarray(cols["insert_len"], dtype=float)
     ds = np.diff(L)
-    dth = np.diff(np.asarray(cols["roll"], dtype=float))
+    dth = np.diff(relative_roll(q))
     d_eta = np.diff(R[:, :, 2], axis=0)
     # the frame turns by φ = Δθ in the period: the mean of its x (or y) column over the arc
     # is the chord midpoint times tan(φ/2)/(φ/2) (exact for a constant roll rate)
@@ -115,16 +131,18 @@ def _bending_terms(cols: Mapping[str, np.ndarray], sign: int = 0) -> tuple[np.nd
     arc = np.where(np.abs(half) > 1e-9, np.tan(half) / np.where(np.abs(half) > 1e-9, half, 1.0), 1.0)[:, None]
     xm = 0.5 * (R[1:, :, 0] + R[:-1, :, 0]) * arc
     ym = 0.5 * (R[1:, :, 1] + R[:-1, :, 1]) * arc
-    keep = ds > 1e-6
+    n = len(ds)
+    earlier = np.maximum(np.arange(n) - lag, 0)
+    keep = (ds > 1e-6) & (np.arange(n) >= lag)
     if sign:
         keep &= sign * dth / C.CONTROL_PERIOD_S > 0.5
-    g = np.stack([-xm * ds[:, None], -ym * ds[:, None], ym * dth[:, None], -xm * dth[:, None]], 1)
+    g = np.stack([-xm[earlier] * ds[:, None], -ym[earlier] * ds[:, None], ym * dth[:, None], -xm * dth[:, None]], 1)
     return d_eta[keep], g[keep]
 
 
-def _ls(d: np.ndarray, g: np.ndarray, n_coef: int = 4) -> tuple[np.ndarray, float]:
+def _ls(d: np.ndarray, g: np.ndarray, n_coef: int = 4) -> tuple[np.ndarray, float, float]:
     """Least squares of d (m, 3) ≈ Σ_j c_j·g[:, j] (g (m, k, 3)) over the first `n_coef`
-    regressors: c and the standard error of κ = |c_0, c_1|."""
+    regressors: c, the standard error of κ = |c_0, c_1| and the mean squared residual."""
     g = g[:, :n_coef]
     A = np.einsum("mjc,mkc->jk", g, g)
     b = np.einsum("mjc,mc->j", g, d)
@@ -134,38 +152,59 @@ def _ls(d: np.ndarray, g: np.ndarray, n_coef: int = 4) -> tuple[np.ndarray, floa
     cov = s2 * np.linalg.inv(A)
     kappa = math.hypot(c[0], c[1])
     e = np.array([c[0], c[1]]) / kappa if kappa > 0 else np.array([0.0, 1.0])
-    return c, float(math.sqrt(max(e @ cov[:2, :2] @ e, 0.0)))
+    return c, float(math.sqrt(max(e @ cov[:2, :2] @ e, 0.0))), s2
+
+
+def _pooled(insertions: Sequence[Mapping[str, np.ndarray]], lag: int, sign: int = 0):
+    parts = [_bending_terms(c, sign, lag) for c in insertions]
+    parts = [p for p in parts if len(p[0])]
+    if not parts:
+        return None
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]), parts
 
 
 def curvature_and_offset(insertions: Sequence[Mapping[str, np.ndarray]]) -> dict[str, Any]:
-    """κ (1/m: pooled, per insertion, spread), the sensor roll offset δ (rad) and the sensor
-    axis tilt (rad) from the tip path (module docstring)."""
-    parts = [_bending_terms(c) for c in insertions]
-    parts = [p for p in parts if len(p[0]) >= 10]
-    if not parts:
+    """κ (1/m: pooled, per insertion, spread), the sensor roll offset δ (rad), the sensor axis
+    tilt (ε_x, ε_y) (rad) and the coil setback (m) from the tip path (module docstring): the
+    setback is the delay, in whole control periods of insertion (0–`MAX_SETBACK_STEPS`), whose
+    pooled fit leaves the least residual."""
+    if not any(len(_bending_terms(c)[0]) >= 10 for c in insertions):
         raise CalibrationError("no insertion advances far enough to fit the curvature")
-    pooled, se = _ls(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]))
-    per = [_ls(*p) for p in parts]
+    fits = []
+    for lag in range(MAX_SETBACK_STEPS + 1):
+        d, g, _ = _pooled(insertions, lag)
+        c, se, s2 = _ls(d, g)
+        fits.append((s2, lag, c, se))
+    _, lag, pooled, se = min(fits, key=lambda f: (f[0], f[1]))
+    _, _, parts = _pooled(insertions, lag)
+    parts = [p for p in parts if len(p[0]) >= 10]
+    per = [_ls(*p)[:2] for p in parts]
     kap = np.array([math.hypot(c[0], c[1]) for c, _ in per])
+    dlt = np.array([math.atan2(c[0], c[1]) for c, _ in per])
     ses = np.array([s for _, s in per])
     spread = math.sqrt(max(float(np.var(kap, ddof=1)) - float(np.mean(ses**2)), 0.0)) if len(kap) > 1 else 0.0
+    step_m = float(np.median(np.concatenate([np.diff(np.asarray(c["insert_len"], dtype=float)) for c in insertions])))
     out = {
         "kappa_per_m": float(math.hypot(pooled[0], pooled[1])),
         "kappa_se_per_m": se,
         "kappa_per_insertion_per_m": kap.tolist(),
         "spread_per_m": spread,
         "roll_offset_rad": float(math.atan2(pooled[0], pooled[1])),
+        "roll_offset_per_insertion_sd_rad": float(np.std(dlt, ddof=1)) if len(dlt) > 1 else 0.0,
+        "axis_tilt_rad": [float(pooled[2]), float(pooled[3])],
         "sensor_axis_tilt_rad": float(math.hypot(pooled[2], pooled[3])),
+        "coil_setback_steps": lag,
+        "coil_setback_m": lag * max(step_m, 0.0),
+        "residual_by_setback_steps": [f[0] for f in fits],
     }
     # the same fit by the sign of the roll rate: a heading that lags the roll in inserted
-    # length shifts δ by ∓(dθ/ds)·lag, so δ₊ ≠ δ₋ says the sensed heading lags the roll
+    # length shifts δ by ∓(dθ/ds)·lag, so δ₊ ≠ δ₋ says a delay is left unmodelled
     for name, sign in (("positive_rate", 1), ("negative_rate", -1)):
-        sp = [_bending_terms(c, sign) for c in insertions]
-        sp = [p for p in sp if len(p[0])]
-        if sum(len(p[0]) for p in sp) >= 20:
-            d, g = np.concatenate([p[0] for p in sp]), np.concatenate([p[1] for p in sp])
+        got = _pooled(insertions, lag, sign)
+        if got is not None and len(got[0]) >= 20:
+            d, g, _ = got
             # one sign of roll rate makes Δθ ∝ Δs: the tilt is taken from the pooled fit
-            c, _ = _ls(d - np.einsum("j,mjc->mc", pooled[2:], g[:, 2:]), g, n_coef=2)
+            c, _, _ = _ls(d - np.einsum("j,mjc->mc", pooled[2:], g[:, 2:]), g, n_coef=2)
             out[f"roll_offset_{name}_rad"] = float(math.atan2(c[0], c[1]))
             out[f"kappa_{name}_per_m"] = float(math.hypot(c[0], c[1]))
     return out
@@ -400,7 +439,8 @@ def calibrate(
     p0 = base.preset
     cur = p0.curvature.model_copy(update={"mean_per_m": geo["kappa_per_m"], "spread_per_m": geo["spread_per_m"]})
     sensor = {**p0.sensor, "position_rms_5dof_m": noise["position_rms_5dof_m"], "angle_rms_5dof_rad": noise["angle_rms_5dof_rad"],
-              "roll_offset_rad": geo["roll_offset_rad"], "latency_steps": tor.latency_steps}
+              "roll_offset_rad": geo["roll_offset_rad"], "axis_tilt_rad": geo["axis_tilt_rad"],
+              "coil_setback_m": geo["coil_setback_m"], "latency_steps": tor.latency_steps}
     setup = setup_scaled(base.setup, v["channel_scale"])
     prewind = v.get("prewind_rad", 0.0)
     pname = name or f"{p0.name}-calibrated"
@@ -447,7 +487,9 @@ def calibrate(
                 **({"prewind_rad": prewind, "sensor.latency_steps": tor.latency_steps} if sensed else {}),
             },
             "tip path (closed form)": {"curvature.mean_per_m": geo["kappa_per_m"], "curvature.spread_per_m": geo["spread_per_m"],
-                                       "sensor.roll_offset_rad": geo["roll_offset_rad"], "kappa_se_per_m": geo["kappa_se_per_m"]},
+                                       "sensor.roll_offset_rad": geo["roll_offset_rad"],
+                                       "sensor.axis_tilt_rad": geo["axis_tilt_rad"],
+                                       "sensor.coil_setback_m": geo["coil_setback_m"], "kappa_se_per_m": geo["kappa_se_per_m"]},
             "pose residuals (closed form)": {"sensor.position_rms_5dof_m": noise["position_rms_5dof_m"],
                                              "sensor.angle_rms_5dof_rad": noise["angle_rms_5dof_rad"],
                                              "position_jitter_m": noise["position_jitter_m"], "angle_jitter_rad": noise["angle_jitter_rad"]},
@@ -462,7 +504,8 @@ def calibrate(
         },
         "not_identifiable": "G and friction only enter the roll as friction/GJ; the values above are effective "
                             "values for G at its prior",
-        "diagnostics": {k: geo[k] for k in geo if k.startswith(("roll_offset_", "kappa_", "sensor_axis_tilt"))
+        "diagnostics": {k: geo[k] for k in geo if k.startswith(("roll_offset_", "kappa_", "sensor_axis_tilt", "coil_setback_steps",
+                                                                "residual_by_"))
                         and k != "kappa_per_insertion_per_m"},
         "setup": {"coulomb_nm_per_m": setup.coulomb_nm_per_m, "coulomb_curvature_nm": setup.coulomb_curvature_nm,
                   "viscous_nms_per_m": setup.viscous_nms_per_m},

@@ -33,8 +33,9 @@ def register(app: typer.Typer) -> None:
             str | None, typer.Option(help="Ray cluster to join (e.g. auto, host:6379, ray://host:10001); default: start a local one.", metavar="ADDR")
         ] = None,
         randomize: Annotated[
-            bool, typer.Option("--randomize", help="Draw each insertion's friction, sensor noise, coil setback and "
-                               "actuator latency from the preset's randomize table (its own seeded stream).")
+            bool, typer.Option("--randomize", help="Draw each insertion's friction, sensor noise, coil setback, "
+                               "actuator latency, pre-wind and coil roll offset from the preset's randomize "
+                               "table (its own seeded stream).")
         ] = False,
     ) -> None:
         """Steer N insertions with the oracle estimator in the loop and write a dataset

@@ -2,6 +2,7 @@
 
     needle-mj import emerson-mat pts1to60_v2.mat --out data/pts1to60
     needle-mj import ndi-csv tip1.csv act1.csv tip2.csv act2.csv --out data/mine [--frame-rate-hz R]
+    needle-mj import needle-mj runs/gel270 --out runs/gel270_as_recorded
     needle-mj subset data/pts1to60 --part heldout --holdout 0.3 --seed 0 --out data/pts1to60_heldout
 
 Formats, columns and checks: needle_mj.experiments.importing.
@@ -22,8 +23,8 @@ def register(app: typer.Typer) -> None:
     @app.command(name="import")
     @guarded
     def import_(
-        fmt: Annotated[str, typer.Argument(metavar="FORMAT", help="emerson-mat or ndi-csv.")],
-        sources: Annotated[list[Path], typer.Argument(metavar="SRC...", help="emerson-mat: .mat files; ndi-csv: pairs TRACKER.csv ACTUATOR.csv.")],
+        fmt: Annotated[str, typer.Argument(metavar="FORMAT", help="emerson-mat, ndi-csv, or needle-mj (a simulated dataset seen as its recordings would be).")],
+        sources: Annotated[list[Path], typer.Argument(metavar="SRC...", help="emerson-mat: .mat files; ndi-csv: pairs TRACKER.csv ACTUATOR.csv; needle-mj: one dataset directory.")],
         out: Annotated[Path, typer.Option("--out", help="Dataset directory to write (resumed if it is an import of the same sources).")],
         frame_rate_hz: Annotated[float | None, typer.Option("--frame-rate-hz", help="ndi-csv: time a tracker export that has only a Frame column by this rate (Hz).")] = None,
         tissue: Annotated[str, typer.Option(help="The manifest's tissue label.")] = "recorded",

@@ -210,6 +210,8 @@ class GenerateSpec(RunSpec):
             st["actuator_latency_steps"] = values["actuator_latency_steps"]
         if "prewind_rad" in values:
             st["prewind_rad"] = values["prewind_rad"]
+        if "roll_offset_rad" in values:
+            se["roll_offset_rad"] = values["roll_offset_rad"]
         st["route"] = self.setup.route
         try:
             tissue = TissuePreset.model_validate({**self.tissue.model_dump(by_alias=True), "friction": fr})
@@ -248,6 +250,9 @@ class GenerateSpec(RunSpec):
             if self.randomize.prewind_rad is not None:  # (only then: earlier randomized manifests still match)
                 rz["distribution"] += "; prewind_rad uniform"
                 rz["applies"] += "; prewind_rad replaces the setup's (the twist carried into the insertion)"
+            if self.randomize.roll_offset_rad is not None:
+                rz["distribution"] += "; roll_offset_rad uniform"
+                rz["applies"] += "; roll_offset_rad replaces the sensor's (the coil's roll against the bending direction)"
         return make_manifest(
             tissue=self.tissue.name,
             seed=self.seed,

@@ -35,6 +35,13 @@ pts1to60_v2.mat with h5py:
 - des_n: the target (mm) in the same relative frame as pose_n;
 - no timestamps: samples are at the 40 Hz control clock, t = k/40 s.
 
+Format "needle-mj": one simulated dataset directory, seen as recordings of its insertions would be
+(`read_needle_mj`): the 6-DOF tracker's reading is the recorded pose, α and the insertion length
+the encoders, the target the dataset's. The result follows every convention above (poses relative
+to the first reading, θ its relative roll, the 5-DOF columns the 6-DOF pose), so a simulated and a
+real dataset are scored and trained on in the same frame with the same label: with a coil mounted
+off the bevel (`SensorParams.roll_offset_rad`, `axis_tilt_rad`) the two differ by that mount.
+
 Format "ndi-csv": one insertion per (tracker CSV, actuator CSV) pair, given on the command
 line as TRACKER.csv ACTUATOR.csv TRACKER.csv ACTUATOR.csv ...
 - tracker CSV: an NDI tool-tracking export (NDI Track / ToolBox / the CAPI sample), one row
@@ -96,7 +103,7 @@ from needle_mj.experiments.split import holdout_split
 from needle_mj.geometry import mat_to_quat, quat_to_mat, relative_roll
 from needle_mj.io import atomic_path
 
-FORMATS = ("emerson-mat", "ndi-csv")
+FORMATS = ("emerson-mat", "ndi-csv", "needle-mj")
 IMPORTER_VERSION = "needle-mj/import/1"
 RATE_HZ = C.CONTROL_RATE_HZ
 """The control clock of imported datasets (the paper's 40 Hz)."""
@@ -460,6 +467,44 @@ def read_ndi_pair(tracker_csv: str | Path, actuator_csv: str | Path, frame_rate_
     return rec
 
 
+# ------------------------------------------------------------------------------ needle-mj
+SIM_RECORDED_COLUMNS = ("alpha", "insert_len", *(f"sensor6_pos_{a}" for a in "xyz"),
+                        *(f"sensor6_quat_{a}" for a in "wxyz"), *(f"target_{a}" for a in "xyz"))
+"""What a recording of a simulated insertion would carry: the encoders, the 6-DOF reading, the target."""
+
+
+def read_needle_mj(path: str | Path) -> SourceRead:
+    """A simulated needle-mj dataset seen as recordings of its insertions: the 6-DOF tracker's
+    reading (sensor6_*: its noise, latency, mount and dropouts included) is the recorded pose,
+    α and the insertion length the encoders, the target the dataset's (in the insertion frame).
+    Everything else the simulator knew (the bevel's pose and roll, the 5-DOF sensor's own
+    readings) is left out, as a real recording does not have it. Insertion ids are kept.
+    Raises ImportFormatError."""
+    path = Path(path)
+    try:
+        ds = read_dataset(path)
+    except DatasetError as err:
+        raise ImportFormatError(str(err)) from None
+    missing = [c for c in SIM_RECORDED_COLUMNS if c not in ds.columns]
+    if missing:
+        raise ImportFormatError(f"{path}: a needle-mj dataset with the 6-DOF tracker columns is needed; it lacks {', '.join(missing)}")
+    if not ds.manifest.get("params"):
+        raise ImportFormatError(f"{path} is not a simulated dataset (its manifest has no simulation parameters)")
+    out = SourceRead([])
+    for cols in ds.insertions():
+        i = int(cols["insertion"][0])
+        where = f"{path} insertion {i}"
+        q = _check_quat(np.stack([np.asarray(cols[f"sensor6_quat_{a}"], float) for a in "wxyz"], -1), where, unit="step")
+        valid = np.asarray(cols["sensor_valid"], bool) if "sensor_valid" in cols else np.ones(len(q), bool)
+        rec = Recording(
+            label=f"{path.name}#{i}", position_m=np.stack([np.asarray(cols[f"sensor6_pos_{a}"], float) for a in "xyz"], -1),
+            quat_wxyz=q, insert_len_m=np.asarray(cols["insert_len"], float), alpha_rad=np.asarray(cols["alpha"], float),
+            target_m=np.array([float(cols[f"target_{a}"][0]) for a in "xyz"]), valid=valid,
+        )
+        out.recordings.append((i, rec))
+    return out
+
+
 # ------------------------------------------------------------------------------ columns
 def recording_columns(insertion: int, rec: Recording, rate_hz: float = RATE_HZ) -> dict[str, np.ndarray]:
     """Shard columns (contract + import extras) of one recording; see the module docstring."""
@@ -527,6 +572,12 @@ def read_sources(fmt: str, sources: Sequence[str | Path], frame_rate_hz: float |
         raise ImportFormatError(f"unknown format {fmt!r}: choose {' or '.join(FORMATS)}")
     if not sources:
         raise ImportFormatError("no source files given")
+    if fmt == "needle-mj":
+        if frame_rate_hz is not None:
+            raise ImportFormatError("--frame-rate-hz applies to ndi-csv only")
+        if len(sources) != 1 or not Path(sources[0]).is_dir():
+            raise ImportFormatError("needle-mj takes one simulated dataset directory")
+        return read_needle_mj(sources[0])
     for s in sources:
         p = Path(s)
         if not p.is_file():
@@ -551,7 +602,12 @@ def read_sources(fmt: str, sources: Sequence[str | Path], frame_rate_hz: float |
 def source_record(fmt: str, sources: Sequence[str | Path], frame_rate_hz: float | None, read: SourceRead) -> dict[str, Any]:
     """The manifest's `source`: format, files (name, SHA-256, bytes), the fingerprint (format,
     importer version, frame rate and the files' hashes, in order), notes, per-insertion labels."""
-    files = [{"name": Path(s).name, "sha256": file_sha256(s), "bytes": Path(s).stat().st_size} for s in sources]
+    if fmt == "needle-mj":  # one dataset directory: its content fingerprint
+        files = [{"name": Path(s).name, "sha256": dataset_fingerprint(s), "bytes": sum(
+            f.stat().st_size for f in [Path(s) / "manifest.json", *sorted((Path(s) / "data").glob("*.parquet"))])}
+            for s in sources]
+    else:
+        files = [{"name": Path(s).name, "sha256": file_sha256(s), "bytes": Path(s).stat().st_size} for s in sources]
     h = hashlib.sha256()
     for part in (fmt, IMPORTER_VERSION, repr(frame_rate_hz), *(f["sha256"] for f in files)):
         h.update(part.encode() + b"\0")
@@ -560,6 +616,8 @@ def source_record(fmt: str, sources: Sequence[str | Path], frame_rate_hz: float 
                        "samples at the 40 Hz control clock; empty elements skipped",
         "ndi-csv": "NDI tool-tracking CSV joined by time to an actuator log, resampled onto the 40 Hz clock over "
                    "their overlap (linear, slerp); target = final tip position (not recorded)",
+        "needle-mj": "a simulated dataset seen as recordings: its 6-DOF tracker reading as the recorded pose, "
+                     "alpha and insert_len as the encoders, its target; poses relative to the first reading",
     }[fmt]
     rec: dict[str, Any] = {
         "format": fmt, "importer": IMPORTER_VERSION, "files": files, "fingerprint": h.hexdigest(),

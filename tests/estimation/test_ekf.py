@@ -343,10 +343,12 @@ def test_tune_picks_the_grid_minimum_and_beats_the_untuned_filter_on_its_trainin
 
     from .helpers import open_loop_dataset
 
-    # a coil at the bevel with no tracker latency: the world the EKF's kinematics describe, where
-    # tuning must make it beat θ = α (with the calibrated gelatin's 1.5 mm setback it cannot:
-    # the paper's finding, measured in the closing note, not asserted here)
-    sensor = load_tissue("gelatin").sensor_params().model_copy(update={"coil_setback_m": 0.0, "latency_steps": 0})
+    # a coaxial coil at the bevel with no tracker latency: the world the EKF's kinematics describe,
+    # where tuning must make it beat θ = α (with the calibrated gelatin's coil mount, rolled and
+    # tilted off the bevel, it cannot: the paper's finding, measured in the closing note, not
+    # asserted here)
+    sensor = load_tissue("gelatin").sensor_params().model_copy(
+        update={"coil_setback_m": 0.0, "latency_steps": 0, "roll_offset_rad": 0.0, "axis_tilt_rad": (0.0, 0.0)})
     ins = list(read_dataset(open_loop_dataset(tmp_path / "d", 8, seed=0, sensor=sensor)).insertions())
     inp = SequenceInputs.from_insertions(ins)
     roll = np.zeros(inp.alpha_rad.shape)

@@ -73,13 +73,27 @@ def test_the_oracle_needs_6dof_columns(synthetic, gel_test):
     with pytest.raises(ValueError, match="sensor6_quat_w"):
         score_estimator(make_estimator("oracle"), ins)
     ds, ins = load(gel_test)
-    # the oracle is the 6-DOF reading: off the truth by at most what the tracker's latency lets
-    # the tip turn (at most λ2 per second) plus a few noise σ, and far closer than θ = α
+    # the oracle is the 6-DOF reading: off the bevel by the coil's mount (its rotation angle |M|),
+    # give or take what the tracker's latency lets the tip turn (at most λ2 per second) and a few
+    # noise σ (the triangle inequality on rotation angles)
+    from needle_mj.sensors import coil_mount_angle_rad
+
     sensor = SensorParams(**ds.manifest["params"]["sensor"])
+    mount = coil_mount_angle_rad(sensor)
     roll_rms = sensor.roll_rms_6dof_rad if sensor.roll_rms_6dof_rad is not None else sensor.angle_rms_6dof_rad
     bound = sensor.latency_steps * C.CONTROL_PERIOD_S * C.ROLL_SPEED_RAD_PER_S + 3 * roll_rms + math.radians(1.0)
     oracle = score_estimator(make_estimator("oracle"), ins).mean_angular_error_rad
-    assert oracle < bound
+    assert mount > 0.5 and abs(oracle - mount) < bound  # the shipped gelatin's coil: rolled 0.584 rad, tilted 2.3°
+
+
+def test_the_oracle_of_a_coaxial_coil_is_far_closer_than_the_rigid_guess(tmp_path):
+    from needle_mj.config import load_tissue
+
+    from .helpers import open_loop_dataset
+
+    sensor = load_tissue("gelatin").sensor_params().model_copy(update={"roll_offset_rad": 0.0, "axis_tilt_rad": (0.0, 0.0)})
+    _, ins = load(open_loop_dataset(tmp_path / "d", 4, seed=99, sensor=sensor))
+    oracle = score_estimator(make_estimator("oracle"), ins).mean_angular_error_rad
     assert oracle < 0.5 * score_estimator(make_estimator("rigid"), ins).mean_angular_error_rad
 
 

@@ -251,8 +251,8 @@ def test_the_vectorised_oracle_is_the_oracle():
 
 def test_coil_setback_and_roll_offset_with_latency():
     # the coil 1.5 mm behind the tip (its pose from each insertion's cut path, and the channel
-    # for the first periods), a mounting roll of the 6-DOF frame, and a latency line holding coil poses
-    sensor = SensorParams(coil_setback_m=1.5e-3, roll_offset_rad=0.05, latency_steps=2)
+    # for the first periods), a mounting roll and tilt of the coil frame, and a latency line holding coil poses
+    sensor = SensorParams(coil_setback_m=1.5e-3, roll_offset_rad=0.05, axis_tilt_rad=(-0.024, 0.032), latency_steps=2)
     _, obs = check_against_single(lambda: Simulator("gelatin", sensor=sensor), [4, 5, 6], [200, 90, 3])
     assert not np.array_equal(obs[0][-1].sensor5.position_m, obs[0][-1].tip_position_m)
 

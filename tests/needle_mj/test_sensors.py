@@ -131,6 +131,64 @@ def test_roll_offset_rotates_only_the_6dof_frame_about_the_axis():
     assert SensorParams(roll_offset_rad=delta).model_dump()["roll_offset_rad"] == delta
 
 
+@pytest.mark.parametrize("tilt,delta", [((-0.0242, 0.0316), 0.0), ((0.05, -0.02), 0.584), ((0.0, 0.1), -1.2)])
+def test_a_tilted_coil_axis_precesses_on_a_cone_about_the_tangent(tilt, delta):
+    """A coil whose axis is set ε = (ε_x, ε_y) off the needle's tangent (and rolled by δ): the
+    noise-free 5-DOF axis is the 6-DOF frame's z (one coil) and makes the angle |ε| with the
+    tangent exactly, whatever the roll; as the needle rolls by Δθ about the tangent the axis
+    turns by Δθ on that cone (it precesses); in the coil frame the tangent reads
+    e_z − (ε_x, ε_y, 0) to first order; the position does not move."""
+    from needle_mj.geometry import from_swing_twist, rot_z
+    from needle_mj.sensors import coil_mount
+
+    quiet = dict(position_rms_5dof_m=0, angle_rms_5dof_rad=0, position_rms_6dof_m=0, angle_rms_6dof_rad=0)
+    t = tracker(**quiet, axis_tilt_rad=tilt, roll_offset_rad=delta)
+    eps = math.hypot(*tilt)
+    tangent = np.array([0.1, -0.2, 1.0]) / math.sqrt(1.05)
+    p = np.array([0.01, -0.02, 0.05])
+    thetas = np.linspace(-math.pi, math.pi, 13)
+    axes = []
+    for th in thetas:
+        R = from_swing_twist(tangent, th)
+        r5, r6 = t.measure(p, R)
+        np.testing.assert_allclose(r5.axis, r6.rotation[:, 2], atol=1e-15)
+        assert math.acos(min(1.0, float(r5.axis @ tangent))) == pytest.approx(eps, abs=1e-9)
+        t_coil = r6.rotation.T @ tangent
+        np.testing.assert_allclose(t_coil[:2], -np.asarray(tilt), atol=eps**2)
+        np.testing.assert_array_equal(r5.position_m, p)
+        np.testing.assert_array_equal(r6.position_m, p)
+        axes.append(r5.axis)
+    # the axis's component across the tangent turns with the roll: (axis_k ⟂) = Rot(tangent, θ_k − θ_0)·(axis_0 ⟂)
+    perp = [a - (a @ tangent) * tangent for a in axes]
+    R0 = from_swing_twist(tangent, thetas[0])
+    for th, q in zip(thetas, perp):
+        turn = from_swing_twist(tangent, th) @ R0.T  # the roll about the tangent by θ − θ_0
+        np.testing.assert_allclose(q, turn @ perp[0], atol=1e-12)
+    # the mount is Rz(δ)·exp([−ε_y, ε_x, 0]×): the coil's roll offset is still δ about its own axis
+    M = coil_mount(SensorParams(axis_tilt_rad=tilt, roll_offset_rad=delta))
+    np.testing.assert_allclose(M @ M.T, np.eye(3), atol=1e-15)
+    from needle_mj.sensors import coil_mount_angle_rad
+    # Rz(δ)·exp(a) with a ⟂ e_z: cos(angle/2) = cos(δ/2)·cos(|ε|/2) (quaternion product, w part)
+    assert coil_mount_angle_rad(SensorParams(axis_tilt_rad=tilt, roll_offset_rad=delta)) == pytest.approx(
+        2 * math.acos(math.cos(delta / 2) * math.cos(eps / 2)), abs=1e-12)
+    np.testing.assert_allclose((rot_z(-delta) @ M)[:, 2], [tilt[0], tilt[1], math.sqrt(1 - eps**2)], atol=eps**3)
+
+
+def test_a_coaxial_coil_is_the_default_and_keeps_the_bits():
+    assert SensorParams().axis_tilt_rad == (0.0, 0.0)
+    assert "axis_tilt_rad" not in SensorParams().model_dump()  # manifests written before it still match
+    assert SensorParams(axis_tilt_rad=(0.01, 0.0)).model_dump()["axis_tilt_rad"] == (0.01, 0.0)
+    from needle_mj.sensors import coil_mount
+    assert coil_mount(SensorParams()) is None
+    a, b = tracker(3), tracker(3, axis_tilt_rad=(0.0, 0.0))
+    for p, R in poses(5):
+        (x5, x6), (y5, y6) = a.measure(p, R), b.measure(p, R)
+        np.testing.assert_array_equal(x5.axis, y5.axis)
+        np.testing.assert_array_equal(x6.rotation, y6.rotation)
+    with pytest.raises(ValueError):
+        SensorParams(axis_tilt_rad=(0.3, 0.0))  # a coil cannot sit 17° askew in a needle's bore
+
+
 def test_6dof_roll_noise_is_set_apart_from_the_tilt():
     """With roll_rms_6dof_rad the 6-DOF error about the coil axis has that RMS, the tilt keeps
     angle_rms_6dof_rad/√3 per component, and the 5-DOF reading does not change."""

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 
+import numpy as np
 import pytest
 
 from needle_mj.experiments.benchmark import PROTOCOL, SCHEMA, BenchmarkError, Protocol, run_benchmark
@@ -52,8 +53,16 @@ def test_json_keys_and_table(bench):
         assert r["real"] is None
     md = (out / "benchmark.md").read_text()
     assert "protocol test (non-standard sizes)" in md and "| **rigid** |" in md and "| oracle |" in md
-    # the oracle reads the 6-DOF sensor: far better offline than the rigid assumption
-    assert doc["results"]["oracle"]["offline"]["gelatin"]["rmse"] < 0.5 * doc["results"]["rigid"]["offline"]["gelatin"]["rmse"]
+    # the oracle reads the 6-DOF sensor: offline it is off the bevel by the shipped gelatin's
+    # coil mount (rotation angle |M|), give or take the tracker's latency and noise
+    from needle_mj import constants as C
+    from needle_mj.config import load_tissue
+    from needle_mj.sensors import coil_mount_angle_rad
+
+    sensor = load_tissue("gelatin").sensor_params()
+    mount = coil_mount_angle_rad(sensor)
+    bound = sensor.latency_steps * C.CONTROL_PERIOD_S * C.ROLL_SPEED_RAD_PER_S + 3 * sensor.roll_rms_6dof_rad + np.radians(1.0)
+    assert abs(doc["results"]["oracle"]["offline"]["gelatin"]["mean_angular_error_rad"] - mount) < bound
 
 
 def test_figures_equal_score_and_evaluate(bench):

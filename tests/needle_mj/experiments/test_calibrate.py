@@ -21,9 +21,14 @@ TRUTH = {
     "viscous": 4.0e-4,     # prior 2.5e-4
     "kappa": 4.0,          # prior 5.0
     "roll_offset": 0.4,    # prior 0
+    "axis_tilt": (-0.024, 0.032),      # prior coaxial
+    "setback_steps": 4,                # coil 0.5 mm behind the bevel (prior 0)
     "position_rms": 1.0e-3,            # prior 0.7 mm
     "angle_rms": math.radians(0.3),    # prior 0.2°
 }
+
+
+STEP_M = 0.005 * 0.025  # insertion per control period at the default 5 mm/s
 
 
 def truth_preset() -> TissuePreset:
@@ -40,8 +45,9 @@ def perturbed_dataset(tmp_path_factory):
     setup = d.model_copy(update={"coulomb_nm_per_m": d.coulomb_nm_per_m * TRUTH["channel_scale"],
                                  "coulomb_curvature_nm": d.coulomb_curvature_nm * TRUTH["channel_scale"]})
     sensor = SensorParams(position_rms_5dof_m=TRUTH["position_rms"], angle_rms_5dof_rad=TRUTH["angle_rms"],
-                          roll_offset_rad=TRUTH["roll_offset"])
-    return make_dataset(tmp_path_factory.mktemp("cal") / "ds", truth_preset(), 5, seed=11, setup=setup, sensor=sensor)
+                          roll_offset_rad=TRUTH["roll_offset"], axis_tilt_rad=TRUTH["axis_tilt"],
+                          coil_setback_m=TRUTH["setback_steps"] * STEP_M)
+    return make_dataset(tmp_path_factory.mktemp("cal") / "ds", truth_preset(), 8, seed=11, setup=setup, sensor=sensor)
 
 
 @pytest.fixture(scope="module")
@@ -63,37 +69,54 @@ def test_calibration_recovers_the_identifiable_parameters_within_10_percent(pert
     assert tor["friction.viscous_nms_per_m"] == pytest.approx(TRUTH["viscous"], rel=0.10)
     assert geo["curvature.mean_per_m"] == pytest.approx(TRUTH["kappa"], rel=0.10)
     assert geo["sensor.roll_offset_rad"] == pytest.approx(TRUTH["roll_offset"], rel=0.10)
+    np.testing.assert_allclose(geo["sensor.axis_tilt_rad"], TRUTH["axis_tilt"], atol=0.1 * math.hypot(*TRUTH["axis_tilt"]))
+    # a setback of a few periods is weakly identified (the residual changes by ~0.1 % per period)
+    assert abs(geo["sensor.coil_setback_m"] / STEP_M - TRUTH["setback_steps"]) <= 2.0 + 1e-9
+    assert report.preset.sensor["axis_tilt_rad"] == geo["sensor.axis_tilt_rad"]
+    assert report.preset.sensor["coil_setback_m"] == geo["sensor.coil_setback_m"]
     assert noise["sensor.position_rms_5dof_m"] == pytest.approx(TRUTH["position_rms"], rel=0.10)
     assert noise["sensor.angle_rms_5dof_rad"] == pytest.approx(TRUTH["angle_rms"], rel=0.10)
     # the held-out insertions were never fitted on, and the calibrated preset predicts them
     split = report.record["split"]
-    assert set(split["fit_ids"]).isdisjoint(split["heldout_ids"]) and len(split["heldout_ids"]) == 2
+    assert set(split["fit_ids"]).isdisjoint(split["heldout_ids"]) and len(split["heldout_ids"]) == 3
     h = report.record["heldout"]
     assert h["calibrated"]["rmse"] < h["backlash"]["rmse"] and h["calibrated"]["rmse"] < h["base"]["rmse"]
 
 
-def test_closed_form_fit_is_exact_on_a_noise_free_unicycle_with_offset_and_tilt():
-    """Frames along Webster's unicycle, seen through a coil rolled by δ and tilted by ε."""
-    from needle_mj.geometry import mat_to_quat, so3_exp, unicycle_increment_scalar
+@pytest.mark.parametrize("setback_steps", [0, 3, 9])
+def test_closed_form_fit_is_exact_on_a_noise_free_unicycle_with_offset_tilt_and_setback(setback_steps):
+    """Frames along Webster's unicycle, seen through a coil rolled by δ, tilted by ε and m
+    periods of insertion behind the bevel: the coil's heading is the path's m periods ago,
+    its roll the shaft's now (`SensorParams`: the mount R·Rz(δ)·exp([−ε_y, ε_x, 0]×))."""
+    from needle_mj.config import SensorParams
+    from needle_mj.geometry import mat_to_quat, rot_z, unicycle_increment_scalar
+    from needle_mj.sensors import coil_mount
 
-    kappa, delta, tilt = 6.0, -0.8, np.array([0.01, -0.02])
-    E = so3_exp(np.array([tilt[1], -tilt[0], 0.0]))  # z → z + (ε_x, ε_y) to first order
-    R, L, th, rows = np.eye(3), 0.0, 0.0, []
+    kappa, delta, tilt, m = 6.0, -0.8, (0.01, -0.02), setback_steps
+    M = coil_mount(SensorParams(roll_offset_rad=delta, axis_tilt_rad=tilt))
+    R, L, th, path = np.eye(3), 0.0, 0.0, []
     rng = np.random.default_rng(2)
     u2 = 0.0
     for k in range(400):
         if k % 25 == 0:
             u2 = rng.choice([-2 * math.pi, 2 * math.pi])
-        Rs = R @ E @ so3_exp(np.array([0.0, 0.0, delta]))
-        rows.append((mat_to_quat(Rs), L, th))
+        path.append((R, L, th))
         dR, _ = unicycle_increment_scalar(0.005, u2, kappa, 0.025)
         R, L, th = R @ dR, L + 0.005 * 0.025, th + u2 * 0.025
+    rows = []
+    for k in range(m, len(path)):
+        Rp, _, th_then = path[k - m]
+        _, L, th_now = path[k]
+        rows.append((mat_to_quat(Rp @ rot_z(th_now - th_then) @ M), L, th_now))
     q = np.array([r[0] for r in rows])
     cols = {f"tip_quat_{a}": q[:, j] for j, a in enumerate("wxyz")}
     cols.update(insert_len=np.array([r[1] for r in rows]), roll=np.array([r[2] for r in rows]))
     g = cal.curvature_and_offset([cols])
+    assert g["coil_setback_steps"] == m
+    assert g["coil_setback_m"] == pytest.approx(m * 0.005 * 0.025, rel=1e-9)
     assert g["kappa_per_m"] == pytest.approx(kappa, rel=1e-3)
     assert g["roll_offset_rad"] == pytest.approx(delta, abs=1e-3)
+    np.testing.assert_allclose(g["axis_tilt_rad"], tilt, atol=2e-4)
     assert g["sensor_axis_tilt_rad"] == pytest.approx(float(np.hypot(*tilt)), rel=1e-2)
 
 

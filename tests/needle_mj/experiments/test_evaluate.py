@@ -65,13 +65,15 @@ def test_results_json_holds_exactly_the_contract_keys(gel_eval):
         assert s["targeting_error_m"]["max"] == pytest.approx(max(errs))
         oms = [r["mean_angular_error_rad"] for r in res["trials"] if r["estimator"] == name]
         assert s["mean_angular_error_rad"] == pytest.approx(np.mean(oms))
-    # the oracle's 6-DOF estimate is off the truth by at most what the tracker's latency lets the
-    # tip turn (≤ λ2) plus a few noise σ; rigid is far worse
+    # the oracle's 6-DOF estimate is off the bevel by the shipped gelatin's coil mount (rotation
+    # angle |M|), give or take what the tracker's latency lets the tip turn (≤ λ2) and a few noise σ
+    from needle_mj.sensors import coil_mount_angle_rad
+
     sensor = load_tissue("gelatin").sensor_params()
+    mount = coil_mount_angle_rad(sensor)
     roll_rms = sensor.roll_rms_6dof_rad if sensor.roll_rms_6dof_rad is not None else sensor.angle_rms_6dof_rad
     bound = sensor.latency_steps * C.CONTROL_PERIOD_S * C.ROLL_SPEED_RAD_PER_S + 3 * roll_rms + np.radians(2.0)
-    assert res["summary"]["oracle"]["mean_angular_error_rad"] < bound
-    assert res["summary"]["oracle"]["mean_angular_error_rad"] < 0.5 * res["summary"]["rigid"]["mean_angular_error_rad"]
+    assert abs(res["summary"]["oracle"]["mean_angular_error_rad"] - mount) < bound
     assert np.degrees(res["summary"]["rigid"]["mean_angular_error_rad"]) > 10.0
 
 

@@ -507,7 +507,7 @@ def test_randomized_draws_are_seeded_within_the_ranges_and_differ():
     assert draws[0] != GenerateSpec.create("gelatin", seed=SEED + 1, n_insertions=3, randomize=True).draws(0)
     ranges = GEL_RANGES.declared()
     assert set(draws[0]) == set(ranges) == {"friction_scale", "sensor_noise_scale", "coil_setback_m", "actuator_latency_steps",
-                                                 "prewind_rad"}
+                                                 "prewind_rad", "roll_offset_rad"}
     for name, (lo, hi) in ranges.items():
         v = np.array([d[name] for d in draws], dtype=float)
         assert lo <= v.min() and v.max() <= hi and len(set(v)) > 1
@@ -532,6 +532,8 @@ def test_a_randomized_insertion_simulates_with_its_drawn_parameters():
         assert getattr(sim.sensor_params, key) == pytest.approx(getattr(base.sensor, key) * n)
     assert sim.sensor_params.coil_setback_m == d["coil_setback_m"]
     assert sim.setup.prewind_rad == d["prewind_rad"] > 0.0 and base.setup.prewind_rad == 0.0
+    assert sim.sensor_params.roll_offset_rad == d["roll_offset_rad"] != base.sensor.roll_offset_rad
+    assert sim.sensor_params.axis_tilt_rad == base.sensor.axis_tilt_rad  # undeclared: unchanged
     assert sim.reset(RSPEC.insertion_seed(2)).alpha_rad == 0.0 and sim.state.alpha_ref_rad > 0.0  # wound, read from 0
     assert sim.sensor_params.latency_steps == base.sensor.latency_steps  # undeclared: unchanged
     assert sim.preset.curvature == base.tissue.curvature
@@ -556,6 +558,7 @@ def test_a_randomized_dataset_is_reproducible_records_its_draws_and_resumes(tmp_
         assert shard_draws(a / "data" / shard_name(i)) == pytest.approx(RSPEC.draws(i))
     assert len({shard_draws(a / "data" / shard_name(i))["friction_scale"] for i in range(3)}) == 3
     assert "prewind_rad uniform" in m["params"]["randomize"]["distribution"]
+    assert "roll_offset_rad uniform" in m["params"]["randomize"]["distribution"]
     # the same request elsewhere, interrupted after one shard and resumed: the same bytes
     generate(GenerateSpec.create("gelatin", seed=SEED, n_insertions=3, randomize=True), b, workers=1)
     (b / "data" / shard_name(1)).unlink()
@@ -602,6 +605,7 @@ coulomb_nm_per_m = 0.01
     ("actuator_latency_steps = [2, 90]", "actuator_latency_steps"),
     ("prewind_rad = [-1.0, 1.0]", "prewind_rad"),
     ("prewind_rad = [0.0, 50.0]", "prewind_rad"),
+    ("roll_offset_rad = [0.0, 4.0]", "roll_offset_rad"),
     ("friction_scale = 1.2", "friction_scale"),
     ("curvature_scale = [0.9, 1.1]", "curvature_scale"),
 ])

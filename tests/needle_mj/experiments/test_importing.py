@@ -437,3 +437,50 @@ def test_an_output_being_written_elsewhere_is_refused(tmp_path):
         assert (out / LOCK_NAME).exists() and not (out / "manifest.json").exists()
     assert import_recordings("emerson-mat", [src], out).n_written == 1
     assert not (out / LOCK_NAME).exists()  # released and removed after the write
+
+
+# ------------------------------------------------------------------------------ needle-mj
+def test_a_simulated_dataset_imports_as_its_recordings_would(tmp_path):
+    """`import needle-mj`: the 6-DOF reading becomes the recorded pose, re-expressed relative to
+    the first reading exactly as a recording is (closed form), θ is that reading's relative
+    roll, the 5-DOF columns are the 6-DOF pose, α and the insertion length are the encoders',
+    and the bevel's own pose is gone; with a coil mounted off the bevel the imported roll differs
+    from the simulator's by that mount only."""
+    from needle_mj.config import SensorParams
+    from needle_mj.experiments.importing import import_recordings
+    from needle_mj.geometry import relative_roll
+    from tests.needle_mj.experiments.test_replay import make_dataset, small_preset
+
+    sensor = SensorParams(roll_offset_rad=0.584, axis_tilt_rad=(-0.0246, 0.0321), latency_steps=2)
+    sim = make_dataset(tmp_path / "sim", small_preset(), 2, sensor=sensor)
+    rep = import_recordings("needle-mj", [sim], tmp_path / "rec")
+    assert rep.n_insertions == 2 and rep.n_written == 2
+    src, rec = read_dataset(sim), read_dataset(tmp_path / "rec")
+    assert rec.manifest["source"]["format"] == "needle-mj" and rec.manifest["params"] == {}
+    for a, b in zip(src.insertions(), rec.insertions()):
+        assert a["insertion"][0] == b["insertion"][0]
+        q = np.stack([a[f"sensor6_quat_{k}"] for k in "wxyz"], -1)
+        R = quat_to_mat(q)
+        p = np.stack([a[f"sensor6_pos_{k}"] for k in "xyz"], -1)
+        R_rel = np.einsum("ji,njk->nik", R[0], R)
+        np.testing.assert_allclose(quat_to_mat(np.stack([b[f"tip_quat_{k}"] for k in "wxyz"], -1)), R_rel, atol=1e-9)
+        np.testing.assert_allclose(np.stack([b[f"tip_pos_{k}"] for k in "xyz"], -1), (p - p[0]) @ R[0], atol=1e-12)
+        np.testing.assert_allclose(np.stack([b[f"sensor_pos_{k}"] for k in "xyz"], -1), (p - p[0]) @ R[0], atol=1e-12)
+        np.testing.assert_allclose(np.stack([b[f"sensor_axis_{k}"] for k in "xyz"], -1), R_rel[:, :, 2], atol=1e-9)
+        np.testing.assert_allclose(b["roll"], relative_roll(q), atol=1e-12)
+        np.testing.assert_allclose(b["alpha"], a["alpha"] - a["alpha"][0], atol=1e-15)
+        np.testing.assert_allclose(b["insert_len"], a["insert_len"], atol=1e-15)
+        tgt = np.array([a[f"target_{k}"][0] for k in "xyz"])
+        np.testing.assert_allclose([b[f"target_{k}"][0] for k in "xyz"], R[0].T @ (tgt - p[0]), atol=1e-12)
+        # the recorded roll is the coil's: it starts at 0 where the simulator's bevel roll does
+        # too, and follows it 2 periods late (the tracker's latency) within the 6-DOF noise, not
+        # 0.584 rad off
+        d = np.abs(np.angle(np.exp(1j * (b["roll"][2:] - a["roll"][:-2]))))
+        assert abs(b["roll"][0]) < 1e-15 and np.median(d) < 0.05
+    # the same request resumes (nothing to write); a recording cannot be imported as a simulation
+    assert import_recordings("needle-mj", [sim], tmp_path / "rec").n_written == 0
+    with pytest.raises(ImportFormatError, match="not a simulated dataset"):
+        import_recordings("needle-mj", [tmp_path / "rec"], tmp_path / "rec2")
+    with pytest.raises(ImportFormatError, match="one simulated dataset directory"):
+        import_recordings("needle-mj", [sim / "manifest.json"], tmp_path / "rec3")
+    assert not (tmp_path / "rec2").exists() and not (tmp_path / "rec3").exists()
