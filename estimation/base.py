@@ -116,7 +116,7 @@ class OracleEstimator(Estimator):
     """The embedded 6-DOF EM sensor: how the paper collected its training data. It reports the
     coil's frame as it reads it: where the coil is mounted off the bevel
     (`SensorParams.roll_offset_rad`, `axis_tilt_rad`; the shipped presets' coil is rolled
-    0.584 rad and tilted 2.3°), it is off the bevel by that mount, as the recorded set-up's
+    0.53 rad and tilted 2.3°), it is off the bevel by that mount, as the recorded set-up's
     6-DOF sensor was, and scoring it against the simulator's bevel roll shows that offset."""
 
     name = "oracle"

@@ -6,7 +6,9 @@ tip pose through the same per-insertion field distortion and bias, with independ
 noise, then pass through the same latency and dropout model. All randomness comes from the
 Generators handed in; MuJoCo adds none.
 
-Frames: readings are in the insertion frame (m, unit axis, rotation tip→insertion).
+Frames: readings are in the insertion frame (m, unit axis, rotation tip→insertion). The coil
+is mounted on the tip by `coil_mount` (a roll offset and an axis tilt; none by default): both
+readings see the coil's frame R·M, the position the tracker's pivot-calibrated tip.
 
 One sensor model, two drivers: `EMTracker` reads one insertion; `TrackerRows` reads many at
 once (for `needle_mj.batch`) with the bits of `EMTracker`. They share the noise kernel
@@ -115,7 +117,7 @@ def coil_mount(params: SensorParams) -> np.ndarray | None:
 def coil_mount_angle_rad(params: SensorParams) -> float:
     """The rotation angle of `coil_mount` (rad, 0 for a coaxial coil): how far the 6-DOF reading
     is turned from the bevel frame before noise and latency (with the shipped presets' mount,
-    0.585 rad)."""
+    0.53 rad)."""
     M = coil_mount(params)
     return 0.0 if M is None else math.acos(max(-1.0, min(1.0, (float(np.trace(M)) - 1.0) / 2.0)))
 

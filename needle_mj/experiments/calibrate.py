@@ -107,7 +107,8 @@ def _quats(cols: Mapping[str, np.ndarray]) -> np.ndarray:
     return np.stack([np.asarray(cols[f"{pre}_{a}"], dtype=float) for a in "wxyz"], -1)
 
 
-def _bending_terms(cols: Mapping[str, np.ndarray], sign: int = 0, lag: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def _bending_terms(cols: Mapping[str, np.ndarray], sign: int = 0, lag: int = 0,
+                   first: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(Δη (m, 3), regressors (m, 4, 3)) of the heading fit Δη ≈ Σ_j c_j·g_j with
     g = (−x̄'·Δs, −ȳ'·Δs, ȳ·Δθ, −x̄·Δθ): the bending term (coefficients κ sin δ, κ cos δ) and
     the precession of a sensor axis tilted by (ε_x, ε_y) from the needle's tangent as the
@@ -118,7 +119,8 @@ def _bending_terms(cols: Mapping[str, np.ndarray], sign: int = 0, lag: int = 0) 
     fraction of a degree reads as tens of 1/m of curvature at 2π rad/s and 5 mm/s. Δθ is the
     sensor frame's own roll (`geometry.relative_roll` of the same readings), so the precession
     and the frames share the tracker's latency and noise. sign ±1 keeps only periods whose roll
-    rate has that sign (beyond 0.5 rad/s)."""
+    rate has that sign (beyond 0.5 rad/s). Periods before `first` (default: `lag`, the first
+    with a period `lag` back) are left out."""
     q = _quats(cols)
     R = quat_to_mat(q)
     L = np.asarray(cols["insert_len"], dtype=float)
@@ -133,7 +135,7 @@ def _bending_terms(cols: Mapping[str, np.ndarray], sign: int = 0, lag: int = 0) 
     ym = 0.5 * (R[1:, :, 1] + R[:-1, :, 1]) * arc
     n = len(ds)
     earlier = np.maximum(np.arange(n) - lag, 0)
-    keep = (ds > 1e-6) & (np.arange(n) >= lag)
+    keep = (ds > 1e-6) & (np.arange(n) >= max(lag, lag if first is None else first))
     if sign:
         keep &= sign * dth / C.CONTROL_PERIOD_S > 0.5
     g = np.stack([-xm[earlier] * ds[:, None], -ym[earlier] * ds[:, None], ym * dth[:, None], -xm * dth[:, None]], 1)
@@ -155,8 +157,8 @@ def _ls(d: np.ndarray, g: np.ndarray, n_coef: int = 4) -> tuple[np.ndarray, floa
     return c, float(math.sqrt(max(e @ cov[:2, :2] @ e, 0.0))), s2
 
 
-def _pooled(insertions: Sequence[Mapping[str, np.ndarray]], lag: int, sign: int = 0):
-    parts = [_bending_terms(c, sign, lag) for c in insertions]
+def _pooled(insertions: Sequence[Mapping[str, np.ndarray]], lag: int, sign: int = 0, first: int | None = None):
+    parts = [_bending_terms(c, sign, lag, first) for c in insertions]
     parts = [p for p in parts if len(p[0])]
     if not parts:
         return None
@@ -167,16 +169,18 @@ def curvature_and_offset(insertions: Sequence[Mapping[str, np.ndarray]]) -> dict
     """κ (1/m: pooled, per insertion, spread), the sensor roll offset δ (rad), the sensor axis
     tilt (ε_x, ε_y) (rad) and the coil setback (m) from the tip path (module docstring): the
     setback is the delay, in whole control periods of insertion (0–`MAX_SETBACK_STEPS`), whose
-    pooled fit leaves the least residual."""
+    pooled fit leaves the least residual, every delay scored on the same periods (those after
+    the first `MAX_SETBACK_STEPS`)."""
     if not any(len(_bending_terms(c)[0]) >= 10 for c in insertions):
         raise CalibrationError("no insertion advances far enough to fit the curvature")
-    fits = []
-    for lag in range(MAX_SETBACK_STEPS + 1):
-        d, g, _ = _pooled(insertions, lag)
-        c, se, s2 = _ls(d, g)
-        fits.append((s2, lag, c, se))
-    _, lag, pooled, se = min(fits, key=lambda f: (f[0], f[1]))
-    _, _, parts = _pooled(insertions, lag)
+    scan = []
+    for k in range(MAX_SETBACK_STEPS + 1):
+        got = _pooled(insertions, k, first=MAX_SETBACK_STEPS)
+        if got is not None and len(got[0]) >= 10:
+            scan.append((_ls(got[0], got[1])[2], k))
+    lag = min(scan)[1] if scan else 0  # insertions too short to scan: a coil at the bevel
+    d, g, parts = _pooled(insertions, lag)
+    pooled, se, _ = _ls(d, g)
     parts = [p for p in parts if len(p[0]) >= 10]
     per = [_ls(*p)[:2] for p in parts]
     kap = np.array([math.hypot(c[0], c[1]) for c, _ in per])
@@ -195,7 +199,7 @@ def curvature_and_offset(insertions: Sequence[Mapping[str, np.ndarray]]) -> dict
         "sensor_axis_tilt_rad": float(math.hypot(pooled[2], pooled[3])),
         "coil_setback_steps": lag,
         "coil_setback_m": lag * max(step_m, 0.0),
-        "residual_by_setback_steps": [f[0] for f in fits],
+        "residual_by_setback_steps": {k: s2 for s2, k in scan},
     }
     # the same fit by the sign of the roll rate: a heading that lags the roll in inserted
     # length shifts δ by ∓(dθ/ds)·lag, so δ₊ ≠ δ₋ says a delay is left unmodelled

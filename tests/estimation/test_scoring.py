@@ -83,7 +83,7 @@ def test_the_oracle_needs_6dof_columns(synthetic, gel_test):
     roll_rms = sensor.roll_rms_6dof_rad if sensor.roll_rms_6dof_rad is not None else sensor.angle_rms_6dof_rad
     bound = sensor.latency_steps * C.CONTROL_PERIOD_S * C.ROLL_SPEED_RAD_PER_S + 3 * roll_rms + math.radians(1.0)
     oracle = score_estimator(make_estimator("oracle"), ins).mean_angular_error_rad
-    assert mount > 0.5 and abs(oracle - mount) < bound  # the shipped gelatin's coil: rolled 0.584 rad, tilted 2.3°
+    assert mount > 0.5 and abs(oracle - mount) < bound  # the shipped gelatin's coil: rolled 0.53 rad, tilted 2.3°
 
 
 def test_the_oracle_of_a_coaxial_coil_is_far_closer_than_the_rigid_guess(tmp_path):
