@@ -180,11 +180,13 @@ def test_a_coaxial_coil_is_the_default_and_keeps_the_bits():
     assert SensorParams(axis_tilt_rad=(0.01, 0.0)).model_dump()["axis_tilt_rad"] == (0.01, 0.0)
     from needle_mj.sensors import coil_mount
     assert coil_mount(SensorParams()) is None
-    a, b = tracker(3), tracker(3, axis_tilt_rad=(0.0, 0.0))
+    # coaxial, the noise-free readings are the tip frame's own columns, bit for bit (no product taken)
+    quiet = dict(position_rms_5dof_m=0, angle_rms_5dof_rad=0, position_rms_6dof_m=0, angle_rms_6dof_rad=0)
+    a = tracker(3, axis_tilt_rad=(0.0, 0.0), **quiet)
     for p, R in poses(5):
-        (x5, x6), (y5, y6) = a.measure(p, R), b.measure(p, R)
-        np.testing.assert_array_equal(x5.axis, y5.axis)
-        np.testing.assert_array_equal(x6.rotation, y6.rotation)
+        x5, x6 = a.measure(p, R)
+        np.testing.assert_array_equal(x5.axis, R[:, 2] / math.sqrt(R[:, 2] @ R[:, 2]))
+        np.testing.assert_array_equal(x6.rotation, R @ np.eye(3))
     with pytest.raises(ValueError):
         SensorParams(axis_tilt_rad=(0.3, 0.0))  # a coil cannot sit 17° askew in a needle's bore
 
