@@ -364,6 +364,7 @@ def read_shard(path: str | Path) -> dict[str, np.ndarray]:
         raise DatasetError(f"shard {shard} is a directory, not a Parquet file")
     try:
         table = pq.read_table(shard)
+        _ = table.column_names  # decoded lazily: a damaged footer's non-UTF-8 name fails here
     except Exception as err:  # pyarrow raises several types for damaged files
         msg = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise DatasetError(f"corrupt shard {shard}: {msg}") from None

@@ -220,3 +220,14 @@ def test_an_infinite_step_is_refused_not_cast_to_garbage(dataset):
     _rewrite(s0, lambda t: _set(t, "step", np.where(np.arange(len(t)) == 2, np.inf, t.column("step").to_numpy().astype(float))))
     with pytest.raises(DatasetError, match="column 'step' must hold whole numbers"):
         read_shard(s0)
+
+
+def test_a_shard_whose_column_name_is_not_utf8_is_refused_in_one_line(tmp_path):
+    # found by the damaged-file property test: pyarrow decodes a footer's names lazily, so a name
+    # that is not UTF-8 raised UnicodeDecodeError past the reader's check
+    shard = tmp_path / shard_name(0)
+    pq.write_table(pa.table({"abcd": np.zeros(3)}), shard)
+    shard.write_bytes(shard.read_bytes().replace(b"abcd", b"\x80bcd"))
+    with pytest.raises(DatasetError, match="corrupt shard") as err:
+        read_shard(shard)
+    assert "\n" not in str(err.value)
