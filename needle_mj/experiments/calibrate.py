@@ -96,19 +96,39 @@ class CalibrationError(ValueError):
 
 
 # ------------------------------------------------------------------------------ closed-form parts
-def _frames(cols: Mapping[str, np.ndarray]) -> np.ndarray:
-    """The 6-DOF sensor orientation (n, 3, 3): sensor6_quat_* where present, else tip_quat_*
-    (a recording's truth is its 6-DOF sensor)."""
-    return quat_to_mat(_quats(cols))
-
-
 def _quats(cols: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The 6-DOF sensor orientation (n, 4) as w, x, y, z: sensor6_quat_* where present, else
+    tip_quat_* (a recording's truth is its 6-DOF sensor)."""
     pre = "sensor6_quat" if all(f"sensor6_quat_{a}" in cols for a in "wxyz") else "tip_quat"
     return np.stack([np.asarray(cols[f"{pre}_{a}"], dtype=float) for a in "wxyz"], -1)
 
 
-def _bending_terms(cols: Mapping[str, np.ndarray], sign: int = 0, lag: int = 0,
-                   first: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class _Heading:
+    """One insertion's per-period heading data, computed once for every delay the fit tries:
+    Δη (m, 3), Δs (m,), the sensor frame's own roll increment Δθ (m,) and its x and y columns
+    at the period midpoints (m, 3)."""
+
+    d_eta: np.ndarray
+    ds: np.ndarray
+    dth: np.ndarray
+    xm: np.ndarray
+    ym: np.ndarray
+
+
+def _heading(cols: Mapping[str, np.ndarray]) -> _Heading:
+    q = _quats(cols)
+    R = quat_to_mat(q)
+    dth = np.diff(relative_roll(q))
+    # the frame turns by φ = Δθ in the period: the mean of its x (or y) column over the arc
+    # is the chord midpoint times tan(φ/2)/(φ/2) (exact for a constant roll rate)
+    half = 0.5 * dth
+    arc = np.where(np.abs(half) > 1e-9, np.tan(half) / np.where(np.abs(half) > 1e-9, half, 1.0), 1.0)[:, None]
+    return _Heading(d_eta=np.diff(R[:, :, 2], axis=0), ds=np.diff(np.asarray(cols["insert_len"], dtype=float)), dth=dth,
+                    xm=0.5 * (R[1:, :, 0] + R[:-1, :, 0]) * arc, ym=0.5 * (R[1:, :, 1] + R[:-1, :, 1]) * arc)
+
+
+def _bending_terms(h: _Heading, sign: int = 0, lag: int = 0, first: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(Δη (m, 3), regressors (m, 4, 3)) of the heading fit Δη ≈ Σ_j c_j·g_j with
     g = (−x̄'·Δs, −ȳ'·Δs, ȳ·Δθ, −x̄·Δθ): the bending term (coefficients κ sin δ, κ cos δ) and
     the precession of a sensor axis tilted by (ε_x, ε_y) from the needle's tangent as the
@@ -121,25 +141,15 @@ def _bending_terms(cols: Mapping[str, np.ndarray], sign: int = 0, lag: int = 0,
     and the frames share the tracker's latency and noise. sign ±1 keeps only periods whose roll
     rate has that sign (beyond 0.5 rad/s). Periods before `first` (default: `lag`, the first
     with a period `lag` back) are left out."""
-    q = _quats(cols)
-    R = quat_to_mat(q)
-    L = np.asarray(cols["insert_len"], dtype=float)
-    ds = np.diff(L)
-    dth = np.diff(relative_roll(q))
-    d_eta = np.diff(R[:, :, 2], axis=0)
-    # the frame turns by φ = Δθ in the period: the mean of its x (or y) column over the arc
-    # is the chord midpoint times tan(φ/2)/(φ/2) (exact for a constant roll rate)
-    half = 0.5 * dth
-    arc = np.where(np.abs(half) > 1e-9, np.tan(half) / np.where(np.abs(half) > 1e-9, half, 1.0), 1.0)[:, None]
-    xm = 0.5 * (R[1:, :, 0] + R[:-1, :, 0]) * arc
-    ym = 0.5 * (R[1:, :, 1] + R[:-1, :, 1]) * arc
-    n = len(ds)
+    n = len(h.ds)
     earlier = np.maximum(np.arange(n) - lag, 0)
-    keep = (ds > 1e-6) & (np.arange(n) >= max(lag, lag if first is None else first))
+    start = lag if first is None else max(lag, first)
+    keep = (h.ds > 1e-6) & (np.arange(n) >= start)
     if sign:
-        keep &= sign * dth / C.CONTROL_PERIOD_S > 0.5
-    g = np.stack([-xm[earlier] * ds[:, None], -ym[earlier] * ds[:, None], ym * dth[:, None], -xm * dth[:, None]], 1)
-    return d_eta[keep], g[keep]
+        keep &= sign * h.dth / C.CONTROL_PERIOD_S > 0.5
+    g = np.stack([-h.xm[earlier] * h.ds[:, None], -h.ym[earlier] * h.ds[:, None], h.ym * h.dth[:, None],
+                  -h.xm * h.dth[:, None]], 1)
+    return h.d_eta[keep], g[keep]
 
 
 def _ls(d: np.ndarray, g: np.ndarray, n_coef: int = 4) -> tuple[np.ndarray, float, float]:
@@ -157,8 +167,8 @@ def _ls(d: np.ndarray, g: np.ndarray, n_coef: int = 4) -> tuple[np.ndarray, floa
     return c, float(math.sqrt(max(e @ cov[:2, :2] @ e, 0.0))), s2
 
 
-def _pooled(insertions: Sequence[Mapping[str, np.ndarray]], lag: int, sign: int = 0, first: int | None = None):
-    parts = [_bending_terms(c, sign, lag, first) for c in insertions]
+def _pooled(headings: Sequence[_Heading], lag: int, sign: int = 0, first: int | None = None):
+    parts = [_bending_terms(h, sign, lag, first) for h in headings]
     parts = [p for p in parts if len(p[0])]
     if not parts:
         return None
@@ -171,15 +181,16 @@ def curvature_and_offset(insertions: Sequence[Mapping[str, np.ndarray]]) -> dict
     setback is the delay, in whole control periods of insertion (0–`MAX_SETBACK_STEPS`), whose
     pooled fit leaves the least residual, every delay scored on the same periods (those after
     the first `MAX_SETBACK_STEPS`)."""
-    if not any(len(_bending_terms(c)[0]) >= 10 for c in insertions):
+    headings = [_heading(c) for c in insertions]
+    if not any(len(_bending_terms(h)[0]) >= 10 for h in headings):
         raise CalibrationError("no insertion advances far enough to fit the curvature")
     scan = []
     for k in range(MAX_SETBACK_STEPS + 1):
-        got = _pooled(insertions, k, first=MAX_SETBACK_STEPS)
+        got = _pooled(headings, k, first=MAX_SETBACK_STEPS)
         if got is not None and len(got[0]) >= 10:
             scan.append((_ls(got[0], got[1])[2], k))
     lag = min(scan)[1] if scan else 0  # insertions too short to scan: a coil at the bevel
-    d, g, parts = _pooled(insertions, lag)
+    d, g, parts = _pooled(headings, lag)
     pooled, se, _ = _ls(d, g)
     parts = [p for p in parts if len(p[0]) >= 10]
     per = [_ls(*p)[:2] for p in parts]
@@ -204,7 +215,7 @@ def curvature_and_offset(insertions: Sequence[Mapping[str, np.ndarray]]) -> dict
     # the same fit by the sign of the roll rate: a heading that lags the roll in inserted
     # length shifts δ by ∓(dθ/ds)·lag, so δ₊ ≠ δ₋ says a delay is left unmodelled
     for name, sign in (("positive_rate", 1), ("negative_rate", -1)):
-        got = _pooled(insertions, lag, sign)
+        got = _pooled(headings, lag, sign)
         if got is not None and len(got[0]) >= 20:
             d, g, _ = got
             # one sign of roll rate makes Δθ ∝ Δs: the tilt is taken from the pooled fit
