@@ -180,7 +180,7 @@ def register(app: typer.Typer) -> None:
             raise UserError(f"--kappa-per-m must be a positive finite number, got {kappa_per_m}")
         if model_dir is not None and not model_dir.is_dir():
             raise UserError(f"--model-dir {model_dir} is not a directory")
-        if model == "ekf" and model_dir is not None and not (model_dir / "ekf.json").is_file():
+        if model in ("ekf", "ekf-informed") and model_dir is not None and not (model_dir / "ekf.json").is_file():
             # refused rather than falling back: the user asked for that model's tuned Q
             raise UserError(
                 f"--model-dir {model_dir} has no ekf.json (the EKF's Q tuned on that model's training split); "
@@ -199,7 +199,7 @@ def register(app: typer.Typer) -> None:
             estimator, label = LSTMEstimator.from_model_dir(path), f"lstm ({path})"
         elif model in available():
             opts: dict = {}
-            if model == "ekf":
+            if model in ("ekf", "ekf-informed"):
                 from needle_mj.config import SensorParams
 
                 man = manifest_ekf_options(ds.manifest)

@@ -85,6 +85,30 @@ the same way (its best, q_roll = 1, is 0.001 nats per sample better than q_roll 
 Initial covariance: position σ_p, heading σ_a (the first reading's noise), roll 0.05 rad
 (an insertion starts with the tip roll equal to the actuator's, θ0 = α0).
 
+Two tunings
+-----------
+`tune` ranks the same grid two ways and ekf.json records both optima:
+- "rmse" (`params`): the pooled roll RMSE against the training insertions' 6-DOF truth.
+  On oracle-steered gelatin it lands at q_roll = 0: the filter never moves its roll off α,
+  i.e. θ = α with a filtered position, and its innovations are far from consistent.
+- "likelihood" (`params_likelihood`): the innovations' negative log-likelihood. This needs
+  nothing but the 5-DOF readings and the commands, which is how a Kalman filter is tuned
+  when its state cannot be measured in use. On the same insertions it picks a large q_roll:
+  the filter does correct its roll from the heading (figures in docs/closed-loop.md).
+`estimation.registry` builds the paper's EKF (`ekf`) from the likelihood optimum and
+`ekf-informed` from the RMSE optimum. docs/closed-loop.md, "What the paper's EKF knew",
+says why.
+
+The start
+---------
+`start_roll="actuator"` puts θ̃0 = α0. In the simulator's insertion frame the bevel starts
+there, so this start is exact. `start_roll="tracker"` puts θ̃0 at the roll of the first
+6-DOF reading. That is the lab's frame: the recordings' insertion frame is the first coil
+pose, and the coil sits rolled `SensorParams.roll_offset_rad` (about 0.5 rad) off the
+bending direction. Only the reset reads the 6-DOF sensor, and a measurement without one
+starts at α0. On a real recording the two starts are the same, since both rolls are zero at
+the first sample.
+
 One implementation
 ------------------
 The filter is written once, as functions over a leading batch shape (n filters, or none):
@@ -127,14 +151,14 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from estimation.base import BatchEstimator, Estimate, Estimator, Measurement
 from needle_mj import constants as C
-from needle_mj.geometry import rot_z, swing, wrap_angle
+from needle_mj.geometry import rot_z, swing, twist_angle, wrap_angle
 
 DIM_X = 6
 DIM_Z = 5
@@ -181,6 +205,12 @@ class EKFParams(BaseModel):
     q_bend_rad2_per_m: float = Field(default=DEFAULT_Q["q_bend_rad2_per_m"], ge=0, allow_inf_nan=False)
     q_pos_m2_per_m: float = Field(default=DEFAULT_Q["q_pos_m2_per_m"], ge=0, allow_inf_nan=False)
     init_roll_std_rad: float = Field(default=0.05, gt=0, allow_inf_nan=False)
+    start_roll: Literal["actuator", "tracker"] = "actuator"
+    """Where the roll starts (see "The start" above): "actuator" θ̃0 = α0, the bevel's roll in
+    the simulator's insertion frame; "tracker" θ̃0 = the roll of the first 6-DOF reading, the
+    lab's frame (the recordings' insertion frame is the first coil pose), which differs from
+    the bevel by the coil's roll offset; α0 where a measurement carries no 6-DOF reading. Only
+    the reset reads the 6-DOF sensor."""
 
     @classmethod
     def from_sensor(
@@ -203,8 +233,16 @@ class EKFParams(BaseModel):
         return np.diag([self.position_std_m**2] * 3 + [self.axis_std_rad**2] * 2 + [self.init_roll_std_rad**2])
 
 
-def load_params(path: str | Path) -> tuple[EKFParams, dict[str, Any]]:
-    """Read an `ekf.json` written by `tune`/`needle-mj train`: (params, the whole record)."""
+TUNING_OBJECTIVES = ("likelihood", "rmse")
+"""How `tune`'s search is ranked (module docstring, "Two tunings"): "likelihood", the
+innovations' negative log-likelihood, which needs only what the filter itself sees (the
+paper's EKF); "rmse", the roll error against the 6-DOF truth of the training insertions."""
+
+
+def load_params(path: str | Path, objective: str = "rmse") -> tuple[EKFParams, dict[str, Any]]:
+    """Read an `ekf.json` written by `tune`/`needle-mj train`: (params, the whole record).
+    objective: which of the search's optima (`TUNING_OBJECTIVES`); a record written before
+    the likelihood optimum was recorded gives its RMSE optimum for both."""
     p = Path(path)
     try:
         rec = json.loads(p.read_text())
@@ -212,8 +250,11 @@ def load_params(path: str | Path) -> tuple[EKFParams, dict[str, Any]]:
         raise ValueError(f"cannot read EKF parameters {p}: {err}") from None
     if not isinstance(rec, dict) or rec.get("schema_version") != EKF_SCHEMA or "params" not in rec:
         raise ValueError(f"{p} is not an EKF parameter file (schema_version {EKF_SCHEMA!r} with 'params')")
+    if objective not in TUNING_OBJECTIVES:
+        raise ValueError(f"unknown EKF tuning objective {objective!r}: choose from {', '.join(TUNING_OBJECTIVES)}")
+    key = "params_likelihood" if objective == "likelihood" and "params_likelihood" in rec else "params"
     try:
-        return EKFParams(**rec["params"]), rec
+        return EKFParams(**rec[key]), rec
     except (ValidationError, TypeError) as err:
         msg = err.errors()[0]["msg"] if isinstance(err, ValidationError) else str(err)
         raise ValueError(f"{p}: invalid EKF parameters: {msg}") from None
@@ -437,6 +478,7 @@ class EKFBatch(BatchEstimator):
     def __init__(self, params: EKFParams, n: int):
         self.params = params
         self.n = n
+        self.needs_6dof = params.start_roll == "tracker"
         self._R_meas = params.measurement_cov()
         self.theta_rad: np.ndarray | None = None
 
@@ -444,8 +486,13 @@ class EKFBatch(BatchEstimator):
         self._check(ms)
         reading = np.array([(m.position_m, m.axis) for m in ms], dtype=float)  # (n, 2, 3)
         alpha = np.array([m.alpha_rad for m in ms], dtype=float)
-        self.R, self.p, self.P = initial_state(reading[:, 0], reading[:, 1], alpha, self.params)
-        self.theta_rad = _unwrap(alpha, self.R)
+        start = alpha
+        if self.params.start_roll == "tracker":
+            # without a tracker reading (a dataset with no 6-DOF columns) the lab's frame is the actuator's
+            start = np.array([a if m.rotation6 is None else float(twist_angle(np.asarray(m.rotation6, dtype=float)))
+                              for a, m in zip(alpha, ms)])
+        self.R, self.p, self.P = initial_state(reading[:, 0], reading[:, 1], start, self.params)
+        self.theta_rad = _unwrap(start, self.R)
         return self._estimates()
 
     def update(self, ms: Sequence[Measurement]) -> list[Estimate]:
@@ -479,6 +526,7 @@ class EKFEstimator(Estimator):
     def __init__(self, params: EKFParams | None = None):
         self.params = params or EKFParams()
         self._one = EKFBatch(self.params, 1)
+        self.needs_6dof = self._one.needs_6dof  # the reset reads it (start_roll="tracker")
 
     def reset(self, m: Measurement) -> Estimate:
         return self._one.reset((m,))[0]
@@ -653,6 +701,8 @@ def tune(
     i_best = int(np.argmin(rmse))
     best = base.model_copy(update=dict(zip(names, map(float, combos[i_best]))))
     EKFParams(**best.model_dump())  # re-validate the chosen values
+    i_ml = int(np.argmin(nll))
+    best_ml = base.model_copy(update=dict(zip(names, map(float, combos[i_ml]))))
     rows = [
         {**dict(zip(names, map(float, c))), "rmse": float(r), "nll_per_sample": float(l / n_samples)}
         for c, r, l in zip(combos, rmse, nll)
@@ -668,6 +718,11 @@ def tune(
         "objective": "rmse",
         "best_rmse": float(rmse[i_best]),
         "best_nll_per_sample": float(nll[i_best] / n_samples),
+        # the same search ranked by the innovations alone (no roll truth): the paper's EKF
+        # (`load_params(..., objective="likelihood")`, module docstring "Two tunings")
+        "params_likelihood": best_ml.model_dump(),
+        "likelihood_rmse": float(rmse[i_ml]),
+        "likelihood_nll_per_sample": float(nll[i_ml] / n_samples),
         "n_insertions": int(n),
         "n_samples": n_samples,
         "grid": {k: list(map(float, a)) for k, a in zip(names, axes)},

@@ -1,8 +1,9 @@
 """Estimators by name, for the CLI and the closed-loop runner.
 
     make_estimator("rigid")
-    make_estimator("ekf", kappa_per_m=5.0)                 # module-default Q (see estimation.ekf)
+    make_estimator("ekf", kappa_per_m=5.0)                 # the paper's EKF, module-default Q (estimation.ekf)
     make_estimator("ekf", model_dir="runs/lstm270")        # Q tuned on that model's training split
+    make_estimator("ekf-informed", model_dir="runs/lstm270", kappa_per_m=4.5)  # better informed
     make_estimator("lstm", model_dir="runs/lstm270")       # the trained network
 
 A factory is called as `factory(model_dir=None, **options)`; options a factory does not use
@@ -22,25 +23,54 @@ from typing import Any
 from estimation.base import Estimator, OracleEstimator, RigidEstimator
 
 
+def _ekf_base(model_dir: str | Path | None, objective: str):
+    """The Q (and the rest) recorded in MODEL/ekf.json for `objective`, or None (module defaults)."""
+    from estimation.ekf import load_params
+
+    if model_dir is None:
+        return None
+    f = Path(model_dir) / "ekf.json"
+    if f.is_file():
+        return load_params(f, objective=objective)[0]
+    if not Path(model_dir).is_dir():
+        raise ValueError(f"model directory not found: {model_dir}")
+    return None
+
+
+def _sensor_rms(sensor: Any) -> dict[str, float]:
+    if sensor is None:
+        return {}
+    return {"position_rms_m": sensor.position_rms_5dof_m, "angle_rms_rad": sensor.angle_rms_5dof_rad}
+
+
 def _make_ekf(model_dir: str | Path | None = None, kappa_per_m: float | None = None, sensor: Any = None,
-              **_: Any) -> Estimator:
-    """EKF: Q from MODEL/ekf.json when model_dir has one (tuned on its training split), else
-    the module defaults; κ from `kappa_per_m` (the tissue's nominal curvature) when given,
-    else the tuned/default value; R from `sensor` (a `SensorParams`) when given."""
-    from estimation.ekf import EKFEstimator, load_params
+              calibrated_kappa_per_m: float | None = None, **_: Any) -> Estimator:
+    """The paper's EKF, knowing only what its lab could (docs/closed-loop.md): Q ranked by the
+    innovations' likelihood on the model's training insertions (MODEL/ekf.json; the module
+    defaults without one); κ `calibrated_kappa_per_m` (calibrated in gelatin, used in every
+    tissue) when given, else `kappa_per_m`, else the tuned/default value; its roll starts at
+    the first tracker reading's (the lab's frame); R from `sensor` (a `SensorParams`)."""
+    from estimation.ekf import EKFEstimator
     from estimation.training import ekf_params
 
-    base = None
-    if model_dir is not None:
-        f = Path(model_dir) / "ekf.json"
-        if f.is_file():
-            base, _rec = load_params(f)
-        elif not Path(model_dir).is_dir():
-            raise ValueError(f"model directory not found: {model_dir}")
-    rms = {}
-    if sensor is not None:
-        rms = {"position_rms_m": sensor.position_rms_5dof_m, "angle_rms_rad": sensor.angle_rms_5dof_rad}
-    return EKFEstimator(ekf_params(base, kappa_per_m=kappa_per_m, **rms))
+    base = _ekf_base(model_dir, "likelihood")
+    kappa = calibrated_kappa_per_m if calibrated_kappa_per_m is not None else kappa_per_m
+    p = ekf_params(base, kappa_per_m=kappa, **_sensor_rms(sensor))
+    return EKFEstimator(p.model_copy(update={"start_roll": "tracker"}))
+
+
+def _make_ekf_informed(model_dir: str | Path | None = None, kappa_per_m: float | None = None, sensor: Any = None,
+                       **_: Any) -> Estimator:
+    """A better-informed EKF than the paper's: Q ranked by the roll error against the 6-DOF
+    truth of the model's training insertions, κ the tissue's own nominal curvature
+    (`kappa_per_m`), and a start at the bevel's true roll (θ̃0 = α0 in the simulator's frame)."""
+    from estimation.ekf import EKFEstimator
+    from estimation.training import ekf_params
+
+    p = ekf_params(_ekf_base(model_dir, "rmse"), kappa_per_m=kappa_per_m, **_sensor_rms(sensor))
+    est = EKFEstimator(p)
+    est.name = "ekf-informed"
+    return est
 
 
 def _make_lstm(model_dir: str | Path | None = None, **_: Any) -> Estimator:
@@ -63,6 +93,7 @@ _FACTORIES: dict[str, Callable[..., Estimator]] = {
     "oracle": lambda model_dir=None, **_: OracleEstimator(),
     "rigid": lambda model_dir=None, **_: RigidEstimator(),
     "ekf": _make_ekf,
+    "ekf-informed": _make_ekf_informed,
     "lstm": _make_lstm,
     "torsion": _make_torsion,
 }

@@ -104,6 +104,7 @@ def register(app: typer.Typer) -> None:
         recordings: Annotated[bool, typer.Option("--recordings/--no-recordings", help="Write one rerun recording per trial.")] = True,
         figures: Annotated[bool, typer.Option("--figures/--no-figures", help="Write the PNG figures.")] = True,
         record_hz: Annotated[str, typer.Option("--record-hz", help="Rate of the 3-D entities in the recordings (Hz, ≤ 40).", metavar="H")] = "10",
+        randomize: Annotated[bool, typer.Option("--randomize/--no-randomize", help="Start each trial as a real insertion does: draw the pre-wind, the coil's mount, latency, friction and noise scales from the preset's [randomize] table.")] = True,
     ) -> None:
         """Closed-loop paired trials (same tissue, target and noise for each estimator):
         results.json, figures (PNG) and one rerun recording per trial."""
@@ -124,7 +125,7 @@ def register(app: typer.Typer) -> None:
         names = _estimator_list(estimators)
         check_out(out)
         spec = EvaluateSpec.create(tissue, seed=s, n_trials=n, estimators=names, model_dir=model,
-                                   recordings=recordings, figures=figures, record_3d_hz=hz)
+                                   recordings=recordings, figures=figures, record_3d_hz=hz, randomize=randomize)
         progress = _progress(console, "evaluate")
         task = progress.add_task(f"{spec.tissue.name}: {n} paired trial(s) × {len(names)} estimator(s)", total=n, info="")
 

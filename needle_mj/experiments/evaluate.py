@@ -5,6 +5,12 @@
     report = evaluate(spec, "runs/eval-gelatin")          # results.json, figures, .rrd
     report.results["summary"]["lstm"]["targeting_error_m"]["mean"]
 
+Start state. Trials start as real insertions do: with the preset's `[randomize]` table each
+trial draws its pre-wind, the coil's roll offset and setback, the actuator latency, a friction
+scale and a sensor-noise scale from the "randomize" stream of its SeedSequence
+(`RunSpec.draws`, as `generate --randomize`), the same for every estimator of the trial;
+`randomize=False` (`--no-randomize`) runs every trial with the preset's own values.
+
 Paired trials. Trial k runs with the SeedSequence `child(seed, k)` (needle_mj.seeding). From
 it come the trial's target ("targets" stream), its CT-to-tracker registration
 ("registration" stream, presets with [registration]) and, through `Simulator.reset`, the
@@ -28,9 +34,10 @@ fiducials (`needle_mj.registration.simulate_registration`, point-based least squ
   p_ct = R_trueᵀ(target − t_true);
 - the controller is given the *registered* target R_est·p_ct + t_est (`commanded_target_m`);
 - `targeting_error_m` is the final tip's distance to the true target, so the registration
-  error is part of it; `tracker_frame_error_m` is the distance to the commanded target
-  (the paper's lung measure, "in the EM tracker frame, not accounting for registration
-  error"); `tre_m` is the target registration error ‖commanded − true‖ and `fre_m` the
+  error is part of it; `tracker_frame_error_m` is the tracker's final 5-DOF reading to the
+  commanded target (the paper's lung measure, "in the EM tracker frame, not accounting for
+  registration error"; in every tissue it is the paper's measure: the EM tracker's reading of
+  the final tip, its coil setback and noise included); `tre_m` is the target registration error ‖commanded − true‖ and `fre_m` the
   fiducial registration error of the fit.
 Obstacles (airways, vessels) come from the simulator, placed per reset from the trial's
 "obstacles" stream and kept clear of the commanded target; `collisions` counts the distinct
@@ -88,7 +95,9 @@ from needle_mj.simulator import Simulator
 RESULTS_SCHEMA = "needle-mj/results/1"
 RESULTS_FILE = "results.json"
 MAX_TRIALS = 10_000
-ESTIMATORS_USING_MODEL = ("lstm", "ekf")
+CALIBRATION_TISSUE = "gelatin"
+"""Where the paper's lab calibrated the EKF's curvature: its training medium."""
+ESTIMATORS_USING_MODEL = ("lstm", "ekf", "ekf-informed")
 """Estimators that read the model directory: the LSTM its weights, the EKF its tuned Q."""
 
 
@@ -145,11 +154,14 @@ class EvaluateSpec(RunSpec):
         recordings: bool = True,
         record_3d_hz: float = 10.0,
         figures: bool = True,
+        randomize: bool = True,
     ) -> "EvaluateSpec":
         """Resolve the defaults (`RunSpec.shared_fields`) and check the request: raises
         EvaluateError / ConfigError (one line) for an unknown or repeated estimator, a bad
         trial count or seed, a missing model for the LSTM, or a model directory this code
-        cannot use (e.g. another feature definition)."""
+        cannot use (e.g. another feature definition). randomize: each trial draws its start state
+        and the other per-insertion quantities from the preset's `[randomize]` table, as
+        `generate --randomize` does (a preset without one runs every trial with its own values)."""
         from estimation.registry import available
 
         preset = cls.load_preset(tissue)
@@ -169,24 +181,41 @@ class EvaluateSpec(RunSpec):
             check_model_dir(model_dir)
         elif "lstm" in names:
             raise EvaluateError("the lstm estimator needs a trained model: pass --model MODEL (train one with `needle-mj train`)")
+        ranges = preset.randomize if randomize else None
+        preset = preset.model_copy(update={"randomize": None})  # the ranges live in the spec
         shared = cls.shared_fields(preset, seed, needle=needle, setup=setup, sensor=sensor, numerics=numerics,
                                    controller=controller, workspace=workspace,
                                    curvature_margin_sigmas=curvature_margin_sigmas)
         return cls(
             **shared,
+            randomize=ranges,
             n_trials=n_trials,
             estimators=names,
             model_dir=None if model_dir is None else str(Path(model_dir)),
             recordings=recordings,
             record_3d_hz=record_3d_hz,
             figures=figures,
-        )
+        ).checked_ranges()
 
     # ---------------------------------------------------------------- derived
     @property
     def kappa_nominal_per_m(self) -> float:
-        """The tissue's mean curvature: the κ the EKF's kinematic model assumes."""
+        """The tissue's mean curvature: the κ a better-informed EKF (`ekf-informed`) assumes."""
         return self.tissue.curvature.mean_per_m
+
+    @property
+    def kappa_calibrated_per_m(self) -> float:
+        """The κ the paper's EKF assumes in every tissue: calibrated in gelatin, the lab's
+        training medium (docs/closed-loop.md, "What the paper's EKF knew"). The model's ekf.json
+        κ (its gelatin training set's) when the model directory has one, else the shipped
+        gelatin preset's mean curvature."""
+        if self.model_dir is not None and (Path(self.model_dir) / "ekf.json").is_file():
+            from estimation.ekf import load_params
+
+            return load_params(Path(self.model_dir) / "ekf.json")[0].kappa_per_m
+        from needle_mj.config import load_tissue
+
+        return load_tissue(CALIBRATION_TISSUE).curvature.mean_per_m
 
     def params(self) -> dict[str, Any]:
         """The full parameters as JSON-ready data (SI units), keys in PARAMS_ORDER first."""
@@ -196,7 +225,8 @@ class EvaluateSpec(RunSpec):
         d["workspace"] = self.workspace_record()
         d["target_curvature_floor_per_m"] = self.curvature_floor_per_m
         d["alignment_lead_m"] = self.alignment_lead_m
-        d["ekf_kappa_per_m"] = self.kappa_nominal_per_m
+        d["ekf_kappa_per_m"] = self.kappa_calibrated_per_m
+        d["ekf_informed_kappa_per_m"] = self.kappa_nominal_per_m
         has_q = self.model_dir is not None and (Path(self.model_dir) / "ekf.json").is_file()
         d["ekf_q_source"] = "model directory ekf.json (tuned on its training split)" if has_q else "estimation.ekf module defaults"
         return d
@@ -242,12 +272,14 @@ def model_hash(model_dir: str | Path) -> str:
 
 def build_estimators(spec: EvaluateSpec) -> dict[str, Estimator]:
     """One estimator per name, built once (the LSTM's weights are loaded once); trials use
-    clones. The EKF gets the tissue's nominal curvature and the tissue's 5-DOF sensor noise;
-    its Q is the one tuned on the model's training split when the model directory has an
-    ekf.json, else the module defaults."""
+    clones. The paper's EKF (`ekf`) gets the gelatin-calibrated curvature, `ekf-informed` the
+    tissue's own; both get the tissue's 5-DOF sensor noise and their Q from the model's
+    ekf.json when it has one (tuned on its training split), else the module defaults
+    (estimation.registry)."""
     from estimation.registry import make_estimator
 
-    opts = {"kappa_per_m": spec.kappa_nominal_per_m, "sensor": spec.sensor}
+    opts = {"kappa_per_m": spec.kappa_nominal_per_m, "calibrated_kappa_per_m": spec.kappa_calibrated_per_m,
+            "sensor": spec.sensor}
     # the torsion-aware filter models the shaft: it also needs the needle, setup and tissue
     opts.update(tissue=spec.tissue, needle=spec.needle, setup=spec.setup)
     return {n: make_estimator(n, model_dir=spec.model_dir, **opts) for n in spec.estimators}
@@ -268,6 +300,8 @@ class TrialSetup:
     commanded_target_m: np.ndarray
     target_ct_m: np.ndarray | None = None
     registration: Registration | None = None
+    draws: Mapping[str, float | int] | None = None
+    """The trial's randomized parameters (`RunSpec.draws`; None when not randomized)."""
 
     @property
     def tre_m(self) -> float | None:
@@ -280,11 +314,12 @@ def trial_setup(spec: EvaluateSpec, trial: int) -> TrialSetup:
         raise IndexError(f"trial {trial} is outside 0–{spec.n_trials - 1}")
     ss = spec.insertion_seed(trial)
     true = spec.target(trial)
+    draws = spec.draws(trial) if spec.randomize is not None else None
     if spec.tissue.registration is None:
-        return TrialSetup(trial, ss, true, true.copy())
+        return TrialSetup(trial, ss, true, true.copy(), draws=draws)
     reg = simulate_registration(spec.tissue.registration, stream(ss, "registration"))
     p_ct = reg.R_true.T @ (true - reg.t_true_m)
-    return TrialSetup(trial, ss, true, reg.to_tracker_est(p_ct), p_ct, reg)
+    return TrialSetup(trial, ss, true, reg.to_tracker_est(p_ct), p_ct, reg, draws)
 
 
 @dataclass(frozen=True)
@@ -322,6 +357,16 @@ class TrialOutcome:
     obstacles: tuple = ()
 
 
+def trial_simulators(spec: EvaluateSpec, trial: int, names: Sequence[str],
+                     sims: Mapping[str, Simulator] | None = None) -> Mapping[str, Simulator]:
+    """One simulator per estimator for trial `trial`: `sims` when given and the spec is not
+    randomized (simulators are reusable: reset per trial), else new ones with the trial's
+    drawn parameters (`RunSpec.simulator(trial)`), the same for every estimator."""
+    if sims is not None and spec.randomize is None:
+        return sims
+    return {n: spec.simulator(trial) for n in names}
+
+
 def run_trial(
     spec: EvaluateSpec,
     trial: int,
@@ -332,10 +377,11 @@ def run_trial(
     len(estimators) insertions sharing the trial's seed and commanded target).
 
     estimators: name → a built estimator (cloned here, so it is not modified). sims: name →
-    a simulator built from `spec` (reused between trials; reset here); made if None."""
+    a simulator built from `spec` (reused between trials; reset here); made if None, and
+    always made for a randomized spec (`trial_simulators`)."""
     setup = trial_setup(spec, trial)
     names = list(estimators)
-    sims = sims if sims is not None else {n: spec.simulator() for n in names}
+    sims = trial_simulators(spec, trial, names, sims)
     n = len(names)
     records = run_batch(
         [sims[k] for k in names],
@@ -361,7 +407,9 @@ def trial_rows(outcome: TrialOutcome, recording: str | None = None) -> list[dict
             "targeting_error_m": float(np.linalg.norm(sm.final_tip_position_m - s.target_m)),
             "mean_angular_error_rad": sm.mean_angular_error_rad,
             "collisions": int(sm.collisions),
-            "tracker_frame_error_m": sm.targeting_error_m,
+            # the paper's measure: the tracker's own final reading of the tip (the coil, its
+            # noise included) against the target as given in the tracker frame
+            "tracker_frame_error_m": float(np.linalg.norm(rec.observations[-1].sensor5.position_m - s.commanded_target_m)),
             "closest_approach_m": closest_approach_m(path, s.target_m),
             # where the estimator believed the tip was at the end: the controller stops on the
             # target plane *as estimated*, so this error passes into the targeting error
@@ -379,7 +427,10 @@ def trial_rows(outcome: TrialOutcome, recording: str | None = None) -> list[dict
             "target_m": s.target_m.tolist(),
             "commanded_target_m": s.commanded_target_m.tolist(),
             "final_tip_position_m": sm.final_tip_position_m.tolist(),
+            "final_sensed_position_m": rec.observations[-1].sensor5.position_m.tolist(),
         }
+        if s.draws is not None:
+            row["draws"] = dict(s.draws)
         if recording is not None:
             row["recording"] = recording
         rows.append(row)
@@ -605,10 +656,11 @@ def evaluate(spec: EvaluateSpec, out: str | Path, *, on_progress: ProgressFn | N
         if on_progress:
             on_progress(0, spec.n_trials, None)
         for k in range(spec.n_trials):
-            outcome = run_trial(spec, k, estimators, sims)
+            trial_sims = trial_simulators(spec, k, names, sims)
+            outcome = run_trial(spec, k, estimators, trial_sims)
             rrd = recording_name(k) if spec.recordings else None
             if rrd is not None:
-                record_trial(tmp / rrd, spec, outcome, sims[names[0]])
+                record_trial(tmp / rrd, spec, outcome, trial_sims[names[0]])
                 recordings.append(out / rrd)
             trial_r = trial_rows(outcome, rrd)
             rows.extend(trial_r)
@@ -641,7 +693,7 @@ def evaluate(spec: EvaluateSpec, out: str | Path, *, on_progress: ProgressFn | N
             "needle_mj_version": __version__,
             "units": {
                 "targeting_error_m": "m, final true tip to the true target",
-                "tracker_frame_error_m": "m, final true tip to the commanded (registered) target",
+                "tracker_frame_error_m": "m, the tracker's final 5-DOF reading to the commanded (registered) target",
                 "tre_m": "m", "fre_m": "m", "closest_approach_m": "m", "final_position_estimate_error_m": "m",
                 "mean_angular_error_rad": "rad", "mean_abs_lag_rad": "rad", "duration_s": "s",
             },

@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 
 from needle_mj.io import atomic_path  # noqa: E402
 
-COLOURS = {"lstm": "#2ca02c", "ekf": "#1f77b4", "rigid": "#d62728", "oracle": "#7f7f7f"}
+COLOURS = {"lstm": "#2ca02c", "ekf": "#1f77b4", "ekf-informed": "#17becf", "rigid": "#d62728", "oracle": "#7f7f7f"}
 _FALLBACK = ["#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22"]
 
 

@@ -32,7 +32,7 @@ not answer is refused within `RAY_PROBE_TIMEOUT_S`.
 Domain randomization (`randomize=True`, `--randomize`). Insertion i also draws its own
 friction scale, sensor-noise scale, coil setback, actuator latency and carried twist
 (pre-wind) from the ranges of
-the preset's `[randomize]` table (`GenerateSpec.draws`, the "randomize" stream of
+the preset's `[randomize]` table (`RunSpec.draws`, the "randomize" stream of
 `child(seed, i)`, so no other stream changes). The manifest then records the ranges and
 each shard its draws (`SHARD_RANDOMIZE_KEY`); off, nothing changes, byte for byte. Each
 randomized insertion builds its own Simulator and steps alone (its model differs).
@@ -64,23 +64,14 @@ from pathlib import Path
 from typing import Annotated, Any, ClassVar
 
 import numpy as np
-from pydantic import Field, ValidationError
+from pydantic import Field
 
 from control.sliding_mode import SlidingModeConfig, SlidingModeController
 from control.targets import Workspace
 from estimation.base import OracleEstimator
 from needle_mj import __version__
 from needle_mj import constants as C
-from needle_mj.config import (
-    ConfigError,
-    NeedleParams,
-    NumericsParams,
-    RandomizeRanges,
-    SensorParams,
-    SetupParams,
-    TissuePreset,
-    validation_error_line,
-)
+from needle_mj.config import NeedleParams, NumericsParams, SensorParams, SetupParams, TissuePreset
 from needle_mj.dataset import (
     COLUMN_UNITS,
     Dataset,
@@ -97,7 +88,6 @@ from needle_mj.dataset import (
 from needle_mj.experiments.runner import InsertionSummary, count_reversals, run_batch
 from needle_mj.experiments.runspec import DEFAULT_CURVATURE_MARGIN_SIGMAS, RunSpec
 from needle_mj.io import OutputError, atomic_path, check_output_path, output_lock
-from needle_mj.seeding import stream
 from needle_mj.simulator import Simulator
 
 ESTIMATOR = "oracle"
@@ -121,9 +111,6 @@ class GenerateSpec(RunSpec):
     Error: ClassVar[type[ValueError]] = GenerateError
 
     n_insertions: Annotated[int, Field(ge=1, le=MAX_INSERTIONS)]
-    randomize: RandomizeRanges | None = None
-    """Domain randomization (`generate --randomize`): the ranges each insertion draws its own
-    physical parameters from (`draws`); None: every insertion has the spec's parameters."""
 
     @classmethod
     def create(
@@ -155,71 +142,7 @@ class GenerateSpec(RunSpec):
         shared = cls.shared_fields(preset, seed, needle=needle, setup=setup, sensor=sensor, numerics=numerics,
                                    controller=controller, workspace=workspace,
                                    curvature_margin_sigmas=curvature_margin_sigmas)
-        return cls(**shared, n_insertions=n_insertions, randomize=ranges if randomize else None)._checked_ranges()
-
-    def _checked_ranges(self) -> "GenerateSpec":
-        # both ends of every range must give valid, plausible parameters: refuse now, in one
-        # line, rather than in a worker halfway through the run
-        if self.randomize is not None:
-            for end in (0, 1):
-                self._randomized({k: v[end] for k, v in self.randomize.declared().items()})
-        return self
-
-    # ---------------------------------------------------------------- derived
-    def simulator(self, index: int | None = None) -> Simulator:
-        """A Simulator with the spec's parameters, or (randomized) with insertion `index`'s."""
-        if index is None or self.randomize is None:
-            return super().simulator()
-        tissue, setup, sensor = self._randomized(self.draws(index))
-        return Simulator(tissue, needle=self.needle, setup=setup, sensor=sensor, numerics=self.numerics)
-
-    def draws(self, index: int) -> dict[str, float | int]:
-        """Insertion `index`'s randomized parameters ({} when off), from the "randomize"
-        stream of `child(seed, index)`: scales log-uniform, the setback and pre-wind uniform, the latency
-        a uniform integer in [low, high]; drawn in the order the ranges are declared."""
-        if self.randomize is None:
-            return {}
-        rng = stream(self.insertion_seed(index), "randomize")
-        out: dict[str, float | int] = {}
-        for name, (lo, hi) in self.randomize.declared().items():
-            if name.endswith("_scale"):
-                out[name] = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
-            elif name == "actuator_latency_steps":
-                out[name] = int(rng.integers(lo, hi + 1))
-            else:
-                out[name] = float(rng.uniform(lo, hi))
-        return out
-
-    def _randomized(self, values: dict[str, float | int]) -> tuple[TissuePreset, SetupParams, SensorParams]:
-        """(tissue, setup, sensor) with `values` (`draws`' keys) applied to the spec's."""
-        fr, st, se = self.tissue.friction.model_dump(), self.setup.model_dump(), self.sensor.model_dump()
-        if "friction_scale" in values:
-            k = values["friction_scale"]
-            fr["coulomb_nm_per_m"] *= k
-            st["coulomb_nm_per_m"] *= k
-            st["coulomb_curvature_nm"] *= k
-        if "sensor_noise_scale" in values:
-            k = values["sensor_noise_scale"]
-            for key in ("position_rms_5dof_m", "angle_rms_5dof_rad", "position_rms_6dof_m", "angle_rms_6dof_rad"):
-                se[key] *= k
-            if self.sensor.roll_rms_6dof_rad is not None:
-                se["roll_rms_6dof_rad"] = self.sensor.roll_rms_6dof_rad * k
-        if "coil_setback_m" in values:
-            se["coil_setback_m"] = values["coil_setback_m"]
-        if "actuator_latency_steps" in values:
-            st["actuator_latency_steps"] = values["actuator_latency_steps"]
-        if "prewind_rad" in values:
-            st["prewind_rad"] = values["prewind_rad"]
-        if "roll_offset_rad" in values:
-            se["roll_offset_rad"] = values["roll_offset_rad"]
-        st["route"] = self.setup.route
-        try:
-            tissue = TissuePreset.model_validate({**self.tissue.model_dump(by_alias=True), "friction": fr})
-            return tissue, SetupParams(**st), SensorParams(**{**se, "roll_rms_6dof_rad": se.get("roll_rms_6dof_rad")})
-        except ValidationError as err:
-            raise GenerateError("--randomize: " + validation_error_line(err, "", prefix="randomize")) from None
-        except ConfigError as err:
-            raise GenerateError(f"--randomize: {err}") from None
+        return cls(**shared, n_insertions=n_insertions, randomize=ranges if randomize else None).checked_ranges()
 
     def manifest(self) -> dict[str, Any]:
         """The dataset manifest (docs/design.md), with the full parameters of this request."""
@@ -443,7 +366,7 @@ SHARD_INSERTION_KEY = b"needle_mj.insertion"
 the insertion index, checked on resume."""
 SHARD_RANDOMIZE_KEY = b"needle_mj.randomize"
 """Parquet metadata of a randomized shard only: its insertion's drawn parameters as JSON
-(`GenerateSpec.draws`, SI units), checked on resume."""
+(`RunSpec.draws`, SI units), checked on resume."""
 
 
 def shard_draws(path: str | Path) -> dict[str, float | int]:

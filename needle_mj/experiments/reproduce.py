@@ -96,7 +96,12 @@ class ReproducePlan(BaseModel):
     eval_seeds: dict[str, Annotated[int, Field(ge=0)]] = {"gelatin": 1, "brain": 2, "lung": 3}
     """Evaluation seeds per tissue: each differs from the dataset seed (no trial repeats a
     training insertion) and from the others (independent targets per tissue)."""
-    estimators: tuple[str, ...] = ("lstm", "ekf", "rigid", "oracle")
+    estimators: tuple[str, ...] = ("lstm", "ekf", "ekf-informed", "rigid", "oracle")
+    """`ekf` is the paper's EKF (what its lab could know), `ekf-informed` a better-informed one
+    (docs/closed-loop.md)."""
+    randomize: bool = True
+    """Training insertions and trials start as real insertions do: the preset's `[randomize]`
+    draws (`generate --randomize`, `EvaluateSpec.create(randomize=...)`)."""
     record_3d_hz: Annotated[float, Field(gt=0, le=40)] = 10.0
 
     @classmethod
@@ -283,7 +288,9 @@ def _stage_dataset(out: Path, plan: ReproducePlan, workers: int, rep: Reporter) 
     from needle_mj.experiments.generate import GenerateSpec, generate
 
     t0 = time.perf_counter()
-    spec = GenerateSpec.create(plan.dataset_tissue, seed=plan.dataset_seed, n_insertions=plan.n_insertions)
+    # the training insertions vary as real ones do, like the trials (plan.randomize)
+    spec = GenerateSpec.create(plan.dataset_tissue, seed=plan.dataset_seed, n_insertions=plan.n_insertions,
+                               randomize=plan.randomize)
     key = "dataset"
     rep.stage(key, f"generate {plan.n_insertions} {plan.dataset_tissue} insertions (oracle in the loop)", plan.n_insertions)
     try:
@@ -370,7 +377,7 @@ def _stage_model(out: Path, plan: ReproducePlan, rep: Reporter) -> StageRecord:
 def evaluation_spec(out: Path, plan: ReproducePlan, tissue: str) -> EvaluateSpec:
     return EvaluateSpec.create(
         tissue, seed=plan.eval_seeds[tissue], n_trials=plan.trials[tissue], estimators=plan.estimators,
-        model_dir=out / MODEL_DIR, record_3d_hz=plan.record_3d_hz,
+        model_dir=out / MODEL_DIR, record_3d_hz=plan.record_3d_hz, randomize=plan.randomize,
     )
 
 
@@ -493,20 +500,28 @@ def comparison_table(plan: ReproducePlan, metrics: dict[str, Any], results: dict
         paper_te = PAPER["targeting_error_mm"].get(tissue, {})
         lung = res.get("registration") is not None
         rows.append({
-            "measure": f"{tissue}: targeting error, mean (mm)" + (" — to the true target" if lung else ""),
-            "short": f"{tissue} targeting (mm)" + (" true" if lung else ""),
+            "measure": f"{tissue}: targeting error, mean (mm) — to the true " + ("target" if lung else "tip"),
+            "short": f"{tissue} targeting (mm) true",
             "paper": {n: f"{v:.2f}" for n, v in paper_te.items()} if not lung else {},
             "simulation": per(summ, lambda s: _mm(s["targeting_error_m"]["mean"])),
-            "note": f"{nt} paired trials" + ("; includes the registration error" if lung else ""),
+            "note": f"{nt} paired trials; the final true tip" + ("; includes the registration error" if lung else ""),
+        })
+        rows.append({
+            "measure": f"{tissue}: targeting error, mean (mm) — in the EM tracker frame (the paper's measure)",
+            "short": f"{tissue} tracker frame (mm)",
+            "paper": {n: f"{v:.2f}" for n, v in paper_te.items()},
+            "simulation": per(summ, lambda s: _mm(s["tracker_frame_error_m"]["mean"])),
+            "note": "the tracker's final reading to the " + ("commanded (registered) target; paper: its one "
+                                                              "collision-free steer per method" if lung else "target"),
+        })
+        rows.append({
+            "measure": f"{tissue}: targeting error, median / max (mm) — to the true tip",
+            "short": f"{tissue} median/max (mm)",
+            "paper": {},
+            "simulation": per(summ, lambda s: f"{_mm(s['targeting_error_m']['median'])} / {_mm(s['targeting_error_m']['max'])}"),
+            "note": "",
         })
         if lung:
-            rows.append({
-                "measure": f"{tissue}: tracker-frame error, mean (mm) — to the commanded target (the paper's lung measure)",
-                "short": f"{tissue} tracker frame (mm)",
-                "paper": {n: f"{v:.2f}" for n, v in paper_te.items()},
-                "simulation": per(summ, lambda s: _mm(s["tracker_frame_error_m"]["mean"])),
-                "note": "paper: its one collision-free steer per method",
-            })
             rows.append({
                 "measure": f"{tissue}: tracker-frame error over collision-free trials, mean (mm)",
                 "short": f"{tissue} collision-free (n)",
@@ -522,6 +537,20 @@ def comparison_table(plan: ReproducePlan, metrics: dict[str, Any], results: dict
             "paper": {n: f"{v:.1f}" for n, v in paper_om.items()},
             "simulation": per(summ, lambda s: _deg(s["mean_angular_error_rad"])),
             "note": "mean over trials of each trial's mean Ω",
+        })
+        rows.append({
+            "measure": f"{tissue}: samples with Ω > 90° (%)",
+            "short": f"{tissue} Ω > 90° (%)",
+            "paper": {},
+            "simulation": per(summ, lambda s: f"{100 * s['fraction_omega_above_90deg']:.0f}" if "fraction_omega_above_90deg" in s else "–"),
+            "note": "the estimated bending direction points away from the true one",
+        })
+        rows.append({
+            "measure": f"{tissue}: actuator reversals per trial",
+            "short": f"{tissue} reversals",
+            "paper": {},
+            "simulation": per(summ, lambda s: f"{s['reversals_per_trial']:.0f}"),
+            "note": "",
         })
         if lung:
             rows.append({
@@ -554,11 +583,8 @@ def table_markdown(plan: ReproducePlan, table: list[dict[str, Any]]) -> list[str
 
 def _tissue_section(tissue: str, res: dict[str, Any], plan: ReproducePlan) -> list[str]:
     summ = res["summary"]
-    lung = res.get("registration") is not None
     lines = [f"### {tissue} ({res['n_trials']} paired trials, seed {res['seed']})", ""]
-    head = ["estimator", "targeting error mean / median / max (mm)"]
-    if lung:
-        head.append("tracker-frame error mean (mm)")
+    head = ["estimator", "targeting error mean / median / max (mm)", "EM-tracker-frame error mean (mm)"]
     head += ["final ‖p̃ − p‖ mean (mm)", "mean Ω (deg)", "Ω > 90° (% of samples)", "steers with a collision",
              "reversals / trial", "mean |θ − α| (deg)"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -567,9 +593,8 @@ def _tissue_section(tissue: str, res: dict[str, Any], plan: ReproducePlan) -> li
         if s is None:
             continue
         te = s["targeting_error_m"]
-        cells = [name, f"{_mm(te['mean'])} / {_mm(te['median'])} / {_mm(te['max'])}"]
-        if lung:
-            cells.append(_mm(s["tracker_frame_error_m"]["mean"]))
+        cells = [name, f"{_mm(te['mean'])} / {_mm(te['median'])} / {_mm(te['max'])}",
+                 _mm(s["tracker_frame_error_m"]["mean"])]
         cells += [
             _mm(s["final_position_estimate_error_m"]["mean"]),
             _deg(s["mean_angular_error_rad"]),
@@ -617,10 +642,15 @@ def render_report(plan: ReproducePlan, metrics: dict[str, Any], results: dict[st
     ]
     L += [
         "",
-        "Targeting error is the distance from the final true tip position to the target: in the lung, to the *true* target, "
-        "so it includes the CT-to-tracker registration error; the tracker-frame error is measured to the commanded "
-        "(registered) target, as the paper's lung figures are. The paper's " + PAPER["lung_note"] + ". "
-        "The paper ran 10 (gelatin) and 5 (brain) steers per method; its EKF assumes u2 = u_α as ours does.",
+        "Targeting error is given twice: from the final true tip to the target (in the lung, to the *true* target, so it "
+        "includes the CT-to-tracker registration error), and in the EM tracker frame as the paper measured it: the "
+        "tracker's final reading of the tip (the coil, with its noise) to the target as given in the tracker frame (the "
+        "commanded, registered target in the lung). The paper's " + PAPER["lung_note"] + ". "
+        "The paper ran 10 (gelatin) and 5 (brain) steers per method. `ekf` is the paper's EKF, configured only from what "
+        "its lab could know (u2 = u_α; κ calibrated in gelatin; its roll starting at the tracker's; Q ranked by its "
+        "innovations on gelatin training insertions); `ekf-informed` knows the tissue's κ and the bevel's start and has "
+        "Q ranked against the roll truth. Trials start as real insertions do (pre-wind, coil mount, latency, friction "
+        "and noise drawn per trial). docs/closed-loop.md.",
         "",
         "## Per tissue",
         "",

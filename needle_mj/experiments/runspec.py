@@ -18,11 +18,21 @@ from pathlib import Path
 from typing import Annotated, Any, ClassVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from control.sliding_mode import SlidingModeConfig
 from control.targets import Workspace, needle_curvature_floor_per_m, reachable_mask
-from needle_mj.config import NeedleParams, NumericsParams, SensorParams, SetupParams, TissuePreset, load_tissue
+from needle_mj.config import (
+    ConfigError,
+    NeedleParams,
+    NumericsParams,
+    RandomizeRanges,
+    SensorParams,
+    SetupParams,
+    TissuePreset,
+    load_tissue,
+    validation_error_line,
+)
 from needle_mj.seeding import child, stream
 from needle_mj.simulator import Simulator
 
@@ -55,6 +65,10 @@ class RunSpec(BaseModel):
     controller: SlidingModeConfig
     workspace: Workspace = Workspace()
     curvature_margin_sigmas: Annotated[float, Field(ge=0, le=10, allow_inf_nan=False)] = DEFAULT_CURVATURE_MARGIN_SIGMAS
+    randomize: RandomizeRanges | None = None
+    """Per-insertion (per-trial) draws of the physical parameters that differ between real
+    insertions (`draws`; the preset's `[randomize]` table: `generate --randomize`, and every
+    `evaluate` trial unless `--no-randomize`); None: every insertion has the spec's parameters."""
 
     # ---------------------------------------------------------------- building
     @staticmethod
@@ -110,9 +124,68 @@ class RunSpec(BaseModel):
     def alignment_lead_m(self) -> float:
         return self.controller.alignment_lead_m
 
-    def simulator(self) -> Simulator:
-        """A Simulator with the spec's parameters."""
-        return Simulator(self.tissue, needle=self.needle, setup=self.setup, sensor=self.sensor, numerics=self.numerics)
+    def checked_ranges(self):
+        # both ends of every range must give valid, plausible parameters: refuse now, in one
+        # line, rather than in a worker halfway through the run
+        if self.randomize is not None:
+            for end in (0, 1):
+                self._randomized({k: v[end] for k, v in self.randomize.declared().items()})
+        return self
+
+    def simulator(self, index: int | None = None) -> Simulator:
+        """A Simulator with the spec's parameters, or (randomized) with insertion `index`'s."""
+        if index is None or self.randomize is None:
+            return Simulator(self.tissue, needle=self.needle, setup=self.setup, sensor=self.sensor, numerics=self.numerics)
+        tissue, setup, sensor = self._randomized(self.draws(index))
+        return Simulator(tissue, needle=self.needle, setup=setup, sensor=sensor, numerics=self.numerics)
+
+    def draws(self, index: int) -> dict[str, float | int]:
+        """Insertion `index`'s randomized parameters ({} when off), from the "randomize"
+        stream of `child(seed, index)`: scales log-uniform, the setback and pre-wind uniform, the latency
+        a uniform integer in [low, high]; drawn in the order the ranges are declared."""
+        if self.randomize is None:
+            return {}
+        rng = stream(self.insertion_seed(index), "randomize")
+        out: dict[str, float | int] = {}
+        for name, (lo, hi) in self.randomize.declared().items():
+            if name.endswith("_scale"):
+                out[name] = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+            elif name == "actuator_latency_steps":
+                out[name] = int(rng.integers(lo, hi + 1))
+            else:
+                out[name] = float(rng.uniform(lo, hi))
+        return out
+
+    def _randomized(self, values: dict[str, float | int]) -> tuple[TissuePreset, SetupParams, SensorParams]:
+        """(tissue, setup, sensor) with `values` (`draws`' keys) applied to the spec's."""
+        fr, st, se = self.tissue.friction.model_dump(), self.setup.model_dump(), self.sensor.model_dump()
+        if "friction_scale" in values:
+            k = values["friction_scale"]
+            fr["coulomb_nm_per_m"] *= k
+            st["coulomb_nm_per_m"] *= k
+            st["coulomb_curvature_nm"] *= k
+        if "sensor_noise_scale" in values:
+            k = values["sensor_noise_scale"]
+            for key in ("position_rms_5dof_m", "angle_rms_5dof_rad", "position_rms_6dof_m", "angle_rms_6dof_rad"):
+                se[key] *= k
+            if self.sensor.roll_rms_6dof_rad is not None:
+                se["roll_rms_6dof_rad"] = self.sensor.roll_rms_6dof_rad * k
+        if "coil_setback_m" in values:
+            se["coil_setback_m"] = values["coil_setback_m"]
+        if "actuator_latency_steps" in values:
+            st["actuator_latency_steps"] = values["actuator_latency_steps"]
+        if "prewind_rad" in values:
+            st["prewind_rad"] = values["prewind_rad"]
+        if "roll_offset_rad" in values:
+            se["roll_offset_rad"] = values["roll_offset_rad"]
+        st["route"] = self.setup.route
+        try:
+            tissue = TissuePreset.model_validate({**self.tissue.model_dump(by_alias=True), "friction": fr})
+            return tissue, SetupParams(**st), SensorParams(**{**se, "roll_rms_6dof_rad": se.get("roll_rms_6dof_rad")})
+        except ValidationError as err:
+            raise self.Error("--randomize: " + validation_error_line(err, "", prefix="randomize")) from None
+        except ConfigError as err:
+            raise self.Error(f"--randomize: {err}") from None
 
     def insertion_seed(self, index: int) -> np.random.SeedSequence:
         """The SeedSequence of insertion (or trial) `index`: child(seed, index)."""

@@ -5,6 +5,7 @@ consistency (NEES) and Q tuning on training data."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -26,17 +27,19 @@ from estimation.ekf import (
     inject,
     innovation,
     kalman_update,
+    load_params,
     predict,
     process_noise,
     roll_of,
     tune,
     update,
 )
+from estimation.base import Measurement
 from estimation.registry import make_estimator
 from estimation.training import measurements
 from needle_mj.dataset import observations_to_columns
 from needle_mj.experiments.demo import run_open_loop
-from needle_mj.geometry import quat_to_mat, rot_z, so3_exp, twist_angle, unicycle_step
+from needle_mj.geometry import quat_to_mat, rot_z, so3_exp, swing, twist_angle, unicycle_step
 from needle_mj.simulator import Simulator
 from tests.needle_mj.helpers import frictionless_setup, preset
 
@@ -366,3 +369,36 @@ def test_tune_picks_the_grid_minimum_and_beats_the_untuned_filter_on_its_trainin
     assert rmse == pytest.approx(rec["best_rmse"], rel=1e-9)
     rigid = math.sqrt(np.mean(2 * np.sin(0.5 * (inp.alpha_rad - roll))[mask] ** 2))
     assert rec["best_rmse"] < rigid  # tuned, the EKF beats the rigid guess on its training data
+    # the same search ranked by the innovations alone: its optimum is the grid's least NLL,
+    # and load_params gives each optimum by name
+    nlls = [r["nll_per_sample"] for r in rec["results"]]
+    ml = rec["results"][int(np.argmin(nlls))]
+    assert rec["likelihood_nll_per_sample"] == min(nlls) and rec["likelihood_rmse"] == ml["rmse"]
+    (tmp_path / "ekf.json").write_text(json.dumps(rec))
+    by_ml, _ = load_params(tmp_path / "ekf.json", objective="likelihood")
+    by_rmse, _ = load_params(tmp_path / "ekf.json", objective="rmse")
+    assert (by_ml.q_roll_rad2_per_rad, by_ml.q_bend_rad2_per_m) == (ml["q_roll_rad2_per_rad"], ml["q_bend_rad2_per_m"])
+    assert by_rmse == best
+    with pytest.raises(ValueError, match="unknown EKF tuning objective"):
+        load_params(tmp_path / "ekf.json", objective="luck")
+
+
+def test_the_tracker_start_takes_the_first_6dof_roll_and_falls_back_to_alpha():
+    """start_roll="tracker": θ̃0 is the swing–twist roll of the first 6-DOF reading (the lab's
+    frame), whatever α0 is; without a 6-DOF reading it is α0; later updates never read it."""
+    axis = so3_exp(np.array([0.1, -0.05, 0.0])) @ np.array([0.0, 0.0, 1.0])
+    R6 = swing(axis) @ rot_z(0.7)
+    m0 = Measurement(position_m=np.zeros(3), axis=axis, alpha_rad=0.2, insert_len_m=0.0, rotation6=R6,
+                     position6_m=np.zeros(3))
+    tracker = EKFEstimator(EKFParams(start_roll="tracker"))
+    assert tracker.needs_6dof and not EKFEstimator().needs_6dof
+    est = tracker.reset(m0)
+    assert est.theta_rad == pytest.approx(0.7, abs=1e-12)
+    np.testing.assert_allclose(est.rotation, R6, atol=1e-12)
+    assert EKFEstimator(EKFParams(start_roll="tracker")).reset(dataclasses.replace(m0, rotation6=None)).theta_rad == pytest.approx(0.2)
+    assert EKFEstimator().reset(m0).theta_rad == pytest.approx(0.2)
+    # an update with a different 6-DOF roll is the same as one without it
+    m1 = dataclasses.replace(m0, u_insert_m_per_s=0.005, dt_s=0.025, rotation6=swing(axis) @ rot_z(2.0))
+    a = tracker.clone().update(m1)
+    b = tracker.clone().update(dataclasses.replace(m1, rotation6=None))
+    assert a.theta_rad == b.theta_rad

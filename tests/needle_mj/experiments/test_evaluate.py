@@ -18,6 +18,7 @@ from needle_mj.experiments.evaluate import (
     run_trial,
     summarise,
     trial_setup,
+    trial_simulators,
 )
 from needle_mj import constants as C
 from needle_mj.config import RegistrationParams, load_tissue
@@ -145,7 +146,8 @@ def test_an_oracle_evaluation_repeated_with_the_same_seed_is_identical(tmp_path)
 
 @pytest.mark.parametrize("tissue", ["gelatin", "lung"])
 def test_every_estimator_of_a_trial_meets_the_same_tissue_target_and_noise(tissue, tiny_model):
-    spec = EvaluateSpec.create(tissue, seed=5, n_trials=2, estimators=ALL, model_dir=tiny_model)
+    # the preset's own values (the simulators passed in are used); randomized trials: below
+    spec = EvaluateSpec.create(tissue, seed=5, n_trials=2, estimators=ALL, model_dir=tiny_model, randomize=False)
     est = build_estimators(spec)
     sims = {n: spec.simulator() for n in ALL}
     outcome = run_trial(spec, 0, est, sims)
@@ -195,6 +197,46 @@ def test_every_estimator_of_a_trial_meets_the_same_tissue_target_and_noise(tissu
     assert sims["oracle"].tissue.curvature_per_m != tissues[0].curvature_per_m
 
 
+def test_randomized_trials_draw_one_start_state_shared_by_every_estimator(tiny_model):
+    """Trials start as real insertions do: trial k's simulators carry the draws of its own
+    "randomize" stream (the same for every estimator of the trial, different between trials,
+    within the preset's ranges); --no-randomize gives the preset's values."""
+    spec = EvaluateSpec.create("brain", seed=5, n_trials=2, estimators=("ekf", "rigid", "oracle"))
+    ranges = load_tissue("brain").randomize
+    assert spec.randomize == ranges
+    d0, d1 = trial_setup(spec, 0).draws, trial_setup(spec, 1).draws
+    assert d0 == spec.draws(0) and d0 != d1
+    lo, hi = ranges.prewind_rad
+    assert lo <= d0["prewind_rad"] <= hi
+    sims = trial_simulators(spec, 0, spec.estimators)
+    for sim in sims.values():
+        assert sim.setup.prewind_rad == d0["prewind_rad"] and sim.sensor_params.roll_offset_rad == d0["roll_offset_rad"]
+        assert sim.setup.actuator_latency_steps == d0["actuator_latency_steps"]
+    outcome = run_trial(spec, 0, build_estimators(spec))
+    firsts = [rec.observations[0] for rec in outcome.records.values()]
+    assert all(np.array_equal(o.sensor6.rotation, firsts[0].sensor6.rotation) for o in firsts)
+    from needle_mj.experiments.evaluate import trial_rows
+
+    assert all(r["draws"] == d0 for r in trial_rows(outcome))
+    plain = EvaluateSpec.create("brain", seed=5, n_trials=2, estimators=("rigid",), randomize=False)
+    assert plain.randomize is None and trial_setup(plain, 0).draws is None
+    assert trial_simulators(plain, 0, ("rigid",))["rigid"].setup == plain.setup
+
+
+def test_the_papers_ekf_knows_the_gelatin_curvature_and_the_tracker_start(tiny_model):
+    """`ekf` (the paper's) assumes the gelatin-calibrated κ in every tissue and starts at the
+    tracker's roll; `ekf-informed` assumes the tissue's κ and starts at the bevel's."""
+    spec = EvaluateSpec.create("brain", seed=1, n_trials=1, estimators=("ekf", "ekf-informed"), model_dir=tiny_model)
+    est = build_estimators(spec)
+    assert spec.kappa_calibrated_per_m != spec.kappa_nominal_per_m == load_tissue("brain").curvature.mean_per_m
+    assert est["ekf"].params.kappa_per_m == spec.kappa_calibrated_per_m
+    assert est["ekf-informed"].params.kappa_per_m == spec.kappa_nominal_per_m
+    assert est["ekf"].params.start_roll == "tracker" and est["ekf-informed"].params.start_roll == "actuator"
+    no_model = EvaluateSpec.create("lung", seed=1, n_trials=1, estimators=("ekf",))
+    assert no_model.kappa_calibrated_per_m == load_tissue("gelatin").curvature.mean_per_m
+    assert no_model.params()["ekf_kappa_per_m"] == load_tissue("gelatin").curvature.mean_per_m
+
+
 def test_a_trial_does_not_depend_on_the_other_estimators_or_the_trial_count(tmp_path):
     alone = evaluate(EvaluateSpec.create("gelatin", seed=2, n_trials=1, estimators=("oracle",), **_no_figures()), tmp_path / "a")
     mixed = evaluate(EvaluateSpec.create("gelatin", seed=2, n_trials=2, estimators=("rigid", "oracle"), **_no_figures()), tmp_path / "b")
@@ -213,8 +255,12 @@ def test_without_fiducial_noise_the_registration_is_exact(tmp_path):
     res = evaluate(EvaluateSpec.create(_lung(0.0), seed=4, n_trials=2, estimators=("oracle",), **_no_figures()), tmp_path / "e").results
     for r in res["trials"]:
         assert r["tre_m"] == pytest.approx(0.0, abs=1e-12) and r["fre_m"] == pytest.approx(0.0, abs=1e-12)
-        assert r["targeting_error_m"] == pytest.approx(r["tracker_frame_error_m"], abs=1e-12)
         assert np.allclose(r["target_m"], r["commanded_target_m"], rtol=0, atol=1e-12)
+        # the tracker frame: the tracker's own final reading of the tip to the commanded target
+        assert r["tracker_frame_error_m"] == pytest.approx(
+            np.linalg.norm(np.subtract(r["final_sensed_position_m"], r["commanded_target_m"])), abs=1e-15)
+        sensed_off = np.linalg.norm(np.subtract(r["final_sensed_position_m"], r["final_tip_position_m"]))
+        assert abs(r["targeting_error_m"] - r["tracker_frame_error_m"]) <= sensed_off + 1e-12
     assert res["registration"]["tre_m"]["max"] == pytest.approx(0.0, abs=1e-12)
 
 
@@ -225,8 +271,9 @@ def test_registration_error_enters_the_targeting_error_but_not_the_tracker_frame
     for r in res["trials"]:
         tre = np.linalg.norm(np.subtract(r["commanded_target_m"], r["target_m"]))
         assert r["tre_m"] == pytest.approx(tre) and r["tre_m"] > 1e-4 and r["fre_m"] > 1e-4
-        # triangle inequality between the final tip, the commanded and the true target
-        assert abs(r["targeting_error_m"] - r["tracker_frame_error_m"]) <= r["tre_m"] + 1e-12
+        # triangle inequality between the final tip, its reading, the commanded and the true target
+        sensed_off = np.linalg.norm(np.subtract(r["final_sensed_position_m"], r["final_tip_position_m"]))
+        assert abs(r["targeting_error_m"] - r["tracker_frame_error_m"]) <= r["tre_m"] + sensed_off + 1e-12
     # the steering aims at the commanded target: on average it lands nearer to it than to the true one
     assert np.mean([r["tracker_frame_error_m"] for r in res["trials"]]) < np.mean([r["targeting_error_m"] for r in res["trials"]])
 

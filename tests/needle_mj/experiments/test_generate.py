@@ -618,12 +618,15 @@ def test_cli_refuses_bad_randomize_ranges_with_one_line(tmp_path, table, fragmen
 
 
 def test_randomize_needs_the_presets_ranges(tmp_path):
+    bare = tmp_path / "bare.toml"  # brain without its [randomize] table
+    text = (Path(__file__).parents[3] / "needle_mj" / "presets" / "brain.toml").read_text()
+    bare.write_text(text[: text.index("[randomize]")].replace('name = "brain"', 'name = "bare"'))
     out = tmp_path / "never"
-    assert_refused(cli("generate", "--tissue", "brain", "--insertions", "2", "--seed", "0", "--randomize", "--out", str(out)),
+    assert_refused(cli("generate", "--tissue", str(bare), "--insertions", "2", "--seed", "0", "--randomize", "--out", str(out)),
                    "declares no randomize ranges")
     assert not out.exists()
     with pytest.raises(GenerateError, match="declares no"):
-        GenerateSpec.create("lung", seed=0, n_insertions=1, randomize=True)
+        GenerateSpec.create(load_tissue(bare), seed=0, n_insertions=1, randomize=True)
 
 
 @pytest.mark.filterwarnings("ignore::needle_mj.config.PlausibilityWarning")  # the low end: unusual, not refused

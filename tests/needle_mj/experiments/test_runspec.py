@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from control.sliding_mode import SlidingModeConfig
-from needle_mj.config import NeedleParams
+from needle_mj.config import NeedleParams, load_tissue
 from needle_mj.experiments.evaluate import PARAMS_ORDER, EvaluateError, EvaluateSpec
 from needle_mj.experiments.generate import GenerateError, GenerateSpec
 from needle_mj.experiments.runspec import RunSpec
@@ -25,7 +25,7 @@ def _pair(tissue="brain", seed=11):
 
 def test_both_specs_are_run_specs_with_the_shared_fields_first():
     assert SHARED == ["tissue", "seed", "needle", "setup", "sensor", "numerics", "controller", "workspace",
-                      "curvature_margin_sigmas"]
+                      "curvature_margin_sigmas", "randomize"]
     for cls in (GenerateSpec, EvaluateSpec):
         assert issubclass(cls, RunSpec) and list(cls.model_fields)[: len(SHARED)] == SHARED
 
@@ -33,10 +33,13 @@ def test_both_specs_are_run_specs_with_the_shared_fields_first():
 @pytest.mark.parametrize("tissue", ["gelatin", "lung"])
 def test_the_same_request_gives_the_same_run_in_both(tissue):
     gen, ev = _pair(tissue)
-    # gelatin declares randomize ranges: generate keeps them in the spec, not in the preset
-    assert gen.tissue == ev.tissue.model_copy(update={"randomize": None})
+    # both keep the preset's randomize ranges in the spec, not in the preset; evaluate draws
+    # its trials' start states by default, generate only with randomize=True
+    assert gen.tissue == ev.tissue and gen.tissue.randomize is None
+    assert gen.randomize is None and ev.randomize == load_tissue(tissue).randomize is not None
     for name in SHARED[1:]:
-        assert getattr(gen, name) == getattr(ev, name), name
+        if name != "randomize":
+            assert getattr(gen, name) == getattr(ev, name), name
     assert gen.needle.n_links == 12 and gen.setup == gen.tissue.setup_params() and gen.sensor == gen.tissue.sensor_params()
     for i in range(4):
         np.testing.assert_array_equal(gen.target(i), ev.target(i))
@@ -62,6 +65,7 @@ def test_results_params_keep_their_key_order():
     _, ev = _pair()
     keys = list(ev.params())
     assert keys[: len(PARAMS_ORDER)] == list(PARAMS_ORDER)
-    assert keys[len(PARAMS_ORDER):] == ["target_curvature_floor_per_m", "alignment_lead_m", "ekf_kappa_per_m", "ekf_q_source"]
+    assert keys[len(PARAMS_ORDER):] == ["randomize", "target_curvature_floor_per_m", "alignment_lead_m", "ekf_kappa_per_m",
+                                        "ekf_informed_kappa_per_m", "ekf_q_source"]
     assert ev.params()["workspace"] == ev.workspace_record() == GenerateSpec.create(
         "brain", seed=11, n_insertions=1).manifest()["params"]["targets"]["workspace"]
