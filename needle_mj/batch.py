@@ -56,7 +56,7 @@ from needle_mj.geometry import mat_vec_rows, rot_z_rows, twist_angle_rows, unicy
 from needle_mj.model import build_spec, node_positions_m
 from needle_mj.path import PathRows
 from needle_mj.sensors import NOISE_BLOCK, TrackerRows
-from needle_mj.simulator import InsertionState, Observation, Simulator, coil_pose_rows
+from needle_mj.simulator import InsertionState, Observation, Simulator, coil_pose_rows, drive_executed_rate
 from needle_mj.tissue import MAX_DEPTH_M, friction_from_tables, interp_rows
 from needle_mj.torsion import FrictionState, GripState, grip_stiffness, stick_slip_frictionloss, tissue_viscous_share
 
@@ -166,6 +166,7 @@ class BatchSimulator:
         self._obstacles = s0.n_obstacles > 0
         self._setback = s0.sensor_params.coil_setback_m
         self._act_latency = s0.setup.actuator_latency_steps
+        self._drive_skips = s0.setup.drive_skips_short_slot_reversals
         self._prewound = s0.setup.prewind_rad > 0.0  # α then measured from InsertionState.alpha_ref_rad
         # the elastic tissue grip (TorsionChain.set_grip): tissue friction on the collars
         self._phi = fr.presliding_rad
@@ -235,6 +236,8 @@ class BatchSimulator:
         self._theta = np.array([x.roll_rad for x in st], dtype=float)
         self._alpha0 = np.array([x.alpha_ref_rad for x in st], dtype=float)
         self._last = list(first)
+        # the rate each drive executed last (the drive's timing reads it)
+        self._u_exec = np.array([x.observation.u_roll_rad_per_s for x in st], dtype=float)
         # roll commands not yet executed (as a ring: slot k % L is the oldest)
         self._pend = np.zeros((B, max(self._act_latency, 1)))
         self._pend_k = np.zeros(B, dtype=np.int64)
@@ -293,6 +296,10 @@ class BatchSimulator:
             self._pend[rows, slot] = u2
             self._pend_k[rows] += 1
             u2 = executed
+            if self._drive_skips:  # the drive's timing (simulator.drive_executed_rate)
+                next_due = self._pend[rows, self._pend_k[rows] % self._act_latency]
+                u2 = drive_executed_rate(u2, self._u_exec[sel], next_due, self._step[sel], True)
+                self._u_exec[sel] = u2
         T = C.CONTROL_PERIOD_S
         dofs = self._dofs
 

@@ -154,6 +154,14 @@ class SetupParams(_Frozen):
     actuator_latency_steps: Annotated[int, Field(ge=0, le=40)] = 0
     """Control periods between a roll command and the roll actuator executing it (controller,
     communication and motor-drive delay); α = ∫ of the executed rate."""
+    drive_skips_short_slot_reversals: bool = False
+    """The drive's timing (`drive_executed_rate`): the real loop's periods alternate short and long
+    (about 14 / 36 ms, 25 ms on average), and a one-period reversal that reaches the drive in a
+    short period is not executed, so the drive keeps turning the way it was for that period. Even
+    periods are the short ones. The drive knows the command after it from its latency queue, so
+    this needs actuator_latency_steps ≥ 1. Identified on the recordings: one-period sign flips of
+    the sliding variable are executed half the time, two-period flips almost always
+    (models/README.md, "The drive's timing")."""
     prewind_rad: Annotated[NonNegFloat, Field(le=PREWIND_MAX_RAD)] = 0.0
     """Twist the needle carries into the insertion (rad): before the first sample the drive turns
     the base by this much with the tip at the entry point, the shaft comes to rest, and θ and α
@@ -168,6 +176,8 @@ class SetupParams(_Frozen):
             out.pop("actuator_latency_steps", None)
         if self.prewind_rad == 0.0:
             out.pop("prewind_rad", None)
+        if not self.drive_skips_short_slot_reversals:
+            out.pop("drive_skips_short_slot_reversals", None)
         return out
 
     @model_validator(mode="after")

@@ -115,6 +115,25 @@ class InsertionState:
     alpha_ref_rad: float = 0.0
 
 
+def drive_executed_rate(candidate, previous, next_due, step, skips: bool):
+    """The roll rate the drive executes this period (rad/s), scalar or numpy rows.
+
+    candidate: the command due now (after `SetupParams.actuator_latency_steps`); previous: the
+    rate executed in the period before; next_due: the command due in the next period (the
+    head of the latency queue); step: this period's index. With `skips`
+    (`SetupParams.drive_skips_short_slot_reversals`), a one-period reversal (candidate against
+    previous, and next_due back with previous) due in a short (even) period is not executed:
+    the drive keeps `previous`. The result is always exactly one of the inputs, so the scalar
+    and the row paths agree bit for bit."""
+    if not skips:
+        return candidate
+    if isinstance(candidate, float):
+        brief = candidate * previous < 0.0 and next_due * previous > 0.0
+        return previous if step % 2 == 0 and brief else candidate
+    brief = (candidate * previous < 0.0) & (next_due * previous > 0.0)
+    return np.where((np.asarray(step) % 2 == 0) & brief, previous, candidate)
+
+
 def coil_pose(
     tip_sigma_m: float,
     setback_m: float,
@@ -342,6 +361,9 @@ class Simulator:
         if self._act_latency:  # the actuator executes the command of `latency` periods ago
             self._pending_roll.append(u_roll)
             u_roll = self._pending_roll.popleft()
+        if self._act_latency:  # the drive's timing needs the next command: the queue's head
+            u_roll = drive_executed_rate(u_roll, self._last.u_roll_rad_per_s, self._pending_roll[0], self._step,
+                                         self.setup.drive_skips_short_slot_reversals)
         T = C.CONTROL_PERIOD_S
         tip_sigma = self._insert_len
 

@@ -531,10 +531,11 @@ def record_trial(path: str | Path, spec: EvaluateSpec, outcome: TrialOutcome, si
     from needle_mj.viz import TrialSink, close_recording
 
     s = outcome.setup
-    if sim.setup.actuator_latency_steps:
+    if sim.setup.actuator_latency_steps or sim.setup.drive_skips_short_slot_reversals:
         # the recorded u_roll is the rate the actuator executed: replay it without the latency
-        sim = Simulator(sim.preset, needle=sim.needle, setup=sim.setup.model_copy(update={"actuator_latency_steps": 0}),
-                        sensor=sim.sensor_params, numerics=sim.numerics)
+        # and without the drive's timing (which would drop a reversal a second time)
+        replay_setup = sim.setup.model_copy(update={"actuator_latency_steps": 0, "drive_skips_short_slot_reversals": False})
+        sim = Simulator(sim.preset, needle=sim.needle, setup=replay_setup, sensor=sim.sensor_params, numerics=sim.numerics)
     names = list(outcome.records)
     stride = max(1, int(round(C.CONTROL_RATE_HZ / spec.record_3d_hz)))
     lengths = sim.link_lengths_m

@@ -118,10 +118,10 @@ class ReplayModel:
     def simulator(self):
         """The simulator that replays: the recorded α is what the actuator executed, so the
         set-up's actuator latency (a delay between a roll command and its execution) must
-        not delay it a second time."""
+        not delay it a second time, nor the drive's timing drop a reversal it already made."""
         from needle_mj.simulator import Simulator
 
-        setup = self.setup.model_copy(update={"actuator_latency_steps": 0})
+        setup = self.setup.model_copy(update={"actuator_latency_steps": 0, "drive_skips_short_slot_reversals": False})
         return Simulator(self.preset, needle=self.needle, setup=setup, sensor=self.sensor, numerics=self.numerics)
 
 

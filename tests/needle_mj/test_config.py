@@ -243,7 +243,12 @@ def test_gelatin_randomize_ranges_bracket_its_calibrated_values():
     lo, hi = r.actuator_latency_steps
     assert lo < t.setup_params().actuator_latency_steps < hi
     assert "randomize" not in t.model_dump()  # a generation option: no part of the tissue's identity in manifests
-    assert all(load_tissue(n).randomize is None for n in ("brain", "lung"))
+    # brain and lung inherit what belongs to the needle, the coil and the drive (evaluate's
+    # trials start as real insertions do in every tissue)
+    for n in ("brain", "lung"):
+        o = load_tissue(n).randomize
+        assert (o.coil_setback_m, o.roll_offset_rad, o.actuator_latency_steps, o.prewind_rad) == (
+            r.coil_setback_m, r.roll_offset_rad, r.actuator_latency_steps, r.prewind_rad)
 
 
 @pytest.mark.parametrize("table,msg", [

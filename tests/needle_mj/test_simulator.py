@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from needle_mj import constants as C
-from needle_mj.config import ChannelSegment, NeedleParams, SetupParams
+from needle_mj.config import ChannelSegment, NeedleParams, SetupParams, load_tissue
 from needle_mj.experiments.demo import run_open_loop, steering_profile
 from needle_mj.simulator import Simulator
 
@@ -313,3 +313,39 @@ def test_coil_pose_rows_has_coil_poses_bits_in_the_channel_and_the_tissue():
         Rr = F @ rot_z_scalar(float(np.interp(needle.length_m - d, node_s, rolls[i])))
         np.testing.assert_array_equal(R1.view(np.int64), Rr.view(np.int64))
         np.testing.assert_array_equal(p1.view(np.int64), (pc + d * Rr[:, 2]).view(np.int64))
+
+
+@pytest.mark.parametrize("flip_at", [10, 11])
+@pytest.mark.parametrize("length", [1, 2])
+def test_the_drive_skips_only_a_one_period_reversal_due_in_a_short_period(flip_at, length):
+    """SetupParams.drive_skips_short_slot_reversals: a reversal of one period that falls due in
+    an even (short) period is not executed (the drive keeps its direction, α keeps growing); due
+    in an odd period, or lasting two periods, it is executed on time; the batch path is the
+    same bit for bit."""
+    from needle_mj.batch import BatchSimulator
+
+    lat, w = 3, 2 * math.pi
+    setup = load_tissue("gelatin").setup_params().model_copy(update={"actuator_latency_steps": lat,
+                                                                "drive_skips_short_slot_reversals": True})
+    cmds = [w] * 20
+    for j in range(length):
+        cmds[flip_at + j] = -w
+    sims = [Simulator("gelatin", setup=setup) for _ in range(4)]
+    one = sims[0]
+    one.reset(3)
+    obs = [one.step(0.005, u) for u in cmds]
+    executed = [o.u_roll_rad_per_s for o in obs]
+    due = flip_at + lat  # the period (index) the reversal reaches the drive
+    skipped = length == 1 and due % 2 == 0
+    want = [0.0] * lat + [(w if skipped and k == flip_at else u) for k, u in enumerate(cmds[: len(cmds) - lat])]
+    assert executed == want
+    assert (executed[due] > 0) == skipped
+    batch = BatchSimulator(sims)
+    batch.reset([3] * 4)
+    rows = [batch.step(np.full(4, 0.005), np.full(4, u)) for u in cmds]
+    assert [r[1].u_roll_rad_per_s for r in rows] == executed
+    assert rows[-1][2].alpha_rad == obs[-1].alpha_rad
+    # without the flag every reversal is executed after the latency
+    plain = Simulator("gelatin", setup=setup.model_copy(update={"drive_skips_short_slot_reversals": False}))
+    plain.reset(3)
+    assert [plain.step(0.005, u).u_roll_rad_per_s for u in cmds] == [0.0] * lat + cmds[: len(cmds) - lat]
