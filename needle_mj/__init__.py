@@ -10,6 +10,10 @@ Public API (kept stable; see README):
 The controller is in `control`, the estimators in `estimation`; the experiments that join
 them (closed-loop runner, dataset generation `GenerateSpec`/`generate`, evaluation, ...) in
 `needle_mj.experiments`.
+
+Importing needle_mj registers the Gymnasium environment `needle_mj/Steer-v0` (and its native
+vector form for `gymnasium.make_vec`) by name only: the environment modules, and dm_control
+with them, load on the first `gymnasium.make`.
 """
 
 __version__ = "0.1.0"
@@ -39,8 +43,27 @@ from needle_mj.dataset import (
 from needle_mj.simulator import Observation, Simulator
 from needle_mj.batch import BatchSimulator
 
+GYM_ENV_ID = "needle_mj/Steer-v0"
+"""The Gymnasium id of the steering environment (the contract, docs/design.md)."""
+
+
+def _register_gymnasium_envs() -> None:
+    # Gymnasium 1.x loads no entry-point group of plugins (`gymnasium.envs` was gymnasium
+    # 0.x's; 1.4's registration.py has no loader), so the id is registered here, on
+    # `import needle_mj`, which `gym.make("needle_mj:needle_mj/Steer-v0")` also triggers.
+    # Entry points are strings, so this costs only gymnasium's own import (~40 ms on top of
+    # needle_mj's), not dm_control's.
+    from gymnasium.envs.registration import register, registry
+
+    if GYM_ENV_ID not in registry:
+        register(id=GYM_ENV_ID, entry_point="needle_mj.experiments.env_gym:SteerEnv",
+                 vector_entry_point="needle_mj.experiments.env_gym:SteerVectorEnv")
+
+
+_register_gymnasium_envs()
+
 __all__ = [
-    "__version__",
+    "__version__", "GYM_ENV_ID",
     "BatchSimulator", "ChannelSegment", "ConfigError", "Dataset", "DatasetError", "NeedleParams", "NumericsParams",
     "Observation", "SensorParams", "SetupParams", "Simulator", "TissuePreset",
     "load_tissue", "preset_names", "read_dataset",

@@ -1,13 +1,14 @@
 """Gymnasium forms of the steering environment: `needle_mj/Steer-v0` and a vector env.
 
     import gymnasium as gym
-    import needle_mj.experiments.env_gym          # registers needle_mj/Steer-v0
+    import needle_mj                              # registers needle_mj/Steer-v0 (by name)
     env = gym.make("needle_mj/Steer-v0", tissue="gelatin", estimator="oracle")
     obs, info = env.reset(seed=0)
-    # or, without the import: gym.make("needle_mj.experiments.env_gym:needle_mj/Steer-v0")
+    # or, without any import: gym.make("needle_mj:needle_mj/Steer-v0")
 
-    venv = SteerVectorEnv(8, tissue="brain")      # 8 insertions on the batched simulator
+    venv = gym.make_vec("needle_mj/Steer-v0", num_envs=8, tissue="brain")  # SteerVectorEnv
     obs, info = venv.reset(seed=0)
+    obs, info = venv.reset(options={"reset_mask": np.array([True] + [False] * 7)})  # insertion 0 only
 
 `SteerEnv` wraps the dm_control environment of `needle_mj.experiments.env` (every step goes
 through `dm_control.rl.control.Environment.step`). Observations are a Dict of float64 Boxes
@@ -21,10 +22,13 @@ period (bit-identical to stepping each Simulator) and gymnasium's next-step auto
 The batch resets all of its insertions together, so an insertion that autoresets
 continues on its own Simulator; the others stay batched until fewer than
 `needle_mj.experiments.runner.MIN_BATCH` remain, and a full `reset()` batches all again. Results never
-depend on which path stepped an insertion.
+depend on which path stepped an insertion. `reset(options={"reset_mask": m})` (Gymnasium 1.x's
+partial reset, as `SyncVectorEnv` takes it) starts a new episode for the insertions where m is
+true, each on its own Simulator, and leaves the others running.
+`gym.make_vec("needle_mj/Steer-v0", num_envs=n)` builds this env (the id's vector entry point);
+`vectorization_mode="sync"` builds a `gymnasium.vector.SyncVectorEnv` of `SteerEnv`s instead.
 
-Gymnasium 1.x no longer loads environments from a package entry-point group, so the id is
-registered on import of this module (or through the "module:id" form of `gym.make`).
+The id is registered by `import needle_mj` (needle_mj/__init__.py says why not by an entry point).
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from needle_mj import GYM_ENV_ID
 from needle_mj import constants as C
 from needle_mj.experiments.env import (
     NeedlePhysics,
@@ -48,7 +53,7 @@ from needle_mj.experiments.env import (
     observe,
 )
 
-ENV_ID = "needle_mj/Steer-v0"
+ENV_ID = GYM_ENV_ID
 
 
 POSITION_BOUND_M = 1.0
@@ -225,13 +230,49 @@ class SteerVectorEnv(VectorEnv):
             self._engine.sync(np.flatnonzero(self._in_engine))
             self._in_engine[:] = False
 
+    def _reset_mask(self, options: dict | None) -> np.ndarray | None:
+        """options["reset_mask"], checked as gymnasium's SyncVectorEnv checks it."""
+        mask = (options or {}).get("reset_mask")
+        if mask is None:
+            return None
+        if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_ or mask.shape != (self.num_envs,):
+            raise ValueError(f"options['reset_mask'] must be a numpy bool array of shape ({self.num_envs},), got {mask!r}")
+        if not mask.any():
+            raise ValueError("options['reset_mask'] must select at least one insertion")
+        if not self._seeded:
+            # the others have no episode to keep running yet
+            raise RuntimeError("the first reset() resets every insertion: call it without reset_mask")
+        return mask
+
+    def _reset_some(self, mask: np.ndarray, seed: int | None):
+        """Start a new episode for the insertions in `mask`, each on its own Simulator; the others
+        keep running (batched or not). With a seed, insertion i is reseeded child(seed, i), as a
+        full reset(seed) would."""
+        from needle_mj.seeding import child
+
+        ids = np.flatnonzero(mask)
+        if seed is not None:
+            for i in ids:
+                self.tasks[i].reseed(child(seed, int(i)))
+        if self._engine is not None:
+            # hand their state back to their Simulators before they leave the batch
+            self._engine.sync(ids[self._in_engine[ids]])
+        for i in ids:
+            self._reset_one(int(i))
+        self._needs_reset[ids] = False
+        self._drop_small_batch()
+        return self._stack([observe(t.obs, t.target, t.estimate) for t in self.tasks]), self._infos()
+
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         from needle_mj.experiments.runner import MIN_BATCH
         from needle_mj.batch import BatchSimulator
         from needle_mj.seeding import child
 
+        mask = self._reset_mask(options)
         super().reset(seed=seed)
+        if mask is not None and not mask.all():
+            return self._reset_some(mask, seed)
         if seed is None and not self._seeded:
             seed = _seed_from(self.np_random)
         if seed is not None:
@@ -307,12 +348,5 @@ class SteerVectorEnv(VectorEnv):
             self._engine.sync(np.flatnonzero(self._in_engine))
         self._engine = None
 
-
-def _register() -> None:
-    if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="needle_mj.experiments.env_gym:SteerEnv", disable_env_checker=False)
-
-
-_register()
 
 __all__ = ["ENV_ID", "SteerEnv", "SteerVectorEnv", "action_space", "from_action", "observation_space", "to_action"]
