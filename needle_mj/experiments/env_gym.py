@@ -255,7 +255,7 @@ class SteerVectorEnv(VectorEnv):
             for i in ids:
                 self.tasks[i].reseed(child(seed, int(i)))
         if self._engine is not None:
-            # hand their state back to their Simulators before they leave the batch
+            # leave the batch as an ending insertion does (step), so the batch counts them handed back
             self._engine.sync(ids[self._in_engine[ids]])
         for i in ids:
             self._reset_one(int(i))
