@@ -75,17 +75,21 @@ class Estimator(ABC):
     needs_6dof: ClassVar[bool] = False
 
     @abstractmethod
-    def reset(self, m: Measurement) -> Estimate: ...
+    def reset(self, m: Measurement) -> Estimate:
+        """Start an insertion with its first measurement; returns the first estimate."""
 
     @abstractmethod
-    def update(self, m: Measurement) -> Estimate: ...
+    def update(self, m: Measurement) -> Estimate:
+        """One control step (25 ms) later: the next measurement in, the estimate out."""
 
     # Batched form: many insertions in lockstep. The default loops over independent copies;
     # estimators with a vectorised core override `batch`.
     def batch(self, n: int) -> "BatchEstimator":
+        """n insertions in lockstep, each starting from a copy of this estimator."""
         return LoopBatch([self.clone() for _ in range(n)])
 
     def clone(self) -> "Estimator":
+        """An independent copy (its own state), e.g. one per insertion."""
         import copy
 
         return copy.deepcopy(self)
@@ -95,13 +99,17 @@ class BatchEstimator(ABC):
     """n insertions at once: lists of measurements in, lists of estimates out."""
 
     @abstractmethod
-    def reset(self, ms: Sequence[Measurement]) -> list[Estimate]: ...
+    def reset(self, ms: Sequence[Measurement]) -> list[Estimate]:
+        """Start every insertion with its first measurement (one per insertion, in order)."""
 
     @abstractmethod
-    def update(self, ms: Sequence[Measurement]) -> list[Estimate]: ...
+    def update(self, ms: Sequence[Measurement]) -> list[Estimate]:
+        """One control step of every insertion."""
 
 
 class LoopBatch(BatchEstimator):
+    """The default batch: independent estimators, stepped one after another."""
+
     def __init__(self, members: list[Estimator]):
         self.members = members
 

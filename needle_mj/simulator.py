@@ -201,8 +201,10 @@ class Simulator:
     Args:
         tissue: preset name ("gelatin", "brain", "lung"), a path to a preset .toml, or a
             `TissuePreset`.
-        needle, setup, sensor, numerics: parameter sets; None takes the defaults (setup and
-            sensor then come from the tissue preset's scenario).
+        needle: the needle's parameters; None takes the defaults.
+        setup: the channel route and friction; None takes the tissue preset's scenario.
+        sensor: the tracker's parameters; None takes the tissue preset's sensing conditions.
+        numerics: the MuJoCo settings of the torsion chain; None takes the defaults.
     """
 
     def __init__(
