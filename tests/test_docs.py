@@ -1,0 +1,57 @@
+"""The documentation's examples run (docs/examples/*.md, the pages of mkdocs.yml's "Examples").
+
+Each page's ```python blocks are run in order, in one namespace, in a fresh working directory,
+as a reader would paste them. A page states what its example claims in `assert`s, so a page
+whose code runs but no longer shows what it says fails too. The README's Python examples are
+these pages' (each README block appears verbatim on a page), so the README's code is what runs
+here. The strict build of the site itself (`mkdocs build --strict`) is a step of .ci/run.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import linecache
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = sorted((ROOT / "docs" / "examples").glob("*.md"))
+BLOCK = re.compile(r"^```python\n(.*?)^```$", re.S | re.M)
+# a page that needs an optional extra runs only where it is installed (module -> extra)
+OPTIONAL = {"stable_baselines3": "rl"}
+
+
+def python_blocks(text: str) -> list[str]:
+    return BLOCK.findall(text)
+
+
+def test_there_are_example_pages_with_code():
+    assert {p.name for p in EXAMPLES} >= {"python-api.md", "estimators.md", "gymnasium.md", "onnx.md", "rl-training.md"}
+    assert all(python_blocks(p.read_text()) for p in EXAMPLES)
+
+
+def test_every_readme_python_example_is_on_an_example_page():
+    pages = "\n".join(p.read_text() for p in EXAMPLES)
+    readme = python_blocks((ROOT / "README.md").read_text())
+    assert len(readme) >= 5
+    missing = [b.splitlines()[0] for b in readme if b not in pages]
+    assert not missing, f"README python blocks not on a docs/examples page (so untested): {missing}"
+
+
+@pytest.mark.parametrize("page", EXAMPLES, ids=[p.stem for p in EXAMPLES])
+def test_example_page_runs(page: Path, tmp_path, monkeypatch):
+    blocks = python_blocks(page.read_text())
+    code = []
+    for k, b in enumerate(blocks):
+        name = f"{page.relative_to(ROOT)} [python block {k + 1}]"
+        linecache.cache[name] = (len(b), None, b.splitlines(True), name)  # tracebacks show the page's line
+        code.append(compile(b, name, "exec"))
+    for module, extra in OPTIONAL.items():
+        if re.search(rf"^\s*(from|import) {module}\b", "\n".join(blocks), re.M) and importlib.util.find_spec(module) is None:
+            pytest.skip(f"{page.name} needs {module} (pip install -e '.[{extra}]')")
+    monkeypatch.chdir(tmp_path)  # the pages write runs/..., roll.onnx: keep them out of the checkout
+    namespace: dict = {"__name__": "__docs_example__"}
+    for c in code:
+        exec(c, namespace)  # noqa: S102 - running the documentation's own code is the test
