@@ -44,12 +44,34 @@ off the bevel (`SensorParams.roll_offset_rad`, `axis_tilt_rad`) the two differ b
 
 Format "ndi-csv": one insertion per (tracker CSV, actuator CSV) pair, given on the command
 line as TRACKER.csv ACTUATOR.csv TRACKER.csv ACTUATOR.csv ...
-- tracker CSV: an NDI tool-tracking export (NDI Track / ToolBox / the CAPI sample), one row
-  per frame with the first tool's block Q0, Qx, Qy, Qz (unit quaternion, w first), Tx, Ty, Tz
-  (mm, the NDI convention) and optionally State or TransformStatus ("Missing", "Disabled"
-  rows are dropouts and are left out of the interpolation) and Error. Time from the first
-  column present of: time_s / Time / Timestamp (s), or timespec_s + timespec_ns, or Frame /
-  Frame# divided by `frame_rate_hz` when given.
+- tracker CSV: an NDI tool-tracking export, one row per frame with the first tool's block Q0,
+  Qx, Qy, Qz (unit quaternion, w first), Tx, Ty, Tz (mm, the NDI convention; x, y, z where the
+  tool has no Tx) and optionally State or TransformStatus ("Missing", "Disabled" rows are
+  dropouts and are left out of the interpolation) and Error. The header is the first row with a
+  Q0 column; rows in messages count the non-blank lines, the header's included. Time from the
+  first column present of: time_s / Time / Timestamp (s), or timespec_s + timespec_ns, or
+  Frame / Frame# divided by `frame_rate_hz` when given (NDI's frame counter runs at the
+  tracker's fixed rate; the CAPI sample writes no time).
+  Two public layouts are read exactly as published (tests/needle_mj/experiments/test_importing.py
+  writes a synthetic file in each):
+  * NDI's Combined API sample application (CAPIsample `main.cpp`, `writeCSV` and
+    `toolDataToCSV`, Copyright 2017 Northern Digital Inc., shipped with NDI's Combined API;
+    a copy is in GitHub zhongnan00/IM-Navigation, app/CombinedAPI/sample/src/main.cpp,
+    commit 422704e): a header `#Tools` then, per tool,
+    `ToolInfo,Frame#,PortHandle,Face#,TransformStatus,Q0,Qx,Qy,Qz,Tx,Ty,Tz,Error,#Markers`
+    and `Marker<m>.Status,Tx,Ty,Tz` per marker; each row starts with the tool count, then per
+    tool "<tool id> s/n:<serial>", the frame number, "Port:<handle>", the face, the
+    TransformStatus name (Enabled, PartiallyOutOfVolume, ...) and the pose at 6 significant
+    digits, or "Missing" with the 8 pose and error fields blank; then the marker count and
+    markers. No time column: give `frame_rate_hz`.
+  * The NDI Aurora per-port ASCII export as HAS-Motion's Visual3D documentation shows it
+    ("Importing Aurora Files", wiki.has-motion.com/Importing_Aurora_Files): a first line
+    "Collection Data : Port 01 ( <tool> S/N: <serial> Type: ... Rev: ... ) [<date>]", then the
+    header `Frame, Q0, Qx, Qy, Qz, x, y, z,` and rows such as
+    `1369560, 0.2980, -0.6755, 0.2496, -0.6264, 97.82, 56.54, -102.57,` (positions in mm; no
+    frame rate in the file).
+  No NDI Track or NDI ToolBox CSV export was found in public documentation, so their own
+  layouts are not verified here; a file with the columns above is read whatever wrote it.
 - actuator CSV: columns time_s (s, the same clock as the tracker), insertion_mm or
   insertion_m, and roll_rad or roll_deg (the header's suffix gives the unit).
 - both are resampled onto the 40 Hz control clock over the overlap of the two time ranges:
@@ -319,7 +341,8 @@ def _col(header: list[str], name: str, start: int = 0) -> int | None:
         return None
 
 
-def _float(rows: list[list[str]], j: int, path: Path, name: str, allow_blank: bool = False) -> np.ndarray:
+def _float(rows: list[list[str]], j: int, path: Path, name: str, allow_blank: bool = False, first: int = 2) -> np.ndarray:
+    """Column j as floats; `first` is the row number of rows[0] in messages."""
     out = np.empty(len(rows))
     for i, r in enumerate(rows):
         cell = r[j].strip() if j < len(r) else ""
@@ -329,28 +352,45 @@ def _float(rows: list[list[str]], j: int, path: Path, name: str, allow_blank: bo
         try:
             out[i] = float(cell)
         except ValueError:
-            raise ImportFormatError(f"{path}: row {i + 2}, column {name}: {cell!r} is not a number") from None
+            raise ImportFormatError(f"{path}: row {i + first}, column {name}: {cell!r} is not a number") from None
     return out
 
 
-def _monotonic(t: np.ndarray, path: Path, name: str) -> None:
+def _monotonic(t: np.ndarray, path: Path, name: str, first: int = 2) -> None:
     _check_finite(name, t, str(path))
     d = np.diff(t)
     if np.any(d <= 0):
         k = int(np.flatnonzero(d <= 0)[0])
-        raise ImportFormatError(f"{path}: time is not increasing at row {k + 3} ({name} {t[k + 1]:g} after {t[k]:g})")
+        raise ImportFormatError(f"{path}: time is not increasing at row {k + first + 1} ({name} {t[k + 1]:g} after {t[k]:g})")
+
+
+def _tracker_header(header: list[str], rows: list[list[str]]) -> tuple[list[str], list[list[str]], int]:
+    """The header row (the first row with a Q0 column), the rows after it, and how many rows
+    came before it: the Aurora per-port export starts with a "Collection Data : Port 01 (...)"
+    line above its header."""
+    if _col(header, "Q0") is not None:
+        return header, rows, 0
+    for k, r in enumerate(rows):
+        cells = [c.strip() for c in r]
+        if _col(cells, "Q0") is not None:
+            return cells, rows[k + 1:], k + 1
+    return header, rows, 0
 
 
 def read_ndi_tracker(path: str | Path, frame_rate_hz: float | None = None) -> dict[str, np.ndarray]:
     """An NDI tool-tracking CSV: {"t": (m,) s, "pos": (m, 3) m, "quat": (m, 4), "row": (m,)} of
     its valid frames (the first tool's block). Raises ImportFormatError."""
     path = Path(path)
-    header, rows = _read_csv(path)
+    header, rows, above = _tracker_header(*_read_csv(path))
+    first = above + 2  # the row number of rows[0] in messages (blank lines are not counted)
     j_q0 = _col(header, "Q0")
     if j_q0 is None:
         raise ImportFormatError(f"{path}: no Q0 column: not an NDI tool-tracking export (expected Q0,Qx,Qy,Qz,Tx,Ty,Tz)")
+    # the position columns: Tx,Ty,Tz (CAPI sample), or x,y,z (Aurora per-port export) when the
+    # first tool has no Tx; the first after Q0 is the tool's own (the CAPI's markers follow it)
+    pos = ("Tx", "Ty", "Tz") if _col(header, "Tx", j_q0) is not None or _col(header, "x", j_q0) is None else ("x", "y", "z")
     idx = {}
-    for name in ("Qx", "Qy", "Qz", "Tx", "Ty", "Tz"):
+    for name in ("Qx", "Qy", "Qz", *pos):
         j = _col(header, name, j_q0)
         if j is None:
             raise ImportFormatError(f"{path}: missing column {name} after Q0")
@@ -370,31 +410,32 @@ def read_ndi_tracker(path: str | Path, frame_rate_hz: float | None = None) -> di
     t = None
     for name in _TIME_COLUMNS:
         if name in low:
-            t = _float(rows, low.index(name), path, header[low.index(name)])
+            t = _float(rows, low.index(name), path, header[low.index(name)], first=first)
             break
     if t is None and "timespec_s" in low and "timespec_ns" in low:
-        t = _float(rows, low.index("timespec_s"), path, "timespec_s") + 1e-9 * _float(rows, low.index("timespec_ns"), path, "timespec_ns")
+        t = (_float(rows, low.index("timespec_s"), path, "timespec_s", first=first)
+             + 1e-9 * _float(rows, low.index("timespec_ns"), path, "timespec_ns", first=first))
     if t is None:
         jf = next((low.index(n) for n in ("frame", "frame#") if n in low), None)
         if jf is None or frame_rate_hz is None:
             raise ImportFormatError(
                 f"{path}: no time column (time_s, Time, Timestamp or timespec_s+timespec_ns)"
                 + ("; give --frame-rate-hz to time it by its Frame column" if jf is not None else ""))
-        t = _float(rows, jf, path, header[jf]) / float(frame_rate_hz)
-    _monotonic(t, path, "time")
-    vals = {n: _float(rows, j, path, n, allow_blank=True) for n, j in {"Q0": j_q0, **idx}.items()}
-    data = np.stack([vals[n] for n in ("Q0", "Qx", "Qy", "Qz", "Tx", "Ty", "Tz")], 1)
+        t = _float(rows, jf, path, header[jf], first=first) / float(frame_rate_hz)
+    _monotonic(t, path, "time", first=first)
+    vals = {n: _float(rows, j, path, n, allow_blank=True, first=first) for n, j in {"Q0": j_q0, **idx}.items()}
+    data = np.stack([vals[n] for n in ("Q0", "Qx", "Qy", "Qz", *pos)], 1)
     bad = keep & ~np.isfinite(data).all(1)
     if bad.any():
         k = int(np.flatnonzero(bad)[0])
-        raise ImportFormatError(f"{path}: row {k + 2} has a blank or NaN pose but is not marked Missing")
-    rows_no = np.arange(len(rows)) + 2
+        raise ImportFormatError(f"{path}: row {k + first} has a blank or NaN pose but is not marked Missing")
+    rows_no = np.arange(len(rows)) + first
     data, t, rows_no = data[keep], t[keep], rows_no[keep]
     if len(t) < 2:
         raise ImportFormatError(f"{path}: fewer than two valid tracker frames")
     q = _check_quat(data[:, :4], str(path), rows_no)
     if np.max(np.abs(data[:, 4:])) < 1.0 and np.ptp(data[:, 4:], axis=0).max() < 0.5:
-        raise ImportFormatError(f"{path}: Tx,Ty,Tz span under 0.5 over the recording: NDI positions must be in mm")
+        raise ImportFormatError(f"{path}: {','.join(pos)} span under 0.5 over the recording: NDI positions must be in mm")
     return {"t": t, "pos": data[:, 4:] / 1e3, "quat": q, "row": rows_no}
 
 

@@ -17,6 +17,7 @@ from needle_mj.experiments.importing import (
     ImportFormatError,
     dataset_fingerprint,
     import_recordings,
+    read_ndi_tracker,
     write_subset,
 )
 from needle_mj.experiments.split import holdout_split
@@ -217,9 +218,9 @@ def tracker_pose(t: np.ndarray, t0: float, axis=(0.0, 0.0, 1.0)) -> tuple[np.nda
 def write_tracker(path: Path, t: np.ndarray, p: np.ndarray, R: np.ndarray, missing=(), style="capi",
                   edit=None) -> None:
     q = mat_to_quat(R)
-    if style == "capi":  # NDI CAPI sample / ToolBox-style header with timespec columns
+    if style == "capi":  # the CAPI sample's header with timespec columns added, as copies of it that log time do
         head = "#Tools,ToolInfo,Frame#,PortHandle,Face#,timespec_s,timespec_ns,TransformStatus,Q0,Qx,Qy,Qz,Tx,Ty,Tz,Error,#Markers"
-    else:                # NDI Track-style header: frame numbers only, two tools
+    else:                # a made-up frame-numbered two-tool header (no NDI Track CSV layout is published)
         head = "Tools,Port 1,Frame,Face,State,Q0,Qx,Qy,Qz,Tx,Ty,Tz,Error,Port 2,Frame,Face,State,Q0,Qx,Qy,Qz,Tx,Ty,Tz,Error"
     lines = [head]
     for i, ti in enumerate(t):
@@ -295,6 +296,123 @@ def test_ndi_track_export_with_frames_and_a_tilted_rotation(tmp_path):
     np.testing.assert_allclose(R, R_expected, atol=1e-9)
     np.testing.assert_allclose(cols["tip_pos_z"], 5e-3 * tk, atol=1e-9)
     assert len(cols["t"]) == 316  # overlap of frames 0..320 (0–8 s) and the log (to 7.89 s): 0–7.875 s
+
+
+# The two published NDI layouts, written exactly as their writers do (the importer's docstring
+# cites both). Values are formatted as the writers format them: the CAPI sample streams doubles
+# with std::setprecision(6), i.e. printf's %.6g; the Aurora export shows 4 decimals for the
+# quaternion and 2 for the position (mm).
+CAPI_TOOL_COLUMNS = "ToolInfo,Frame#,PortHandle,Face#,TransformStatus,Q0,Qx,Qy,Qz,Tx,Ty,Tz,Error,#Markers"
+
+
+def capi_tool_fields(info: str, frame: int, handle: int, q, p, missing: bool, markers=()) -> list[str]:
+    """One tool's fields of a CAPIsample row (main.cpp: toolInfo, then toolDataToCSV)."""
+    g = lambda v: f"{v:.6g}"  # noqa: E731
+    pose = ["Missing", *[""] * 8] if missing else ["Enabled", *map(g, q), *map(g, p), g(0.0821)]
+    out = [info, str(frame), f"Port:{handle}", "0", *pose, str(len(markers))]
+    for m in markers:  # each marker: status,tx,ty,tz (blank position when Missing)
+        out += ["Missing", "", "", ""] if m is None else ["OK", *map(g, m)]
+    return out
+
+
+def write_capi_sample_csv(path: Path, frames: np.ndarray, tools: list[dict]) -> None:
+    """CAPIsample's writeCSV: "#Tools", a block of columns per tool (markers after it), then one
+    row per line written: the tool count and each tool's fields. std::endl ends each line."""
+    head = "#Tools" + "".join(
+        "," + CAPI_TOOL_COLUMNS + "".join(f",Marker{m}.Status,Tx,Ty,Tz" for m in range(tool["n_markers"])) for tool in tools)
+    lines = [head]
+    for i, f in enumerate(frames):
+        row = [str(len(tools))]
+        for tool in tools:
+            markers = [None if (i, m) in tool.get("missing_markers", ()) else tool["p"][i] + 50.0 * m
+                       for m in range(tool["n_markers"])]
+            row += capi_tool_fields(tool["info"], int(f), tool["handle"], tool["q"][i], tool["p"][i],
+                                    i in tool.get("missing", ()), markers)
+        lines.append(",".join(row))
+    path.write_text("\n".join(lines) + "\n")
+
+
+def write_aurora_port_export(path: Path, frames: np.ndarray, q: np.ndarray, p: np.ndarray) -> None:
+    """The NDI Aurora per-port file as HAS-Motion's "Importing Aurora Files" shows it: the
+    "Collection Data" line, blank lines, `Frame, Q0, Qx, Qy, Qz, x, y, z,`, rows ending in ","."""
+    lines = ["Collection Data : Port 01 ( Traxtal Tech S/N: 343BBC0E Type: 01000000 Rev: 000 ) [August 17, 2002 02:16AM]",
+             "", "", "Frame, Q0, Qx, Qy, Qz, x, y, z,"]
+    for f, qi, pi in zip(frames, q, p):
+        lines.append(", ".join([str(int(f)), *(f"{v:.4f}" for v in qi), *(f"{v:.2f}" for v in pi)]) + ",")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def imported_against_truth(tmp_path: Path, tracker: Path, frames: np.ndarray, rate_hz: float, missing=(),
+                           atol_rad: float = 1e-5, atol_m: float = 1e-6) -> dict[str, np.ndarray]:
+    """Import (tracker, a matching actuator log) through the command line and check every
+    control sample's pose against the truth `tracker_pose` the file was written from."""
+    t_tr = frames / rate_hz
+    t_act = t_tr[0] - 0.3 + np.arange(int((t_tr[-1] - t_tr[0] + 0.2) * 100)) / 100.0  # 100 Hz, same clock
+    act = tmp_path / "act.csv"
+    write_actuator(act, t_act, 10.0 + 5.0 * (t_act - t_tr[0]), 1.7 * (t_act - t_tr[0]))
+    res = run("import", "ndi-csv", str(tracker), str(act), "--out", str(tmp_path / "ds"), "--frame-rate-hz", repr(rate_hz))
+    assert res.returncode == 0, res.stderr
+    cols = next(read_dataset(tmp_path / "ds").insertions())
+    t0, t1 = t_tr[0], min(t_tr[-1], t_act[-1])
+    tk = t0 + np.arange(int(math.floor((t1 - t0) * 40.0 + 1e-9)) + 1) / 40.0
+    assert len(cols["t"]) == len(tk)
+    # the pose relative to the first tip pose (the file's first frame): along +z at 5 mm/s,
+    # rolling at OMEGA about the needle axis (slerp and linear interpolation are exact for it)
+    R = quat_to_mat(np.stack([cols[f"tip_quat_{a}"] for a in "wxyz"], 1))
+    np.testing.assert_allclose(R, so3_exp(OMEGA * (tk - t0)[:, None] * np.array([0.0, 0.0, 1.0])), atol=atol_rad)
+    np.testing.assert_allclose(np.stack([cols[f"tip_pos_{a}"] for a in "xyz"], 1),
+                               np.stack([0 * tk, 0 * tk, 5e-3 * (tk - t0)], 1), atol=atol_m)
+    np.testing.assert_allclose(cols["roll"], OMEGA * (tk - t0), atol=atol_rad)
+    np.testing.assert_allclose(cols["alpha"], 1.7 * (tk - t0), atol=1e-9)
+    valid_t = np.delete(t_tr, list(missing))
+    dist = np.min(np.abs(tk[:, None] - valid_t[None, :]), 1)
+    np.testing.assert_array_equal(cols["sensor_valid"], dist <= 0.025 + 1e-9)
+    return cols
+
+
+@pytest.mark.parametrize("system", ["aurora", "polaris"])
+def test_ndi_capi_sample_csv_is_read_as_ndi_writes_it(tmp_path, system):
+    """Two tools (the needle's first): Aurora EM tools carry no markers, Polaris passive tools
+    four each, so marker Tx,Ty,Tz columns follow the tool's own. Frame numbers are the
+    tracker's (large, with a skipped frame: the BX loop writes only new frames); a run of
+    Missing frames of the needle's tool is a dropout."""
+    rate = 40.0 if system == "aurora" else 60.0  # NDI's frame counters (sksurgerynditracker quotes the API guide: 60 Hz, Polaris)
+    frames = 418_220 + np.concatenate([np.arange(0, 200), np.arange(201, 420)])
+    p, R = tracker_pose(frames / rate, frames[0] / rate)
+    q = mat_to_quat(R)
+    p2, R2 = tracker_pose(frames / rate, 0.0, axis=(1.0, 0.0, 0.0))  # another tool moving otherwise
+    n_markers = 0 if system == "aurora" else 4
+    missing = set(range(150, 156))
+    tools = [dict(info="610066 s/n:3A2B0C01", handle=10, q=q, p=p, n_markers=n_markers, missing=missing,
+                  missing_markers={(3, 1)}),
+             dict(info="610066 s/n:3A2B0C02", handle=11, q=mat_to_quat(R2), p=p2 + 40.0, n_markers=n_markers,
+                  missing={7})]
+    tracker = tmp_path / "capi.csv"
+    write_capi_sample_csv(tracker, frames, tools)
+    lines = tracker.read_text().splitlines()
+    assert lines[0].startswith("#Tools,ToolInfo,Frame#,PortHandle,Face#,TransformStatus,Q0,Qx,Qy,Qz,Tx,Ty,Tz,Error,#Markers")
+    assert lines[1 + 150].split(",")[5:15] == ["Missing", *[""] * 8, str(n_markers)]
+    # 6 significant digits: the quaternion within ~1e-6, the position (tens of mm) within 1e-7 m
+    imported_against_truth(tmp_path, tracker, frames, rate, missing=missing, atol_rad=2e-5, atol_m=2e-7)
+
+
+def test_ndi_aurora_port_export_is_read_as_published(tmp_path):
+    """The "Collection Data" line and blank lines above the header, x,y,z for the position,
+    a trailing comma; frames 32 counts apart read at 1000 Hz as Visual3D's example reads them."""
+    frames = 1_369_560 + 32 * np.arange(300)
+    p, R = tracker_pose(frames / 1000.0, frames[0] / 1000.0)
+    tracker = tmp_path / "port01.txt"
+    write_aurora_port_export(tracker, frames, mat_to_quat(R), p)
+    assert tracker.read_text().splitlines()[3] == "Frame, Q0, Qx, Qy, Qz, x, y, z,"
+    # 4 decimals of the quaternion, 0.01 mm of the position
+    imported_against_truth(tmp_path, tracker, frames, 1000.0, atol_rad=5e-4, atol_m=1e-5)
+    # an error's row counts the lines above the header too (non-blank rows, as everywhere in
+    # ndi-csv: the "Collection Data" line is row 1, the header row 2): file line 11 is row 9
+    bad = tracker.read_text().splitlines()
+    bad[10] = bad[10].replace(", ", ", x", 1)
+    tracker.write_text("\n".join(bad) + "\n")
+    with pytest.raises(ImportFormatError, match=r"port01.txt: row 9, column Q0: 'x"):
+        read_ndi_tracker(tracker, frame_rate_hz=1000.0)
 
 
 @pytest.mark.parametrize(
