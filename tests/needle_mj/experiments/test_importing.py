@@ -376,7 +376,9 @@ def test_ndi_capi_sample_csv_is_read_as_ndi_writes_it(tmp_path, system):
     four each, so marker Tx,Ty,Tz columns follow the tool's own. Frame numbers are the
     tracker's (large, with a skipped frame: the BX loop writes only new frames); a run of
     Missing frames of the needle's tool is a dropout."""
-    rate = 40.0 if system == "aurora" else 60.0  # NDI's frame counters (sksurgerynditracker quotes the API guide: 60 Hz, Polaris)
+    # the frame counter's rate: 40 Hz for an Aurora (its default update rate); 60 Hz as NDI's API guide
+    # gives it (quoted in scikit-surgerynditracker's get_frame)
+    rate = 40.0 if system == "aurora" else 60.0
     frames = 418_220 + np.concatenate([np.arange(0, 200), np.arange(201, 420)])
     p, R = tracker_pose(frames / rate, frames[0] / rate)
     q = mat_to_quat(R)
