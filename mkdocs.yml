@@ -29,6 +29,7 @@ nav:
       - Plugin entry points: api/plugins.md
   - Design notes:
       - Design: design.md
+      - "Closed loop: why the paper's EKF misses": closed-loop.md
       - Conventions: conventions.md
       - Literature: literature.md
       - Tooling: tooling.md
