@@ -133,12 +133,6 @@ def default_route() -> tuple[ChannelSegment, ...]:
     )
 
 
-PREWIND_MAX_RAD = 4.0 * math.pi
-"""Largest `SetupParams.prewind_rad`: two turns. Winding a Coulomb-held shaft further only adds
-rigid rotation once the twist has reached its steady lag m_f·L²/(2GJ) (validation.py; about
-1.7 rad for the gelatin setup), so more buys nothing but reset time."""
-
-
 class SetupParams(_Frozen):
     """The deployment setup: channel route and the channel's torsional friction.
 
@@ -149,12 +143,13 @@ class SetupParams(_Frozen):
 
     route: tuple[ChannelSegment, ...] = Field(default_factory=default_route)
     coulomb_nm_per_m: Annotated[NonNegFloat, _plausible(C.COULOMB_FRICTION_BOUNDS, "channel coulomb_nm_per_m")] = 2.4e-3
-    coulomb_curvature_nm: NonNegFloat = 7.5e-4
+    coulomb_curvature_nm: Annotated[NonNegFloat, _plausible(C.CHANNEL_CURVATURE_FRICTION_BOUNDS,
+                                                            "channel coulomb_curvature_nm")] = 7.5e-4
     viscous_nms_per_m: Annotated[NonNegFloat, _plausible(C.VISCOUS_FRICTION_BOUNDS, "channel viscous_nms_per_m")] = 2.0e-5
     actuator_latency_steps: Annotated[int, Field(ge=0, le=40)] = 0
     """Control periods between a roll command and the roll actuator executing it (controller,
     communication and motor-drive delay); α = ∫ of the executed rate."""
-    prewind_rad: Annotated[NonNegFloat, Field(le=PREWIND_MAX_RAD)] = 0.0
+    prewind_rad: Annotated[NonNegFloat, _plausible(C.PREWIND_BOUNDS, "setup prewind_rad")] = 0.0
     """Twist the needle carries into the insertion (rad): before the first sample the drive turns
     the base by this much with the tip at the entry point, the shaft comes to rest, and θ and α
     are then measured from there (a recording's convention: both read 0 at its first sample
@@ -189,7 +184,7 @@ class SetupParams(_Frozen):
 class NumericsParams(_Frozen):
     """MuJoCo settings for the torsion chain. Defaults justified in models/README.md."""
 
-    timestep_s: PositiveFloat = C.DEFAULT_TIMESTEP_S
+    timestep_s: Annotated[PositiveFloat, _plausible(C.TIMESTEP_BOUNDS, "numerics timestep_s")] = C.DEFAULT_TIMESTEP_S
     twist_damping_time_s: NonNegFloat = C.TWIST_DAMPING_TIME_S
     armature_kg_m2_per_m: PositiveFloat = C.ARMATURE_KG_M2_PER_M
     friction_solref: tuple[PositiveFloat, PositiveFloat] = C.FRICTION_SOLREF
@@ -233,6 +228,9 @@ def without_fixed_rate(data: Any, why: str) -> Any:
     return {k: v for k, v in data.items() if k != "rate_hz"}
 
 
+_BiasComponent = Annotated[FiniteFloat, _plausible(C.TRACKER_POSITION_ERROR_BOUNDS, "sensor bias_m")]
+
+
 class SensorParams(_Frozen):
     """EM tracker (NDI Aurora class) and encoders.
 
@@ -243,17 +241,21 @@ class SensorParams(_Frozen):
     accuracy is dominated by field errors that change only as the sensor moves, while its
     jitter is small (docs/literature.md: jitter ≈ 0.14 mm against ≈ 0.48 mm accuracy)."""
 
-    position_rms_5dof_m: NonNegFloat = C.AURORA_5DOF_POSITION_RMS_M
-    angle_rms_5dof_rad: NonNegFloat = C.AURORA_5DOF_ANGLE_RMS_RAD
-    position_rms_6dof_m: NonNegFloat = C.AURORA_6DOF_POSITION_RMS_M
-    angle_rms_6dof_rad: NonNegFloat = C.AURORA_6DOF_ANGLE_RMS_RAD
+    position_rms_5dof_m: Annotated[NonNegFloat, _plausible(C.TRACKER_POSITION_ERROR_BOUNDS, "sensor position_rms_5dof_m")] = (
+        C.AURORA_5DOF_POSITION_RMS_M)
+    angle_rms_5dof_rad: Annotated[NonNegFloat, _plausible(C.TRACKER_ANGLE_ERROR_BOUNDS, "sensor angle_rms_5dof_rad")] = (
+        C.AURORA_5DOF_ANGLE_RMS_RAD)
+    position_rms_6dof_m: Annotated[NonNegFloat, _plausible(C.TRACKER_POSITION_ERROR_BOUNDS, "sensor position_rms_6dof_m")] = (
+        C.AURORA_6DOF_POSITION_RMS_M)
+    angle_rms_6dof_rad: Annotated[NonNegFloat, _plausible(C.TRACKER_ANGLE_ERROR_BOUNDS, "sensor angle_rms_6dof_rad")] = (
+        C.AURORA_6DOF_ANGLE_RMS_RAD)
     jitter_fraction: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = C.AURORA_JITTER_FRACTION
     error_correlation_time_s: PositiveFloat = C.EM_ERROR_CORRELATION_TIME_S
-    bias_m: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = (0.0, 0.0, 0.0)
+    bias_m: tuple[_BiasComponent, _BiasComponent, _BiasComponent] = (0.0, 0.0, 0.0)
     """Constant position bias added to every reading (tracker-frame offset)."""
-    bias_spread_m: NonNegFloat = 0.0
+    bias_spread_m: Annotated[NonNegFloat, _plausible(C.TRACKER_POSITION_ERROR_BOUNDS, "sensor bias_spread_m")] = 0.0
     """Std of a further per-insertion random bias (per axis)."""
-    distortion_per_m: NonNegFloat = 0.0
+    distortion_per_m: Annotated[NonNegFloat, _plausible(C.FIELD_DISTORTION_BOUNDS, "sensor distortion_per_m")] = 0.0
     """Std of the entries of a per-insertion linear field-distortion matrix D: p̂ = (I + D)p."""
     latency_steps: Annotated[int, Field(ge=0, le=400)] = 0
     dropout_probability: Fraction = 0.0
@@ -268,7 +270,7 @@ class SensorParams(_Frozen):
     6-DOF frame and the 5-DOF axis (one coil); the position (the tracker's pivot-calibrated tip)
     does not change. The mount is R_c = R·Rz(δ)·exp([−ε_y, ε_x, 0]×). Bounded at ±0.2 rad: a
     coil several mm long in a needle's sub-mm bore cannot sit more askew."""
-    roll_rms_6dof_rad: NonNegFloat | None = None
+    roll_rms_6dof_rad: Annotated[NonNegFloat, _plausible(C.TRACKER_ANGLE_ERROR_BOUNDS, "sensor roll_rms_6dof_rad")] | None = None
     """RMS of the 6-DOF reading's rotation error about the coil axis (its roll), when it differs
     from the tilt's (`angle_rms_6dof_rad`/√3 per component otherwise): a needle-sized 6-DOF
     sensor resolves its roll from a second, small coil and reads it far noisier than its axis
@@ -310,21 +312,21 @@ class SensorParams(_Frozen):
 class TissueCurvature(_Frozen):
     mean_per_m: Annotated[PositiveFloat, _plausible(C.CURVATURE_BOUNDS, "curvature.mean_per_m")]
     """Mean bevel-tip path curvature κ (1/m)."""
-    spread_per_m: NonNegFloat = 0.0
+    spread_per_m: Annotated[NonNegFloat, _plausible(C.CURVATURE_SPREAD_BOUNDS, "curvature.spread_per_m")] = 0.0
     """Std of κ between insertions."""
-    depth_variation: NonNegFloat = 0.0
+    depth_variation: Annotated[NonNegFloat, _plausible(C.DEPTH_VARIATION_BOUNDS, "curvature.depth_variation")] = 0.0
     """Relative std of κ along depth within one insertion."""
-    correlation_length_m: PositiveFloat = 0.02
+    correlation_length_m: Annotated[PositiveFloat, _plausible(C.CORRELATION_LENGTH_BOUNDS, "curvature.correlation_length_m")] = 0.02
 
 
 class TissueFriction(_Frozen):
     coulomb_nm_per_m: Annotated[NonNegFloat, _plausible(C.COULOMB_FRICTION_BOUNDS, "friction.coulomb_nm_per_m")]
     """Coulomb torsional friction per unit inserted length (N·m/m)."""
-    coulomb_spread: NonNegFloat = 0.0
+    coulomb_spread: Annotated[NonNegFloat, _plausible(C.LOG_SPREAD_BOUNDS, "friction.coulomb_spread")] = 0.0
     """Log-normal sigma of the per-insertion scale of the Coulomb friction."""
-    depth_variation: NonNegFloat = 0.0
+    depth_variation: Annotated[NonNegFloat, _plausible(C.DEPTH_VARIATION_BOUNDS, "friction.depth_variation")] = 0.0
     """Relative std of the Coulomb friction along depth."""
-    correlation_length_m: PositiveFloat = 0.01
+    correlation_length_m: Annotated[PositiveFloat, _plausible(C.CORRELATION_LENGTH_BOUNDS, "friction.correlation_length_m")] = 0.01
     viscous_nms_per_m: Annotated[NonNegFloat, _plausible(C.VISCOUS_FRICTION_BOUNDS, "friction.viscous_nms_per_m")] = 0.0
     """Viscous torsional friction per unit length (N·m·s/rad per m)."""
     stick_slip_ratio: Annotated[float, Field(ge=1.0, allow_inf_nan=False)] = 1.0
@@ -361,7 +363,7 @@ class RegistrationParams(_Frozen):
     """CT-to-tracker point-based registration from noisy fiducials (lung scenario)."""
 
     n_fiducials: Annotated[int, Field(ge=3, le=64)] = 4
-    fiducial_noise_m: NonNegFloat = 0.0
+    fiducial_noise_m: Annotated[NonNegFloat, _plausible(C.TRACKER_POSITION_ERROR_BOUNDS, "registration fiducial_noise_m")] = 0.0
     fiducial_spread_m: PositiveFloat = 0.05
 
 
@@ -409,7 +411,7 @@ class RandomizeRanges(_Frozen):
         if self.coil_setback_m is not None:
             SensorParams(coil_setback_m=self.coil_setback_m[1])  # its own bound (≤ 50 mm)
         if self.prewind_rad is not None:
-            SetupParams(prewind_rad=self.prewind_rad[1])  # its own bound (PREWIND_MAX_RAD)
+            SetupParams(prewind_rad=self.prewind_rad[1])  # its own bound (constants.PREWIND_BOUNDS)
         return self
 
     def declared(self) -> dict[str, tuple[float, float]]:

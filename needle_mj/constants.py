@@ -259,3 +259,109 @@ LEARNING_RATE_BOUNDS = PlausibleRange(
 """Adam moves every weight by about the learning rate per step: at ≥ 1 each step exceeds the
 scale of the initial weights (1/√30 ≈ 0.18). Kingma & Ba (2015) recommend 1e-3 and the default
 here is 5e-3, so above 0.1 is unusual."""
+
+# Issue 24: bounds on the inputs that size loops or memory, or that no physical setup can have
+# (pre-wind, spreads, noise levels), in the same scheme.
+
+NITINOL_MAX_SHEAR_STRAIN = math.sqrt(3.0) * 0.08
+"""Largest shear strain a superelastic nitinol tube takes back, ≈ 0.139: its recoverable strain
+is about 8 % (the figure CURVATURE_BOUNDS uses), and in pure shear the von Mises equivalent strain
+is γ/√3. An upper bound, so a twist beyond it is not elastic for any nitinol tube."""
+
+PREWIND_ELASTIC_LIMIT_RAD = NITINOL_MAX_SHEAR_STRAIN * 2.0 * NEEDLE_LENGTH_M / NEEDLE_OUTER_DIAMETER_M
+"""The most twist the paper's needle can hold elastically, ≈ 291 rad (46 turns): the outer fibre's
+shear strain is γ = (OD/2)·dφ/ds, so the twist rate is at most 2γ_max/OD and, uniform along the
+whole 1.3 m, the twist 2γ_max·L/OD (`NITINOL_MAX_SHEAR_STRAIN`)."""
+
+PREWIND_BOUNDS = PlausibleRange(
+    "rad", refuse_below=-PREWIND_ELASTIC_LIMIT_RAD, warn_below=-4.0 * math.pi, warn_above=4.0 * math.pi,
+    refuse_above=PREWIND_ELASTIC_LIMIT_RAD,
+    reason="2 turns saturate the twist at its steady lag; 46 (2γL/OD) pass nitinol's ~14 % shear strain",
+)
+"""Twist carried into an insertion (`SetupParams.prewind_rad`, `replay --prewind-rad`, a calibration
+record's `prewind_rad`; either sign where the entry allows it). Refused beyond the needle's elastic
+limit `PREWIND_ELASTIC_LIMIT_RAD`; it also sizes the wind-up loops (one control period per
+2π·25 ms of wind), so the refusal keeps those under ~1900 periods. Unusual beyond two turns:
+winding a Coulomb-held shaft further only adds rigid rotation once the twist has reached its
+steady lag m_f·L²/(2GJ) (validation.py; about 1.7 rad for the gelatin setup), so it buys nothing
+but reset time. Calibration fits it within ±2π."""
+
+TRACKER_POSITION_ERROR_BOUNDS = PlausibleRange(
+    "m", refuse_below=-0.5, warn_below=-5e-3, warn_above=5e-3, refuse_above=0.5,
+    reason="an EM field generator's volume is ~0.5 m across; Aurora-class RMS is 0.5-0.9 mm",
+)
+"""A position error of the tracker or of a fiducial (the 5-DOF and 6-DOF position RMS, the bias
+and its spread, the registration fiducials' noise). An EM tracker reports only inside its field
+generator's measurement volume, about 0.5 m across for the NDI Aurora, so no error of it can be
+larger. Aurora-class accuracy is 0.5-0.9 mm RMS (docs/design.md; the lung preset 0.9 mm, its
+fiducials 1 mm); a few mm only in strongly distorted fields, so above 5 mm is unusual."""
+
+TRACKER_ANGLE_ERROR_BOUNDS = PlausibleRange(
+    "rad", warn_above=0.2, refuse_above=math.pi,
+    reason="no rotation error exceeds a half turn (π rad); Aurora-class axis RMS is 0.2-0.3°, a coil's roll ~2°",
+)
+"""An orientation error RMS of the tracker (5-DOF and 6-DOF axis, 6-DOF roll). A rotation angle
+lies in [0, π], so its RMS cannot exceed π. Aurora-class axis error is 0.2-0.3° (docs/design.md);
+a needle-sized 6-DOF coil reads its roll far noisier (pts1to60: 1.8°, the gelatin preset), so
+above 0.2 rad (11°) is unusual."""
+
+FIELD_DISTORTION_BOUNDS = PlausibleRange(
+    "-", warn_above=0.1, refuse_above=1.0,
+    reason="p̂ = (I + D)p: entries of std 1 often make I + D singular; field distortion is percents",
+)
+"""Std of the entries of the per-insertion field-distortion matrix D (`SensorParams.distortion_per_m`).
+At std 1, I + D is often singular or inverted: the tracker would fold space, which no field does.
+Metal near the field gives distortions of percents (the lung preset, next to the bronchoscope,
+1 %), so above 10 % is unusual."""
+
+CURVATURE_SPREAD_BOUNDS = PlausibleRange(
+    "1/m", warn_above=10.0, refuse_above=1000.0,
+    reason="κ is drawn normal, never capped: past 1000 1/m no tube bends; the presets' std is 0.4-0.8 1/m",
+)
+"""Std of the bevel-tip curvature between insertions (`TissueCurvature.spread_per_m`). κ is drawn
+normal (floored at a quarter of the mean, never capped), so a std past CURVATURE_BOUNDS' refuse
+limit draws impossible curvatures; above 10 1/m, more than the mean κ of any preset, the
+insertions are of different tissues."""
+
+DEPTH_VARIATION_BOUNDS = PlausibleRange(
+    "-", warn_above=1.0, refuse_above=10.0,
+    reason="the unit field clipped at 0: at 1 the profile is 0 over 16 % of the depth, at 10 over 46 % and 31× at 3σ",
+)
+"""Relative std of curvature or Coulomb friction along depth (`depth_variation`). The profile is
+the mean × max(0, 1 + v·g) with g a unit-variance smooth field: above 1 it vanishes over more
+than 16 % of the depth (a tissue with holes, unusual; the presets' are 0.03-0.6), at 10 over 46 %
+while reaching 31× the mean at 3σ, which no one tissue does."""
+
+LOG_SPREAD_BOUNDS = PlausibleRange(
+    "-", warn_above=1.0, refuse_above=3.0,
+    reason="log-normal σ: at 3σ the scale is e^(3σ), ×20 at 1, ×8100 at 3 (past any tissue's friction)",
+)
+"""Log-normal sigma of the per-insertion Coulomb friction scale (`TissueFriction.coulomb_spread`).
+At σ = 3 one insertion in 700 has e^9 ≈ 8100× the mean friction: past COULOMB_FRICTION_BOUNDS
+from any preset's friction. The presets' are 0.15-0.4, so above 1 (×20 at 3σ) is unusual."""
+
+CHANNEL_CURVATURE_FRICTION_BOUNDS = PlausibleRange(
+    "N·m", warn_above=COULOMB_FRICTION_BOUNDS.warn_above / 8.0, refuse_above=COULOMB_FRICTION_BOUNDS.refuse_above / 8.0,
+    reason="c·κ at the default route's 8 1/m bend would pass the Coulomb limits",
+)
+"""The channel's capstan-like Coulomb term c (`SetupParams.coulomb_curvature_nm`): it adds c·|κ|
+N·m/m in a bend of curvature κ, so the Coulomb limits divided by the default route's tightest
+bend, 8 1/m."""
+
+CORRELATION_LENGTH_BOUNDS = PlausibleRange(
+    "m", refuse_below=1e-6, warn_below=1e-4,
+    reason="below 1 µm no tissue property varies smoothly; the tissue tables sample every 0.1 mm",
+)
+"""Correlation length of a tissue property along depth (`correlation_length_m`). Below a micrometre,
+a tenth of a cell, there is no smooth field to describe (and 1/ℓ, the spread of the field's
+frequencies, overflows as ℓ → 0); below the 0.1 mm grid of the tissue tables the field is
+aliased, which is unusual."""
+
+TIMESTEP_BOUNDS = PlausibleRange(
+    "s", refuse_below=CONTROL_PERIOD_S / 1000.0, warn_below=CONTROL_PERIOD_S / 30.0,
+    reason="over 1000 MuJoCo steps per 25 ms period run slower than real time; 10× the 3 validated steps change < 1 %",
+)
+"""MuJoCo timestep (`NumericsParams.timestep_s`): it sets the substeps per control period, the
+inner loop of every rollout. At over 1000 substeps an insertion runs slower than real time (the
+budget is ≥ 300×). The default has 3 (`DEFAULT_TIMESTEP_S`; halving it changes the lag by < 1 %),
+so more than 30 is unusual."""

@@ -103,6 +103,25 @@ def test_absurd_preset_values_are_refused_from_the_command_line(tmp_path):
         assert_refused(run("tissues", str(p)), fragment)
 
 
+def test_impossible_spreads_and_noise_levels_are_refused_before_generate_writes(tmp_path):
+    """Issue 24 (15): a spread of 1e9 1/m generated (37 mm mean targeting error) and a 5-DOF RMS
+    of 1 km passed. Each is refused in one line naming the table and field; nothing is written."""
+    from needle_mj.config import resources
+
+    text = resources.files("needle_mj.presets").joinpath("gelatin.toml").read_text()
+    for key, new, fragment in [
+        ("spread_per_m", "1e9", "curvature.spread_per_m: 1e+09 1/m cannot be physical"),
+        ("position_rms_5dof_m", "1e3", "sensor.position_rms_5dof_m: 1000 m cannot be physical"),
+    ]:
+        body, n = re.subn(rf"(?m)^{key} = .*$", f"{key} = {new}", text)
+        assert n == 1
+        p = tmp_path / "absurd.toml"
+        p.write_text(body)
+        out = tmp_path / "never"
+        assert_refused(run("generate", "--tissue", str(p), "--insertions", "1", "--seed", "0", "--out", str(out)), fragment)
+        assert not out.exists()
+
+
 def test_an_unusual_value_runs_with_one_warning_line(tmp_path):
     f = tmp_path / "needle.toml"
     f.write_text("[needle]\nlength_m = 4.0\nn_links = 4\n")

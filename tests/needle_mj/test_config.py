@@ -131,6 +131,8 @@ from needle_mj import constants as C  # noqa: E402
 from needle_mj.config import (  # noqa: E402
     ChannelSegment,
     PlausibilityWarning,
+    RegistrationParams,
+    SensorParams,
     SetupParams,
     TissueCurvature,
     TissueFriction,
@@ -148,7 +150,29 @@ BOUNDED = [  # (model, field, bound, other required fields)
     (TissueFriction, "viscous_nms_per_m", C.VISCOUS_FRICTION_BOUNDS, {"coulomb_nm_per_m": 0.01}),
     (SetupParams, "coulomb_nm_per_m", C.COULOMB_FRICTION_BOUNDS, {}),
     (SetupParams, "viscous_nms_per_m", C.VISCOUS_FRICTION_BOUNDS, {}),
+    # issue 24: spreads, noise levels, pre-wind
+    (TissueCurvature, "spread_per_m", C.CURVATURE_SPREAD_BOUNDS, {"mean_per_m": 5.0}),
+    (TissueCurvature, "depth_variation", C.DEPTH_VARIATION_BOUNDS, {"mean_per_m": 5.0}),
+    (TissueCurvature, "correlation_length_m", C.CORRELATION_LENGTH_BOUNDS, {"mean_per_m": 5.0}),
+    (TissueFriction, "coulomb_spread", C.LOG_SPREAD_BOUNDS, {"coulomb_nm_per_m": 0.01}),
+    (TissueFriction, "depth_variation", C.DEPTH_VARIATION_BOUNDS, {"coulomb_nm_per_m": 0.01}),
+    (TissueFriction, "correlation_length_m", C.CORRELATION_LENGTH_BOUNDS, {"coulomb_nm_per_m": 0.01}),
+    (SetupParams, "coulomb_curvature_nm", C.CHANNEL_CURVATURE_FRICTION_BOUNDS, {}),
+    (SetupParams, "prewind_rad", C.PREWIND_BOUNDS, {}),
+    (SensorParams, "position_rms_5dof_m", C.TRACKER_POSITION_ERROR_BOUNDS, {}),
+    (SensorParams, "position_rms_6dof_m", C.TRACKER_POSITION_ERROR_BOUNDS, {}),
+    (SensorParams, "angle_rms_5dof_rad", C.TRACKER_ANGLE_ERROR_BOUNDS, {}),
+    (SensorParams, "angle_rms_6dof_rad", C.TRACKER_ANGLE_ERROR_BOUNDS, {}),
+    (SensorParams, "roll_rms_6dof_rad", C.TRACKER_ANGLE_ERROR_BOUNDS, {}),
+    (SensorParams, "bias_spread_m", C.TRACKER_POSITION_ERROR_BOUNDS, {}),
+    (SensorParams, "distortion_per_m", C.FIELD_DISTORTION_BOUNDS, {}),
+    (RegistrationParams, "fiducial_noise_m", C.TRACKER_POSITION_ERROR_BOUNDS, {}),
 ]
+
+
+def _non_negative(model, field) -> bool:
+    """The field's own `ge=0`: a bound's negative side (kept for signed entries) never reaches it."""
+    return any(getattr(m, "ge", None) == 0 for m in model.model_fields[field].metadata)
 
 
 @pytest.mark.parametrize("model,field,bound,other", BOUNDED, ids=lambda v: getattr(v, "__name__", None))
@@ -158,6 +182,8 @@ def test_each_bound_refuses_beyond_and_warns_between(model, field, bound, other)
     assert bound.reason and bound.reason_below and "\n" not in bound.reason + bound.reason_below
     sides = [(bound.refuse_above, bound.warn_above, 1.01), (bound.refuse_below, bound.warn_below, 0.99)]
     for refuse, warn, nudge in sides:
+        if refuse is not None and refuse < 0 and _non_negative(model, field):
+            continue
         if refuse is not None:
             with pytest.raises(ConfigError) as err:
                 validated(model, "x", **other, **{field: refuse * nudge})
@@ -171,6 +197,10 @@ def test_each_bound_refuses_beyond_and_warns_between(model, field, bound, other)
     typical = {
         "length_m": 1.3, "outer_diameter_m": 1.24e-3, "shear_modulus_pa": 20e9, "density_kg_per_m3": 6450.0,
         "mean_per_m": 5.0, "curvature_per_m": 8.0, "coulomb_nm_per_m": 0.0107, "viscous_nms_per_m": 2.5e-4,
+        "spread_per_m": 0.835, "depth_variation": 0.15, "correlation_length_m": 0.01, "coulomb_spread": 0.3,
+        "coulomb_curvature_nm": 3.02e-4, "prewind_rad": 2.0, "position_rms_5dof_m": 9e-4, "position_rms_6dof_m": 4.8e-4,
+        "angle_rms_5dof_rad": 0.0035, "angle_rms_6dof_rad": 0.005, "roll_rms_6dof_rad": 0.0318, "bias_spread_m": 1e-3,
+        "distortion_per_m": 0.01, "fiducial_noise_m": 1e-3,
     }[field]
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -190,13 +220,36 @@ def test_the_issue_examples_are_refused():
         check_plausible(1e6, C.LEARNING_RATE_BOUNDS, "learning rate")
 
 
+def test_the_issue_24_examples_are_refused():
+    """Issue 24 (15): a spread of 1e9 1/m ran (37 mm mean targeting error), a 5-DOF RMS of 1 km
+    and a bias of 1 km passed; a timestep that makes 10^5 MuJoCo steps a period spun."""
+    for model, kw, fragment in [
+        (TissueCurvature, {"mean_per_m": 5.0, "spread_per_m": 1e9}, "spread_per_m: "),
+        (SensorParams, {"position_rms_5dof_m": 1e3}, "position_rms_5dof_m: "),
+        (SensorParams, {"bias_m": (0.0, -1e3, 0.0)}, "bias_m.1: "),
+        (NumericsParams, {"timestep_s": C.CONTROL_PERIOD_S / 100_000}, "timestep_s: "),
+    ]:
+        with pytest.raises(ConfigError, match="cannot be physical") as err:
+            validated(model, "x", **kw)
+        assert fragment in str(err.value)
+    with pytest.warns(PlausibilityWarning, match="bias_m = -0.01 m is unusual"):
+        SensorParams(bias_m=(0.0, -0.01, 0.0))
+    with pytest.warns(PlausibilityWarning, match="timestep_s"):
+        NumericsParams(timestep_s=C.CONTROL_PERIOD_S / 100)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        NumericsParams(timestep_s=C.CONTROL_PERIOD_S / 6)  # the convergence study's halved step
+
+
 def test_shipped_presets_and_defaults_are_inside_every_warn_band():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         for name in PRESETS:
             t = load_tissue(name)
             t.setup_params()
-        NeedleParams(), SetupParams()
+        NeedleParams(), SetupParams(), SensorParams(), NumericsParams()
+        for name in PRESETS:
+            load_tissue(name).sensor_params()
 
 
 def test_unknown_key_in_the_sensor_table_names_the_table(tmp_path):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from needle_mj import constants as C
-from needle_mj.config import ConfigError, SetupParams, load_tissue
+from needle_mj.config import ConfigError, PlausibilityWarning, SetupParams, load_tissue, validated
 from needle_mj.simulator import PREWIND_RATE_RAD_PER_S, Simulator
 
 T = C.CONTROL_PERIOD_S
@@ -81,7 +81,19 @@ def test_the_wind_rate_is_bounded_and_zero_changes_nothing():
     assert math.ceil(2.0 / (PREWIND_RATE_RAD_PER_S * T)) == 13  # 2 rad: 13 periods at ≤ 2π rad/s
 
 
-@pytest.mark.parametrize("bad", [-0.1, float("nan"), 100.0])
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), 291.0, 1e12])
 def test_bad_prewind_is_refused(bad):
     with pytest.raises((ConfigError, ValueError)):
         SetupParams(prewind_rad=bad)
+
+
+def test_the_prewind_bound_is_the_needles_elastic_twist():
+    """Issue 24 (6): 1e12 rad spun for ever. The refuse limit is the most twist the paper's tube
+    holds elastically, 2γ_max·L/OD, and between two turns and that limit it only warns."""
+    limit = C.NITINOL_MAX_SHEAR_STRAIN * 2 * C.NEEDLE_LENGTH_M / C.NEEDLE_OUTER_DIAMETER_M
+    assert C.PREWIND_BOUNDS.refuse_above == limit == -C.PREWIND_BOUNDS.refuse_below
+    assert 280 < limit < 300  # 46 turns: γ ≈ 14 % over the 1.3 m, 1.24 mm tube
+    with pytest.warns(PlausibilityWarning, match="prewind_rad = 100 rad is unusual"):
+        SetupParams(prewind_rad=100.0)
+    with pytest.raises(ConfigError, match="prewind_rad: .* cannot be physical"):
+        validated(SetupParams, "setup", prewind_rad=limit * 1.001)
