@@ -109,14 +109,22 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 from estimation.base import BatchEstimator, Estimate, Estimator, Measurement
 from needle_mj import constants as C
-from needle_mj.config import NeedleParams, SensorParams, SetupParams, TissuePreset, load_tissue
+from needle_mj.config import (
+    NeedleParams,
+    SensorParams,
+    SetupParams,
+    TissuePreset,
+    check_plausible,
+    load_tissue,
+    params_sections,
+)
 from needle_mj.geometry import (
     from_swing_twist_scalar,
     hat,
@@ -227,7 +235,8 @@ class TorsionParams(BaseModel):
     q_scale_per_m: float = Field(default=DEFAULTS["q_scale_per_m"], ge=0, allow_inf_nan=False)
     scale_std: float = Field(default=DEFAULTS["scale_std"], ge=0, allow_inf_nan=False)
     init_roll_std_rad: float = Field(default=DEFAULTS["init_roll_std_rad"], gt=0, allow_inf_nan=False)
-    prewind_rad: float = Field(default=0.0, allow_inf_nan=False)
+    prewind_rad: Annotated[float, Field(allow_inf_nan=False), AfterValidator(
+        lambda v: check_plausible(v, C.PREWIND_BOUNDS, "prewind_rad"))] = 0.0
     """Twist the shaft carries when an insertion starts: before the first sample the base
     turned by this angle (at ≤ 2π rad/s, nothing inserted), as `needle-mj calibrate` fits it
     (needle_mj.experiments.replay.simulate); 0: an untwisted start."""
@@ -766,20 +775,14 @@ class TorsionEstimator(Estimator):
 
 def options_from_manifest(manifest: Mapping[str, Any]) -> dict[str, Any]:
     """Factory options from a dataset manifest's `params` (tissue preset, needle, setup,
-    sensor), for those that are present and valid; the rest fall back to defaults."""
+    sensor), for those that are present; each is validated by the presets' models
+    (`needle_mj.config.params_sections`), and an invalid one is refused (ConfigError, one line)
+    rather than dropped for the defaults."""
     params = manifest.get("params") if isinstance(manifest, Mapping) else None
-    out: dict[str, Any] = {}
-    if not isinstance(params, Mapping):
-        return out
-    sections = (("tissue", TissuePreset), ("needle", NeedleParams), ("setup", SetupParams), ("sensor", SensorParams))
-    for key, cls in sections:
-        v = params.get(key)
-        if isinstance(v, Mapping):
-            try:
-                out[key] = cls.model_validate(dict(v))
-            except ValueError:
-                pass
-    return out
+    if params is None:
+        return {}
+    sections = params_sections(params, "dataset manifest")
+    return {k: sections[k] for k in ("tissue", "needle", "setup", "sensor") if k in sections}
 
 
 def make_torsion(model_dir: str | Path | None = None, tissue: str | Path | TissuePreset | None = None,

@@ -453,25 +453,22 @@ def train(
 
 
 # ------------------------------------------------------------------------------ EKF
-def _get(d: Any, *keys: str) -> Any:
-    for k in keys:
-        if not isinstance(d, Mapping) or k not in d:
-            return None
-        d = d[k]
-    return d
-
-
 def manifest_ekf_options(manifest: Mapping[str, Any]) -> dict[str, float]:
     """What a dataset's manifest says about the EKF's inputs: the tissue's nominal κ
-    (params.tissue.curvature.mean_per_m) and the 5-DOF sensor RMS (params.sensor), where given."""
+    (params.tissue.curvature.mean_per_m) and the 5-DOF sensor RMS (params.sensor), where given.
+    The sections are validated by the presets' models (`needle_mj.config.params_sections`): a
+    malformed or impossible value is refused (ConfigError, one line), never replaced by a default."""
+    from needle_mj.config import params_sections
+
+    params = manifest.get("params", {}) if isinstance(manifest, Mapping) else {}
+    sections = params_sections(params, "dataset manifest")
     out: dict[str, float] = {}
-    kappa = _get(manifest, "params", "tissue", "curvature", "mean_per_m")
-    if isinstance(kappa, (int, float)) and math.isfinite(kappa) and kappa > 0:
-        out["kappa_per_m"] = float(kappa)
-    for src, dst in (("position_rms_5dof_m", "position_rms_m"), ("angle_rms_5dof_rad", "angle_rms_rad")):
-        v = _get(manifest, "params", "sensor", src)
-        if isinstance(v, (int, float)) and math.isfinite(v) and v >= 0:
-            out[dst] = float(v)
+    if "tissue" in sections:
+        out["kappa_per_m"] = float(sections["tissue"].curvature.mean_per_m)
+    if "sensor" in sections:
+        for src, dst in (("position_rms_5dof_m", "position_rms_m"), ("angle_rms_5dof_rad", "angle_rms_rad")):
+            if src in params["sensor"]:  # only what the manifest gives: the rest stays the EKF's own
+                out[dst] = float(getattr(sections["sensor"], src))
     return out
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import tomllib
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any
@@ -499,6 +499,36 @@ def validated(cls: type[BaseModel], what: str, /, **values: Any) -> Any:
         return cls(**values)
     except ValidationError as err:
         raise ConfigError(validation_error_line(err, what)) from None
+
+
+PARAM_SECTIONS: dict[str, type[BaseModel]] = {
+    "tissue": TissuePreset, "needle": NeedleParams, "setup": SetupParams, "sensor": SensorParams,
+    "numerics": NumericsParams,
+}
+"""The sections of a dataset manifest's `params` that are this package's parameter sets, with the
+model each is validated by: the models the presets are read with."""
+
+
+def params_sections(params: Any, what: str) -> dict[str, BaseModel]:
+    """The present `PARAM_SECTIONS` of a manifest's `params`, each validated by its model (bounds
+    and plausibility warnings included), so a manifest, a preset and a calibration record are
+    checked on one path. Other sections (controller, targets, ...) are left alone. Raises
+    `ConfigError`: "invalid WHAT: params.tissue.curvature.mean_per_m: ..." (one line)."""
+    if not isinstance(params, Mapping):
+        raise ConfigError(f"invalid {what}: params must be an object, got {type(params).__name__}")
+    out: dict[str, BaseModel] = {}
+    for key, cls in PARAM_SECTIONS.items():
+        if key not in params:
+            continue
+        section = params[key]
+        if not isinstance(section, Mapping):
+            raise ConfigError(f"invalid {what}: params.{key} must be an object of {cls.__name__} fields, "
+                              f"got {type(section).__name__}")
+        try:
+            out[key] = cls.model_validate(dict(section))
+        except ValidationError as err:
+            raise ConfigError(validation_error_line(err, what, prefix=f"params.{key}")) from None
+    return out
 
 
 def preset_names() -> list[str]:

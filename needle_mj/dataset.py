@@ -30,6 +30,7 @@ import pyarrow.parquet as pq
 from pydantic import BaseModel, ConfigDict, Field, StrictInt, StrictStr, ValidationError
 
 from needle_mj import constants as C
+from needle_mj.config import ConfigError, params_sections
 from needle_mj.geometry import mat_to_quat
 from needle_mj.io import atomic_path
 
@@ -296,6 +297,10 @@ def read_manifest(directory: str | Path) -> dict[str, Any]:
         key = _data_path(manifest, first["loc"]) or "manifest"
         got = _short(first["input"], 40) if "input" in first else "?"
         raise DatasetError(f"manifest {mf}: key {key!r} is {got}: {first['msg'].lower()}") from None
+    try:  # the parameter sets by the presets' own models, so no reader uses an impossible value
+        params_sections(manifest["params"], f"manifest {mf}")
+    except ConfigError as err:
+        raise DatasetError(str(err)) from None
     return manifest
 
 

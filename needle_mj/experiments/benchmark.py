@@ -118,20 +118,16 @@ def dataset_options(manifest: dict[str, Any]) -> dict[str, Any]:
 
 
 def manifest_parameters(manifest: dict[str, Any]) -> dict[str, Any]:
-    """The tissue, needle and setup of a dataset manifest's `params` (those present and
-    valid), as `evaluate` gives them to every estimator."""
-    from needle_mj.config import NeedleParams, SetupParams, TissuePreset
+    """The tissue, needle and setup of a dataset manifest's `params` (those present), as
+    `evaluate` gives them to every estimator; validated by the presets' models, an invalid one
+    refused (`needle_mj.config.params_sections`)."""
+    from needle_mj.config import params_sections
 
     params = manifest.get("params") if isinstance(manifest, dict) else None
-    out: dict[str, Any] = {}
-    if isinstance(params, dict):
-        for key, cls in (("tissue", TissuePreset), ("needle", NeedleParams), ("setup", SetupParams)):
-            if isinstance(params.get(key), dict):
-                try:
-                    out[key] = cls.model_validate(dict(params[key]))
-                except ValueError:
-                    pass
-    return out
+    if params is None:
+        return {}
+    sections = params_sections(params, "dataset manifest")
+    return {k: sections[k] for k in ("tissue", "needle", "setup") if k in sections}
 
 
 def offline_options(name: str, manifest: dict[str, Any]) -> dict[str, Any]:

@@ -49,7 +49,16 @@ from typing import Any
 import numpy as np
 
 from needle_mj import constants as C
-from needle_mj.config import NeedleParams, NumericsParams, SensorParams, SetupParams, TissuePreset, load_tissue
+from needle_mj.config import (
+    ConfigError,
+    NeedleParams,
+    NumericsParams,
+    SensorParams,
+    SetupParams,
+    TissuePreset,
+    load_tissue,
+    params_sections,
+)
 from needle_mj.geometry import from_swing_twist
 from needle_mj.io import Writer, prepare_publish, publishing
 from needle_mj.seeding import child
@@ -100,17 +109,11 @@ class ReplayModel:
         need = ("needle", "setup", "sensor", "tissue", "numerics")
         if not isinstance(params, Mapping) or any(not isinstance(params.get(k), Mapping) for k in need):
             raise ReplayError("--tissue dataset needs a manifest with the full parameters (params.needle, setup, sensor, tissue, numerics)")
-        try:
-            return cls(
-                TissuePreset.model_validate(params["tissue"]),
-                needle or NeedleParams(**params["needle"]),
-                SetupParams(**params["setup"]),
-                SensorParams(**params["sensor"]),
-                NumericsParams(**params["numerics"]),
-                "dataset",
-            )
-        except (ValueError, TypeError) as err:
-            raise ReplayError(f"the dataset manifest's parameters are not usable: {str(err).splitlines()[0]}") from None
+        try:  # the presets' own models, naming the field (one path for presets and manifests)
+            sec = params_sections(params, "dataset manifest")
+        except ConfigError as err:
+            raise ReplayError(str(err)) from None
+        return cls(sec["tissue"], needle or sec["needle"], sec["setup"], sec["sensor"], sec["numerics"], "dataset")
 
     def with_preset(self, preset: TissuePreset) -> "ReplayModel":
         return ReplayModel(preset, self.needle, self.setup, self.sensor, self.numerics, self.label)
@@ -233,6 +236,9 @@ def simulate(
     if nominal:
         model = model.with_preset(nominal_preset(model.preset))
     drives = [drive_from_encoders(c) for c in insertions]
+    if not abs(prewind_rad) <= C.PREWIND_BOUNDS.refuse_above:  # (NaN too) it sizes the wind-up drive below
+        raise ReplayError(f"prewind_rad = {prewind_rad:g} rad is beyond the needle's elastic twist "
+                          f"({C.PREWIND_BOUNDS.refuse_above:g} rad, constants.PREWIND_BOUNDS)")
     if prewind_rad != 0.0:
         T = C.CONTROL_PERIOD_S
         n_pre = int(math.ceil(abs(prewind_rad) / (2.0 * math.pi * T) - 1e-9))

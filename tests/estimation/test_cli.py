@@ -219,3 +219,37 @@ def test_train_target_tracker_is_recorded_in_config(tmp_path):
                "--threads", 1)
     assert proc.returncode == 0, proc.stderr
     assert json.loads((out / "config.json").read_text())["training"]["target"] == "tracker"
+
+
+# ------------------------------------------------------------ issue 24: nested manifest params
+def _with_params(src, tmp_path, edit):
+    """A copy of dataset `src` whose manifest params were changed by `edit(params)`."""
+    import shutil
+
+    dst = tmp_path / "edited"
+    shutil.copytree(src, dst)
+    m = json.loads((dst / "manifest.json").read_text())
+    edit(m["params"])
+    (dst / "manifest.json").write_text(json.dumps(m))
+    return dst
+
+
+@pytest.mark.parametrize("kappa,fragment", [
+    (1e6, "params.tissue.curvature.mean_per_m: 1e+06 1/m cannot be physical"),  # the EKF ran with it
+    ("x", "params.tissue.curvature.mean_per_m: Input should be a valid number"),  # fell back to the default κ
+    (-3, "params.tissue.curvature.mean_per_m: Input should be greater than 0"),   # fell back to the default κ
+])
+def test_score_ekf_refuses_an_invalid_manifest_curvature_naming_file_and_field(gel6, tmp_path, kappa, fragment):
+    ds = _with_params(gel6, tmp_path, lambda p: p["tissue"]["curvature"].update(mean_per_m=kappa))
+    _refused(cli("score", "ekf", ds), f"invalid manifest {ds / 'manifest.json'}: {fragment}")
+
+
+@pytest.mark.parametrize("section,value,fragment", [
+    ("needle", {"length_m": -1.0}, "params.needle.length_m: Input should be greater than 0"),
+    ("tissue", {"name": "t"}, "params.tissue.curvature: Field required"),
+    ("sensor", {"bogus": 1}, "params.sensor.bogus: Extra inputs are not permitted"),
+    ("sensor", "x", "params.sensor must be an object of SensorParams fields, got str"),
+])
+def test_score_torsion_refuses_invalid_manifest_sections_instead_of_dropping_them(gel6, tmp_path, section, value, fragment):
+    ds = _with_params(gel6, tmp_path, lambda p: p.update({section: value}))
+    _refused(cli("score", "torsion", ds), f"invalid manifest {ds / 'manifest.json'}: {fragment}")

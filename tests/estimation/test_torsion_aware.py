@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ import pytest
 from estimation import make_estimator
 from estimation.base import Measurement
 from estimation.torsion_aware import LumpedChain, TorsionEstimator, TorsionParams, options_from_manifest
-from needle_mj.config import NeedleParams, SensorParams, SetupParams, load_tissue
+from needle_mj.config import ConfigError, NeedleParams, SensorParams, SetupParams, load_tissue
 from needle_mj.experiments.demo import run_open_loop
 from needle_mj.simulator import Simulator
 from tests.cli import assert_refused, run as cli
@@ -242,12 +243,16 @@ def test_parameters_come_from_the_preset_and_manifest():
     q = make_estimator("torsion", preset="lung", tissue="brain").params  # an explicit preset wins
     assert q.tissue_coulomb_nm_per_m == lung.friction.coulomb_nm_per_m
     assert q.channel_bounds_m[0] == pytest.approx(-sum(s.length_m for s in lung.route))
-    man = {"params": {"tissue": lung.model_dump(mode="json", by_alias=True), "needle": {"shear_modulus_pa": 11e9},
-                      "sensor": {"bogus": 1}}}
+    man = {"params": {"tissue": lung.model_dump(mode="json", by_alias=True), "needle": {"shear_modulus_pa": 11e9}}}
     opts = options_from_manifest(man)
-    assert opts["tissue"].name == "lung" and opts["needle"].shear_modulus_pa == 11e9
-    assert "sensor" not in opts  # invalid sections fall back to the defaults
+    assert opts["tissue"].name == "lung" and opts["needle"].shear_modulus_pa == 11e9 and "sensor" not in opts
     assert options_from_manifest({}) == {}
+    # issue 24 (16): an invalid section was dropped for the defaults; it is refused, naming the field
+    for section, value, fragment in [("sensor", {"bogus": 1}, "params.sensor.bogus: Extra inputs"),
+                                     ("needle", "x", "params.needle must be an object"),
+                                     ("setup", {"coulomb_nm_per_m": 1e6}, "params.setup.coulomb_nm_per_m: 1e+06 N·m/m cannot be physical")]:
+        with pytest.raises(ConfigError, match=re.escape(fragment)):
+            options_from_manifest({"params": {**man["params"], section: value}})
 
 
 def test_score_torsion_from_the_manifest(gel6, synthetic):
