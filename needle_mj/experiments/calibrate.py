@@ -60,12 +60,13 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 
 from needle_mj import constants as C
-from needle_mj.config import NeedleParams, SetupParams, TissuePreset, load_tissue
+from needle_mj.config import NeedleParams, SetupParams, TissuePreset, check_plausible, load_tissue, validation_error_line
 from needle_mj.experiments import replay as rp
 from needle_mj.experiments.split import holdout_split
 from needle_mj.geometry import quat_to_mat, relative_roll
@@ -380,24 +381,52 @@ class CalibrationRecord:
         return setup.model_copy(update=dict(self.setup))
 
 
+RECORD_SETUP_KEYS = ("coulomb_nm_per_m", "coulomb_curvature_nm", "viscous_nms_per_m")
+"""The setup fields a calibration record carries and `replay`/`score torsion` apply."""
+
+
+def _all_setup_keys(setup: Any) -> Any:
+    # all three or none applied: a record missing one would silently keep the preset's
+    if isinstance(setup, Mapping):
+        missing = [k for k in RECORD_SETUP_KEYS if k not in setup]
+        if missing:
+            raise ValueError(f"lacks {', '.join(missing)}")
+    return setup
+
+
+class _RecordFile(BaseModel):
+    """The parts of a calibration record that are applied, validated by the presets' own models:
+    `setup` by `SetupParams` (its bounds and warnings), `prewind_rad` by `constants.PREWIND_BOUNDS`
+    (either sign: calibrate fits it in ±2π). The record's other keys are its report, not read."""
+
+    model_config = ConfigDict(extra="ignore", frozen=True)
+
+    setup: Annotated[SetupParams, BeforeValidator(_all_setup_keys)]
+    prewind_rad: Annotated[float, Field(allow_inf_nan=False), AfterValidator(
+        lambda v: check_plausible(v, C.PREWIND_BOUNDS, "prewind_rad"))] = 0.0
+
+
 def read_calibration(path: str | Path) -> CalibrationRecord:
+    """The record `calibrate` wrote beside its preset (PRESET.calibration.json). Raises
+    CalibrationError (one line naming the file and the field)."""
     p = Path(path)
+    if p.is_dir():
+        raise CalibrationError(f"calibration record {p} is a directory, not a .calibration.json file")
     if not p.is_file():
         raise CalibrationError(f"calibration record not found: {p}")
     try:
         raw = json.loads(p.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise CalibrationError(f"corrupt calibration record {p}: {err}") from None
+    except OSError as err:
+        raise CalibrationError(f"cannot read calibration record {p}: {err.strerror or err}") from None
     if not isinstance(raw, dict) or raw.get("schema_version") != CALIBRATION_SCHEMA:
         raise CalibrationError(f"{p} is not a calibration record ({CALIBRATION_SCHEMA})")
-    setup = raw.get("setup") or {}
-    keys = ("coulomb_nm_per_m", "coulomb_curvature_nm", "viscous_nms_per_m")
-    if not all(isinstance(setup.get(k), (int, float)) and math.isfinite(setup[k]) and setup[k] >= 0 for k in keys):
-        raise CalibrationError(f"{p}: setup must hold non-negative {', '.join(keys)}")
-    pw = raw.get("prewind_rad", 0.0)
-    if not isinstance(pw, (int, float)) or not math.isfinite(pw):
-        raise CalibrationError(f"{p}: prewind_rad must be a finite number")
-    return CalibrationRecord({k: float(setup[k]) for k in keys}, float(pw), raw)
+    try:
+        rec = _RecordFile.model_validate(raw, strict=True)  # JSON: "0.5" or true is no number
+    except ValidationError as err:
+        raise CalibrationError(validation_error_line(err, f"calibration record {p}")) from None
+    return CalibrationRecord({k: float(getattr(rec.setup, k)) for k in RECORD_SETUP_KEYS}, rec.prewind_rad, raw)
 
 
 @dataclass(frozen=True)

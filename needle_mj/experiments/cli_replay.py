@@ -58,8 +58,16 @@ def register(app: typer.Typer) -> None:
 
         if play_width_rad is not None and not (math.isfinite(play_width_rad) and play_width_rad >= 0):
             raise UserError(f"--play-width-rad must be a finite non-negative number, got {play_width_rad}")
-        if prewind_rad is not None and not math.isfinite(prewind_rad):
-            raise UserError(f"--prewind-rad must be finite, got {prewind_rad}")
+        if prewind_rad is not None:
+            from needle_mj import constants as C
+            from needle_mj.config import check_plausible
+
+            if not math.isfinite(prewind_rad):
+                raise UserError(f"--prewind-rad must be finite, got {prewind_rad}")
+            try:  # it sizes the wind-up drive: the needle's elastic limit bounds it
+                check_plausible(prewind_rad, C.PREWIND_BOUNDS, "--prewind-rad")
+            except ValueError as err:
+                raise UserError(f"--prewind-rad: {err}") from None
         if play_width_rad is not None and fit_on is not None:
             raise UserError("give either --fit-on or --play-width-rad, not both")
         if part not in ("all", "heldout", "fit"):

@@ -3,13 +3,14 @@ loads, and the command refuses bad input."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
 import pytest
 
 from estimation.training import load
-from needle_mj.config import NeedleParams, SensorParams, SetupParams, TissueCurvature, TissueFriction, TissuePreset, load_tissue
+from needle_mj.config import NeedleParams, PlausibilityWarning, SensorParams, SetupParams, TissueCurvature, TissueFriction, TissuePreset, load_tissue
 from needle_mj.experiments import calibrate as cal
 from needle_mj.experiments import replay as rp
 from tests.cli import assert_refused, run
@@ -169,6 +170,51 @@ def test_cli_refusals(perturbed_dataset, tmp_path, args, fragment):
     res = run(*[a.format(ds=perturbed_dataset, tmp=tmp_path) for a in args])
     assert_refused(res, fragment)
     assert not (tmp_path / "x.toml").exists()
+
+
+RECORD = {"schema_version": cal.CALIBRATION_SCHEMA, "prewind_rad": -0.3,
+          "setup": {"coulomb_nm_per_m": 9.68e-4, "coulomb_curvature_nm": 3.02e-4, "viscous_nms_per_m": 2.0e-5}}
+
+
+@pytest.fixture(scope="module")
+def one_insertion(tmp_path_factory):
+    from tests.estimation.helpers import open_loop_dataset
+
+    return open_loop_dataset(tmp_path_factory.mktemp("one") / "ds", 1, seed=4, depth_range_m=(0.01, 0.012))
+
+
+@pytest.mark.parametrize("change,fragment", [
+    ({"prewind_rad": 1e12}, "prewind_rad: 1e+12 rad cannot be physical"),  # issue 24 (6): score torsion spun for ever
+    ({"setup": "x"}, "setup: Input should be a valid dictionary"),  # (13): AttributeError
+    ({"setup": {**RECORD["setup"], "coulomb_nm_per_m": 1e6}}, "setup.coulomb_nm_per_m: 1e+06 N·m/m cannot be physical"),  # (15)
+])
+def test_a_bad_calibration_record_is_one_line_in_replay_and_score_torsion(one_insertion, tmp_path, change, fragment):
+    rec = tmp_path / "x.calibration.json"
+    rec.write_text(json.dumps({**RECORD, **change}))
+    for cmd in (["replay", str(one_insertion), "--tissue", "gelatin", "--calibration", str(rec)],
+                ["score", "torsion", str(one_insertion), "--calibration", str(rec)]):
+        assert_refused(run(*cmd), f"invalid calibration record {rec}: {fragment}")
+
+
+@pytest.mark.parametrize("change,fragment", [
+    ({"setup": {"coulomb_nm_per_m": 1e-3}}, "setup: lacks coulomb_curvature_nm, viscous_nms_per_m"),
+    ({"setup": {**RECORD["setup"], "viscous_nms_per_m": "2e-5"}}, "setup.viscous_nms_per_m: Input should be a valid number"),
+    ({"setup": {**RECORD["setup"], "coulomb_curvature_nm": 10.0}}, "setup.coulomb_curvature_nm: 10 N·m cannot be physical"),
+    ({"prewind_rad": True}, "prewind_rad: Input should be a valid number"),
+    ({"prewind_rad": -300.0}, "prewind_rad: -300 rad cannot be physical"),
+])
+def test_a_calibration_record_is_validated_by_the_presets_models(tmp_path, change, fragment):
+    rec = tmp_path / "x.calibration.json"
+    rec.write_text(json.dumps({**RECORD, **change}))
+    with pytest.raises(cal.CalibrationError) as err:
+        cal.read_calibration(rec)
+    assert str(err.value).startswith(f"invalid calibration record {rec}: {fragment}") and "\n" not in str(err.value)
+    rec.write_text(json.dumps(RECORD))
+    good = cal.read_calibration(rec)
+    assert good.setup == RECORD["setup"] and good.prewind_rad == -0.3  # either sign: calibrate fits it in ±2π
+    with pytest.warns(PlausibilityWarning, match="prewind_rad = 20 rad is unusual"):
+        rec.write_text(json.dumps({**RECORD, "prewind_rad": 20.0}))
+        cal.read_calibration(rec)
 
 
 @pytest.mark.slow

@@ -174,6 +174,18 @@ def test_cli_part_replays_the_held_out_insertions_of_the_canonical_split(sim_dat
     (["replay", "{ds}", "--tissue", "gelatin", "--part", "heldout", "--holdout", "0"], "--holdout"),
     (["replay", "{ds}", "--tissue", "no-such-tissue"], "unknown tissue"),
     (["replay", "{ds}", "--tissue", "gelatin", "--realization", "best"], "--realization"),
+    # issue 24 (6): asked for 46 TiB; refused at the needle's elastic twist (constants.PREWIND_BOUNDS)
+    (["replay", "{ds}", "--tissue", "gelatin", "--prewind-rad", "1e12"], "--prewind-rad: 1e+12 rad cannot be physical"),
 ])
 def test_cli_refusals(sim_dataset, args, fragment):
     assert_refused(run(*[a.format(ds=sim_dataset) for a in args]), fragment)
+
+
+def test_simulate_refuses_a_prewind_past_the_elastic_twist_before_sizing_the_drive():
+    """The API path of issue 24 (6): the pre-wind drive is sized by the pre-wind (1e12 rad: 6e12 periods)."""
+    from needle_mj import constants as C
+
+    with pytest.raises(rp.ReplayError, match="beyond the needle's elastic twist"):
+        rp.simulate(rp.ReplayModel.from_tissue("gelatin"), [], [], prewind_rad=1e12)
+    with pytest.raises(rp.ReplayError, match="beyond"):
+        rp.simulate(rp.ReplayModel.from_tissue("gelatin"), [], [], prewind_rad=-1.01 * C.PREWIND_BOUNDS.refuse_above)
