@@ -114,6 +114,11 @@ MAX_INSERTION_M = 1.0
 """Insertion lengths above this are taken for a unit error (mm read as m): the needle is 1.3 m
 long and in-tissue depths are centimetres."""
 
+MAX_RECORDING_S = 3600.0
+"""Longest overlap of a tracker and an actuator log that is taken for one insertion: 75 mm at
+5 mm/s take 15 s, and an hour at 40 Hz is already 144 000 samples (about 40 MB of columns).
+It sizes the resampled arrays, so a clock in ns read as s cannot ask for terabytes."""
+
 IMPORT_EXTRA_UNITS: dict[str, str] = {
     "sensor_valid": "-",
     "sensor6_pos_x": "m", "sensor6_pos_y": "m", "sensor6_pos_z": "m",
@@ -232,28 +237,29 @@ def read_emerson_mat(path: str | Path, first_id: int = 0) -> SourceRead:
     except OSError as err:
         raise ImportFormatError(f"{where}: not a MATLAB v7.3 (HDF5) file ({str(err).splitlines()[0]})") from None
     with f:
-        structs = [k for k in f.keys() if not k.startswith("#") and isinstance(f[k], h5py.Group)]
+        root = [k for k in f.keys() if not k.startswith("#")]
+        structs = [k for k in root if isinstance(_member(f, k, where, f"root entry {k!r}"), h5py.Group)]
         if len(structs) != 1:
             raise ImportFormatError(f"{where}: expected one struct array at the root, found {len(structs)} ({', '.join(structs) or 'none'})")
         g = f[structs[0]]
         for name in EMERSON_FIELDS:
             if name not in g:
                 raise ImportFormatError(f"{where}: struct {structs[0]} lacks field {name!r}")
-        n = g["act"].shape[0] * (g["act"].shape[1] if g["act"].ndim > 1 else 1)
+        fields = {name: _member(g, name, where, f"field {name!r}") for name in EMERSON_FIELDS}
+        for name, fd in fields.items():
+            if not isinstance(fd, h5py.Dataset):
+                raise ImportFormatError(f"{where}: field {name!r} is a group, not a struct-array field of references")
+        n = fields["act"].shape[0] * (fields["act"].shape[1] if fields["act"].ndim > 1 else 1)
         for name in EMERSON_FIELDS:
-            if g[name].size != n or g[name].dtype != h5py.ref_dtype:
+            if fields[name].size != n or fields[name].dtype != h5py.ref_dtype:
                 raise ImportFormatError(f"{where}: field {name!r} is not a struct-array field of {n} references")
-        refs = {name: g[name][()].reshape(-1) for name in EMERSON_FIELDS}
+        refs = {name: fields[name][()].reshape(-1) for name in EMERSON_FIELDS}
         out = SourceRead([])
         for e in range(n):
             elem = f"{where} element {e + 1} of {structs[0]}"
             arrays: dict[str, np.ndarray | None] = {}
             for name in EMERSON_FIELDS:
-                ds = f[refs[name][e]]
-                if ds.attrs.get("MATLAB_empty", 0):
-                    arrays[name] = None
-                else:
-                    arrays[name] = np.asarray(ds[()], dtype=float)
+                arrays[name] = _referenced_array(f, refs[name][e], f"{elem}: field {name!r}")
             if arrays["pose_n"] is None:
                 out.skipped.append({"insertion": first_id + e, "file": path.name, "element": e + 1, "reason": "empty pose_n"})
                 continue
@@ -289,6 +295,48 @@ def read_emerson_mat(path: str | Path, first_id: int = 0) -> SourceRead:
         return out
 
 
+def _member(g, name: str, where: str, what: str):
+    """g[name] (h5py), refusing what a MATLAB file never holds and h5py cannot open as one line
+    naming the file: an external link (its data in another file), a dangling link."""
+    import h5py
+
+    link = g.get(name, getlink=True)
+    if isinstance(link, h5py.ExternalLink):
+        raise ImportFormatError(f"{where}: {what} is an external link (to {link.filename}:{link.path}); "
+                                "a MATLAB v7.3 file holds its own data")
+    try:
+        return g[name]
+    except (KeyError, ValueError, OSError) as err:
+        raise ImportFormatError(f"{where}: {what} cannot be opened ({str(err).splitlines()[0]})") from None
+
+
+def _referenced_array(f, ref, what: str) -> np.ndarray | None:
+    """The numeric array an element's object reference points to, None for a MATLAB empty; one
+    line naming file and field (`what`) for a null reference, a group, or non-numeric data
+    (strings, compound types): what a struct field of the recordings never holds."""
+    import h5py
+
+    if not ref:
+        raise ImportFormatError(f"{what} holds a null reference")
+    try:
+        obj = f[ref]
+    except (KeyError, ValueError, OSError) as err:
+        raise ImportFormatError(f"{what}: its reference cannot be followed ({str(err).splitlines()[0]})") from None
+    if not isinstance(obj, h5py.Dataset):
+        raise ImportFormatError(f"{what} references a group, not an array")
+    if obj.attrs.get("MATLAB_empty", 0):
+        return None
+    if obj.dtype.names is not None:
+        raise ImportFormatError(f"{what} holds compound data (fields {', '.join(obj.dtype.names)}), not numbers")
+    if obj.dtype.kind not in "biuf":
+        kind = "string" if obj.dtype.kind in "SUO" else str(obj.dtype)
+        raise ImportFormatError(f"{what} holds {kind} data, not numbers")
+    try:
+        return np.asarray(obj[()], dtype=float)
+    except OSError as err:  # a damaged chunk
+        raise ImportFormatError(f"{what} cannot be read ({str(err).splitlines()[0]})") from None
+
+
 def _ml_shape(a: np.ndarray) -> str:
     return "×".join(str(s) for s in reversed(a.shape))
 
@@ -301,7 +349,11 @@ _MISSING_STATES = {"missing", "disabled", "invalid"}
 def _read_csv(path: Path) -> tuple[list[str], list[list[str]]]:
     try:
         with open(path, newline="", encoding="utf-8-sig") as f:
-            rows = [r for r in csv.reader(f) if any(c.strip() for c in r)]
+            reader = csv.reader(f)
+            try:
+                rows = [r for r in reader if any(c.strip() for c in r)]
+            except csv.Error as err:  # a field over csv.field_size_limit() (128 KiB), a NUL byte, ...
+                raise ImportFormatError(f"{path}: line {reader.line_num}: not a readable CSV row ({err})") from None
     except (OSError, UnicodeDecodeError) as err:
         raise ImportFormatError(f"{path}: cannot read ({err})") from None
     if not rows:
@@ -439,6 +491,9 @@ def resample_pair(tracker: Mapping[str, np.ndarray], actuator: Mapping[str, np.n
     if t1 - t0 < period:
         raise ImportFormatError(f"{label}: the tracker and actuator logs overlap for less than one control period "
                                 f"({max(0.0, t1 - t0):.3g} s); are they on the same clock?")
+    if t1 - t0 > MAX_RECORDING_S:
+        raise ImportFormatError(f"{label}: the tracker and actuator logs overlap for {t1 - t0:.3g} s, more than one "
+                                f"insertion lasts ({MAX_RECORDING_S:g} s at most); is the time column in seconds?")
     n = int(math.floor((t1 - t0) / period + 1e-9)) + 1
     tk = t0 + period * np.arange(n)
     tk[-1] = min(tk[-1], t1)  # guard the last sample against rounding past the overlap
@@ -580,6 +635,8 @@ def read_sources(fmt: str, sources: Sequence[str | Path], frame_rate_hz: float |
         return read_needle_mj(sources[0])
     for s in sources:
         p = Path(s)
+        if p.is_dir():
+            raise ImportFormatError(f"source {p} is a directory, not a file")
         if not p.is_file():
             raise ImportFormatError(f"source file not found: {p}")
     if fmt == "emerson-mat":

@@ -198,6 +198,57 @@ def test_not_hdf5_and_unknown_format_are_refused(tmp_path):
         import_recordings("vicon", [src], tmp_path / "ds")
 
 
+def _ref_to_a_group(f):
+    f["pts1to60"]["act"][0, 0] = f["#refs#"].create_group("g").ref
+
+
+def _compound(f):
+    ds = f["#refs#"].create_dataset("c", data=np.zeros(60, np.dtype([("a", float), ("b", float)])))
+    f["pts1to60"]["act"][0, 0] = ds.ref
+
+
+def _external_link(f):
+    del f["pts1to60"]["des_n"]
+    f["pts1to60"]["des_n"] = h5py.ExternalLink("elsewhere.mat", "/des_n")
+
+
+def _strings(f):
+    f["pts1to60"]["act"][0, 0] = f["#refs#"].create_dataset("s", data=np.array([b"1.5"] * 120).reshape(60, 2)).ref
+
+
+def _null_reference(f):
+    f["pts1to60"]["act"][0, 0] = h5py.Reference()
+
+
+def _field_is_a_group(f):
+    del f["pts1to60"]["pose_n"]
+    f["pts1to60"].create_group("pose_n")
+
+
+@pytest.mark.parametrize("mutate, fragment", [  # issue 24 (10, 18): TypeError, KeyError or a line without the file
+    (_ref_to_a_group, "{src} element 1 of pts1to60: field 'act' references a group, not an array"),
+    (_compound, "{src} element 1 of pts1to60: field 'act' holds compound data (fields a, b), not numbers"),
+    (_external_link, "{src}: field 'des_n' is an external link (to elsewhere.mat:/des_n)"),
+    (_strings, "{src} element 1 of pts1to60: field 'act' holds string data, not numbers"),
+    (_null_reference, "{src} element 1 of pts1to60: field 'act' holds a null reference"),
+    (_field_is_a_group, "{src}: field 'pose_n' is a group, not a struct-array field of references"),
+])
+def test_cli_emerson_hdf5_that_is_no_matlab_struct_is_one_line_naming_file_and_field(tmp_path, mutate, fragment):
+    src = _bad_emerson(tmp_path)
+    with h5py.File(src, "a") as f:
+        mutate(f)
+    out = tmp_path / "ds"
+    assert_refused(run("import", "emerson-mat", str(src), "--out", str(out)), fragment.format(src=src))
+    assert not out.exists()
+
+
+def test_cli_a_directory_as_source_is_named_a_directory(tmp_path):
+    """Issue 24 (20): it said "source file not found"."""
+    out = tmp_path / "ds"
+    assert_refused(run("import", "emerson-mat", str(tmp_path), "--out", str(out)), f"source {tmp_path} is a directory, not a file")
+    assert not out.exists()
+
+
 # ------------------------------------------------------------------------------ ndi-csv
 W_ROT = so3_exp(np.array([0.4, -1.1, 0.7]))   # the tracker's frame against the insertion frame
 W_POS_MM = np.array([-3.0, -31.0, -71.0])
@@ -316,6 +367,26 @@ def test_ndi_bad_files_are_refused_naming_file_and_row(tmp_path, kwargs, fragmen
         import_recordings("ndi-csv", [tracker, act], tmp_path / "ds")
     msg = str(err.value)
     assert fragment in msg and "\n" not in msg and ("a_tip.csv" in msg or "a_act.csv" in msg)
+    assert not (tmp_path / "ds").exists()
+
+
+def test_cli_ndi_csv_field_over_the_csv_limit_names_file_and_line(tmp_path):
+    """Issue 24 (9): a field over 131 072 characters raised _csv.Error."""
+    huge = lambda ls: ls[:40] + [ls[40].rsplit(",", 1)[0] + "," + "9" * 200_000] + ls[41:]  # noqa: E731
+    tracker, act, _, _ = ndi_files(tmp_path, edit=huge)
+    out = tmp_path / "ds"
+    assert_refused(run("import", "ndi-csv", str(tracker), str(act), "--out", str(out)),
+                   f"{tracker}: line 41: not a readable CSV row (field larger than field limit")
+    assert not out.exists()
+
+
+def test_ndi_logs_overlapping_for_longer_than_an_insertion_are_refused_before_resampling(tmp_path):
+    """A clock in ns read as s asked for terabytes (the overlap sizes the resampled arrays)."""
+    tracker, act = tmp_path / "t.csv", tmp_path / "a.csv"
+    tracker.write_text("Q0,Qx,Qy,Qz,Tx,Ty,Tz,time_s\n1,0,0,0,0,0,0,0\n1,0,0,0,0,0,50,1e12\n")
+    act.write_text("time_s,insertion_mm,roll_rad\n0,0,0\n1e12,50,1\n")
+    with pytest.raises(ImportFormatError, match=r"t.csv\+a.csv: the tracker and actuator logs overlap for 1e\+12 s"):
+        import_recordings("ndi-csv", [tracker, act], tmp_path / "ds")
     assert not (tmp_path / "ds").exists()
 
 
