@@ -67,12 +67,13 @@ from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from estimation.finetune import DEFAULT_FINETUNE_LR, FREEZE_GROUPS, dataset_fingerprint, model_fingerprint
+from needle_mj.config import validation_error_line
 from needle_mj.experiments.split import DEFAULT_HOLDOUT_FRACTION, holdout_split
 from needle_mj.io import write_json_atomic
 from needle_mj.seeding import child, stream
@@ -324,6 +325,62 @@ def run_path(out: Path, arm: str, n: int, draw: int) -> Path:
     return out / "runs" / f"{arm}_n{n:03d}_d{draw:02d}.json"
 
 
+def _json_object(path: Path, what: str) -> dict[str, Any]:
+    """A JSON object from `path`, or CurveError naming the file (unreadable, not JSON, not an object)."""
+    try:
+        obj = json.loads(path.read_bytes().decode("utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise CurveError(f"corrupt {what} {path}: {err}") from None
+    except OSError as err:
+        raise CurveError(f"cannot read {what} {path}: {err.strerror or err}") from None
+    if not isinstance(obj, dict):
+        raise CurveError(f"corrupt {what} {path}: a JSON {type(obj).__name__}, not an object")
+    return obj
+
+
+_FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class _Heldout(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    rmse: _FiniteFloat
+    mean_angular_error_rad: _FiniteFloat
+
+
+class _Spread(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    spearman: _FiniteFloat | None
+
+
+class _RunFile(BaseModel):
+    """What `summarize` reads of a runs/*.json; the rest is the run's own report."""
+
+    model_config = ConfigDict(extra="allow")
+    arm: str
+    n: int
+    draw: int
+    request: str
+    val_rmse: _FiniteFloat
+    heldout: _Heldout
+    spread: _Spread | None = None
+
+
+def read_run(out: Path, arm: str, n: int, draw: int, request: str) -> dict[str, Any]:
+    """runs/ARM_nN_dD.json of this request, checked before anything is summarized from it:
+    CurveError naming the file for one that is damaged or belongs to another request."""
+    path = run_path(out, arm, n, draw)
+    r = _json_object(path, "learning-curve run")
+    if r.get("request") != request:
+        raise CurveError(f"{path} belongs to another request; use another --out")
+    try:
+        rec = _RunFile.model_validate(r, strict=True)
+    except ValidationError as err:
+        raise CurveError(validation_error_line(err, f"learning-curve run {path}") + "; delete it and rerun") from None
+    if (rec.arm, rec.n, rec.draw) != (arm, n, draw):
+        raise CurveError(f"{path} holds the run {rec.arm} n={rec.n} draw {rec.draw}; delete it and rerun")
+    return r
+
+
 def summarize(runs: Sequence[Mapping[str, Any]], sizes: Sequence[int], baselines: Mapping[str, float]) -> dict[str, Any]:
     """Per arm and size: held-out RMSE over draws; the match size; the spread calibration."""
     arms: dict[str, list[dict[str, Any]]] = {}
@@ -449,7 +506,7 @@ def learning_curve(
         if req_file.is_file():
             from needle_mj.dataset import manifest_difference
 
-            old = json.loads(req_file.read_text())
+            old = _json_object(req_file, "learning-curve request")
             diff = manifest_difference({k: v for k, v in old.items() if k != "fingerprint"}, request)
             if diff:
                 raise CurveError(f"{out} holds a learning curve of another request ({diff}); use another --out")
@@ -462,6 +519,7 @@ def learning_curve(
                 ids = draw_ids(split.fit_ids, settings.seed, d, n)
                 for arm in ARMS:
                     if run_path(out, arm, n, d).is_file():
+                        read_run(out, arm, n, d, fp)  # a damaged one now, before the others train
                         continue
                     jobs.append({"arm": arm, "n": n, "draw": d, "train_ids": ids, "train_seed": train_seed(settings.seed, d),
                                  "heldout_ids": split.heldout_ids, "settings": settings.model_dump(mode="json"), "request": fp})
@@ -496,10 +554,7 @@ def learning_curve(
         for n in n_sizes:
             for d in range(draws):
                 for arm in ARMS:
-                    r = json.loads(run_path(out, arm, n, d).read_text())
-                    if r.get("request") != fp:
-                        raise CurveError(f"{run_path(out, arm, n, d)} belongs to another request; use another --out")
-                    runs.append(r)
+                    runs.append(read_run(out, arm, n, d, fp))
         baselines = _baselines(base, split)
         curve = {
             "schema": SCHEMA, "request_fingerprint": fp, "real": request["real"], "heldout": request["heldout"],

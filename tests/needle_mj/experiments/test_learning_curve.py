@@ -163,3 +163,33 @@ def test_a_sim_dataset_is_pretrained_into_the_output_directory(world, tmp_path):
     base = json.loads(run_path(out, "finetuned", 3, 0).read_text())["base_model"]
     assert base["path"] == str(model.resolve()) and base["weights_sha256"] == c["sim"]["weights_sha256"]
     assert "base_model" not in json.loads(run_path(out, "scratch", 3, 0).read_text())
+
+
+def test_cli_a_damaged_request_or_run_file_is_one_line_naming_it(world, tmp_path):
+    """Issue 24 (12, 18): a request.json holding [1,2] raised AttributeError; a corrupt runs/*.json
+    gave a line naming no file (and only after every other run had trained)."""
+    def args(out):
+        return ["learning-curve", str(world["real"]), "--sim", str(world["base"]), "--out", str(out), "--sizes", "2",
+                "--draws", "1", "--epochs", "1", "--workers", "1"]
+
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "request.json").write_text("[1, 2]")
+    assert_refused(run(*args(bad)), f"corrupt learning-curve request {bad / 'request.json'}: a JSON list, not an object")
+    out = tmp_path / "lc"
+    cli_settings = CurveSettings(max_epochs=1)  # what the command line above asks for
+    learning_curve(world["real"], str(world["base"]), out, sizes="2", draws=1, settings=cli_settings)
+    good = run_path(out, "finetuned", 2, 0).read_text()
+    damaged = run_path(out, "scratch", 2, 0)
+    damaged.write_text('{"arm": "scratch", "n": 2')
+    assert_refused(run(*args(out)), f"corrupt learning-curve run {damaged}: ")
+    for text, fragment in [
+        (json.dumps({**json.loads(good), "arm": "scratch", "heldout": {}}),
+         f"invalid learning-curve run {damaged}: heldout.rmse: Field required"),
+        (good, f"{damaged} holds the run finetuned n=2 draw 0; delete it and rerun"),
+    ]:
+        damaged.write_text(text)
+        with pytest.raises(CurveError) as err:
+            learning_curve(world["real"], str(world["base"]), out, sizes="2", draws=1, settings=cli_settings)
+        assert str(err.value).startswith(fragment)
+    assert run_path(out, "finetuned", 2, 0).read_text() == good  # nothing of the finished work is touched
