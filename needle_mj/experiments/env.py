@@ -193,6 +193,23 @@ def sliding_mode_action(observation: dict, insertion_speed_m_per_s: float = C.IN
 
 
 # ------------------------------------------------------------------------------ dm_control
+def checked_action(action: Any, shape: tuple[int, ...] = (2,)) -> np.ndarray:
+    """`action` as a float array of exactly `shape` with finite entries, else a ValueError in one
+    line: the one check of every form (dm_env, Gymnasium, the vector env), so that they accept
+    and refuse the same actions. No reshape: (3,) or (2, 1) is a caller's bug, not a command."""
+    try:
+        a = np.asarray(action, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"action must be an array of shape {shape} of numbers, got {type(action).__name__} "
+                         f"{str(action)[:60]!r}") from None
+    if action is None or a.shape != shape:
+        got = "None" if action is None else f"shape {a.shape}"
+        raise ValueError(f"action must have shape {shape}, got {got}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action must be finite, got {a.tolist()}")
+    return a
+
+
 class NeedlePhysics(Physics):
     """dm_control Physics over a Simulator's MjModel/MjData; `step` is one control period.
 
@@ -280,9 +297,7 @@ class SteeringTask(control.Task):
 
     # -------------------------------------------------------------- stepping
     def clip(self, action: Sequence[float]) -> tuple[float, float]:
-        a = np.asarray(action, dtype=float).reshape(2)
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be finite, got {a.tolist()}")
+        a = checked_action(action)
         c = self.config
         u1, ua = a.tolist()
         return (min(max(u1, 0.0), c.max_insert_speed_m_per_s),
@@ -370,5 +385,5 @@ def make_dm_env(config: SteerConfig | None = None, seed: int = 0, sim: Simulator
 
 __all__ = [
     "END_INSERTION_LIMIT", "END_TARGET_PLANE", "END_TIME_LIMIT", "EpisodePlan", "NeedlePhysics", "SteerConfig", "SteeringTask",
-    "build_estimator", "draw_target", "make_dm_env", "observation_keys", "observe", "sliding_mode_action",
+    "build_estimator", "checked_action", "draw_target", "make_dm_env", "observation_keys", "observe", "sliding_mode_action",
 ]

@@ -43,6 +43,7 @@ from needle_mj.experiments.env import (
     SteerConfig,
     SteeringTask,
     build_estimator,
+    checked_action,
     make_dm_env,
     observation_keys,
     observe,
@@ -144,7 +145,7 @@ class SteerEnv(gym.Env):
     def step(self, action):
         if not self._seeded or self.task.end is not None:
             raise RuntimeError("no episode is running: call reset() before step()")
-        ts = self.dm_env.step(from_action(self.config, action))
+        ts = self.dm_env.step(from_action(self.config, checked_action(action)))
         terminated = bool(ts.last() and ts.discount == 0.0)
         truncated = bool(ts.last() and not terminated)
         return dict(ts.observation), float(ts.reward), terminated, truncated, self.task.info()
@@ -257,7 +258,7 @@ class SteerVectorEnv(VectorEnv):
         return self._stack([observe(t.obs, t.target, t.estimate) for t in self.tasks]), self._infos()
 
     def step(self, actions):
-        u = from_action(self.config, np.asarray(actions, dtype=float).reshape(self.num_envs, 2))
+        u = from_action(self.config, checked_action(actions, (self.num_envs, 2)))
         n = self.num_envs
         rewards = np.zeros(n)
         terminated = np.zeros(n, dtype=bool)

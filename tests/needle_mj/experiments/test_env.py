@@ -56,6 +56,30 @@ def test_actions_normalise_and_clip():
     assert np.allclose(from_action(cfg, [[5.0, -5.0]]), [[cfg.max_insert_speed_m_per_s, -cfg.max_roll_speed_rad_per_s]])
 
 
+@pytest.mark.parametrize("action,fragment", [  # issue 24 (17): (3,) passed Steer-v0 silently, (1,), 0.0, None: IndexError
+    (np.zeros(3), "action must have shape (2,), got shape (3,)"),
+    (np.zeros(1), "action must have shape (2,), got shape (1,)"),
+    (0.0, "action must have shape (2,), got shape ()"),
+    (None, "action must have shape (2,), got None"),
+    (np.zeros((2, 1)), "action must have shape (2,), got shape (2, 1)"),  # the dm form reshaped it into a command
+    ([np.nan, 0.0], "action must be finite"),
+    ("ab", "action must be an array of shape (2,) of numbers"),
+])
+def test_every_form_refuses_the_same_actions_with_one_clear_line(action, fragment):
+    gym_env, dm = SteerEnv(estimator=None), make_dm_env(SteerConfig(estimator=None))
+    gym_env.reset(seed=0)
+    dm.reset()
+    for step in (gym_env.step, dm.step):
+        with pytest.raises(ValueError) as err:
+            step(action)
+        assert str(err.value).startswith(fragment) and "\n" not in str(err.value)
+    gym_env.step(np.zeros(2, np.float32))  # the episode goes on: a refused action changed nothing
+    venv = SteerVectorEnv(2, estimator=None)
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match=r"action must have shape \(2, 2\), got shape \(4,\)"):
+        venv.step(np.zeros(4))
+
+
 def test_seeding_is_deterministic():
     def rollout(env, seed, n=60):
         obs, info = env.reset(seed=seed)
