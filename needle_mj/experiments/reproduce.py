@@ -85,7 +85,7 @@ class ReproducePlan(BaseModel):
     dataset_seed: Annotated[int, Field(ge=0)] = 0
     n_insertions: Annotated[int, Field(ge=2)] = 270
     train_seed: Annotated[int, Field(ge=0)] = 0
-    max_epochs: Annotated[int, Field(ge=1)] = 300
+    max_epochs: Annotated[int, Field(ge=1)] = 600
     patience: Annotated[int, Field(ge=1)] = 40
     tune_ekf: bool = True
     train_threads: Annotated[int, Field(ge=1, le=2)] = 1
