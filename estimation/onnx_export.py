@@ -40,6 +40,7 @@ OPSET = 17
 """ONNX opset of the graph (ReduceMean's axes are an attribute up to 17; onnxruntime ≥ 1.13)."""
 EXPORT_SCHEMA = "needle-mj/onnx-estimator/1"
 INPUTS = ("features", "h", "c")
+_GRAPH_NAME = "needle_mj_lstm_step"
 OUTPUTS = ("sincos", "h_out", "c_out", "member_sincos")
 
 
@@ -105,7 +106,7 @@ def build_graph(arch, members) -> "onnx.ModelProto":  # noqa: F821
     f32 = TensorProto.FLOAT
     graph = helper.make_graph(
         nodes,
-        "needle_mj_lstm_step",
+        _GRAPH_NAME,
         inputs=[
             helper.make_tensor_value_info("features", f32, ["B", N_FEATURES]),
             helper.make_tensor_value_info("h", f32, [K, "B", H]),
@@ -155,23 +156,64 @@ def export_onnx(model_dir: str | Path, out: str | Path) -> tuple[Path, Path]:
     """Validate `model_dir` (estimation.modeldir: ModelDirError, one line) and write the graph
     to `out` and its JSON to `out` with the suffix .json, each atomically. Returns both paths."""
     from estimation.modeldir import load_model_dir
-    from needle_mj.io import atomic_path, write_json_atomic
+    from needle_mj.io import write_bytes_atomic, write_json_atomic
 
     out = Path(out)
     if out.suffix.lower() == ".json":
         raise ValueError(f"--out {out} would be overwritten by its own JSON sidecar; name it FILE.onnx")
-    if out.is_dir():
+    if out.is_dir() and not out.is_symlink():
         raise ValueError(f"--out {out} is a directory; give a file name such as model.onnx")
     if not out.parent.is_dir():
         raise ValueError(f"the directory of --out {out} does not exist")
+    check_export_out(out)
     bundle = load_model_dir(model_dir)
     model = build_graph(bundle.architecture, bundle.members)
     meta = sidecar(bundle.architecture, model_dir, model_fingerprint(model_dir))
-    with atomic_path(out) as tmp:
-        Path(tmp).write_bytes(model.SerializeToString())
+    check_export_out(out)  # again, just before writing: the build took a while
+    write_bytes_atomic(out, model.SerializeToString())
     js = sidecar_path(out)
     write_json_atomic(js, meta)
     return out, js
+
+
+MAX_GRAPH_BYTES = 256 << 20
+"""An existing --out larger than this is not read to see whether export wrote it (a 64-member
+ensemble of 1024 units is about 1 GiB; the paper's network is 40 KiB)."""
+
+
+def check_export_out(out: Path) -> None:
+    """needle_mj.io's rule for the graph and its sidecar: each may be replaced only if
+    export wrote it (a graph needle-mj produced, a sidecar of our schema), and neither is
+    a symbolic link. Raises OutputError (one line)."""
+    from needle_mj.io import check_output_path
+
+    check_output_path(out, kind="file", ours=_not_our_graph)
+    check_output_path(sidecar_path(out), "the sidecar", kind="file", ours=_not_our_sidecar)
+
+
+_NOT_OURS = "exists and was not written by needle-mj export"
+
+
+def _not_our_graph(p: Path) -> str | None:
+    import onnx
+
+    if p.stat().st_size > MAX_GRAPH_BYTES:
+        return _NOT_OURS
+    try:
+        m = onnx.load_model_from_string(p.read_bytes())
+    except Exception:  # noqa: BLE001 - whatever the parser makes of a foreign file, it is not ours
+        return _NOT_OURS
+    return None if (m.producer_name, m.graph.name) == ("needle-mj", _GRAPH_NAME) else _NOT_OURS
+
+
+def _not_our_sidecar(p: Path) -> str | None:
+    import json
+
+    try:
+        ok = json.loads(p.read_bytes()).get("schema_version") == EXPORT_SCHEMA
+    except (OSError, ValueError, AttributeError):
+        ok = False
+    return None if ok else _NOT_OURS
 
 
 class OnnxStep:

@@ -108,6 +108,21 @@ def shard_index(name: str) -> int | None:
     return int(m.group(1)) if m else None
 
 
+def not_a_dataset(directory: Path) -> str | None:
+    """For `needle_mj.io.check_output_path(ours=...)` (generate, import, subset): None if the
+    non-empty `directory` holds a dataset to resume into (its own manifest.json and data/,
+    with no symbolic link where a shard is written), else why not. The manifest's content
+    is compared with the request later, by the command."""
+    mf, data = directory / "manifest.json", directory / "data"
+    if mf.is_symlink() or data.is_symlink():
+        return "holds a symbolic link where a dataset's manifest.json or data/ goes"
+    if not mf.is_file():
+        return "is not empty and holds no dataset manifest"
+    if data.exists() and (not data.is_dir() or any(p.is_symlink() for p in data.iterdir())):
+        return "holds a data/ that is not a directory of shards (or holds a symbolic link)"
+    return None
+
+
 def manifest_difference(existing: Mapping[str, Any], requested: Mapping[str, Any]) -> str | None:
     """The first difference between an existing manifest and a requested one, as one line
     ('params.tissue.name: "gelatin" in the dataset, "brain" requested'), or None.

@@ -17,8 +17,16 @@ that only ever replaces what needle-mj itself wrote.
   what a killed run of needle-mj left beside `out` (its own `.NAME.needle-mj-*.tmp`
   directories, and a `.old` one that a kill between the two renames left instead of `out`).
 
+- `check_output_path(out, ours=...)`: the one rule every command's output path goes
+  through, before any work: a UTF-8 path, not a symbolic link, writable, not inside another
+  needle-mj output, and, where something is already there, recognised by `ours` as this
+  command's own (the publisher's ownership record for a `Writer`); otherwise it is refused
+  and left untouched.
+- `owned_file(dir, name, writer)`: add or replace one file in an output directory that
+  records its files (demo's recordings), under the same rule.
+
 Every failure is an `OutputError` (a ValueError: the CLI prints it as one line, exit 2)
-naming the path.
+naming the path. An OSError while writing names the final file, never a temporary one.
 """
 
 from __future__ import annotations
@@ -55,6 +63,30 @@ def os_error_line(err: OSError, what: str = "cannot write") -> str:
     return f"{what} {where}: {reason}" if where else f"{what}: {reason}"
 
 
+def renamed_os_error(err: OSError, temporaries: dict[Path, Path], default: str | Path | None = None) -> OSError:
+    """`err` naming the final path instead of a temporary one (a file in, or the whole of,
+    one of `temporaries`: temporary -> final), or naming `default` where it names nothing (an
+    error of write(2), such as a full disk, carries no file name)."""
+
+    def final(name):
+        if name is None:
+            return None
+        p = Path(os.fsdecode(name))
+        for tmp, real in temporaries.items():
+            if p == tmp:
+                return str(real)
+            if p.is_relative_to(tmp):
+                return str(Path(real) / p.relative_to(tmp))
+        return os.fsdecode(name)
+
+    name, name2 = final(err.filename), final(err.filename2)
+    if name is None and default is not None:
+        name = str(default)
+    if (name, name2) == (err.filename, err.filename2):
+        return err
+    return OSError(err.errno, err.strerror or str(err) or type(err).__name__, name, None, name2)
+
+
 # ------------------------------------------------------------------------------ atomic files
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
@@ -71,9 +103,17 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         if tmp_path.is_file():
             os.chmod(tmp_path, 0o666 & ~_umask())
         os.replace(tmp_path, path)
+    except OSError as err:
+        tmp_path.unlink(missing_ok=True)
+        raise renamed_os_error(err, {tmp_path: path}, path) from None
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
+
+
+def write_bytes_atomic(path: str | Path, data: bytes) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
 
 
 def write_json_atomic(path: str | Path, obj: Any) -> None:
@@ -88,17 +128,72 @@ def _umask() -> int:
 
 
 # ------------------------------------------------------------------------------ checks
-def check_output_path(out: str | Path, what: str = "--out") -> Path:
-    """Refuse, before any work, an output path that cannot become a directory we write:
-    a symbolic link (dangling or not: we would replace the link, not its target), a file,
-    a path under a file, or one whose nearest existing directory is not writable."""
+Ours = Callable[[Path], "str | None"]
+"""A command's recogniser of its own output: given the existing output (a non-empty
+directory, or a file), None if this command wrote it (it may replace or resume it), else
+why not, as the rest of the sentence "--out PATH ..." ("holds no dataset manifest")."""
+
+
+def path_text(p: str | Path) -> str:
+    """`p` for a message, also when it is not valid UTF-8 (its bad bytes as \\xNN)."""
+    return os.fsencode(p).decode("utf-8", "backslashreplace")
+
+
+def check_output_path(out: str | Path, what: str = "--out", *, kind: str = "dir",
+                      ours: "Writer | Ours | None" = None) -> Path:
+    """The rule for every command's output path (README "Reliability"), checked before any
+    work; raises OutputError (one line, naming the path) and touches nothing:
+
+    - the path is UTF-8 text (it goes into manifests and messages);
+    - it is not a symbolic link, dangling or not, nor is a missing part of it one: a
+      command never writes through a link (it would replace the link, or write where the
+      link points);
+    - it is absent, or a directory (kind "dir") or a regular file (kind "file");
+    - the nearest existing directory above it is writable, and is not an output another
+      needle-mj command recorded as its own (`OWNERSHIP_FILE`);
+    - what is already there (a non-empty directory, or a file) is this command's own: a
+      `Writer`'s ownership record (or legacy recogniser) lists every entry, or `ours(out)`
+      returns None. Without `ours` only an absent path or an empty directory is accepted.
+    """
     out = Path(out)
+    _check_path(out, what, kind)
+    if isinstance(ours, Writer):
+        _check_owned_dir(out, ours, what)
+        return out
+    if kind == "dir":
+        present = out.is_dir() and any(out.iterdir())
+    else:
+        present = out.is_file()
+    if present:
+        reason = "exists" + (" and is not empty" if kind == "dir" else "") if ours is None else ours(out)
+        if reason is not None:
+            raise OutputError(f"{what} {out} {reason}; refusing to touch it: choose another {_option(what)}")
+    return out
+
+
+def _option(what: str) -> str:
+    """The option to change: `what` itself, or --out for a file named after it (a sidecar)."""
+    return what if what.startswith("--") else "--out"
+
+
+def _check_path(out: Path, what: str, kind: str) -> None:
+    """`check_output_path` without the ownership of `out` itself (for the lock, which is
+    taken on outputs that are already ours)."""
+    try:
+        os.fsencode(out).decode("utf-8")
+    except UnicodeDecodeError:
+        raise OutputError(f"{what} {path_text(out)} is not valid UTF-8; give a UTF-8 path") from None
     if out.is_symlink():
-        kind = "a dangling symbolic link" if not out.exists() else "a symbolic link"
-        raise OutputError(f"{what} {out} is {kind}; give a real directory path")
-    if out.exists() and not out.is_dir():
+        kind_ = "a dangling symbolic link" if not out.exists() else "a symbolic link"
+        real = "a real directory path" if kind == "dir" else "a path that is not a link"
+        raise OutputError(f"{what} {out} is {kind_}; needle-mj never writes through one: give {real}")
+    if kind == "dir" and out.exists() and not out.is_dir():
         raise OutputError(f"{what} {out} exists and is not a directory")
-    probe = out
+    if kind == "file" and out.exists() and not out.is_file():
+        what_is = "a directory" if out.is_dir() else "not a regular file"
+        raise OutputError(f"{what} {out} exists and is {what_is}; give a file name")
+    # the nearest existing directory above: temporaries, the lock and new directories go there
+    probe = out.parent
     while not probe.exists():
         if probe.is_symlink():
             raise OutputError(f"{what} {out}: {probe} is a dangling symbolic link")
@@ -107,10 +202,35 @@ def check_output_path(out: str | Path, what: str = "--out") -> Path:
         probe = probe.parent
     if probe.exists() and not probe.is_dir():
         raise OutputError(f"cannot write to {what} {out}: {probe} is a file")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        reason = "read-only file system" if _read_only_fs(probe) else "permission denied"
-        raise OutputError(f"cannot write to {what} {out}: {probe} is not writable ({reason})")
-    return out
+    for d in (probe, out) if out.is_dir() else (probe,):  # a resumed directory is written in place
+        if not os.access(d, os.W_OK | os.X_OK):
+            reason = "read-only file system" if _read_only_fs(d) else "permission denied"
+            raise OutputError(f"cannot write to {what} {out}: {d} is not writable ({reason})")
+    inside = probe
+    rec = inside / OWNERSHIP_FILE
+    if rec.is_file():
+        try:
+            by = json.loads(rec.read_text()).get("writer")
+        except (OSError, ValueError, AttributeError):
+            by = None
+        by = f"needle-mj {by}" if isinstance(by, str) and is_simple_name(by) else "needle-mj"
+        raise OutputError(f"{what} {out} lies inside {inside}, an output of {by}: "
+                          "needle-mj never adds to another command's output; choose another place")
+
+
+def _check_owned_dir(out: Path, writer: "Writer", what: str) -> None:
+    """Refuse a non-empty `out` unless `writer`'s record (or legacy recogniser) owns all of it."""
+    if not (out.is_dir() and any(out.iterdir())):
+        return
+    if owned_names(out, writer) is None:
+        raise OutputError(f"{what} {out} exists and is not {writer.what}; refusing to touch it: choose another {_option(what)}")
+    foreign = foreign_entries(out, writer)
+    if foreign:
+        shown = ", ".join(foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
+        raise OutputError(
+            f"{what} {out} holds files that needle-mj {writer.name} did not write ({shown}); "
+            f"refusing to touch it: choose another {_option(what)}"
+        )
 
 
 def _read_only_fs(p: Path) -> bool:
@@ -141,7 +261,7 @@ def output_lock(out: str | Path) -> Iterator[None]:
     import filelock
 
     out = Path(out)
-    check_output_path(out)
+    _check_path(out, "--out", "dir")
     key = (os.path.abspath(out), threading.get_ident())
     with _HELD_GUARD:
         if key in _HELD:
@@ -157,6 +277,8 @@ def output_lock(out: str | Path) -> Iterator[None]:
                 _HELD[key] -= 1
         return
     path = lock_file_for(out)
+    if path.is_symlink():  # the pid would be written through it, and the link removed on release
+        raise OutputError(f"cannot lock --out {out}: {path} is a symbolic link; remove it")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -251,7 +373,8 @@ def foreign_entries(d: Path, writer: Writer) -> list[str]:
     owned = owned_names(d, writer)
     out = []
     for p in sorted(d.iterdir()):
-        if owned is not None and (p.name == OWNERSHIP_FILE or p.name in owned) and p.is_file() and not p.is_symlink():
+        mine = owned is not None and (p.name == OWNERSHIP_FILE or p.name in owned or _temp_of(p.name, writer))
+        if mine and p.is_file() and not p.is_symlink():
             continue
         out.append(p.name)
     return out
@@ -263,7 +386,8 @@ def remove_owned(d: Path, writer: Writer) -> list[str]:
     if d.is_symlink() or not d.is_dir():
         return [d.name]
     owned = owned_names(d, writer)
-    for name in sorted(owned or ()):
+    temps = [p.name for p in d.iterdir() if _temp_of(p.name, writer)] if owned is not None else []
+    for name in sorted(owned or ()) + temps:
         p = d / name
         if p.is_file() and not p.is_symlink():
             p.unlink()
@@ -304,7 +428,8 @@ def prepare_publish(out: str | Path, writer: Writer, *, clean: bool = True) -> N
     anything needle-mj did not write as `writer`. With `clean` (only under
     `output_lock(out)`): restore an `out` that a kill between the two renames of
     `publish_dir` left moved aside, and delete the temporary directories of killed runs."""
-    out = check_output_path(out)
+    out = Path(out)
+    _check_path(out, "--out", "dir")
     if clean:
         if not out.exists():
             olds = [p for p in _own_siblings(out, "old") if owned_names(p, writer) is not None]
@@ -315,16 +440,7 @@ def prepare_publish(out: str | Path, writer: Writer, *, clean: bool = True) -> N
         for old in _own_siblings(out, "old"):
             with contextlib.suppress(OSError):
                 remove_owned(old, writer)
-    if out.is_dir() and any(out.iterdir()):
-        if owned_names(out, writer) is None:
-            raise OutputError(f"--out {out} exists and is not {writer.what}; refusing to touch it: choose another --out")
-        foreign = foreign_entries(out, writer)
-        if foreign:
-            shown = ", ".join(foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
-            raise OutputError(
-                f"--out {out} holds files that needle-mj {writer.name} did not write ({shown}); "
-                "refusing to touch it: choose another --out"
-            )
+    check_output_path(out, ours=writer)
 
 
 def publish_dir(tmp: Path, out: Path, writer: Writer) -> None:
@@ -370,13 +486,51 @@ def publishing(out: str | Path, writer: Writer) -> Iterator[Path]:
         try:
             yield tmp
             publish_dir(tmp, out, writer)
+        except OSError as err:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise renamed_os_error(err, {tmp: out}, out) from None  # name the file as it will be
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
 
 
+_TEMP_FILE = re.compile(r"\.(.+)\.[a-z0-9_]{8}\.tmp")  # atomic_path's (tempfile.mkstemp's) names
+
+
+def _temp_of(name: str, writer: Writer) -> bool:
+    """True for atomic_path's temporary of a name `writer` writes (also of a temporary of one)."""
+    base = name
+    while (m := _TEMP_FILE.fullmatch(base)) is not None:
+        base = m.group(1)
+    return base != name and is_simple_name(base) and writer.may_write(base)
+
+
+@contextlib.contextmanager
+def owned_file(out: str | Path, name: str, writer: Writer) -> Iterator[Path]:
+    """Add or replace the one file `name` in the output directory `out` (made if absent),
+    keeping the other files `writer` wrote there: lock `out`, check it (`check_output_path`
+    with `writer`), and yield a temporary path to fill; on success it is renamed onto
+    out/name. The name goes into the ownership record first, so a failure in between leaves
+    at most a recorded name that is not there, never an unrecorded file."""
+    out = Path(out)
+    if not is_simple_name(name) or not writer.may_write(name):
+        raise OutputError(f"internal: {writer.name} cannot write {name!r}")
+    with output_lock(out):
+        if out.is_dir() and not out.is_symlink() and owned_names(out, writer) is not None:
+            for p in out.iterdir():  # a killed run's temporaries (atomic_path's names), ours to drop
+                if _temp_of(p.name, writer) and p.is_file() and not p.is_symlink():
+                    p.unlink()
+        check_output_path(out, ours=writer)
+        out.mkdir(parents=True, exist_ok=True)
+        names = sorted((owned_names(out, writer) or set()) | {name})
+        write_json_atomic(out / OWNERSHIP_FILE, {"schema_version": OWNERSHIP_SCHEMA, "writer": writer.name, "files": names})
+        with atomic_path(out / name) as tmp:
+            yield tmp
+
+
 __all__ = [
     "LOCK_SUFFIX", "OWNERSHIP_FILE", "OutputError", "Writer", "atomic_path", "check_output_path", "foreign_entries",
-    "is_simple_name", "lock_file_for", "new_publish_tmp", "os_error_line", "output_lock", "owned_names",
-    "prepare_publish", "publish_dir", "publishing", "remove_owned", "write_json_atomic",
+    "is_simple_name", "lock_file_for", "new_publish_tmp", "os_error_line", "output_lock", "owned_file", "owned_names",
+    "path_text", "prepare_publish", "publish_dir", "publishing", "remove_owned", "renamed_os_error",
+    "write_bytes_atomic", "write_json_atomic",
 ]

@@ -50,7 +50,7 @@ from pathlib import Path
 from typing import Any
 
 from needle_mj import __version__
-from needle_mj.io import OutputError, atomic_path, check_output_path, output_lock, write_json_atomic
+from needle_mj.io import atomic_path, check_output_path, output_lock, write_json_atomic
 
 SCHEMA = "needle-mj/benchmark/1"
 BUILTINS = ("oracle", "rigid", "ekf")
@@ -177,13 +177,15 @@ def _builtin_names() -> set[str]:
 
 
 def _check_out(out: Path) -> None:
-    check_output_path(out)
-    if not out.exists():
-        return
-    foreign = sorted(p.name for p in out.iterdir() if p.name not in _ALLOWED and not _OWN_TMP.fullmatch(p.name))
+    check_output_path(out, ours=_not_a_benchmark)
+
+
+def _not_a_benchmark(out: Path) -> str | None:
+    """None if `out` holds only what benchmark writes (no symbolic link among it), else why not."""
+    foreign = sorted(p.name for p in out.iterdir()
+                     if (p.name not in _ALLOWED and not _OWN_TMP.fullmatch(p.name)) or p.is_symlink())
     if foreign:
-        raise OutputError(f"--out {out} holds files that needle-mj benchmark did not write ({', '.join(foreign[:3])}); "
-                          "refusing to touch it: choose another --out")
+        return f"holds files that needle-mj benchmark did not write ({', '.join(foreign[:3])})"
     bj = out / "benchmark.json"
     if bj.exists():
         try:
@@ -191,7 +193,8 @@ def _check_out(out: Path) -> None:
         except (OSError, ValueError, AttributeError):
             ok = False
         if not ok:
-            raise OutputError(f"--out {out}: {bj.name} is not a needle-mj benchmark; choose another --out")
+            return f"holds a {bj.name} that is not a needle-mj benchmark"
+    return None
 
 
 def _offline_dataset(protocol: Protocol, tissue: str, out: Path, workers: int) -> Path:

@@ -599,17 +599,27 @@ def calibration_json_path(out: str | Path) -> Path:
 
 
 def check_preset_out(out: str | Path) -> None:
-    """Refuse an --out that is not a .toml, or an existing file calibrate did not write."""
+    """Refuse, before the fit, an --out that is not a .toml, or that (or the calibration
+    record beside it) cannot be written, is a symbolic link or is a file calibrate did not
+    write (needle_mj.io.check_output_path)."""
+    from needle_mj.io import OutputError, check_output_path
+
     out = Path(out)
     if out.suffix != ".toml":
         raise CalibrationError(f"--out must be a .toml preset path, got {out}")
-    for p in (out, calibration_json_path(out)):
-        if p.exists():
-            if not p.is_file():
-                raise CalibrationError(f"--out {p} exists and is not a file")
-            head = p.read_text(errors="replace")[:4096]
-            if MARKER not in head and CALIBRATION_SCHEMA not in head:
-                raise CalibrationError(f"{p} exists and was not written by needle-mj calibrate; refusing to overwrite it")
+    try:
+        check_output_path(out, kind="file", ours=lambda p: _not_ours(p, MARKER))
+        check_output_path(calibration_json_path(out), "the calibration record", kind="file",
+                          ours=lambda p: _not_ours(p, CALIBRATION_SCHEMA))
+    except OutputError as err:
+        raise CalibrationError(str(err)) from None
+
+
+def _not_ours(p: Path, mark: str) -> str | None:
+    """None if the file `p` carries calibrate's own mark near its start."""
+    with p.open("rb") as fh:
+        head = fh.read(4096).decode("utf-8", errors="replace")
+    return None if mark in head else "exists and was not written by needle-mj calibrate"
 
 
 def write_calibration(out: str | Path, report: CalibrationReport) -> list[Path]:

@@ -74,16 +74,15 @@ def register(app: typer.Typer) -> None:
         import numpy as np
 
         from needle_mj import constants as C
-        from needle_mj.experiments.demo import lag_statistics, record_demo
+        from needle_mj.experiments.demo import DEMO_WRITER, lag_statistics, record_demo, recording_name
+        from needle_mj.io import check_output_path, owned_file
         from needle_mj.simulator import Simulator
 
         depth_m = finite_positive("--depth-mm", depth_mm) / 1e3
         if depth_m > 0.2:
             raise UserError(f"--depth-mm must be at most 200 mm, got {depth_mm}")
         needle = load_needle(needle_file, links)
-        from needle_mj.io import check_output_path
-
-        check_output_path(out)  # an unwritable --out fails now, not after the simulation
+        check_output_path(out, ours=DEMO_WRITER)  # an unusable --out fails now, not after the simulation
         sim = Simulator(tissue, needle=needle)
         t0 = time.perf_counter()
         stats = lag_statistics(sim, [seed + i for i in range(insertions)], depth_m)
@@ -97,8 +96,9 @@ def register(app: typer.Typer) -> None:
             f"{stats.reversals_per_insertion:.1f}", f"{sim_s / wall:.0f}×",
         )
         console.print(table)
-        rrd = out / f"demo_{sim.preset.name}_seed{seed}.rrd"
-        record_demo(sim, seed, rrd, depth_m)
+        rrd = out / recording_name(sim.preset.name, seed)
+        with owned_file(out, rrd.name, DEMO_WRITER) as tmp:  # only ever replaces a recording demo wrote
+            record_demo(sim, seed, tmp, depth_m)
         warnings = sim.mujoco_warnings()
         console.print(f"MuJoCo warnings: {warnings or 'none'}")
         console.print(f"rerun recording: {rrd}  (open with: needle-mj view {rrd})", highlight=False)

@@ -10,12 +10,14 @@ while rolling at λ2 = 2π rad/s and reverses the roll at seeded random interval
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from needle_mj import constants as C
+from needle_mj.io import Writer
 from needle_mj.seeding import stream
 from needle_mj.simulator import Observation, Simulator
 
@@ -82,6 +84,32 @@ def lag_statistics(sim: Simulator, seeds: list[int], depth_m: float = 0.060) -> 
         u = np.array([o.u_roll_rad_per_s for o in obs[1:]])
         reversals.append(int(np.sum(np.sign(u[1:]) != np.sign(u[:-1]))))
     return LagStats.of(np.concatenate(lags), float(np.mean(reversals)))
+
+
+_RECORDING = re.compile(r"demo_[A-Za-z0-9_.\-]+_seed\d+\.rrd")
+
+
+def recording_name(preset_name: str, seed: int) -> str:
+    """demo_<preset>_seed<S>.rrd, the preset's name made a plain file name."""
+    return f"demo_{re.sub(r'[^A-Za-z0-9_.-]', '_', preset_name)}_seed{seed}.rrd"
+
+
+def _legacy_demo_names(d: Path) -> set[str] | None:
+    """A demo directory written before ownership records: rerun recordings under demo's names only."""
+    names = set()
+    for p in d.iterdir():
+        if not (_RECORDING.fullmatch(p.name) and p.is_file() and not p.is_symlink()):
+            return None
+        with p.open("rb") as fh:
+            if fh.read(4) != b"RRF2":
+                return None
+        names.add(p.name)
+    return names or None
+
+
+DEMO_WRITER = Writer("demo", "a demo directory (rerun recordings)", may_write=lambda n: bool(_RECORDING.fullmatch(n)),
+                     legacy=_legacy_demo_names)
+"""What `demo --out DIR` writes (needle_mj.io.owned_file): its recordings, one per preset and seed."""
 
 
 def record_demo(sim: Simulator, seed: int, path: Path, depth_m: float = 0.060) -> list[Observation]:

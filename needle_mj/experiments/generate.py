@@ -87,6 +87,7 @@ from needle_mj.dataset import (
     DatasetError,
     make_manifest,
     manifest_difference,
+    not_a_dataset,
     observations_to_columns,
     read_manifest,
     read_shard,
@@ -613,7 +614,7 @@ def generate(
         raise GenerateError(f"workers must be a positive integer, got {workers!r}")
     t0 = time.perf_counter()
     try:
-        check_output_path(out)
+        check_output_path(out, ours=not_a_dataset)  # the whole path, before anything is made
         with output_lock(out):  # the whole run: a second writer fails at once, naming this pid
             return _generate_locked(spec, Path(out), workers, backend, address, on_progress, t0)
     except OutputError as err:

@@ -101,7 +101,7 @@ from needle_mj.dataset import (  # dataset_fingerprint is re-exported: the subse
 )
 from needle_mj.experiments.split import holdout_split
 from needle_mj.geometry import mat_to_quat, quat_to_mat, relative_roll
-from needle_mj.io import atomic_path
+from needle_mj.io import OutputError, atomic_path, check_output_path, os_error_line
 
 FORMATS = ("emerson-mat", "ndi-csv", "needle-mj")
 IMPORTER_VERSION = "needle-mj/import/1"
@@ -665,6 +665,17 @@ def locked_output(out: Path) -> Iterator[None]:
                 out.rmdir()  # only if this call made it and left it empty (a failure before any write)
 
 
+def _check_out(out: Path) -> None:
+    """needle_mj.io's rule for an output, before any source is read: a dataset directory
+    (resumed) or nothing; never a symbolic link."""
+    from needle_mj.dataset import not_a_dataset
+
+    try:  # a killed run's lock file alone is ours too
+        check_output_path(out, ours=lambda d: not_a_dataset(d) if _contents(d) else None)
+    except OutputError as err:
+        raise ImportFormatError(str(err)) from None
+
+
 def _contents(out: Path) -> list[Path]:
     return [p for p in out.iterdir() if p.name != LOCK_NAME] if out.is_dir() else []
 
@@ -724,6 +735,7 @@ def import_recordings(fmt: str, sources: Sequence[str | Path], out: str | Path, 
     out = Path(out)
     if not tissue.strip():
         raise ImportFormatError("--tissue must be a non-empty label")
+    _check_out(out)
     read = read_sources(fmt, sources, frame_rate_hz)
     if not read.recordings:
         raise ImportFormatError(f"no non-empty recordings in {', '.join(str(s) for s in sources)}")
@@ -735,8 +747,8 @@ def import_recordings(fmt: str, sources: Sequence[str | Path], out: str | Path, 
         done = _plan(out, manifest, ids, "an import of these sources")  # again, under the lock
         try:
             written = _write_all(out, manifest, [(i, lambda p, c=c: write_shard(p, c)) for i, c in columns], done, on_progress)
-        except OSError as err:
-            raise ImportFormatError(f"cannot write to --out {out}: {err.strerror or err}") from None
+        except OSError as err:  # a full disk: the line names the file
+            raise ImportFormatError(os_error_line(err) if err.filename else f"cannot write to --out {out}: {err.strerror or err}") from None
     return ImportReport(out, len(columns), written, len(done), read.skipped)
 
 
@@ -764,6 +776,7 @@ def write_subset(dataset: str | Path, out: str | Path, *, part: str, seed: int =
     if part not in PARTS:
         raise ImportFormatError(f"--part must be fit or heldout, got {part!r}")
     src, out = Path(dataset), Path(out)
+    _check_out(out)
     try:
         ds = read_dataset(src)
     except DatasetError as err:
@@ -795,8 +808,8 @@ def write_subset(dataset: str | Path, out: str | Path, *, part: str, seed: int =
         done = _plan(out, manifest, ids, what)
         try:
             written = _write_all(out, manifest, [(i, copier(i)) for i in ids], done, on_progress)
-        except OSError as err:
-            raise ImportFormatError(f"cannot write to --out {out}: {err.strerror or err}") from None
+        except OSError as err:  # a full disk: the line names the file
+            raise ImportFormatError(os_error_line(err) if err.filename else f"cannot write to --out {out}: {err.strerror or err}") from None
     return ids, written
 
 

@@ -419,8 +419,11 @@ def learning_curve(
     bad = [g for g in settings.freeze if g not in FREEZE_GROUPS]
     if bad:
         raise CurveError(f"--freeze: unknown layer group(s) {', '.join(bad)} (groups: {', '.join(FREEZE_GROUPS)})")
-    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / "request.json").is_file())):
-        raise CurveError(f"--out {out} exists and is not a learning-curve directory; refusing to write into it")
+    from needle_mj.io import check_output_path
+
+    # needle_mj.io's rule (never through a symbolic link); a directory with our request.json is resumed
+    check_output_path(out, ours=lambda d: None if (d / "request.json").is_file() and not (d / "request.json").is_symlink()
+                      else "is not a learning-curve directory")
     split = resolve_split(real, Path(heldout) if heldout is not None else None, settings)
     n_sizes = parse_sizes(sizes, len(split.fit_ids))
     try:

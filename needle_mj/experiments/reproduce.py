@@ -49,7 +49,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from needle_mj.experiments.evaluate import EVALUATION_WRITER, RESULTS_FILE, EvaluateSpec, evaluate
 from needle_mj import __version__
-from needle_mj.io import atomic_path, is_simple_name, output_lock, remove_owned, write_json_atomic
+from needle_mj.io import (
+    OutputError, atomic_path, check_output_path, is_simple_name, output_lock, remove_owned, write_json_atomic,
+)
 
 REPRODUCE_SCHEMA = "needle-mj/reproduce/1"
 MARKER_FILE = "reproduce.json"
@@ -181,8 +183,11 @@ def inspect_out(out: str | Path, plan: ReproducePlan, force: bool) -> str:
     (an earlier run of this plan) or "redo" (a run there, to be deleted: `force`). Raises
     ReproduceError (one line) for a DIR that cannot be used."""
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise ReproduceError(f"--out {out} exists and is not a directory")
+    try:  # needle_mj.io's rule; the marker's content is checked below
+        check_output_path(out, ours=lambda d: None if (d / MARKER_FILE).is_file() and not (d / MARKER_FILE).is_symlink()
+                          else f"is not empty and holds no reproduce run ({MARKER_FILE})")
+    except OutputError as err:
+        raise ReproduceError(str(err)) from None
     if not out.exists() or not any(out.iterdir()):
         return "new"
     marker = _read_marker(out)

@@ -136,3 +136,28 @@ def test_cli_export_and_refusals(tmp_path):
     assert_refused(run("export", str(model), "--format", "onnx", "--out", str(tmp_path / "nodir" / "x.onnx")), "does not exist")
     assert out.read_bytes() == good
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_export_replaces_only_the_graph_and_sidecar_it_wrote(tmp_path):
+    """Issue 24, defect 1: export overwrote whatever --out named (a foreign file, a sibling
+    X.json next to X.onnx, the model's own weights) and replaced a linked --out by a file."""
+    model = random_model(tmp_path / "model", Architecture(hidden_size=4, fc_size=4))
+    weights = model / "weights.safetensors"
+    foreign, mydata_js, mine = tmp_path / "foreign.onnx", tmp_path / "mydata.json", tmp_path / "mine.onnx"
+    foreign.write_text("mine\n")
+    mydata_js.write_text('{"mine": true}\n')
+    mine.write_text("mine\n")
+    link = tmp_path / "link.onnx"
+    link.symlink_to(mine)
+    before = {p: p.read_bytes() for p in (foreign, mydata_js, mine, weights)}
+    assert_refused(run("export", str(model), "--out", str(foreign)), "foreign.onnx exists and was not written by needle-mj export")
+    assert_refused(run("export", str(model), "--out", str(tmp_path / "mydata.onnx")), "mydata.json exists and was not written")
+    assert_refused(run("export", str(model), "--out", str(weights)), "weights.safetensors")
+    assert_refused(run("export", str(model), "--out", str(link)), "is a symbolic link")
+    assert {p: p.read_bytes() for p in before} == before and link.is_symlink()
+    assert not (tmp_path / "mydata.onnx").exists() and not (tmp_path / "foreign.json").exists()
+    out = tmp_path / "est.onnx"
+    for _ in range(2):  # its own export, graph and sidecar, is replaced
+        res = run("export", str(model), "--out", str(out))
+        assert res.returncode == 0, res.stderr
+    assert json.loads((tmp_path / "est.json").read_text())["schema_version"] == EXPORT_SCHEMA

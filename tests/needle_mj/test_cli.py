@@ -20,7 +20,8 @@ def test_demo_prints_lag_and_writes_recording(tmp_path):
     assert "mean (deg)" in res.stdout and "MuJoCo warnings: none" in res.stdout
     rrd = tmp_path / "demo_gelatin_seed0.rrd"
     assert rrd.is_file() and rrd.read_bytes()[:4] == b"RRF2"
-    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp files left
+    # no temp files left; the ownership record lists the recording (needle_mj.io.owned_file)
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == [".needle-mj-owned.json"]
 
 
 @pytest.mark.parametrize(

@@ -188,3 +188,40 @@ def test_calibration_recovers_the_presliding_angle(tmp_path):
     assert "friction.presliding_rad" not in cal.calibrate(
         ds, ins, seed=0, holdout=0.4, base_tissue=small_preset(), max_evals=8, needle=NeedleParams(n_links=LINKS),
         fit_links=LINKS, dataset_label=str(path)).record["fitted"]["torsion (replay objective)"]
+
+
+def test_an_unwritable_out_is_refused_before_the_fit(perturbed_dataset, tmp_path):
+    """Issue 24, defect 14: `calibrate ds6 --out READONLY/cal.toml` fitted for 16 s and only then
+    said it could not write. The preset and its calibration record beside it are checked first."""
+    import os
+    import subprocess
+    import sys
+
+    ro = tmp_path / "READONLY"
+    ro.mkdir()
+    ro.chmod(0o555)
+    # root ignores mode bits (and a read-only mount needs privileges): then the command sees
+    # the directory as an unprivileged user would, through access(2)
+    code = (
+        "import os, sys\n"
+        f"ro = {str(ro)!r}\n"
+        "if os.geteuid() == 0:\n"
+        "    real = os.access\n"
+        "    os.access = lambda p, m, **k: False if os.path.abspath(p) == ro and m & os.W_OK else real(p, m, **k)\n"
+        "from needle_mj.cli import main\n"
+        "sys.argv = ['needle-mj', *sys.argv[1:]]\n"
+        "main()\n"
+    )
+    try:
+        res = subprocess.run([sys.executable, "-c", code, "calibrate", str(perturbed_dataset), "--out", str(ro / "cal.toml")],
+                             capture_output=True, text=True, timeout=300)
+    finally:
+        ro.chmod(0o755)
+    assert_refused(res, f"{ro} is not writable")
+    assert res.stdout.strip() == "", "the fit started"  # its progress bar would be here
+    assert list(ro.iterdir()) == []
+    side = tmp_path / "cal.calibration.json"
+    side.write_text("mine\n")
+    assert_refused(run("calibrate", str(perturbed_dataset), "--out", str(tmp_path / "cal.toml")),
+                   "cal.calibration.json exists and was not written by needle-mj calibrate")
+    assert side.read_text() == "mine\n" and not (tmp_path / "cal.toml").exists()
