@@ -1,12 +1,13 @@
 """Rerun sink: log an insertion into a `rerun.RecordingStream`.
 
-The sink never creates or saves recordings itself; callers own the stream:
+The sink never creates or saves recordings itself; callers own the stream. needle-mj's
+commands keep it in memory (`BufferedRecording`) and write the file at the end:
 
-    rec = rr.RecordingStream("needle-mj")
-    rec.save("run.rrd", default_blueprint=RerunSink.blueprint(["ekf"]))
-    sink = RerunSink(rec)
+    rec = BufferedRecording("run", RerunSink.blueprint(["ekf"]))
+    sink = RerunSink(rec.stream)
     sink.log_scene(sim)                       # static geometry, once
     sink.log_step(obs, *sim.link_poses())     # every control period
+    close_recording(rec, "run.rrd")           # atomically; a failure is an OSError naming the file
 
 Entities (metres, insertion frame; rerun quaternions are xyzw):
     world/tissue, world/channel, world/obstacles, world/target      static
@@ -55,14 +56,33 @@ _TARGET = (40, 200, 80)
 _ESTIMATOR_COLOURS = [(30, 120, 230), (220, 50, 50), (140, 80, 200), (20, 170, 170), (200, 160, 20)]
 
 
-def close_recording(rec: rr.RecordingStream, path: str | Path, timeout_sec: float = 60.0) -> None:
-    """Flush a recording saved to `path` and disconnect it. A failure of rerun's file writer
-    (full disk, I/O error) becomes an OSError naming the file, which the CLI reports in one line."""
+class BufferedRecording:
+    """A rerun recording held in memory, with its default blueprint, until `close_recording`
+    writes it. Why not rerun's own file sink (`RecordingStream.save`): it writes from a
+    background thread, and when a write fails (a full disk, a file-size limit) it logs to
+    stderr and `flush` may wait for a thread that is gone, holding the command (and its
+    lock) with SIGINT unanswered. A memory sink does no I/O; the one write is ours."""
+
+    def __init__(self, recording_id: str, blueprint, application_id: str = "needle-mj") -> None:
+        self.stream = rr.RecordingStream(application_id, recording_id=recording_id)
+        self.memory = self.stream.memory_recording()
+        # what save(default_blueprint=...) sends: the default, not forced active
+        self.stream.send_blueprint(blueprint, make_active=False, make_default=True)
+
+
+def close_recording(rec: BufferedRecording, path: str | Path, timeout_sec: float = 60.0) -> None:
+    """Encode `rec` (bounded by `timeout_sec`), disconnect it and write it to `path`
+    atomically. Any failure is an OSError naming `path`, which the CLI reports in one line."""
+    from needle_mj.io import write_bytes_atomic
+
     try:
-        rec.flush(timeout_sec=timeout_sec)
+        rec.stream.flush(timeout_sec=timeout_sec)
+        data = rec.memory.drain_as_bytes()  # the whole stream with its footer (disconnect then adds an empty one)
     except RuntimeError as err:
-        raise OSError(errno.EIO, f"rerun could not write the recording ({err})", str(path)) from None
-    rec.disconnect()
+        raise OSError(errno.EIO, f"rerun could not encode the recording ({err})", str(path)) from None
+    finally:
+        rec.stream.disconnect()
+    write_bytes_atomic(path, data)
 
 
 def _xyzw(R: np.ndarray) -> np.ndarray:

@@ -114,25 +114,20 @@ DEMO_WRITER = Writer("demo", "a demo directory (rerun recordings)", may_write=la
 
 def record_demo(sim: Simulator, seed: int, path: Path, depth_m: float = 0.060) -> list[Observation]:
     """Run one insertion and write it to a rerun recording at `path` (atomically)."""
-    import rerun as rr
+    from needle_mj.viz import BufferedRecording, RerunSink, close_recording
 
-    from needle_mj.io import atomic_path
-    from needle_mj.viz import RerunSink, close_recording
+    rec = BufferedRecording(f"demo-{sim.preset.name}-{seed}", RerunSink.blueprint())
+    sink = RerunSink(rec.stream)
+    lengths = sim.link_lengths_m
+    first = [True]
 
-    with atomic_path(path) as tmp:
-        rec = rr.RecordingStream("needle-mj", recording_id=f"demo-{sim.preset.name}-{seed}")
-        rec.save(str(tmp), default_blueprint=RerunSink.blueprint())
-        sink = RerunSink(rec)
-        lengths = sim.link_lengths_m
-        first = [True]
+    def log(s: Simulator, o: Observation) -> None:
+        if first[0]:
+            sink.log_scene(s)
+            first[0] = False
+        pos, rot = s.link_poses()
+        sink.log_step(o, pos, rot, lengths)
 
-        def log(s: Simulator, o: Observation) -> None:
-            if first[0]:
-                sink.log_scene(s)
-                first[0] = False
-            pos, rot = s.link_poses()
-            sink.log_step(o, pos, rot, lengths)
-
-        obs = run_open_loop(sim, seed, depth_m, on_step=log)
-        close_recording(rec, path, timeout_sec=30.0)
+    obs = run_open_loop(sim, seed, depth_m, on_step=log)
+    close_recording(rec, path, timeout_sec=30.0)
     return obs

@@ -475,9 +475,7 @@ def record_trial(path: str | Path, spec: EvaluateSpec, outcome: TrialOutcome, si
     latency) for the link poses; the replay must reproduce
     the recorded tip path (to 1 µm; it is bit-identical with the same simulator), else
     RuntimeError."""
-    import rerun as rr
-
-    from needle_mj.viz import TrialSink, close_recording
+    from needle_mj.viz import BufferedRecording, TrialSink, close_recording
 
     s = outcome.setup
     if sim.setup.actuator_latency_steps:
@@ -492,32 +490,30 @@ def record_trial(path: str | Path, spec: EvaluateSpec, outcome: TrialOutcome, si
         for j in sorted({j for o in rec.observations for j in o.obstacle_contacts}):
             labels[j] = (labels[j] + ", " if j in labels else f"obstacle {j} hit by ") + name
     path = Path(path)
-    with atomic_path(path) as tmp:
-        rec_id = f"evaluate-{spec.tissue.name}-seed{spec.seed}-trial{s.trial:03d}"
-        stream_ = rr.RecordingStream("needle-mj", recording_id=rec_id)
-        stream_.save(str(tmp), default_blueprint=TrialSink.blueprint(names))
-        sink = TrialSink(stream_, names)
-        first = True
-        for name, record in outcome.records.items():
-            sim.reset(s.seed, target=s.commanded_target_m)
-            if first:
-                sink.log_scene(sim, s.commanded_target_m, s.target_m, labels)
-                first = False
-            series = RunSeries.of(record)
-            sink.log_series(name, series.t_s, series.theta_rad, series.theta_est_rad, series.alpha_rad, series.omega_rad)
-            last = len(record.observations) - 1
-            for k, o_rec in enumerate(record.observations):
-                o = sim.observation if k == 0 else sim.step(o_rec.u_insert_m_per_s, o_rec.u_roll_rad_per_s)
-                if not np.allclose(o.tip_position_m, o_rec.tip_position_m, rtol=0.0, atol=1e-6):
-                    raise RuntimeError(
-                        f"replaying trial {s.trial} ({name}) for its recording diverged from the closed-loop run at "
-                        f"sample {k}: the simulator did not reproduce its own rollout"
-                    )
-                if k % stride == 0 or k == last:
-                    e = record.estimates[k]
-                    pos, rot = sim.link_poses()
-                    sink.log_step(name, o_rec, (e.position_m, e.rotation), pos, rot, lengths)
-        close_recording(stream_, path, timeout_sec=60.0)
+    rec_id = f"evaluate-{spec.tissue.name}-seed{spec.seed}-trial{s.trial:03d}"
+    buf = BufferedRecording(rec_id, TrialSink.blueprint(names))  # written whole at the end (viz)
+    sink = TrialSink(buf.stream, names)
+    first = True
+    for name, record in outcome.records.items():
+        sim.reset(s.seed, target=s.commanded_target_m)
+        if first:
+            sink.log_scene(sim, s.commanded_target_m, s.target_m, labels)
+            first = False
+        series = RunSeries.of(record)
+        sink.log_series(name, series.t_s, series.theta_rad, series.theta_est_rad, series.alpha_rad, series.omega_rad)
+        last = len(record.observations) - 1
+        for k, o_rec in enumerate(record.observations):
+            o = sim.observation if k == 0 else sim.step(o_rec.u_insert_m_per_s, o_rec.u_roll_rad_per_s)
+            if not np.allclose(o.tip_position_m, o_rec.tip_position_m, rtol=0.0, atol=1e-6):
+                raise RuntimeError(
+                    f"replaying trial {s.trial} ({name}) for its recording diverged from the closed-loop run at "
+                    f"sample {k}: the simulator did not reproduce its own rollout"
+                )
+            if k % stride == 0 or k == last:
+                e = record.estimates[k]
+                pos, rot = sim.link_poses()
+                sink.log_step(name, o_rec, (e.position_m, e.rotation), pos, rot, lengths)
+    close_recording(buf, path, timeout_sec=60.0)
     return path
 
 

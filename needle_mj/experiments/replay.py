@@ -51,7 +51,7 @@ import numpy as np
 from needle_mj import constants as C
 from needle_mj.config import NeedleParams, NumericsParams, SensorParams, SetupParams, TissuePreset, load_tissue
 from needle_mj.geometry import from_swing_twist
-from needle_mj.io import Writer, prepare_publish, publishing
+from needle_mj.io import Writer, atomic_path, prepare_publish, publishing, write_bytes_atomic
 from needle_mj.seeding import child
 
 REPLAY_SCHEMA = "needle-mj/replay/1"
@@ -566,10 +566,15 @@ def write_outputs(out: str | Path, result: ReplayResult, n_figures: int = 4) -> 
 
     out = Path(out)
     with publishing(out, REPLAY_WRITER) as tmp:
-        (tmp / RESULTS_FILE).write_text(json.dumps(result.results, indent=2, allow_nan=False) + "\n")
+        write_bytes_atomic(tmp / RESULTS_FILE, (json.dumps(result.results, indent=2, allow_nan=False) + "\n").encode())
         files = _figures(tmp, result, n_figures)
         files.append(_recording(tmp / "replay.rrd", result, n_figures))
     return [out / f.name for f in files] + [out / RESULTS_FILE]
+
+
+def _savefig(fig, path: Path) -> None:
+    with atomic_path(path) as tmp:  # a failed write names the figure
+        fig.savefig(tmp, format="png", dpi=110)
 
 
 def _figures(d: Path, res: ReplayResult, n: int) -> list[Path]:
@@ -592,7 +597,7 @@ def _figures(d: Path, res: ReplayResult, n: int) -> list[Path]:
     axes[0, 0].legend(fontsize=8, loc="upper left")
     fig.tight_layout()
     files.append(d / "roll_traces.png")
-    fig.savefig(files[-1], dpi=110)
+    _savefig(fig, files[-1])
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -607,7 +612,7 @@ def _figures(d: Path, res: ReplayResult, n: int) -> list[Path]:
     ax.legend()
     fig.tight_layout()
     files.append(d / "lag_histogram.png")
-    fig.savefig(files[-1], dpi=110)
+    _savefig(fig, files[-1])
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -622,7 +627,7 @@ def _figures(d: Path, res: ReplayResult, n: int) -> list[Path]:
     ax.legend()
     fig.tight_layout()
     files.append(d / "dead_band.png")
-    fig.savefig(files[-1], dpi=110)
+    _savefig(fig, files[-1])
     plt.close(fig)
     return files
 
@@ -632,7 +637,7 @@ def _recording(path: Path, res: ReplayResult, n: int) -> Path:
     import rerun as rr
     import rerun.blueprint as rrb
 
-    from needle_mj.viz import close_recording
+    from needle_mj.viz import BufferedRecording, close_recording
 
     k = min(n, len(res.insertions))
     names = [f"ins_{int(c['insertion'][0])}" for c in res.insertions[:k]]
@@ -641,8 +646,8 @@ def _recording(path: Path, res: ReplayResult, n: int) -> Path:
         rrb.Vertical(*[rrb.TimeSeriesView(origin=f"plots/{nm}", name=f"{nm}: roll (deg)") for nm in names]),
         column_shares=[2, 3],
     ), collapse_panels=True)
-    rec = rr.RecordingStream("needle-mj", recording_id="replay")
-    rec.save(str(path), default_blueprint=bp)
+    buf = BufferedRecording("replay", bp)
+    rec = buf.stream
     for nm, c, s in zip(names, res.insertions[:k], res.theta_sim[:k]):
         for ent, colour, label in (("real", (245, 140, 25), "θ recorded"), ("sim", (30, 120, 230), "θ simulated"),
                                    ("alpha", (120, 120, 120), "α actuator")):
@@ -652,5 +657,5 @@ def _recording(path: Path, res: ReplayResult, n: int) -> Path:
             rec.send_columns(f"plots/{nm}/{ent}", indexes=times, columns=rr.Scalars.columns(scalars=np.degrees(np.asarray(v, dtype=float))))
         pts = np.stack([np.asarray(c[f"tip_pos_{a}"], dtype=float) for a in "xyz"], -1)
         rec.log(f"world/{nm}", rr.LineStrips3D([pts], radii=[3e-4]), static=True)
-    close_recording(rec, path, timeout_sec=60.0)
+    close_recording(buf, path, timeout_sec=60.0)
     return path

@@ -73,22 +73,54 @@ def test_the_single_run_sink_still_records_a_demo(tmp_path):
     assert RerunSink.blueprint(["x"]) is not None
 
 
-def test_close_recording_names_the_file_when_rerun_cannot_write(tmp_path):
+def test_close_recording_names_the_file_when_rerun_cannot_encode(tmp_path):
     import errno
 
     from needle_mj.viz import close_recording
 
-    class Failing:
+    class Stream:
         disconnected = False
 
         def flush(self, timeout_sec):
-            raise RuntimeError("disk full")
+            raise RuntimeError("encoder gone")
 
         def disconnect(self):
             self.disconnected = True
 
-    rec, path = Failing(), tmp_path / "x.rrd"
+    class Rec:
+        stream, memory = Stream(), None
+
+    rec, path = Rec(), tmp_path / "x.rrd"
     with pytest.raises(OSError) as err:
         close_recording(rec, path)
-    assert err.value.errno == errno.EIO and err.value.filename == str(path) and "disk full" in str(err.value)
-    assert not rec.disconnected
+    assert err.value.errno == errno.EIO and err.value.filename == str(path) and "encoder gone" in str(err.value)
+    assert rec.stream.disconnected and list(tmp_path.iterdir()) == []
+
+
+def test_a_recording_is_written_by_python_so_a_full_disk_names_the_file(tmp_path, monkeypatch):
+    """Issue 24, defects 4 and 7: rerun's own file sink hung in flush, or raised from its
+    encoder, when the disk was full or a file-size limit was hit. The recording is kept in
+    memory and written in one go: write(2)'s error (which names no file) names the .rrd."""
+    import errno
+    import pathlib
+
+    from needle_mj.viz import BufferedRecording, close_recording
+
+    rec = BufferedRecording("t", RerunSink.blueprint())
+    rec.stream.log("world/p", rr.Points3D([[0.0, 0.0, 0.0]]))
+
+    def full(self, data):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(pathlib.Path, "write_bytes", full)
+    path = tmp_path / "x.rrd"
+    with pytest.raises(OSError) as err:
+        close_recording(rec, path)
+    assert err.value.errno == errno.ENOSPC and err.value.filename == str(path)
+    assert list(tmp_path.iterdir()) == []  # no temporary left
+    monkeypatch.undo()
+    rec = BufferedRecording("t", RerunSink.blueprint())
+    rec.stream.log("world/p", rr.Points3D([[0.0, 0.0, 0.0]]))
+    close_recording(rec, path)
+    reader = RrdReader(path)
+    assert reader.blueprints() and "/world/p" in set(reader.store().schema().entity_paths())
