@@ -87,7 +87,9 @@ def save_model_dir(
 ) -> None:
     """Write a model directory into `directory` (which must be new or empty; the caller
     makes the whole write atomic by writing a temporary directory and renaming it)."""
-    from safetensors.numpy import save_file
+    from safetensors.numpy import save
+
+    from needle_mj.io import write_bytes_atomic
 
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
@@ -102,13 +104,15 @@ def save_model_dir(
             if arr.shape != shape:
                 raise ModelDirError(f"member {k} tensor {name} has shape {arr.shape}, expected {shape}")
             tensors[member_key(k, name)] = arr
-    save_file(tensors, str(d / WEIGHTS_FILE), metadata={"schema_version": MODEL_SCHEMA})
-    (d / CONFIG_FILE).write_text(json.dumps(config, indent=2) + "\n")
-    (d / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + "\n")
+    # serialised here and written by Python, so a failed write (a full disk, a file-size
+    # limit) is an OSError naming the file, not safetensors' own error
+    write_bytes_atomic(d / WEIGHTS_FILE, save(tensors, metadata={"schema_version": MODEL_SCHEMA}))
+    write_bytes_atomic(d / CONFIG_FILE, (json.dumps(config, indent=2) + "\n").encode())
+    write_bytes_atomic(d / METRICS_FILE, (json.dumps(metrics, indent=2) + "\n").encode())
     if ekf_record is not None:
-        (d / EKF_FILE).write_text(json.dumps(ekf_record, indent=2) + "\n")
+        write_bytes_atomic(d / EKF_FILE, (json.dumps(ekf_record, indent=2) + "\n").encode())
     if note is not None:
-        (d / NOTE_FILE).write_text(note)
+        write_bytes_atomic(d / NOTE_FILE, note.encode())
     validate_model_dir(d)  # never leave a directory that the loader would refuse
 
 

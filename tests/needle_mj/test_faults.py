@@ -330,3 +330,106 @@ def test_an_os_error_before_the_run_is_an_output_error(tmp_path):
         with publishing(blocker / "out", WRITER):
             pass
     assert blocker.read_text() == "x"
+
+
+# ------------------------------------------------------------------------------ issue 24: write faults, from the command line
+_FULL_DISK = '''
+import builtins, errno, io, os, sys
+under = os.path.abspath(sys.argv.pop(1))
+real_open = io.open
+
+class Full:
+    """A file on a full disk: it opens, and its first write fails as write(2) does (ENOSPC, no name)."""
+    def __init__(self, f):
+        self._f = f
+    def write(self, data):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    def __enter__(self):
+        return self
+    def __exit__(self, *exc):
+        self._f.close()
+    def __getattr__(self, name):
+        return getattr(self._f, name)
+
+def fake_open(file, mode="r", *a, **k):
+    f = real_open(file, mode, *a, **k)
+    inside = isinstance(file, (str, os.PathLike)) and os.path.abspath(file).startswith(under + os.sep)
+    return Full(f) if inside and any(c in mode for c in "wax+") else f
+
+io.open = builtins.open = fake_open  # pathlib writes through io.open
+from needle_mj.cli import main
+sys.argv = ["needle-mj", *sys.argv[1:]]
+main()
+'''
+
+
+def _needle_mj(*args, fsize=None, full_disk_under=None):
+    """`needle-mj ARGS` in a subprocess, under a file-size limit in bytes (as `ulimit -f`: writes
+    past it fail with EFBIG; Python ignores SIGXFSZ) or with a full disk under a directory."""
+    import resource
+    import subprocess
+    import sys
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (fsize, fsize))
+
+    cmd = [sys.executable, "-c", _FULL_DISK, str(full_disk_under)] if full_disk_under else [sys.executable, "-m", "needle_mj.cli"]
+    return subprocess.run([*cmd, *map(str, args)], capture_output=True, text=True, timeout=180,
+                          preexec_fn=limit if fsize else None)
+
+
+def _one_line_naming(res, path, reason):
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert res.returncode == 2 and len(lines) == 1, res.stderr
+    assert lines[0] == f"error: cannot write {path}: {reason}", lines[0]
+
+
+def test_evaluate_under_a_file_size_limit_ends_with_one_line_and_leaves_nothing(tmp_path):
+    """Defect 4: `(ulimit -f 20; needle-mj evaluate ... --out x/ev)` hung in rerun's flush (2 of 7
+    runs), deaf to SIGINT, and left a .tmp directory and the lock. Defect 7: on a full disk the
+    rerun encoder's RuntimeError came out as a traceback."""
+    x = tmp_path / "x"
+    args = ["evaluate", "--trials", "1", "--estimators", "rigid", "--no-figures", "--out", x / "ev"]
+    _one_line_naming(_needle_mj(*args, fsize=20 * 1024), x / "ev" / "trial_000.rrd", "File too large")
+    assert not x.exists() or list(x.iterdir()) == []  # no temporary directory, no lock file
+    _one_line_naming(_needle_mj(*args, full_disk_under=tmp_path), x / "ev" / "trial_000.rrd", "No space left on device")
+    assert not x.exists() or list(x.iterdir()) == []
+
+
+@pytest.fixture(scope="module")
+def small_inputs(tmp_path_factory):
+    """A 3-insertion dataset and a model trained on it (1 epoch, the paper's layer sizes)."""
+    from estimation.training import write_model
+    from tests.estimation.helpers import synthetic_dataset
+
+    d = tmp_path_factory.mktemp("write_faults")
+    ds = synthetic_dataset(d / "syn", n_insertions=3, n_steps=30)
+    from estimation.lstm import Architecture
+    from estimation.training import TrainSettings, load, train
+
+    write_model(d / "model", train(*load(ds), Architecture(), TrainSettings(max_epochs=1, patience=1, tune_ekf=False, threads=1)))
+    return ds, d / "model"
+
+
+def test_train_whose_weights_cannot_be_written_says_so_in_one_line(small_inputs, tmp_path):
+    """Defect 8: a failed weights write (`ulimit -f`, a small tmpfs) was a SafetensorError traceback.
+    Defect 18: a full disk said "cannot write: No space left on device", naming no file."""
+    ds, _ = small_inputs
+    args = ["train", ds, "--epochs", "1", "--no-tune-ekf", "--threads", "1"]
+    # the paper's network: about 23 KiB of weights, past a 16 KiB limit (config.json is smaller)
+    _one_line_naming(_needle_mj(*args, "--out", tmp_path / "m", fsize=16 * 1024), tmp_path / "m" / "weights.safetensors",
+                     "File too large")
+    _one_line_naming(_needle_mj(*args, "--out", tmp_path / "m", full_disk_under=tmp_path), tmp_path / "m" / "weights.safetensors",
+                     "No space left on device")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_export_and_replay_on_a_full_disk_name_the_file(small_inputs, tmp_path):
+    """Defect 18: `export` and `replay` on a full disk said "cannot write: No space left on device"."""
+    ds, model = small_inputs
+    _one_line_naming(_needle_mj("export", model, "--out", tmp_path / "roll.onnx", full_disk_under=tmp_path),
+                     tmp_path / "roll.onnx", "No space left on device")
+    _one_line_naming(_needle_mj("replay", ds, "--tissue", "gelatin", "--links", "8", "--play-width-rad", "1",
+                                "--out", tmp_path / "rp", full_disk_under=tmp_path),
+                     tmp_path / "rp" / "replay.json", "No space left on device")
+    assert list(tmp_path.iterdir()) == []
