@@ -97,7 +97,7 @@ from needle_mj.dataset import (
 )
 from needle_mj.experiments.runner import InsertionSummary, count_reversals, run_batch
 from needle_mj.experiments.runspec import DEFAULT_CURVATURE_MARGIN_SIGMAS, RunSpec
-from needle_mj.io import OutputError, atomic_path, check_output_path, output_lock
+from needle_mj.io import OutputError, atomic_path, check_output_path, os_error_line, output_lock
 from needle_mj.seeding import stream
 from needle_mj.simulator import Simulator
 
@@ -567,7 +567,7 @@ def _prepare_output(spec: GenerateSpec, plan: OutputPlan) -> None:
         for d in reversed(created):
             with contextlib.suppress(OSError):
                 d.rmdir()
-        raise GenerateError(f"cannot write to --out {out}: {err.strerror or err}") from None
+        raise GenerateError(os_error_line(err) if err.filename else f"cannot write to --out {out}: {err.strerror or err}") from None
 
 
 # ------------------------------------------------------------------------------ running
