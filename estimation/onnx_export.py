@@ -40,8 +40,8 @@ OPSET = 17
 """ONNX opset of the graph (ReduceMean's axes are an attribute up to 17; onnxruntime ≥ 1.13)."""
 EXPORT_SCHEMA = "needle-mj/onnx-estimator/1"
 INPUTS = ("features", "h", "c")
-_GRAPH_NAME = "needle_mj_lstm_step"
 OUTPUTS = ("sincos", "h_out", "c_out", "member_sincos")
+_GRAPH_NAME = "needle_mj_lstm_step"
 
 
 def model_fingerprint(model_dir: str | Path) -> str:
@@ -201,7 +201,7 @@ def _not_our_graph(p: Path) -> str | None:
         return _NOT_OURS
     try:
         m = onnx.load_model_from_string(p.read_bytes())
-    except Exception:  # noqa: BLE001 - whatever the parser makes of a foreign file, it is not ours
+    except Exception:  # whatever the parser makes of a foreign file, it is not ours
         return _NOT_OURS
     return None if (m.producer_name, m.graph.name) == ("needle-mj", _GRAPH_NAME) else _NOT_OURS
 

@@ -165,7 +165,10 @@ def check_output_path(out: str | Path, what: str = "--out", *, kind: str = "dir"
     else:
         present = out.is_file()
     if present:
-        reason = "exists" + (" and is not empty" if kind == "dir" else "") if ours is None else ours(out)
+        if ours is None:
+            reason = "exists and is not empty" if kind == "dir" else "exists"
+        else:
+            reason = ours(out)
         if reason is not None:
             raise OutputError(f"{what} {out} {reason}; refusing to touch it: choose another {_option(what)}")
     return out

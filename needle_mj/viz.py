@@ -47,6 +47,7 @@ import rerun.blueprint as rrb
 
 from needle_mj import constants as C
 from needle_mj.geometry import mat_to_quat
+from needle_mj.io import write_bytes_atomic
 
 _STEEL = (190, 192, 198)
 _TIP = (245, 140, 25)
@@ -59,9 +60,9 @@ _ESTIMATOR_COLOURS = [(30, 120, 230), (220, 50, 50), (140, 80, 200), (20, 170, 1
 class BufferedRecording:
     """A rerun recording held in memory, with its default blueprint, until `close_recording`
     writes it. Why not rerun's own file sink (`RecordingStream.save`): it writes from a
-    background thread, and when a write fails (a full disk, a file-size limit) it logs to
-    stderr and `flush` may wait for a thread that is gone, holding the command (and its
-    lock) with SIGINT unanswered. A memory sink does no I/O; the one write is ours."""
+    background thread; when a write failed (a full disk, a file-size limit) it logged to
+    stderr, and `flush` was seen to wait forever (issue 24: 2 of 7 runs), holding the
+    command and its lock, deaf to SIGINT. A memory sink does no I/O; the one write is ours."""
 
     def __init__(self, recording_id: str, blueprint, application_id: str = "needle-mj") -> None:
         self.stream = rr.RecordingStream(application_id, recording_id=recording_id)
@@ -73,8 +74,6 @@ class BufferedRecording:
 def close_recording(rec: BufferedRecording, path: str | Path, timeout_sec: float = 60.0) -> None:
     """Encode `rec` (bounded by `timeout_sec`), disconnect it and write it to `path`
     atomically. Any failure is an OSError naming `path`, which the CLI reports in one line."""
-    from needle_mj.io import write_bytes_atomic
-
     try:
         rec.stream.flush(timeout_sec=timeout_sec)
         data = rec.memory.drain_as_bytes()  # the whole stream with its footer (disconnect then adds an empty one)

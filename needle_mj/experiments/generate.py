@@ -567,7 +567,8 @@ def _prepare_output(spec: GenerateSpec, plan: OutputPlan) -> None:
         for d in reversed(created):
             with contextlib.suppress(OSError):
                 d.rmdir()
-        raise GenerateError(os_error_line(err) if err.filename else f"cannot write to --out {out}: {err.strerror or err}") from None
+        msg = os_error_line(err) if err.filename else f"cannot write to --out {out}: {err.strerror or err}"
+        raise GenerateError(msg) from None
 
 
 # ------------------------------------------------------------------------------ running

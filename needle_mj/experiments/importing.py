@@ -676,6 +676,10 @@ def _check_out(out: Path) -> None:
         raise ImportFormatError(str(err)) from None
 
 
+def _write_error_line(err: OSError, out: Path) -> str:
+    return os_error_line(err) if err.filename else f"cannot write to --out {out}: {err.strerror or err}"
+
+
 def _contents(out: Path) -> list[Path]:
     return [p for p in out.iterdir() if p.name != LOCK_NAME] if out.is_dir() else []
 
@@ -748,7 +752,7 @@ def import_recordings(fmt: str, sources: Sequence[str | Path], out: str | Path, 
         try:
             written = _write_all(out, manifest, [(i, lambda p, c=c: write_shard(p, c)) for i, c in columns], done, on_progress)
         except OSError as err:  # a full disk: the line names the file
-            raise ImportFormatError(os_error_line(err) if err.filename else f"cannot write to --out {out}: {err.strerror or err}") from None
+            raise ImportFormatError(_write_error_line(err, out)) from None
     return ImportReport(out, len(columns), written, len(done), read.skipped)
 
 
@@ -809,7 +813,7 @@ def write_subset(dataset: str | Path, out: str | Path, *, part: str, seed: int =
         try:
             written = _write_all(out, manifest, [(i, copier(i)) for i in ids], done, on_progress)
         except OSError as err:  # a full disk: the line names the file
-            raise ImportFormatError(os_error_line(err) if err.filename else f"cannot write to --out {out}: {err.strerror or err}") from None
+            raise ImportFormatError(_write_error_line(err, out)) from None
     return ids, written
 
 
