@@ -78,6 +78,7 @@ from needle_mj.dataset import (
     DatasetError,
     make_manifest,
     manifest_difference,
+    not_a_dataset,
     observations_to_columns,
     read_manifest,
     read_shard,
@@ -87,7 +88,7 @@ from needle_mj.dataset import (
 )
 from needle_mj.experiments.runner import InsertionSummary, count_reversals, run_batch
 from needle_mj.experiments.runspec import DEFAULT_CURVATURE_MARGIN_SIGMAS, RunSpec
-from needle_mj.io import OutputError, atomic_path, check_output_path, output_lock
+from needle_mj.io import OutputError, atomic_path, check_output_path, os_error_line, output_lock
 from needle_mj.simulator import Simulator
 
 ESTIMATOR = "oracle"
@@ -489,7 +490,8 @@ def _prepare_output(spec: GenerateSpec, plan: OutputPlan) -> None:
         for d in reversed(created):
             with contextlib.suppress(OSError):
                 d.rmdir()
-        raise GenerateError(f"cannot write to --out {out}: {err.strerror or err}") from None
+        msg = os_error_line(err) if err.filename else f"cannot write to --out {out}: {err.strerror or err}"
+        raise GenerateError(msg) from None
 
 
 # ------------------------------------------------------------------------------ running
@@ -536,7 +538,7 @@ def generate(
         raise GenerateError(f"workers must be a positive integer, got {workers!r}")
     t0 = time.perf_counter()
     try:
-        check_output_path(out)
+        check_output_path(out, ours=not_a_dataset)  # the whole path, before anything is made
         with output_lock(out):  # the whole run: a second writer fails at once, naming this pid
             return _generate_locked(spec, Path(out), workers, backend, address, on_progress, t0)
     except OutputError as err:
