@@ -1,0 +1,114 @@
+"""needle_mj.workers: every job's result comes back once, in the driver; an exception in a
+worker is one line; a worker that dies (os._exit, SIGKILL) or an interrupt in the driver stops
+the run within seconds, with every worker process joined (no zombies, no orphans)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import pytest
+
+from needle_mj import proctable
+from needle_mj.workers import WorkerDied, WorkerFailed, exit_how, run_jobs
+
+pytestmark = pytest.mark.skipif(not proctable.available(), reason="reads the process table from /proc")
+
+
+# jobs (module level: the spawned workers import this module to find them)
+def square(x):
+    return x * x, os.getpid()
+
+
+def job(x):
+    """0: sleep long (a busy worker that must be stopped); 1: os._exit(3); 2: SIGKILL itself;
+    3: raise a two-line ValueError; 4: raise an exception that cannot be rebuilt."""
+    if x == 0:
+        time.sleep(120)
+    elif x == 1:
+        os._exit(3)
+    elif x == 2:
+        os.kill(os.getpid(), signal.SIGKILL)
+    elif x == 3:
+        raise ValueError("bad job 3\nsecond line")
+    elif x == 4:
+        raise TwoArgs("a", "b")
+    return x
+
+
+class TwoArgs(Exception):
+    def __init__(self, a, b):  # pickles, but unpickling calls TwoArgs("ab"): TypeError
+        super().__init__(a + b)
+
+
+def failing_init(path):
+    open(path)
+
+
+def pool_children() -> list[int]:
+    """This process's children that are pool workers or zombies (multiprocessing's resource
+    tracker, a long-lived helper, is neither)."""
+    return [k for k in proctable.child_pids(os.getpid())
+            if "spawn_main" in proctable.cmdline(k) or not proctable.is_alive(k)]
+
+
+def run(fn, jobs, workers=2, **kw):
+    got = []
+    t0 = time.monotonic()
+    try:
+        run_jobs(fn, jobs, lambda j, r: got.append((j, r)), workers=workers, describe=lambda j: f"job {j}", **kw)
+    finally:
+        elapsed = time.monotonic() - t0
+        assert not pool_children(), "a worker outlived the run"
+    return got, elapsed
+
+
+def test_every_result_comes_back_once_in_the_driver():
+    got, _ = run(square, range(7))
+    assert sorted(j for j, _ in got) == list(range(7))
+    assert all(r[0] == j * j for j, r in got)
+    pids = {r[1] for _, r in got}
+    assert len(pids) == 2 and os.getpid() not in pids  # both workers ran jobs; on_result ran here
+
+
+@pytest.mark.parametrize("x,how", [(1, "exit code 3"), (2, "SIGKILL, signal 9")])
+def test_a_dying_worker_is_one_line_naming_its_job_and_the_busy_one_is_stopped(x, how):
+    with pytest.raises(WorkerDied) as err:
+        run(job, [0, x])  # job 0 keeps the other worker busy for two minutes
+    assert str(err.value) == f"a worker died ({how}) while running job {x}"
+    assert err.value.job == x and exit_how(err.value.exitcode) == how
+
+
+def test_an_exception_in_a_worker_comes_back_as_one_line_with_the_exception():
+    with pytest.raises(WorkerFailed) as err:
+        run(job, [0, 3])
+    e = err.value
+    assert str(e) == "job 3 failed in a worker: ValueError: bad job 3"
+    assert (e.job, e.type_name, e.line) == (3, "ValueError", "bad job 3")
+    assert isinstance(e.exception, ValueError) and str(e.exception) == "bad job 3\nsecond line"
+
+
+def test_an_exception_that_cannot_cross_still_gives_its_line():
+    with pytest.raises(WorkerFailed) as err:
+        run(job, [4], workers=1)
+    assert str(err.value) == "job 4 failed in a worker: TwoArgs: ab" and err.value.exception is None
+
+
+def test_a_failing_initializer_gives_its_own_exception(tmp_path):
+    with pytest.raises(WorkerFailed) as err:
+        run(square, [1, 2], initializer=failing_init, initargs=(str(tmp_path / "missing"),))
+    e = err.value
+    assert e.job is None and str(e).startswith("the worker initializer failed in a worker: FileNotFoundError:")
+    assert isinstance(e.exception, FileNotFoundError) and e.exception.filename == str(tmp_path / "missing")
+
+
+def test_an_interrupt_in_the_driver_stops_the_workers():
+    def interrupt(j, r):
+        raise KeyboardInterrupt
+
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        run_jobs(job, [0, 0, 5], interrupt, workers=3)  # two workers busy for two minutes
+    assert time.monotonic() - t0 < 60
+    assert not pool_children()
