@@ -26,8 +26,9 @@ the same DIR fails at once, naming the holder's pid. Every shard carries the spe
 fingerprint (`GenerateSpec.fingerprint`, a hash of the manifest) and its insertion index
 in its Parquet metadata, and a resume refuses a shard whose fingerprint or index is not
 this manifest's (a shard written before fingerprints existed is checked by its target).
-Pool workers exit when the driver dies (`exit_with_parent`), and a Ray address that does
-not answer is refused within `RAY_PROBE_TIMEOUT_S`.
+The local pool (`needle_mj.workers`) stops the run with one line naming the insertions a
+dead worker held, and its workers exit when the driver dies. A Ray address that does not
+answer is refused within `RAY_PROBE_TIMEOUT_S`.
 
 Domain randomization (`randomize=True`, `--randomize`). Insertion i also draws its own
 friction scale, sensor-noise scale, coil setback, actuator latency and carried twist
@@ -55,10 +56,8 @@ import hashlib
 import json
 import os
 import re
-import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, ClassVar
@@ -99,6 +98,7 @@ from needle_mj.experiments.runspec import DEFAULT_CURVATURE_MARGIN_SIGMAS, RunSp
 from needle_mj.io import OutputError, atomic_path, check_output_path, output_lock
 from needle_mj.seeding import stream
 from needle_mj.simulator import Simulator
+from needle_mj.workers import WorkerDied, WorkerFailed, run_jobs
 
 ESTIMATOR = "oracle"
 """The estimator in the loop while generating: the 6-DOF sensor, as in the paper."""
@@ -331,37 +331,6 @@ _WORKER: dict[str, Any] = {}
 def _worker_init(spec: GenerateSpec) -> None:
     _WORKER["spec"] = spec
     _WORKER["sims"] = []
-
-
-def _pool_init(spec: GenerateSpec, parent_pid: int) -> None:
-    # Ctrl-C reaches the whole process group; the driver handles it (it stops the pool and
-    # keeps the shards written so far), so the workers ignore it instead of printing tracebacks
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    exit_with_parent(parent_pid)
-    _worker_init(spec)
-
-
-PARENT_POLL_S = 0.5
-"""How often a pool worker checks that its driver is still alive."""
-
-
-def exit_with_parent(parent_pid: int) -> None:
-    """Make this (worker) process exit when `parent_pid` dies, e.g. by kill -9, instead of
-    living on as an orphan holding a simulator: a daemon thread polls os.getppid(), which
-    changes when the parent dies and the process is re-parented. Portable; a kill is
-    noticed within PARENT_POLL_S (once the worker's current Python step yields the GIL)."""
-    if os.getppid() != parent_pid:
-        os._exit(1)
-
-    def watch() -> None:
-        while True:
-            time.sleep(PARENT_POLL_S)
-            if os.getppid() != parent_pid:
-                os._exit(1)  # no clean-up to do: the driver writes every file
-
-    threading.Thread(target=watch, name="needle-mj-parent-watch", daemon=True).start()
 
 
 def _worker_run(indices: list[int]) -> list[tuple[int, dict[str, np.ndarray], InsertionSummary]]:
@@ -680,37 +649,25 @@ def _run_local(spec: GenerateSpec, pending: Sequence[int], workers: int, emit) -
         finally:
             _WORKER.clear()
         return
-    import multiprocessing
+
+    def on_result(chunk, results) -> None:
+        for result in results:
+            emit(*result)
 
     with _single_threaded_children():
-        pool = ProcessPoolExecutor(
-            max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-            initializer=_pool_init, initargs=(spec, os.getpid()),
-        )
         try:
-            # keep a bounded window of tasks in flight so that an interrupt loses little work
-            queue = chunk_indices(pending, workers)[::-1]
-            running = set()
-            while queue or running:
-                while queue and len(running) < 2 * workers:
-                    running.add(pool.submit(_worker_run, queue.pop()))
-                finished, running = wait(running, return_when=FIRST_COMPLETED)
-                for fut in finished:
-                    for result in _result(fut):
-                        emit(*result)
-        except BaseException:
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
-        pool.shutdown(wait=True)
+            run_jobs(_worker_run, chunk_indices(pending, workers), on_result, workers=workers,
+                     initializer=_worker_init, initargs=(spec,), describe=_insertions)
+        except WorkerDied as err:
+            raise GenerateError(f"{err}; the shards written so far are kept: rerun to resume") from None
+        except WorkerFailed as err:
+            if isinstance(err.exception, GenerateError):
+                raise err.exception from None
+            raise GenerateError(f"an insertion failed in a worker: {err.type_name}: {err.line}") from None
 
 
-def _result(fut):
-    try:
-        return fut.result()
-    except (KeyboardInterrupt, GenerateError):
-        raise
-    except Exception as err:
-        raise GenerateError(f"an insertion failed in a worker: {type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}") from err
+def _insertions(chunk: Sequence[int]) -> str:
+    return "insertion(s) " + ", ".join(str(i) for i in chunk)
 
 
 RAY_PROBE_TIMEOUT_S = 10.0

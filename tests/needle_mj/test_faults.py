@@ -1,5 +1,5 @@
 """Fault injection (issue 14): make os.replace, os.rename, mkdir or an open-for-writing raise
-at a chosen call, or kill a pool worker, and check that each output is then either its old
+at a chosen call, or kill a pool worker at random points, and check that each output is then either its old
 complete state or its new complete state, never a mix; and that the command line reports
 every such OSError as one line naming the path, exit 2.
 
@@ -10,20 +10,26 @@ counted in a first clean run, then each one is made to fail in turn).
 from __future__ import annotations
 
 import builtins
+import contextlib
 import errno
 import io
-import multiprocessing
 import os
+import random
+import re
 import shutil
 import signal
+import threading
 
 import pytest
 from typer.testing import CliRunner
 
+from control.targets import Workspace
+from needle_mj import proctable
 from needle_mj.experiments.evaluate import EvaluateSpec, evaluate
 from needle_mj.dataset import read_manifest, read_shard, shard_name
 from needle_mj.experiments.generate import GenerateError, GenerateSpec, generate
 from needle_mj.io import OutputError, Writer, publishing
+from needle_mj.proctable import child_pids, cmdline, is_alive
 
 KINDS = ("replace", "rename", "mkdir", "open-write")
 GEN = GenerateSpec.create("gelatin", seed=3, n_insertions=3)
@@ -191,26 +197,153 @@ def test_generate_resume_with_a_fault_keeps_the_shards_already_there(gen_referen
     each_fault(monkeypatch, "replace", prepare, lambda: generate(GEN, out), check)
 
 
-@pytest.mark.slow  # spawns a worker pool twice
-def test_a_dying_worker_stops_the_run_with_one_line_and_the_rerun_completes(gen_reference, tmp_path):
-    ref_dir, reference = gen_reference
-    spec = GenerateSpec.create("gelatin", seed=3, n_insertions=3)
+KILL_SPEC = GenerateSpec.create("gelatin", seed=3, n_insertions=8, workspace=Workspace(depth_min_m=0.005, depth_max_m=0.01))
+"""Eight short insertions (5–10 mm deep): four batches of two on two workers, so that a run
+is mostly the workers' start-up and kills land in every phase."""
+KILLS = 50
+RUN_TIMEOUT_S = 60.0
+DIED = re.compile(r"a worker died \(SIGKILL, signal 9\) while running insertion\(s\) (\d+(?:, \d+)*); .*rerun to resume")
+
+
+class Hang(BaseException):
+    """A run that outlived RUN_TIMEOUT_S (raised in the main thread by SIGALRM)."""
+
+
+@contextlib.contextmanager
+def hard_timeout(seconds: float):
+    def alarm(*_):
+        raise Hang(f"generate did not return within {seconds:g} s of a worker's kill")
+
+    old = signal.signal(signal.SIGALRM, alarm)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def pool_workers() -> list[int]:
+    return [k for k in child_pids(os.getpid()) if "spawn_main" in cmdline(k)]
+
+
+def leftovers() -> list[int]:
+    """This process's children that are pool workers still alive, or zombies of any kind."""
+    return [k for k in child_pids(os.getpid()) if not is_alive(k) or "spawn_main" in cmdline(k)]
+
+
+class Killer:
+    """SIGKILLs one pool worker of this process, once, at one point: `after_start_s` after the
+    first worker appears (its start-up, before any result), `after_shard_s` after the first
+    shard is written (mostly mid-batch), or in the driver's progress callback once shard
+    number `at_shard` is written (between results; the last one: the pool's shutdown)."""
+
+    def __init__(self, rng: random.Random, *, after_start_s=None, after_shard_s=None, at_shard=None):
+        self.rng, self.after_start_s, self.after_shard_s, self.at_shard = rng, after_start_s, after_shard_s, at_shard
+        self.killed: int | None = None
+        self.done, self.first_shard = threading.Event(), threading.Event()
+        timed = after_start_s is not None or after_shard_s is not None
+        self.thread = threading.Thread(target=self._timed, daemon=True) if timed else None
+
+    def kill(self) -> None:
+        victims = pool_workers()
+        if victims and self.killed is None and not self.done.is_set():
+            self.killed = self.rng.choice(victims)
+            os.kill(self.killed, signal.SIGKILL)
+
+    def _timed(self) -> None:
+        if self.after_start_s is not None:
+            while not pool_workers():
+                if self.done.wait(0.002):
+                    return
+            delay = self.after_start_s
+        else:
+            self.first_shard.wait()
+            delay = self.after_shard_s
+        if not self.done.wait(delay):
+            self.kill()
+
+    def on_progress(self, done, total, index) -> None:
+        if index is not None:
+            self.first_shard.set()
+            if done == self.at_shard:
+                self.kill()
+
+    def __enter__(self):
+        if self.thread:
+            self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.done.set()
+        self.first_shard.set()
+        if self.thread:
+            self.thread.join()
+
+
+@pytest.fixture(scope="module")
+def kill_reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("kills") / "reference"
+    generate(KILL_SPEC, out)
+    return snapshot(out)
+
+
+@pytest.mark.slow  # 50 worker pools
+@pytest.mark.skipif(not proctable.available(), reason="reads the process table from /proc")
+def test_a_worker_killed_at_any_point_stops_the_run_with_one_line_and_the_rerun_completes(kill_reference, tmp_path):
+    """Issue 24: a dead pool worker hung ProcessPoolExecutor in 2 of 9 runs. Here a worker is
+    SIGKILLed 50 times, at random points: in its start-up (before the first result), mid-batch,
+    between results, and after the last one (the pool's shutdown). Each run must end within
+    RUN_TIMEOUT_S, either complete and byte-identical, or with one line naming insertions whose
+    shards are not on disk; no worker or zombie may be left; what is on disk is a valid prefix;
+    and a rerun (every tenth failure) resumes to the reference bytes."""
+    rng = random.Random(24)
     out = tmp_path / "ds"
-    killed = []
-
-    def on_progress(done, total, index):
-        if index is not None and not killed:
-            victim = multiprocessing.active_children()[0]
-            os.kill(victim.pid, signal.SIGKILL)
-            killed.append(victim.pid)
-
-    with pytest.raises(GenerateError, match="failed in a worker") as err:
-        generate(spec, out, workers=2, on_progress=on_progress)
-    assert killed and "\n" not in str(err.value)
-    _dataset_is_a_valid_prefix(out, reference)
-    assert read_manifest(out)["seed"] == 3
-    generate(spec, out, workers=2)
-    assert snapshot(out) == reference
+    n = KILL_SPEC.n_insertions
+    outcomes = {"died": 0, "completed": 0, "reruns": 0}
+    kills = 0
+    for run in range(3 * KILLS):
+        if kills == KILLS:
+            break
+        phase = "shutdown" if run % 10 == 9 else ("start-up", "mid-batch", "between")[run % 3]
+        killer = {
+            "start-up": lambda: Killer(rng, after_start_s=rng.uniform(0, 0.8)),
+            "mid-batch": lambda: Killer(rng, after_shard_s=rng.uniform(0, 0.25)),
+            "between": lambda: Killer(rng, at_shard=rng.randint(1, n - 1)),
+            "shutdown": lambda: Killer(rng, at_shard=n),
+        }[phase]()
+        if out.exists():
+            shutil.rmtree(out)
+        err = None
+        with killer, hard_timeout(RUN_TIMEOUT_S):
+            try:
+                generate(KILL_SPEC, out, workers=2, on_progress=killer.on_progress)
+            except GenerateError as e:
+                err = e
+        left = leftovers()
+        for k in left:  # never leave them running, whatever the outcome
+            os.kill(k, signal.SIGKILL)
+        where = f"run {run} ({phase}, killed {killer.killed})"
+        assert not left, f"{where}: processes left: {left}"
+        kills += killer.killed is not None
+        if err is None:
+            assert snapshot(out) == kill_reference, f"{where}: completed with other bytes"
+            outcomes["completed"] += 1
+            continue
+        assert killer.killed is not None, f"{where}: failed without a kill: {err}"
+        m = DIED.fullmatch(str(err))
+        assert m, f"{where}: {err}"
+        _dataset_is_a_valid_prefix(out, kill_reference)
+        named = [int(i) for i in m.group(1).split(", ")]
+        assert not [i for i in named if (out / "data" / shard_name(i)).exists()], f"{where}: {err}"
+        outcomes["died"] += 1
+        if outcomes["died"] % 10 == 0:
+            with hard_timeout(RUN_TIMEOUT_S):
+                generate(KILL_SPEC, out, workers=2)
+            assert snapshot(out) == kill_reference, f"{where}: the rerun did not resume to the reference"
+            outcomes["reruns"] += 1
+    assert kills == KILLS, outcomes
+    assert outcomes["died"] >= KILLS // 2 and outcomes["reruns"] >= 3, outcomes  # most kills lose a batch
 
 
 # ------------------------------------------------------------------------------ train (the model writer)
