@@ -61,10 +61,8 @@ from __future__ import annotations
 
 import hashlib
 import json
-import multiprocessing
 import time
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -484,14 +482,7 @@ def learning_curve(
             for j in jobs:
                 finish(run_one(j))
         elif jobs:
-            ctx = multiprocessing.get_context("spawn")  # torch and forked threads do not mix
-            with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=_worker_init,
-                                     initargs=init_args) as pool:
-                pending = {pool.submit(run_one, j) for j in jobs}
-                while pending:
-                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for f in finished:
-                        finish(f.result())
+            _run_pool(jobs, min(workers, len(jobs)), init_args, finish)
         runs = []
         for n in n_sizes:
             for d in range(draws):
@@ -515,6 +506,23 @@ def learning_curve(
         return curve
     finally:
         lock.release()
+
+
+def _run_pool(jobs: list[dict[str, Any]], workers: int, init_args: tuple[str, str, str],
+              finish: Callable[[dict[str, Any]], None]) -> None:
+    """The jobs on `workers` spawned processes (`needle_mj.workers`; spawn: torch and forked
+    threads do not mix); a dead worker or a failed run is one line, as with one worker."""
+    from needle_mj.workers import WorkerDied, WorkerFailed, run_jobs
+
+    try:
+        run_jobs(run_one, jobs, lambda _job, res: finish(res), workers=workers, initializer=_worker_init,
+                 initargs=init_args, describe=lambda j: f"the {j['arm']} run n={j['n']} draw {j['draw']}")
+    except WorkerDied as err:
+        raise CurveError(f"{err}; the runs finished so far are kept: rerun to resume") from None
+    except WorkerFailed as err:
+        if isinstance(err.exception, (ValueError, OSError)):  # what one worker would raise (e.g. a corrupt --sim model)
+            raise err.exception from None
+        raise CurveError(str(err)) from None
 
 
 def _baselines(base: str | Path, split: RealSplit) -> dict[str, float]:

@@ -7,7 +7,12 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import re
 import shutil
+import signal
+import threading
+import time
 
 import pytest
 
@@ -22,6 +27,7 @@ from needle_mj.experiments.learning_curve import (
     parse_sizes,
     run_path,
 )
+from needle_mj import proctable
 from needle_mj.experiments.split import holdout_split
 from tests.cli import assert_refused, run
 from tests.estimation.helpers import synthetic_dataset
@@ -163,3 +169,47 @@ def test_a_sim_dataset_is_pretrained_into_the_output_directory(world, tmp_path):
     base = json.loads(run_path(out, "finetuned", 3, 0).read_text())["base_model"]
     assert base["path"] == str(model.resolve()) and base["weights_sha256"] == c["sim"]["weights_sha256"]
     assert "base_model" not in json.loads(run_path(out, "scratch", 3, 0).read_text())
+
+
+# ------------------------------------------------------------------------------ worker faults (issue 24)
+@pytest.mark.slow  # spawns worker processes that each import torch
+def test_a_corrupt_sim_model_is_one_line_with_the_default_workers(world, tmp_path):
+    """Defect 11: the workers' initializer failed and the pool gave a BrokenProcessPool traceback."""
+    bad = shutil.copytree(world["base"], tmp_path / "truncated")
+    weights = bad / "weights.safetensors"
+    weights.write_bytes(weights.read_bytes()[:100])
+    res = run("learning-curve", str(world["real"]), "--sim", str(bad), "--out", str(tmp_path / "lc"), "--sizes", "3",
+              "--draws", "1", "--epochs", "1")
+    assert_refused(res, f"corrupt weights {weights}")
+    assert res.returncode == 2 and not list((tmp_path / "lc").glob("runs/*.json"))
+
+
+@pytest.mark.slow  # spawns worker processes that each import torch
+@pytest.mark.skipif(not proctable.available(), reason="reads the process table from /proc")
+def test_a_dead_worker_stops_the_curve_with_one_line_and_the_rerun_completes(world, tmp_path):
+    out = tmp_path / "killed"
+    killed = []
+
+    def kill_first_worker():
+        deadline = time.monotonic() + 60
+        while not killed and time.monotonic() < deadline:
+            for pid in proctable.child_pids(os.getpid()):
+                if "spawn_main" in proctable.cmdline(pid):
+                    os.kill(pid, signal.SIGKILL)
+                    killed.append(pid)
+                    break
+            time.sleep(0.005)
+
+    killer = threading.Thread(target=kill_first_worker, daemon=True)
+    killer.start()
+    try:
+        with pytest.raises(CurveError) as err:
+            learning_curve(world["real"], str(world["base"]), out, sizes="3", draws=1, settings=FAST, workers=2)
+    finally:
+        killed.append(None)  # stops the thread if it found nothing
+        killer.join()
+    assert re.fullmatch(r"a worker died \(SIGKILL, signal 9\) while running the (scratch|finetuned) run n=3 draw 0; "
+                        r".*rerun to resume", str(err.value)), str(err.value)
+    assert not [k for k in proctable.child_pids(os.getpid()) if "spawn_main" in proctable.cmdline(k)]
+    c = learning_curve(world["real"], str(world["base"]), out, sizes="3", draws=1, settings=FAST)
+    assert [r["draws"] for r in c["arms"]["scratch"] + c["arms"]["finetuned"]] == [1, 1]
