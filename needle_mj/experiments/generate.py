@@ -28,7 +28,7 @@ in its Parquet metadata, and a resume refuses a shard whose fingerprint or index
 this manifest's (a shard written before fingerprints existed is checked by its target).
 The local pool (`needle_mj.workers`) stops the run with one line naming the insertions a
 dead worker held, and its workers exit when the driver dies. A Ray address that does not
-answer is refused within `RAY_PROBE_TIMEOUT_S`.
+answer as a Ray cluster is refused within `RAY_PROBE_TIMEOUT_S`.
 
 Domain randomization (`randomize=True`, `--randomize`). Insertion i also draws its own
 friction scale, sensor-noise scale, coil setback, actuator latency and carried twist
@@ -581,6 +581,8 @@ def generate(
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1):
         raise GenerateError(f"workers must be a positive integer, got {workers!r}")
     t0 = time.perf_counter()
+    if address is not None:
+        probe_ray_address(address)  # before --out is touched, and before Ray is imported
     try:
         check_output_path(out)
         with output_lock(out):  # the whole run: a second writer fails at once, naming this pid
@@ -671,14 +673,22 @@ def _insertions(chunk: Sequence[int]) -> str:
 
 
 RAY_PROBE_TIMEOUT_S = 10.0
-"""How long to wait for a TCP connection to a Ray cluster's address before giving up:
-ray.init itself retries an unreachable address for many minutes."""
+"""How long a Ray cluster's address gets to accept a TCP connection and answer as a gRPC
+server before it is refused: ray.init itself retries an unreachable address for many
+minutes, waits forever on one that accepts and stays silent, and spends 20 s printing
+errors on one that speaks another protocol."""
+
+_HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])  # + an empty SETTINGS frame
+_HTTP2_SETTINGS = 4
 
 
 def probe_ray_address(address: str, timeout_s: float = RAY_PROBE_TIMEOUT_S) -> None:
-    """Refuse, within `timeout_s`, a Ray address (host:port or ray://host:port) that does
-    not accept a TCP connection. "auto" is resolved by Ray itself (from the local session
-    file, failing at once when there is none)."""
+    """Refuse, within `timeout_s` in all, a Ray address (host:port or ray://host:port) that
+    does not accept a TCP connection or does not answer as a gRPC server does: both Ray's GCS
+    and its client server speak gRPC, i.e. HTTP/2, whose server opens with a SETTINGS frame
+    after the client's preface. "auto" is resolved by Ray itself (from the local session
+    file, failing at once when there is none). With RAY_USE_TLS set the peer expects TLS
+    first, so only the TCP connection is checked."""
     import socket
 
     if address == "auto":
@@ -688,25 +698,53 @@ def probe_ray_address(address: str, timeout_s: float = RAY_PROBE_TIMEOUT_S) -> N
     host = host.strip("[]")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise GenerateError(f"--address must be auto, HOST:PORT or ray://HOST:PORT, got {address!r}")
+    deadline = time.monotonic() + timeout_s
+    stage = "connect"
+    head = b""
     try:
-        with socket.create_connection((host, int(port)), timeout=timeout_s):
-            pass
+        with socket.create_connection((host, int(port)), timeout=timeout_s) as sock:
+            if os.environ.get("RAY_USE_TLS", "0").lower() in ("1", "true"):
+                return
+            stage = "answer"
+            sock.settimeout(max(0.1, deadline - time.monotonic()))
+            sock.sendall(_HTTP2_PREFACE)
+            while len(head) < 9:  # a frame header: length (3), type (1), flags (1), stream id (4)
+                sock.settimeout(max(0.01, deadline - time.monotonic()))
+                got = sock.recv(9 - len(head))
+                if not got:
+                    break
+                head += got
+            if head and not _is_settings(head):  # the rest of its first line, for the message
+                with contextlib.suppress(OSError):
+                    sock.settimeout(0.2)
+                    while b"\n" not in head and len(head) < 80 and (got := sock.recv(80 - len(head))):
+                        head += got
     except OSError as err:
-        reason = "timed out" if isinstance(err, TimeoutError) else (err.strerror or type(err).__name__)
+        if stage == "answer" and isinstance(err, TimeoutError):
+            reason = "it accepted the connection but did not answer"
+        else:
+            reason = "timed out" if isinstance(err, TimeoutError) else (err.strerror or type(err).__name__)
         raise GenerateError(f"cannot reach the Ray cluster at {address} ({reason} after at most {timeout_s:g} s)") from None
+    if not _is_settings(head):
+        said = head.split(b"\n")[0].decode("ascii", "replace").strip()
+        what = ("it closed the connection without answering" if not head
+                else f"it answered in another protocol ({said!r})" if said.isprintable() else "it answered in another protocol")
+        raise GenerateError(f"{address} is not a Ray cluster: {what}, not as Ray's gRPC server does")
+
+
+def _is_settings(head: bytes) -> bool:
+    """Whether `head` starts with an HTTP/2 SETTINGS frame header on stream 0."""
+    return len(head) >= 9 and head[3] == _HTTP2_SETTINGS and head[5:9] == bytes(4)
 
 
 def _run_ray(spec: GenerateSpec, pending: Sequence[int], workers: int | None, address: str | None, emit) -> int:
     import logging
 
     import ray
-    from ray.util import ActorPool
 
     connected_here = False  # a connection this call made is this call's to close
     if not ray.is_initialized():
         kwargs: dict[str, Any] = dict(include_dashboard=False, logging_level=logging.ERROR, log_to_driver=False)
-        if address is not None:
-            probe_ray_address(address)
         try:
             if address is not None:
                 ray.init(address=address, **kwargs)
@@ -722,17 +760,13 @@ def _run_ray(spec: GenerateSpec, pending: Sequence[int], workers: int | None, ad
         n_actors = min(workers or max(cpus, 1), len(pending))
         Actor = ray.remote(num_cpus=1)(_RayWorker)
         actors = [Actor.remote(spec) for _ in range(n_actors)]
-        versions = set(ray.get([a.version.remote() for a in actors]))
+        try:
+            versions = set(ray.get([a.version.remote() for a in actors]))
+        except ray.exceptions.RayActorError as err:
+            raise GenerateError(f"a Ray worker died while starting: {_ray_line(err)}") from None
         if versions != {__version__}:
             raise GenerateError(f"the Ray workers run needle-mj {', '.join(sorted(versions))}, this driver {__version__}")
-        pool = ActorPool(actors)
-        try:
-            for results in pool.map_unordered(lambda a, c: a.run.remote(c), chunk_indices(pending, n_actors)):
-                for index, cols, summary in results:
-                    emit(index, cols, summary)
-        except ray.exceptions.RayTaskError as err:
-            cause = err.cause if getattr(err, "cause", None) is not None else err
-            raise GenerateError(f"an insertion failed on a Ray worker: {type(cause).__name__}: {str(cause).splitlines()[0]}") from None
+        _ray_map(ray, actors, chunk_indices(pending, n_actors), emit)
         return n_actors
     finally:
         for a in actors:
@@ -740,6 +774,35 @@ def _run_ray(spec: GenerateSpec, pending: Sequence[int], workers: int | None, ad
                 ray.kill(a)
         if connected_here:
             ray.shutdown()  # stops a local instance started here; only disconnects from a cluster
+
+
+def _ray_map(ray, actors: list, chunks: list[list[int]], emit) -> None:
+    """Each chunk on a free actor, one at a time per actor, results emitted as they come; a
+    failed chunk or a dead actor (RayActorError: killed, OOM, its node lost) is one line
+    naming the chunk's insertions."""
+    queue, free, running = chunks[::-1], list(actors), {}
+    while queue or running:
+        while queue and free:
+            actor, chunk = free.pop(), queue.pop()
+            running[actor.run.remote(chunk)] = (actor, chunk)
+        (ref,), _ = ray.wait(list(running), num_returns=1)
+        actor, chunk = running.pop(ref)
+        try:
+            results = ray.get(ref)
+        except ray.exceptions.RayTaskError as err:
+            cause = err.cause if getattr(err, "cause", None) is not None else err
+            raise GenerateError(f"an insertion failed on a Ray worker: {type(cause).__name__}: {_ray_line(cause)}") from None
+        except ray.exceptions.RayActorError as err:
+            raise GenerateError(f"a Ray worker died while running {_insertions(chunk)} ({_ray_line(err)}); "
+                                "the shards written so far are kept: rerun to resume") from None
+        free.append(actor)
+        for index, cols, summary in results:
+            emit(index, cols, summary)
+
+
+def _ray_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
 
 
 # ------------------------------------------------------------------------------ statistics

@@ -1,13 +1,17 @@
 """`needle-mj generate`: the dataset contract, determinism across workers and backends,
 resume after a kill, and refusal of bad or mismatched requests without touching anything."""
 
+import contextlib
 import json
 import math
 import os
+import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -181,6 +185,94 @@ def test_cli_joins_an_existing_ray_cluster(reference, tmp_path, ray_local):
               "--backend", "ray", "--address", address)
     assert res.returncode == 0, res.stderr
     assert f"wrote {N} insertion(s)" in res.stdout and "ray, " in res.stdout
+    assert contents(out) == contents(reference)
+
+
+# ------------------------------------------------------------------------------ Ray faults (issue 24)
+@contextlib.contextmanager
+def listener(answer: bytes | None, lifetime_s: float = 30.0):
+    """A TCP server on 127.0.0.1 (its address is yielded) that accepts every connection and
+    either never answers (None) or answers `answer` to what it receives and closes. It stops
+    at the end of the block, and by itself after `lifetime_s`."""
+    srv = socket.create_server(("127.0.0.1", 0))
+    srv.settimeout(0.1)
+    stop, held = threading.Event(), []
+
+    def serve():
+        end = time.monotonic() + lifetime_s
+        while not stop.is_set() and time.monotonic() < end:
+            try:
+                conn, _ = srv.accept()
+            except TimeoutError:
+                continue
+            held.append(conn)
+            if answer is not None:
+                with contextlib.suppress(OSError):
+                    conn.settimeout(1.0)
+                    conn.recv(65536)
+                    conn.sendall(answer)
+                conn.close()
+        for conn in held:
+            conn.close()
+        srv.close()
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        yield f"127.0.0.1:{srv.getsockname()[1]}"
+    finally:
+        stop.set()
+        thread.join()
+
+
+HTTP_400 = b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
+
+
+def test_a_ray_address_that_answers_nothing_or_http_fails_within_seconds_in_one_line(tmp_path):
+    """Defects 5 and 19: a silent listener hung `generate --backend ray --address` past 120 s;
+    one that answers HTTP took 22 s and printed 21 lines. Both CLI runs go at once."""
+    with listener(None) as silent, listener(HTTP_400) as http:
+        t0 = time.monotonic()
+        procs = {addr: subprocess.Popen(
+            [sys.executable, "-m", "needle_mj.cli", "generate", "--tissue", "gelatin", "--insertions", "1", "--seed", "0",
+             "--out", str(tmp_path / name), "--backend", "ray", "--address", addr],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for name, addr in (("s", silent), ("h", http))}
+        res = {addr: subprocess.CompletedProcess(p.args, p.wait(timeout=60), *p.communicate()) for addr, p in procs.items()}
+        elapsed = time.monotonic() - t0
+    assert elapsed < 15 + 5  # the probe's 10 s, and the start of two interpreters on a busy machine
+    assert_refused(res[silent], f"cannot reach the Ray cluster at {silent} (it accepted the connection but did not answer")
+    assert_refused(res[http], f"{http} is not a Ray cluster: it answered in another protocol ('HTTP/1.1 400 Bad Request')")
+    assert all(r.returncode == 2 for r in res.values())
+    assert not (tmp_path / "s").exists() and not (tmp_path / "h").exists()
+
+
+def test_the_ray_probe_accepts_a_gcs_and_refuses_a_closed_connection(ray_local):
+    from needle_mj.experiments.generate import probe_ray_address
+
+    probe_ray_address(ray_local.get_runtime_context().gcs_address, timeout_s=5)  # a real GCS answers HTTP/2
+    with listener(b"") as closing:
+        with pytest.raises(GenerateError, match="it closed the connection without answering"):
+            probe_ray_address(closing, timeout_s=5)
+
+
+@pytest.mark.skipif(not proctable.available(), reason="reads the process table from /proc")
+def test_a_dead_ray_actor_stops_the_run_with_one_line(reference, tmp_path, ray_local):
+    """Only this test's Ray: its actors are children of the raylet that ray_local started here."""
+    raylets = [k for k in child_pids(os.getpid()) if "raylet" in cmdline(k)]
+    killed = []
+
+    def on_progress(done, total, index):
+        if index is not None and not killed:
+            actors = [k for r in raylets for k in child_pids(r) if cmdline(k).startswith("ray::_RayWorker")]
+            os.kill(actors[0], signal.SIGKILL)
+            killed.append(actors[0])
+
+    out = tmp_path / "ray-dead"
+    with pytest.raises(GenerateError) as err:
+        generate(SPEC, out, workers=2, backend="ray", on_progress=on_progress)
+    assert killed and re.fullmatch(r"a Ray worker died while running insertion\(s\) \d+(, \d+)* \(.*\); "
+                                   r"the shards written so far are kept: rerun to resume", str(err.value)), str(err.value)
+    generate(SPEC, out, workers=1)  # resumes
     assert contents(out) == contents(reference)
 
 
