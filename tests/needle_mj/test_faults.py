@@ -227,9 +227,10 @@ def pool_workers() -> list[int]:
     return [k for k in child_pids(os.getpid()) if "spawn_main" in cmdline(k)]
 
 
-def leftovers() -> list[int]:
-    """This process's children that are pool workers still alive, or zombies of any kind."""
-    return [k for k in child_pids(os.getpid()) if not is_alive(k) or "spawn_main" in cmdline(k)]
+def leftovers(before: set[int]) -> list[int]:
+    """This process's children that are pool workers still alive, or zombies that were not
+    there `before` (another test's helper processes are not this run's)."""
+    return [k for k in child_pids(os.getpid()) if "spawn_main" in cmdline(k) or (k not in before and not is_alive(k))]
 
 
 class Killer:
@@ -314,13 +315,13 @@ def test_a_worker_killed_at_any_point_stops_the_run_with_one_line_and_the_rerun_
         }[phase]()
         if out.exists():
             shutil.rmtree(out)
-        err = None
+        err, before = None, set(child_pids(os.getpid()))
         with killer, hard_timeout(RUN_TIMEOUT_S):
             try:
                 generate(KILL_SPEC, out, workers=2, on_progress=killer.on_progress)
             except GenerateError as e:
                 err = e
-        left = leftovers()
+        left = leftovers(before)
         for k in left:  # never leave them running, whatever the outcome
             os.kill(k, signal.SIGKILL)
         where = f"run {run} ({phase}, killed {killer.killed})"

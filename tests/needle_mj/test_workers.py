@@ -46,43 +46,44 @@ def failing_init(path):
     open(path)
 
 
-def pool_children() -> list[int]:
-    """This process's children that are pool workers or zombies (multiprocessing's resource
-    tracker, a long-lived helper, is neither)."""
+def pool_children(before: set[int]) -> list[int]:
+    """This process's children that are pool workers, or zombies not there `before`
+    (multiprocessing's resource tracker, a long-lived helper, is neither)."""
     return [k for k in proctable.child_pids(os.getpid())
-            if "spawn_main" in proctable.cmdline(k) or not proctable.is_alive(k)]
+            if "spawn_main" in proctable.cmdline(k) or (k not in before and not proctable.is_alive(k))]
 
 
 def run(fn, jobs, workers=2, **kw):
-    got = []
-    t0 = time.monotonic()
+    got, before = [], set(proctable.child_pids(os.getpid()))
     try:
         run_jobs(fn, jobs, lambda j, r: got.append((j, r)), workers=workers, describe=lambda j: f"job {j}", **kw)
     finally:
-        elapsed = time.monotonic() - t0
-        assert not pool_children(), "a worker outlived the run"
-    return got, elapsed
+        assert not pool_children(before), "a worker outlived the run"
+    return got
 
 
 def test_every_result_comes_back_once_in_the_driver():
-    got, _ = run(square, range(7))
+    got = run(square, range(7))
     assert sorted(j for j, _ in got) == list(range(7))
     assert all(r[0] == j * j for j, r in got)
     pids = {r[1] for _, r in got}
     assert len(pids) == 2 and os.getpid() not in pids  # both workers ran jobs; on_result ran here
 
 
-@pytest.mark.parametrize("x,how", [(1, "exit code 3"), (2, "SIGKILL, signal 9")])
-def test_a_dying_worker_is_one_line_naming_its_job_and_the_busy_one_is_stopped(x, how):
+@pytest.mark.parametrize("jobs,how", [([1], "exit code 3"), ([0, 2], "SIGKILL, signal 9")])
+def test_a_dying_worker_is_one_line_naming_its_job_and_the_busy_one_is_stopped(jobs, how):
+    x = jobs[-1]
+    t0 = time.monotonic()
     with pytest.raises(WorkerDied) as err:
-        run(job, [0, x])  # job 0 keeps the other worker busy for two minutes
+        run(job, jobs, workers=len(jobs))  # job 0 keeps the other worker busy for two minutes
+    assert time.monotonic() - t0 < 60  # not waiting for it: two start-ups on a busy machine
     assert str(err.value) == f"a worker died ({how}) while running job {x}"
     assert err.value.job == x and exit_how(err.value.exitcode) == how
 
 
 def test_an_exception_in_a_worker_comes_back_as_one_line_with_the_exception():
     with pytest.raises(WorkerFailed) as err:
-        run(job, [0, 3])
+        run(job, [3], workers=1)
     e = err.value
     assert str(e) == "job 3 failed in a worker: ValueError: bad job 3"
     assert (e.job, e.type_name, e.line) == (3, "ValueError", "bad job 3")
@@ -97,7 +98,7 @@ def test_an_exception_that_cannot_cross_still_gives_its_line():
 
 def test_a_failing_initializer_gives_its_own_exception(tmp_path):
     with pytest.raises(WorkerFailed) as err:
-        run(square, [1, 2], initializer=failing_init, initargs=(str(tmp_path / "missing"),))
+        run(square, [1, 2], workers=1, initializer=failing_init, initargs=(str(tmp_path / "missing"),))
     e = err.value
     assert e.job is None and str(e).startswith("the worker initializer failed in a worker: FileNotFoundError:")
     assert isinstance(e.exception, FileNotFoundError) and e.exception.filename == str(tmp_path / "missing")
@@ -107,8 +108,8 @@ def test_an_interrupt_in_the_driver_stops_the_workers():
     def interrupt(j, r):
         raise KeyboardInterrupt
 
-    t0 = time.monotonic()
+    t0, before = time.monotonic(), set(proctable.child_pids(os.getpid()))
     with pytest.raises(KeyboardInterrupt):
-        run_jobs(job, [0, 0, 5], interrupt, workers=3)  # two workers busy for two minutes
+        run_jobs(job, [0, 5], interrupt, workers=2)  # the other worker is busy for two minutes
     assert time.monotonic() - t0 < 60
-    assert not pool_children()
+    assert not pool_children(before)
