@@ -45,8 +45,8 @@ With --ensemble K each network is a K-member ensemble on disjoint folds of the n
 then also records, per held-out insertion, the mean member spread (rad) beside its angular
 RMS error, and their Spearman rank correlation (does the spread predict the real error?).
 
-Workers: processes (spawn), one torch thread each, so a result is the same for any worker
-count. RMSE is that of `score`: of (sin θ̃, cos θ̃) against (sin θ, cos θ), pooled over all
+Workers: processes (spawn, `needle_mj.workers`), one torch thread each, so a result is the
+same for any worker count; a dead worker stops the curve with one line, and a rerun resumes. RMSE is that of `score`: of (sin θ̃, cos θ̃) against (sin θ, cos θ), pooled over all
 held-out samples.
 
 Cost. The default run (sizes 5, 10, 20, 40; 3 draws; 24 runs; --sim a model directory) on
