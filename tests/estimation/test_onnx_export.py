@@ -157,7 +157,8 @@ def test_export_replaces_only_the_graph_and_sidecar_it_wrote(tmp_path):
     assert {p: p.read_bytes() for p in before} == before and link.is_symlink()
     assert not (tmp_path / "mydata.onnx").exists() and not (tmp_path / "foreign.json").exists()
     out = tmp_path / "est.onnx"
-    for _ in range(2):  # its own export, graph and sidecar, is replaced
-        res = run("export", str(model), "--out", str(out))
-        assert res.returncode == 0, res.stderr
-    assert json.loads((tmp_path / "est.json").read_text())["schema_version"] == EXPORT_SCHEMA
+    export_onnx(model, out)
+    (tmp_path / "est.json").write_text(json.dumps({**json.loads((tmp_path / "est.json").read_text()), "opset": -1}))
+    res = run("export", str(model), "--out", str(out))  # its own export, graph and sidecar, is replaced
+    assert res.returncode == 0, res.stderr
+    assert json.loads((tmp_path / "est.json").read_text())["opset"] == OPSET
