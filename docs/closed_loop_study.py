@@ -50,7 +50,6 @@ class KappaEKF(Estimator):
 
     def __init__(self, params, kappa0_std_per_m: float = 3.0, q_kappa: float = 10.0):
         self.params, self.k_std, self.q_kappa = params, kappa0_std_per_m, q_kappa
-        self.needs_6dof = params.start_roll == "tracker"
         self._one = EKFBatch(params, 1)  # for the tracker start and the measurement covariance
 
     def reset(self, m):

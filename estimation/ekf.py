@@ -210,7 +210,8 @@ class EKFParams(BaseModel):
     the simulator's insertion frame; "tracker" θ̃0 = the roll of the first 6-DOF reading, the
     lab's frame (the recordings' insertion frame is the first coil pose), which differs from
     the bevel by the coil's roll offset; α0 where a measurement carries no 6-DOF reading. Only
-    the reset reads the 6-DOF sensor."""
+    the reset reads the 6-DOF sensor: the closed-loop runner and `estimation.training.measurements`
+    give every reset measurement the tracker's starting pose."""
 
     @classmethod
     def from_sensor(
@@ -478,7 +479,6 @@ class EKFBatch(BatchEstimator):
     def __init__(self, params: EKFParams, n: int):
         self.params = params
         self.n = n
-        self.needs_6dof = params.start_roll == "tracker"
         self._R_meas = params.measurement_cov()
         self.theta_rad: np.ndarray | None = None
 
@@ -526,7 +526,6 @@ class EKFEstimator(Estimator):
     def __init__(self, params: EKFParams | None = None):
         self.params = params or EKFParams()
         self._one = EKFBatch(self.params, 1)
-        self.needs_6dof = self._one.needs_6dof  # the reset reads it (start_roll="tracker")
 
     def reset(self, m: Measurement) -> Estimate:
         return self._one.reset((m,))[0]

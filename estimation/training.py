@@ -126,26 +126,29 @@ def load(path: str | Path) -> tuple[Dataset, list[dict[str, np.ndarray]]]:
 
 
 def measurements(cols: Mapping[str, np.ndarray], with_6dof: bool = False) -> list[Measurement]:
-    """One insertion's rows as `Measurement`s (dt from t; the oracle's 6-DOF from sensor6_*)."""
+    """One insertion's rows as `Measurement`s (dt from t; the oracle's 6-DOF from sensor6_*, on
+    every row with `with_6dof`, else on the first row only where the columns exist: the tracker's
+    starting pose, which an EKF started in the lab's frame reads at its reset)."""
     pos = np.stack([cols[f"sensor_pos_{a}"] for a in "xyz"], -1).astype(float)
     axis = np.stack([cols[f"sensor_axis_{a}"] for a in "xyz"], -1).astype(float)
     t = np.asarray(cols["t"], dtype=float)
     dt = np.concatenate([[C.CONTROL_PERIOD_S], np.diff(t)])
     valid = np.asarray(cols["sensor_valid"], dtype=bool) if "sensor_valid" in cols else np.ones(len(t), bool)
     rot6 = pos6 = None
-    if with_6dof:
-        need = [f"sensor6_quat_{a}" for a in "wxyz"] + [f"sensor6_pos_{a}" for a in "xyz"]
-        missing = [c for c in need if c not in cols]
-        if missing:
-            raise ValueError(f"the oracle needs the 6-DOF columns; the dataset lacks {', '.join(missing)}")
-        rot6 = quat_to_mat(np.stack([cols[f"sensor6_quat_{a}"] for a in "wxyz"], -1).astype(float))
-        pos6 = np.stack([cols[f"sensor6_pos_{a}"] for a in "xyz"], -1).astype(float)
+    need = [f"sensor6_quat_{a}" for a in "wxyz"] + [f"sensor6_pos_{a}" for a in "xyz"]
+    missing = [c for c in need if c not in cols]
+    if with_6dof and missing:
+        raise ValueError(f"the oracle needs the 6-DOF columns; the dataset lacks {', '.join(missing)}")
+    n6 = len(t) if with_6dof else (1 if not missing and len(t) else 0)
+    if n6:
+        rot6 = quat_to_mat(np.stack([np.asarray(cols[f"sensor6_quat_{a}"][:n6]) for a in "wxyz"], -1).astype(float))
+        pos6 = np.stack([np.asarray(cols[f"sensor6_pos_{a}"][:n6]) for a in "xyz"], -1).astype(float)
     alpha, u1, u2, L = (np.asarray(cols[k], dtype=float) for k in ("alpha", "u_insert", "u_roll", "insert_len"))
     return [
         Measurement(
             position_m=pos[k], axis=axis[k], alpha_rad=float(alpha[k]), u_insert_m_per_s=float(u1[k]), u_roll_rad_per_s=float(u2[k]),
             insert_len_m=float(L[k]), valid=bool(valid[k]), dt_s=float(dt[k]),
-            rotation6=None if rot6 is None else rot6[k], position6_m=None if pos6 is None else pos6[k],
+            rotation6=None if k >= n6 else rot6[k], position6_m=None if k >= n6 else pos6[k],
         )
         for k in range(len(t))
     ]

@@ -277,7 +277,8 @@ class SteeringTask(control.Task):
             self._proto = build_estimator(self.config, sim)
         self._est = None if self._proto is None else self._proto.clone()
         self._needs6 = self._est is not None and self._est.needs_6dof
-        self.estimate = None if self._est is None else self._est.reset(Measurement.from_observation(obs, self._needs6))
+        # the reset carries the tracker's starting pose, as in the closed-loop runner
+        self.estimate = None if self._est is None else self._est.reset(Measurement.from_observation(obs, True))
         self.obs = obs
         self.steps = 0
         self.distance_m = float(np.linalg.norm(obs.tip_position_m - self.target))

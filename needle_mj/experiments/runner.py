@@ -170,8 +170,11 @@ def run_batch(
             obs = [[o] for o in engine.reset(seeds, targets)]
         else:
             obs = [[sim.reset(seed, target=t)] for sim, seed, t in zip(sims, seeds, targets)]
-        last_m = [Measurement.from_observation(o[0], with_6dof=with_6dof) for o in obs]
-        est = [[e] for e in batch.reset(last_m)]
+        # the reset always carries the tracker's starting pose: an EKF started in the lab's frame
+        # reads it there (estimation.ekf, "The start"); later periods only where an estimator needs it
+        reset_m = [Measurement.from_observation(o[0], with_6dof=True) for o in obs]
+        last_m = reset_m if with_6dof else [Measurement.from_observation(o[0]) for o in obs]
+        est = [[e] for e in batch.reset(reset_m)]
         running = np.ones(n, dtype=bool)
         reason: list[str | None] = [None] * n
 

@@ -391,7 +391,6 @@ def test_the_tracker_start_takes_the_first_6dof_roll_and_falls_back_to_alpha():
     m0 = Measurement(position_m=np.zeros(3), axis=axis, alpha_rad=0.2, insert_len_m=0.0, rotation6=R6,
                      position6_m=np.zeros(3))
     tracker = EKFEstimator(EKFParams(start_roll="tracker"))
-    assert tracker.needs_6dof and not EKFEstimator().needs_6dof
     est = tracker.reset(m0)
     assert est.theta_rad == pytest.approx(0.7, abs=1e-12)
     np.testing.assert_allclose(est.rotation, R6, atol=1e-12)

@@ -55,7 +55,9 @@ def test_round_trip(model):
     ekf = json.loads((d / "ekf.json").read_text())
     assert sorted(ekf["training_insertions"]) == sorted(split["train"])
     assert isinstance(make_estimator("lstm", model_dir=d), LSTMEstimator)
-    assert make_estimator("ekf", model_dir=d).params.q_roll_rad2_per_rad == ekf["params"]["q_roll_rad2_per_rad"]
+    # the paper's EKF takes the likelihood optimum, ekf-informed the RMSE optimum
+    assert make_estimator("ekf", model_dir=d).params.q_roll_rad2_per_rad == ekf["params_likelihood"]["q_roll_rad2_per_rad"]
+    assert make_estimator("ekf-informed", model_dir=d).params.q_roll_rad2_per_rad == ekf["params"]["q_roll_rad2_per_rad"]
 
 
 @pytest.mark.parametrize("name", ["config.json", "weights.safetensors", "metrics.json"])

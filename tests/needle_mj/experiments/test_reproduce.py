@@ -125,7 +125,8 @@ def test_the_plans_seeds_keep_evaluation_apart_from_training():
         TINY.model_copy(update={"eval_seeds": {"gelatin": 0, "lung": 3}}).check()
     full, quick = ReproducePlan.paper_sizes(), ReproducePlan.quick_sizes()
     assert (full.n_insertions, full.trials) == (270, {"gelatin": 30, "brain": 10, "lung": 8})
-    assert full.estimators == quick.estimators == ("lstm", "ekf", "rigid", "oracle")
+    assert full.estimators == quick.estimators == ("lstm", "ekf", "ekf-informed", "rigid", "oracle")
+    assert full.randomize and quick.randomize  # training insertions and trials start as real ones do
     assert set(quick.trials) == set(full.trials) and quick.quick and not full.quick
 
 

@@ -128,8 +128,11 @@ def test_runner_feeds_any_estimator_the_5dof_measurement_and_the_commands():
     kinds = [k for k, _ in est.seen]
     assert kinds[0] == "reset" and kinds.count("reset") == 1
     assert len(est.seen) == len(rec.observations) == len(rec.estimates)
-    for (_, m), o in zip(est.seen, rec.observations):
-        assert m.rotation6 is None and m.position6_m is None  # no 6-DOF for a 5-DOF estimator
+    for k, ((_, m), o) in enumerate(zip(est.seen, rec.observations)):
+        if k == 0:  # the reset carries the tracker's starting pose (an EKF in the lab's frame reads it)
+            np.testing.assert_array_equal(m.rotation6, o.sensor6.rotation)
+        else:
+            assert m.rotation6 is None and m.position6_m is None  # no 6-DOF for a 5-DOF estimator
         np.testing.assert_array_equal(m.position_m, o.sensor5.position_m)
         assert (m.alpha_rad, m.u_insert_m_per_s, m.u_roll_rad_per_s) == (o.alpha_rad, o.u_insert_m_per_s, o.u_roll_rad_per_s)
     assert est.seen[0][1].u_insert_m_per_s == 0.0
