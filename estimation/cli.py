@@ -147,13 +147,19 @@ def register(app: typer.Typer) -> None:
             highlight=False,
         )
         if result.ekf_record is not None:
-            p = result.ekf_record["params"]
-            console.print(
-                f"EKF tuned on the training split: q_roll {p['q_roll_rad2_per_rad']:g} rad²/rad, "
-                f"q_bend {p['q_bend_rad2_per_m']:g} rad²/m, q_pos {p['q_pos_m2_per_m']:g} m²/m, κ {p['kappa_per_m']:g} /m "
-                f"(training RMSE {result.ekf_record['best_rmse']:.4f})",
-                highlight=False,
-            )
+            rec = result.ekf_record
+
+            def q(p) -> str:
+                return (f"q_roll {p['q_roll_rad2_per_rad']:g} rad²/rad, q_bend {p['q_bend_rad2_per_m']:g} rad²/m, "
+                        f"q_pos {p['q_pos_m2_per_m']:g} m²/m")
+
+            p = rec["params"]
+            console.print(f"EKF tuned on the training split, κ {p['kappa_per_m']:g} /m:", highlight=False)
+            if "params_likelihood" in rec:
+                console.print(f"  ekf (ranked by its innovations' likelihood): {q(rec['params_likelihood'])} "
+                              f"(training RMSE {rec['likelihood_rmse']:.4f})", highlight=False)
+            console.print(f"  ekf-informed (ranked by roll RMSE): {q(p)} (training RMSE {rec['best_rmse']:.4f})",
+                          highlight=False)
         console.print(f"model written to {out}", highlight=False)
 
     @app.command()
