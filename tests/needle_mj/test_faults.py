@@ -297,7 +297,7 @@ def test_a_worker_killed_at_any_point_stops_the_run_with_one_line_and_the_rerun_
     between results, and after the last one (the pool's shutdown). Each run must end within
     RUN_TIMEOUT_S, either complete and byte-identical, or with one line naming insertions whose
     shards are not on disk; no worker or zombie may be left; what is on disk is a valid prefix;
-    and a rerun (every tenth failure) resumes to the reference bytes."""
+    and a rerun (every seventh failure, from the first) resumes to the reference bytes."""
     rng = random.Random(24)
     out = tmp_path / "ds"
     n = KILL_SPEC.n_insertions
@@ -338,13 +338,15 @@ def test_a_worker_killed_at_any_point_stops_the_run_with_one_line_and_the_rerun_
         named = [int(i) for i in m.group(1).split(", ")]
         assert not [i for i in named if (out / "data" / shard_name(i)).exists()], f"{where}: {err}"
         outcomes["died"] += 1
-        if outcomes["died"] % 10 == 0:
+        if outcomes["died"] % 7 == 1:  # the 1st, 8th, 15th, ... failure: at least 3 reruns from 15 on
             with hard_timeout(RUN_TIMEOUT_S):
                 generate(KILL_SPEC, out, workers=2)
             assert snapshot(out) == kill_reference, f"{where}: the rerun did not resume to the reference"
             outcomes["reruns"] += 1
     assert kills == KILLS, outcomes
-    assert outcomes["died"] >= KILLS // 2 and outcomes["reruns"] >= 3, outcomes  # most kills lose a batch
+    # not vacuous: many kills must hit a worker holding a batch (how many depends on the load: 27 of
+    # 50 in one fresh-clone CI run, so half was too tight a guard), and the rerun must be checked
+    assert outcomes["died"] >= 15 and outcomes["reruns"] >= 3, outcomes
 
 
 # ------------------------------------------------------------------------------ train (the model writer)
