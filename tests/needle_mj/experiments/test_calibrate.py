@@ -239,7 +239,6 @@ def test_calibration_recovers_the_presliding_angle(tmp_path):
 def test_an_unwritable_out_is_refused_before_the_fit(perturbed_dataset, tmp_path):
     """Issue 24, defect 14: `calibrate ds6 --out READONLY/cal.toml` fitted for 16 s and only then
     said it could not write. The preset and its calibration record beside it are checked first."""
-    import os
     import subprocess
     import sys
 
