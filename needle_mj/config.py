@@ -163,6 +163,12 @@ class SetupParams(_Frozen):
     are then measured from there (a recording's convention: both read 0 at its first sample
     while the shaft still holds the previous insertion's wind-up). `Simulator.reset`; 0: none."""
 
+    def replaying_executed_rates(self) -> "SetupParams":
+        """This setup for driving the drive with rates it already executed (a recording's α, a
+        closed-loop run's `Observation.u_roll_rad_per_s`): no actuator latency to delay them a
+        second time and no drive's timing to drop a reversal a second time."""
+        return self.model_copy(update={"actuator_latency_steps": 0, "drive_skips_short_slot_reversals": False})
+
     @model_serializer(mode="wrap")
     def _dump(self, handler: Any) -> dict[str, Any]:
         # left out at their defaults, so manifests written before the fields existed still match

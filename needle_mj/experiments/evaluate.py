@@ -349,12 +349,14 @@ class RunSeries:
 
 @dataclass(frozen=True)
 class TrialOutcome:
-    """Trial `setup.trial`: the closed-loop record of every estimator (in run order) and
-    the obstacles of the scene (lung)."""
+    """Trial `setup.trial`: the closed-loop record of every estimator (in run order), the
+    obstacles of the scene (lung) and the simulators that ran it (name → Simulator, holding
+    the trial's drawn parameters; `record_trial` replays on them)."""
 
     setup: TrialSetup
     records: dict[str, InsertionRecord]
     obstacles: tuple = ()
+    simulators: Mapping[str, Simulator] | None = None
 
 
 def trial_simulators(spec: EvaluateSpec, trial: int, names: Sequence[str],
@@ -390,7 +392,7 @@ def run_trial(
         [setup.seed] * n,
         SlidingModeController(spec.controller),
     )
-    return TrialOutcome(setup, dict(zip(names, records)), tuple(sims[names[0]].obstacles))
+    return TrialOutcome(setup, dict(zip(names, records)), tuple(sims[names[0]].obstacles), sims)
 
 
 def trial_rows(outcome: TrialOutcome, recording: str | None = None) -> list[dict[str, Any]]:
@@ -529,10 +531,8 @@ def record_trial(path: str | Path, spec: EvaluateSpec, outcome: TrialOutcome, si
     from needle_mj.viz import BufferedRecording, TrialSink, close_recording
 
     s = outcome.setup
-    if sim.setup.actuator_latency_steps or sim.setup.drive_skips_short_slot_reversals:
-        # the recorded u_roll is the rate the actuator executed: replay it without the latency
-        # and without the drive's timing (which would drop a reversal a second time)
-        replay_setup = sim.setup.model_copy(update={"actuator_latency_steps": 0, "drive_skips_short_slot_reversals": False})
+    replay_setup = sim.setup.replaying_executed_rates()
+    if replay_setup != sim.setup:  # the recorded u_roll is the rate the actuator executed
         sim = Simulator(sim.preset, needle=sim.needle, setup=replay_setup, sensor=sim.sensor_params, numerics=sim.numerics)
     names = list(outcome.records)
     stride = max(1, int(round(C.CONTROL_RATE_HZ / spec.record_3d_hz)))
@@ -653,11 +653,10 @@ def evaluate(spec: EvaluateSpec, out: str | Path, *, on_progress: ProgressFn | N
         if on_progress:
             on_progress(0, spec.n_trials, None)
         for k in range(spec.n_trials):
-            trial_sims = trial_simulators(spec, k, names, sims)
-            outcome = run_trial(spec, k, estimators, trial_sims)
+            outcome = run_trial(spec, k, estimators, sims)
             rrd = recording_name(k) if spec.recordings else None
             if rrd is not None:
-                record_trial(tmp / rrd, spec, outcome, trial_sims[names[0]])
+                record_trial(tmp / rrd, spec, outcome, outcome.simulators[names[0]])
                 recordings.append(out / rrd)
             trial_r = trial_rows(outcome, rrd)
             rows.extend(trial_r)

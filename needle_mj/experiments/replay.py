@@ -124,7 +124,7 @@ class ReplayModel:
         not delay it a second time, nor the drive's timing drop a reversal it already made."""
         from needle_mj.simulator import Simulator
 
-        setup = self.setup.model_copy(update={"actuator_latency_steps": 0, "drive_skips_short_slot_reversals": False})
+        setup = self.setup.replaying_executed_rates()
         return Simulator(self.preset, needle=self.needle, setup=setup, sensor=self.sensor, numerics=self.numerics)
 
 
