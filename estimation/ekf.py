@@ -52,10 +52,10 @@ errors, the case the model states. Sensor-error states would be the fix, beyond 
 
 Curvature κ
 -----------
-κ is not estimated: it is the tissue's *nominal* mean curvature, a property the user of
-an EKF knows from calibration (gelatin 5.0 /m). The CLI takes it from the dataset's
-manifest (params.tissue.curvature.mean_per_m) or `--kappa-per-m`; the closed-loop runner
-passes the tissue preset's value (`make_estimator("ekf", kappa_per_m=...)`).
+κ is not estimated: it is a nominal mean curvature, a property the user of an EKF knows from
+calibration. `score` takes it from the dataset's manifest (params.tissue.curvature.mean_per_m)
+or `--kappa-per-m`. In `evaluate` the paper's EKF gets the κ calibrated in gelatin in every
+tissue (`calibrated_kappa_per_m`), and `ekf-informed` gets the tissue's own (estimation.registry).
 
 Q and how it was chosen
 -----------------------
