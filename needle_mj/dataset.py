@@ -10,6 +10,11 @@ file and column at fault: the manifest's contract keys and their JSON types
 (`ManifestModel`), every contract column, and the extra columns an estimator reads
 (`ESTIMATOR_EXTRA_COLUMNS`). Other extra columns are allowed and kept unchecked; columns are
 matched by name, so their order in a shard does not matter.
+
+Resumable writing (`plan_resume`, `prepare_dataset_dir`) is shared by every command that
+writes a dataset (`generate`, `import`, `subset`): one rule for what an existing output may
+hold, one order of writes (manifest first, then data/, then one shard per insertion, each
+atomic), and one lock, `needle_mj.io.output_lock`, which the caller holds around both.
 """
 
 from __future__ import annotations
@@ -19,7 +24,8 @@ import hashlib
 import json
 import os
 import re
-from collections.abc import Iterator, Mapping
+import contextlib
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -472,3 +478,101 @@ def dataset_fingerprint(directory: str | Path) -> str:
     for shard in sorted((d / "data").glob("*.parquet")):
         h.update(shard.name.encode() + b"\0" + bytes.fromhex(file_sha256(shard)))
     return h.hexdigest()
+
+
+# ------------------------------------------------------------------------------ resumable writing
+_STALE_TEMPORARY = re.compile(r"\.(insertion_\d+\.parquet|manifest\.json)\.[A-Za-z0-9_]+\.tmp")
+
+
+def is_stale_temporary(name: str) -> bool:
+    """Whether `name` is a temporary file that `atomic_path` made for a shard or a manifest
+    (.insertion_000042.parquet.XXXX.tmp): a killed writer's, never renamed into place."""
+    return _STALE_TEMPORARY.fullmatch(name) is not None
+
+
+@dataclass(frozen=True)
+class ResumePlan:
+    """What a resumable dataset write will do at its output directory.
+
+    done: the insertion ids whose shards already exist there and passed the checks.
+    resumed: `out` already holds this dataset's manifest (nothing is rewritten).
+    """
+
+    out: Path
+    done: frozenset[int]
+    resumed: bool
+
+
+ShardCheck = Callable[[Path, int, dict[str, np.ndarray]], None]
+"""A writer's own test that an existing shard belongs to its request (path, id, columns);
+it raises with one line to refuse the resume."""
+
+
+def plan_resume(out: str | Path, requested: Mapping[str, Any], ids: Iterable[int], *, what: str,
+                check_shard: ShardCheck | None = None) -> ResumePlan:
+    """Check `out` against a requested dataset without touching it.
+
+    `out` may be absent or empty (a fresh write), or hold the same dataset (the same
+    manifest, `manifest_difference`) with a readable shard for some of `ids` (a resume).
+    Anything else raises DatasetError with one line that names `what` was requested: a
+    file, a non-empty directory with no manifest, a damaged manifest, another dataset, a
+    shard that is not one of `ids` or cannot be read, or one `check_shard` refuses.
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise DatasetError(f"--out {out} exists and is not a directory")
+    if not out.exists() or not any(out.iterdir()):
+        return ResumePlan(out, frozenset(), False)
+    if not (out / "manifest.json").is_file():
+        raise DatasetError(f"--out {out} is not empty and holds no dataset manifest; refusing to write into it")
+    try:
+        existing = read_manifest(out)
+    except DatasetError as err:
+        raise DatasetError(f"--out {out} holds a dataset whose manifest cannot be used ({err}); refusing to touch it") from None
+    diff = manifest_difference(existing, requested)
+    if diff:
+        raise DatasetError(f"--out {out} holds a different dataset ({diff}); it is not {what}; nothing was changed: "
+                           "rerun with its parameters to resume it, or choose another --out")
+    wanted = set(ids)
+    done: set[int] = set()
+    data = out / "data"
+    for shard in sorted(data.glob("*.parquet")) if data.is_dir() else []:
+        index = shard_index(shard.name)
+        if index is None or index not in wanted:
+            raise DatasetError(f"{shard} does not belong to {what}; refusing to resume")
+        try:
+            cols = read_shard(shard)
+        except DatasetError as err:
+            raise DatasetError(f"{err}; delete it and rerun to write that insertion again") from None
+        if check_shard is not None:
+            check_shard(shard, index, cols)
+        done.add(index)
+    return ResumePlan(out, frozenset(done), True)
+
+
+def prepare_dataset_dir(plan: ResumePlan, manifest: Mapping[str, Any]) -> None:
+    """Make `plan.out` ready for its shards: the directory, then (fresh) the manifest, then
+    data/, and remove a killed writer's temporaries. The manifest goes first so that a run
+    killed before data/ leaves a directory that resumes. On any failure (an OSError, a
+    manifest without the contract's keys, an interrupt), the empty directories this call
+    created are removed and the error is raised again. The caller holds `output_lock`."""
+    out = plan.out
+    created: list[Path] = []
+    try:
+        if not out.exists():
+            out.mkdir(parents=True)
+            created.append(out)
+        if not plan.resumed:
+            write_manifest(out, manifest)
+        data = out / "data"
+        if not data.exists():
+            data.mkdir()
+            created.append(data)
+        for tmp in data.iterdir():
+            if is_stale_temporary(tmp.name) and tmp.is_file() and not tmp.is_symlink():
+                tmp.unlink(missing_ok=True)
+    except BaseException:
+        for d in reversed(created):
+            with contextlib.suppress(OSError):
+                d.rmdir()
+        raise

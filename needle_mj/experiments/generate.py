@@ -55,7 +55,6 @@ import contextlib
 import hashlib
 import json
 import os
-import re
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -75,15 +74,16 @@ from needle_mj.dataset import (
     COLUMN_UNITS,
     Dataset,
     DatasetError,
+    ResumePlan,
+    is_stale_temporary,
     make_manifest,
-    manifest_difference,
     not_a_dataset,
     observations_to_columns,
+    plan_resume,
+    prepare_dataset_dir,
     read_manifest,
-    read_shard,
     shard_index,
     shard_name,
-    write_manifest,
 )
 from needle_mj.experiments.runner import InsertionSummary, count_reversals, run_batch
 from needle_mj.experiments.runspec import DEFAULT_CURVATURE_MARGIN_SIGMAS, RunSpec
@@ -290,44 +290,24 @@ class OutputPlan:
 
 
 def plan_output(spec: GenerateSpec, out: str | Path) -> OutputPlan:
-    """Check `out` against the request without touching it. Raises GenerateError (one line)
-    for an output that is not a directory, a non-empty directory that holds no dataset, a
-    different dataset, a corrupt manifest or shard, or a shard that does not belong."""
-    out = Path(out)
-    requested = spec.manifest()
-    if out.exists() and not out.is_dir():
-        raise GenerateError(f"--out {out} exists and is not a directory")
-    if not out.exists() or not any(out.iterdir()):
-        return OutputPlan(out, list(range(spec.n_insertions)), 0, False)
-    if not (out / "manifest.json").is_file():
-        raise GenerateError(f"--out {out} is not empty and holds no dataset manifest; refusing to write into it")
-    try:
-        existing = read_manifest(out)
-    except DatasetError as err:
-        raise GenerateError(f"--out {out} holds a dataset whose manifest cannot be used ({err}); refusing to touch it") from None
-    diff = manifest_difference(existing, requested)
-    if diff:
-        raise GenerateError(
-            f"--out {out} holds a different dataset ({diff}); nothing was changed: "
-            "rerun with its parameters to resume it, or choose another --out"
-        )
-    done = set()
-    data = out / "data"
+    """Check `out` against the request without touching it (`needle_mj.dataset.plan_resume`,
+    the rule every dataset writer shares). Raises GenerateError (one line) for an output that
+    is not a directory, a non-empty directory that holds no dataset, a different dataset, a
+    corrupt manifest or shard, or a shard that does not belong to this request."""
     fingerprint = spec.fingerprint()
-    for shard in sorted(data.glob("*.parquet")) if data.is_dir() else []:
-        index = shard_index(shard.name)
-        if index is None or index >= spec.n_insertions:
-            raise GenerateError(f"{shard} does not belong to this dataset of {spec.n_insertions} insertions; refusing to resume")
-        try:
-            cols = read_shard(shard)
-        except DatasetError as err:
-            raise GenerateError(f"{err}; delete it and rerun to regenerate that insertion") from None
+
+    def belongs(shard: Path, index: int, cols: dict[str, np.ndarray]) -> None:
         if not set(COLUMN_UNITS) <= set(cols):  # read_shard checks this too; kept explicit
             raise GenerateError(f"{shard} lacks contract columns; delete it and rerun")
         _check_shard_belongs(spec, fingerprint, shard, index, cols)
-        done.add(index)
-    pending = [i for i in range(spec.n_insertions) if i not in done]
-    return OutputPlan(out, pending, len(done), True)
+
+    try:
+        plan = plan_resume(out, spec.manifest(), range(spec.n_insertions),
+                           what=f"this dataset of {spec.n_insertions} insertions", check_shard=belongs)
+    except DatasetError as err:
+        raise GenerateError(str(err)) from None
+    pending = [i for i in range(spec.n_insertions) if i not in plan.done]
+    return OutputPlan(plan.out, pending, len(plan.done), plan.resumed)
 
 
 SHARD_FINGERPRINT_KEY = b"needle_mj.fingerprint"
@@ -412,7 +392,7 @@ def remove_dataset(out: str | Path) -> list[str]:
     data = out / "data"
     if data.is_dir() and not data.is_symlink():
         for p in data.iterdir():
-            ours = shard_index(p.name) is not None or _STALE_SHARD.fullmatch(p.name)
+            ours = shard_index(p.name) is not None or is_stale_temporary(p.name)
             if ours and p.is_file() and not p.is_symlink():
                 p.unlink()
         if not any(data.iterdir()):
@@ -426,40 +406,14 @@ def remove_dataset(out: str | Path) -> list[str]:
     return left
 
 
-_STALE_SHARD = re.compile(r"\.(insertion_\d+\.parquet|manifest\.json)\.[A-Za-z0-9_]+\.tmp")
-
-
-def _remove_stale_temporaries(data: Path) -> None:
-    """Delete the temporary files of shard writes that a killed run left (`atomic_path`
-    names them .insertion_000042.parquet.XXXX.tmp); they were never renamed into place."""
-    if data.is_dir():
-        for tmp in data.iterdir():
-            if _STALE_SHARD.fullmatch(tmp.name) and tmp.is_file() and not tmp.is_symlink():
-                tmp.unlink(missing_ok=True)
-
-
 def _prepare_output(spec: GenerateSpec, plan: OutputPlan) -> None:
-    """Create the directory and write the manifest (first, before any shard). On failure,
-    remove what this call created so that nothing is left behind."""
-    out = plan.out
-    created: list[Path] = []
+    """The directory, the manifest (first, before any shard) and data/; on failure nothing
+    this call created is left behind (`needle_mj.dataset.prepare_dataset_dir`)."""
+    done = frozenset(range(spec.n_insertions)) - frozenset(plan.pending)
     try:
-        if not out.exists():
-            out.mkdir(parents=True)
-            created.append(out)
-        if not plan.resumed:
-            # before data/: a run killed in between leaves a directory that resumes, not one
-            # that is "not empty and holds no manifest"
-            write_manifest(out, spec.manifest())
-        if not (out / "data").exists():
-            (out / "data").mkdir()
-            created.append(out / "data")
-        _remove_stale_temporaries(out / "data")
+        prepare_dataset_dir(ResumePlan(plan.out, done, plan.resumed), spec.manifest())
     except OSError as err:
-        for d in reversed(created):
-            with contextlib.suppress(OSError):
-                d.rmdir()
-        msg = os_error_line(err) if err.filename else f"cannot write to --out {out}: {err.strerror or err}"
+        msg = os_error_line(err) if err.filename else f"cannot write to --out {plan.out}: {err.strerror or err}"
         raise GenerateError(msg) from None
 
 

@@ -84,8 +84,10 @@ Bad input raises `ImportFormatError` (a ValueError; one line naming the file and
 row) before anything is written: a missing field, implausible units, non-monotonic time, a
 NaN row, a quaternion whose norm differs from 1 by more than `QUAT_NORM_TOL`.
 
-Output. One shard per insertion (atomic), the manifest first; --out is locked (filelock,
-DIR/.needle-mj.lock) while written. A non-empty --out that is not an import of the same sources
+Output. One shard per insertion (atomic), the manifest first, written by the resumable
+writer every dataset command shares (`needle_mj.dataset.plan_resume`,
+`prepare_dataset_dir`); --out is locked by `needle_mj.io.output_lock` (`.NAME.needle-mj.lock`
+beside it) while written. A non-empty --out that is not an import of the same sources
 (same fingerprint: the format, the files' SHA-256 in order, the importer version) is refused;
 the same request resumes (writes the missing shards) or does nothing.
 """
@@ -111,19 +113,18 @@ from needle_mj.dataset import (  # dataset_fingerprint is re-exported: the subse
     DatasetError,
     dataset_fingerprint,
     file_sha256,
+    ResumePlan,
     make_manifest,
-    manifest_difference,
+    plan_resume,
+    prepare_dataset_dir,
     read_dataset,
-    read_manifest,
-    read_shard,
     shard_index,
     shard_name,
-    write_manifest,
     write_shard,
 )
 from needle_mj.experiments.split import holdout_split
 from needle_mj.geometry import mat_to_quat, quat_to_mat, relative_roll
-from needle_mj.io import OutputError, atomic_path, check_output_path, os_error_line
+from needle_mj.io import OutputError, atomic_path, check_output_path, os_error_line, output_lock
 
 FORMATS = ("emerson-mat", "ndi-csv", "needle-mj")
 IMPORTER_VERSION = "needle-mj/import/1"
@@ -131,7 +132,6 @@ RATE_HZ = C.CONTROL_RATE_HZ
 """The control clock of imported datasets (the paper's 40 Hz)."""
 QUAT_NORM_TOL = 1e-3
 """A recorded quaternion must have |‖q‖ − 1| ≤ this (the dataset reader's own tolerance)."""
-LOCK_NAME = ".needle-mj.lock"
 MAX_INSERTION_M = 1.0
 """Insertion lengths above this are taken for a unit error (mm read as m): the needle is 1.3 m
 long and in-tissue depths are centimetres."""
@@ -738,29 +738,14 @@ def import_manifest(source: Mapping[str, Any], n_insertions: int, tissue: str = 
 
 
 @contextlib.contextmanager
-def locked_output(out: Path) -> Iterator[None]:
-    """Hold DIR/.needle-mj.lock while writing DIR; another writer gets a one-line error."""
-    from filelock import FileLock, Timeout
-
-    created = not out.exists()
+def _locked(out: Path) -> Iterator[None]:
+    """`needle_mj.io.output_lock(out)`, the lock every writer holds, with its refusal as an
+    ImportFormatError."""
     try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise ImportFormatError(f"cannot create --out {out}: {err.strerror or err}") from None
-    lock = FileLock(str(out / LOCK_NAME))
-    try:
-        lock.acquire(timeout=0)
-    except Timeout:
-        raise ImportFormatError(f"--out {out} is being written by another process (lock {out / LOCK_NAME})") from None
-    try:
-        yield
-    finally:
-        lock.release()
-        with contextlib.suppress(OSError):
-            (out / LOCK_NAME).unlink()
-        if created:
-            with contextlib.suppress(OSError):
-                out.rmdir()  # only if this call made it and left it empty (a failure before any write)
+        with output_lock(out):
+            yield
+    except OutputError as err:
+        raise ImportFormatError(str(err)) from None
 
 
 def _check_out(out: Path) -> None:
@@ -768,8 +753,8 @@ def _check_out(out: Path) -> None:
     (resumed) or nothing; never a symbolic link."""
     from needle_mj.dataset import not_a_dataset
 
-    try:  # a killed run's lock file alone is ours too
-        check_output_path(out, ours=lambda d: not_a_dataset(d) if _contents(d) else None)
+    try:
+        check_output_path(out, ours=not_a_dataset)
     except OutputError as err:
         raise ImportFormatError(str(err)) from None
 
@@ -778,52 +763,21 @@ def _write_error_line(err: OSError, out: Path) -> str:
     return os_error_line(err) if err.filename else f"cannot write to --out {out}: {err.strerror or err}"
 
 
-def _contents(out: Path) -> list[Path]:
-    return [p for p in out.iterdir() if p.name != LOCK_NAME] if out.is_dir() else []
-
-
-def _plan(out: Path, requested: Mapping[str, Any], ids: Sequence[int], what: str) -> set[int]:
-    """Ids whose shards already exist in a resumable `out`; raises for an `out` that holds
-    anything else. Nothing is touched."""
-    if out.exists() and not out.is_dir():
-        raise ImportFormatError(f"--out {out} exists and is not a directory")
-    if not _contents(out):
-        return set()
-    if not (out / "manifest.json").is_file():
-        raise ImportFormatError(f"--out {out} is not empty and holds no dataset manifest; refusing to write into it")
+def _plan(out: Path, requested: Mapping[str, Any], ids: Sequence[int], what: str) -> ResumePlan:
+    """`needle_mj.dataset.plan_resume`, with its refusal as an ImportFormatError."""
     try:
-        existing = read_manifest(out)
+        return plan_resume(out, requested, ids, what=what)
     except DatasetError as err:
-        raise ImportFormatError(f"--out {out} holds a dataset whose manifest cannot be used ({err}); refusing to touch it") from None
-    diff = manifest_difference(existing, requested)
-    if diff:
-        raise ImportFormatError(f"--out {out} holds a different dataset ({diff}); it is not {what}; nothing was changed")
-    done: set[int] = set()
-    wanted = set(ids)
-    data = out / "data"
-    for shard in sorted(data.glob("*.parquet")) if data.is_dir() else []:
-        idx = shard_index(shard.name)
-        if idx is None or idx not in wanted:
-            raise ImportFormatError(f"{shard} does not belong to {what}; refusing to resume")
-        try:
-            read_shard(shard)
-        except DatasetError as err:
-            raise ImportFormatError(f"{err}; delete it and rerun") from None
-        done.add(idx)
-    return done
+        raise ImportFormatError(str(err)) from None
 
 
-def _write_all(out: Path, manifest: Mapping[str, Any], shards: Sequence[tuple[int, Callable[[Path], None]]],
-               done: set[int], on_progress: Callable[[int, int], None] | None) -> int:
-    if not (out / "manifest.json").is_file():
-        write_manifest(out, manifest)
-    (out / "data").mkdir(exist_ok=True)
-    for tmp in (out / "data").glob(".insertion_*.parquet.*.tmp"):
-        tmp.unlink(missing_ok=True)  # a killed run's temporaries, never renamed into place
+def _write_all(plan: ResumePlan, manifest: Mapping[str, Any], shards: Sequence[tuple[int, Callable[[Path], None]]],
+               on_progress: Callable[[int, int], None] | None) -> int:
+    prepare_dataset_dir(plan, manifest)
     written = 0
     for k, (i, write) in enumerate(shards):
-        if i not in done:
-            write(out / "data" / shard_name(i))
+        if i not in plan.done:
+            write(plan.out / "data" / shard_name(i))
             written += 1
         if on_progress:
             on_progress(k + 1, len(shards))
@@ -845,13 +799,13 @@ def import_recordings(fmt: str, sources: Sequence[str | Path], out: str | Path, 
     manifest = import_manifest(source_record(fmt, sources, frame_rate_hz, read), len(columns), tissue)
     ids = [i for i, _ in columns]
     _plan(out, manifest, ids, "an import of these sources")
-    with locked_output(out):
-        done = _plan(out, manifest, ids, "an import of these sources")  # again, under the lock
+    with _locked(out):
+        plan = _plan(out, manifest, ids, "an import of these sources")  # again, under the lock
         try:
-            written = _write_all(out, manifest, [(i, lambda p, c=c: write_shard(p, c)) for i, c in columns], done, on_progress)
+            written = _write_all(plan, manifest, [(i, lambda p, c=c: write_shard(p, c)) for i, c in columns], on_progress)
         except OSError as err:  # a full disk: the line names the file
             raise ImportFormatError(_write_error_line(err, out)) from None
-    return ImportReport(out, len(columns), written, len(done), read.skipped)
+    return ImportReport(out, len(columns), written, len(plan.done), read.skipped)
 
 
 # ------------------------------------------------------------------------------ subsets
@@ -906,10 +860,10 @@ def write_subset(dataset: str | Path, out: str | Path, *, part: str, seed: int =
                 shutil.copyfile(shard_of[i], tmp)
         return write
 
-    with locked_output(out):
-        done = _plan(out, manifest, ids, what)
+    with _locked(out):
+        plan = _plan(out, manifest, ids, what)
         try:
-            written = _write_all(out, manifest, [(i, copier(i)) for i in ids], done, on_progress)
+            written = _write_all(plan, manifest, [(i, copier(i)) for i in ids], on_progress)
         except OSError as err:  # a full disk: the line names the file
             raise ImportFormatError(_write_error_line(err, out)) from None
     return ids, written

@@ -231,3 +231,70 @@ def test_a_shard_whose_column_name_is_not_utf8_is_refused_in_one_line(tmp_path):
     with pytest.raises(DatasetError, match="corrupt shard") as err:
         read_shard(shard)
     assert "\n" not in str(err.value)
+
+
+# ------------------------------------------------------------------------------ resumable writing
+def test_plan_resume_finds_what_is_done_and_refuses_anything_else(dataset):
+    """The one rule every dataset writer shares (generate, import, subset): a fresh or empty
+    directory is a fresh write; the same manifest with some shards is a resume of exactly
+    those ids; anything else is refused in one line that names what was requested, and the
+    directory is not touched."""
+    from needle_mj.dataset import plan_resume, read_manifest
+
+    requested = read_manifest(dataset)
+    fresh = plan_resume(dataset.parent / "new", requested, [0, 1, 2], what="this request")
+    assert (fresh.done, fresh.resumed) == (frozenset(), False)
+    (dataset.parent / "empty").mkdir()
+    assert plan_resume(dataset.parent / "empty", requested, [0], what="this request").resumed is False
+    plan = plan_resume(dataset, requested, [0, 1, 2], what="this request")
+    assert (plan.done, plan.resumed) == (frozenset({0, 1}), True)
+    snapshot = {p: p.read_bytes() for p in dataset.rglob("*") if p.is_file()}
+
+    other = {**requested, "seed": requested["seed"] + 1}
+    with pytest.raises(DatasetError, match=r"holds a different dataset \(seed: .*\); it is not this request; nothing was changed"):
+        plan_resume(dataset, other, [0, 1, 2], what="this request")
+    with pytest.raises(DatasetError, match=rf"{shard_name(1)} does not belong to this request; refusing to resume"):
+        plan_resume(dataset, requested, [0], what="this request")
+    seen = []
+    plan_resume(dataset, requested, [0, 1], what="x", check_shard=lambda p, i, cols: seen.append((p.name, i, len(cols["step"]))))
+    assert [(n, i) for n, i, _ in seen] == [(shard_name(0), 0), (shard_name(1), 1)] and all(k > 0 for *_, k in seen)
+
+    def refuse(p, i, cols):
+        raise DatasetError(f"{p.name} is not mine")
+    with pytest.raises(DatasetError, match=f"{shard_name(0)} is not mine"):
+        plan_resume(dataset, requested, [0, 1], what="x", check_shard=refuse)
+    (dataset / "data" / shard_name(1)).write_bytes(b"not parquet")
+    with pytest.raises(DatasetError, match=f"{shard_name(1)}.*; delete it and rerun to write that insertion again"):
+        plan_resume(dataset, requested, [0, 1], what="x")
+    (dataset / "data" / shard_name(1)).write_bytes(snapshot[dataset / "data" / shard_name(1)])
+    (dataset / "manifest.json").unlink()
+    with pytest.raises(DatasetError, match="is not empty and holds no dataset manifest"):
+        plan_resume(dataset, requested, [0, 1], what="x")
+    (dataset / "manifest.json").write_bytes(snapshot[dataset / "manifest.json"])
+    assert {p: p.read_bytes() for p in dataset.rglob("*") if p.is_file()} == snapshot
+    with pytest.raises(DatasetError, match="exists and is not a directory"):
+        plan_resume(dataset / "manifest.json", requested, [0], what="x")
+
+
+def test_prepare_dataset_dir_writes_the_manifest_first_and_clears_only_stale_temporaries(dataset, tmp_path):
+    from needle_mj.dataset import ResumePlan, is_stale_temporary, plan_resume, prepare_dataset_dir, read_manifest
+
+    manifest = read_manifest(dataset)
+    out = tmp_path / "a" / "b"
+    prepare_dataset_dir(plan_resume(out, manifest, [0], what="x"), manifest)
+    assert read_manifest(out) == manifest and (out / "data").is_dir() and not any((out / "data").iterdir())
+    # a resume keeps the manifest's bytes and the shards, and removes a killed writer's temporaries only
+    stale, keep = f".{shard_name(3)}.ab12_x.tmp", "notes.txt"
+    assert is_stale_temporary(stale) and not is_stale_temporary(keep) and not is_stale_temporary(shard_name(3))
+    (dataset / "data" / stale).write_bytes(b"half")
+    (dataset / "data" / keep).write_bytes(b"mine")
+    before = (dataset / "manifest.json").read_bytes()
+    plan = plan_resume(dataset, manifest, [0, 1], what="x")
+    (dataset / "manifest.json").write_bytes(before + b" ")  # would be rewritten by a fresh plan only
+    prepare_dataset_dir(plan, manifest)
+    assert (dataset / "manifest.json").read_bytes() == before + b" "
+    assert sorted(p.name for p in (dataset / "data").iterdir()) == sorted([shard_name(0), shard_name(1), keep])
+    # a failure removes what the call created, and nothing else
+    with pytest.raises(DatasetError):
+        prepare_dataset_dir(ResumePlan(tmp_path / "c", frozenset(), False), {"seed": 1})  # no contract keys
+    assert not (tmp_path / "c").exists()

@@ -23,6 +23,7 @@ from needle_mj.experiments.importing import (
 from needle_mj.experiments.split import holdout_split
 from needle_mj.geometry import from_swing_twist, mat_to_quat, quat_to_mat, so3_exp
 from tests.cli import assert_refused, run
+from tests.needle_mj.helpers import lock_held_by_another_process
 
 DT = 0.025
 
@@ -614,20 +615,18 @@ def test_subsets_are_disjoint_deterministic_and_readable(tmp_path):
 
 
 def test_an_output_being_written_elsewhere_is_refused(tmp_path):
-    from filelock import FileLock
-
-    from needle_mj.experiments.importing import LOCK_NAME
-
+    """The lock every dataset writer holds (`needle_mj.io.output_lock`): an import into a
+    directory another process is writing fails at once, naming it, and writes nothing."""
     src = tmp_path / "rec.mat"
     write_emerson(src, [emerson_element(emerson_truth(30))])
     out = tmp_path / "ds"
     out.mkdir()
-    with FileLock(str(out / LOCK_NAME)):
-        with pytest.raises(ImportFormatError, match="being written by another process"):
+    with lock_held_by_another_process(out) as holder:
+        with pytest.raises(ImportFormatError, match=rf"{out} is being written by another needle-mj process \(pid {holder.pid}\)"):
             import_recordings("emerson-mat", [src], out)
-        assert (out / LOCK_NAME).exists() and not (out / "manifest.json").exists()
+        assert not any(out.iterdir())
     assert import_recordings("emerson-mat", [src], out).n_written == 1
-    assert not (out / LOCK_NAME).exists()  # released and removed after the write
+    assert sorted(p.name for p in out.iterdir()) == ["data", "manifest.json"]  # the lock lies beside, not inside
 
 
 # ------------------------------------------------------------------------------ needle-mj
