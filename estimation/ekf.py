@@ -119,27 +119,13 @@ one, and `filter_sequences`/`tune` (the Q search of `needle-mj train`) run them 
 whole insertions. tests/estimation/test_ekf.py checks that the three agree to 1e-12 and that
 `kalman_update` equals filterpy's update on the same linearisation to 1e-12.
 
-Why vectorised rather than a filterpy subclass (scratch timing with benchmarks/
-bench_estimators.py's replay and `time_updates`, OMP_NUM_THREADS=1 taskset -c 0, the shared
-2-core machine at load 3.5–4.8, former and present code in one run, p50): the former
-filterpy-based `EKFEstimator` took 44 µs per update; the former vectorised batch 13 µs per
-insertion at n = 30 and 236 µs at n = 1. Filterpy filters step one insertion each, so a
-batch of them costs n × 44 µs per period, and the Q search (150 grid points × every training
-sample) ≈ 10× the vectorised one: on 12 closed-loop gelatin insertions (5 698 samples,
-854 700 filter updates) ≈ 38 s at 44 µs each, against 3.1–3.3 s measured (3.8–3.9 s before).
-This implementation, written for few numpy calls (at 6 × 6 the cost is the number of calls,
-not the arithmetic), takes 6.4–6.9 µs per insertion at n = 30 and 80–85 µs at n = 1 (p90
-98–105 µs): one insertion alone is ~1.9× slower than the former scalar path, whose
-Python-float propagation and filterpy update were the second implementation. p99 on that
-machine is set by preemption, not by the filter: ≈ 0.5 % of the former filter's calls and
-1–2 % of this one's lost a time slice (> 1 ms), so p99 read 150–165 µs before and 2.5–4 ms
-now; at a moment of lower load, 120–150 µs before and 210–260 µs now. Neither meets the
-≤ 100 µs p99 budget on that machine; measure it on an idle core.
-
-Against the former three filters the outputs changed by round-off only: on a 60 mm simulated
-gelatin insertion (single) and 12 closed-loop gelatin insertions (batch, sequence), θ̃ by
-≤ 6e-11 rad, R̃ by ≤ 7e-13, P by ≤ 2e-14; the Q search on those 12 insertions picks the
-same grid point (RMSEs ≤ 5e-13 apart).
+Why vectorised rather than a filterpy subclass: filterpy filters step one insertion each,
+so a batch of n costs n filter objects per period, and the Q search (a grid of Q values over
+every training sample) costs about ten times as much. At 6 × 6 the cost is the number of numpy
+calls, not the arithmetic, so the functions are written for few calls. A batch of one pays
+that per-call cost alone and is slower than a scalar path would be; the measurements (before
+and after, latency percentiles, the Q search, and the round-off between the old and the new
+filter) are in benchmarks/RESULTS.md, "One EKF: latency before and after".
 """
 
 from __future__ import annotations
