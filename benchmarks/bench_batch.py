@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from needle_mj import constants as C  # noqa: E402
 from needle_mj.batch import BatchSimulator  # noqa: E402
 from needle_mj.config import NeedleParams  # noqa: E402
-from needle_mj.experiments.demo import steering_profile  # noqa: E402
+from needle_mj.experiments.pipeline.demo import steering_profile  # noqa: E402
 from needle_mj.seeding import stream  # noqa: E402
 from needle_mj.simulator import Simulator  # noqa: E402
 from needle_mj.torsion import stick_slip_frictionloss  # noqa: E402
@@ -320,7 +320,7 @@ def section_insertions(repeats: int, sizes) -> list[str]:
 
 def section_closed_loop(repeats: int, sizes) -> list[str]:
     """What `generate` does per worker: closed-loop insertions with the oracle, columns out."""
-    from needle_mj.experiments.generate import GenerateSpec, simulate_batch
+    from needle_mj.experiments.pipeline.generate import GenerateSpec, simulate_batch
 
     pin(1)
     n = max(sizes)

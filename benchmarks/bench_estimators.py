@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from estimation.base import Measurement, RigidEstimator  # noqa: E402
 from estimation.ekf import EKFEstimator, EKFParams  # noqa: E402
 from estimation.lstm import Architecture, LSTMEstimator, module_to_arrays, torch_module  # noqa: E402
-from needle_mj.experiments.demo import run_open_loop  # noqa: E402
+from needle_mj.experiments.pipeline.demo import run_open_loop  # noqa: E402
 from needle_mj.simulator import Simulator  # noqa: E402
 
 

@@ -58,7 +58,7 @@ def main() -> int:
 
     from needle_mj import __version__
     from needle_mj.dataset import read_dataset
-    from needle_mj.experiments.generate import dataset_stats
+    from needle_mj.experiments.pipeline.generate import dataset_stats
 
     outs = {k: args.out if j == 0 else args.out.with_name(f"{args.out.name}-w{k}") for j, k in enumerate(counts)}
     for d in outs.values():
@@ -130,7 +130,7 @@ def noise_study(tissue: str, seed: int, n: int) -> list[str]:
     import math
 
     from needle_mj.config import load_tissue
-    from needle_mj.experiments.generate import GenerateSpec, simulate_insertion
+    from needle_mj.experiments.pipeline.generate import GenerateSpec, simulate_insertion
 
     base = load_tissue(tissue).sensor_params()
     conditions = [

@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from needle_mj import constants as C  # noqa: E402
 from needle_mj.config import NeedleParams  # noqa: E402
-from needle_mj.experiments.demo import lag_statistics, run_open_loop  # noqa: E402
+from needle_mj.experiments.pipeline.demo import lag_statistics, run_open_loop  # noqa: E402
 from needle_mj.simulator import Simulator  # noqa: E402
 from needle_mj.validation import (  # noqa: E402
     dead_band, measured_dead_band, rotate, steady_lag, straight_chain, tip_twist,

@@ -127,7 +127,7 @@ def main() -> int:
         return 2
     from control.targets import Workspace
     from needle_mj.dataset import shard_name
-    from needle_mj.experiments.generate import GenerateError, GenerateSpec, generate
+    from needle_mj.experiments.pipeline.generate import GenerateError, GenerateSpec, generate
 
     n = args.insertions or (24 if args.mode == "api" else 12)
     workspace = Workspace(depth_min_m=0.005, depth_max_m=0.01) if args.mode == "api" else None

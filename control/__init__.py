@@ -1,6 +1,6 @@
 """Steering: the sliding-mode controller of Rucker et al. (2013) and target sampling in the
 reachable workspace. The closed loop that couples a simulator, an estimator and this
-controller is an experiment (`needle_mj.experiments.runner`); `control` imports only the
+controller is an experiment (`needle_mj.experiments.pipeline.runner`); `control` imports only the
 simulation core.
 
 Note: python-control also installs a top-level package named `control`; this project's

@@ -3,7 +3,7 @@
     .venv/bin/python docs/closed_loop_study.py --model runs/repro-full/model --trials 20 \
         --out runs/closed-loop-study
 
-Paired trials (`needle_mj.experiments.evaluate.run_trial`: every estimator of a trial shares
+Paired trials (`needle_mj.experiments.pipeline.evaluate.run_trial`: every estimator of a trial shares
 its tissue realization, target, sensor noise and start-state draws) of the LSTM, the paper's
 EKF, the better-informed EKF, θ = α and the oracle, and of EKF variants that change one piece
 of knowledge at a time, in gelatin, brain and lung:
@@ -31,7 +31,7 @@ import numpy as np
 from estimation.base import Estimate, Estimator
 from estimation.ekf import H, EKFBatch, EKFEstimator, innovation, load_params, predict
 from needle_mj.geometry import so3_exp, so3_log, twist_angle
-from needle_mj.experiments.evaluate import EvaluateSpec, RunSeries, build_estimators, run_trial, trial_rows
+from needle_mj.experiments.pipeline.evaluate import EvaluateSpec, RunSeries, build_estimators, run_trial, trial_rows
 
 TISSUES = ("gelatin", "brain", "lung")
 SEEDS = {"gelatin": 1, "brain": 2, "lung": 3}  # reproduce's evaluation seeds

@@ -239,7 +239,7 @@ class TorsionParams(BaseModel):
         lambda v: check_plausible(v, C.PREWIND_BOUNDS, "prewind_rad"))] = 0.0
     """Twist the shaft carries when an insertion starts: before the first sample the base
     turned by this angle (at ≤ 2π rad/s, nothing inserted), as `needle-mj calibrate` fits it
-    (needle_mj.experiments.replay.simulate); 0: an untwisted start."""
+    (needle_mj.experiments.realdata.replay.simulate); 0: an untwisted start."""
     coil_roll_offset_rad: float = Field(default=0.0, allow_inf_nan=False)
     """Roll of the frame the estimate is reported in (a recording's 6-DOF coil, whose first
     pose defines θ = 0) against the bevel that sets the bending direction; the filter runs in

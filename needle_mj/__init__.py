@@ -56,8 +56,8 @@ def _register_gymnasium_envs() -> None:
     from gymnasium.envs.registration import register, registry
 
     if GYM_ENV_ID not in registry:
-        register(id=GYM_ENV_ID, entry_point="needle_mj.experiments.env_gym:SteerEnv",
-                 vector_entry_point="needle_mj.experiments.env_gym:SteerVectorEnv")
+        register(id=GYM_ENV_ID, entry_point="needle_mj.experiments.rl.env_gym:SteerEnv",
+                 vector_entry_point="needle_mj.experiments.rl.env_gym:SteerVectorEnv")
 
 
 _register_gymnasium_envs()

@@ -341,7 +341,7 @@ def relative_roll(quat_wxyz: np.ndarray) -> np.ndarray:
     """The roll a 6-DOF tracker reports over one insertion: θ_k = twist_angle(R_0ᵀ·R_k) of the
     readings (T, 4) (w, x, y, z) relative to the first one, unwrapped along k, so θ_0 = 0.
 
-    This is how a real recording's `roll` column is made (needle_mj.experiments.importing), so
+    This is how a real recording's `roll` column is made (needle_mj.experiments.realdata.importing), so
     a simulated dataset's sensor6_quat_* give, through it, the label a real recording carries
     (the tracker's latency and noise included). A fixed tracker frame G (readings G·R_k)
     cancels exactly, and so does a coil mounting roll Rz(δ) (readings R_k·Rz(δ)): R_0ᵀR_k is

@@ -1,14 +1,16 @@
 """The layering rule (docs/design.md "Layers"), read from the source: dependencies follow the
-data, there are no import cycles, and no module reaches into another's private names.
+data, there are no import cycles, no module reaches into another's private names, and the
+folders are the layers.
 
-Layers, lowest first:
-0. the simulation core: every `needle_mj` module not listed below;
-1. `estimation` (the estimators) and `control` (the controller and targets), which may import
-   the core only, and not each other;
-2. the experiment layer: `needle_mj.experiments.*` (closed-loop runner, generate, evaluate,
-   reproduce, figures, demo, import, replay, calibrate, ...), which may import layers 0–1;
-3. the CLI, on top: the app `needle_mj.cli` and the command modules (`needle_mj.experiments.cli_*`,
-   `estimation.cli`) that it finds through entry points; nothing imports the app.
+Layers, lowest first, each a folder:
+0. the simulation core: the modules directly in `needle_mj/`;
+1. `estimation/` (the estimators) and `control/` (the controller and targets), which may import
+   the core only, and not each other, and hold no command line;
+2. the experiment layer, `needle_mj/experiments/`, split by job into subpackages (`pipeline`,
+   `realdata`, `rl`) and the benchmark, which may import layers 0–1;
+3. the CLI, `needle_mj/cli/`: the app `needle_mj.cli.app`, which imports its command modules
+   directly, and those modules, which take their helpers from `needle_mj.cli.support`;
+   nothing imports the app.
 
 Every import counts, also those inside functions and `importlib.import_module("...")` calls.
 """
@@ -23,12 +25,16 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("needle_mj", "estimation", "control")
 
-APP = "needle_mj.cli"
-CLI = {APP, "estimation.cli"}  # and every needle_mj.experiments.cli_* module
-MOVED_TO_EXPERIMENTS = {
-    # where the experiments sat before issue 11; they live in needle_mj/experiments/ now
+APP = "needle_mj.cli.app"
+EXPERIMENT_JOBS = {"pipeline", "realdata", "rl"}
+"""The experiment layer's subpackages; `needle_mj.experiments.benchmark` is the one module
+beside them (one job, one file)."""
+MOVED = {
+    # where experiments and commands sat before issues 11 and 21; they must not come back
     "needle_mj.generate", "needle_mj.demo", "needle_mj.cli_generate",
     "control.runner", "control.evaluate", "control.reproduce", "control.figures", "control.cli",
+    "estimation.cli", "needle_mj.experiments.cli_support", "needle_mj.experiments.runner",
+    "needle_mj.experiments.replay", "needle_mj.experiments.env",
 }
 
 PRIVATE_ACCESS_ALLOWED: set[str] = set()  # no module is excused
@@ -48,7 +54,8 @@ MODULES = _modules()
 
 
 def layer(name: str) -> int:
-    if name in CLI or name.startswith("needle_mj.experiments.cli"):
+    """The layer of a module, from its folder alone."""
+    if name == "needle_mj.cli" or name.startswith("needle_mj.cli."):
         return 3
     if name == "needle_mj.experiments" or name.startswith("needle_mj.experiments."):
         return 2
@@ -88,37 +95,56 @@ GRAPH = {name: imports_of(name, path) for name, path in MODULES.items()}
 def test_the_graph_sees_the_packages():
     # guards the reader itself: a broken walk would make every rule below pass vacuously
     assert len(MODULES) > 40
-    assert "needle_mj.simulator" in GRAPH["needle_mj.experiments.replay"]
-    assert "estimation.base" in GRAPH["needle_mj.experiments.runner"]
-    assert "needle_mj.experiments.cli_support" in GRAPH["estimation.cli"]
+    assert "needle_mj.simulator" in GRAPH["needle_mj.experiments.realdata.replay"]
+    assert "estimation.base" in GRAPH["needle_mj.experiments.pipeline.runner"]
+    assert "needle_mj.cli.support" in GRAPH["needle_mj.cli.estimators"]
+    assert "needle_mj.cli.replay" in GRAPH[APP]
     assert layer("needle_mj.simulator") == 0 and layer("estimation.ekf") == 1 and layer("control.sliding_mode") == 1
-    assert layer("needle_mj.experiments.replay") == 2 and layer("needle_mj.experiments.cli_replay") == 3
-    assert layer("needle_mj.experiments.generate") == 2 and layer("needle_mj.experiments.runner") == 2
-    assert layer(APP) == 3 and layer("estimation.cli") == 3 and layer("needle_mj.experiments.cli_support") == 3
+    assert layer("needle_mj.experiments.realdata.replay") == 2 and layer("needle_mj.cli.replay") == 3
+    assert layer("needle_mj.experiments.pipeline.generate") == 2 and layer("needle_mj.experiments.rl.env") == 2
+    assert layer(APP) == 3 and layer("needle_mj.cli.estimators") == 3 and layer("needle_mj.cli.support") == 3
 
 
-def test_the_experiments_left_the_core_and_the_controller():
-    assert not MOVED_TO_EXPERIMENTS & set(MODULES), sorted(MOVED_TO_EXPERIMENTS & set(MODULES))
-    # control/ holds the controller only; needle_mj/ at the top level the core and the app
+def test_the_folders_are_the_layers():
+    """A newcomer's `ls`: the core is the modules directly in needle_mj/ (and nothing else is
+    there), the experiments are split by job, and every command lives in needle_mj/cli/."""
+    assert not MOVED & set(MODULES), sorted(MOVED & set(MODULES))
     assert {m for m in MODULES if m.split(".")[0] == "control"} == {"control", "control.sliding_mode", "control.targets"}
-    top = {m for m in MODULES if m.startswith("needle_mj.") and m.count(".") == 1} - {"needle_mj.experiments"}
-    assert {m for m in top if layer(m) != 0} == {APP}
+    subpackages = {m.split(".")[1] for m in MODULES if m.startswith("needle_mj.") and m.count(".") >= 2}
+    assert subpackages == {"experiments", "cli"}, subpackages
+    experiments = {m.removeprefix("needle_mj.experiments.") for m in MODULES if m.startswith("needle_mj.experiments.")}
+    assert {m.split(".")[0] for m in experiments} == EXPERIMENT_JOBS | {"benchmark"}, experiments
+    for job in EXPERIMENT_JOBS:  # each job a package with modules of its own
+        assert f"needle_mj.experiments.{job}" in MODULES and any(m.startswith(f"{job}.") for m in experiments), job
+
+
+def _imports_typer(path: Path) -> bool:
+    tree = ast.parse(path.read_text())
+    return any((isinstance(n, ast.Import) and any(a.name.split(".")[0] in ("typer", "click") for a in n.names))
+               or (isinstance(n, ast.ImportFrom) and (n.module or "").split(".")[0] in ("typer", "click"))
+               for n in ast.walk(tree))
+
+
+def test_only_the_cli_package_holds_command_line_code():
+    holders = sorted(m for m, p in MODULES.items() if _imports_typer(p))
+    assert holders and all(layer(m) == 3 for m in holders), holders
+    assert _imports_typer(MODULES["needle_mj.cli.estimators"])  # the reader sees a command module
 
 
 def test_nothing_imports_the_app():
-    # command modules take their helpers from cli_support; the app imports them (entry points)
-    importers = sorted(m for m, deps in GRAPH.items() if APP in deps)
+    # command modules take their helpers from needle_mj.cli.support; the app imports them
+    importers = sorted(m for m, deps in GRAPH.items() if APP in deps and m != "needle_mj.cli.__main__")
     assert not importers, f"{importers} import {APP}: a cycle through the app"
 
 
-def test_every_command_entry_point_is_a_cli_module():
+def test_the_app_imports_every_command_module_and_lists_none_as_an_entry_point():
     import tomllib
 
-    eps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"]["needle_mj.commands"]
-    assert len(eps) >= 8
-    for name, value in eps.items():
-        module, _, attr = value.partition(":")
-        assert module in MODULES and layer(module) == 3 and attr == "register", (name, value)
+    commands = {m for m in MODULES if layer(m) == 3} - {"needle_mj.cli", "needle_mj.cli.__main__", APP, "needle_mj.cli.support"}
+    assert len(commands) >= 8 and commands <= GRAPH[APP], sorted(commands - GRAPH[APP])
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert "needle_mj.commands" not in project.get("entry-points", {})  # entry points are for other packages
+    assert project["scripts"]["needle-mj"] == f"{APP}:main"
 
 
 @pytest.mark.parametrize("name", sorted(MODULES))
@@ -188,10 +214,10 @@ def test_the_import_checks_can_fail(tmp_path):
     # a cycle, and an upward import (core -> experiment layer) read from a source file
     assert import_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
     f = tmp_path / "fake.py"
-    f.write_text("def f():\n    from needle_mj.experiments.runner import run_batch\n"
-                 "import importlib\nimportlib.import_module('needle_mj.cli')\n")
+    f.write_text("def f():\n    from needle_mj.experiments.pipeline.runner import run_batch\n"
+                 "import importlib\nimportlib.import_module('needle_mj.cli.app')\n")
     found = imports_of("needle_mj.fake", f)
-    assert found == {"needle_mj.experiments.runner", APP}
+    assert found == {"needle_mj.experiments.pipeline.runner", APP}
     assert all(layer(m) > layer("needle_mj.fake") for m in found)
 
 

@@ -1,8 +1,13 @@
 """The experiment layer: the only place that knows the simulation core, the estimators and
-the controller together: the closed-loop runner, dataset generation, evaluation, reproduce,
-figures, the open-loop demo, real-data import, replay, calibration, benchmarks and
-environments; and, in its `cli_*` modules, the command-line commands (the CLI layer).
+the controller together. It is split by job:
 
-Layering: needle_mj core <- estimation, control <- needle_mj.experiments <- CLI
-(`needle_mj.cli` and the `cli_*` command modules). Nothing in the core imports this package.
+- `pipeline`: the paper's pipeline (the closed-loop runner and its run specification,
+  generate, evaluate, reproduce, figures, the open-loop demo);
+- `realdata`: real recordings (import, the split by insertion, replay, calibrate, the
+  learning curve);
+- `rl`: the steering environment and its Gymnasium wrapper;
+- `benchmark`: the versioned estimator benchmark.
+
+Layering: needle_mj core <- estimation, control <- needle_mj.experiments <- needle_mj.cli.
+Nothing in the core imports this package.
 """

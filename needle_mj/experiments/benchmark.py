@@ -162,7 +162,7 @@ def estimator_identity(name: str, model_dir: str | Path | None) -> dict[str, Any
     ident: dict[str, Any] = {"name": name, "plugin": plugins().get(name) if name not in _builtin_names() else None,
                              "needle_mj_version": __version__, "model_sha256": None}
     if model_dir is not None:
-        from needle_mj.experiments.evaluate import model_hash
+        from needle_mj.experiments.pipeline.evaluate import model_hash
 
         ident["model_sha256"] = model_hash(model_dir)
     return ident
@@ -194,7 +194,7 @@ def _not_a_benchmark(out: Path) -> str | None:
 
 
 def _offline_dataset(protocol: Protocol, tissue: str, out: Path, workers: int) -> Path:
-    from needle_mj.experiments.generate import GenerateSpec, generate
+    from needle_mj.experiments.pipeline.generate import GenerateSpec, generate
 
     d = out / "datasets" / tissue
     spec = GenerateSpec.create(tissue, seed=protocol.offline_seed, n_insertions=protocol.offline_insertions)
@@ -203,7 +203,7 @@ def _offline_dataset(protocol: Protocol, tissue: str, out: Path, workers: int) -
 
 
 def _closed_loop(protocol: Protocol, name: str, tissue: str, model_dir, out: Path) -> dict[str, Any]:
-    from needle_mj.experiments.evaluate import EvaluateSpec, evaluate
+    from needle_mj.experiments.pipeline.evaluate import EvaluateSpec, evaluate
 
     spec = EvaluateSpec.create(tissue, seed=protocol.closed_loop_seed, n_trials=protocol.closed_loop_trials,
                                estimators=(name,), model_dir=model_dir, recordings=False, figures=False)
@@ -244,7 +244,7 @@ def run_benchmark(
     if len(set(names)) != len(names):
         raise BenchmarkError("an estimator is listed twice")
     if model_dir is not None:
-        from needle_mj.experiments.evaluate import check_model_dir
+        from needle_mj.experiments.pipeline.evaluate import check_model_dir
 
         check_model_dir(model_dir)
     elif "lstm" in names:

@@ -1,7 +1,7 @@
 """Small datasets for the estimator tests, made through the public simulator API.
 
 `generate`'s closed-loop datasets come from another package; these tests only need data in
-the contract schema, so they steer open loop with `needle_mj.experiments.demo.run_open_loop` (insert at
+the contract schema, so they steer open loop with `needle_mj.experiments.pipeline.demo.run_open_loop` (insert at
 5 mm/s while rolling ±2π rad/s with random reversals) to a seeded depth in 40–75 mm.
 """
 
@@ -21,7 +21,7 @@ from needle_mj.dataset import (
     write_manifest,
     write_shard,
 )
-from needle_mj.experiments.demo import run_open_loop
+from needle_mj.experiments.pipeline.demo import run_open_loop
 from needle_mj.geometry import from_swing_twist, mat_to_quat
 from needle_mj.seeding import child, stream
 from needle_mj.simulator import Simulator

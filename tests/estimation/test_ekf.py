@@ -38,7 +38,7 @@ from estimation.base import Measurement
 from estimation.registry import make_estimator
 from estimation.training import measurements
 from needle_mj.dataset import observations_to_columns
-from needle_mj.experiments.demo import run_open_loop
+from needle_mj.experiments.pipeline.demo import run_open_loop
 from needle_mj.geometry import quat_to_mat, rot_z, so3_exp, swing, twist_angle, unicycle_step
 from needle_mj.simulator import Simulator
 from tests.needle_mj.helpers import frictionless_setup, preset

@@ -162,7 +162,7 @@ def test_cli_score_uses_the_plugin(plugin_dir, offset_data, monkeypatch):
 
 
 def test_evaluate_spec_accepts_a_plugin_name(plugin_dir):
-    from needle_mj.experiments.evaluate import EvaluateSpec, build_estimators
+    from needle_mj.experiments.pipeline.evaluate import EvaluateSpec, build_estimators
 
     spec = EvaluateSpec.create("gelatin", seed=0, n_trials=1, estimators=("offset", "rigid"), recordings=False, figures=False)
     ests = build_estimators(spec)

@@ -15,7 +15,7 @@ from estimation import make_estimator
 from estimation.base import Measurement
 from estimation.torsion_aware import LumpedChain, TorsionEstimator, TorsionParams, options_from_manifest
 from needle_mj.config import ConfigError, NeedleParams, SensorParams, SetupParams, load_tissue
-from needle_mj.experiments.demo import run_open_loop
+from needle_mj.experiments.pipeline.demo import run_open_loop
 from needle_mj.simulator import Simulator
 from tests.cli import assert_refused, run as cli
 from needle_mj.validation import dead_band, rotate, steady_lag, straight_chain

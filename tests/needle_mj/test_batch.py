@@ -13,8 +13,8 @@ from needle_mj.batch import BatchSimulator
 from needle_mj.sensors import NOISE_BLOCK, Reading5, Reading6
 from needle_mj.tissue import interp_rows
 from needle_mj.config import NeedleParams, SensorParams
-from needle_mj.experiments.demo import steering_profile
-from needle_mj.experiments.generate import GenerateSpec, simulate_batch, simulate_insertion
+from needle_mj.experiments.pipeline.demo import steering_profile
+from needle_mj.experiments.pipeline.generate import GenerateSpec, simulate_batch, simulate_insertion
 from needle_mj.seeding import stream
 from needle_mj.simulator import Simulator
 

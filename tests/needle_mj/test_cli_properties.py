@@ -1,4 +1,4 @@
-"""Property tests (hypothesis) of the --needle file loader (`needle_mj.experiments.cli_support.load_needle`) on
+"""Property tests (hypothesis) of the --needle file loader (`needle_mj.cli.support.load_needle`) on
 generated and damaged files: a NeedleParams, or one clean line (UserError or ConfigError)
 naming the file; no other exception escapes."""
 
@@ -11,7 +11,7 @@ from pathlib import Path
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from needle_mj.experiments.cli_support import UserError, load_needle
+from needle_mj.cli.support import UserError, load_needle
 from needle_mj.config import ConfigError, NeedleParams, PlausibilityWarning
 from tests.mutations import json_values, mutated_bytes, mutated_tree, to_toml
 

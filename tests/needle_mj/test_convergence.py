@@ -11,7 +11,7 @@ import pytest
 
 from needle_mj import constants as C
 from needle_mj.config import NeedleParams, NumericsParams
-from needle_mj.experiments.demo import run_open_loop
+from needle_mj.experiments.pipeline.demo import run_open_loop
 from needle_mj.simulator import Simulator
 
 from .helpers import PRESETS

@@ -25,7 +25,7 @@ from needle_mj.dataset import (
     write_manifest,
     write_shard,
 )
-from needle_mj.experiments.demo import run_open_loop
+from needle_mj.experiments.pipeline.demo import run_open_loop
 from needle_mj.simulator import Simulator
 
 

@@ -25,9 +25,9 @@ from typer.testing import CliRunner
 
 from control.targets import Workspace
 from needle_mj import proctable
-from needle_mj.experiments.evaluate import EvaluateSpec, evaluate
+from needle_mj.experiments.pipeline.evaluate import EvaluateSpec, evaluate
 from needle_mj.dataset import read_shard, shard_name
-from needle_mj.experiments.generate import GenerateError, GenerateSpec, generate
+from needle_mj.experiments.pipeline.generate import GenerateError, GenerateSpec, generate
 from needle_mj.io import OutputError, Writer, publishing
 from needle_mj.proctable import child_pids, cmdline, is_alive
 

@@ -5,7 +5,7 @@ import pytest
 
 from needle_mj import constants as C
 from needle_mj.config import ObstacleParams
-from needle_mj.experiments.demo import run_open_loop
+from needle_mj.experiments.pipeline.demo import run_open_loop
 from needle_mj.obstacles import Capsule, generate_obstacles, point_segment_distance
 from needle_mj.simulator import Simulator
 

@@ -7,7 +7,7 @@ import pytest
 
 from needle_mj import constants as C
 from needle_mj.config import ChannelSegment, NeedleParams, SetupParams, load_tissue
-from needle_mj.experiments.demo import run_open_loop, steering_profile
+from needle_mj.experiments.pipeline.demo import run_open_loop, steering_profile
 from needle_mj.simulator import Simulator
 
 from .helpers import PRESETS, frictionless_setup, preset, scaled_friction, tortuous_route

@@ -64,7 +64,7 @@ def test_a_trial_recording_holds_the_scene_and_each_run(tissue, tmp_path):
 
 
 def test_the_single_run_sink_still_records_a_demo(tmp_path):
-    from needle_mj.experiments.demo import record_demo
+    from needle_mj.experiments.pipeline.demo import record_demo
 
     path = tmp_path / "d.rrd"
     record_demo(Simulator("gelatin"), 0, path, depth_m=0.004)

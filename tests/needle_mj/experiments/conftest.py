@@ -11,7 +11,7 @@ import pytest
 def tiny_model(tmp_path_factory):
     from estimation.lstm import Architecture
     from estimation.training import TrainSettings, load, train, write_model
-    from needle_mj.experiments.generate import GenerateSpec, generate
+    from needle_mj.experiments.pipeline.generate import GenerateSpec, generate
 
     root = tmp_path_factory.mktemp("tiny_model")
     generate(GenerateSpec.create("gelatin", seed=7, n_insertions=5), root / "data")

@@ -1,0 +1,207 @@
+"""`needle-mj replay` and `needle-mj calibrate` (registered on the main app by `register(app)`).
+
+    needle-mj replay DATASET --tissue T [--json] [--out DIR] [--fit-on DATASET] [--calibration FILE]
+    needle-mj calibrate DATASET --out PRESET.toml [--seed S] [--holdout F] [--base-tissue T]
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def _load(path: Path, what: str):
+    from estimation.training import load
+    from needle_mj.dataset import DatasetError
+
+    try:
+        return load(path)
+    except DatasetError as err:
+        raise ValueError(f"{what}: {err}") from None
+
+
+def register(app: typer.Typer) -> None:
+    from needle_mj.cli.support import UserError, console, guarded
+
+    @app.command()
+    @guarded
+    def replay(
+        dataset: Annotated[Path, typer.Argument(help="Dataset directory (contract schema): recordings or simulated.")],
+        tissue: Annotated[str, typer.Option("--tissue", help="Preset name, a preset .toml, or 'dataset' (a needle-mj dataset's own parameters).")],
+        as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object (score's keys, lag, baselines, dead band).")] = False,
+        out: Annotated[Path | None, typer.Option("--out", help="Directory for replay.json, figures and replay.rrd.")] = None,
+        fit_on: Annotated[Path | None, typer.Option("--fit-on", help="Dataset the backlash width is fitted on (default: DATASET itself, flagged in-sample).")] = None,
+        play_width_rad: Annotated[float | None, typer.Option("--play-width-rad", help="Use this backlash width (rad) instead of fitting one.")] = None,
+        calibration: Annotated[Path | None, typer.Option("--calibration", help="A calibrate record (PRESET.calibration.json): its setup friction and pre-wind are applied.")] = None,
+        prewind_rad: Annotated[float | None, typer.Option("--prewind-rad", help="Twist carried at the start of each recording (rad; see replay.simulate).")] = None,
+        part: Annotated[str, typer.Option("--part", help="all, or the heldout/fit part of holdout_split(ids, --seed, --holdout); "
+                                                         "replaying one part fits the backlash on the other.")] = "all",
+        seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the split (with --part).")] = 0,
+        holdout: Annotated[float, typer.Option("--holdout", help="Held-out share of the split (with --part).")] = 0.3,
+        realization: Annotated[str, typer.Option("--realization", help="auto (seeds for needle-mj datasets, else nominal), seeds, or nominal.")] = "auto",
+        links: Annotated[int | None, typer.Option("--links", min=2, max=512, help="Needle links (default: the dataset's, or 16).")] = None,
+        threads: Annotated[int, typer.Option("--threads", min=1, max=64, help="MuJoCo threads across insertions.")] = 1,
+    ) -> None:
+        """Drive the simulator open loop with each insertion's recorded α(t) and insertion
+        length; compare simulated and recorded roll, with θ = α and a fitted backlash."""
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+        from rich.table import Table
+
+        from needle_mj.config import NeedleParams
+        from needle_mj.experiments.realdata import replay as rp
+
+        if play_width_rad is not None and not (math.isfinite(play_width_rad) and play_width_rad >= 0):
+            raise UserError(f"--play-width-rad must be a finite non-negative number, got {play_width_rad}")
+        if prewind_rad is not None:
+            from needle_mj import constants as C
+            from needle_mj.config import check_plausible
+
+            if not math.isfinite(prewind_rad):
+                raise UserError(f"--prewind-rad must be finite, got {prewind_rad}")
+            try:  # it sizes the wind-up drive: the needle's elastic limit bounds it
+                check_plausible(prewind_rad, C.PREWIND_BOUNDS, "--prewind-rad")
+            except ValueError as err:
+                raise UserError(f"--prewind-rad: {err}") from None
+        if play_width_rad is not None and fit_on is not None:
+            raise UserError("give either --fit-on or --play-width-rad, not both")
+        if part not in ("all", "heldout", "fit"):
+            raise UserError(f"--part must be all, heldout or fit, got {part!r}")
+        if not (math.isfinite(holdout) and 0.0 < holdout < 1.0):
+            raise UserError(f"--holdout must lie strictly between 0 and 1, got {holdout}")
+        if part != "all" and fit_on is not None:
+            raise UserError("--part already names the backlash's fitting set (the other part); drop --fit-on")
+        if out is not None:
+            rp.check_out(out)  # before any work
+        ds, insertions = _load(dataset, "DATASET")
+        other = None
+        if part != "all":
+            from needle_mj.experiments.realdata.split import holdout_split
+
+            fit_ids, held_ids = holdout_split([int(c["insertion"][0]) for c in insertions], seed=seed, fraction=holdout)
+            keep, rest = (held_ids, fit_ids) if part == "heldout" else (fit_ids, held_ids)
+            other = [c for c in insertions if int(c["insertion"][0]) in set(rest)]
+            insertions = [c for c in insertions if int(c["insertion"][0]) in set(keep)]
+        rp.resolve_realization(realization, ds.manifest)
+        if tissue == "dataset":
+            own = (ds.manifest.get("params") or {}).get("needle")
+            needle = NeedleParams(**{**own, "n_links": links}) if links is not None and isinstance(own, dict) else None
+            model = rp.ReplayModel.from_manifest(ds.manifest, needle=needle)
+        else:
+            model = rp.ReplayModel.from_tissue(tissue, needle=NeedleParams(n_links=links) if links else None)
+        record = None
+        if calibration is not None:
+            from needle_mj.experiments.realdata.calibrate import read_calibration
+
+            record = read_calibration(calibration)
+            model = rp.ReplayModel(model.preset, model.needle, record.setup_for(model.setup), model.sensor,
+                                   model.numerics, model.label)
+            if prewind_rad is None:
+                prewind_rad = record.prewind_rad
+        fit_cols = _load(fit_on, "--fit-on")[1] if fit_on is not None else other
+        fit_label = str(fit_on) if fit_on is not None else (
+            f"the {'fit' if part == 'heldout' else 'held-out'} part (seed {seed}, holdout {holdout})" if other is not None else None)
+
+        with Progress(TextColumn("[bold]replay"), BarColumn(), TextColumn("{task.completed}/{task.total} periods"),
+                      TimeElapsedColumn(), console=console, transient=True, disable=as_json) as bar:
+            task = bar.add_task("replay", total=None)
+
+            def on_period(done: int, total: int) -> None:
+                bar.update(task, completed=done, total=total)
+
+            res = rp.replay(model, insertions, ds.manifest, realization=realization, fit_on=fit_cols,
+                            fit_on_label=fit_label, play_width_rad=play_width_rad,
+                            prewind_rad=prewind_rad or 0.0, threads=threads, on_period=on_period)
+        r = res.results
+        r["dataset"] = str(dataset)
+        if part != "all":
+            r["part"] = {"part": part, "seed": seed, "holdout": holdout,
+                         "insertions": [int(c["insertion"][0]) for c in insertions]}
+        if calibration is not None:
+            r["calibration"] = str(calibration)
+        files = rp.write_outputs(out, res) if out is not None else []
+        if as_json:
+            sys.stdout.write(json.dumps(r, allow_nan=False) + "\n")
+            return
+        t = Table(title=f"replay of {dataset} on {model.label} ({r['n_insertions']} insertions, {r['realization']} realization)")
+        for col in ("prediction", "RMSE (sin θ, cos θ)", "mean Ω (deg)"):
+            t.add_column(col, justify="right")
+        b = r["baselines"]
+        t.add_row("physics (open-loop replay)", f"{r['rmse']:.4f}", f"{math.degrees(r['mean_angular_error_rad']):.2f}")
+        t.add_row("θ = α", f"{b['rigid']['rmse']:.4f}", f"{math.degrees(b['rigid']['mean_angular_error_rad']):.2f}")
+        bl = b["backlash"]
+        t.add_row(f"backlash, w = {bl['width_deg']:.1f}° ({'in-sample' if bl['in_sample'] else bl['fit_on']})",
+                  f"{bl['rmse']:.4f}", f"{math.degrees(bl['mean_angular_error_rad']):.2f}")
+        console.print(t)
+        lt = Table(title="|θ − α| (deg)")
+        for col in ("", "mean", "p50", "p95", "max"):
+            lt.add_column(col, justify="right")
+        for side in ("real", "sim"):
+            s = r["lag"][side]
+            lt.add_row("recorded" if side == "real" else "simulated", *(f"{s[k]:.1f}" for k in ("mean_deg", "p50_deg", "p95_deg", "max_deg")))
+        console.print(lt)
+        db = r["dead_band"]
+        dt = Table(title="dead band per reversal (deg) against inserted depth")
+        for col in ("depth (mm)", "n rec", "recorded", "n sim", "simulated"):
+            dt.add_column(col, justify="right")
+        for row in db["bins"]:
+            if row["n_real"] or row["n_sim"]:
+                fmt = lambda v: "–" if v is None else f"{v:.1f}"  # noqa: E731
+                dt.add_row(f"{row['depth_lo_mm']:.0f}–{row['depth_hi_mm']:.0f}", str(row["n_real"]), fmt(row["real_mean_deg"]),
+                           str(row["n_sim"]), fmt(row["sim_mean_deg"]))
+        console.print(dt)
+        console.print(
+            f"lag Wasserstein distance {r['lag']['wasserstein_deg']:.2f}°; replay {r['wall_s']:.1f} s"
+            + (f"; wrote {out} ({len(files)} files)" if out is not None else ""),
+            highlight=False,
+        )
+
+    @app.command()
+    @guarded
+    def calibrate(
+        dataset: Annotated[Path, typer.Argument(help="Dataset directory (contract schema), usually imported recordings.")],
+        out: Annotated[Path, typer.Option("--out", help="Preset .toml to write (with PRESET.calibration.json beside it).")],
+        seed: Annotated[int, typer.Option(min=0, help="Seed of the split by insertion (needle_mj.experiments.realdata.split).")] = 0,
+        holdout: Annotated[float, typer.Option("--holdout", help="Share of insertions held out of the fit, in (0, 1).")] = 0.3,
+        base_tissue: Annotated[str, typer.Option("--base-tissue", help="Preset whose unfitted parameters are the priors.")] = "gelatin",
+        max_evals: Annotated[int, typer.Option("--max-evals", min=1, max=100_000, help="Replay evaluations the optimizer may spend (it stops earlier once converged).")] = 200,
+        links: Annotated[int | None, typer.Option("--links", min=2, max=512, help="Needle links (default 16).")] = None,
+        threads: Annotated[int, typer.Option("--threads", min=1, max=64, help="MuJoCo threads across insertions.")] = 1,
+        name: Annotated[str | None, typer.Option("--name", help="Name of the written preset (default: BASE-calibrated).")] = None,
+    ) -> None:
+        """Fit the torsion and sensing parameters of a preset to recordings, on a seeded split
+        by insertion; write the preset and report the held-out replay error."""
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        from needle_mj.config import NeedleParams
+        from needle_mj.experiments.realdata import calibrate as cal
+
+        if not (math.isfinite(holdout) and 0.0 < holdout < 1.0):
+            raise UserError(f"--holdout must lie strictly between 0 and 1, got {holdout}")
+        cal.check_preset_out(out)
+        ds, insertions = _load(dataset, "DATASET")
+        t0 = time.perf_counter()
+        with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                      TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console) as bar:
+            task = bar.add_task("calibrate", total=max_evals, info="")
+
+            def on_eval(done: int, total: int, best: float) -> None:
+                bar.update(task, completed=min(done, total), total=total, info=f"best fit RMSE {best:.4f}")
+
+            report = cal.calibrate(ds, insertions, seed=seed, holdout=holdout, base_tissue=base_tissue,
+                                   max_evals=max_evals, needle=NeedleParams(n_links=links) if links else None,
+                                   threads=threads, name=name, dataset_label=str(dataset), on_eval=on_eval)
+        paths = cal.write_calibration(out, report)
+        h = report.record["heldout"]
+        console.print(
+            f"held-out replay RMSE {h['calibrated']['rmse']:.4f} (base preset {h['base']['rmse']:.4f}, "
+            f"θ = α {h['rigid']['rmse']:.4f}, backlash fitted on the fit part {h['backlash']['rmse']:.4f}) "
+            f"on {len(report.record['split']['heldout_ids'])} held-out insertions; "
+            f"calibration {time.perf_counter() - t0:.1f} s; wrote {', '.join(str(p) for p in paths)}",
+            highlight=False,
+        )

@@ -1,0 +1,142 @@
+"""The app (`needle_mj.cli.app`): its own commands, imported directly, in a fixed order;
+another installed package's commands, found through entry points (group
+"needle_mj.commands"), after them; a broken plugin is one clear line and a non-zero exit,
+not a traceback."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import tomllib
+from importlib.metadata import EntryPoint
+from pathlib import Path
+
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from needle_mj.cli import app as cli
+
+ROOT = Path(__file__).resolve().parents[3]
+HELP_ORDER = ["tissues", "demo", "view", "generate", "train", "score", "evaluate", "reproduce", "import", "subset",
+              "replay", "calibrate", "export", "benchmark", "learning-curve"]
+
+
+def _commands_in_help(text: str) -> list[str]:
+    body = text.split("Commands", 1)[1]
+    return re.findall(r"^│ ([a-z][a-z-]*) ", body, flags=re.M)
+
+
+def _run(args, extra_path: Path | None = None):
+    env = dict(os.environ)
+    if extra_path is not None:
+        env["PYTHONPATH"] = os.pathsep.join([str(extra_path), *filter(None, [env.get("PYTHONPATH")])])
+    return subprocess.run([sys.executable, "-m", "needle_mj.cli", *args], capture_output=True, text=True, env=env,
+                          timeout=120)
+
+
+def _fake_distribution(where: Path, entry_points: dict[str, str], module: str | None = None) -> Path:
+    """An installed-looking distribution in `where` (a dist-info with these command entry
+    points) and, optionally, the source of module `needle_fake_plugin`."""
+    info = where / "needle_fake_plugin-0.1.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: needle-fake-plugin\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(
+        "[needle_mj.commands]\n" + "".join(f"{k} = {v}\n" for k, v in entry_points.items()))
+    if module is not None:
+        (where / "needle_fake_plugin.py").write_text(module)
+    return where
+
+
+PLUGIN = '''
+import typer
+
+def register(app):
+    @app.command()
+    def hello(name: str = "world") -> None:
+        """A third-party command."""
+        typer.echo(f"hello {name}")
+'''
+
+
+def test_help_lists_every_command_in_the_declared_order():
+    res = _run(["--help"])
+    assert res.returncode == 0, res.stderr
+    assert _commands_in_help(res.stdout) == HELP_ORDER
+
+
+def test_the_projects_commands_need_no_entry_points():
+    """needle-mj's own commands come from its modules, so a stale installed metadata cannot
+    lose them; pyproject declares no entry point of the plugin group."""
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert cli.ENTRY_POINT_GROUP not in project.get("entry-points", {})
+    assert [ep.name for ep in cli.command_entry_points()] == []
+    assert cli.LOAD_PROBLEMS == []
+    app = typer.Typer()
+    assert cli.register_commands(app, own=()) == [] and not app.registered_commands
+    assert cli.register_commands(app) == []
+    assert [c.name or c.callback.__name__.replace("_", "-") for c in app.registered_commands][:3] == ["tissues", "demo", "view"]
+
+
+def test_a_plugin_command_appears_after_the_projects_and_runs(tmp_path):
+    _fake_distribution(tmp_path, {"fake": "needle_fake_plugin:register"}, PLUGIN)
+    res = _run(["--help"], tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert _commands_in_help(res.stdout) == HELP_ORDER + ["hello"]
+    res = _run(["hello", "--name", "needle"], tmp_path)
+    assert res.returncode == 0 and res.stdout.strip() == "hello needle", res.stderr
+
+
+@pytest.mark.parametrize("value,kind", [
+    ("needle_no_such_module:register", "ModuleNotFoundError"),
+    ("needle_fake_plugin:no_such_function", "AttributeError"),
+    ("needle_fake_plugin:broken", "RuntimeError: the plugin's own error"),
+])
+def test_a_broken_plugin_is_one_clear_line(tmp_path, value, kind):
+    module = PLUGIN + "\ndef broken(app):\n    raise RuntimeError(\"the plugin's own error\\nsecond line\")\n"
+    _fake_distribution(tmp_path, {"broken": value}, module)
+    res = _run(["tissues"], tmp_path)
+    assert res.returncode == 2
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    assert lines[0].startswith("error: the command plugin 'broken'") and value in lines[0] and kind in lines[0], lines[0]
+
+
+def _fake_entry_points(monkeypatch, extra: list[EntryPoint]) -> None:
+    import importlib.metadata as md
+
+    real = md.entry_points
+
+    def fake(**kw):
+        assert kw == {"group": cli.ENTRY_POINT_GROUP}
+        return [*real(**kw), *extra]
+
+    monkeypatch.setattr(md, "entry_points", fake)
+
+
+def test_register_commands_reports_what_it_could_not_load(monkeypatch, tmp_path):
+    (tmp_path / "needle_fake_plugin.py").write_text(PLUGIN)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    _fake_entry_points(monkeypatch, [
+        EntryPoint(name="a-fake", value="needle_fake_plugin:register", group=cli.ENTRY_POINT_GROUP),
+        EntryPoint(name="b-broken", value="needle_no_such_module:register", group=cli.ENTRY_POINT_GROUP),
+    ])
+    app = typer.Typer()
+    problems = cli.register_commands(app)
+    assert len(problems) == 1 and "'b-broken'" in problems[0] and "No module named 'needle_no_such_module'" in problems[0]
+    res = CliRunner().invoke(app, ["hello"])  # the good plugin is registered beside the project's commands
+    assert res.exit_code == 0 and res.output.strip() == "hello world"
+    assert [ep.name for ep in cli.command_entry_points()] == ["a-fake", "b-broken"]
+
+
+def test_main_refuses_to_run_with_a_broken_plugin(monkeypatch, capsys):
+    monkeypatch.setattr(cli, "LOAD_PROBLEMS", ["the command plugin 'x' (m:register) cannot be loaded: ImportError",
+                                               "another"])
+    monkeypatch.setattr(sys, "argv", ["needle-mj", "tissues"])
+    with pytest.raises(SystemExit) as ex:
+        cli.main()
+    assert ex.value.code == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert err == ["error: the command plugin 'x' (m:register) cannot be loaded: ImportError (and 1 more)"]
