@@ -14,7 +14,7 @@ from needle_mj.config import NeedleParams, PlausibilityWarning, SensorParams, Se
 from needle_mj.experiments.realdata import calibrate as cal
 from needle_mj.experiments.realdata import replay as rp
 from tests.cli import assert_refused, run
-from tests.needle_mj.experiments.test_replay import LINKS, make_dataset, small_preset
+from tests.needle_mj.experiments.realdata.test_replay import LINKS, make_dataset, small_preset
 
 TRUTH = {
     "channel_scale": 0.6,

@@ -639,7 +639,7 @@ def test_a_simulated_dataset_imports_as_its_recordings_would(tmp_path):
     from needle_mj.config import SensorParams
     from needle_mj.experiments.realdata.importing import import_recordings
     from needle_mj.geometry import relative_roll
-    from tests.needle_mj.experiments.test_replay import make_dataset, small_preset
+    from tests.needle_mj.experiments.realdata.test_replay import make_dataset, small_preset
 
     sensor = SensorParams(roll_offset_rad=0.584, axis_tilt_rad=(-0.0246, 0.0321), latency_steps=2)
     sim = make_dataset(tmp_path / "sim", small_preset(), 2, sensor=sensor)
