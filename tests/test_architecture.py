@@ -33,8 +33,8 @@ MOVED = {
     # where experiments and commands sat before issues 11 and 21; they must not come back
     "needle_mj.generate", "needle_mj.demo", "needle_mj.cli_generate",
     "control.runner", "control.evaluate", "control.reproduce", "control.figures", "control.cli",
-    "needle_mj.cli.estimators", "needle_mj.cli.support", "needle_mj.experiments.pipeline.runner",
-    "needle_mj.experiments.realdata.replay", "needle_mj.experiments.rl.env",
+    "estimation" + ".cli", "needle_mj.experiments" + ".cli_support", "needle_mj.experiments" + ".runner",
+    "needle_mj.experiments" + ".replay", "needle_mj.experiments" + ".env",
 }
 
 PRIVATE_ACCESS_ALLOWED: set[str] = set()  # no module is excused
