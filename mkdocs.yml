@@ -15,6 +15,13 @@ validation:
   anchors: warn
 nav:
   - Home: index.md
+  - Guide:
+      - The command line: guide/command-line.md
+      - Real recordings: guide/real-data.md
+      - Integrations and plugins: guide/integrations.md
+      - Python API: guide/python-api.md
+      - Tissue presets: guide/tissues.md
+      - Reliability: guide/reliability.md
   - Examples (tested):
       - Python API: examples/python-api.md
       - Estimators: examples/estimators.md

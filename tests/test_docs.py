@@ -2,9 +2,9 @@
 
 Each page's ```python blocks are run in order, in one namespace, in a fresh working directory,
 as a reader would paste them. A page states what its example claims in `assert`s, so a page
-whose code runs but no longer shows what it says fails too. The README's Python examples are
-these pages' (each README block appears verbatim on a page), so the README's code is what runs
-here. The strict build of the site itself (`mkdocs build --strict`) is a step of .ci/run.
+whose code runs but no longer shows what it says fails too. The Python examples of the README
+and of the guide (docs/guide/) are these pages' (each block appears verbatim on a page), so
+their code is what runs here. The strict build of the site itself (`mkdocs build --strict`) is a step of .ci/run.
 """
 
 from __future__ import annotations
@@ -32,12 +32,15 @@ def test_there_are_example_pages_with_code():
     assert all(python_blocks(p.read_text()) for p in EXAMPLES)
 
 
-def test_every_readme_python_example_is_on_an_example_page():
+GUIDE = sorted((ROOT / "docs" / "guide").glob("*.md"))
+
+
+def test_every_python_example_of_the_readme_and_the_guide_is_on_an_example_page():
     pages = "\n".join(p.read_text() for p in EXAMPLES)
-    readme = python_blocks((ROOT / "README.md").read_text())
-    assert len(readme) >= 5
-    missing = [b.splitlines()[0] for b in readme if b not in pages]
-    assert not missing, f"README python blocks not on a docs/examples page (so untested): {missing}"
+    shown = [(p.name, b) for p in [ROOT / "README.md", *GUIDE] for b in python_blocks(p.read_text())]
+    assert len(GUIDE) >= 5 and len(shown) >= 5
+    missing = [f"{name}: {b.splitlines()[0]}" for name, b in shown if b not in pages]
+    assert not missing, f"python blocks not on a docs/examples page (so untested): {missing}"
 
 
 @pytest.mark.parametrize("page", EXAMPLES, ids=[p.stem for p in EXAMPLES])
