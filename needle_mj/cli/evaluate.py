@@ -80,15 +80,6 @@ class _RichReporter:
         self.progress.console.print(f"[green]done[/] {desc}: {note}", highlight=False)
 
 
-def _progress(console, label: str):
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    return Progress(
-        TextColumn(f"[bold]{label}[/] " + "{task.description}"), BarColumn(bar_width=24), MofNCompleteColumn(),
-        TimeElapsedColumn(), TextColumn("{task.fields[info]}"), console=console, transient=False,
-    )
-
-
 def register(app: typer.Typer) -> None:
     from needle_mj.cli.support import guarded, int_option
 
@@ -108,7 +99,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Closed-loop paired trials (same tissue, target and noise for each estimator):
         results.json, figures (PNG) and one rerun recording per trial."""
-        from needle_mj.cli.support import UserError, console, fail
+        from needle_mj.cli.support import UserError, console, fail, progress_bar
         from needle_mj.experiments.pipeline.evaluate import EvaluateSpec, check_out
         from needle_mj.experiments.pipeline.evaluate import evaluate as run_evaluate
 
@@ -126,7 +117,7 @@ def register(app: typer.Typer) -> None:
         check_out(out)
         spec = EvaluateSpec.create(tissue, seed=s, n_trials=n, estimators=names, model_dir=model,
                                    recordings=recordings, figures=figures, record_3d_hz=hz, randomize=randomize)
-        progress = _progress(console, "evaluate")
+        progress = progress_bar("evaluate", info=True, eta=False)
         task = progress.add_task(f"{spec.tissue.name}: {n} paired trial(s) × {len(names)} estimator(s)", total=n, info="")
 
         def on_progress(done: int, total: int, last) -> None:
@@ -166,7 +157,7 @@ def register(app: typer.Typer) -> None:
         lstm/ekf/rigid/oracle in gelatin, brain and lung, and write DIR/report.md."""
         from rich.table import Table
 
-        from needle_mj.cli.support import UserError, console, fail
+        from needle_mj.cli.support import UserError, console, fail, progress_bar
         from needle_mj.experiments.pipeline.reproduce import ReproducePlan, inspect_out, table_columns
         from needle_mj.experiments.pipeline.reproduce import reproduce as run_reproduce
 
@@ -175,7 +166,7 @@ def register(app: typer.Typer) -> None:
         k = int_option("--workers", workers, 1)
         plan = ReproducePlan.quick_sizes() if quick else ReproducePlan.paper_sizes()
         inspect_out(out, plan, force)  # refuse an unusable DIR before drawing anything
-        progress = _progress(console, "reproduce")
+        progress = progress_bar("reproduce", info=True, eta=False)
         try:
             with progress:
                 result = run_reproduce(plan, out, force=force, workers=k, reporter=_RichReporter(progress, console))

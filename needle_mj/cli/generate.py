@@ -40,12 +40,8 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Steer N insertions with the oracle estimator in the loop and write a dataset
         (manifest.json + data/*.parquet); resumable, identical for any worker count or backend."""
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-        from rich.table import Table
-
-        from needle_mj.cli.support import UserError, console, fail
-        from needle_mj.dataset import read_dataset
-        from needle_mj.experiments.pipeline.generate import BACKENDS, GenerateSpec, dataset_stats
+        from needle_mj.cli.support import UserError, console, fail, progress_bar
+        from needle_mj.experiments.pipeline.generate import BACKENDS, GenerateSpec
         from needle_mj.experiments.pipeline.generate import generate as run_generate
 
         if tissue is None:
@@ -61,12 +57,9 @@ def register(app: typer.Typer) -> None:
             raise UserError("--address needs --backend ray")
         spec = GenerateSpec.create(tissue, seed=s, n_insertions=n, randomize=randomize)
 
-        # the bar starts with the first progress call, i.e. after the request and the output
-        # directory have been checked, so a refused request prints only its error line
-        progress = Progress(
-            TextColumn("[bold]generate[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
-            TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), console=console, transient=False,
-        )
+        # the bar starts with the first progress call, after the request and the output
+        # directory have been checked: a refused request prints only its error line
+        progress = progress_bar("generate")
         task = progress.add_task(f"{spec.tissue.name} seed {s}{' randomized' if randomize else ''}", total=n)
 
         started = []
@@ -86,22 +79,32 @@ def register(app: typer.Typer) -> None:
         finally:
             if started:
                 progress.stop()
-        ds = read_dataset(out)
-        stats = dataset_stats(ds).as_dict()
-        te, lag = stats["targeting_error_m"], stats["abs_roll_lag_rad"]
-        table = Table(title=f"{out}: {stats['n_insertions']} insertions in {spec.tissue.name} (oracle in the loop)")
-        for col in ("targeting error mean / median / max (mm)", "|θ−α| mean / p95 / max (deg)", "reversals / insertion"):
-            table.add_column(col, justify="right")
-        import math
+        _print_summary(console, out, spec, report)
 
-        table.add_row(
-            f"{te['mean'] * 1e3:.3f} / {te['median'] * 1e3:.3f} / {te['max'] * 1e3:.3f}",
-            " / ".join(f"{math.degrees(lag[q]):.1f}" for q in ("mean", "p95", "max")),
-            f"{stats['reversals_per_insertion']:.1f}",
-        )
-        console.print(table)
-        how = f"{report.backend}, {report.workers} worker{'s' if report.workers != 1 else ''}" if report.n_written else "nothing to do"
-        console.print(
-            f"wrote {report.n_written} insertion(s), kept {report.n_skipped} already present, in {report.wall_s:.1f} s ({how})",
-            highlight=False,
-        )
+
+def _print_summary(console, out: Path, spec, report) -> None:
+    """The written dataset's figures (oracle in the loop) and what this run did."""
+    import math
+
+    from rich.table import Table
+
+    from needle_mj.dataset import read_dataset
+    from needle_mj.experiments.pipeline.generate import dataset_stats
+
+    ds = read_dataset(out)
+    stats = dataset_stats(ds).as_dict()
+    te, lag = stats["targeting_error_m"], stats["abs_roll_lag_rad"]
+    table = Table(title=f"{out}: {stats['n_insertions']} insertions in {spec.tissue.name} (oracle in the loop)")
+    for col in ("targeting error mean / median / max (mm)", "|θ−α| mean / p95 / max (deg)", "reversals / insertion"):
+        table.add_column(col, justify="right")
+    table.add_row(
+        f"{te['mean'] * 1e3:.3f} / {te['median'] * 1e3:.3f} / {te['max'] * 1e3:.3f}",
+        " / ".join(f"{math.degrees(lag[q]):.1f}" for q in ("mean", "p95", "max")),
+        f"{stats['reversals_per_insertion']:.1f}",
+    )
+    console.print(table)
+    how = f"{report.backend}, {report.workers} worker{'s' if report.workers != 1 else ''}" if report.n_written else "nothing to do"
+    console.print(
+        f"wrote {report.n_written} insertion(s), kept {report.n_skipped} already present, in {report.wall_s:.1f} s ({how})",
+        highlight=False,
+    )

@@ -39,12 +39,8 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Held-out RMSE against the number of real training insertions: from scratch vs
         sim-pretrained then fine-tuned (curve.json, curve.png)."""
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-        from rich.markup import escape
-        from rich.table import Table
-
         from estimation.finetune import parse_freeze
-        from needle_mj.cli.support import UserError, console
+        from needle_mj.cli.support import UserError, console, progress_bar
         from needle_mj.config import validated
         from needle_mj.experiments.realdata.learning_curve import CurveSettings, learning_curve
 
@@ -52,10 +48,7 @@ def register(app: typer.Typer) -> None:
             raise UserError(f"--finetune-lr must be a positive finite number, got {finetune_lr}")
         settings = validated(CurveSettings, "learning-curve settings", seed=seed, ensemble=ensemble, max_epochs=epochs,
                              patience=patience, finetune_lr=finetune_lr, freeze=parse_freeze(freeze))
-        with Progress(
-            TextColumn("[bold]learning curve"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("eta"),
-            TimeRemainingColumn(), TextColumn("{task.fields[info]}"), console=console, transient=False,
-        ) as bar:
+        with progress_bar("learning curve", info=True) as bar:
             task: list[int] = []
 
             def on_progress(done: int, total: int, info: str) -> None:
@@ -74,24 +67,32 @@ def register(app: typer.Typer) -> None:
                                    sim_insertions=sim_insertions, sim_seed=sim_seed, workers=workers,
                                    progress=on_progress, note=lambda m: console.print(m, highlight=False),
                                    pretrain_progress=on_pretrain_epoch)
-        b = curve["baselines"]
-        table = Table(title=escape(f"held-out RMSE on {curve['n_heldout']} real insertions ({curve['draws']} draw(s); mean [min–max])"))
-        for col in ("n", "from scratch", "sim-pretrained + fine-tuned"):
-            table.add_column(col, justify="right")
-        rows = {arm: {r["n"]: r for r in curve["arms"][arm]} for arm in curve["arms"]}
-        for n in curve["sizes"]:
-            cells = [f"{r['rmse_mean']:.4f} [{r['rmse_min']:.4f}–{r['rmse_max']:.4f}]" if (r := rows[arm].get(n)) else "–"
-                     for arm in ("scratch", "finetuned")]
-            table.add_row(str(n), *cells)
-        console.print(table)
-        m = curve["match"]
-        console.print(f"θ̃ = α: {b['rigid']:.4f}; sim-only model: {b['sim_only']:.4f}", highlight=False)
-        if m:
-            hit = m["finetuned_n_to_match"]
-            console.print(
-                f"from scratch on n = {m['reference_n']}: {m['scratch_rmse_at_reference']:.4f}; the fine-tuned arm matches it "
-                + (f"from n = {hit}" if hit is not None else "at no size in the grid"), highlight=False)
-        for arm, c in curve["spread_calibration"].items():
-            console.print(f"ensemble spread vs held-out error ({arm}): Spearman ρ {c['spearman_mean']:.2f} "
-                          f"[{c['spearman_min']:.2f}, {c['spearman_max']:.2f}] over {c['runs']} runs", highlight=False)
+        _print_curve(console, curve)
         console.print(f"wrote {out / 'curve.json'} and {out / 'curve.png'}", highlight=False)
+
+
+def _print_curve(console, curve: dict) -> None:
+    """The held-out RMSE table of both arms, the baselines, the match and the spread's calibration."""
+    from rich.markup import escape
+    from rich.table import Table
+
+    b = curve["baselines"]
+    table = Table(title=escape(f"held-out RMSE on {curve['n_heldout']} real insertions ({curve['draws']} draw(s); mean [min–max])"))
+    for col in ("n", "from scratch", "sim-pretrained + fine-tuned"):
+        table.add_column(col, justify="right")
+    rows = {arm: {r["n"]: r for r in curve["arms"][arm]} for arm in curve["arms"]}
+    for n in curve["sizes"]:
+        cells = [f"{r['rmse_mean']:.4f} [{r['rmse_min']:.4f}–{r['rmse_max']:.4f}]" if (r := rows[arm].get(n)) else "–"
+                 for arm in ("scratch", "finetuned")]
+        table.add_row(str(n), *cells)
+    console.print(table)
+    m = curve["match"]
+    console.print(f"θ̃ = α: {b['rigid']:.4f}; sim-only model: {b['sim_only']:.4f}", highlight=False)
+    if m:
+        hit = m["finetuned_n_to_match"]
+        console.print(
+            f"from scratch on n = {m['reference_n']}: {m['scratch_rmse_at_reference']:.4f}; the fine-tuned arm matches it "
+            + (f"from n = {hit}" if hit is not None else "at no size in the grid"), highlight=False)
+    for arm, c in curve["spread_calibration"].items():
+        console.print(f"ensemble spread vs held-out error ({arm}): Spearman ρ {c['spearman_mean']:.2f} "
+                      f"[{c['spearman_min']:.2f}, {c['spearman_max']:.2f}] over {c['runs']} runs", highlight=False)

@@ -1,8 +1,8 @@
 """What every `needle-mj` command module shares (the CLI layer): the consoles, the one-line
-failure, the `guarded` decorator that turns expected errors into that line, and the parsers
-of options given as text.
+failure, the `guarded` decorator that turns expected errors into that line, the parsers
+of options given as text, and the one progress bar.
 
-Command modules import this, never the app (`needle_mj.cli`), so the app imports its
+Command modules import this, never the app (`needle_mj.cli.app`), so the app imports its
 commands and nothing imports the app back.
 """
 
@@ -109,3 +109,18 @@ def load_needle(path: Path | None, n_links: int | None = None):
     if n_links is not None:
         values["n_links"] = n_links
     return validated(NeedleParams, what, **values)
+
+
+def progress_bar(label: str, *, info: bool = False, eta: bool = True):
+    """The progress bar of every long command (rich): "label description", the bar, done/total,
+    the elapsed time, optionally the ETA and a free-text field `info` (task.fields["info"]).
+    Not transient: the last state stays on screen as a record of the run."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    columns = [TextColumn(f"[bold]{label}[/] " + "{task.description}"), BarColumn(bar_width=24), MofNCompleteColumn(),
+               TimeElapsedColumn()]
+    if eta:
+        columns += [TextColumn("eta"), TimeRemainingColumn()]
+    if info:
+        columns.append(TextColumn("{task.fields[info]}"))
+    return Progress(*columns, console=console, transient=False)
