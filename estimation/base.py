@@ -28,9 +28,13 @@ class Measurement:
 
     position_m (3,) and axis (3,) unit: the 5-DOF reading (held values when `valid` is False).
     alpha_rad: actuator roll α, from the encoder. insert_len_m: the insertion length.
-    u_insert_m_per_s, u_roll_rad_per_s: commands applied over the period ending at this sample
-    (zero at reset). dt_s: the period. rotation6 (3, 3) and position6_m (3,): the 6-DOF reading,
-    given only to the oracle.
+    u_insert_m_per_s, u_roll_rad_per_s: the rates the drive executed over the period ending at
+    this sample (zero at reset). u_roll_command_rad_per_s: the roll rate the controller commanded
+    for that period, where known (the closed loop, a simulated dataset); None where it is not (a
+    real recording), and then the executed rate is the best knowledge of it. With actuator
+    latency the drive executes a command periods late, and a skipped short reversal not at all.
+    dt_s: the period. rotation6 (3, 3) and position6_m (3,): the 6-DOF reading, given only to
+    the oracle.
     """
 
     position_m: np.ndarray
@@ -43,9 +47,15 @@ class Measurement:
     dt_s: float = C.CONTROL_PERIOD_S
     rotation6: np.ndarray | None = None
     position6_m: np.ndarray | None = None
+    u_roll_command_rad_per_s: float | None = None
+
+    @property
+    def u_roll_commanded_or_executed(self) -> float:
+        """The commanded roll rate where known, else the executed one (rad/s)."""
+        return self.u_roll_rad_per_s if self.u_roll_command_rad_per_s is None else self.u_roll_command_rad_per_s
 
     @classmethod
-    def from_observation(cls, obs, with_6dof: bool = False) -> "Measurement":
+    def from_observation(cls, obs, with_6dof: bool = False, u_roll_command: float | None = None) -> "Measurement":
         return cls(
             position_m=obs.sensor5.position_m,
             axis=obs.sensor5.axis,
@@ -56,6 +66,7 @@ class Measurement:
             valid=obs.sensor5.valid,
             rotation6=obs.sensor6.rotation if with_6dof else None,
             position6_m=obs.sensor6.position_m if with_6dof else None,
+            u_roll_command_rad_per_s=None if u_roll_command is None else float(u_roll_command),
         )
 
 

@@ -109,6 +109,16 @@ bending direction. Only the reset reads the 6-DOF sensor, and a measurement with
 starts at α0. On a real recording the two starts are the same, since both rolls are zero at
 the first sample.
 
+The inputs
+----------
+The prediction integrates the roll rate `roll_input` names. The paper's EKF "had knowledge
+of ... the control input velocities applied at the actuators", while its LSTM read the
+actuator position α = ∫u_α dt: the commands, not the encoder. With the drive's latency and
+its skipped short reversals (`SetupParams`) the two differ, and a filter fed the commands
+integrates a roll the drive did not turn. `roll_input="commanded"` is that filter (the
+registry's `ekf`); "executed" reads the drive's own rate. A real recording holds no command,
+so there both read the executed rate.
+
 One implementation
 ------------------
 The filter is written once, as functions over a leading batch shape (n filters, or none):
@@ -198,6 +208,11 @@ class EKFParams(BaseModel):
     the bevel by the coil's roll offset; α0 where a measurement carries no 6-DOF reading. Only
     the reset reads the 6-DOF sensor: the closed-loop runner and `estimation.training.measurements`
     give every reset measurement the tracker's starting pose."""
+    roll_input: Literal["executed", "commanded"] = "executed"
+    """Which roll rate drives the kinematic prediction (see "The inputs" above): "executed", the
+    rate the drive executed (`Measurement.u_roll_rad_per_s`); "commanded", the rate the
+    controller commanded (`Measurement.u_roll_command_rad_per_s`, the executed one where a
+    measurement carries no command: a real recording)."""
 
     @classmethod
     def from_sensor(
@@ -485,7 +500,9 @@ class EKFBatch(BatchEstimator):
         if self.theta_rad is None:
             raise RuntimeError("call reset() with the first measurements before update()")
         self._check(ms)
-        u = np.array([(m.u_insert_m_per_s, m.u_roll_rad_per_s, m.dt_s) for m in ms], dtype=float)  # (n, 3)
+        commanded = self.params.roll_input == "commanded"
+        u = np.array([(m.u_insert_m_per_s, m.u_roll_commanded_or_executed if commanded else m.u_roll_rad_per_s, m.dt_s)
+                      for m in ms], dtype=float)  # (n, 3)
         reading = np.array([(m.position_m, m.axis) for m in ms], dtype=float)
         valid = True if all(m.valid for m in ms) else np.array([m.valid for m in ms], dtype=bool)
         R, p, P = predict(self.R, self.p, self.P, u[:, 0], u[:, 1], u[:, 2], self.params)
@@ -556,9 +573,12 @@ class SequenceInputs:
     lengths: np.ndarray
 
     @classmethod
-    def from_insertions(cls, insertions: Sequence[Mapping[str, np.ndarray]]) -> "SequenceInputs":
+    def from_insertions(cls, insertions: Sequence[Mapping[str, np.ndarray]],
+                        roll_input: str = "executed") -> "SequenceInputs":
         """From per-insertion column dicts in the dataset schema (sensor_pos_*, sensor_axis_*,
-        alpha, u_insert, u_roll, t; optional sensor_valid)."""
+        alpha, u_insert, u_roll, t; optional sensor_valid, u_roll_command). `roll_input`
+        "commanded" takes the roll rate from u_roll_command where an insertion has it
+        (`EKFParams.roll_input`)."""
         n = len(insertions)
         lengths = np.array([len(c["t"]) for c in insertions], dtype=int)
         T = int(lengths.max()) if n else 0
@@ -575,7 +595,7 @@ class SequenceInputs:
             out["alpha_rad"][i, :L] = c["alpha"]
             out["alpha_rad"][i, L:] = c["alpha"][-1]
             out["u_insert_m_per_s"][i, :L] = c["u_insert"]
-            out["u_roll_rad_per_s"][i, :L] = c["u_roll"]
+            out["u_roll_rad_per_s"][i, :L] = c["u_roll_command"] if roll_input == "commanded" and "u_roll_command" in c else c["u_roll"]
             out["dt_s"][i, 1:L] = np.diff(np.asarray(c["t"], dtype=float))
             out["valid"][i, :L] = np.asarray(c["sensor_valid"], dtype=bool) if "sensor_valid" in c else True
         return cls(lengths=lengths, **out)

@@ -49,26 +49,29 @@ def _make_ekf(model_dir: str | Path | None = None, kappa_per_m: float | None = N
     innovations' likelihood on the model's training insertions (MODEL/ekf.json; the module
     defaults without one); κ `calibrated_kappa_per_m` (calibrated in gelatin, used in every
     tissue) when given, else `kappa_per_m`, else the tuned/default value; its roll starts at
-    the first tracker reading's (the lab's frame); R from `sensor` (a `SensorParams`)."""
+    the first tracker reading's (the lab's frame); it integrates the controller's commanded
+    roll rates (the paper: "the control input velocities applied at the actuators"), on which
+    `train` tunes this Q when its dataset records them; R from `sensor` (a `SensorParams`)."""
     from estimation.ekf import EKFEstimator
     from estimation.training import ekf_params
 
     base = _ekf_base(model_dir, "likelihood")
     kappa = calibrated_kappa_per_m if calibrated_kappa_per_m is not None else kappa_per_m
     p = ekf_params(base, kappa_per_m=kappa, **_sensor_rms(sensor))
-    return EKFEstimator(p.model_copy(update={"start_roll": "tracker"}))
+    return EKFEstimator(p.model_copy(update={"start_roll": "tracker", "roll_input": "commanded"}))
 
 
 def _make_ekf_informed(model_dir: str | Path | None = None, kappa_per_m: float | None = None, sensor: Any = None,
                        **_: Any) -> Estimator:
     """A better-informed EKF than the paper's: Q ranked by the roll error against the 6-DOF
     truth of the model's training insertions, κ the tissue's own nominal curvature
-    (`kappa_per_m`), and a start at the bevel's true roll (θ̃0 = α0 in the simulator's frame)."""
+    (`kappa_per_m`), a start at the bevel's true roll (θ̃0 = α0 in the simulator's frame), and
+    the roll rates the drive executed."""
     from estimation.ekf import EKFEstimator
     from estimation.training import ekf_params
 
     p = ekf_params(_ekf_base(model_dir, "rmse"), kappa_per_m=kappa_per_m, **_sensor_rms(sensor))
-    est = EKFEstimator(p)
+    est = EKFEstimator(p.model_copy(update={"roll_input": "executed"}))
     est.name = "ekf-informed"
     return est
 

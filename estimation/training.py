@@ -144,11 +144,13 @@ def measurements(cols: Mapping[str, np.ndarray], with_6dof: bool = False) -> lis
         rot6 = quat_to_mat(np.stack([np.asarray(cols[f"sensor6_quat_{a}"][:n6]) for a in "wxyz"], -1).astype(float))
         pos6 = np.stack([np.asarray(cols[f"sensor6_pos_{a}"][:n6]) for a in "xyz"], -1).astype(float)
     alpha, u1, u2, L = (np.asarray(cols[k], dtype=float) for k in ("alpha", "u_insert", "u_roll", "insert_len"))
+    cmd = np.asarray(cols["u_roll_command"], dtype=float) if "u_roll_command" in cols else None
     return [
         Measurement(
             position_m=pos[k], axis=axis[k], alpha_rad=float(alpha[k]), u_insert_m_per_s=float(u1[k]), u_roll_rad_per_s=float(u2[k]),
             insert_len_m=float(L[k]), valid=bool(valid[k]), dt_s=float(dt[k]),
             rotation6=None if k >= n6 else rot6[k], position6_m=None if k >= n6 else pos6[k],
+            u_roll_command_rad_per_s=None if cmd is None else float(cmd[k]),
         )
         for k in range(len(t))
     ]
@@ -505,10 +507,29 @@ def tune_ekf(insertions: Sequence[Mapping[str, np.ndarray]], manifest: Mapping[s
     roll, _ = padded([training_roll(c, target)[:, None] for c in insertions])
     opts = manifest_ekf_options(manifest)
     base = ekf_params(None, **opts)
-    _, record = tune(inputs, roll[..., 0], base, progress=progress)
+    commanded = bool(insertions) and all("u_roll_command" in c for c in insertions)
+    _, record = tune(inputs, roll[..., 0], base, progress=_half(progress, 0, 2 if commanded else 1))
+    if commanded:
+        # the paper's EKF is fed the commanded rates: its likelihood-ranked Q is tuned on them too
+        # (the same grid; the RMSE-ranked `params` stay those of the executed rates)
+        cmd_base = base.model_copy(update={"roll_input": "commanded"})
+        _, cmd = tune(SequenceInputs.from_insertions(insertions, "commanded"), roll[..., 0], cmd_base,
+                      progress=_half(progress, 1, 2))
+        record["likelihood_executed"] = {"params": record["params_likelihood"], "rmse": record["likelihood_rmse"],
+                                         "nll_per_sample": record["likelihood_nll_per_sample"]}
+        record.update(params_likelihood=cmd["params_likelihood"], likelihood_rmse=cmd["likelihood_rmse"],
+                      likelihood_nll_per_sample=cmd["likelihood_nll_per_sample"], likelihood_roll_input="commanded",
+                      results_commanded=cmd["results"])
     record["training_insertions"] = [int(c["insertion"][0]) for c in insertions]
     record["kappa_source"] = "dataset manifest params.tissue.curvature.mean_per_m" if "kappa_per_m" in opts else "default"
     return record
+
+
+def _half(progress: Callable[[int, int], None] | None, k: int, parts: int) -> Callable[[int, int], None] | None:
+    """`progress` of part k of `parts` equal searches, as one count (done, total)."""
+    if progress is None:
+        return None
+    return lambda done, total: progress(k * total + done, parts * total)
 
 
 # ------------------------------------------------------------------------------ writing

@@ -64,9 +64,12 @@ EXTRA_COLUMN_UNITS: dict[str, str] = {
     "sensor6_pos_x": "m", "sensor6_pos_y": "m", "sensor6_pos_z": "m",
     "sensor6_quat_w": "-", "sensor6_quat_x": "-", "sensor6_quat_y": "-", "sensor6_quat_z": "-",
     "tip_link_roll": "rad",
+    "u_roll_command": "rad/s",
 }
 """Extra columns this generator writes: dropout flag, the 6-DOF reading, the tip link's roll
-against its path frame."""
+against its path frame, and the roll rate the controller commanded for the period ending at
+the sample (`u_roll` is the rate the drive executed: the command of `actuator_latency_steps`
+periods earlier, unless the drive skipped it; 0 at the reset)."""
 
 REQUIRED_MANIFEST_KEYS = ("schema_version", "tissue", "seed", "n_insertions", "rate_hz", "generator", "params", "units")
 _INT_COLUMNS = ("insertion", "step")
@@ -75,9 +78,11 @@ ESTIMATOR_EXTRA_COLUMNS: tuple[str, ...] = (
     "sensor_valid",
     "sensor6_pos_x", "sensor6_pos_y", "sensor6_pos_z",
     "sensor6_quat_w", "sensor6_quat_x", "sensor6_quat_y", "sensor6_quat_z",
+    "u_roll_command",
 )
 """The extra columns an estimator reads when they are present (the dropout flag; the
-oracle's 6-DOF reading). The reader checks them like contract columns, because a NaN there
+oracle's 6-DOF reading; the commanded roll rate, which an EKF fed the controller's commands
+reads). The reader checks them like contract columns, because a NaN there
 would otherwise reach a score as `rmse nan`."""
 
 
@@ -175,8 +180,10 @@ def _short(v: Any, limit: int = 60) -> str:
 
 
 # ------------------------------------------------------------------------------ writing
-def observations_to_columns(insertion: int, observations: list, target: np.ndarray) -> dict[str, np.ndarray]:
-    """Columns (contract + extras) for one insertion's list of `Observation`s."""
+def observations_to_columns(insertion: int, observations: list, target: np.ndarray,
+                            u_roll_command: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Columns (contract + extras) for one insertion's list of `Observation`s; with
+    `u_roll_command` (one per observation, rad/s), the commanded roll rate too."""
     n = len(observations)
     tgt = np.asarray(target, dtype=float).reshape(3)
     cols: dict[str, np.ndarray] = {
@@ -212,6 +219,11 @@ def observations_to_columns(insertion: int, observations: list, target: np.ndarr
     for j, ax in enumerate("wxyz"):
         cols[f"sensor6_quat_{ax}"] = s6q[:, j]
     cols["tip_link_roll"] = np.array([o.tip_link_roll_rad for o in observations])
+    if u_roll_command is not None:
+        cmd = np.asarray(u_roll_command, dtype=float)
+        if cmd.shape != (n,):
+            raise ValueError(f"u_roll_command needs one value per observation ({n}), got shape {cmd.shape}")
+        cols["u_roll_command"] = cmd.copy()
     return cols
 
 

@@ -401,3 +401,34 @@ def test_the_tracker_start_takes_the_first_6dof_roll_and_falls_back_to_alpha():
     a = tracker.clone().update(m1)
     b = tracker.clone().update(dataclasses.replace(m1, rotation6=None))
     assert a.theta_rad == b.theta_rad
+
+
+def test_a_commanded_input_filter_integrates_the_command_and_an_executed_one_the_drive():
+    """`roll_input`: given one measurement whose executed and commanded roll rates differ, the
+    "commanded" filter predicts exactly as the "executed" one does when that one is given the
+    command as its executed rate; without a command ("a real recording") both read the
+    executed rate."""
+    m0 = Measurement(position_m=np.zeros(3), axis=np.array([0.0, 0.0, 1.0]), alpha_rad=0.0)
+    reading = dict(position_m=np.array([0.0, 0.0, 1.25e-4]), axis=np.array([0.0, 0.0, 1.0]), alpha_rad=0.0,
+                   u_insert_m_per_s=0.005, insert_len_m=1.25e-4)
+    cmd = EKFEstimator(EKFParams(roll_input="commanded"))
+    exe = EKFEstimator(EKFParams(roll_input="executed"))
+    cmd.reset(m0), exe.reset(m0)
+    a = cmd.update(Measurement(**reading, u_roll_rad_per_s=0.0, u_roll_command_rad_per_s=2 * math.pi))
+    b = exe.update(Measurement(**reading, u_roll_rad_per_s=2 * math.pi, u_roll_command_rad_per_s=0.0))
+    assert a.theta_rad == b.theta_rad and np.array_equal(a.rotation, b.rotation) and np.array_equal(cmd.P, exe.P)
+    assert abs(a.theta_rad) > 0.1  # the command turned it (2π rad/s over 25 ms ≈ 0.157 rad, less the correction)
+    cmd.reset(m0), exe.reset(m0)
+    c = cmd.update(Measurement(**reading, u_roll_rad_per_s=1.0))
+    d = exe.update(Measurement(**reading, u_roll_rad_per_s=1.0))
+    assert c.theta_rad == d.theta_rad
+
+
+def test_sequence_inputs_take_the_commanded_column_only_when_asked_and_present():
+    cols = {"t": np.array([0.0, 0.025]), "alpha": np.zeros(2), "u_insert": np.zeros(2), "u_roll": np.array([0.0, 1.0]),
+            **{f"sensor_pos_{a}": np.zeros(2) for a in "xyz"}, "sensor_axis_x": np.zeros(2), "sensor_axis_y": np.zeros(2),
+            "sensor_axis_z": np.ones(2)}
+    with_cmd = {**cols, "u_roll_command": np.array([0.0, -2.0])}
+    assert SequenceInputs.from_insertions([with_cmd]).u_roll_rad_per_s.tolist() == [[0.0, 1.0]]
+    assert SequenceInputs.from_insertions([with_cmd], "commanded").u_roll_rad_per_s.tolist() == [[0.0, -2.0]]
+    assert SequenceInputs.from_insertions([cols], "commanded").u_roll_rad_per_s.tolist() == [[0.0, 1.0]]

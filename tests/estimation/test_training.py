@@ -124,3 +124,31 @@ def test_config_records_the_target_and_a_model_without_it_reads_as_roll(late, tm
     warm = prepare_warm_start(out, Architecture(hidden_size=4, fc_size=4))
     lin = warm.lineage(late, T.TrainSettings(target="tracker").model_dump())
     assert lin["base_model"]["target"] == "roll" and lin["settings"]["target"] == "tracker"
+
+
+def test_tune_ekf_ranks_the_papers_q_on_the_commanded_rates_a_dataset_records(tmp_path):
+    """A generated dataset records the controller's commands (u_roll_command, rad/s); with
+    them, `train`'s Q search tunes the likelihood-ranked Q (the paper's EKF, fed the commands)
+    on those commands, the RMSE-ranked one on the executed rates, and keeps the
+    executed-rate likelihood optimum beside it. Without the column both rank the executed
+    rates, as before."""
+    from estimation.registry import make_estimator
+    from estimation.training import load, tune_ekf
+    from needle_mj.experiments.pipeline.generate import GenerateSpec, generate
+
+    generate(GenerateSpec.create("gelatin", seed=5, n_insertions=2), tmp_path / "ds")
+    ds, insertions = load(tmp_path / "ds")
+    for c in insertions:
+        executed, cmd = c["u_roll"], c["u_roll_command"]
+        assert cmd[0] == 0.0 and not np.array_equal(executed, cmd)  # the gelatin drive is 3 periods late
+    rec = tune_ekf(insertions, ds.manifest)
+    assert rec["likelihood_roll_input"] == "commanded" and rec["params_likelihood"]["roll_input"] == "commanded"
+    assert rec["params"]["roll_input"] == "executed" and "likelihood_executed" in rec
+    assert len(rec["results_commanded"]) == len(rec["results"])
+    plain = tune_ekf([{k: v for k, v in c.items() if k != "u_roll_command"} for c in insertions], ds.manifest)
+    assert "likelihood_roll_input" not in plain and plain["params_likelihood"]["roll_input"] == "executed"
+    assert plain["params_likelihood"] == rec["likelihood_executed"]["params"]
+    (tmp_path / "m").mkdir()
+    (tmp_path / "m" / "ekf.json").write_text(json.dumps(rec))
+    assert make_estimator("ekf", model_dir=tmp_path / "m").params.roll_input == "commanded"
+    assert make_estimator("ekf-informed", model_dir=tmp_path / "m").params.roll_input == "executed"

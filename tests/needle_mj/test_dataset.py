@@ -60,6 +60,19 @@ def test_columns_are_the_observations(observations):
     np.testing.assert_array_equal(cols["sensor_axis_y"], [o.sensor5.axis[1] for o in observations])
 
 
+def test_the_commanded_roll_rate_is_an_optional_typed_column(observations, tmp_path):
+    n = len(observations)
+    cmd = np.linspace(-1.0, 1.0, n)
+    cols = observations_to_columns(0, observations, np.zeros(3), u_roll_command=cmd)
+    np.testing.assert_array_equal(cols["u_roll_command"], cmd)
+    assert "u_roll_command" not in observations_to_columns(0, observations, np.zeros(3))
+    with pytest.raises(ValueError, match="one value per observation"):
+        observations_to_columns(0, observations, np.zeros(3), u_roll_command=cmd[:-1])
+    write_shard(tmp_path / shard_name(0), {**cols, "u_roll_command": np.where(np.arange(n) == 2, np.nan, cmd)})
+    with pytest.raises(DatasetError, match="u_roll_command"):  # an estimator reads it: checked like a contract column
+        read_shard(tmp_path / shard_name(0))
+
+
 def test_a_shard_reads_back_exactly(dataset, observations):
     cols = observations_to_columns(0, observations, np.array([0.0, 0.0, 0.05]))
     back = read_shard(dataset / "data" / shard_name(0))

@@ -236,7 +236,8 @@ def simulate_batch(
         list(sims[: len(indices)]), OracleEstimator().batch(len(indices)), targets, [spec.insertion_seed(i) for i in indices],
         SlidingModeController(spec.controller), threads=threads,
     )
-    return [(observations_to_columns(i, r.observations, t), r.summary) for i, r, t in zip(indices, records, targets)]
+    return [(observations_to_columns(i, r.observations, t, r.u_roll_command_rad_per_s), r.summary)
+            for i, r, t in zip(indices, records, targets)]
 
 
 def chunk_indices(pending: Sequence[int], workers: int, batch: int = BATCH_INSERTIONS) -> list[list[int]]:

@@ -77,13 +77,16 @@ class InsertionSummary:
 @dataclass(frozen=True)
 class InsertionRecord:
     """One insertion: the n+1 observations (reset and n periods), the estimator's estimate
-    at each of them, σ at each sample (rad, from the estimated pose) and the summary."""
+    at each of them, σ at each sample (rad, from the estimated pose), the summary, and the
+    roll rate the controller commanded for the period ending at each sample (n+1, rad/s; 0 at
+    the reset; the observations carry the rate the drive executed)."""
 
     observations: list[Observation]
     estimates: list[Estimate]
     sigma_rad: np.ndarray
     target_m: np.ndarray
     summary: InsertionSummary
+    u_roll_command_rad_per_s: np.ndarray
 
 
 def count_reversals(u_roll_rad_per_s: np.ndarray) -> int:
@@ -175,6 +178,7 @@ def run_batch(
         reset_m = [Measurement.from_observation(o[0], with_6dof=True) for o in obs]
         last_m = reset_m if with_6dof else [Measurement.from_observation(o[0]) for o in obs]
         est = [[e] for e in batch.reset(reset_m)]
+        commands: list[list[float]] = [[0.0] for _ in range(n)]
         running = np.ones(n, dtype=bool)
         reason: list[str | None] = [None] * n
 
@@ -203,9 +207,10 @@ def run_batch(
             else:
                 new = [sims[i].step(a, b) for i, a, b in zip(ids.tolist(), u1, u2)]
             stepped = ids.tolist()
-            for i, o in zip(stepped, new):
+            for i, o, c in zip(stepped, new, u2.tolist()):
                 obs[i].append(o)
-                last_m[i] = Measurement.from_observation(o, with_6dof=with_6dof)
+                commands[i].append(c)
+                last_m[i] = Measurement.from_observation(o, with_6dof=with_6dof, u_roll_command=c)
             running[ids[cmd.final[go]]] = False
             if not stepped:
                 continue
@@ -224,7 +229,7 @@ def run_batch(
     for i in range(n):
         if reason[i] is None:
             reason[i] = STOP_INSERTION_LIMIT if obs[i][-1].insert_len_m >= limit else STOP_TARGET_PLANE
-    return [_record(obs[i], est[i], targets[i], reason[i]) for i in range(n)]
+    return [_record(obs[i], est[i], targets[i], reason[i], commands[i]) for i in range(n)]
 
 
 def run_insertion(
@@ -239,7 +244,8 @@ def run_insertion(
     return run_batch([sim], [estimator], np.asarray(target_m, dtype=float)[None], [seed], controller)[0]
 
 
-def _record(observations: list[Observation], estimates: list[Estimate], target: np.ndarray, stop_reason: str) -> InsertionRecord:
+def _record(observations: list[Observation], estimates: list[Estimate], target: np.ndarray, stop_reason: str,
+            commands: list[float]) -> InsertionRecord:
     tip = np.array([o.tip_position_m for o in observations])
     R_true = np.array([o.tip_rotation for o in observations])
     R_est = np.array([e.rotation for e in estimates])
@@ -261,7 +267,7 @@ def _record(observations: list[Observation], estimates: list[Estimate], target: 
         max_abs_lag_rad=float(lag.max()),
         collisions=len({j for o in observations for j in o.obstacle_contacts}),
     )
-    return InsertionRecord(observations, estimates, sigma, target.copy(), summary)
+    return InsertionRecord(observations, estimates, sigma, target.copy(), summary, np.array(commands, dtype=float))
 
 
 __all__ = [

@@ -308,14 +308,15 @@ class SteeringTask(control.Task):
         physics.command = self.clip(action)
 
     def after_step(self, physics: NeedlePhysics) -> None:
-        self.advance(physics.last)
+        self.advance(physics.last, physics.command[1])
 
-    def advance(self, obs: Observation) -> None:
-        """Take the observation of the period just stepped: estimate, progress, ending."""
+    def advance(self, obs: Observation, u_roll_command: float | None = None) -> None:
+        """Take the observation of the period just stepped (and the roll rate commanded for
+        it, rad/s, which an EKF fed the commands reads): estimate, progress, ending."""
         self.obs = obs
         self.steps += 1
         if self._est is not None:
-            self.estimate = self._est.update(Measurement.from_observation(obs, self._needs6))
+            self.estimate = self._est.update(Measurement.from_observation(obs, self._needs6, u_roll_command))
         d = float(np.linalg.norm(obs.tip_position_m - self.target))
         self._progress = self.distance_m - d
         self.distance_m = d

@@ -321,7 +321,7 @@ class SteerVectorEnv(VectorEnv):
             self.physics[i].step()
         for i in np.flatnonzero(go):
             t = self.tasks[i]
-            t.advance(self.physics[i].last)
+            t.advance(self.physics[i].last, float(clipped[i, 1]))
             rewards[i] = t.reward()
             terminated[i], truncated[i] = t.terminated, t.truncated
         self._needs_reset = terminated | truncated

@@ -140,6 +140,25 @@ def test_runner_feeds_any_estimator_the_5dof_measurement_and_the_commands():
     assert rec.summary.targeting_error_m < rucker_error_bound_m(5.0)
 
 
+@pytest.mark.parametrize("latency", [0, 3])
+def test_the_record_keeps_the_commands_and_the_drive_executes_them_latency_periods_late(latency):
+    """The runner records what the controller commanded for each period, hands it to the
+    estimator beside the executed rate, and (without the drive's skipped reversals) the drive
+    executes exactly the command of `latency` periods earlier (0 before the first one)."""
+    est = RecordingRigid()
+    sim = Simulator(preset(kappa=5.0), setup=frictionless_setup().model_copy(update={"actuator_latency_steps": latency}),
+                    sensor=NOISELESS)
+    rec = run_insertion(sim, est, np.array([0.004, -0.006, 0.05]), seed=2)
+    cmd = rec.u_roll_command_rad_per_s
+    executed = np.array([o.u_roll_rad_per_s for o in rec.observations])
+    assert cmd.shape == executed.shape and cmd[0] == 0.0 and np.count_nonzero(np.diff(np.sign(cmd[1:]))) > 2
+    shifted = np.concatenate([np.zeros(latency), cmd[1:len(cmd) - latency]]) if latency else cmd[1:]
+    np.testing.assert_array_equal(executed[1:], shifted)
+    assert [m.u_roll_command_rad_per_s for _, m in est.seen] == [None, *cmd[1:].tolist()]
+    if latency:
+        assert not np.array_equal(executed, cmd)
+
+
 def test_lockstep_batch_equals_insertions_run_one_by_one():
     targets = np.array([[0.002, -0.001, 0.05], [-0.004, 0.003, 0.07], [0.0, 0.001, 0.045]])
     seeds = [child(7, i) for i in range(3)]
