@@ -128,6 +128,8 @@ def not_a_dataset(directory: Path) -> str | None:
     mf, data = directory / "manifest.json", directory / "data"
     if mf.is_symlink() or data.is_symlink():
         return "holds a symbolic link where a dataset's manifest.json or data/ goes"
+    if not mf.is_file() and _only_temporaries(directory):
+        return None  # a writer between mkdir and its manifest's rename (live: the lock decides; killed: a fresh start)
     if not mf.is_file():
         return "is not empty and holds no dataset manifest"
     if data.exists() and (not data.is_dir() or any(p.is_symlink() for p in data.iterdir())):
@@ -496,6 +498,13 @@ def dataset_fingerprint(directory: str | Path) -> str:
 _STALE_TEMPORARY = re.compile(r"\.(insertion_\d+\.parquet|manifest\.json)\.[A-Za-z0-9_]+\.tmp")
 
 
+def _only_temporaries(directory: Path) -> bool:
+    """Whether `directory` holds nothing but a manifest's temporary file (a writer that has not
+    yet renamed its manifest into place)."""
+    entries = list(directory.iterdir())
+    return bool(entries) and all(is_stale_temporary(p.name) and p.is_file() and not p.is_symlink() for p in entries)
+
+
 def is_stale_temporary(name: str) -> bool:
     """Whether `name` is a temporary file that `atomic_path` made for a shard or a manifest
     (.insertion_000042.parquet.XXXX.tmp): a killed writer's, never renamed into place."""
@@ -533,7 +542,7 @@ def plan_resume(out: str | Path, requested: Mapping[str, Any], ids: Iterable[int
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise DatasetError(f"--out {out} exists and is not a directory")
-    if not out.exists() or not any(out.iterdir()):
+    if not out.exists() or not any(out.iterdir()) or _only_temporaries(out):
         return ResumePlan(out, frozenset(), False)
     if not (out / "manifest.json").is_file():
         raise DatasetError(f"--out {out} is not empty and holds no dataset manifest; refusing to write into it")
@@ -575,6 +584,9 @@ def prepare_dataset_dir(plan: ResumePlan, manifest: Mapping[str, Any]) -> None:
             out.mkdir(parents=True)
             created.append(out)
         if not plan.resumed:
+            for tmp in out.iterdir():  # a killed writer's manifest temporary (plan_resume allowed only those)
+                if is_stale_temporary(tmp.name) and tmp.is_file() and not tmp.is_symlink():
+                    tmp.unlink(missing_ok=True)
             write_manifest(out, manifest)
         data = out / "data"
         if not data.exists():

@@ -6,3 +6,11 @@ The app imports its command modules directly; the entry-point group "needle_mj.c
 is only for commands of other installed packages. Command modules import their helpers
 from `support`, never from `app`, and nothing below this package imports it.
 """
+
+
+def main() -> None:
+    """The `needle-mj` entry point (`needle_mj.cli.app.main`), importable from the package
+    without loading the commands first."""
+    from needle_mj.cli.app import main as run
+
+    run()

@@ -184,7 +184,7 @@ def test_score_refuses_an_estimator_that_returns_nan(synthetic, monkeypatch):
 
     import estimation.registry as registry
     from estimation import Estimate, Estimator
-    from needle_mj.cli import app
+    from needle_mj.cli.app import app
 
     class NaNAfterTen(Estimator):
         name = "nan_after_ten"

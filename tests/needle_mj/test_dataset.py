@@ -311,3 +311,23 @@ def test_prepare_dataset_dir_writes_the_manifest_first_and_clears_only_stale_tem
     with pytest.raises(DatasetError):
         prepare_dataset_dir(ResumePlan(tmp_path / "c", frozenset(), False), {"seed": 1})  # no contract keys
     assert not (tmp_path / "c").exists()
+
+
+def test_a_directory_holding_only_a_manifest_temporary_is_a_fresh_start(dataset, tmp_path):
+    """A writer between its mkdir and its manifest's rename leaves only `.manifest.json.X.tmp`:
+    a second writer must neither call that foreign (it waits on the lock, or resumes a killed
+    one's directory) nor keep the temporary."""
+    from needle_mj.dataset import not_a_dataset, plan_resume, prepare_dataset_dir, read_manifest
+
+    manifest = read_manifest(dataset)
+    out = tmp_path / "half"
+    out.mkdir()
+    (out / ".manifest.json.k3_a.tmp").write_text("{")
+    assert not_a_dataset(out) is None
+    plan = plan_resume(out, manifest, [0], what="x")
+    assert (plan.done, plan.resumed) == (frozenset(), False)
+    prepare_dataset_dir(plan, manifest)
+    assert sorted(p.name for p in out.iterdir()) == ["data", "manifest.json"]
+    (out / "notes.txt").write_text("mine")
+    (out / "manifest.json").unlink()
+    assert not_a_dataset(out) == "is not empty and holds no dataset manifest"  # anything else is still refused

@@ -425,7 +425,7 @@ def test_evaluate_leaves_the_old_evaluation_or_the_new_one(tmp_path, monkeypatch
 
 # ------------------------------------------------------------------------------ the command line
 def _cli(*args):
-    from needle_mj.cli import app
+    from needle_mj.cli.app import app
 
     return CliRunner().invoke(app, [str(a) for a in args])
 

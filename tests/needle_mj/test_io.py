@@ -356,7 +356,7 @@ def commands_with_out() -> set[str]:
     """Every command of the app (its plugins included) that has an --out option."""
     import typer.main
 
-    from needle_mj.cli import app
+    from needle_mj.cli.app import app
 
     group = typer.main.get_command(app)
     return {name for name, cmd in group.commands.items() if any("--out" in getattr(p, "opts", ()) for p in cmd.params)}
@@ -429,7 +429,7 @@ def test_every_command_refuses_an_out_it_may_not_write_and_touches_nothing(comma
     Each refusal comes before any work, so tiny inputs do."""
     from typer.testing import CliRunner
 
-    from needle_mj.cli import app
+    from needle_mj.cli.app import app
 
     args, kind = WALK[command]
     w = tmp_path / "w"

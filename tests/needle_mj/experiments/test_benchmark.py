@@ -21,7 +21,7 @@ def score_json(name, dataset) -> dict:
     """`needle-mj score NAME DATASET --json`, in process (the same command as the CLI's)."""
     from typer.testing import CliRunner
 
-    from needle_mj.cli import app
+    from needle_mj.cli.app import app
 
     res = CliRunner().invoke(app, ["score", name, str(dataset), "--json"])
     assert res.exit_code == 0, res.output
