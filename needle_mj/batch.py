@@ -52,13 +52,14 @@ import numpy as np
 from mujoco.batch import Batch
 
 from needle_mj import constants as C
-from needle_mj.geometry import mat_vec_rows, rot_z_rows, twist_angle_rows, unicycle_increment_rows, unwrap_next
+from needle_mj.geometry import twist_angle, unwrap_next
+from needle_mj.kernels import advance_tip_rows, link_friction_rows
 from needle_mj.model import build_spec, node_positions_m
 from needle_mj.path import PathRows
 from needle_mj.sensors import NOISE_BLOCK, TrackerRows
 from needle_mj.simulator import InsertionState, Observation, Simulator, coil_pose_rows, drive_executed_rate
-from needle_mj.tissue import MAX_DEPTH_M, friction_from_tables, interp_rows
-from needle_mj.torsion import FrictionState, GripState, grip_stiffness, stick_slip_frictionloss, tissue_viscous_share
+from needle_mj.tissue import MAX_DEPTH_M, interp_rows
+from needle_mj.torsion import FrictionState, GripState, grip_stiffness, stick_slip_frictionloss
 
 _INTEGRATION = int(mujoco.mjtState.mjSTATE_INTEGRATION)
 
@@ -305,12 +306,13 @@ class BatchSimulator:
 
         # 1. friction from where each link's material is now (TissueRealization.link_friction)
         row0 = self._row0[sel]
-        coulomb, tis, visc = friction_from_tables(  # (links first: (N, b))
-            self._bounds_s[:, None] - (self._L - tip), tip, self._ch_bounds, self._ch_cum, self._visc_setup,
-            self._visc_tissue, interp_rows, self._grid, self._cum_flat, row0,
+        fr = np.empty((4, len(I), len(self._bounds_s) - 1))
+        link_friction_rows(  # (b, N): the Simulator's kernel
+            self._bounds_s, self._L, tip, self._ch_bounds, self._ch_cum, self._visc_setup, self._visc_tissue,
+            self._grid, self._cum_flat, row0, fr,
         )
-        coulomb, tis = coulomb.T, tis.T
-        self._damp[sel, dofs] = visc.T
+        coulomb, tis, visc, held_v = fr
+        self._damp[sel, dofs] = visc
         # Simulator.step → TorsionChain.set_friction: the kinetic level always; with
         # stick–slip the static extra on top for sticking links, re-evaluated every substep
         self._kinetic[sel] = coulomb
@@ -318,7 +320,6 @@ class BatchSimulator:
         grip = self._phi > 0.0
         if grip:  # Simulator.step → TorsionChain.set_grip, in its operation order
             cols = self._collars
-            held_v = tissue_viscous_share(self._bounds_s[:, None] - (self._L - tip), tip, self._visc_tissue).T
             link_c = self._kinetic[sel] - tis
             self._fl[sel, dofs] = link_c
             self._kinetic[sel] = link_c
@@ -358,20 +359,26 @@ class BatchSimulator:
         q1 = self._qpos[sel, self._tip_q].copy()
 
         # 3. tip kinematics with the simulated tip roll rate
-        kappa = interp_rows(tip + 0.5 * u1 * T, self._grid, self._kappa_flat, row0)
-        dR, dp = unicycle_increment_rows(u1, (q1 - q0) / T, kappa, T)
-        R = self._R[sel]
-        p = self._p[sel] + mat_vec_rows(R, dp)
-        R = R @ dR
-        ins = tip + u1 * T
-        self._p[sel], self._R[sel], self._ins[sel] = p, R, ins
-        self._paths.append(sel, ins, p, R @ rot_z_rows(-q1))
+        R = self._R[sel] if not full else self._R  # (in place for a full batch, as the Simulator's pose)
+        p = self._p[sel] if not full else self._p
+        ins_raw, F = np.empty((2, len(I))), np.empty((len(I), 3, 3))
+        advance_tip_rows(R, p, tip, u1, q0, q1, self._grid, self._kappa_flat, row0, T, ins_raw, F)
+        ins, raw = ins_raw
+        if full:  # the observations hold their own rows
+            p, R = p.copy(), R.copy()
+        else:
+            self._p[sel], self._R[sel] = p, R
+        self._ins[sel] = ins
+        self._paths.append(sel, ins, p, F)
         self._step[sel] += 1
         ilist = I.tolist()
         contacts = self._contacts(sel, ilist, ins) if self._obstacles else [()] * len(I)
 
         # 4. roll and sensors
-        theta = unwrap_next(self._theta[sel], twist_angle_rows(R))
+        half = np.isnan(raw)
+        if half.any():  # near a half turn: the reference swing–twist split (as the Simulator)
+            raw[half] = twist_angle(R[half])
+        theta = unwrap_next(self._theta[sel], raw)
         self._theta[sel] = theta
         if self._setback > 0.0:  # the coil behind the tip: the Simulator's `coil_pose`, over the rows
             seen_p, seen_R = coil_pose_rows(ins, self._setback, self._paths, sel, self._channel, self._node_s,

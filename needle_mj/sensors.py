@@ -30,7 +30,8 @@ import numpy as np
 
 from needle_mj import constants as C
 from needle_mj.config import SensorParams
-from needle_mj.geometry import mat_vec_rows, rot_z_scalar, so3_exp_rows, so3_exp_scalar
+from needle_mj.geometry import rot_z_scalar, so3_exp_scalar
+from needle_mj.kernels import split_readings, tracker_rows
 
 
 @dataclass(frozen=True)
@@ -86,18 +87,6 @@ class NoiseModel:
         g6 = self.a * g6 + self.b * w6[..., :6]
         e5 = self.sigma5 * (self.slow * g5 + self.jitter * w5[..., 5:])
         e6 = self.sigma6 * (self.slow * g6 + self.jitter * w6[..., 6:])
-        return g5, g6, e5, e6
-
-    def step_scalar(self, g5: list[float], g6: list[float], w5: np.ndarray, w6: np.ndarray):
-        """`step` for one tracker in Python floats, with its bits (the same elementwise
-        operations): g5 (5), g6 (6) lists, w5 (10,), w6 (12,) → lists g5, g6, e5, e6 (numpy's
-        per-call overhead on these 5- and 6-vectors was most of a single insertion's reading)."""
-        a, b, slow, jit = self.a, self.b, self.slow, self.jitter
-        w5, w6 = w5.tolist(), w6.tolist()
-        g5 = [a * g + b * w for g, w in zip(g5, w5)]
-        g6 = [a * g + b * w for g, w in zip(g6, w6)]
-        e5 = [s * (slow * g + jit * w) for s, g, w in zip(self.sigma5.tolist(), g5, w5[5:])]
-        e6 = [s * (slow * g + jit * w) for s, g, w in zip(self.sigma6.tolist(), g6, w6[6:])]
         return g5, g6, e5, e6
 
 
@@ -166,8 +155,9 @@ class EMTracker:
         self._rng5, self._rng6, self._rngf = rng_5dof, rng_6dof, rng_faults
         self.bias_m = np.asarray(p.bias_m, dtype=float) + rng_faults.normal(0.0, 1.0, 3) * p.bias_spread_m
         self.distortion = np.eye(3) + rng_faults.normal(0.0, 1.0, (3, 3)) * p.distortion_per_m
-        self._g5 = rng_5dof.standard_normal(5).tolist()  # stationary start of the slow errors (floats: `NoiseModel.step_scalar`)
-        self._g6 = rng_6dof.standard_normal(6).tolist()
+        self._g5 = rng_5dof.standard_normal(5).reshape(1, 5)  # stationary start of the slow errors (a row of one: `kernels.tracker_rows`)
+        self._g6 = rng_6dof.standard_normal(6).reshape(1, 6)
+        self._dist1, self._bias1 = self.distortion[None], self.bias_m[None]
         self._delay: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=p.latency_steps + 1)
         self._last5: Reading5 | None = None
         self._last6: Reading6 | None = None
@@ -189,13 +179,13 @@ class EMTracker:
     @property
     def state(self) -> TrackerState:
         return TrackerState(
-            np.array(self._g5), np.array(self._g6), tuple((p.copy(), R.copy()) for p, R in self._delay),
+            self._g5[0].copy(), self._g6[0].copy(), tuple((p.copy(), R.copy()) for p, R in self._delay),
             self._last5, self._last6, self._noise, self._used,
         )
 
     @state.setter
     def state(self, s: TrackerState) -> None:
-        self._g5, self._g6 = np.asarray(s.g5, dtype=float).tolist(), np.asarray(s.g6, dtype=float).tolist()
+        self._g5, self._g6 = np.array(s.g5, dtype=float).reshape(1, 5), np.array(s.g6, dtype=float).reshape(1, 6)
         self._delay = deque(((p.copy(), R.copy()) for p, R in s.delay), maxlen=self.params.latency_steps + 1)
         self._last5, self._last6 = s.last5, s.last6
         self._noise, self._used = s.noise, s.noise_used
@@ -205,31 +195,30 @@ class EMTracker:
         p = self.params
         self._delay.append((position.copy(), rotation.copy()))
         pos, R = self._delay[0]  # oldest held sample = latency_steps periods ago
-        seen = self.distortion @ pos + self.bias_m
 
         if self._used == NOISE_BLOCK:
             self._noise, self._used = self.draw_noise(), 0
         k, noise = self._used, self._noise
         self._used = k + 1
-        self._g5, self._g6, e5, e6 = self.noise_model.step_scalar(self._g5, self._g6, noise.w5[k], noise.w6[k])
         dropped = p.dropout_probability > 0 and noise.uf[k] < p.dropout_probability
-
+        # the arithmetic is the batch's kernel on a row of one (it updates the slow errors in place)
+        nm = self.noise_model
+        out = np.empty((1, 18))
+        tracker_rows(
+            pos[None], R[None], self._dist1, self._bias1, _NO_MOUNT if self.mount is None else self.mount,
+            self._g5, self._g6, noise.w5[k : k + 1], noise.w6[k : k + 1], nm.a, nm.b, nm.slow, nm.jitter, nm.sigma5,
+            nm.sigma6, out,
+        )
         if dropped and self._last5 is not None:
             r5 = Reading5(self._last5.position_m, self._last5.axis, False)
             r6 = Reading6(self._last6.position_m, self._last6.rotation, False)
         else:
-            # (the 3-vector sums in Python floats: the same elementwise operations as numpy's)
-            # the coil frame R·M (`coil_mount`: roll offset and axis tilt; skipped when coaxial)
-            Rc = R if self.mount is None else R @ self.mount
-            (r00, r01, _), (r10, r11, _), (r20, r21, _) = Rc.tolist()
-            sx, sy, sz = seen.tolist()
-            # axis noise: a rotation about an axis perpendicular to η (coil x/y): w = Rc[:, 0]·n_x + Rc[:, 1]·n_y
-            nx, ny = e5[3], e5[4]
-            axis = so3_exp_scalar(r00 * nx + r01 * ny, r10 * nx + r11 * ny, r20 * nx + r21 * ny) @ Rc[:, 2]
-            r5 = Reading5(np.array((sx + e5[0], sy + e5[1], sz + e5[2])), axis / math.sqrt(axis @ axis), True)
-            r6 = Reading6(np.array((sx + e6[0], sy + e6[1], sz + e6[2])), Rc @ so3_exp_scalar(e6[3], e6[4], e6[5]), True)
+            r5, r6 = Reading5(out[0, 0:3], out[0, 3:6], True), Reading6(out[0, 6:9], out[0, 9:18].reshape(3, 3), True)
             self._last5, self._last6 = r5, r6
         return r5, r6
+
+
+_NO_MOUNT = np.zeros((0, 0))  # `kernels.tracker_rows`'s "coaxial coil, no roll offset"
 
 
 class TrackerRows:
@@ -303,22 +292,20 @@ class TrackerRows:
         else:  # the oldest held sample
             oldest = np.maximum(c + 1 - L1, 0) % L1
             pos, R = self._line_p[rows, oldest], self._line_R[rows, oldest]
-        seen = mat_vec_rows(self._dist[sel], pos) + self._bias[sel]
         w5, w6, uf = self._noise(rows)
-        g5, g6, e5, e6 = self.model.step(self._g5[sel], self._g6[sel], w5, w6)
-        self._g5[sel], self._g6[sel] = g5, g6
-        # axis noise: a rotation about an axis perpendicular to η (coil x/y); both sensors'
-        # rotation noise in one call
+        nm = self.model
+        full = isinstance(sel, slice) and sel == slice(None)
+        g5, g6 = (self._g5, self._g6) if full else (self._g5[rows], self._g6[rows])  # (the full rows in place)
+        out = np.empty((len(rows), 18))
+        tracker_rows(
+            np.ascontiguousarray(pos), np.ascontiguousarray(R), self._dist[sel], self._bias[sel],
+            _NO_MOUNT if self._mount is None else self._mount, g5, g6, w5, w6, nm.a, nm.b, nm.slow, nm.jitter,
+            nm.sigma5, nm.sigma6, out,
+        )
+        p5, axis, p6, R6 = split_readings(out)
+        if not full:
+            self._g5[rows], self._g6[rows] = g5, g6
         b = len(rows)
-        Rc = R if self._mount is None else R @ self._mount  # the coil frame (`coil_mount`)
-        w = Rc[:, :, 0] * e5[:, 3:4] + Rc[:, :, 1] * e5[:, 4:5]
-        rv = np.concatenate([w, e6[:, 3:]])
-        S = so3_exp_rows(rv[:, 0], rv[:, 1], rv[:, 2])
-        axis = np.matmul(S[:b], Rc[:, :, 2:3])[..., 0]
-        axis = axis / np.sqrt(np.matmul(axis[:, None, :], axis[:, :, None])[:, 0])
-        p5 = seen + e5[:, :3]
-        p6 = seen + e6[:, :3]
-        R6 = Rc @ S[b:]
         last5, last6 = self._last5, self._last6
         dropout = self.params.dropout_probability
         if dropout <= 0:  # no dropouts: every reading is new (map: the same objects, without a Python loop body)

@@ -49,17 +49,18 @@ from needle_mj.geometry import (
     rot_z,
     rot_z_rows,
     rot_z_scalar,
+    twist_angle,
     twist_angle_scalar,
-    unicycle_increment_scalar,
     unwrap_next_scalar,
 )
+from needle_mj.kernels import advance_tip_rows, link_friction_rows
 from needle_mj.model import build_model, link_spans_m, node_positions_m
 from needle_mj.obstacles import Capsule, generate_obstacles
 from needle_mj.path import ChannelPath, PathRows, TissuePath
 from needle_mj.seeding import as_seed_sequence, stream
 from needle_mj.sensors import EMTracker, Reading5, Reading6
-from needle_mj.tissue import TissueRealization
-from needle_mj.torsion import TorsionChain, tissue_viscous_share
+from needle_mj.tissue import MAX_DEPTH_M, TissueRealization
+from needle_mj.torsion import TorsionChain
 
 
 @dataclass(frozen=True)
@@ -204,6 +205,10 @@ def coil_pose_rows(
     return pos + setback_m * R[:, :, 2], R
 
 
+_ROW0 = np.zeros(1, dtype=np.int64)  # a single insertion's table starts at row 0
+_ENTRY = np.zeros(1)  # the tip at the entry point, σ = 0, as a row of one
+
+
 PREWIND_RATE_RAD_PER_S = 2.0 * math.pi
 """Fastest base rotation while pre-winding (rad/s): one turn a second, the gelatin recordings'
 roll rate (their |u_roll| ≤ 2π rad/s), so the shaft winds as it does in an insertion."""
@@ -336,7 +341,7 @@ class Simulator:
         rate = prewind_rad / (n_wind * T)
         ch, n_sub = self.chain, self.numerics.substeps
         for k in range(n_wind + PREWIND_REST_PERIODS):
-            self._set_friction(0.0)
+            self._set_friction(_ENTRY)
             ch.advance(rate if k < n_wind else 0.0, n_sub)
         c = ch.tip_roll
         d = ch.data
@@ -368,43 +373,59 @@ class Simulator:
                                          self.setup.drive_skips_short_slot_reversals)
         T = C.CONTROL_PERIOD_S
         tip_sigma = self._insert_len
+        tip_row = np.array((tip_sigma,))
 
         # 1. friction from where each link's material is now
-        self._set_friction(tip_sigma)
+        self._set_friction(tip_row)
 
         # 2. torsion physics
         q0 = self.chain.tip_roll
         self.chain.advance(u_roll, self.numerics.substeps)
         q1 = self.chain.tip_roll
 
-        # 3. tip kinematics with the simulated tip roll rate
-        kappa = self.tissue.tip_curvature(tip_sigma + 0.5 * u_insert * T)
-        dR, dp = unicycle_increment_scalar(u_insert, (q1 - q0) / T, kappa, T)
-        self._p = self._p + self._R @ dp
-        self._R = self._R @ dR
-        self._insert_len = tip_sigma + u_insert * T
-        self.tissue_path.append(self._insert_len, self._p, self._R @ rot_z_scalar(-q1))
+        # 3. tip kinematics with the simulated tip roll rate (the batch's kernel on one row;
+        # it updates the pose in place: observations and `state` hold copies)
+        tis = self.tissue
+        ins_raw, F = np.empty((2, 1)), np.empty((1, 3, 3))
+        advance_tip_rows(self._R[None], self._p[None], tip_row, np.array((u_insert,)), np.array((q0,)), np.array((q1,)),
+                         tis.grid_m, tis.kappa_per_m, _ROW0, T, ins_raw, F)
+        self._insert_len = float(ins_raw[0, 0])
+        self.tissue_path.append(self._insert_len, self._p, F[0])
         self._step += 1
         contacts = self._obstacle_contacts() if self.n_obstacles else ()
-        self._last = self._observe(u_insert, u_roll, contacts)
+        self._last = self._observe(u_insert, u_roll, contacts, float(ins_raw[1, 0]))
         return self._last
 
-    def _set_friction(self, tip_sigma: float) -> None:
+    def _set_friction(self, tip_row: np.ndarray) -> None:
         """Every link's friction from where its material is with the tip at path position
-        tip_sigma (m): channel, the insertion's tissue realization, the elastic grip."""
-        L = self.needle.length_m
-        coulomb_nm, tissue_nm, viscous = self.tissue.link_friction(self._bounds_s - (L - tip_sigma), tip_sigma)
+        tip_row[0] (m, a row of one: `kernels.link_friction_rows`): channel, the insertion's
+        tissue realization, the elastic grip."""
+        tip_sigma = float(tip_row[0])
+        if tip_sigma > MAX_DEPTH_M:
+            raise ValueError(f"insertion depth {tip_sigma:.3f} m is beyond the modelled {MAX_DEPTH_M} m of tissue")
+        tis = self.tissue
+        out = np.empty((4, 1, self.needle.n_links))
+        link_friction_rows(
+            self._bounds_s, self.needle.length_m, tip_row, tis.channel.bounds_m, tis.channel_cum_nm,
+            self.setup.viscous_nms_per_m, self.preset.friction.viscous_nms_per_m, tis.grid_m, tis.tissue_cum_nm, _ROW0, out,
+        )
+        coulomb, tissue_nm, viscous, held_v = out[:, 0]
         static_extra = (self._ratio - 1.0) * tissue_nm if self._ratio > 1.0 and tip_sigma > 0 else None
         self.chain.set_friction(
-            coulomb_nm, viscous, static_extra, self.preset.friction.stick_velocity_rad_per_s
+            coulomb, viscous, static_extra, self.preset.friction.stick_velocity_rad_per_s
         )
         phi = self.preset.friction.presliding_rad
         if phi > 0.0:  # the tissue's share through its elastic grip (TorsionChain.set_grip)
-            held_v = tissue_viscous_share(self._bounds_s - (L - tip_sigma), tip_sigma, self.preset.friction.viscous_nms_per_m)
             self.chain.set_grip(tissue_nm, held_v, phi)
 
-    def _observe(self, u_insert: float, u_roll: float, contacts: tuple[int, ...] = ()) -> Observation:
-        self._theta = unwrap_next_scalar(self._theta, twist_angle_scalar(self._R))
+    def _observe(self, u_insert: float, u_roll: float, contacts: tuple[int, ...] = (), raw_roll: float | None = None) -> Observation:
+        """The observation of the current state; raw_roll (rad) is the tip's wrapped twist angle
+        when the caller has it (`kernels.advance_tip_rows`; NaN near a half turn)."""
+        if raw_roll is None:
+            raw_roll = twist_angle_scalar(self._R)
+        elif raw_roll != raw_roll:  # NaN: near a half turn, the reference swing–twist split
+            raw_roll = float(twist_angle(self._R[None])[0])
+        self._theta = unwrap_next_scalar(self._theta, raw_roll)
         if self._setback > 0.0:
             r5, r6 = self.tracker.measure(*self.coil_pose())
         else:
@@ -473,7 +494,7 @@ class Simulator:
         if len(s.pending_roll_rad_per_s) != self._act_latency:
             raise ValueError(f"need {self._act_latency} pending roll commands, got {len(s.pending_roll_rad_per_s)}")
         self._step, self._insert_len, self._theta, self._last = int(s.step), float(s.insert_len_m), float(s.roll_rad), s.observation
-        self._p, self._R = np.array(s.tip_position_m, dtype=float), np.array(s.tip_rotation, dtype=float)
+        self._p, self._R = np.array(s.tip_position_m, dtype=float, order="C"), np.array(s.tip_rotation, dtype=float, order="C")
         self._pending_roll = deque(float(u) for u in s.pending_roll_rad_per_s)
         self._alpha0 = float(s.alpha_ref_rad)
 
