@@ -8,10 +8,9 @@ stepping each `Simulator` on its own.
     obs = batch.step(u_insert[:3], u_roll[:3], ids=[0, 4, 9])   # only some insertions
     batch.sync()                                      # the Simulators now hold the final state
 
-Structure: this module only sequences a period; the physics is the components'. Each
-component exposes a public state and kernels that broadcast over a batch axis, and the
-Simulator's one-insertion path and this batch use the same ones (where the Simulator has a
-faster scalar form, a `_rows` twin of it with the same bits, tested bitwise):
+Structure: this module only sequences a period; the physics is the components'. The
+period's arithmetic is `needle_mj.kernels` (compiled over rows): the Simulator runs it on a
+row of one, this batch on its rows, so the two agree bit for bit by construction:
 - MuJoCo: one `mujoco.batch.Batch` holds the B torsion chains as state rows of one model
   (`dof_frictionloss`, `dof_damping` expanded per insertion); each period is one C call
   (three, one per substep, for rows whose stick–slip friction is re-evaluated every
@@ -19,14 +18,12 @@ faster scalar form, a `_rows` twin of it with the same bits, tested bitwise):
   tests/needle_mj/test_batch.py checks, that a row steps exactly as an MjData would. The
   batch steps the model without its geoms and lights (`_physics_model`): with explicit link
   inertias and contacts off they only cost kinematics time; the dynamics never read them.
-- friction: `tissue.friction_from_tables` on the insertions' public tables, with
-  `tissue.interp_rows` (numpy's interpolation arithmetic on per-row tables) as the lookup;
-- tip kinematics, roll: `geometry`'s `_rows` functions, the bits of the Simulator's
-  `_scalar` ones (see the naming rule there);
+- friction: `kernels.link_friction_rows` on the insertions' public tables (raveled per row);
+- tip kinematics, the path frame, the raw roll: `kernels.advance_tip_rows`;
 - the cut path: `path.PathRows` (the rule of `TissuePath.append`, `path.append_slot`), and
   its lookups over rows: the coil pose (`simulator.coil_pose_rows`, `PathRows.pose_at`) and
   the lung's link frames (`PathRows.pose_quat_rows`, one cached quaternion per sample);
-- sensors: `sensors.TrackerRows` (the kernel and noise blocks of `EMTracker`);
+- sensors: `sensors.TrackerRows` (`kernels.tracker_rows` and the noise blocks of `EMTracker`);
 - everything else (tissue draw, obstacles, the first reading) is `Simulator.reset` itself,
   and the lung's contact query is each insertion's `Simulator.contacts_at`.
 State passes through public accessors only: `Simulator.state` (`InsertionState`),
@@ -58,7 +55,7 @@ from needle_mj.model import build_spec, node_positions_m
 from needle_mj.path import PathRows
 from needle_mj.sensors import NOISE_BLOCK, TrackerRows
 from needle_mj.simulator import InsertionState, Observation, Simulator, coil_pose_rows, drive_executed_rate
-from needle_mj.tissue import MAX_DEPTH_M, interp_rows
+from needle_mj.tissue import MAX_DEPTH_M
 from needle_mj.torsion import FrictionState, GripState, grip_stiffness, stick_slip_frictionloss
 
 _INTEGRATION = int(mujoco.mjtState.mjSTATE_INTEGRATION)
@@ -482,4 +479,4 @@ class BatchSimulator:
         return out
 
 
-__all__ = ["NOISE_BLOCK", "BatchSimulator", "interp_rows"]
+__all__ = ["NOISE_BLOCK", "BatchSimulator"]

@@ -221,13 +221,6 @@ def _math_rows(f, v: np.ndarray) -> np.ndarray:
     return np.fromiter(map(f, v.tolist()), float, len(v))
 
 
-def mat_vec_rows(A: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """A[i] @ v[i] for A (n, 3, 3), v (n, 3) → (n, 3), with the bits of the 2-D product: a
-    stacked np.matmul calls the same BLAS routine on every slice (einsum or written-out sums
-    round differently, BLAS fuses multiply–adds)."""
-    return np.matmul(A, v[..., None])[..., 0]
-
-
 def rot_z_rows(theta: np.ndarray) -> np.ndarray:
     """`rot_z_scalar` of each θ (n,) → (n, 3, 3), with the same bits."""
     theta = np.asarray(theta, dtype=float)
@@ -260,38 +253,6 @@ def so3_exp_rows(wx: np.ndarray, wy: np.ndarray, wz: np.ndarray) -> np.ndarray:
     R[:, 2, 1] = by * wz + a * wx
     R[:, 2, 2] = 1.0 - b * (wx * wx + wy * wy)
     return R
-
-
-def unicycle_increment_rows(u1: np.ndarray, u2: np.ndarray, kappa: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """`unicycle_increment_scalar` over arrays (n,) → dR (n, 3, 3), dp (n, 3), with the same bits."""
-    wx, wz, vz = kappa * u1 * dt, u2 * dt, u1 * dt
-    th2 = wx * wx + wz * wz
-    a = 1.0 - th2 / 6.0
-    b = 0.5 - th2 / 24.0
-    c = 1.0 / 6.0 - th2 / 120.0
-    big = ~(th2 < 1e-12)
-    if big.any():
-        t2 = th2[big]
-        th = np.sqrt(t2)
-        sn, cs = _math_rows(math.sin, th), _math_rows(math.cos, th)
-        a[big], b[big], c[big] = sn / th, (1.0 - cs) / t2, (th - sn) / (t2 * th)
-    # the products associate left to right, as in the scalar code: (b·wz)·wz, (vz·c)·wx·wz
-    bwz, awz, awx, bwx = b * wz, a * wz, a * wx, b * wx
-    dR = np.empty(wx.shape + (3, 3))
-    dR[:, 0, 0] = 1.0 - bwz * wz
-    dR[:, 0, 1] = -a * wz
-    dR[:, 0, 2] = bwx * wz
-    dR[:, 1, 0] = awz
-    dR[:, 1, 1] = 1.0 - b * th2
-    dR[:, 1, 2] = -a * wx
-    dR[:, 2, 0] = bwx * wz
-    dR[:, 2, 1] = awx
-    dR[:, 2, 2] = 1.0 - bwx * wx
-    dp = np.empty(wx.shape + (3,))
-    dp[:, 0] = vz * c * wx * wz
-    dp[:, 1] = -vz * b * wx
-    dp[:, 2] = vz * (1.0 - c * wx * wx)
-    return dR, dp
 
 
 def swing(eta: np.ndarray) -> np.ndarray:

@@ -105,7 +105,8 @@ def interp_row(x, xp, fp, off):
 @njit(cache=True)
 def link_friction_rows(bounds_s, length_m, tip_sigma, ch_bounds, ch_cum, visc_setup, visc_tissue, grid, tissue_cum, row0, out):
     """Every link's friction from where its material is (the arithmetic of
-    `tissue.friction_from_tables` and `torsion.tissue_viscous_share`), per row.
+    `tissue.friction_from_tables`, and the tissue's part of the viscous coefficient, which
+    the elastic grip moves onto the collars), per row.
 
     bounds_s (N+1,): material coordinates of the link boundaries, base to tip (m);
     length_m: the needle; tip_sigma (b,): σ of each row's tip (m); ch_bounds, ch_cum (K+1,):

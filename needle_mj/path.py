@@ -32,7 +32,7 @@ _SAMPLE_M = 1e-3  # channel centreline sampling for poses (display and collision
 def _interp_nearest(xp: np.ndarray, fp: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For s (k,) within [xp[0], xp[-1]] (xp (n,) increasing, fp (n, 3)): np.interp(s, xp,
     fp[:, c]) for every column c at once, and the nearest-frame index min(searchsorted(xp, s),
-    n − 1), from one search. The arithmetic is np.interp's (as in `tissue.interp_rows`):
+    n − 1), from one search. The arithmetic is np.interp's (as in `kernels.interp_row`):
     slope·(s − xp[j]) + fp[j], slope = (fp[j+1] − fp[j]) / (xp[j+1] − xp[j]) for
     xp[j] ≤ s < xp[j+1], and fp[j] itself where s equals xp[j]. Three np.interp calls and a
     second search cost a lung period ~15 µs more for the same bits."""

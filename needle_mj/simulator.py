@@ -194,7 +194,7 @@ def coil_pose_rows(
 ) -> tuple[np.ndarray, np.ndarray]:
     """`coil_pose` of the batch's rows `sel` of `paths` at once, with its bits: tip_sigma_m
     (b,), rolls_rad (b, N) → positions (b, 3) m, rotations (b, 3, 3) (`PathRows.pose_at`;
-    the channel's pose elementwise; the roll by `interp_rows`, np.interp's arithmetic)."""
+    the channel's pose elementwise; the roll by `_interp_at`, np.interp's arithmetic)."""
     sc = tip_sigma_m - setback_m
     pos, F = paths.pose_at(sel, sc)
     behind = sc < 0.0

@@ -42,34 +42,6 @@ MAX_DEPTH_M = 0.30
 """Depth the tissue tables cover (m); an insertion deeper than this is refused."""
 
 
-def interp_rows(x: np.ndarray, xp: np.ndarray, fp_flat: np.ndarray, row_offset: np.ndarray) -> np.ndarray:
-    """`np.interp(x[..., r], xp, fp[r])` for every insertion r at once, with numpy's
-    arithmetic: the batched simulator's lookup in per-insertion tables.
-
-    x: (..., b) query points, the insertions on the last axis. xp: (G,) increasing sample
-    points shared by all insertions. fp_flat: the (B·G,) raveled per-insertion tables fp
-    (B, G); row_offset: (b,) index of each insertion's table start in fp_flat (insertion
-    index · G). Returns x's shape.
-
-    numpy computes slope·(x − xp[j]) + fp[j] with slope = (fp[j+1] − fp[j])/(xp[j+1] −
-    xp[j]) for xp[j] ≤ x < xp[j+1], fp[j] when x equals xp[j], and the end values outside
-    (tests/needle_mj/test_batch.py checks the bits against np.interp). Its fallback for a
-    NaN result (infinite slopes) is not reproduced; the tables here are finite.
-    """
-    G = len(xp)
-    j = np.searchsorted(xp, x, side="right") - 1
-    left, right = j < 0, j >= G - 1
-    jc = np.minimum(np.maximum(j, 0), G - 2)  # np.clip's definition, without its ~5 µs of Python overhead
-    base = row_offset + jc
-    f0, f1 = fp_flat[base], fp_flat[base + 1]
-    x0 = xp[jc]
-    slope = (f1 - f0) / (xp[jc + 1] - x0)
-    out = slope * (x - x0) + f0
-    out = np.where(x == x0, f0, out)
-    out = np.where(left, fp_flat[row_offset], out)
-    return np.where(right, fp_flat[row_offset + G - 1], out)
-
-
 def friction_from_tables(
     bounds_sigma: np.ndarray,
     tip_sigma: np.ndarray | float,
@@ -87,7 +59,8 @@ def friction_from_tables(
     row of bounds_sigma (a float, or (b,)); channel_bounds, channel_cum_nm: the channel's
     segment boundaries and cumulative Coulomb table (one for all insertions);
     lookup(σ, *tables): the cumulative tissue Coulomb table M(σ) (np.interp with one
-    insertion's grid and table, or `interp_rows` with a batch's). Returns (coulomb_nm,
+    insertion's grid and table). The numpy reference of `kernels.link_friction_rows`, which
+    the simulators step with (tests/needle_mj/test_kernels.py checks the bits). Returns (coulomb_nm,
     tissue_coulomb_nm, viscous_nms), each (N, ...): the links' kinetic Coulomb torques, their
     tissue part, and their viscous coefficients."""
     b = bounds_sigma

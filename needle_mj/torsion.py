@@ -41,14 +41,6 @@ class FrictionState:
     stick_velocity_rad_per_s: float
 
 
-def tissue_viscous_share(bounds_sigma: np.ndarray, tip_sigma: np.ndarray | float, viscous_tissue_nms_per_m: float) -> np.ndarray:
-    """The tissue's part of each link's viscous coefficient (N·m·s/rad), links on the first
-    axis as in `tissue.friction_from_tables` (the same arithmetic as its tissue term): what
-    the elastic grip moves onto the collars with the tissue's Coulomb friction."""
-    in_tis = np.minimum(np.maximum(bounds_sigma, 0.0), tip_sigma)
-    return viscous_tissue_nms_per_m * (in_tis[1:] - in_tis[:-1])
-
-
 def grip_stiffness(held_coulomb_nm: np.ndarray, presliding_rad: float) -> np.ndarray:
     """The elastic tissue grip of every link (any leading axes), N·m/rad: the tissue holds the
     link's collar with F_i/φ_p, so that the grip carries the Coulomb limit F_i at the pre-sliding

@@ -11,7 +11,7 @@ import pytest
 from needle_mj import constants as C
 from needle_mj.batch import BatchSimulator
 from needle_mj.sensors import NOISE_BLOCK, Reading5, Reading6
-from needle_mj.tissue import interp_rows
+from needle_mj.kernels import interp_row
 from needle_mj.config import NeedleParams, SensorParams
 from needle_mj.experiments.demo import steering_profile
 from needle_mj.experiments.generate import GenerateSpec, simulate_batch, simulate_insertion
@@ -181,16 +181,18 @@ def test_a_synced_insertion_goes_on_in_its_own_simulator():
 
 
 # ------------------------------------------------------------------------------ helpers exact
-def test_interp_rows_is_numpys_interpolation_bit_for_bit():
+def test_the_kernels_interpolation_is_numpys_bit_for_bit():
     rng = np.random.default_rng(0)
     xp = np.arange(0.0, 0.30 + 5e-5, 1e-4)
     fp = np.cumsum(rng.uniform(0, 1e-3, (4, len(xp))), axis=1)
     x = np.concatenate([rng.uniform(-0.01, 0.31, (4, 50)), xp[rng.integers(0, len(xp), (4, 10))],
                         np.full((4, 1), xp[-1]), np.full((4, 1), xp[0]), np.full((4, 1), -0.0)], 1)
     rows = np.array([2, 0, 3, 1])
-    got = interp_rows(x.T, xp, fp.ravel(), rows * len(xp)).T  # (insertions on the last axis)
+    flat = fp.ravel()
+    got = np.array([[interp_row(v, xp, flat, r * len(xp)) for v in x[j]] for j, r in enumerate(rows)])
     want = np.array([np.interp(x[j], xp, fp[r]) for j, r in enumerate(rows)])
     np.testing.assert_array_equal(got, want)
+    assert (np.signbit(got) == np.signbit(want)).all()
 
 
 def test_block_draws_equal_single_draws():

@@ -112,14 +112,6 @@ def test_rows_versions_have_the_scalar_bits():
     row, including the small-angle branches and the half-turn fallback of the twist angle."""
     rng = np.random.default_rng(7)
     n = 400
-    u1 = np.concatenate([rng.uniform(0, 0.01, n - 3), [0.0, 0.0, 1e-9]])
-    u2 = np.concatenate([rng.normal(size=n - 3) * 6, [0.0, 1e-7, 0.0]])  # th² below 1e-12 in the last rows
-    kappa = rng.uniform(0, 10, n)
-    dR, dp = g.unicycle_increment_rows(u1, u2, kappa, 0.025)
-    for i in range(n):
-        a, b = g.unicycle_increment_scalar(float(u1[i]), float(u2[i]), float(kappa[i]), 0.025)
-        np.testing.assert_array_equal(dR[i], a)
-        np.testing.assert_array_equal(dp[i], b)
     w = np.concatenate([rng.normal(size=(n - 2, 3)) * rng.uniform(0, 3, (n - 2, 1)), [[0.0, 0.0, 0.0], [1e-9, 0.0, 0.0]]])
     S = g.so3_exp_rows(w[:, 0], w[:, 1], w[:, 2])
     theta = rng.normal(size=n) * 4
@@ -132,8 +124,6 @@ def test_rows_versions_have_the_scalar_bits():
     np.testing.assert_array_equal(tw, [g.twist_angle_scalar(r) for r in R])
     prev = rng.normal(size=n) * 20
     np.testing.assert_array_equal(g.unwrap_next(prev, tw), [g.unwrap_next_scalar(float(a), float(b)) for a, b in zip(prev, tw)])
-    v = rng.normal(size=(n, 3))
-    np.testing.assert_array_equal(g.mat_vec_rows(R, v), [r @ x for r, x in zip(R, v)])
 
 
 def test_frame_with_z_is_batched_and_keeps_the_half_turn_at_minus_z():
