@@ -21,9 +21,9 @@ its order (numba, without `fastmath`, does not reorder or fuse them):
   same bits on every machine. Each is one correctly rounded fma chain: the error bound of
   tests/test_kernels.py holds everywhere.
 
-Compiled with `cache=True`: numba writes its cache to `__pycache__` beside this module (or,
-where that is read-only, to its user cache directory; with neither it compiles in memory
-each process, about a second per kernel).
+Compiled with `cache=True` (`_njit`): numba writes its cache to `__pycache__` beside this
+module, or where that is read-only to its user cache directory; where neither is writable numba
+refuses `cache=True`, and `_njit` then compiles in memory in each process instead.
 """
 
 from __future__ import annotations
@@ -34,6 +34,20 @@ import numpy as np
 from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
+
+
+def _njit(**options):
+    """numba's `njit(cache=True, **options)`, or without the cache where numba finds no
+    writable cache directory (it raises at decoration then)."""
+
+    def wrap(f):
+        try:
+            return njit(cache=True, **options)(f)
+        except RuntimeError:  # "cannot cache function ...: no locator available"
+            return njit(cache=False, **options)(f)
+
+    return wrap
+
 
 _HALF_TURN_W = 1e-6
 """Quaternion w below which `twist_angle_rows` leaves a row to `geometry.twist_angle` (the
@@ -54,7 +68,7 @@ def fma(typingctx, a, b, c):
 
 
 # ------------------------------------------------------------------------------ small algebra
-@njit(cache=True, inline="always")
+@_njit(inline="always")
 def mm3(A, B, C):
     """C = A·B for 3×3 arrays (C must not alias A or B); the fma order of the module docstring."""
     for i in range(3):
@@ -63,24 +77,24 @@ def mm3(A, B, C):
             C[i, j] = fma(a2, B[2, j], fma(a1, B[1, j], a0 * B[0, j]))
 
 
-@njit(cache=True, inline="always")
+@_njit(inline="always")
 def mv3(A, x0, x1, x2, y):
     """y = A·(x0, x1, x2) for a 3×3 A; the fma order of the module docstring."""
     for i in range(3):
         y[i] = fma(A[i, 2], x2, fma(A[i, 0], x0, A[i, 1] * x1))
 
 
-@njit(cache=True, inline="always")
+@_njit(inline="always")
 def _max(a, b):
     return a if a > b else b  # np.maximum: b when equal
 
 
-@njit(cache=True, inline="always")
+@_njit(inline="always")
 def _min(a, b):
     return a if a < b else b  # np.minimum: b when equal
 
 
-@njit(cache=True)
+@_njit()
 def interp_row(x, xp, fp, off):
     """np.interp(x, xp, fp[off : off + len(xp)]) at one point, with numpy's arithmetic:
     slope·(x − xp[j]) + fp[j] for xp[j] < x < xp[j+1], slope = (fp[j+1] − fp[j])/(xp[j+1] −
@@ -102,7 +116,7 @@ def interp_row(x, xp, fp, off):
 
 
 # ------------------------------------------------------------------------------ 1. friction
-@njit(cache=True)
+@_njit()
 def link_friction_rows(bounds_s, length_m, tip_sigma, ch_bounds, ch_cum, visc_setup, visc_tissue, grid, tissue_cum, row0, out):
     """Every link's friction from where its material is (the arithmetic of
     `tissue.friction_from_tables`, and the tissue's part of the viscous coefficient, which
@@ -139,7 +153,7 @@ def link_friction_rows(bounds_s, length_m, tip_sigma, ch_bounds, ch_cum, visc_se
 
 
 # ------------------------------------------------------------------------------ 3. the tip
-@njit(cache=True)
+@_njit()
 def unicycle_increment(u1, u2, kappa, dt, dR, dp):
     """The body-frame increment of one exact unicycle step (`geometry.unicycle_step`, written
     out for ω = (κ·u1, 0, u2)·dt, v = (0, 0, u1·dt)) into dR (3, 3), dp (3,)."""
@@ -166,7 +180,7 @@ def unicycle_increment(u1, u2, kappa, dt, dR, dp):
     dp[2] = vz * (1.0 - c * wx * wx)
 
 
-@njit(cache=True)
+@_njit()
 def twist_angle_fast(R):
     """θ = 2·atan2(q_z, q_w) of R's quaternion (`geometry.twist_angle_scalar`), or NaN where
     w ≤ `_HALF_TURN_W` (near a half turn the ratio is rounding noise; the caller then takes
@@ -177,7 +191,7 @@ def twist_angle_fast(R):
     return 2.0 * math.atan2(R[1, 0] - R[0, 1], 4.0 * w * w)
 
 
-@njit(cache=True)
+@_njit()
 def advance_tip_rows(R, p, tip_sigma, u1, q0, q1, grid, kappa_flat, row0, dt, ins_raw, F):
     """The tip's step with the simulated tip roll rate, per row: κ at mid-period depth from
     each row's table, the unicycle increment with u2 = (q1 − q0)/dt, p ← p + R·dp, R ← R·dR,
@@ -209,7 +223,7 @@ def advance_tip_rows(R, p, tip_sigma, u1, q0, q1, grid, kappa_flat, row0, dt, in
 
 
 # ------------------------------------------------------------------------------ 4. sensors
-@njit(cache=True)
+@_njit()
 def _so3_exp(wx, wy, wz, S):
     """exp([w]×) by Rodrigues' formula into S (3, 3) (`geometry.so3_exp_scalar`)."""
     th2 = wx * wx + wy * wy + wz * wz
@@ -229,7 +243,7 @@ def _so3_exp(wx, wy, wz, S):
     S[2, 2] = 1.0 - b * (wx * wx + wy * wy)
 
 
-@njit(cache=True)
+@_njit()
 def tracker_rows(pos, R, distortion, bias, mount, g5, g6, w5, w6, a, bw, slow, jitter, sigma5, sigma6, out):
     """The EM tracker's arithmetic for one reading per row (`sensors.EMTracker.measure` and
     `sensors.NoiseModel`): the distorted, biased position, the Gauss–Markov errors, the 5-DOF

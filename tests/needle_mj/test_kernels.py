@@ -156,3 +156,18 @@ def test_the_tracker_kernel_applies_the_noise_model():
     tilt = np.arccos(np.clip(np.einsum("ni,ni->n", ax5, Rc[:, :, 2]), -1, 1))
     np.testing.assert_allclose(tilt, np.hypot(want[2][:, 3], want[2][:, 4]), rtol=1e-6, atol=1e-12)
     np.testing.assert_allclose(R6, Rc @ g.so3_exp(want[3][:, 3:]), rtol=0, atol=1e-14)
+
+
+def test_kernels_compile_where_no_cache_directory_is_writable(monkeypatch):
+    """A read-only install: numba then finds no cache locator and refuses cache=True; `_njit`
+    compiles in memory instead."""
+    from numba.core import caching
+
+    monkeypatch.setattr(caching.CacheImpl, "_locator_classes", [])
+
+    def twice(x):
+        return 2.0 * x
+
+    f = K._njit()(twice)
+    assert f(1.5) == 3.0
+    assert not f._cache.__class__.__name__.endswith("FunctionCache")  # (the in-memory NullCache)
