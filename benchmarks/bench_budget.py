@@ -24,7 +24,8 @@ same commands whatever their own benchmark helpers are):
 - batched: `BatchSimulator` of B = `--batch` insertions, the same profile per insertion;
 - MuJoCo: `mj_step` alone on the preset's model for the same periods (the friction of the
   single run's last period, the profile's roll command), i.e. the step's share of a period.
-Budgets (issue 11): single ≥ 200×, batched ≥ 500× real time. Nothing here is a test.
+Budgets (DESIGN.md, issue 22): single ≥ 300×, batched ≥ 600× real time. `--clock cpu` times the
+worker's CPU time instead of wall time, for a loaded machine. Nothing here is a test.
 """
 
 from __future__ import annotations
@@ -54,7 +55,8 @@ PERIODS = 480  # 60 mm at 5 mm/s, as benchmarks/bench_sim.py and bench_batch.py
 SPEED_M_PER_S = 5e-3  # λ1 (needle_mj.constants.INSERTION_SPEED_M_PER_S)
 ROLL_RAD_PER_S = 6.283185307179586  # λ2 = 2π rad/s
 REVERSAL_S = (0.3, 0.9)  # as needle_mj's steering-like demo profile
-BUDGET = {"single": 200.0, "batched": 500.0}
+BUDGET = {"single": 300.0, "batched": 600.0}  # DESIGN.md's performance budget (issue 22)
+CLOCKS = {"wall": "wall time (perf_counter)", "cpu": "the worker's CPU time (process_time)"}
 
 
 # ------------------------------------------------------------------------------ worker
@@ -77,6 +79,8 @@ def profile(seed: int, n: int):
 
 def worker(args: argparse.Namespace) -> dict:
     os.sched_setaffinity(0, {args.cpu})
+    # CPU time of this process (--clock cpu) leaves out the time a loaded machine keeps it waiting
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
     # The venv's editable install maps `needle_mj.models` (the MJCF) to the checkout's models/
     # by its own import hook, which PYTHONPATH does not override: drop the hook, so the tree's
     # needle_mj finds its own models/ (`models_dir()` falls back to <tree>/models).
@@ -98,12 +102,12 @@ def worker(args: argparse.Namespace) -> dict:
     sim.reset(1000)
     for k in range(20):  # warm caches and lazy imports
         sim.step(SPEED_M_PER_S, u[0][k])
-    t0 = time.perf_counter()
+    t0 = clock()
     for s in range(n_single):
         sim.reset(s)
         for k in range(PERIODS):
             sim.step(SPEED_M_PER_S, u[s][k])
-    out["single_us"] = 1e6 * (time.perf_counter() - t0) / (n_single * PERIODS)
+    out["single_us"] = 1e6 * (clock() - t0) / (n_single * PERIODS)
     warn = getattr(sim, "mujoco_warnings", lambda: {})()
 
     # batched
@@ -115,11 +119,11 @@ def worker(args: argparse.Namespace) -> dict:
         bs = BatchSimulator([Simulator(preset) for _ in range(B)])
         uB = np.array(u[:B])
         v = np.full(B, SPEED_M_PER_S)
-        t0 = time.perf_counter()
+        t0 = clock()
         bs.reset(list(range(B)))
         for k in range(PERIODS):
             bs.step(v, uB[:, k])
-        out["batched_us"] = 1e6 * (time.perf_counter() - t0) / (B * PERIODS)
+        out["batched_us"] = 1e6 * (clock() - t0) / (B * PERIODS)
     except (ImportError, TypeError, ValueError, AttributeError) as err:
         out["batched_error"] = f"{type(err).__name__}: {err}"
 
@@ -127,13 +131,13 @@ def worker(args: argparse.Namespace) -> dict:
     m = sim.model
     d = mujoco.MjData(m)
     nstep = int(round(PERIOD_S / m.opt.timestep))
-    t0 = time.perf_counter()
+    t0 = clock()
     for s in range(n_single):
         mujoco.mj_resetData(m, d)
         for k in range(PERIODS):
             d.ctrl[0] = u[s][k]
             mujoco.mj_step(m, d, nstep=nstep)
-    out["mujoco_us"] = 1e6 * (time.perf_counter() - t0) / (n_single * PERIODS)
+    out["mujoco_us"] = 1e6 * (clock() - t0) / (n_single * PERIODS)
     out["substeps"] = nstep
     out["jacobian"] = int(m.opt.jacobian)
     out["n_links"] = int(sim.needle.n_links)
@@ -151,7 +155,7 @@ def run_worker(tree: Path, preset: str, args: argparse.Namespace, cpu: int) -> d
     env["OMP_NUM_THREADS"] = "1"
     env["OPENBLAS_NUM_THREADS"] = "1"
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--preset", preset, "--cpu", str(cpu),
-           "--single", str(args.single), "--batch", str(args.batch)]
+           "--single", str(args.single), "--batch", str(args.batch), "--clock", args.clock]
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=tree)
     if res.returncode != 0:
         tail = (res.stderr.strip().splitlines() or ["no output"])[-1]
@@ -236,6 +240,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=5, help="measurements per tree and preset")
     ap.add_argument("--single", type=int, default=3, help="insertions of the single-insertion figure")
     ap.add_argument("--batch", type=int, default=32, help="batch size B")
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                    help="wall time (perf_counter) or the worker's CPU time (process_time: robust on a loaded machine)")
     ap.add_argument("--stat", choices=("median", "min"), default="median",
                     help="figure over the rounds: median (default), or min (the least disturbed round, on a loaded machine)")
     ap.add_argument("--out", type=Path, default=None, help="also write the markdown block to this file (atomically)")
@@ -284,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
                                 f"jacobian {['dense', 'sparse', 'auto'][results[lab][presets[0]][0]['jacobian']]}, "
                                 f"N = {results[lab][presets[0]][0]['n_links']})" for lab in labels),
         f"- Each figure: {args.stat} of {args.rounds} rounds, trees alternating within each round, one core "
-        f"(CPU {args.cpu}); single = {args.single} insertions of {PERIODS} periods, batched B = {args.batch}.",
+        f"(CPU {args.cpu}); single = {args.single} insertions of {PERIODS} periods, batched B = {args.batch}; clock: {CLOCKS[args.clock]}.",
         "",
     ]
     lines += table(labels, results, presets, args)
