@@ -133,7 +133,8 @@ def test_only_the_cli_package_holds_command_line_code():
 
 def test_nothing_imports_the_app():
     # command modules take their helpers from needle_mj.cli.support; the app imports them
-    importers = sorted(m for m, deps in GRAPH.items() if APP in deps and m != "needle_mj.cli.__main__")
+    # the package's `main` and `python -m needle_mj.cli` only forward to it (inside a function)
+    importers = sorted(m for m, deps in GRAPH.items() if APP in deps and m not in ("needle_mj.cli", "needle_mj.cli.__main__"))
     assert not importers, f"{importers} import {APP}: a cycle through the app"
 
 

@@ -96,6 +96,7 @@ def register(app: typer.Typer) -> None:
         figures: Annotated[bool, typer.Option("--figures/--no-figures", help="Write the PNG figures.")] = True,
         record_hz: Annotated[str, typer.Option("--record-hz", help="Rate of the 3-D entities in the recordings (Hz, ≤ 40).", metavar="H")] = "10",
         randomize: Annotated[bool, typer.Option("--randomize/--no-randomize", help="Start each trial as a real insertion does: draw the pre-wind, the coil's mount, latency, friction and noise scales from the preset's [randomize] table.")] = True,
+        workers: Annotated[str, typer.Option(help="Processes running trials side by side (the result is the same for any K).", metavar="K")] = "1",
     ) -> None:
         """Closed-loop paired trials (same tissue, target and noise for each estimator):
         results.json, figures (PNG) and one rerun recording per trial."""
@@ -105,6 +106,7 @@ def register(app: typer.Typer) -> None:
 
         n = int_option("--trials", trials, 1)
         s = int_option("--seed", seed, 0)
+        k = int_option("--workers", workers, 1)
         if out is None:
             raise UserError("--out is required")
         try:
@@ -128,7 +130,7 @@ def register(app: typer.Typer) -> None:
 
         try:
             with progress:
-                report = run_evaluate(spec, out, on_progress=on_progress)
+                report = run_evaluate(spec, out, workers=k, on_progress=on_progress)
         except KeyboardInterrupt:
             fail(f"interrupted; {out} was left as it was", code=130)
         console.print(_summary_table(report.results, f"{out}: {spec.tissue.name}, seed {s}, {n} paired trial(s)"))

@@ -91,6 +91,7 @@ from needle_mj.io import Writer, atomic_path, prepare_publish, publishing
 from needle_mj.registration import Registration, simulate_registration
 from needle_mj.seeding import stream
 from needle_mj.simulator import Simulator
+from needle_mj.workers import WorkerDied, WorkerFailed, run_jobs
 
 RESULTS_SCHEMA = "needle-mj/results/1"
 RESULTS_FILE = "results.json"
@@ -632,8 +633,51 @@ class EvaluationReport:
     wall_s: float
 
 
-def evaluate(spec: EvaluateSpec, out: str | Path, *, on_progress: ProgressFn | None = None) -> EvaluationReport:
+_TRIAL_WORKER: dict[str, Any] = {}
+
+
+def _trial_worker_init(spec: EvaluateSpec, tmp: Path) -> None:
+    _TRIAL_WORKER.update(spec=spec, tmp=tmp, estimators=build_estimators(spec),
+                         sims={n: spec.simulator() for n in spec.estimators})
+
+
+def _trial_worker_run(k: int) -> tuple[int, list[dict[str, Any]], dict[str, RunSeries], str | None]:
+    w = _TRIAL_WORKER
+    return _one_trial(w["spec"], k, w["estimators"], w["sims"], w["tmp"])
+
+
+def _one_trial(spec: EvaluateSpec, k: int, estimators: Mapping[str, Estimator], sims: dict[str, Simulator],
+               tmp: Path) -> tuple[int, list[dict[str, Any]], dict[str, RunSeries], str | None]:
+    """Trial k: its rows, its series per estimator, and its recording's name (written to tmp)."""
+    outcome = run_trial(spec, k, estimators, sims)
+    rrd = recording_name(k) if spec.recordings else None
+    if rrd is not None:
+        record_trial(tmp / rrd, spec, outcome, outcome.simulators[next(iter(estimators))])
+    return k, trial_rows(outcome, rrd), {n: RunSeries.of(r) for n, r in outcome.records.items()}, rrd
+
+
+def _run_trials(spec: EvaluateSpec, tmp: Path, workers: int, take: Callable[..., None]) -> None:
+    """Every trial of `spec`, in this process (workers = 1) or on a worker pool; `take(k, rows,
+    series, recording)` is called here as each finishes."""
+    if workers <= 1 or spec.n_trials == 1:
+        estimators = build_estimators(spec)
+        sims = {n: spec.simulator() for n in spec.estimators}
+        for k in range(spec.n_trials):
+            take(*_one_trial(spec, k, estimators, sims, tmp))
+        return
+    try:
+        run_jobs(_trial_worker_run, range(spec.n_trials), lambda k, result: take(*result), workers=workers,
+                 initializer=_trial_worker_init, initargs=(spec, tmp), describe=lambda k: f"trial {k}")
+    except (WorkerDied, WorkerFailed) as err:
+        raise EvaluateError(f"{err}; nothing was written: rerun") from None
+
+
+def evaluate(spec: EvaluateSpec, out: str | Path, *, on_progress: ProgressFn | None = None,
+             workers: int = 1) -> EvaluationReport:
     """Run the paired trials of `spec` and write DIR = `out` (see the module docstring).
+
+    workers: processes that run trials side by side (`needle_mj.workers`); every trial's
+    result depends on the spec and its index only, so DIR is the same for any count.
 
     Raises EvaluateError (one line) for an unusable `out` before any work; on any failure
     or interrupt the temporary directory is removed and `out` is left as it was."""
@@ -642,27 +686,23 @@ def evaluate(spec: EvaluateSpec, out: str | Path, *, on_progress: ProgressFn | N
     t0 = time.perf_counter()
     out = Path(out)
     check_out(out)
-    estimators = build_estimators(spec)
     names = list(spec.estimators)
-    sims = {n: spec.simulator() for n in names}
+    build_estimators(spec)  # a bad model or estimator fails here, before anything is written
     # locked for the whole run; published only complete (needle_mj.io.publishing)
     with publishing(out, EVALUATION_WRITER) as tmp:
-        rows: list[dict[str, Any]] = []
-        series: dict[int, dict[str, RunSeries]] = {}
-        recordings: list[Path] = []
+        done: dict[int, tuple[list[dict[str, Any]], dict[str, RunSeries], str | None]] = {}
         if on_progress:
             on_progress(0, spec.n_trials, None)
-        for k in range(spec.n_trials):
-            outcome = run_trial(spec, k, estimators, sims)
-            rrd = recording_name(k) if spec.recordings else None
-            if rrd is not None:
-                record_trial(tmp / rrd, spec, outcome, outcome.simulators[names[0]])
-                recordings.append(out / rrd)
-            trial_r = trial_rows(outcome, rrd)
-            rows.extend(trial_r)
-            series[k] = {n: RunSeries.of(r) for n, r in outcome.records.items()}
+
+        def take(k: int, trial_r: list[dict[str, Any]], trial_s: dict[str, RunSeries], rrd: str | None) -> None:
+            done[k] = (trial_r, trial_s, rrd)
             if on_progress:
-                on_progress(k + 1, spec.n_trials, {r["estimator"]: r for r in trial_r})
+                on_progress(len(done), spec.n_trials, {r["estimator"]: r for r in trial_r})
+
+        _run_trials(spec, tmp, workers, take)
+        rows = [r for k in sorted(done) for r in done[k][0]]
+        series = {k: done[k][1] for k in sorted(done)}
+        recordings = [out / done[k][2] for k in sorted(done) if done[k][2] is not None]
 
         pooled = {n: np.concatenate([series[k][n].omega_rad for k in series]) for n in names}
         summary = summarise(rows, names, pooled)

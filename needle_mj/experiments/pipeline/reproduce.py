@@ -386,7 +386,8 @@ def evaluation_spec(out: Path, plan: ReproducePlan, tissue: str) -> EvaluateSpec
     )
 
 
-def _stage_tissue(out: Path, plan: ReproducePlan, tissue: str, rep: Reporter) -> tuple[StageRecord, dict[str, Any]]:
+def _stage_tissue(out: Path, plan: ReproducePlan, tissue: str, rep: Reporter,
+                  workers: int = 1) -> tuple[StageRecord, dict[str, Any]]:
     t0 = time.perf_counter()
     spec = evaluation_spec(out, plan, tissue)
     key = f"eval-{tissue}"
@@ -407,7 +408,7 @@ def _stage_tissue(out: Path, plan: ReproducePlan, tissue: str, rep: Reporter) ->
             info = f"lstm {last['lstm']['targeting_error_m'] * 1e3:.2f} mm"
         rep.update(key, done, total, info)
 
-    report = evaluate(spec, out / tissue, on_progress=on_progress)
+    report = evaluate(spec, out / tissue, on_progress=on_progress, workers=workers)
     s = report.results["summary"]
     note = ", ".join(f"{n} {s[n]['targeting_error_m']['mean'] * 1e3:.2f} mm" for n in spec.estimators)
     rep.done(key, note)
@@ -444,7 +445,7 @@ def _reproduce_locked(plan: ReproducePlan, out: Path, force: bool, workers: int,
     add(_stage_model(out, plan, rep))
     results: dict[str, dict[str, Any]] = {}
     for tissue in plan.trials:
-        st, res = _stage_tissue(out, plan, tissue, rep)
+        st, res = _stage_tissue(out, plan, tissue, rep, workers)
         add(st)
         results[tissue] = res
     metrics = json.loads((out / MODEL_DIR / "metrics.json").read_text())

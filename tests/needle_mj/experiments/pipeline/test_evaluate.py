@@ -31,11 +31,12 @@ SUMMARY_KEYS = {"n_trials", "targeting_error_m", "mean_angular_error_rad", "coll
 
 @pytest.fixture(scope="module")
 def gel_eval(tiny_model, tmp_path_factory):
-    """2 paired gelatin trials of all four estimators, with figures and recordings."""
+    """2 paired gelatin trials of all four estimators, with figures and recordings, run on two
+    worker processes (each writes its trial's recording into the directory being published)."""
     out = tmp_path_factory.mktemp("eval") / "gelatin"
     spec = EvaluateSpec.create("gelatin", seed=3, n_trials=2, estimators=ALL, model_dir=tiny_model, record_3d_hz=4.0)
     calls = []
-    report = evaluate(spec, out, on_progress=lambda d, t, last: calls.append((d, t, sorted(last or {}))))
+    report = evaluate(spec, out, on_progress=lambda d, t, last: calls.append((d, t, sorted(last or {}))), workers=2)
     return out, report, calls
 
 
@@ -136,11 +137,12 @@ def test_recording_loads_back_with_every_estimators_run(gel_eval):
 
 # ---------------------------------------------------------------------------- pairing
 def test_an_oracle_evaluation_repeated_with_the_same_seed_is_identical(tmp_path):
-    spec = EvaluateSpec.create("brain", seed=11, n_trials=2, estimators=("oracle",), **_no_figures())
+    spec = EvaluateSpec.create("brain", seed=11, n_trials=3, estimators=("oracle", "rigid"), **_no_figures())
     a = evaluate(spec, tmp_path / "a").results
-    b = evaluate(spec, tmp_path / "b").results
+    b = evaluate(spec, tmp_path / "b", workers=2).results  # trials on two worker processes: the same rows, in order
     assert a["trials"] == b["trials"] and a["summary"] == b["summary"]
-    other = evaluate(EvaluateSpec.create("brain", seed=12, n_trials=2, estimators=("oracle",), **_no_figures()), tmp_path / "c")
+    assert [r["trial"] for r in b["trials"]] == [0, 0, 1, 1, 2, 2]
+    other = evaluate(EvaluateSpec.create("brain", seed=12, n_trials=3, estimators=("oracle", "rigid"), **_no_figures()), tmp_path / "c")
     assert other.results["trials"] != a["trials"]  # the seed matters: the test could fail
 
 
