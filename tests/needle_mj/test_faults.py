@@ -35,6 +35,20 @@ KINDS = ("replace", "rename", "mkdir", "open-write")
 GEN = GenerateSpec.create("gelatin", seed=3, n_insertions=3)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def compiled_kernels():
+    """The period's kernels compiled once into numba's cache before any subprocess runs under a
+    file-size limit or on a full disk: the cache is written on a package's first use, and a
+    command run under such a limit would fail writing it instead of the file the test names."""
+    import numpy as np
+
+    from needle_mj.simulator import Simulator
+
+    sim = Simulator("gelatin")
+    sim.reset(0, target=np.array([0.0, 0.0, 0.05]))
+    sim.step(0.005, 1.0)
+
+
 class Faults:
     """Counts the calls of one kind and makes the `at`-th raise an OSError (ENOSPC, naming
     the path). at=None only counts."""
