@@ -657,32 +657,31 @@ def _tile(inputs: SequenceInputs, reps: int) -> SequenceInputs:
     return SequenceInputs(**{f: np.concatenate([getattr(inputs, f)] * reps, axis=0) for f in inputs.__dataclass_fields__})
 
 
-def tune(
-    inputs: SequenceInputs,
-    roll_true: np.ndarray,
-    base: EKFParams,
-    grid: Mapping[str, Sequence[float]] = TUNING_GRID,
-    progress=None,
-    max_filters: int = 8192,
-) -> tuple[EKFParams, dict[str, Any]]:
-    """Choose Q on *training* insertions: every combination of `grid`, scored by the pooled
-    RMSE of (sin θ̃, cos θ̃) against the true roll `roll_true` (n, T) over all real samples.
+TUNE_NAMES = ("q_roll_rad2_per_rad", "q_bend_rad2_per_m", "q_pos_m2_per_m")
 
-    R, κ and the initial covariance stay those of `base` (from the sensor model and the
-    tissue). Grid points run side by side as extra filters (at most `max_filters` at once).
-    Returns the best parameters and a JSON-ready record of the whole search.
-    `progress(done, total)` is called after each chunk of grid points.
-    """
-    names = ("q_roll_rad2_per_rad", "q_bend_rad2_per_m", "q_pos_m2_per_m")
-    unknown = set(grid) - set(names)
+
+def grid_axes(base: EKFParams, grid: Mapping[str, Sequence[float]] = TUNING_GRID) -> list[tuple[float, ...]]:
+    """The values `tune` tries for each of TUNE_NAMES (a name the grid leaves out keeps base's)."""
+    unknown = set(grid) - set(TUNE_NAMES)
     if unknown:
         raise ValueError(f"unknown EKF tuning parameter(s): {', '.join(sorted(unknown))}")
-    axes = [tuple(grid.get(k, (getattr(base, k),))) for k in names]
-    combos = np.array(list(itertools.product(*axes)), dtype=float)  # (m, 3)
+    return [tuple(grid.get(k, (getattr(base, k),))) for k in TUNE_NAMES]
+
+
+def grid_combos(axes: Sequence[Sequence[float]]) -> np.ndarray:
+    """Every combination (m, 3) of the axes, in `tune`'s order (q_roll slowest)."""
+    return np.array(list(itertools.product(*axes)), dtype=float)
+
+
+def grid_scores(inputs: SequenceInputs, roll_true: np.ndarray, base: EKFParams, combos: np.ndarray,
+                max_filters: int = 8192, progress=None) -> tuple[np.ndarray, np.ndarray]:
+    """For each combination (m, 3) of TUNE_NAMES: the summed squared (sin, cos) error over all
+    real samples and the negative log-likelihood of the innovations, each (m,). Grid points run
+    side by side as extra filters (at most `max_filters` at once); a point's figures depend only
+    on that point and these inputs."""
     n = len(inputs.lengths)
     T = inputs.alpha_rad.shape[1]
     mask = np.arange(T)[None, :] < inputs.lengths[:, None]
-    n_samples = int(mask.sum())
     per_chunk = max(1, max_filters // max(n, 1))
     sq = np.zeros(len(combos))
     nll = np.zeros(len(combos))
@@ -702,6 +701,38 @@ def tune(
         nll[c0:c0 + m] = -ll.reshape(m, n).sum(1)
         if progress:
             progress(c0 + m, len(combos))
+    return sq, nll
+
+
+def tune(
+    inputs: SequenceInputs,
+    roll_true: np.ndarray,
+    base: EKFParams,
+    grid: Mapping[str, Sequence[float]] = TUNING_GRID,
+    progress=None,
+    max_filters: int = 8192,
+) -> tuple[EKFParams, dict[str, Any]]:
+    """Choose Q on *training* insertions: every combination of `grid`, scored by the pooled
+    RMSE of (sin θ̃, cos θ̃) against the true roll `roll_true` (n, T) over all real samples.
+
+    R, κ and the initial covariance stay those of `base` (from the sensor model and the
+    tissue). Grid points run side by side as extra filters (at most `max_filters` at once).
+    Returns the best parameters and a JSON-ready record of the whole search.
+    `progress(done, total)` is called after each chunk of grid points.
+    """
+    axes = grid_axes(base, grid)
+    combos = grid_combos(axes)
+    sq, nll = grid_scores(inputs, roll_true, base, combos, max_filters, progress)
+    return tune_record(base, axes, combos, sq, nll, inputs.lengths)
+
+
+def tune_record(base: EKFParams, axes: Sequence[Sequence[float]], combos: np.ndarray, sq: np.ndarray, nll: np.ndarray,
+                lengths: np.ndarray) -> tuple[EKFParams, dict[str, Any]]:
+    """`tune`'s result from the grid's scores (`grid_scores`, however they were computed):
+    the best parameters by RMSE and the JSON-ready record of the search."""
+    names = TUNE_NAMES
+    n = len(lengths)
+    n_samples = int(np.sum(lengths))
     rmse = np.sqrt(sq / n_samples)
     i_best = int(np.argmin(rmse))
     best = base.model_copy(update=dict(zip(names, map(float, combos[i_best]))))

@@ -89,6 +89,10 @@ class TrainSettings(BaseModel):
     batch_size: int = Field(default=16, ge=1)
     """Insertions per mini-batch."""
     learning_rate: float = Field(default=5e-3, gt=0, allow_inf_nan=False)
+    lr_plateau_patience: int = Field(default=0, ge=0)
+    """Multiply the learning rate by `lr_plateau_factor` after this many epochs without a
+    better validation RMSE (torch's ReduceLROnPlateau, floor learning_rate/100); 0 keeps it constant."""
+    lr_plateau_factor: float = Field(default=0.5, gt=0, lt=1, allow_inf_nan=False)
     grad_clip_norm: float = Field(default=1.0, gt=0, allow_inf_nan=False)
     weight_decay: float = Field(default=0.0, ge=0, allow_inf_nan=False)
     val_fraction: float = Field(default=VAL_FRACTION, gt=0, lt=1)
@@ -227,13 +231,21 @@ def torch_determinism(threads: int) -> Iterator[None]:
     """Deterministic algorithms and a fixed thread count for the block; restored after."""
     import torch
 
+    import torch.utils.deterministic as tud
+
     prev_threads = torch.get_num_threads()
     prev_det = torch.are_deterministic_algorithms_enabled()
+    prev_fill = tud.fill_uninitialized_memory
     torch.set_num_threads(threads)
     torch.use_deterministic_algorithms(True)
+    # Deterministic mode also fills every new uninitialised tensor with NaN (a debugging aid:
+    # no op here reads such memory, so the bits do not depend on it); that filling was about a
+    # quarter of the LSTM's forward time (torch profiler, benchmarks/RESULTS.md "train").
+    tud.fill_uninitialized_memory = False
     try:
         yield
     finally:
+        tud.fill_uninitialized_memory = prev_fill
         torch.use_deterministic_algorithms(prev_det)
         torch.set_num_threads(prev_threads)
 
@@ -373,6 +385,11 @@ def train_member(
         warm.apply(model, member)
     trainable = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.Adam(trainable, lr=settings.learning_rate, weight_decay=settings.weight_decay)
+    plateau = None
+    if settings.lr_plateau_patience:
+        plateau = torch.optim.lr_scheduler.ReduceLROnPlateau(
+            opt, mode="min", factor=settings.lr_plateau_factor, patience=settings.lr_plateau_patience,
+            threshold=0.0, min_lr=settings.learning_rate / 100.0)
 
     def evaluate(Xt, Yt, Mt) -> float:
         model.eval()
@@ -407,7 +424,9 @@ def train_member(
             raise ValueError(f"training diverged at epoch {epoch} (validation RMSE {val}); lower --learning-rate")
         if val < best[0]:
             best = (val, epoch, copy.deepcopy(model.state_dict()))
-        history.append({"epoch": epoch, "train_loss": train_loss, "val_rmse": val})
+        if plateau is not None:
+            plateau.step(val)
+        history.append({"epoch": epoch, "train_loss": train_loss, "val_rmse": val, "learning_rate": float(opt.param_groups[0]["lr"])})
         if progress:
             progress({"member": member, "epoch": epoch, "max_epochs": settings.max_epochs, "train_loss": train_loss,
                       "val_rmse": val, "best_val_rmse": best[0], "best_epoch": best[1]})
@@ -438,16 +457,24 @@ def train(
     Y = training_targets(insertions, settings.target)  # first: a missing tracker column fails before any work
     X = [features_from_columns(c) for c in insertions]
     members = []
+    ekf_record, ekf_wall, background = None, 0.0, None
+    ekf_train = [c for c in insertions if int(c["insertion"][0]) in set(folds[0]["train"])] if settings.tune_ekf else []
+    if settings.tune_ekf and spare_core(settings.threads):
+        # the Q grid is numpy, one core per process, and the LSTM torch on `threads`: the grid's
+        # jobs run on every core beside the LSTM (and on all of them once it is done), so the
+        # wall time is about the total CPU time over the cores, not the sum (same bits either way)
+        background = BackgroundTune(ekf_train, ds.manifest, settings.target, ekf_progress, workers=usable_cpus())
+    # (if the LSTM fails, a background search is left to end on its own: a daemon worker that
+    # also exits with this process, so a Ctrl-C is not held up by it)
     with torch_determinism(settings.threads):
         for k, fold in enumerate(folds):
             members.append(train_member(arch, settings, X, Y, ids, fold["train"], fold["val"], k, progress, warm))
-    ekf_record = None
-    t_ekf = time.perf_counter()
-    if settings.tune_ekf:
-        train_set = set(folds[0]["train"])
-        ekf_record = tune_ekf([c for c in insertions if int(c["insertion"][0]) in train_set], ds.manifest, ekf_progress,
-                              target=settings.target)
-    ekf_wall = time.perf_counter() - t_ekf if settings.tune_ekf else 0.0
+    if background is not None:
+        ekf_record, ekf_wall = background.wait()
+    elif settings.tune_ekf:
+        t_ekf = time.perf_counter()
+        ekf_record = tune_ekf(ekf_train, ds.manifest, ekf_progress, target=settings.target)
+        ekf_wall = time.perf_counter() - t_ekf
     m = ds.manifest
     provenance = {
         "path": str(Path(ds.path).resolve()), "schema_version": m.get("schema_version"), "tissue": m.get("tissue"),
@@ -458,6 +485,21 @@ def train(
 
 
 # ------------------------------------------------------------------------------ EKF
+def usable_cpus() -> int:
+    """CPUs this process may run on (its affinity mask, where the platform has one)."""
+    import os
+
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # (not Linux)
+        return os.cpu_count() or 1
+
+
+def spare_core(threads: int) -> bool:
+    """Whether this process may use more CPUs than `threads`."""
+    return usable_cpus() > threads
+
+
 def manifest_ekf_options(manifest: Mapping[str, Any]) -> dict[str, float]:
     """What a dataset's manifest says about the EKF's inputs: the tissue's nominal κ
     (params.tissue.curvature.mean_per_m) and the 5-DOF sensor RMS (params.sensor), where given.
@@ -497,24 +539,41 @@ def ekf_params(base: Any = None, kappa_per_m: float | None = None, position_rms_
     return EKFParams(**{**p.model_dump(), **upd})
 
 
-def tune_ekf(insertions: Sequence[Mapping[str, np.ndarray]], manifest: Mapping[str, Any],
-             progress: Callable[[int, int], None] | None = None, target: str = "roll") -> dict[str, Any]:
-    """Tune the EKF's Q on these (training) insertions against `target`'s θ (`training_roll`);
-    returns the ekf.json record."""
-    from estimation.ekf import SequenceInputs, tune
+GRID_JOB_POINTS = 15
+"""Grid points per job of the EKF's Q search (`tune_ekf`): fixed, so the record's bits do not
+depend on how many processes ran the jobs."""
+
+
+def _tune_setup(insertions: Sequence[Mapping[str, np.ndarray]], manifest: Mapping[str, Any], target: str):
+    from estimation.ekf import SequenceInputs, grid_axes, grid_combos
 
     inputs = SequenceInputs.from_insertions(insertions)
     roll, _ = padded([training_roll(c, target)[:, None] for c in insertions])
     opts = manifest_ekf_options(manifest)
     base = ekf_params(None, **opts)
     commanded = bool(insertions) and all("u_roll_command" in c for c in insertions)
-    _, record = tune(inputs, roll[..., 0], base, progress=_half(progress, 0, 2 if commanded else 1))
+    axes = grid_axes(base)
+    combos = grid_combos(axes)
+    # the searches: the executed rates, and (recordings of a commanded drive) the commanded ones
+    searches = [(inputs, base)]
     if commanded:
         # the paper's EKF is fed the commanded rates: its likelihood-ranked Q is tuned on them too
         # (the same grid; the RMSE-ranked `params` stay those of the executed rates)
-        cmd_base = base.model_copy(update={"roll_input": "commanded"})
-        _, cmd = tune(SequenceInputs.from_insertions(insertions, "commanded"), roll[..., 0], cmd_base,
-                      progress=_half(progress, 1, 2))
+        searches.append((SequenceInputs.from_insertions(insertions, "commanded"), base.model_copy(update={"roll_input": "commanded"})))
+    jobs = [(k, c0, min(c0 + GRID_JOB_POINTS, len(combos))) for k in range(len(searches))
+            for c0 in range(0, len(combos), GRID_JOB_POINTS)]
+    return searches, roll[..., 0], opts, axes, combos, jobs
+
+
+def _tune_finish(insertions, searches, opts, axes, combos, sq, nll) -> dict[str, Any]:
+    """The ekf.json record from the searches' scores sq, nll (n_searches, n_points)."""
+    from estimation.ekf import tune_record
+
+    (inputs, base), *rest = searches
+    _, record = tune_record(base, axes, combos, sq[0], nll[0], inputs.lengths)
+    if rest:
+        (cmd_inputs, cmd_base), = rest
+        _, cmd = tune_record(cmd_base, axes, combos, sq[1], nll[1], cmd_inputs.lengths)
         record["likelihood_executed"] = {"params": record["params_likelihood"], "rmse": record["likelihood_rmse"],
                                          "nll_per_sample": record["likelihood_nll_per_sample"]}
         record.update(params_likelihood=cmd["params_likelihood"], likelihood_rmse=cmd["likelihood_rmse"],
@@ -525,11 +584,95 @@ def tune_ekf(insertions: Sequence[Mapping[str, np.ndarray]], manifest: Mapping[s
     return record
 
 
-def _half(progress: Callable[[int, int], None] | None, k: int, parts: int) -> Callable[[int, int], None] | None:
-    """`progress` of part k of `parts` equal searches, as one count (done, total)."""
-    if progress is None:
-        return None
-    return lambda done, total: progress(k * total + done, parts * total)
+def tune_ekf(insertions: Sequence[Mapping[str, np.ndarray]], manifest: Mapping[str, Any],
+             progress: Callable[[int, int], None] | None = None, target: str = "roll") -> dict[str, Any]:
+    """Tune the EKF's Q on these (training) insertions against `target`'s θ (`training_roll`);
+    returns the ekf.json record (`estimation.ekf.tune`'s search, run in fixed jobs of
+    GRID_JOB_POINTS grid points: `BackgroundTune` runs the same jobs on other processes)."""
+    from estimation.ekf import grid_scores
+
+    searches, roll, opts, axes, combos, jobs = _tune_setup(insertions, manifest, target)
+    sq, nll = np.zeros((len(searches), len(combos))), np.zeros((len(searches), len(combos)))
+    for k, a, b in jobs:
+        inputs, base = searches[k]
+        sq[k, a:b], nll[k, a:b] = grid_scores(inputs, roll, base, combos[a:b])
+        if progress:
+            progress(k * len(combos) + b, len(searches) * len(combos))
+    return _tune_finish(insertions, searches, opts, axes, combos, sq, nll)
+
+
+_GRID: dict[str, Any] = {}
+"""A worker's copy of the search's inputs (`_grid_init`)."""
+
+
+def _grid_init(searches, roll, combos) -> None:
+    _GRID.update(searches=searches, roll=roll, combos=combos)
+
+
+def _grid_job(job: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """One job of the search in a worker: search k's scores of grid points a…b − 1."""
+    from estimation.ekf import grid_scores
+
+    k, a, b = job
+    inputs, base = _GRID["searches"][k]
+    return grid_scores(inputs, _GRID["roll"], base, _GRID["combos"][a:b])
+
+
+class BackgroundTune:
+    """`tune_ekf`'s jobs on `workers` spawned processes (needle_mj.workers.run_jobs, driven from
+    a thread of this process) while the caller trains the LSTM: the search is plain numpy on
+    one core per process, so beside the LSTM it costs little wall time. The record has the
+    bits of `tune_ekf` (the same jobs, each deterministic). `progress(done, total)` is called
+    (from that thread) as the jobs come back."""
+
+    def __init__(self, insertions: Sequence[Mapping[str, np.ndarray]], manifest: Mapping[str, Any], target: str,
+                 progress: Callable[[int, int], None] | None = None, workers: int = 2):
+        import threading
+
+        self.t0 = time.perf_counter()
+        self._insertions = [{"insertion": np.asarray(c["insertion"][:1])} for c in insertions]
+        self._setup = _tune_setup(insertions, manifest, target)
+        searches, roll, _opts, _axes, combos, self._jobs = self._setup
+        self.total = len(searches) * len(combos)
+        self._sq, self._nll = np.zeros((len(searches), len(combos))), np.zeros((len(searches), len(combos)))
+        self.progress = progress
+        self._done = 0
+        self._error: BaseException | None = None
+        self._wall = 0.0
+        self._thread = threading.Thread(target=self._run, args=(workers, (searches, roll, combos)),
+                                        name="needle-mj-ekf-tuning", daemon=True)
+        self._thread.start()
+
+    def _run(self, workers: int, initargs: tuple) -> None:
+        from needle_mj.workers import run_jobs
+
+        def on_result(job: tuple[int, int, int], res: tuple[np.ndarray, np.ndarray]) -> None:
+            k, a, b = job
+            self._sq[k, a:b], self._nll[k, a:b] = res
+            self._done += b - a
+            if self.progress:
+                self.progress(self._done, self.total)
+
+        try:
+            run_jobs(_grid_job, self._jobs, on_result, workers=workers, initializer=_grid_init, initargs=initargs,
+                     describe=lambda job: f"EKF Q grid points {job[1]}-{job[2] - 1} (search {job[0]})")
+        except BaseException as err:  # handed to the caller in wait()
+            self._error = err
+        self._wall = time.perf_counter() - self.t0
+
+    def wait(self) -> tuple[dict[str, Any], float]:
+        """The ekf.json record and the search's wall time (s, from its start); raises what a
+        worker raised."""
+        self._thread.join()
+        if self._error is not None:
+            from needle_mj.workers import WorkerFailed
+
+            err = self._error
+            if isinstance(err, WorkerFailed) and isinstance(err.exception, ValueError):
+                raise err.exception  # the in-process search's own one-line error
+            raise err
+        searches, _roll, opts, axes, combos, _jobs = self._setup
+        return _tune_finish(self._insertions, searches, opts, axes, combos, self._sq, self._nll), self._wall
 
 
 # ------------------------------------------------------------------------------ writing

@@ -215,6 +215,86 @@ def run_jobs(
         _stop(pool)
 
 
+class WorkerPool:
+    """`run_jobs`'s workers kept for several batches of jobs, for a driver whose next jobs depend
+    on the last results (an optimizer's generations): the processes start and run their
+    initializer once. Same protocol, failures and clean-up as `run_jobs`; any exception from
+    `run` stops and joins every worker before it propagates, and so does leaving the block.
+
+        with WorkerPool(fn, workers=2, initializer=init, initargs=(spec,)) as pool:
+            for gen in range(n):
+                results = pool.map(jobs)      # fn(job) for each, in the order of `jobs`
+    """
+
+    def __init__(self, fn: Callable[[Any], Any], *, workers: int, initializer: Callable[..., None] | None = None,
+                 initargs: Sequence[Any] = (), describe: Callable[[Any], str] = repr):
+        self.fn, self.n_workers, self.describe = fn, max(1, int(workers)), describe
+        self._init = (initializer, tuple(initargs))
+        self._pool: list[_Worker] = []
+        self._next_key = 0
+        self._open = False
+
+    def __enter__(self) -> "WorkerPool":
+        ctx = multiprocessing.get_context("spawn")  # no fork: the driver may hold threads (torch, MuJoCo)
+        try:
+            for _ in range(self.n_workers):
+                ours, theirs = ctx.Pipe(duplex=True)
+                p = ctx.Process(target=_worker_main, args=(theirs, os.getpid(), self.fn), daemon=True, name="needle-mj-worker")
+                w = _Worker(p, ours)
+                self._pool.append(w)
+                try:
+                    p.start()
+                    w.started = True
+                finally:
+                    theirs.close()
+            init = pickle.dumps(self._init)
+            for w in self._pool:
+                _send(w, init, {}, self.describe)
+        except BaseException:
+            self.close()
+            raise
+        self._open = True
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def run(self, jobs: Iterable[Any], on_result: Callable[[Any, Any], None]) -> None:
+        """`fn(job)` for every job on the pool's workers, `on_result(job, result)` here as each
+        finishes (completion order)."""
+        if not self._open:
+            raise RuntimeError("WorkerPool.run outside its `with` block")
+        queue = []
+        for job in jobs:
+            queue.append((self._next_key, job))
+            self._next_key += 1
+        queue.reverse()  # popped from the end: in the given order
+        try:
+            _serve(self._pool, queue, dict(queue), on_result, self.describe)
+        except BaseException:
+            self.close()
+            raise
+
+    def map(self, jobs: Iterable[Any]) -> list[Any]:
+        """[fn(job) for job in jobs], computed on the workers."""
+        jobs = list(jobs)
+        out: dict[int, Any] = {}
+        index = {id(j): i for i, j in enumerate(jobs)}
+        if len(index) != len(jobs):  # the same object twice: key by position instead
+            jobs = [(i, j) for i, j in enumerate(jobs)]
+            self.run(jobs, lambda job, res: out.__setitem__(job[0], res))
+            return [out[i] for i in range(len(jobs))]
+        self.run(jobs, lambda job, res: out.__setitem__(index[id(job)], res))
+        return [out[i] for i in range(len(jobs))]
+
+    def close(self) -> None:
+        """Stop and join every worker (idempotent)."""
+        self._open = False
+        if self._pool:
+            pool, self._pool = self._pool, []
+            _stop(pool)
+
+
 def _send(w: _Worker, data: bytes, by_key: dict[int, Any], describe: Callable[[Any], str]) -> None:
     try:
         w.conn.send_bytes(data)
@@ -326,4 +406,4 @@ def _stop(pool: list[_Worker]) -> None:
             w.process.close()
 
 
-__all__ = ["POLL_S", "WorkerDied", "WorkerError", "WorkerFailed", "exit_how", "exit_with_parent", "run_jobs"]
+__all__ = ["POLL_S", "WorkerDied", "WorkerError", "WorkerFailed", "WorkerPool", "exit_how", "exit_with_parent", "run_jobs"]

@@ -74,8 +74,6 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Train the paper's LSTM roll estimator (split by insertion, ~89/11, seeded); with
         --init, fine-tune a trained model on DATASET instead."""
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
         from estimation.lstm import Architecture
         from estimation.training import TrainSettings, check_out, load, train as run_train, write_model
         from needle_mj.config import validated
@@ -115,29 +113,10 @@ def register(app: typer.Typer) -> None:
             f"seed {seed}, {ensemble} member(s), {threads} thread(s)" + (", target: the tracker's roll" if target == "tracker" else ""),
             highlight=False,
         )
-        with Progress(
-            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-            TimeElapsedColumn(), console=console, transient=False,
-        ) as bar:
-            tasks: dict[int, int] = {}
-
-            def on_epoch(ev: dict) -> None:
-                k = ev["member"]
-                if k not in tasks:
-                    tasks[k] = bar.add_task(f"member {k}" if ensemble > 1 else "epochs", total=ev["max_epochs"], info="")
-                bar.update(tasks[k], completed=ev["epoch"], info=(
-                    f"train {ev['train_loss']:.4f}  val {ev['val_rmse']:.4f}  best {ev['best_val_rmse']:.4f} @ {ev['best_epoch']}"))
-
-            ekf_task: list[int] = []
-
-            def on_ekf(done: int, total: int) -> None:
-                if not ekf_task:
-                    ekf_task.append(bar.add_task("EKF Q grid", total=total, info="training split only"))
-                bar.update(ekf_task[0], completed=done)
-
-            result = run_train(ds, insertions, arch, settings, progress=on_epoch, ekf_progress=on_ekf, warm=warm)
-            for k, t in tasks.items():  # early stopping: show the bar as finished
-                bar.update(t, total=result.members[k].epochs, completed=result.members[k].epochs)
+        if console.is_terminal:
+            result = _train_with_bar(run_train, ds, insertions, arch, settings, warm, ensemble)
+        else:  # a log file or a pipe: a rich bar would show nothing until the end
+            result = _train_with_lines(run_train, ds, insertions, arch, settings, warm, ensemble)
         write_model(out, result)
         m = result.metrics()
         console.print(
@@ -272,3 +251,60 @@ def register(app: typer.Typer) -> None:
             f"({math.degrees(res.mean_angular_error_rad):.2f}°), pooled over all samples ({wall:.1f} s)",
             highlight=False,
         )
+
+
+def _train_with_bar(run_train, ds, insertions, arch, settings, warm, ensemble: int):
+    """`train` under a terminal: a rich bar per member (epochs, losses, elapsed, ETA) and one for the EKF grid."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from needle_mj.cli.support import console
+
+    with Progress(
+        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False,
+    ) as bar:
+        tasks: dict[int, int] = {}
+
+        def on_epoch(ev: dict) -> None:
+            k = ev["member"]
+            if k not in tasks:
+                tasks[k] = bar.add_task(f"member {k}" if ensemble > 1 else "epochs", total=ev["max_epochs"], info="")
+            bar.update(tasks[k], completed=ev["epoch"], info=_epoch_info(ev))
+
+        ekf_task: list[int] = []
+
+        def on_ekf(done: int, total: int) -> None:
+            if not ekf_task:
+                ekf_task.append(bar.add_task("EKF Q grid", total=total, info="training split only"))
+            bar.update(ekf_task[0], completed=done)
+
+        result = run_train(ds, insertions, arch, settings, progress=on_epoch, ekf_progress=on_ekf, warm=warm)
+        for k, t in tasks.items():  # early stopping: show the bar as finished
+            bar.update(t, total=result.members[k].epochs, completed=result.members[k].epochs)
+    return result
+
+
+def _train_with_lines(run_train, ds, insertions, arch, settings, warm, ensemble: int, every: int = 10):
+    """`train` when stdout is not a terminal: a line every `every` epochs (and at least every 30 s)
+    with the epoch, the losses and an ETA (at most: early stopping may end sooner)."""
+    from needle_mj.cli.support import ProgressLines
+
+    lines: dict[int, ProgressLines] = {}
+    ekf: list[ProgressLines] = []
+
+    def on_epoch(ev: dict) -> None:
+        k = ev["member"]
+        if k not in lines:
+            lines[k] = ProgressLines(f"member {k} epoch" if ensemble > 1 else "epoch", every=every, upper_bound=True)
+        lines[k].update(ev["epoch"], ev["max_epochs"], _epoch_info(ev))
+
+    def on_ekf(done: int, total: int) -> None:
+        if not ekf:
+            ekf.append(ProgressLines("EKF Q grid points", every=max(1, total // 4)))
+        ekf[0].update(done, total)
+
+    return run_train(ds, insertions, arch, settings, progress=on_epoch, ekf_progress=on_ekf, warm=warm)
+
+
+def _epoch_info(ev: dict) -> str:
+    return f"train {ev['train_loss']:.4f}  val {ev['val_rmse']:.4f}  best {ev['best_val_rmse']:.4f} @ {ev['best_epoch']}"

@@ -124,3 +124,45 @@ def progress_bar(label: str, *, info: bool = False, eta: bool = True):
     if info:
         columns.append(TextColumn("{task.fields[info]}"))
     return Progress(*columns, console=console, transient=False)
+
+
+def duration_text(seconds: float) -> str:
+    """A duration for a progress line: "42 s", "3 min 05 s", "1 h 02 min"."""
+    s = max(0, int(round(seconds)))
+    if s < 60:
+        return f"{s} s"
+    if s < 3600:
+        return f"{s // 60} min {s % 60:02d} s"
+    return f"{s // 3600} h {s % 3600 // 60:02d} min"
+
+
+class ProgressLines:
+    """Progress as plain lines, for an output that is not a terminal (a log file, a pipe), where
+    a rich bar shows nothing until it ends. `update(done, total, info)` prints
+    `LABEL done/total  info  elapsed …, ETA …` on the first step, every `every`-th step, at the
+    end, and whenever `min_interval_s` has passed since the last line. The ETA is the mean time
+    per step so far times the steps left (`total` is an upper bound where a run may stop early:
+    the line says "at most")."""
+
+    def __init__(self, label: str, *, every: int = 10, min_interval_s: float = 30.0, upper_bound: bool = False,
+                 out: Console | None = None, clock: Callable[[], float] | None = None):
+        import time
+
+        self.label, self.every, self.min_interval_s, self.upper_bound = label, max(1, int(every)), min_interval_s, upper_bound
+        self.out = out or console
+        self.clock = clock or time.perf_counter
+        self.t0 = self.clock()
+        self.last = -math.inf
+        self.lines = 0
+
+    def update(self, done: int, total: int, info: str = "") -> None:
+        now = self.clock()
+        if not (done <= 1 or done >= total or done % self.every == 0 or now - self.last >= self.min_interval_s):
+            return
+        elapsed = now - self.t0
+        eta = elapsed / max(done, 1) * max(total - done, 0)
+        when = "done" if done >= total else f"ETA {'at most ' if self.upper_bound else ''}{duration_text(eta)}"
+        self.out.print(f"{self.label} {done}/{total}  {info + '  ' if info else ''}elapsed {duration_text(elapsed)}, {when}",
+                       highlight=False, soft_wrap=True)
+        self.last = now
+        self.lines += 1

@@ -253,3 +253,21 @@ def test_score_ekf_refuses_an_invalid_manifest_curvature_naming_file_and_field(g
 def test_score_torsion_refuses_invalid_manifest_sections_instead_of_dropping_them(gel6, tmp_path, section, value, fragment):
     ds = _with_params(gel6, tmp_path, lambda p: p.update({section: value}))
     _refused(cli("score", "torsion", ds), f"invalid manifest {ds / 'manifest.json'}: {fragment}")
+
+
+def test_train_prints_progress_lines_when_stdout_is_not_a_terminal(gel6, tmp_path):
+    """Redirected (here: captured), `train` prints a line every 10 epochs with the epoch, the losses
+    and an ETA, and one per returned job of the EKF's Q grid, which ran beside the LSTM."""
+    out = tmp_path / "m"
+    proc = cli("train", gel6, "--out", out, "--epochs", 12, "--hidden-size", 4, "--threads", 1)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    epochs = [l for l in lines if l.startswith("epoch ")]
+    assert [l.split()[1] for l in epochs] == ["1/12", "10/12", "12/12"], proc.stdout
+    assert all("train " in l and "val " in l and "best " in l for l in epochs)
+    assert "ETA at most" in epochs[0] and epochs[-1].endswith("done")
+    grid = [l for l in lines if l.startswith("EKF Q grid points ")]
+    done, total = grid[-1].split()[4].split("/")
+    assert done == total and int(total) % 150 == 0, proc.stdout  # TUNING_GRID: 10 × 5 × 3 points per search
+    rec = json.loads((out / "ekf.json").read_text())
+    assert len(rec["results"]) == 150 and rec["best_rmse"] == min(r["rmse"] for r in rec["results"])

@@ -152,3 +152,68 @@ def test_tune_ekf_ranks_the_papers_q_on_the_commanded_rates_a_dataset_records(tm
     (tmp_path / "m" / "ekf.json").write_text(json.dumps(rec))
     assert make_estimator("ekf", model_dir=tmp_path / "m").params.roll_input == "commanded"
     assert make_estimator("ekf-informed", model_dir=tmp_path / "m").params.roll_input == "executed"
+
+
+# ------------------------------------------------------------ issue 22: the train command's speed
+def _ekf_training_insertions(gel6):
+    ds, ins = T.load(gel6)
+    fold = T.split_folds([int(c["insertion"][0]) for c in ins], 0)[0]
+    return ds, [c for c in ins if int(c["insertion"][0]) in set(fold["train"])]
+
+
+def test_ekf_search_on_other_processes_has_the_in_process_bits(gel6):
+    """The Q grid's jobs run on two spawned workers (BackgroundTune) give the record `tune_ekf`
+    computes in this process, bit for bit, and both are `estimation.ekf.tune`'s search."""
+    from estimation.ekf import tune
+
+    ds, train_ins = _ekf_training_insertions(gel6)
+    here = T.tune_ekf(train_ins, ds.manifest)
+    seen = []
+    there, wall = T.BackgroundTune(train_ins, ds.manifest, "roll", lambda d, n: seen.append((d, n)), workers=2).wait()
+    assert json.dumps(there, sort_keys=True) == json.dumps(here, sort_keys=True)
+    searches, roll, *_ = T._tune_setup(train_ins, ds.manifest, "roll")
+    total = 150 * len(searches)  # TUNING_GRID's 10 × 5 × 3 points, per search (executed[, commanded] rates)
+    assert wall > 0 and seen[-1] == (total, total) and [d for d, _ in seen] == sorted(d for d, _ in seen)
+    # the same search as ekf.tune in one chunk (the job split changes no grid point's figures)
+    inputs, base = searches[0]
+    _, ref = tune(inputs, roll, base)
+    assert ref["params"] == here["params"]
+    for a, b in zip(ref["results"], here["results"], strict=True):
+        assert a["rmse"] == pytest.approx(b["rmse"], rel=1e-12) and a["nll_per_sample"] == pytest.approx(b["nll_per_sample"], rel=1e-12)
+
+
+def test_learning_rate_plateau_follows_its_rule(gel6):
+    """With lr_plateau_patience p the learning rate is multiplied by the factor once the
+    validation RMSE has failed to improve for more than p epochs in a row (then counting starts
+    again), never below learning_rate/100: replayed here from the recorded validation history."""
+    ds, ins = T.load(gel6)
+    s = T.TrainSettings(seed=0, max_epochs=40, patience=40, threads=1, tune_ekf=False, batch_size=2, learning_rate=0.02,
+                        lr_plateau_patience=2, lr_plateau_factor=0.5)
+    hist = T.train(ds, ins, Architecture(hidden_size=8, fc_size=8), s).members[0].history
+    best, bad, lr, want = float("inf"), 0, s.learning_rate, []
+    for h in hist:
+        if h["val_rmse"] < best:
+            best, bad = h["val_rmse"], 0
+        else:
+            bad += 1
+        if bad > s.lr_plateau_patience:
+            lr, bad = max(lr * s.lr_plateau_factor, s.learning_rate / 100), 0
+        want.append(lr)
+    assert [h["learning_rate"] for h in hist] == pytest.approx(want, rel=1e-12)
+    assert want[-1] < s.learning_rate  # the case is not vacuous: it did reduce
+
+
+def test_constant_learning_rate_without_a_plateau_patience(gel6):
+    ds, ins = T.load(gel6)
+    s = T.TrainSettings(seed=0, max_epochs=5, threads=1, tune_ekf=False, batch_size=2, lr_plateau_patience=0)
+    hist = T.train(ds, ins, Architecture(hidden_size=4, fc_size=4), s).members[0].history
+    assert {h["learning_rate"] for h in hist} == {s.learning_rate}
+
+
+def test_torch_determinism_restores_the_uninitialised_memory_fill():
+    import torch.utils.deterministic as tud
+
+    before = tud.fill_uninitialized_memory
+    with T.torch_determinism(1):
+        assert tud.fill_uninitialized_memory is False
+    assert tud.fill_uninitialized_memory == before
