@@ -89,10 +89,6 @@ class TrainSettings(BaseModel):
     batch_size: int = Field(default=16, ge=1)
     """Insertions per mini-batch."""
     learning_rate: float = Field(default=5e-3, gt=0, allow_inf_nan=False)
-    lr_plateau_patience: int = Field(default=0, ge=0)
-    """Multiply the learning rate by `lr_plateau_factor` after this many epochs without a
-    better validation RMSE (torch's ReduceLROnPlateau, floor learning_rate/100); 0 keeps it constant."""
-    lr_plateau_factor: float = Field(default=0.5, gt=0, lt=1, allow_inf_nan=False)
     grad_clip_norm: float = Field(default=1.0, gt=0, allow_inf_nan=False)
     weight_decay: float = Field(default=0.0, ge=0, allow_inf_nan=False)
     val_fraction: float = Field(default=VAL_FRACTION, gt=0, lt=1)
@@ -385,11 +381,6 @@ def train_member(
         warm.apply(model, member)
     trainable = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.Adam(trainable, lr=settings.learning_rate, weight_decay=settings.weight_decay)
-    plateau = None
-    if settings.lr_plateau_patience:
-        plateau = torch.optim.lr_scheduler.ReduceLROnPlateau(
-            opt, mode="min", factor=settings.lr_plateau_factor, patience=settings.lr_plateau_patience,
-            threshold=0.0, min_lr=settings.learning_rate / 100.0)
 
     def evaluate(Xt, Yt, Mt) -> float:
         model.eval()
@@ -424,9 +415,7 @@ def train_member(
             raise ValueError(f"training diverged at epoch {epoch} (validation RMSE {val}); lower --learning-rate")
         if val < best[0]:
             best = (val, epoch, copy.deepcopy(model.state_dict()))
-        if plateau is not None:
-            plateau.step(val)
-        history.append({"epoch": epoch, "train_loss": train_loss, "val_rmse": val, "learning_rate": float(opt.param_groups[0]["lr"])})
+        history.append({"epoch": epoch, "train_loss": train_loss, "val_rmse": val})
         if progress:
             progress({"member": member, "epoch": epoch, "max_epochs": settings.max_epochs, "train_loss": train_loss,
                       "val_rmse": val, "best_val_rmse": best[0], "best_epoch": best[1]})
@@ -463,6 +452,8 @@ def train(
         # the Q grid is numpy, one core per process, and the LSTM torch on `threads`: the grid's
         # jobs run on every core beside the LSTM (and on all of them once it is done), so the
         # wall time is about the total CPU time over the cores, not the sum (same bits either way)
+        from needle_mj.workers import usable_cpus
+
         background = BackgroundTune(ekf_train, ds.manifest, settings.target, ekf_progress, workers=usable_cpus())
     # (if the LSTM fails, a background search is left to end on its own: a daemon worker that
     # also exits with this process, so a Ctrl-C is not held up by it)
@@ -485,18 +476,10 @@ def train(
 
 
 # ------------------------------------------------------------------------------ EKF
-def usable_cpus() -> int:
-    """CPUs this process may run on (its affinity mask, where the platform has one)."""
-    import os
-
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # (not Linux)
-        return os.cpu_count() or 1
-
-
 def spare_core(threads: int) -> bool:
     """Whether this process may use more CPUs than `threads`."""
+    from needle_mj.workers import usable_cpus
+
     return usable_cpus() > threads
 
 

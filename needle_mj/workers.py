@@ -215,11 +215,20 @@ def run_jobs(
         _stop(pool)
 
 
+def usable_cpus() -> int:
+    """CPUs this process may run on (its affinity mask, where the platform has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # (not Linux)
+        return os.cpu_count() or 1
+
+
 class WorkerPool:
     """`run_jobs`'s workers kept for several batches of jobs, for a driver whose next jobs depend
     on the last results (an optimizer's generations): the processes start and run their
     initializer once. Same protocol, failures and clean-up as `run_jobs`; any exception from
-    `run` stops and joins every worker before it propagates, and so does leaving the block.
+    `run` stops and joins every worker before it propagates, and so does leaving the block (a
+    WorkerFailed/WorkerDied from a pool carries (position in the batch, job) as its `job`).
 
         with WorkerPool(fn, workers=2, initializer=init, initargs=(spec,)) as pool:
             for gen in range(n):
@@ -262,30 +271,30 @@ class WorkerPool:
     def run(self, jobs: Iterable[Any], on_result: Callable[[Any, Any], None]) -> None:
         """`fn(job)` for every job on the pool's workers, `on_result(job, result)` here as each
         finishes (completion order)."""
-        if not self._open:
-            raise RuntimeError("WorkerPool.run outside its `with` block")
-        queue = []
-        for job in jobs:
-            queue.append((self._next_key, job))
-            self._next_key += 1
-        queue.reverse()  # popped from the end: in the given order
-        try:
-            _serve(self._pool, queue, dict(queue), on_result, self.describe)
-        except BaseException:
-            self.close()
-            raise
+        self._run(jobs, lambda _i, job, res: on_result(job, res))
 
     def map(self, jobs: Iterable[Any]) -> list[Any]:
         """[fn(job) for job in jobs], computed on the workers."""
         jobs = list(jobs)
-        out: dict[int, Any] = {}
-        index = {id(j): i for i, j in enumerate(jobs)}
-        if len(index) != len(jobs):  # the same object twice: key by position instead
-            jobs = [(i, j) for i, j in enumerate(jobs)]
-            self.run(jobs, lambda job, res: out.__setitem__(job[0], res))
-            return [out[i] for i in range(len(jobs))]
-        self.run(jobs, lambda job, res: out.__setitem__(index[id(job)], res))
-        return [out[i] for i in range(len(jobs))]
+        out: list[Any] = [None] * len(jobs)
+        self._run(jobs, lambda i, _job, res: out.__setitem__(i, res))
+        return out
+
+    def _run(self, jobs: Iterable[Any], on_result: Callable[[int, Any, Any], None]) -> None:
+        if not self._open:
+            raise RuntimeError("WorkerPool.run outside its `with` block")
+        queue, by_key = [], {}
+        for i, job in enumerate(jobs):
+            queue.append((self._next_key, job))
+            by_key[self._next_key] = (i, job)  # what _serve hands back: the job's position and the job
+            self._next_key += 1
+        queue.reverse()  # popped from the end: in the given order
+        try:
+            _serve(self._pool, queue, by_key, lambda ij, res: on_result(ij[0], ij[1], res),
+                   lambda ij: self.describe(ij[1]))
+        except BaseException:
+            self.close()
+            raise
 
     def close(self) -> None:
         """Stop and join every worker (idempotent)."""
@@ -406,4 +415,4 @@ def _stop(pool: list[_Worker]) -> None:
             w.process.close()
 
 
-__all__ = ["POLL_S", "WorkerDied", "WorkerError", "WorkerFailed", "WorkerPool", "exit_how", "exit_with_parent", "run_jobs"]
+__all__ = ["POLL_S", "WorkerDied", "WorkerError", "WorkerFailed", "WorkerPool", "exit_how", "exit_with_parent", "run_jobs", "usable_cpus"]

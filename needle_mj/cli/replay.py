@@ -172,11 +172,14 @@ def register(app: typer.Typer) -> None:
         max_evals: Annotated[int, typer.Option("--max-evals", min=1, max=100_000, help="Replay evaluations the optimizer may spend (it stops earlier once converged).")] = 200,
         links: Annotated[int | None, typer.Option("--links", min=2, max=512, help="Needle links (default 16).")] = None,
         threads: Annotated[int, typer.Option("--threads", min=1, max=64, help="MuJoCo threads across insertions.")] = 1,
+        workers: Annotated[int | None, typer.Option("--workers", min=1, max=64, help="Processes replaying the optimizer's candidates side by side (default: the CPUs this process may use, at most 2). The fit does not depend on it.")] = None,
         name: Annotated[str | None, typer.Option("--name", help="Name of the written preset (default: BASE-calibrated).")] = None,
     ) -> None:
         """Fit the torsion and sensing parameters of a preset to recordings, on a seeded split
         by insertion; write the preset and report the held-out replay error."""
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        from needle_mj.cli.support import ProgressLines
 
         from needle_mj.config import NeedleParams
         from needle_mj.experiments.realdata import calibrate as cal
@@ -185,19 +188,34 @@ def register(app: typer.Typer) -> None:
             raise UserError(f"--holdout must lie strictly between 0 and 1, got {holdout}")
         cal.check_preset_out(out)
         ds, insertions = _load(dataset, "DATASET")
+        if workers is None:
+            from needle_mj.workers import usable_cpus
+
+            workers = min(2, usable_cpus())
         t0 = time.perf_counter()
-        with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                      TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console) as bar:
-            task = bar.add_task("calibrate", total=max_evals, info="")
 
-            def on_eval(done: int, total: int, best: float) -> None:
-                bar.update(task, completed=min(done, total), total=total, info=f"best fit RMSE {best:.4f}")
+        def run(on_eval) -> cal.CalibrationReport:
+            return cal.calibrate(ds, insertions, seed=seed, holdout=holdout, base_tissue=base_tissue,
+                                 max_evals=max_evals, needle=NeedleParams(n_links=links) if links else None,
+                                 threads=threads, workers=workers, name=name, dataset_label=str(dataset), on_eval=on_eval)
 
-            report = cal.calibrate(ds, insertions, seed=seed, holdout=holdout, base_tissue=base_tissue,
-                                   max_evals=max_evals, needle=NeedleParams(n_links=links) if links else None,
-                                   threads=threads, name=name, dataset_label=str(dataset), on_eval=on_eval)
+        if console.is_terminal:
+            with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                          TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(), console=console) as bar:
+                task = bar.add_task("calibrate", total=max_evals, info="")
+                report = run(lambda done, total, best: bar.update(task, completed=min(done, total), total=total,
+                                                                   info=f"best fit RMSE {best:.4f}"))
+        else:  # a log file or a pipe: a rich bar would show nothing until the end
+            lines = ProgressLines("calibrate: evaluation", every=6, upper_bound=True)
+            report = run(lambda done, total, best: lines.update(done, total, f"best fit RMSE {best:.4f}"))
         paths = cal.write_calibration(out, report)
         h = report.record["heldout"]
+        o = report.record["optimizer"]
+        console.print(
+            f"fit: {o['n_evals']} evaluations (of at most {o['max_evals']}; stopped: {o['stop'] or 'converged'}) in "
+            f"{o['wall_s']:.1f} s on {o['workers']} worker(s), fit RMSE {report.record['fit']['rmse_objective']:.4f}",
+            highlight=False,
+        )
         console.print(
             f"held-out replay RMSE {h['calibrated']['rmse']:.4f} (base preset {h['base']['rmse']:.4f}, "
             f"θ = α {h['rigid']['rmse']:.4f}, backlash fitted on the fit part {h['backlash']['rmse']:.4f}) "

@@ -141,8 +141,8 @@ class ProgressLines:
     a rich bar shows nothing until it ends. `update(done, total, info)` prints
     `LABEL done/total  info  elapsed …, ETA …` on the first step, every `every`-th step, at the
     end, and whenever `min_interval_s` has passed since the last line. The ETA is the mean time
-    per step so far times the steps left (`total` is an upper bound where a run may stop early:
-    the line says "at most")."""
+    per step since the first update times the steps left (the work before the first step, such
+    as loading, does not count); `upper_bound` says "at most" where a run may stop early."""
 
     def __init__(self, label: str, *, every: int = 10, min_interval_s: float = 30.0, upper_bound: bool = False,
                  out: Console | None = None, clock: Callable[[], float] | None = None):
@@ -152,17 +152,26 @@ class ProgressLines:
         self.out = out or console
         self.clock = clock or time.perf_counter
         self.t0 = self.clock()
+        self.first: tuple[float, int] | None = None
         self.last = -math.inf
         self.lines = 0
 
     def update(self, done: int, total: int, info: str = "") -> None:
         now = self.clock()
+        if self.first is None:
+            self.first = (now, done)
         if not (done <= 1 or done >= total or done % self.every == 0 or now - self.last >= self.min_interval_s):
             return
         elapsed = now - self.t0
-        eta = elapsed / max(done, 1) * max(total - done, 0)
-        when = "done" if done >= total else f"ETA {'at most ' if self.upper_bound else ''}{duration_text(eta)}"
-        self.out.print(f"{self.label} {done}/{total}  {info + '  ' if info else ''}elapsed {duration_text(elapsed)}, {when}",
+        t1, d1 = self.first
+        if done >= total:
+            when = ", done"
+        elif done > d1:
+            eta = (now - t1) / (done - d1) * (total - done)
+            when = f", ETA {'at most ' if self.upper_bound else ''}{duration_text(eta)}"
+        else:
+            when = ""
+        self.out.print(f"{self.label} {done}/{total}  {info + '  ' if info else ''}elapsed {duration_text(elapsed)}{when}",
                        highlight=False, soft_wrap=True)
         self.last = now
         self.lines += 1

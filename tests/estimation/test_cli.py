@@ -265,7 +265,7 @@ def test_train_prints_progress_lines_when_stdout_is_not_a_terminal(gel6, tmp_pat
     epochs = [l for l in lines if l.startswith("epoch ")]
     assert [l.split()[1] for l in epochs] == ["1/12", "10/12", "12/12"], proc.stdout
     assert all("train " in l and "val " in l and "best " in l for l in epochs)
-    assert "ETA at most" in epochs[0] and epochs[-1].endswith("done")
+    assert "ETA at most" in epochs[1] and epochs[-1].endswith("done")
     grid = [l for l in lines if l.startswith("EKF Q grid points ")]
     done, total = grid[-1].split()[4].split("/")
     assert done == total and int(total) % 150 == 0, proc.stdout  # TUNING_GRID: 10 × 5 × 3 points per search

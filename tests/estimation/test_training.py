@@ -182,34 +182,6 @@ def test_ekf_search_on_other_processes_has_the_in_process_bits(gel6):
         assert a["rmse"] == pytest.approx(b["rmse"], rel=1e-12) and a["nll_per_sample"] == pytest.approx(b["nll_per_sample"], rel=1e-12)
 
 
-def test_learning_rate_plateau_follows_its_rule(gel6):
-    """With lr_plateau_patience p the learning rate is multiplied by the factor once the
-    validation RMSE has failed to improve for more than p epochs in a row (then counting starts
-    again), never below learning_rate/100: replayed here from the recorded validation history."""
-    ds, ins = T.load(gel6)
-    s = T.TrainSettings(seed=0, max_epochs=40, patience=40, threads=1, tune_ekf=False, batch_size=2, learning_rate=0.02,
-                        lr_plateau_patience=2, lr_plateau_factor=0.5)
-    hist = T.train(ds, ins, Architecture(hidden_size=8, fc_size=8), s).members[0].history
-    best, bad, lr, want = float("inf"), 0, s.learning_rate, []
-    for h in hist:
-        if h["val_rmse"] < best:
-            best, bad = h["val_rmse"], 0
-        else:
-            bad += 1
-        if bad > s.lr_plateau_patience:
-            lr, bad = max(lr * s.lr_plateau_factor, s.learning_rate / 100), 0
-        want.append(lr)
-    assert [h["learning_rate"] for h in hist] == pytest.approx(want, rel=1e-12)
-    assert want[-1] < s.learning_rate  # the case is not vacuous: it did reduce
-
-
-def test_constant_learning_rate_without_a_plateau_patience(gel6):
-    ds, ins = T.load(gel6)
-    s = T.TrainSettings(seed=0, max_epochs=5, threads=1, tune_ekf=False, batch_size=2, lr_plateau_patience=0)
-    hist = T.train(ds, ins, Architecture(hidden_size=4, fc_size=4), s).members[0].history
-    assert {h["learning_rate"] for h in hist} == {s.learning_rate}
-
-
 def test_torch_determinism_restores_the_uninitialised_memory_fill():
     import torch.utils.deterministic as tud
 

@@ -113,3 +113,31 @@ def test_an_interrupt_in_the_driver_stops_the_workers():
         run_jobs(job, [0, 5], interrupt, workers=2)  # the other worker is busy for two minutes
     assert time.monotonic() - t0 < 60
     assert not pool_children(before)
+
+
+# ------------------------------------------------------------ WorkerPool (issue 22: calibrate's generations)
+def test_a_pool_keeps_its_workers_across_batches_and_joins_them_at_the_end():
+    from needle_mj.workers import WorkerPool
+
+    before = set(proctable.child_pids(os.getpid()))
+    with WorkerPool(square, workers=2, describe=lambda j: f"job {j}") as pool:
+        first = pool.map([1, 2, 3, 4, 5])
+        second = pool.map([6, 7, 7])  # the same value twice: results by position
+        assert [r for r, _ in first] == [1, 4, 9, 16, 25] and [r for r, _ in second] == [36, 49, 49]
+        pids = {p for _, p in first + second}
+        assert len(pids) <= 2 and os.getpid() not in pids
+        assert pids <= set(pool_children(before))  # the same processes served both batches
+    assert pool_children(before) == []
+
+
+def test_a_failing_job_in_a_pool_is_one_line_and_stops_the_pool():
+    from needle_mj.workers import WorkerPool
+
+    before = set(proctable.child_pids(os.getpid()))
+    with WorkerPool(job, workers=2, describe=lambda j: f"job {j}") as pool:
+        assert pool.map([5, 6]) == [5, 6]
+        with pytest.raises(WorkerFailed, match=r"^job 3 failed in a worker: ValueError: bad job 3$"):
+            pool.map([5, 3])
+        with pytest.raises(RuntimeError, match="outside its `with` block"):
+            pool.map([5])
+    assert pool_children(before) == []

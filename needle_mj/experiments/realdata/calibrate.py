@@ -9,7 +9,9 @@ fitted on the fit part only; the held-out part is replayed once at the end, for 
 What the data identify, and how each parameter is set (docs/design.md "Calibration anchors"):
 
 - Torsion, from the replay objective (the pooled (sin θ, cos θ) RMSE of the open-loop replay,
-  `score`'s definition, on the nominal realization; Nelder–Mead in log space, bounded):
+  `score`'s definition, on the nominal realization; CMA-ES in log space, bounded, from the base
+  preset's values, each generation's candidates replayed side by side on the worker processes,
+  stopping on a tolerance or a count: `fit_torsion`):
   * channel Coulomb friction, as one scale on the setup's base and curvature terms: it sets
     the windup that does not grow with depth;
   * tissue Coulomb friction (N·m/m): the windup that grows with the inserted depth;
@@ -53,6 +55,7 @@ PRESET.calibration.json beside the preset, which `needle-mj replay --calibration
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -281,6 +284,114 @@ class TorsionFit:
     fit_rmse: float
     n_evals: int
     history: list[dict[str, float]]
+    stop: str = ""
+    """Why the optimizer stopped (cma's termination criteria, e.g. tolfun, maxfevals)."""
+    wall_s: float = 0.0
+
+
+POPSIZE = 6
+"""CMA-ES population per generation: even, so two workers share a generation evenly; small, so
+few evaluations are spent per step (cma's default for 5 parameters is 8)."""
+SIGMA0 = 1.0
+"""CMA-ES initial step, in units of each parameter's scale (`_space`; the former Nelder–Mead's
+initial simplex steps). At 0.5 the search on the authors' recordings had not left 0.0853 (fit
+RMSE) after 100 evaluations, where Nelder–Mead reached 0.0803."""
+TOL_RMSE = 2e-4
+"""Stop once a generation's and the recent generations' RMSEs lie within this of each other
+(cma tolfun): a tenth of the held-out RMSE's change that would be worth reporting."""
+TOL_X = 1e-2
+"""Stop once the search's steps are this small in units of each parameter's scale (cma tolx)."""
+
+
+@dataclass(frozen=True)
+class _Space:
+    """The optimizer's coordinates: parameter i is x0[i] + z_i·scale[i] (log10 for frictions),
+    bounded to [lo, hi]."""
+
+    names: tuple[str, ...]
+    x0: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    scale: np.ndarray
+    fit_prewind: bool
+    fit_grip: bool
+
+    def decode(self, x: np.ndarray) -> dict[str, float]:
+        v = {n: float(f"{10.0 ** x[i]:.6g}") for i, n in enumerate(self.names[:3])}
+        if self.fit_prewind:
+            v["prewind_rad"] = float(x[3])
+        if self.fit_grip:
+            v["presliding_rad"] = float(f"{10.0 ** x[-1]:.6g}")
+        return v
+
+
+def _space(base: rp.ReplayModel, fit_prewind: bool) -> _Space:
+    """The parameters, their start (the base preset's values, no pre-wind), bounds and scales."""
+    fr = base.preset.friction
+    names = ["channel_scale", "tissue_coulomb_nm_per_m", "tissue_viscous_nms_per_m"] + (["prewind_rad"] if fit_prewind else [])
+    x0 = [0.0, math.log10(max(fr.coulomb_nm_per_m, 1e-4)), math.log10(max(fr.viscous_nms_per_m, 1e-6))]
+    lo = [math.log10(BOUNDS[n][0]) for n in names[:3]]
+    hi = [math.log10(BOUNDS[n][1]) for n in names[:3]]
+    scale = [0.3, 0.3, 0.5]
+    if fit_prewind:
+        x0.append(0.0)
+        lo.append(BOUNDS["prewind_rad"][0])
+        hi.append(BOUNDS["prewind_rad"][1])
+        scale.append(1.0)
+    # the grip's pre-sliding angle only where the base preset has it on: off stays off (a rigid
+    # grip is a limit, not a value the optimizer can reach)
+    fit_grip = fr.presliding_rad > 0.0
+    if fit_grip:
+        names.append("presliding_rad")
+        x0.append(math.log10(min(max(fr.presliding_rad, BOUNDS["presliding_rad"][0]), BOUNDS["presliding_rad"][1])))
+        lo.append(math.log10(BOUNDS["presliding_rad"][0]))
+        hi.append(math.log10(BOUNDS["presliding_rad"][1]))
+        scale.append(0.15)
+    lo_a, hi_a = np.array(lo), np.array(hi)
+    return _Space(tuple(names), np.clip(np.array(x0), lo_a, hi_a), lo_a, hi_a, np.array(scale), fit_prewind, fit_grip)
+
+
+@dataclass(frozen=True)
+class _Objective:
+    """Everything one replay evaluation needs; sent once to each worker (`_worker_init`)."""
+
+    base: rp.ReplayModel
+    insertions: Sequence[Mapping[str, np.ndarray]]
+    seeds: Sequence[np.random.SeedSequence]
+    space: _Space
+    lat_range: tuple[int, ...]
+    threads: int
+
+    def __call__(self, x: np.ndarray) -> dict[str, float]:
+        """The replay RMSE at coordinates x (clipped to the bounds), with the best tracker latency."""
+        v = self.space.decode(np.clip(np.asarray(x, dtype=float), self.space.lo, self.space.hi))
+        b = self.base
+        model = rp.ReplayModel(with_friction(b.preset, v["tissue_coulomb_nm_per_m"], v["tissue_viscous_nms_per_m"],
+                                             v.get("presliding_rad")),
+                               b.needle, setup_scaled(b.setup, v["channel_scale"]), b.sensor, b.numerics, b.label)
+        # nominal always: the calibrated preset predicts insertions whose realization is unknown
+        reps = rp.simulate(model, self.insertions, self.seeds, nominal=True, prewind_rad=v.get("prewind_rad", 0.0),
+                           threads=self.threads)
+        rmse, lat = min((rp.replay_rmse(self.insertions, [rp.delayed(r.theta_rad, k) for r in reps]), k)
+                        for k in self.lat_range)
+        return {**v, "latency_steps": lat, "rmse": rmse}
+
+
+_WORKER: dict[str, Any] = {}
+"""A worker process's objective and data (`_worker_init`)."""
+
+
+def _worker_init(objective: _Objective, extra: Mapping[str, Any]) -> None:
+    _WORKER.update(objective=objective, **extra)
+
+
+def _worker_job(job: tuple) -> Any:
+    """One job in a worker: ("eval", x) → the objective's row; ("replay", kwargs) → a held-out
+    or fit replay's results (`_final_replay`)."""
+    kind, arg = job
+    if kind == "eval":
+        return _WORKER["objective"](arg)
+    return _final_replay(**arg, data=_WORKER)
 
 
 def fit_torsion(
@@ -292,80 +403,78 @@ def fit_torsion(
     fit_latency: bool,
     max_evals: int,
     threads: int = 1,
+    seed: int = 0,
+    objective: "_Objective | None" = None,
+    pool=None,
     on_eval: Callable[[int, int, float], None] | None = None,
 ) -> TorsionFit:
     """Minimise the replay RMSE over (channel scale, tissue Coulomb, tissue viscous[, pre-wind]
-    [, pre-sliding angle]) by bounded Nelder–Mead in log space from the base preset's values
-    (deterministic). The pre-sliding angle of the elastic tissue grip is fitted (log space)
-    only where the base preset has the grip on: off stays off (a rigid grip is a limit, not a
-    value the optimizer can reach)."""
-    from scipy.optimize import minimize
+    [, pre-sliding angle]) by CMA-ES (the `cma` package; bounded, log space for the frictions)
+    from the base preset's values, which are evaluated first. A generation's POPSIZE candidates
+    are replayed side by side on `pool`'s workers (a needle_mj.workers.WorkerPool set up by
+    `_worker_init` with this objective), or here without one. Stops on a tolerance (TOL_RMSE,
+    TOL_X) or after `max_evals` evaluations. The search's random draws come from the seed's
+    "calibrate" stream, and every evaluation is deterministic: the same seed gives the same fit
+    for any number of workers."""
+    import cma
 
-    # nominal always: the calibrated preset predicts insertions whose realization is unknown
-    real = "nominal"
-    ids = [int(c["insertion"][0]) for c in insertions]
-    seeds = rp.insertion_seeds(manifest, ids, real)
-    fr = base.preset.friction
-    names = ["channel_scale", "tissue_coulomb_nm_per_m", "tissue_viscous_nms_per_m"] + (["prewind_rad"] if fit_prewind else [])
-    x0 = [0.0, math.log10(max(fr.coulomb_nm_per_m, 1e-4)), math.log10(max(fr.viscous_nms_per_m, 1e-6))]
-    lo = [math.log10(BOUNDS[n][0]) for n in names[:3]]
-    hi = [math.log10(BOUNDS[n][1]) for n in names[:3]]
-    step = [0.3, 0.3, 0.5]
-    if fit_prewind:
-        x0.append(0.0)
-        lo.append(BOUNDS["prewind_rad"][0])
-        hi.append(BOUNDS["prewind_rad"][1])
-        step.append(1.0)
-    fit_grip = fr.presliding_rad > 0.0
-    if fit_grip:
-        names.append("presliding_rad")
-        x0.append(math.log10(min(max(fr.presliding_rad, BOUNDS["presliding_rad"][0]), BOUNDS["presliding_rad"][1])))
-        lo.append(math.log10(BOUNDS["presliding_rad"][0]))
-        hi.append(math.log10(BOUNDS["presliding_rad"][1]))
-        step.append(0.15)
-    x0 = np.clip(np.array(x0), lo, hi)
-    rolls = [np.asarray(c["roll"], dtype=float) for c in insertions]
-    lat_range = range(MAX_LATENCY_STEPS + 1) if fit_latency else [0]
+    from needle_mj.seeding import stream
+
+    t0 = time.perf_counter()
+    if objective is None:
+        objective = objective_for(base, insertions, manifest, fit_prewind=fit_prewind, fit_latency=fit_latency,
+                                  threads=threads)
+    space = objective.space
+    rng = stream(seed, "calibrate")
+    z_lo, z_hi = (space.lo - space.x0) / space.scale, (space.hi - space.x0) / space.scale
+    es = cma.CMAEvolutionStrategy(np.zeros(len(space.x0)), SIGMA0, {
+        "bounds": [z_lo.tolist(), z_hi.tolist()], "popsize": POPSIZE, "maxfevals": max_evals,
+        "tolfun": TOL_RMSE, "tolfunhist": TOL_RMSE, "tolx": TOL_X, "seed": np.nan,  # np.nan: cma leaves numpy's global RNG alone
+        "randn": lambda *shape: rng.standard_normal(shape), "verbose": -9,
+        # elitist: the best point so far stays a parent, so a generation never falls back from it
+        # (a local search from a good start, not a global one)
+        "CMA_elitist": True,
+    })
     history: list[dict[str, float]] = []
-    best = [math.inf, 0]
+    best = math.inf
 
-    def decode(x: np.ndarray) -> dict[str, float]:
-        v = {n: float(f"{10.0 ** x[i]:.6g}") for i, n in enumerate(names[:3])}
-        if fit_prewind:
-            v["prewind_rad"] = float(x[3])
-        if fit_grip:
-            v["presliding_rad"] = float(f"{10.0 ** x[-1]:.6g}")
-        return v
+    def evaluate(zs: Sequence[np.ndarray]) -> list[float]:
+        nonlocal best
+        xs = [space.x0 + np.asarray(z, dtype=float) * space.scale for z in zs]
+        rows = pool.map([("eval", x) for x in xs]) if pool is not None else [objective(x) for x in xs]
+        for r in rows:
+            history.append(r)
+            best = min(best, r["rmse"])
+        if on_eval is not None:  # once a generation: its candidates come back together
+            on_eval(len(history), max_evals, best)
+        return [r["rmse"] for r in rows]
 
-    def objective(x: np.ndarray) -> float:
-        x = np.clip(x, lo, hi)
-        v = decode(x)
-        model = rp.ReplayModel(with_friction(base.preset, v["tissue_coulomb_nm_per_m"], v["tissue_viscous_nms_per_m"],
-                                             v.get("presliding_rad")),
-                               base.needle, setup_scaled(base.setup, v["channel_scale"]), base.sensor, base.numerics, base.label)
-        reps = rp.simulate(model, insertions, seeds, nominal=real == "nominal", prewind_rad=v.get("prewind_rad", 0.0),
-                           threads=threads)
-        scores = [(rp.replay_rmse(insertions, [rp.delayed(r.theta_rad, lat) for r in reps]), lat) for lat in lat_range]
-        rmse, lat = min(scores)
-        history.append({**v, "latency_steps": lat, "rmse": rmse})
-        if rmse < best[0]:
-            best[:] = [rmse, lat]
-        if on_eval is not None:
-            on_eval(len(history), max_evals, best[0])
-        return rmse
-
-    simplex = np.array([x0] + [x0 + np.eye(len(x0))[i] * step[i] for i in range(len(x0))])
-    simplex = np.clip(simplex, lo, hi)
-    for i in range(1, len(simplex)):  # a vertex on a bound folds back inside
-        if np.allclose(simplex[i], x0):
-            simplex[i] = np.clip(x0 - np.eye(len(x0))[i - 1] * step[i - 1], lo, hi)
-    res = minimize(objective, x0, method="Nelder-Mead", bounds=list(zip(lo, hi)),
-                   options={"maxfev": max_evals, "initial_simplex": simplex, "xatol": 1e-3, "fatol": 1e-6})
+    es.inject([np.zeros(len(space.x0))], force=True)  # the base preset itself: the fit never ends worse
+    while not es.stop():
+        zs = es.ask()
+        n_left = max_evals - len(history)
+        if n_left <= 0:
+            break
+        zs = zs[:n_left]
+        f = evaluate(zs)
+        if len(zs) < POPSIZE:  # the count ran out inside a generation
+            break
+        es.tell(zs, f)
+    stop = ", ".join(f"{k}" for k in es.stop()) or ("maxfevals" if len(history) >= max_evals else "")
     i_best = int(np.argmin([h["rmse"] for h in history]))
     h = history[i_best]
-    values = {n: h[n] for n in names}
-    _ = res
-    return TorsionFit(values, int(h["latency_steps"]), float(h["rmse"]), len(history), history)
+    values = {n: h[n] for n in space.names}
+    return TorsionFit(values, int(h["latency_steps"]), float(h["rmse"]), len(history), history, stop,
+                      time.perf_counter() - t0)
+
+
+def objective_for(base: rp.ReplayModel, insertions: Sequence[Mapping[str, np.ndarray]], manifest: Mapping[str, Any], *,
+                  fit_prewind: bool, fit_latency: bool, threads: int = 1) -> _Objective:
+    """The replay objective `fit_torsion` minimises, as a picklable callable of the coordinates."""
+    ids = [int(c["insertion"][0]) for c in insertions]
+    lat_range = tuple(range(MAX_LATENCY_STEPS + 1)) if fit_latency else (0,)
+    return _Objective(base, list(insertions), rp.insertion_seeds(manifest, ids, "nominal"), _space(base, fit_prewind),
+                      lat_range, threads)
 
 
 # ------------------------------------------------------------------------------ the calibration
@@ -454,11 +563,14 @@ def calibrate(
     needle: NeedleParams | None = None,
     fit_links: int = FIT_LINKS,
     threads: int = 1,
+    workers: int = 1,
     name: str | None = None,
     dataset_label: str | None = None,
     on_eval: Callable[[int, int, float], None] | None = None,
 ) -> CalibrationReport:
-    """Calibrate on the fit part of `holdout_split` and score on the held-out part (module docstring)."""
+    """Calibrate on the fit part of `holdout_split` and score on the held-out part (module docstring).
+    `workers` > 1 replays the optimizer's candidates, and the three final replays, on that many
+    processes (needle_mj.workers.WorkerPool); the result does not depend on it."""
     t0, c0 = time.perf_counter(), time.process_time()
     base = rp.ReplayModel.from_tissue(base_tissue, needle=needle)
     ids = [int(c["insertion"][0]) for c in insertions]
@@ -470,12 +582,47 @@ def calibrate(
     fit, held = [by_id[i] for i in fit_ids], [by_id[i] for i in held_ids]
     sensed = not rp.is_simulated(ds.manifest)
 
-    geo = curvature_and_offset(fit)
-    noise = sensor_noise(fit, base.sensor.jitter_fraction, base.sensor.error_correlation_time_s)
     fit_model = rp.ReplayModel(base.preset, base.needle.model_copy(update={"n_links": min(fit_links, base.needle.n_links)}),
                                base.setup, base.sensor, base.numerics, base.label)
+    objective = objective_for(fit_model, fit, ds.manifest, fit_prewind=sensed, fit_latency=sensed, threads=threads)
+    data = {"fit": list(fit), "held": list(held), "manifest": dict(ds.manifest), "threads": threads}
+    with contextlib.ExitStack() as stack:
+        pool = None
+        if workers > 1:
+            from needle_mj.workers import WorkerPool
+
+            pool = stack.enter_context(WorkerPool(_worker_job, workers=workers, initializer=_worker_init,
+                                                  initargs=(objective, data), describe=_describe_job))
+        report = _calibrate_with(ds, base, fit_model, objective, pool, data, ids, fit_ids, held_ids, sensed, seed, holdout,
+                                 max_evals, name, dataset_label, on_eval, t0, c0, workers)
+    return report
+
+
+def _cma_version() -> str:
+    import cma
+
+    return str(cma.__version__)
+
+
+def _describe_job(job: tuple) -> str:
+    return "a replay of the fit insertions" if job[0] == "eval" else f"the final replay of the {job[1]['which']} part"
+
+
+def _final_replay(*, which: str, model: rp.ReplayModel, prewind_rad: float | None, width: float, data: Mapping[str, Any]):
+    """The report's replay of one part ("fit" or "held") with `model`, on the nominal realization
+    (`prewind_rad` None: replay's own default)."""
+    kw = {} if prewind_rad is None else {"prewind_rad": prewind_rad}
+    return rp.replay(model, data[which], data["manifest"], realization="nominal", play_width_rad=width,
+                     threads=data["threads"], **kw).results
+
+
+def _calibrate_with(ds, base, fit_model, objective, pool, data, ids, fit_ids, held_ids, sensed, seed, holdout, max_evals,
+                    name, dataset_label, on_eval, t0, c0, workers) -> CalibrationReport:
+    fit, held = data["fit"], data["held"]
+    geo = curvature_and_offset(fit)
+    noise = sensor_noise(fit, base.sensor.jitter_fraction, base.sensor.error_correlation_time_s)
     tor = fit_torsion(fit_model, fit, ds.manifest, fit_prewind=sensed, fit_latency=sensed, max_evals=max_evals,
-                      threads=threads, on_eval=on_eval)
+                      threads=data["threads"], seed=seed, objective=objective, pool=pool, on_eval=on_eval)
     v = tor.values
     fit_wall = time.perf_counter() - t0
 
@@ -496,12 +643,12 @@ def calibrate(
 
     # held-out figures: base preset, calibrated, θ = α, backlash fitted on the fit part
     width = rp.fit_play_width(fit)
-    base_res = rp.replay(base, held, ds.manifest, realization="nominal", play_width_rad=width, threads=threads)
     cal_model = rp.ReplayModel(preset, base.needle, preset.setup_params(), preset.sensor_params(), base.numerics, pname)
-    cal_res = rp.replay(cal_model, held, ds.manifest, realization="nominal", play_width_rad=width, prewind_rad=prewind,
-                        threads=threads)
-    cal_fit = rp.replay(cal_model, fit, ds.manifest, realization="nominal", play_width_rad=width, prewind_rad=prewind,
-                        threads=threads)
+    finals = [("replay", {"which": "held", "model": base, "prewind_rad": None, "width": width}),
+              ("replay", {"which": "held", "model": cal_model, "prewind_rad": prewind, "width": width}),
+              ("replay", {"which": "fit", "model": cal_model, "prewind_rad": prewind, "width": width})]
+    base_res, cal_res, cal_fit = (pool.map(finals) if pool is not None
+                                  else [_final_replay(**job, data=data) for _, job in finals])
 
     def fig(r: dict[str, Any]) -> dict[str, Any]:
         return {"rmse": r["rmse"], "mean_angular_error_rad": r["mean_angular_error_rad"], "lag_sim": r["lag"]["sim"],
@@ -518,8 +665,11 @@ def calibrate(
                   "fit_ids": fit_ids, "heldout_ids": held_ids},
         "objective": "pooled RMSE of (sin θ, cos θ) of the open-loop replay on the fit part (score's definition), "
                      "nominal realization" + (", tracker latency chosen per evaluation" if sensed else ""),
-        "optimizer": {"method": "scipy.optimize.minimize Nelder-Mead, bounded, log10 space for frictions",
-                      "max_evals": max_evals, "n_evals": tor.n_evals, "fit_links": fit_model.needle.n_links,
+        "optimizer": {"method": f"CMA-ES (cma {_cma_version()}), elitist, bounded, log10 space for frictions, population {POPSIZE}, "
+                                f"σ0 {SIGMA0} scales, from the base preset's values (evaluated first)",
+                      "max_evals": max_evals, "n_evals": tor.n_evals, "stop": tor.stop,
+                      "tolerance": {"rmse": TOL_RMSE, "x_scales": TOL_X}, "seed_stream": "calibrate",
+                      "wall_s": tor.wall_s, "workers": workers, "fit_links": fit_model.needle.n_links,
                       "bounds": {k: list(b) for k, b in BOUNDS.items()}},
         "fitted": {
             "torsion (replay objective)": {
@@ -554,16 +704,16 @@ def calibrate(
         "setup": {"coulomb_nm_per_m": setup.coulomb_nm_per_m, "coulomb_curvature_nm": setup.coulomb_curvature_nm,
                   "viscous_nms_per_m": setup.viscous_nms_per_m},
         "prewind_rad": prewind,
-        "fit": {"rmse_objective": tor.fit_rmse, "rmse_full_needle": cal_fit.results["rmse"],
+        "fit": {"rmse_objective": tor.fit_rmse, "rmse_full_needle": cal_fit["rmse"],
                 "backlash_width_rad": width},
         "heldout": {
             "n_insertions": len(held),
-            "base": fig(base_res.results),
-            "calibrated": fig(cal_res.results),
-            "rigid": cal_res.results["baselines"]["rigid"],
-            "backlash": {**cal_res.results["baselines"]["backlash"], "fit_on": "the fit part"},
-            "lag_real": cal_res.results["lag"]["real"],
-            "dead_band_real": cal_res.results["dead_band"]["real"],
+            "base": fig(base_res),
+            "calibrated": fig(cal_res),
+            "rigid": cal_res["baselines"]["rigid"],
+            "backlash": {**cal_res["baselines"]["backlash"], "fit_on": "the fit part"},
+            "lag_real": cal_res["lag"]["real"],
+            "dead_band_real": cal_res["dead_band"]["real"],
         },
         "wall_s": {"fit": fit_wall, "total": time.perf_counter() - t0},
         "cpu_s": time.process_time() - c0,
