@@ -21,7 +21,6 @@ PURPOSES = (
     "init",          # network initialisation
     "holdout",       # calibration/held-out split of recorded insertions
     "randomize",     # per-insertion physical parameters (generate --randomize)
-    "calibrate",     # calibrate's optimizer (CMA-ES draws); appended: the others keep their streams
 )
 
 

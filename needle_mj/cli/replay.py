@@ -206,7 +206,7 @@ def register(app: typer.Typer) -> None:
                 report = run(lambda done, total, best: bar.update(task, completed=min(done, total), total=total,
                                                                    info=f"best fit RMSE {best:.4f}"))
         else:  # a log file or a pipe: a rich bar would show nothing until the end
-            lines = ProgressLines("calibrate: evaluation", every=6, upper_bound=True)
+            lines = ProgressLines("calibrate: evaluation", every=5, upper_bound=True)
             report = run(lambda done, total, best: lines.update(done, total, f"best fit RMSE {best:.4f}"))
         paths = cal.write_calibration(out, report)
         h = report.record["heldout"]

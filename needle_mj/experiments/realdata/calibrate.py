@@ -9,9 +9,9 @@ fitted on the fit part only; the held-out part is replayed once at the end, for 
 What the data identify, and how each parameter is set (docs/design.md "Calibration anchors"):
 
 - Torsion, from the replay objective (the pooled (sin θ, cos θ) RMSE of the open-loop replay,
-  `score`'s definition, on the nominal realization; CMA-ES in log space, bounded, from the base
-  preset's values, each generation's candidates replayed side by side on the worker processes,
-  stopping on a tolerance or a count: `fit_torsion`):
+  `score`'s definition, on the nominal realization; Nelder–Mead in log space, bounded, from the
+  base preset's values, each evaluation's replay split over the worker processes, stopping on a
+  tolerance or a count: `fit_torsion`):
   * channel Coulomb friction, as one scale on the setup's base and curvature terms: it sets
     the windup that does not grow with depth;
   * tissue Coulomb friction (N·m/m): the windup that grows with the inserted depth;
@@ -285,22 +285,21 @@ class TorsionFit:
     n_evals: int
     history: list[dict[str, float]]
     stop: str = ""
-    """Why the optimizer stopped (cma's termination criteria, e.g. tolfun, maxfevals)."""
+    """Why the optimizer stopped: "tolerance" or "maxfevals"."""
     wall_s: float = 0.0
 
 
-POPSIZE = 6
-"""CMA-ES population per generation: even, so two workers share a generation evenly; small, so
-few evaluations are spent per step (cma's default for 5 parameters is 8)."""
-SIGMA0 = 1.0
-"""CMA-ES initial step, in units of each parameter's scale (`_space`; the former Nelder–Mead's
-initial simplex steps). At 0.5 the search on the authors' recordings had not left 0.0853 (fit
-RMSE) after 100 evaluations, where Nelder–Mead reached 0.0803."""
+PARTS = 2
+"""The fit insertions are replayed in this many fixed parts per evaluation, one per worker
+process: both cores work on every evaluation of the (sequential) Nelder–Mead search, and the
+figures do not depend on the number of workers (the parts are fixed, each part's replay is
+bit-identical to the same insertions in any batch)."""
 TOL_RMSE = 2e-4
-"""Stop once a generation's and the recent generations' RMSEs lie within this of each other
-(cma tolfun): a tenth of the held-out RMSE's change that would be worth reporting."""
+"""Stop once the simplex's RMSEs lie within this of each other (scipy's fatol) and its points
+within TOL_X (xatol): a fraction of the held-out RMSE's differences worth reporting."""
 TOL_X = 1e-2
-"""Stop once the search's steps are this small in units of each parameter's scale (cma tolx)."""
+"""Simplex size at which to stop, in the optimizer's coordinates (log10 for frictions, rad for the
+pre-wind): 2.3 % in a friction."""
 
 
 @dataclass(frozen=True)
@@ -332,7 +331,7 @@ def _space(base: rp.ReplayModel, fit_prewind: bool) -> _Space:
     x0 = [0.0, math.log10(max(fr.coulomb_nm_per_m, 1e-4)), math.log10(max(fr.viscous_nms_per_m, 1e-6))]
     lo = [math.log10(BOUNDS[n][0]) for n in names[:3]]
     hi = [math.log10(BOUNDS[n][1]) for n in names[:3]]
-    scale = [0.3, 0.3, 0.5]
+    scale = [0.3, 0.3, 0.5]  # the initial simplex's steps
     if fit_prewind:
         x0.append(0.0)
         lo.append(BOUNDS["prewind_rad"][0])
@@ -362,19 +361,42 @@ class _Objective:
     lat_range: tuple[int, ...]
     threads: int
 
-    def __call__(self, x: np.ndarray) -> dict[str, float]:
-        """The replay RMSE at coordinates x (clipped to the bounds), with the best tracker latency."""
+    def parts(self) -> list[range]:
+        """PARTS fixed, contiguous groups of the insertions (fewer if there are fewer insertions)."""
+        n = len(self.insertions)
+        edges = np.linspace(0, n, min(PARTS, n) + 1).round().astype(int)
+        return [range(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+
+    def part_sums(self, x: np.ndarray, part: range) -> np.ndarray:
+        """Summed (sin θ, cos θ) squared error over the samples of the insertions in `part`, for
+        each tracker latency of lat_range (L,), at coordinates x (clipped to the bounds)."""
         v = self.space.decode(np.clip(np.asarray(x, dtype=float), self.space.lo, self.space.hi))
         b = self.base
         model = rp.ReplayModel(with_friction(b.preset, v["tissue_coulomb_nm_per_m"], v["tissue_viscous_nms_per_m"],
                                              v.get("presliding_rad")),
                                b.needle, setup_scaled(b.setup, v["channel_scale"]), b.sensor, b.numerics, b.label)
+        ins = [self.insertions[i] for i in part]
         # nominal always: the calibrated preset predicts insertions whose realization is unknown
-        reps = rp.simulate(model, self.insertions, self.seeds, nominal=True, prewind_rad=v.get("prewind_rad", 0.0),
-                           threads=self.threads)
-        rmse, lat = min((rp.replay_rmse(self.insertions, [rp.delayed(r.theta_rad, k) for r in reps]), k)
-                        for k in self.lat_range)
+        reps = rp.simulate(model, ins, [self.seeds[i] for i in part], nominal=True,
+                           prewind_rad=v.get("prewind_rad", 0.0), threads=self.threads)
+        from estimation.ekf import sincos_sq_error  # score's own per-sample error (replay_rmse's)
+
+        truth = [np.asarray(c["roll"], dtype=float) for c in ins]
+        return np.array([sum(float(np.sum(sincos_sq_error(rp.delayed(r.theta_rad, k), t))) for r, t in zip(reps, truth))
+                         for k in self.lat_range])
+
+    def row(self, x: np.ndarray, sums: Sequence[np.ndarray]) -> dict[str, float]:
+        """The evaluation's record from its parts' sums: the pooled RMSE at the best latency."""
+        v = self.space.decode(np.clip(np.asarray(x, dtype=float), self.space.lo, self.space.hi))
+        n = sum(len(c["roll"]) for c in self.insertions)
+        total = np.sum(np.stack(list(sums)), axis=0)
+        rmse, lat = min((math.sqrt(total[j] / n), k) for j, k in enumerate(self.lat_range))
         return {**v, "latency_steps": lat, "rmse": rmse}
+
+    def __call__(self, x: np.ndarray) -> dict[str, float]:
+        """The replay RMSE at coordinates x (clipped to the bounds), with the best tracker latency:
+        the parts one after the other, here."""
+        return self.row(x, [self.part_sums(x, p) for p in self.parts()])
 
 
 _WORKER: dict[str, Any] = {}
@@ -386,11 +408,12 @@ def _worker_init(objective: _Objective, extra: Mapping[str, Any]) -> None:
 
 
 def _worker_job(job: tuple) -> Any:
-    """One job in a worker: ("eval", x) → the objective's row; ("replay", kwargs) → a held-out
-    or fit replay's results (`_final_replay`)."""
+    """One job in a worker: ("eval", (x, part)) → the objective's sums over that part of the
+    insertions; ("replay", kwargs) → a held-out or fit replay's results (`_final_replay`)."""
     kind, arg = job
     if kind == "eval":
-        return _WORKER["objective"](arg)
+        x, part = arg
+        return _WORKER["objective"].part_sums(x, part)
     return _final_replay(**arg, data=_WORKER)
 
 
@@ -403,64 +426,47 @@ def fit_torsion(
     fit_latency: bool,
     max_evals: int,
     threads: int = 1,
-    seed: int = 0,
     objective: "_Objective | None" = None,
     pool=None,
     on_eval: Callable[[int, int, float], None] | None = None,
 ) -> TorsionFit:
     """Minimise the replay RMSE over (channel scale, tissue Coulomb, tissue viscous[, pre-wind]
-    [, pre-sliding angle]) by CMA-ES (the `cma` package; bounded, log space for the frictions)
-    from the base preset's values, which are evaluated first. A generation's POPSIZE candidates
-    are replayed side by side on `pool`'s workers (a needle_mj.workers.WorkerPool set up by
-    `_worker_init` with this objective), or here without one. Stops on a tolerance (TOL_RMSE,
-    TOL_X) or after `max_evals` evaluations. The search's random draws come from the seed's
-    "calibrate" stream, and every evaluation is deterministic: the same seed gives the same fit
-    for any number of workers."""
-    import cma
-
-    from needle_mj.seeding import stream
+    [, pre-sliding angle]) by bounded Nelder–Mead in log space from the base preset's values
+    (deterministic). Each evaluation replays the fit insertions in PARTS fixed parts, side by
+    side on `pool`'s workers (a needle_mj.workers.WorkerPool set up by `_worker_init` with this
+    objective), or one after the other here without one: the same figures either way. Stops
+    on a tolerance (TOL_RMSE and TOL_X, scipy's fatol and xatol) or after `max_evals`
+    evaluations. `on_eval(done, max_evals, best)` after each evaluation."""
+    from scipy.optimize import minimize
 
     t0 = time.perf_counter()
     if objective is None:
         objective = objective_for(base, insertions, manifest, fit_prewind=fit_prewind, fit_latency=fit_latency,
                                   threads=threads)
     space = objective.space
-    rng = stream(seed, "calibrate")
-    z_lo, z_hi = (space.lo - space.x0) / space.scale, (space.hi - space.x0) / space.scale
-    es = cma.CMAEvolutionStrategy(np.zeros(len(space.x0)), SIGMA0, {
-        "bounds": [z_lo.tolist(), z_hi.tolist()], "popsize": POPSIZE, "maxfevals": max_evals,
-        "tolfun": TOL_RMSE, "tolfunhist": TOL_RMSE, "tolx": TOL_X, "seed": np.nan,  # np.nan: cma leaves numpy's global RNG alone
-        "randn": lambda *shape: rng.standard_normal(shape), "verbose": -9,
-        # elitist: the best point so far stays a parent, so a generation never falls back from it
-        # (a local search from a good start, not a global one)
-        "CMA_elitist": True,
-    })
+    parts = objective.parts()
     history: list[dict[str, float]] = []
-    best = math.inf
+    best = [math.inf]
 
-    def evaluate(zs: Sequence[np.ndarray]) -> list[float]:
-        nonlocal best
-        xs = [space.x0 + np.asarray(z, dtype=float) * space.scale for z in zs]
-        rows = pool.map([("eval", x) for x in xs]) if pool is not None else [objective(x) for x in xs]
-        for r in rows:
-            history.append(r)
-            best = min(best, r["rmse"])
-        if on_eval is not None:  # once a generation: its candidates come back together
-            on_eval(len(history), max_evals, best)
-        return [r["rmse"] for r in rows]
+    def evaluate(x: np.ndarray) -> float:
+        x = np.asarray(x, dtype=float)
+        sums = pool.map([("eval", (x, p)) for p in parts]) if pool is not None else [objective.part_sums(x, p) for p in parts]
+        r = objective.row(x, sums)
+        history.append(r)
+        best[0] = min(best[0], r["rmse"])
+        if on_eval is not None:
+            on_eval(len(history), max_evals, best[0])
+        return r["rmse"]
 
-    es.inject([np.zeros(len(space.x0))], force=True)  # the base preset itself: the fit never ends worse
-    while not es.stop():
-        zs = es.ask()
-        n_left = max_evals - len(history)
-        if n_left <= 0:
-            break
-        zs = zs[:n_left]
-        f = evaluate(zs)
-        if len(zs) < POPSIZE:  # the count ran out inside a generation
-            break
-        es.tell(zs, f)
-    stop = ", ".join(f"{k}" for k in es.stop()) or ("maxfevals" if len(history) >= max_evals else "")
+    x0, lo, hi, step = space.x0, space.lo, space.hi, space.scale
+    simplex = np.array([x0] + [x0 + np.eye(len(x0))[i] * step[i] for i in range(len(x0))])
+    simplex = np.clip(simplex, lo, hi)
+    for i in range(1, len(simplex)):  # a vertex on a bound folds back inside
+        if np.allclose(simplex[i], x0):
+            simplex[i] = np.clip(x0 - np.eye(len(x0))[i - 1] * step[i - 1], lo, hi)
+    res = minimize(evaluate, x0, method="Nelder-Mead", bounds=list(zip(lo, hi)),
+                   options={"maxfev": max_evals, "initial_simplex": simplex, "xatol": TOL_X, "fatol": TOL_RMSE})
+    stop = "tolerance" if res.success else ("maxfevals" if len(history) >= max_evals else str(res.message))
     i_best = int(np.argmin([h["rmse"] for h in history]))
     h = history[i_best]
     values = {n: h[n] for n in space.names}
@@ -598,14 +604,8 @@ def calibrate(
     return report
 
 
-def _cma_version() -> str:
-    import cma
-
-    return str(cma.__version__)
-
-
 def _describe_job(job: tuple) -> str:
-    return "a replay of the fit insertions" if job[0] == "eval" else f"the final replay of the {job[1]['which']} part"
+    return "a replay of part of the fit insertions" if job[0] == "eval" else f"the final replay of the {job[1]['which']} part"
 
 
 def _final_replay(*, which: str, model: rp.ReplayModel, prewind_rad: float | None, width: float, data: Mapping[str, Any]):
@@ -622,7 +622,7 @@ def _calibrate_with(ds, base, fit_model, objective, pool, data, ids, fit_ids, he
     geo = curvature_and_offset(fit)
     noise = sensor_noise(fit, base.sensor.jitter_fraction, base.sensor.error_correlation_time_s)
     tor = fit_torsion(fit_model, fit, ds.manifest, fit_prewind=sensed, fit_latency=sensed, max_evals=max_evals,
-                      threads=data["threads"], seed=seed, objective=objective, pool=pool, on_eval=on_eval)
+                      threads=data["threads"], objective=objective, pool=pool, on_eval=on_eval)
     v = tor.values
     fit_wall = time.perf_counter() - t0
 
@@ -665,10 +665,10 @@ def _calibrate_with(ds, base, fit_model, objective, pool, data, ids, fit_ids, he
                   "fit_ids": fit_ids, "heldout_ids": held_ids},
         "objective": "pooled RMSE of (sin θ, cos θ) of the open-loop replay on the fit part (score's definition), "
                      "nominal realization" + (", tracker latency chosen per evaluation" if sensed else ""),
-        "optimizer": {"method": f"CMA-ES (cma {_cma_version()}), elitist, bounded, log10 space for frictions, population {POPSIZE}, "
-                                f"σ0 {SIGMA0} scales, from the base preset's values (evaluated first)",
+        "optimizer": {"method": "scipy.optimize.minimize Nelder-Mead, bounded, log10 space for frictions, from the base "
+                                f"preset's values; each evaluation's replay in {PARTS} fixed parts on the worker processes",
                       "max_evals": max_evals, "n_evals": tor.n_evals, "stop": tor.stop,
-                      "tolerance": {"rmse": TOL_RMSE, "x_scales": TOL_X}, "seed_stream": "calibrate",
+                      "tolerance": {"fatol_rmse": TOL_RMSE, "xatol": TOL_X},
                       "wall_s": tor.wall_s, "workers": workers, "fit_links": fit_model.needle.n_links,
                       "bounds": {k: list(b) for k, b in BOUNDS.items()}},
         "fitted": {

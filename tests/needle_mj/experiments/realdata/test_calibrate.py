@@ -272,19 +272,21 @@ def test_an_unwritable_out_is_refused_before_the_fit(perturbed_dataset, tmp_path
     assert side.read_text() == "mine\n" and not (tmp_path / "cal.toml").exists()
 
 
-# ------------------------------------------------------------ issue 22: CMA-ES on a worker pool
+# ------------------------------------------------------------ issue 22: the fit on a worker pool
 def test_the_fit_is_the_same_on_two_workers_and_starts_at_the_base_preset(tmp_path):
-    """A generation's candidates replayed on a two-process WorkerPool give the fit made in this
-    process, evaluation for evaluation; the first evaluation is the base preset itself; the
-    fit is the least RMSE evaluated; the count and the stop reason are reported."""
+    """Each evaluation's replay split over a two-process WorkerPool gives the fit made in this
+    process, evaluation for evaluation, and the same RMSE as replaying all insertions in one
+    batch; the first evaluation is the base preset itself; the fit is the least RMSE
+    evaluated; the count and the stop reason are reported."""
     from needle_mj.workers import WorkerPool
 
     path = make_dataset(tmp_path / "ds", truth_preset(), 3, seed=11)
     ds, ins = load(path)
     base = rp.ReplayModel.from_tissue(small_preset(), needle=NeedleParams(n_links=LINKS))
-    kw = dict(fit_prewind=False, fit_latency=False, max_evals=12, seed=0)  # two generations
+    kw = dict(fit_prewind=False, fit_latency=False, max_evals=8)
     here = cal.fit_torsion(base, ins, ds.manifest, **kw)
     obj = cal.objective_for(base, ins, ds.manifest, fit_prewind=False, fit_latency=False)
+    assert len(obj.parts()) == 2
     with WorkerPool(cal._worker_job, workers=2, initializer=cal._worker_init, initargs=(obj, {})) as pool:
         there = cal.fit_torsion(base, ins, ds.manifest, objective=obj, pool=pool, **kw)
     assert there.history == here.history and there.values == here.values
@@ -292,7 +294,9 @@ def test_the_fit_is_the_same_on_two_workers_and_starts_at_the_base_preset(tmp_pa
     first = here.history[0]
     assert (first["channel_scale"], first["tissue_coulomb_nm_per_m"], first["tissue_viscous_nms_per_m"]) == (
         1.0, fr.coulomb_nm_per_m, fr.viscous_nms_per_m)
-    assert here.n_evals == len(here.history) == 12 and here.stop == "maxfevals"
+    # the parts' pooled RMSE is the one-batch replay's (replay_rmse), to round-off
+    reps = rp.simulate(base, ins, rp.insertion_seeds(ds.manifest, [int(c["insertion"][0]) for c in ins], "nominal"),
+                       nominal=True)
+    assert first["rmse"] == pytest.approx(rp.replay_rmse(ins, [r.theta_rad for r in reps]), rel=1e-12)
+    assert here.n_evals == len(here.history) == 8 and here.stop == "maxfevals"
     assert here.fit_rmse == min(h["rmse"] for h in here.history) < first["rmse"]  # the truth is off the base preset
-    # another seed draws other candidates
-    assert cal.fit_torsion(base, ins, ds.manifest, **{**kw, "seed": 1, "max_evals": 6}).history[1:] != here.history[1:6]
