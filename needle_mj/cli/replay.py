@@ -172,7 +172,7 @@ def register(app: typer.Typer) -> None:
         max_evals: Annotated[int, typer.Option("--max-evals", min=1, max=100_000, help="Replay evaluations the optimizer may spend (it stops earlier once converged).")] = 200,
         links: Annotated[int | None, typer.Option("--links", min=2, max=512, help="Needle links (default 16).")] = None,
         threads: Annotated[int, typer.Option("--threads", min=1, max=64, help="MuJoCo threads across insertions.")] = 1,
-        workers: Annotated[int | None, typer.Option("--workers", min=1, max=64, help="Processes replaying the optimizer's candidates side by side (default: the CPUs this process may use, at most 2). The fit does not depend on it.")] = None,
+        workers: Annotated[int | None, typer.Option("--workers", min=1, max=64, help="Processes sharing each evaluation's replay, and the final replays (default: the CPUs this process may use, at most 2). The fit does not depend on it.")] = None,
         name: Annotated[str | None, typer.Option("--name", help="Name of the written preset (default: BASE-calibrated).")] = None,
     ) -> None:
         """Fit the torsion and sensing parameters of a preset to recordings, on a seeded split

@@ -575,8 +575,8 @@ def calibrate(
     on_eval: Callable[[int, int, float], None] | None = None,
 ) -> CalibrationReport:
     """Calibrate on the fit part of `holdout_split` and score on the held-out part (module docstring).
-    `workers` > 1 replays the optimizer's candidates, and the three final replays, on that many
-    processes (needle_mj.workers.WorkerPool); the result does not depend on it."""
+    `workers` > 1 replays each evaluation's parts (`fit_torsion`), and the three final replays, on
+    that many processes (needle_mj.workers.WorkerPool); the result does not depend on it."""
     t0, c0 = time.perf_counter(), time.process_time()
     base = rp.ReplayModel.from_tissue(base_tissue, needle=needle)
     ids = [int(c["insertion"][0]) for c in insertions]
