@@ -235,8 +235,8 @@ def torch_determinism(threads: int) -> Iterator[None]:
     torch.set_num_threads(threads)
     torch.use_deterministic_algorithms(True)
     # Deterministic mode also fills every new uninitialised tensor with NaN (a debugging aid:
-    # no op here reads such memory, so the bits do not depend on it); that filling was about a
-    # quarter of the LSTM's forward time (torch profiler, benchmarks/RESULTS.md "train").
+    # no op here reads such memory, so the bits do not depend on it); that filling is a share of
+    # every epoch (torch profiler: benchmarks/RESULTS.md, issue 22).
     tud.fill_uninitialized_memory = False
     try:
         yield
