@@ -175,6 +175,7 @@ def register(app: typer.Typer) -> None:
         kappa_per_m: Annotated[float | None, typer.Option("--kappa-per-m", help="EKF: nominal curvature κ (1/m); default from the dataset manifest.")] = None,
         preset: Annotated[str | None, typer.Option("--preset", help="torsion: tissue preset (name or .toml) for its shaft model; default the dataset manifest's parameters.")] = None,
         calibration: Annotated[Path | None, typer.Option("--calibration", help="torsion: a `calibrate` record (.calibration.json): its channel friction and pre-wind; the estimate is then reported in the recording's coil frame and tracker latency (the preset's sensor roll_offset_rad, latency_steps).")] = None,
+        prewind_rad: Annotated[float | None, typer.Option("--prewind-rad", help="torsion: the twist each insertion carries in (rad); default on a recording: the preset's [recording] prewind_rad, on a simulated dataset 0.")] = None,
     ) -> None:
         """Offline RMSE of (sin θ, cos θ) and mean angular error Ω, per insertion and overall."""
         from rich.table import Table
@@ -192,8 +193,18 @@ def register(app: typer.Typer) -> None:
                 f"--model-dir {model_dir} has no ekf.json (the EKF's Q tuned on that model's training split); "
                 "leave out --model-dir for the default Q, or train the model with --tune-ekf"
             )
-        if (preset is not None or calibration is not None) and model != "torsion":
-            raise UserError("--preset and --calibration are options of the torsion estimator")
+        if (preset is not None or calibration is not None or prewind_rad is not None) and model != "torsion":
+            raise UserError("--preset, --calibration and --prewind-rad are options of the torsion estimator")
+        if prewind_rad is not None:
+            from needle_mj import constants as C
+            from needle_mj.config import check_plausible
+
+            if not math.isfinite(prewind_rad):
+                raise UserError(f"--prewind-rad must be finite, got {prewind_rad}")
+            try:
+                check_plausible(prewind_rad, C.PREWIND_BOUNDS, "--prewind-rad")
+            except ValueError as err:
+                raise UserError(f"--prewind-rad: {err}") from None
         ds, insertions = load(dataset)
         path = Path(model)
         as_name = model in available() and not _looks_like_path(model)
@@ -229,6 +240,14 @@ def register(app: typer.Typer) -> None:
                     except ConfigError as err:
                         raise UserError(str(err)) from None
                     opts.pop("setup", None)  # the preset's own scenario (route) then
+                from needle_mj.experiments.replay import is_simulated
+
+                if calibration is None and not is_simulated(ds.manifest):
+                    # a recording: its coil frame, tracker latency and the set-up's expected
+                    # pre-wind, from the preset (estimation.torsion_aware.recording_options)
+                    from estimation.torsion_aware import recording_options
+
+                    opts.update(recording_options(opts.get("preset") or opts.get("tissue") or load_tissue("gelatin")))
                 if calibration is not None:
                     from needle_mj.experiments.calibrate import CalibrationError, read_calibration
 
@@ -241,6 +260,8 @@ def register(app: typer.Typer) -> None:
                     opts["setup"] = rec.setup_for(opts.get("setup") or tp.setup_params())
                     opts.update(prewind_rad=rec.prewind_rad, coil_roll_offset_rad=sens.roll_offset_rad,
                                 output_latency_steps=sens.latency_steps)
+                if prewind_rad is not None:
+                    opts["prewind_rad"] = prewind_rad
             estimator, label = make_estimator(model, model_dir=model_dir, **opts), model
         elif path.exists():
             raise UserError(f"MODEL {model} is a file, not a model directory")

@@ -785,6 +785,25 @@ def options_from_manifest(manifest: Mapping[str, Any]) -> dict[str, Any]:
     return {k: sections[k] for k in ("tissue", "needle", "setup", "sensor") if k in sections}
 
 
+def expected_prewind_rad(preset: TissuePreset) -> float:
+    """The twist (rad) a recorded insertion of this set-up is expected to carry in, known before
+    it starts: the preset's `[recording] prewind_rad` (0 where it has none). An online filter
+    cannot read an insertion's own pre-wind from its first reading (the twist shows only once
+    the base turns and the tip does or does not follow), so it starts from this."""
+    return float(preset.recording.prewind_rad) if preset.recording is not None else 0.0
+
+
+def recording_options(preset: TissuePreset) -> dict[str, Any]:
+    """`TorsionParams` overrides for scoring the filter on a recording (`needle-mj score
+    torsion` on an imported dataset): the estimate reported in the recording's coil frame
+    (the preset's `SensorParams.roll_offset_rad`) and as late as its tracker
+    (`latency_steps`), and the set-up's expected pre-wind (`expected_prewind_rad`): what
+    `--calibration` gives, from the preset alone."""
+    sens = preset.sensor_params()
+    return {"coil_roll_offset_rad": sens.roll_offset_rad, "output_latency_steps": sens.latency_steps,
+            "prewind_rad": expected_prewind_rad(preset)}
+
+
 def make_torsion(model_dir: str | Path | None = None, tissue: str | Path | TissuePreset | None = None,
                  preset: str | Path | TissuePreset | None = None, needle: NeedleParams | None = None,
                  setup: SetupParams | None = None, sensor: SensorParams | None = None,

@@ -402,6 +402,12 @@ class RandomizeRanges(_Frozen):
         drawn uniform.
     roll_offset_rad: the roll between the coil frame and the bevel's bending direction
         (`SensorParams.roll_offset_rad`), drawn uniform.
+    curvature_scale: × the tissue's mean curvature (`TissueCurvature.mean_per_m`): the bevel's
+        κ in another cast or batch of the phantom; the between-insertion spread of the tissue
+        realization comes on top, unchanged.
+    tissue_stiffness_scale: × the tissue's shear stiffness, i.e. ÷ its elastic grip's
+        pre-sliding angle (`TissueFriction.presliding_rad` = m/(4π·G_t·r²)); nothing where the
+        grip is off.
     """
 
     friction_scale: tuple[PositiveFloat, PositiveFloat] | None = None
@@ -411,6 +417,10 @@ class RandomizeRanges(_Frozen):
     prewind_rad: tuple[NonNegFloat, NonNegFloat] | None = None
     roll_offset_rad: tuple[Annotated[float, Field(ge=-math.pi, le=math.pi, allow_inf_nan=False)],
                            Annotated[float, Field(ge=-math.pi, le=math.pi, allow_inf_nan=False)]] | None = None
+    # (declared after the others: draws are taken in field order, so presets without them
+    # keep every earlier draw)
+    curvature_scale: tuple[PositiveFloat, PositiveFloat] | None = None
+    tissue_stiffness_scale: tuple[PositiveFloat, PositiveFloat] | None = None
 
     @model_validator(mode="after")
     def _ranges(self) -> "RandomizeRanges":
@@ -435,6 +445,18 @@ class RandomizeRanges(_Frozen):
         return {k: getattr(self, k) for k in type(self).model_fields if getattr(self, k) is not None}
 
 
+class RecordingPriors(_Frozen):
+    """A preset's `[recording]` table: what a *recording* of this set-up is expected to start
+    with, known before an insertion begins. Not part of the simulated world (a simulated
+    insertion starts as `[setup]` says, or as `[randomize]` draws it); an online estimator
+    scored on recordings takes it where the recording cannot tell it at reset.
+
+    prewind_rad: the twist a recorded insertion carries in (`SetupParams.prewind_rad`'s
+        meaning, either sign)."""
+
+    prewind_rad: Annotated[FiniteFloat, _plausible(C.PREWIND_BOUNDS, "recording prewind_rad")] = 0.0
+
+
 class TissuePreset(_Frozen):
     schema_: str = Field(alias="schema", default=TISSUE_SCHEMA)
     name: Annotated[str, Field(min_length=1)]
@@ -455,6 +477,9 @@ class TissuePreset(_Frozen):
     """Per-insertion ranges for `generate --randomize`: a generation option, not a property of
     the tissue, so it is left out of the preset's dump (manifests and fingerprints of runs
     without --randomize do not change; a randomized dataset records its ranges itself)."""
+    recording: RecordingPriors | None = None
+    """What recordings of this set-up start with (`RecordingPriors`); left out of the dump as
+    `randomize` is: it does not change the simulated world."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True)
 
@@ -480,6 +505,7 @@ class TissuePreset(_Frozen):
         if not self.setup:
             out.pop("setup", None)
         out.pop("randomize", None)
+        out.pop("recording", None)
         return out
 
     def sensor_params(self) -> SensorParams:

@@ -135,9 +135,14 @@ def offline_options(name: str, manifest: dict[str, Any]) -> dict[str, Any]:
     sensor noise; the torsion filter's manifest parameters), and for any other estimator the
     same κ and sensor plus the manifest's tissue, needle and setup (what `evaluate` gives)."""
     if name == "torsion":  # score's own rule for it (only registered when that module exists)
-        from estimation.torsion_aware import options_from_manifest
+        from estimation.torsion_aware import options_from_manifest, recording_options
+        from needle_mj.config import load_tissue
+        from needle_mj.experiments.replay import is_simulated
 
-        return dict(options_from_manifest(manifest))
+        opts = dict(options_from_manifest(manifest))
+        if not is_simulated(manifest):  # a recording: its frame, latency and expected pre-wind
+            opts.update(recording_options(opts.get("tissue") or load_tissue("gelatin")))
+        return opts
     return manifest_parameters(manifest) | dataset_options(manifest)
 
 

@@ -39,7 +39,7 @@ def register(app: typer.Typer) -> None:
         fit_on: Annotated[Path | None, typer.Option("--fit-on", help="Dataset the backlash width is fitted on (default: DATASET itself, flagged in-sample).")] = None,
         play_width_rad: Annotated[float | None, typer.Option("--play-width-rad", help="Use this backlash width (rad) instead of fitting one.")] = None,
         calibration: Annotated[Path | None, typer.Option("--calibration", help="A calibrate record (PRESET.calibration.json): its setup friction and pre-wind are applied.")] = None,
-        prewind_rad: Annotated[float | None, typer.Option("--prewind-rad", help="Twist carried at the start of each recording (rad; see replay.simulate).")] = None,
+        prewind_rad: Annotated[float | None, typer.Option("--prewind-rad", help="Twist carried at the start of each recording (rad; see replay.simulate). Default: each recording's own, estimated from it (replay.estimate_prewinds); a needle-mj dataset's 0.")] = None,
         part: Annotated[str, typer.Option("--part", help="all, or the heldout/fit part of holdout_split(ids, --seed, --holdout); "
                                                          "replaying one part fits the backlash on the other.")] = "all",
         seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the split (with --part).")] = 0,
@@ -116,7 +116,8 @@ def register(app: typer.Typer) -> None:
 
             res = rp.replay(model, insertions, ds.manifest, realization=realization, fit_on=fit_cols,
                             fit_on_label=fit_label, play_width_rad=play_width_rad,
-                            prewind_rad=prewind_rad or 0.0, threads=threads, on_period=on_period)
+                            prewind_rad="estimate" if prewind_rad is None else prewind_rad, threads=threads,
+                            on_period=on_period)
         r = res.results
         r["dataset"] = str(dataset)
         if part != "all":

@@ -282,7 +282,15 @@ def build_estimators(spec: EvaluateSpec) -> dict[str, Estimator]:
             "sensor": spec.sensor}
     # the torsion-aware filter models the shaft: it also needs the needle, setup and tissue
     opts.update(tissue=spec.tissue, needle=spec.needle, setup=spec.setup)
-    return {n: make_estimator(n, model_dir=spec.model_dir, **opts) for n in spec.estimators}
+    # trials that start as real insertions do carry a twist the filter cannot read at reset:
+    # it starts from the set-up's expected one (estimation.torsion_aware.expected_prewind_rad)
+    torsion = {}
+    if spec.randomize is not None and spec.randomize.prewind_rad is not None:
+        from estimation.torsion_aware import expected_prewind_rad
+
+        torsion = {"prewind_rad": expected_prewind_rad(spec.tissue)}
+    return {n: make_estimator(n, model_dir=spec.model_dir, **opts, **(torsion if n == "torsion" else {}))
+            for n in spec.estimators}
 
 
 # ------------------------------------------------------------------------------ one trial

@@ -177,6 +177,12 @@ class GenerateSpec(RunSpec):
             if self.randomize.roll_offset_rad is not None:
                 rz["distribution"] += "; roll_offset_rad uniform"
                 rz["applies"] += "; roll_offset_rad replaces the sensor's (the coil's roll against the bending direction)"
+            if self.randomize.curvature_scale is not None:
+                rz["distribution"] += "; curvature_scale log-uniform"
+                rz["applies"] += "; curvature_scale x the tissue's mean curvature (the spread between insertions on top)"
+            if self.randomize.tissue_stiffness_scale is not None:
+                rz["distribution"] += "; tissue_stiffness_scale log-uniform"
+                rz["applies"] += "; tissue_stiffness_scale x the tissue's shear stiffness (its grip's presliding_rad divided by it)"
         return make_manifest(
             tissue=self.tissue.name,
             seed=self.seed,

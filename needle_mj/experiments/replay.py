@@ -219,14 +219,15 @@ def simulate(
     seeds: Sequence[np.random.SeedSequence],
     *,
     nominal: bool = False,
-    prewind_rad: float = 0.0,
+    prewind_rad: float | Sequence[float] = 0.0,
     threads: int = 1,
     on_period: Callable[[int, int], None] | None = None,
 ) -> list[Replayed]:
     """Replay every insertion open loop (all together in one `BatchSimulator`, which gives
     the same bits as one `Simulator` each) and return the simulated roll at its samples.
 
-    prewind_rad: the twist the needle carries when a recording starts. Before sample 0 the
+    prewind_rad: the twist the needle carries when a recording starts (rad; one value for
+    every insertion, or one per insertion, e.g. `estimate_prewinds`). Before sample 0 the
     base turns by this angle at the entry point (no insertion) at most 2π rad/s, and θ and
     α are then measured from there, as a recording measures them from its first sample. A
     turn beyond the dead band leaves the steady windup of that direction (tip lagging for
@@ -236,15 +237,15 @@ def simulate(
     if nominal:
         model = model.with_preset(nominal_preset(model.preset))
     drives = [drive_from_encoders(c) for c in insertions]
-    if not abs(prewind_rad) <= C.PREWIND_BOUNDS.refuse_above:  # (NaN too) it sizes the wind-up drive below
-        raise ReplayError(f"prewind_rad = {prewind_rad:g} rad is beyond the needle's elastic twist "
-                          f"({C.PREWIND_BOUNDS.refuse_above:g} rad, constants.PREWIND_BOUNDS)")
-    if prewind_rad != 0.0:
-        T = C.CONTROL_PERIOD_S
-        n_pre = int(math.ceil(abs(prewind_rad) / (2.0 * math.pi * T) - 1e-9))
-        pre_u = np.full(n_pre, prewind_rad / (n_pre * T))
-        drives = [Drive(np.concatenate([np.zeros(n_pre), d.u_insert_m_per_s]), np.concatenate([pre_u, d.u_roll_rad_per_s]),
-                        d.sample_period_s + n_pre, False) for d in drives]
+    scalar = np.ndim(prewind_rad) == 0
+    pws = [float(prewind_rad)] * len(insertions) if scalar else [float(x) for x in prewind_rad]
+    if len(pws) != len(insertions):
+        raise ReplayError(f"{len(pws)} pre-winds for {len(insertions)} insertions")
+    for pw in ([float(prewind_rad)] if scalar else []) + pws:
+        if not abs(pw) <= C.PREWIND_BOUNDS.refuse_above:  # (NaN too) it sizes the wind-up drive below
+            raise ReplayError(f"prewind_rad = {pw:g} rad is beyond the needle's elastic twist "
+                              f"({C.PREWIND_BOUNDS.refuse_above:g} rad, constants.PREWIND_BOUNDS)")
+    drives = [_prewound_drive(d, pw) for d, pw in zip(drives, pws)]
     for cols, d in zip(insertions, drives):
         L = float(np.max(cols["insert_len"]) - cols["insert_len"][0])
         if L > 0.30:
@@ -277,6 +278,93 @@ def simulate(
         th = theta[i][k] + th0 if th0 != 0.0 else theta[i][k]
         al = alpha[i][k] + a0 if a0 != 0.0 else alpha[i][k]
         out.append(Replayed(int(cols["insertion"][0]), th, al, length[i][k] + l0, d.own_commands))
+    return out
+
+
+def _prewound_drive(d: Drive, prewind_rad: float) -> Drive:
+    """`d` preceded by the wind-up turn of `prewind_rad` at the entry point (`simulate`)."""
+    if prewind_rad == 0.0:
+        return d
+    T = C.CONTROL_PERIOD_S
+    n_pre = int(math.ceil(abs(prewind_rad) / (2.0 * math.pi * T) - 1e-9))
+    pre_u = np.full(n_pre, prewind_rad / (n_pre * T))
+    return Drive(np.concatenate([np.zeros(n_pre), d.u_insert_m_per_s]), np.concatenate([pre_u, d.u_roll_rad_per_s]),
+                 d.sample_period_s + n_pre, False)
+
+
+# ------------------------------------------------------------------------------ the pre-wind, per recording
+PREWIND_COARSE_RAD = tuple(float(x) for x in np.linspace(-2.0, 2.0, 17))
+"""Pre-winds `estimate_prewinds` tries first (rad, 0.25 apart): ±2 rad is past the steady windup
+of every shipped set-up (the gelatin channel saturates at 0.46 rad, models/README.md "A pre-wound
+start"), so the range holds every state a previous insertion can leave."""
+PREWIND_FINE_STEP_RAD = 0.05
+"""Then every 0.05 rad within one coarse step of the best coarse value."""
+
+
+@dataclass(frozen=True)
+class PrewindEstimate:
+    """One recording's pre-wind (rad, `estimate_prewinds`) and the replay RMSE of its window at it
+    (`window_rmse`) and at no pre-wind (`window_rmse_untwisted`)."""
+
+    insertion: int
+    prewind_rad: float
+    window_rmse: float
+    window_rmse_untwisted: float
+
+    def to_json(self) -> dict[str, Any]:
+        return {"insertion": self.insertion, "prewind_rad": self.prewind_rad, "window_rmse": self.window_rmse,
+                "window_rmse_untwisted": self.window_rmse_untwisted}
+
+
+def estimate_prewinds(
+    model: ReplayModel,
+    insertions: Sequence[Mapping[str, np.ndarray]],
+    *,
+    latency_steps: int = 0,
+    window: int | None = None,
+    threads: int = 1,
+) -> list[PrewindEstimate]:
+    """Each recording's pre-wind from the recording itself: the twist carried into the insertion
+    that best replays its own roll (the pooled (sin θ, cos θ) RMSE of `replay`, on the nominal
+    realization, the simulated roll seen `latency_steps` late as the tracker sees it) over its
+    first `window` samples (None: all of them), chosen on `PREWIND_COARSE_RAD` and refined every
+    `PREWIND_FINE_STEP_RAD`, all insertions and candidates in one batch each. A carried twist
+    only changes the response until the base has turned the shaft over (its first dead band,
+    and the windup until it saturates), so this fit sees the samples it changes; it is the
+    replay objective `calibrate` fits one pre-wind for all recordings with, taken per recording
+    (an in-sample fit of one number per insertion: offline replay only, never an online estimator)."""
+    insertions = list(insertions)
+    if not insertions:
+        return []
+    ids = [int(c["insertion"][0]) for c in insertions]
+    cut = [c if window is None else {k: np.asarray(v)[:window] for k, v in c.items()} for c in insertions]
+
+    def rmses(cands: list[list[float]]) -> np.ndarray:
+        jobs = [(i, p) for i, ps in enumerate(cands) for p in ps]
+        reps = simulate(model, [cut[i] for i, _ in jobs], [child(0, ids[i]) for i, _ in jobs], nominal=True,
+                        prewind_rad=[p for _, p in jobs], threads=threads)
+        vals = [replay_rmse([cut[i]], [delayed(r.theta_rad, latency_steps)]) for (i, _), r in zip(jobs, reps)]
+        out, k = [], 0
+        for ps in cands:
+            out.append(vals[k:k + len(ps)])
+            k += len(ps)
+        return out
+
+    coarse = list(PREWIND_COARSE_RAD)
+    got = rmses([coarse] * len(insertions))
+    step = coarse[1] - coarse[0]
+    fine = []
+    for r in got:
+        c0 = coarse[int(np.argmin(r))]
+        n = int(round(step / PREWIND_FINE_STEP_RAD))
+        fine.append([round(c0 + j * PREWIND_FINE_STEP_RAD, 6) for j in range(-n + 1, n) if j and abs(c0 + j * PREWIND_FINE_STEP_RAD) <= coarse[-1]])
+    got_f = rmses(fine)
+    out = []
+    for i in range(len(insertions)):
+        cand = coarse + fine[i]
+        vals = list(got[i]) + list(got_f[i])
+        j = min(range(len(cand)), key=lambda j: (vals[j], abs(cand[j])))
+        out.append(PrewindEstimate(ids[i], float(cand[j]), float(vals[j]), float(got[i][coarse.index(0.0)])))
     return out
 
 
@@ -457,22 +545,34 @@ def replay(
     fit_on: Sequence[Mapping[str, np.ndarray]] | None = None,
     fit_on_label: str | None = None,
     play_width_rad: float | None = None,
-    prewind_rad: float = 0.0,
+    prewind_rad: float | Sequence[float] | str = 0.0,
     threads: int = 1,
     on_period: Callable[[int, int], None] | None = None,
 ) -> ReplayResult:
     """Replay `insertions` on `model`, score them and the baselines (see the module docstring).
 
     fit_on: the insertions the backlash width is fitted on (default: `insertions` themselves,
-    flagged in_sample); play_width_rad overrides the fit."""
+    flagged in_sample); play_width_rad overrides the fit. prewind_rad: one twist for every
+    insertion, one per insertion, or "estimate": each recording's own (`estimate_prewinds`;
+    0 for a needle-mj dataset, whose insertions start as its parameters say)."""
     t0 = time.perf_counter()
     insertions = list(insertions)
     real = resolve_realization(realization, manifest)
     sensed = not is_simulated(manifest)
     ids = [int(c["insertion"][0]) for c in insertions]
+    latency = model.sensor.latency_steps if sensed else 0
+    estimates = None
+    if isinstance(prewind_rad, str):
+        if prewind_rad != "estimate":
+            raise ReplayError(f"prewind_rad must be a number, one per insertion, or 'estimate'; got {prewind_rad!r}")
+        if sensed:
+            estimates = estimate_prewinds(model, insertions, latency_steps=latency, threads=threads)
+            prewind_rad = [e.prewind_rad for e in estimates]
+        else:
+            prewind_rad = 0.0
     reps = simulate(model, insertions, insertion_seeds(manifest, ids, real), nominal=real == "nominal",
                     prewind_rad=prewind_rad, threads=threads, on_period=on_period)
-    latency = model.sensor.latency_steps if sensed else 0
+    pws = [float(prewind_rad)] * len(insertions) if np.ndim(prewind_rad) == 0 else [float(x) for x in prewind_rad]
     theta_sim = [delayed(r.theta_rad, latency) for r in reps]
     alphas = [np.asarray(c["alpha"], dtype=float) for c in insertions]
     rolls = [np.asarray(c["roll"], dtype=float) for c in insertions]
@@ -496,7 +596,7 @@ def replay(
     per = []
     for row, c, s, pr, pp in zip(sim_score.per_insertion, insertions, theta_sim, rigid_score.per_insertion, play_score.per_insertion):
         r, a = np.asarray(c["roll"], dtype=float), np.asarray(c["alpha"], dtype=float)
-        per.append({**row, "rmse_rigid": pr["rmse"], "rmse_backlash": pp["rmse"],
+        per.append({**row, "rmse_rigid": pr["rmse"], "rmse_backlash": pp["rmse"], "prewind_rad": pws[len(per)],
                     "lag_mean_deg_real": float(np.degrees(np.abs(r - a).mean())),
                     "lag_mean_deg_sim": float(np.degrees(np.abs(s - a).mean())),
                     "depth_mm": float(1e3 * (np.max(c["insert_len"]) - c["insert_len"][0]))})
@@ -527,7 +627,10 @@ def replay(
         "realization": real,
         "roll_is_sensed": sensed,
         "latency_steps_applied": latency,
-        "prewind_rad": prewind_rad,
+        "prewind_rad": pws[0] if len(set(pws)) == 1 else None,
+        "prewind": {"source": "estimated per recording (replay.estimate_prewinds)" if estimates is not None else "given",
+                    "per_insertion_rad": pws,
+                    **({"estimates": [e.to_json() for e in estimates]} if estimates is not None else {})},
         "n_links": model.needle.n_links,
         "own_commands": all(r.own_commands for r in reps),
         "max_alpha_error_rad": max_alpha_err,

@@ -118,7 +118,14 @@ class RunSpec(BaseModel):
     # ---------------------------------------------------------------- derived
     @property
     def curvature_floor_per_m(self) -> float:
-        return needle_curvature_floor_per_m(self.tissue, self.curvature_margin_sigmas)
+        """The κ the targets must be reachable with: the tissue's floor, at the low end of a
+        randomized curvature range where one is declared (every draw can then reach them)."""
+        tissue = self.tissue
+        if self.randomize is not None and self.randomize.curvature_scale is not None:
+            cu = tissue.curvature
+            tissue = tissue.model_copy(update={"curvature": cu.model_copy(
+                update={"mean_per_m": cu.mean_per_m * self.randomize.curvature_scale[0]})})
+        return needle_curvature_floor_per_m(tissue, self.curvature_margin_sigmas)
 
     @property
     def alignment_lead_m(self) -> float:
@@ -141,7 +148,8 @@ class RunSpec(BaseModel):
 
     def draws(self, index: int) -> dict[str, float | int]:
         """Insertion `index`'s randomized parameters ({} when off), from the "randomize"
-        stream of `child(seed, index)`: scales log-uniform, the setback and pre-wind uniform, the latency
+        stream of `child(seed, index)`: scales (friction, noise, curvature, stiffness) log-uniform, the
+        setback, pre-wind and roll offset uniform, the latency
         a uniform integer in [low, high]; drawn in the order the ranges are declared."""
         if self.randomize is None:
             return {}
@@ -178,9 +186,14 @@ class RunSpec(BaseModel):
             st["prewind_rad"] = values["prewind_rad"]
         if "roll_offset_rad" in values:
             se["roll_offset_rad"] = values["roll_offset_rad"]
+        cu = self.tissue.curvature.model_dump()
+        if "curvature_scale" in values:
+            cu["mean_per_m"] *= values["curvature_scale"]
+        if "tissue_stiffness_scale" in values:  # φ_p = m/(4π·G_t·r²): a stiffer gel grips over a smaller angle
+            fr["presliding_rad"] /= values["tissue_stiffness_scale"]
         st["route"] = self.setup.route
         try:
-            tissue = TissuePreset.model_validate({**self.tissue.model_dump(by_alias=True), "friction": fr})
+            tissue = TissuePreset.model_validate({**self.tissue.model_dump(by_alias=True), "friction": fr, "curvature": cu})
             return tissue, SetupParams(**st), SensorParams(**{**se, "roll_rms_6dof_rad": se.get("roll_rms_6dof_rad")})
         except ValidationError as err:
             raise self.Error("--randomize: " + validation_error_line(err, "", prefix="randomize")) from None

@@ -304,3 +304,69 @@ def test_coil_frame_and_tracker_latency():
         np.testing.assert_allclose(theta[2:], alpha[:-2], atol=0.02)
         np.testing.assert_allclose(twist_angle(np.array([e.rotation for e in es])), (theta + np.pi) % (2 * np.pi) - np.pi,
                                    atol=1e-6)
+
+
+def test_recording_options_come_from_the_preset():
+    """On a recording the filter reports in the coil's frame, as late as the tracker, and starts
+    from the set-up's expected pre-wind: the preset's sensor and [recording] tables."""
+    from estimation.torsion_aware import expected_prewind_rad, recording_options
+
+    gel = load_tissue("gelatin")
+    s = gel.sensor_params()
+    assert recording_options(gel) == {"coil_roll_offset_rad": s.roll_offset_rad, "output_latency_steps": s.latency_steps,
+                                      "prewind_rad": gel.recording.prewind_rad}
+    assert gel.recording.prewind_rad > 0 and s.latency_steps > 0 and s.roll_offset_rad != 0
+    brain = load_tissue("brain")
+    assert brain.recording is None and expected_prewind_rad(brain) == 0.0
+
+
+RECORDED_TOML = """schema = "needle-mj/tissue/1"
+name = "gel-recorded"
+[curvature]
+mean_per_m = 5.0
+spread_per_m = 0.0
+depth_variation = 0.0
+[friction]
+coulomb_nm_per_m = 0.0107
+viscous_nms_per_m = 2.5e-4
+coulomb_spread = 0.0
+depth_variation = 0.0
+[recording]
+prewind_rad = {prewind}
+"""
+
+
+def test_score_torsion_on_a_recording_starts_from_the_expected_prewind(tmp_path):
+    """Insertions simulated wound by 0.4 rad, seen as recordings: `score torsion` with no options
+    starts the filter from the preset's [recording] pre-wind (the same figures as giving it
+    explicitly), which predicts the first dead band better than an untwisted start;
+    `--prewind-rad` still overrides."""
+    from estimation.training import load, score_estimator
+    from needle_mj.config import TissuePreset
+    from needle_mj.dataset import shard_name, write_manifest, write_shard
+    from needle_mj.experiments.generate import GenerateSpec, simulate_batch
+    from needle_mj.experiments.importing import import_recordings
+
+    preset_path = tmp_path / "rec.toml"
+    preset_path.write_text(RECORDED_TOML.format(prewind=0.4))
+    preset = load_tissue(preset_path)
+    assert isinstance(preset, TissuePreset) and preset.recording.prewind_rad == 0.4
+    spec = GenerateSpec.create(preset, 5, 2, needle=NeedleParams(n_links=8), setup=SetupParams(prewind_rad=0.4))
+    sim = tmp_path / "sim"
+    for i, (cols, _) in enumerate(simulate_batch(spec, [0, 1])):
+        write_shard(sim / "data" / shard_name(i), cols)
+    write_manifest(sim, spec.manifest())
+    import_recordings("needle-mj", [sim], tmp_path / "recorded")
+    rec = str(tmp_path / "recorded")
+
+    def score(*extra: str) -> float:
+        proc = cli("score", "torsion", rec, "--preset", str(preset_path), "--json", *extra)
+        assert proc.returncode == 0, proc.stderr
+        return json.loads(proc.stdout)["rmse"]
+
+    default, untwisted = score(), score("--prewind-rad", "0")
+    _, ins = load(rec)
+    explicit = score_estimator(make_estimator("torsion", preset=preset, prewind_rad=0.4), ins).rmse
+    assert default == pytest.approx(explicit, rel=1e-12)
+    assert default < 0.5 * untwisted
+    assert_refused(cli("score", "ekf", rec, "--prewind-rad", "0.4"), "options of the torsion estimator")

@@ -130,6 +130,7 @@ import warnings  # noqa: E402
 from needle_mj import constants as C  # noqa: E402
 from needle_mj.config import (  # noqa: E402
     ChannelSegment,
+    RecordingPriors,
     PlausibilityWarning,
     RegistrationParams,
     SensorParams,
@@ -317,3 +318,20 @@ def test_malformed_randomize_table_refused(tmp_path, table, msg):
     with pytest.raises(ConfigError) as err:
         load_tissue(p)
     assert msg in str(err.value) and "randomize" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_a_recordings_expected_prewind_takes_either_sign_within_the_elastic_twist():
+    """`[recording] prewind_rad` (a twist either way): refused past the tube's elastic twist on
+    both sides, a warning past two turns, silent for the shipped value; left out of the dump."""
+    lim = C.PREWIND_BOUNDS.refuse_above
+    for v in (1.01 * lim, -1.01 * lim):
+        with pytest.raises(ConfigError, match="recording prewind_rad|prewind_rad: .* cannot be physical"):
+            validated(RecordingPriors, "x", prewind_rad=v)
+    for v in (0.99 * lim, -0.99 * lim):
+        with pytest.warns(PlausibilityWarning, match="recording prewind_rad"):
+            RecordingPriors(prewind_rad=v)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert RecordingPriors(prewind_rad=-0.45).prewind_rad == -0.45
+    gel = load_tissue("gelatin")
+    assert gel.recording is not None and "recording" not in gel.model_dump(by_alias=True)

@@ -223,6 +223,16 @@ def test_randomized_trials_draw_one_start_state_shared_by_every_estimator(tiny_m
     assert trial_simulators(plain, 0, ("rigid",))["rigid"].setup == plain.setup
 
 
+def test_the_torsion_filter_starts_randomized_trials_from_the_expected_prewind():
+    """A randomized trial carries a drawn twist the filter cannot read at reset: it starts from
+    the preset's [recording] pre-wind; an unrandomized trial starts untwisted, as it is."""
+    gel = load_tissue("gelatin")
+    wound = build_estimators(EvaluateSpec.create("gelatin", seed=1, n_trials=1, estimators=("torsion",)))["torsion"]
+    plain = build_estimators(EvaluateSpec.create("gelatin", seed=1, n_trials=1, estimators=("torsion",), randomize=False))
+    assert wound.params.prewind_rad == gel.recording.prewind_rad > 0.0 and plain["torsion"].params.prewind_rad == 0.0
+    assert wound.params.coil_roll_offset_rad == 0.0  # scored against the bevel's simulated roll
+
+
 def test_the_papers_ekf_knows_the_gelatin_curvature_and_the_tracker_start(tiny_model):
     """`ekf` (the paper's) assumes the gelatin-calibrated κ in every tissue and starts at the
     tracker's roll; `ekf-informed` assumes the tissue's κ and starts at the bevel's."""

@@ -599,17 +599,44 @@ def test_randomized_draws_are_seeded_within_the_ranges_and_differ():
     assert draws[0] != GenerateSpec.create("gelatin", seed=SEED + 1, n_insertions=3, randomize=True).draws(0)
     ranges = GEL_RANGES.declared()
     assert set(draws[0]) == set(ranges) == {"friction_scale", "sensor_noise_scale", "coil_setback_m", "actuator_latency_steps",
-                                                 "prewind_rad", "roll_offset_rad"}
+                                                 "prewind_rad", "roll_offset_rad", "curvature_scale", "tissue_stiffness_scale"}
     for name, (lo, hi) in ranges.items():
         v = np.array([d[name] for d in draws], dtype=float)
         assert lo <= v.min() and v.max() <= hi and len(set(v)) > 1
     assert {d["actuator_latency_steps"] for d in draws} == {2, 3, 4}  # inclusive integer range
-    for name in ("friction_scale", "sensor_noise_scale"):  # log-uniform: log v uniform on [log lo, log hi]
+    for name in ("friction_scale", "sensor_noise_scale", "curvature_scale", "tissue_stiffness_scale"):  # log-uniform
         lo, hi = np.log(ranges[name])
         u = (np.log([d[name] for d in draws]) - lo) / (hi - lo)
         assert abs(u.mean() - 0.5) < 4 * np.sqrt(1 / 12 / len(u))
-    # the new stream leaves every other one alone: targets are the unrandomized spec's
-    assert np.array_equal(RSPEC.target(1), GenerateSpec.create("gelatin", seed=SEED, n_insertions=3).target(1))
+    # the new stream leaves every other one alone: without a curvature range (which lowers the
+    # floor the targets must be reachable with) the targets are the unrandomized spec's
+    flat = load_tissue("gelatin")
+    flat = flat.model_copy(update={"randomize": flat.randomize.model_copy(update={"curvature_scale": None})})
+    assert np.array_equal(GenerateSpec.create(flat, seed=SEED, n_insertions=3, randomize=True).target(1),
+                          GenerateSpec.create(flat, seed=SEED, n_insertions=3).target(1))
+
+
+def test_declaring_the_curvature_and_stiffness_ranges_keeps_every_earlier_draw():
+    """The two phantom ranges are drawn after the others: a preset without them draws the
+    same friction, noise, setback, latency, pre-wind and offset as before."""
+    gel = load_tissue("gelatin")
+    old = gel.model_copy(update={"randomize": gel.randomize.model_copy(
+        update={"curvature_scale": None, "tissue_stiffness_scale": None})})
+    old_spec = GenerateSpec.create(old, seed=SEED, n_insertions=3, randomize=True)
+    for i in range(20):
+        d, o = RSPEC.draws(i), old_spec.draws(i)
+        assert {k: d[k] for k in o} == o and set(d) - set(o) == {"curvature_scale", "tissue_stiffness_scale"}
+
+
+def test_the_curvature_range_keeps_every_draw_able_to_reach_the_targets():
+    """Targets are drawn reachable with the floor of the lowest curvature the range allows."""
+    from control.targets import needle_curvature_floor_per_m
+
+    gel = load_tissue("gelatin")
+    lo = GEL_RANGES.curvature_scale[0]
+    low = gel.model_copy(update={"curvature": gel.curvature.model_copy(update={"mean_per_m": gel.curvature.mean_per_m * lo})})
+    assert RSPEC.curvature_floor_per_m == pytest.approx(needle_curvature_floor_per_m(low, RSPEC.curvature_margin_sigmas))
+    assert RSPEC.curvature_floor_per_m < GenerateSpec.create("gelatin", seed=SEED, n_insertions=3).curvature_floor_per_m
 
 
 def test_a_randomized_insertion_simulates_with_its_drawn_parameters():
@@ -628,7 +655,11 @@ def test_a_randomized_insertion_simulates_with_its_drawn_parameters():
     assert sim.sensor_params.axis_tilt_rad == base.sensor.axis_tilt_rad  # undeclared: unchanged
     assert sim.reset(RSPEC.insertion_seed(2)).alpha_rad == 0.0 and sim.state.alpha_ref_rad > 0.0  # wound, read from 0
     assert sim.sensor_params.latency_steps == base.sensor.latency_steps  # undeclared: unchanged
-    assert sim.preset.curvature == base.tissue.curvature
+    c = d["curvature_scale"]
+    assert sim.preset.curvature.mean_per_m == pytest.approx(base.tissue.curvature.mean_per_m * c) != base.tissue.curvature.mean_per_m
+    assert sim.preset.curvature.spread_per_m == base.tissue.curvature.spread_per_m  # the spread comes on top, unchanged
+    assert sim.preset.friction.presliding_rad == pytest.approx(base.tissue.friction.presliding_rad / d["tissue_stiffness_scale"])
+    assert sim.preset.friction.viscous_nms_per_m == base.tissue.friction.viscous_nms_per_m
 
 
 def test_without_randomize_the_preset_table_changes_nothing():
@@ -651,6 +682,8 @@ def test_a_randomized_dataset_is_reproducible_records_its_draws_and_resumes(tmp_
     assert len({shard_draws(a / "data" / shard_name(i))["friction_scale"] for i in range(3)}) == 3
     assert "prewind_rad uniform" in m["params"]["randomize"]["distribution"]
     assert "roll_offset_rad uniform" in m["params"]["randomize"]["distribution"]
+    assert "curvature_scale log-uniform" in m["params"]["randomize"]["distribution"]
+    assert "tissue_stiffness_scale log-uniform" in m["params"]["randomize"]["distribution"]
     # the same request elsewhere, interrupted after one shard and resumed: the same bytes
     generate(GenerateSpec.create("gelatin", seed=SEED, n_insertions=3, randomize=True), b, workers=1)
     (b / "data" / shard_name(1)).unlink()
@@ -699,7 +732,9 @@ coulomb_nm_per_m = 0.01
     ("prewind_rad = [0.0, 1e12]", "prewind_rad: 1e+12 rad cannot be physical"),  # issue 24: past the elastic twist
     ("roll_offset_rad = [0.0, 4.0]", "roll_offset_rad"),
     ("friction_scale = 1.2", "friction_scale"),
-    ("curvature_scale = [0.9, 1.1]", "curvature_scale"),
+    ("curvature_scale = [0.9, 9.0]", "curvature_scale = [0.9, 9] is not a plausible spread"),
+    ("tissue_stiffness_scale = [1.2, 1.1]", "low end must not exceed"),
+    ("kappa_scale = [0.9, 1.1]", "kappa_scale"),
 ])
 def test_cli_refuses_bad_randomize_ranges_with_one_line(tmp_path, table, fragment):
     p = tmp_path / "phantom.toml"

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -189,3 +190,82 @@ def test_simulate_refuses_a_prewind_past_the_elastic_twist_before_sizing_the_dri
         rp.simulate(rp.ReplayModel.from_tissue("gelatin"), [], [], prewind_rad=1e12)
     with pytest.raises(rp.ReplayError, match="beyond"):
         rp.simulate(rp.ReplayModel.from_tissue("gelatin"), [], [], prewind_rad=-1.01 * C.PREWIND_BOUNDS.refuse_above)
+
+
+# ------------------------------------------------------------------------------ the pre-wind, per recording
+NOMINAL_TOML = """schema = "needle-mj/tissue/1"
+name = "gel-nominal"
+[curvature]
+mean_per_m = 5.0
+spread_per_m = 0.0
+depth_variation = 0.0
+[friction]
+coulomb_nm_per_m = 0.0107
+viscous_nms_per_m = 2.5e-4
+stick_slip_ratio = 1.3
+coulomb_spread = 0.0
+depth_variation = 0.0
+"""
+
+
+def nominal_small_preset() -> TissuePreset:
+    """`small_preset` without its spread: the realization a recording is replayed on is then
+    the one it was simulated on."""
+    return rp.nominal_preset(small_preset())
+
+
+def synthetic_recording(root: Path, prewind_rad: float, n: int = 2) -> tuple[Any, list]:
+    """Insertions simulated carrying a known twist in (`SetupParams.prewind_rad`), then seen as
+    recordings by the project's own importer (`import needle-mj`: the 6-DOF tracker's reading
+    is the recorded roll, α and θ are measured from the first sample)."""
+    from needle_mj.config import SetupParams
+    from needle_mj.experiments.importing import import_recordings
+
+    src = make_dataset(root / "sim", nominal_small_preset(), n, seed=5, setup=SetupParams(prewind_rad=prewind_rad))
+    import_recordings("needle-mj", [src], root / "rec")
+    return load(root / "rec")
+
+
+def mirrored(cols):
+    """The same recording with every roll reversed (α, θ, u_roll): a shaft wound the other way."""
+    return {**cols, "alpha": -np.asarray(cols["alpha"]), "roll": -np.asarray(cols["roll"]), "u_roll": -np.asarray(cols["u_roll"])}
+
+
+@pytest.mark.parametrize("prewind", [0.0, 0.4])
+def test_estimate_prewinds_recovers_a_known_pre_wind_of_either_sign(tmp_path, prewind):
+    ds, ins = synthetic_recording(tmp_path, prewind)
+    assert not rp.is_simulated(ds.manifest)
+    model = rp.ReplayModel.from_tissue(nominal_small_preset(), needle=NeedleParams(n_links=LINKS))
+    est = rp.estimate_prewinds(model, ins, latency_steps=model.sensor.latency_steps)
+    assert [e.insertion for e in est] == [int(c["insertion"][0]) for c in ins]
+    for e in est:  # to the grid's 0.05 rad
+        assert e.prewind_rad == pytest.approx(prewind, abs=0.026)
+        assert e.window_rmse <= e.window_rmse_untwisted
+        if prewind:
+            assert e.window_rmse < 0.1 * e.window_rmse_untwisted  # the twist explains what an untwisted shaft cannot
+    back = rp.estimate_prewinds(model, [mirrored(c) for c in ins], latency_steps=model.sensor.latency_steps)
+    assert [e.prewind_rad for e in back] == pytest.approx([-e.prewind_rad for e in est], abs=0.026)
+
+
+def test_replay_of_a_recording_estimates_each_pre_wind_unless_given(tmp_path):
+    """`needle-mj replay` with no options replays each recording with its own pre-wind
+    (recovered as known), and `--prewind-rad` still overrides it."""
+    _, ins = synthetic_recording(tmp_path, 0.4, n=2)
+    preset = tmp_path / "gel-nominal.toml"
+    preset.write_text(NOMINAL_TOML)
+    rec = str(tmp_path / "rec")
+    res = run("replay", rec, "--tissue", str(preset), "--links", str(LINKS), "--json")
+    assert res.returncode == 0, res.stderr
+    r = json.loads(res.stdout)
+    assert r["prewind"]["source"].startswith("estimated") and len(r["prewind"]["estimates"]) == 2
+    assert [row["prewind_rad"] for row in r["per_insertion"]] == pytest.approx([0.4, 0.4], abs=0.026)
+    given = json.loads(run("replay", rec, "--tissue", str(preset), "--links", str(LINKS), "--json", "--prewind-rad", "0").stdout)
+    assert given["prewind"]["source"] == "given" and given["prewind_rad"] == 0.0
+    assert r["rmse"] < 0.1 * given["rmse"]  # an untwisted start misses the first dead band
+
+
+def test_replay_of_a_simulated_dataset_keeps_its_own_start(sim_dataset):
+    """A needle-mj dataset starts as its parameters say: nothing is estimated, nothing added."""
+    ds, ins = load(sim_dataset)
+    res = rp.replay(rp.ReplayModel.from_manifest(ds.manifest), ins, ds.manifest, prewind_rad="estimate")
+    assert res.results["rmse"] == 0.0 and res.results["prewind"]["source"] == "given" and res.results["prewind_rad"] == 0.0
