@@ -89,7 +89,9 @@ gelatin recordings, pts1to60_v2.mat; LSTM trained on 270 simulated gelatin inser
     real gelatin, calibrated on the fit part 0.111     0.914 (κ 7.8)
     real gelatin, today's shipped preset     0.253     0.924   0.266*  0.515
 
-(*the LSTM trained on 270 insertions simulated with today's preset.) The simulated rows and
+(*the LSTM trained on 270 insertions simulated with today's preset. These rows start
+untwisted in the bevel's frame; on recordings `score torsion` now starts from the preset's
+expected pre-wind in the coil's frame, `recording_options`, README.) The simulated rows and
 the first two real rows were measured with the former gelatin preset; today's preset adds the
 1.5 mm coil setback and the latencies, under which the heading tells the filter even less.
 

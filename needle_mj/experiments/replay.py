@@ -24,6 +24,12 @@ average over seeded draws because the objective of `calibrate` must be determini
 level, so the central draw predicts the mean response; the between-insertion spread then
 shows up as the per-insertion residual.
 
+The start. A recording begins with the twist its shaft carries from the insertion before
+(the pre-wind), which it does not record: `estimate_prewinds` fits it per recording to that
+recording's own roll (`replay(..., prewind_rad="estimate")`, the default of `needle-mj
+replay` on recordings). θ and α are measured from the recording's first sample, so its
+starting roll is its first reading and the coil's constant roll offset cancels.
+
 What is compared. A needle-mj dataset's `roll` is the true θ; a recording's is the
 tracker's reading, so for recordings the simulated θ is delayed by the preset's sensor
 `latency_steps` before it is compared. Scores are `estimation.training.score_outputs`, the
