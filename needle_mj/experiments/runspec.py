@@ -118,14 +118,9 @@ class RunSpec(BaseModel):
     # ---------------------------------------------------------------- derived
     @property
     def curvature_floor_per_m(self) -> float:
-        """The κ the targets must be reachable with: the tissue's floor, at the low end of a
-        randomized curvature range where one is declared (every draw can then reach them)."""
-        tissue = self.tissue
-        if self.randomize is not None and self.randomize.curvature_scale is not None:
-            cu = tissue.curvature
-            tissue = tissue.model_copy(update={"curvature": cu.model_copy(
-                update={"mean_per_m": cu.mean_per_m * self.randomize.curvature_scale[0]})})
-        return needle_curvature_floor_per_m(tissue, self.curvature_margin_sigmas)
+        # the preset's own κ, randomized or not (a `[randomize] curvature_scale` draw is a cast
+        # the targets were not chosen for: a low one may not reach them, as in a new batch of gel)
+        return needle_curvature_floor_per_m(self.tissue, self.curvature_margin_sigmas)
 
     @property
     def alignment_lead_m(self) -> float:

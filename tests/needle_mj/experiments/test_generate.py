@@ -608,12 +608,10 @@ def test_randomized_draws_are_seeded_within_the_ranges_and_differ():
         lo, hi = np.log(ranges[name])
         u = (np.log([d[name] for d in draws]) - lo) / (hi - lo)
         assert abs(u.mean() - 0.5) < 4 * np.sqrt(1 / 12 / len(u))
-    # the new stream leaves every other one alone: without a curvature range (which lowers the
-    # floor the targets must be reachable with) the targets are the unrandomized spec's
-    flat = load_tissue("gelatin")
-    flat = flat.model_copy(update={"randomize": flat.randomize.model_copy(update={"curvature_scale": None})})
-    assert np.array_equal(GenerateSpec.create(flat, seed=SEED, n_insertions=3, randomize=True).target(1),
-                          GenerateSpec.create(flat, seed=SEED, n_insertions=3).target(1))
+    # the new stream leaves every other one alone: targets are the unrandomized spec's (the
+    # curvature drawn is a cast the targets were not chosen for)
+    assert np.array_equal(RSPEC.target(1), GenerateSpec.create("gelatin", seed=SEED, n_insertions=3).target(1))
+    assert RSPEC.curvature_floor_per_m == GenerateSpec.create("gelatin", seed=SEED, n_insertions=3).curvature_floor_per_m
 
 
 def test_declaring_the_curvature_and_stiffness_ranges_keeps_every_earlier_draw():
@@ -626,17 +624,6 @@ def test_declaring_the_curvature_and_stiffness_ranges_keeps_every_earlier_draw()
     for i in range(20):
         d, o = RSPEC.draws(i), old_spec.draws(i)
         assert {k: d[k] for k in o} == o and set(d) - set(o) == {"curvature_scale", "tissue_stiffness_scale"}
-
-
-def test_the_curvature_range_keeps_every_draw_able_to_reach_the_targets():
-    """Targets are drawn reachable with the floor of the lowest curvature the range allows."""
-    from control.targets import needle_curvature_floor_per_m
-
-    gel = load_tissue("gelatin")
-    lo = GEL_RANGES.curvature_scale[0]
-    low = gel.model_copy(update={"curvature": gel.curvature.model_copy(update={"mean_per_m": gel.curvature.mean_per_m * lo})})
-    assert RSPEC.curvature_floor_per_m == pytest.approx(needle_curvature_floor_per_m(low, RSPEC.curvature_margin_sigmas))
-    assert RSPEC.curvature_floor_per_m < GenerateSpec.create("gelatin", seed=SEED, n_insertions=3).curvature_floor_per_m
 
 
 def test_a_randomized_insertion_simulates_with_its_drawn_parameters():
