@@ -309,17 +309,17 @@ PREWIND_FINE_STEP_RAD = 0.05
 
 @dataclass(frozen=True)
 class PrewindEstimate:
-    """One recording's pre-wind (rad, `estimate_prewinds`) and the replay RMSE of its window at it
-    (`window_rmse`) and at no pre-wind (`window_rmse_untwisted`)."""
+    """One recording's pre-wind (rad, `estimate_prewinds`) and its replay RMSE at it (`rmse`)
+    and with no pre-wind (`rmse_untwisted`)."""
 
     insertion: int
     prewind_rad: float
-    window_rmse: float
-    window_rmse_untwisted: float
+    rmse: float
+    rmse_untwisted: float
 
     def to_json(self) -> dict[str, Any]:
-        return {"insertion": self.insertion, "prewind_rad": self.prewind_rad, "window_rmse": self.window_rmse,
-                "window_rmse_untwisted": self.window_rmse_untwisted}
+        return {"insertion": self.insertion, "prewind_rad": self.prewind_rad, "rmse": self.rmse,
+                "rmse_untwisted": self.rmse_untwisted}
 
 
 def estimate_prewinds(
@@ -327,29 +327,29 @@ def estimate_prewinds(
     insertions: Sequence[Mapping[str, np.ndarray]],
     *,
     latency_steps: int = 0,
-    window: int | None = None,
     threads: int = 1,
 ) -> list[PrewindEstimate]:
     """Each recording's pre-wind from the recording itself: the twist carried into the insertion
     that best replays its own roll (the pooled (sin θ, cos θ) RMSE of `replay`, on the nominal
-    realization, the simulated roll seen `latency_steps` late as the tracker sees it) over its
-    first `window` samples (None: all of them), chosen on `PREWIND_COARSE_RAD` and refined every
-    `PREWIND_FINE_STEP_RAD`, all insertions and candidates in one batch each. A carried twist
-    only changes the response until the base has turned the shaft over (its first dead band,
-    and the windup until it saturates), so this fit sees the samples it changes; it is the
+    realization, the simulated roll seen `latency_steps` late as the tracker sees it), chosen on
+    `PREWIND_COARSE_RAD` and refined every `PREWIND_FINE_STEP_RAD` (equal fits: the smaller
+    twist), all insertions and candidates in one batch each. A carried twist
+    mostly changes the response until the base has turned the shaft over (its first dead band,
+    and the windup until it saturates); the fit is over the whole recording. It is the
     replay objective `calibrate` fits one pre-wind for all recordings with, taken per recording
     (an in-sample fit of one number per insertion: offline replay only, never an online estimator)."""
     insertions = list(insertions)
     if not insertions:
         return []
     ids = [int(c["insertion"][0]) for c in insertions]
-    cut = [c if window is None else {k: np.asarray(v)[:window] for k, v in c.items()} for c in insertions]
 
-    def rmses(cands: list[list[float]]) -> np.ndarray:
+    def rmses(cands: list[list[float]]) -> list[list[float]]:
+        """The replay RMSE of insertion i at each of its candidate pre-winds cands[i]."""
         jobs = [(i, p) for i, ps in enumerate(cands) for p in ps]
-        reps = simulate(model, [cut[i] for i, _ in jobs], [child(0, ids[i]) for i, _ in jobs], nominal=True,
+        # the seeds of the nominal realization (`insertion_seeds`), one copy per candidate
+        reps = simulate(model, [insertions[i] for i, _ in jobs], [child(0, ids[i]) for i, _ in jobs], nominal=True,
                         prewind_rad=[p for _, p in jobs], threads=threads)
-        vals = [replay_rmse([cut[i]], [delayed(r.theta_rad, latency_steps)]) for (i, _), r in zip(jobs, reps)]
+        vals = [replay_rmse([insertions[i]], [delayed(r.theta_rad, latency_steps)]) for (i, _), r in zip(jobs, reps)]
         out, k = [], 0
         for ps in cands:
             out.append(vals[k:k + len(ps)])
@@ -363,7 +363,8 @@ def estimate_prewinds(
     for r in got:
         c0 = coarse[int(np.argmin(r))]
         n = int(round(step / PREWIND_FINE_STEP_RAD))
-        fine.append([round(c0 + j * PREWIND_FINE_STEP_RAD, 6) for j in range(-n + 1, n) if j and abs(c0 + j * PREWIND_FINE_STEP_RAD) <= coarse[-1]])
+        fine.append([round(c0 + j * PREWIND_FINE_STEP_RAD, 6) for j in range(-n + 1, n)
+                     if j and abs(c0 + j * PREWIND_FINE_STEP_RAD) <= coarse[-1]])
     got_f = rmses(fine)
     out = []
     for i in range(len(insertions)):

@@ -240,9 +240,9 @@ def test_estimate_prewinds_recovers_a_known_pre_wind_of_either_sign(tmp_path, pr
     assert [e.insertion for e in est] == [int(c["insertion"][0]) for c in ins]
     for e in est:  # to the grid's 0.05 rad
         assert e.prewind_rad == pytest.approx(prewind, abs=0.026)
-        assert e.window_rmse <= e.window_rmse_untwisted
+        assert e.rmse <= e.rmse_untwisted
         if prewind:
-            assert e.window_rmse < 0.1 * e.window_rmse_untwisted  # the twist explains what an untwisted shaft cannot
+            assert e.rmse < 0.1 * e.rmse_untwisted  # the twist explains what an untwisted shaft cannot
     back = rp.estimate_prewinds(model, [mirrored(c) for c in ins], latency_steps=model.sensor.latency_steps)
     assert [e.prewind_rad for e in back] == pytest.approx([-e.prewind_rad for e in est], abs=0.026)
 
