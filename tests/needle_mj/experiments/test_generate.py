@@ -97,9 +97,10 @@ def test_manifest_holds_the_full_parameters(reference):
     assert m["generator"] == {"name": "needle-mj", "version": __version__}
     assert m["units"] == {**COLUMN_UNITS, **EXTRA_COLUMN_UNITS}
     p = m["params"]
-    # the preset's [randomize] ranges are a generation option, recorded only when used
-    assert TissuePreset.model_validate(p["tissue"]) == load_tissue("gelatin").model_copy(update={"randomize": None})
-    assert "randomize" not in p and "randomize" not in p["tissue"]
+    # the preset's [randomize] ranges are a generation option, recorded only when used; its
+    # [recording] table is not the simulated world
+    assert TissuePreset.model_validate(p["tissue"]) == load_tissue("gelatin").model_copy(update={"randomize": None, "recording": None})
+    assert "randomize" not in p and "randomize" not in p["tissue"] and "recording" not in p["tissue"]
     assert p["needle"] == SPEC.needle.model_dump(mode="json")
     assert p["sensor"] == load_tissue("gelatin").sensor_params().model_dump(mode="json")
     assert p["setup"] == SPEC.setup.model_dump(mode="json") and p["numerics"] == SPEC.numerics.model_dump(mode="json")
