@@ -89,7 +89,9 @@ gelatin recordings, pts1to60_v2.mat; LSTM trained on 270 simulated gelatin inser
     real gelatin, calibrated on the fit part 0.111     0.914 (κ 7.8)
     real gelatin, today's shipped preset     0.253     0.924   0.266*  0.515
 
-(*the LSTM trained on 270 insertions simulated with today's preset.) The simulated rows and
+(*the LSTM trained on 270 insertions simulated with today's preset. These rows start
+untwisted in the bevel's frame; on recordings `score torsion` now starts from the preset's
+expected pre-wind in the coil's frame, `recording_options`, README.) The simulated rows and
 the first two real rows were measured with the former gelatin preset; today's preset adds the
 1.5 mm coil setback and the latencies, under which the heading tells the filter even less.
 
@@ -783,6 +785,25 @@ def options_from_manifest(manifest: Mapping[str, Any]) -> dict[str, Any]:
         return {}
     sections = params_sections(params, "dataset manifest")
     return {k: sections[k] for k in ("tissue", "needle", "setup", "sensor") if k in sections}
+
+
+def expected_prewind_rad(preset: TissuePreset) -> float:
+    """The twist (rad) a recorded insertion of this set-up is expected to carry in, known before
+    it starts: the preset's `[recording] prewind_rad` (0 where it has none). An online filter
+    cannot read an insertion's own pre-wind from its first reading (the twist shows only once
+    the base turns and the tip does or does not follow), so it starts from this."""
+    return float(preset.recording.prewind_rad) if preset.recording is not None else 0.0
+
+
+def recording_options(preset: TissuePreset) -> dict[str, Any]:
+    """`TorsionParams` overrides for scoring the filter on a recording (`needle-mj score
+    torsion` on an imported dataset): the estimate reported in the recording's coil frame
+    (the preset's `SensorParams.roll_offset_rad`) and as late as its tracker
+    (`latency_steps`), and the set-up's expected pre-wind (`expected_prewind_rad`): what
+    `--calibration` gives, from the preset alone."""
+    sens = preset.sensor_params()
+    return {"coil_roll_offset_rad": sens.roll_offset_rad, "output_latency_steps": sens.latency_steps,
+            "prewind_rad": expected_prewind_rad(preset)}
 
 
 def make_torsion(model_dir: str | Path | None = None, tissue: str | Path | TissuePreset | None = None,
