@@ -74,39 +74,10 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Train the paper's LSTM roll estimator (split by insertion, ~89/11, seeded); with
         --init, fine-tune a trained model on DATASET instead."""
-        from estimation.lstm import Architecture
-        from estimation.training import TrainSettings, check_out, load, train as run_train, write_model
-        from needle_mj.config import validated
+        from estimation.training import check_out, load, train as run_train, write_model
 
-        if not math.isfinite(learning_rate) or learning_rate <= 0:
-            raise UserError(f"--learning-rate must be a positive finite number, got {learning_rate}")
-        _check_learning_rate(learning_rate, "--learning-rate")
-        if not (0.0 <= dropout < 1.0):
-            raise UserError(f"--dropout must be in [0, 1), got {dropout}")
-        from estimation.lstm_spec import TRAINING_TARGETS
-
-        if target not in TRAINING_TARGETS:
-            raise UserError(f"--target must be one of {', '.join(TRAINING_TARGETS)}, got {target!r}")
-        check_out(out)  # fail before any work
-        arch = validated(Architecture, "architecture", hidden_size=hidden_size, dropout=dropout, n_members=ensemble)
-        warm = None
-        if init is None and (freeze is not None or finetune_lr is not None):
-            raise UserError("--freeze and --finetune-lr need --init MODEL")
-        if init is not None:
-            from estimation.finetune import DEFAULT_FINETUNE_LR, prepare_warm_start
-
-            # every --init check before any training; the layer sizes this command cannot set come from the base
-            warm = prepare_warm_start(init, arch, freeze, out, inherit=("fc_size", "fc_activation"))
-            arch = warm.architecture
-            if finetune_lr is not None:
-                _check_learning_rate(finetune_lr, "--finetune-lr")
-            learning_rate = DEFAULT_FINETUNE_LR if finetune_lr is None else finetune_lr
-            console.print(f"fine-tuning {init} (frozen: {', '.join(warm.freeze) or 'none'}), learning rate {learning_rate:g}",
-                          highlight=False)
-        settings = validated(
-            TrainSettings, "training settings", seed=seed, max_epochs=epochs, patience=patience, batch_size=batch_size,
-            learning_rate=learning_rate, threads=threads, tune_ekf=tune_ekf, target=target,
-        )
+        arch, warm, settings = _train_request(out, seed, epochs, patience, hidden_size, ensemble, batch_size, learning_rate,
+                                              dropout, threads, tune_ekf, init, freeze, finetune_lr, target, check_out)
         ds, insertions = load(dataset)
         console.print(
             f"training on {dataset} ({len(insertions)} insertions, {sum(len(c['t']) for c in insertions)} samples), "
@@ -118,27 +89,7 @@ def register(app: typer.Typer) -> None:
         else:  # a log file or a pipe: a rich bar would show nothing until the end
             result = _train_with_lines(run_train, ds, insertions, arch, settings, warm, ensemble)
         write_model(out, result)
-        m = result.metrics()
-        console.print(
-            f"validation RMSE {m['val_rmse']:.4f} (paper: {PAPER_VAL_RMSE}), training RMSE {m['train_rmse']:.4f}, "
-            f"{m['epochs']} epochs (best {m['best_epoch']}), {m['n_train']} train / {m['n_val']} val insertions; "
-            f"{m['lstm_wall_s']:.1f} s LSTM + {m['ekf_tuning_wall_s']:.1f} s EKF tuning on {threads} thread(s)",
-            highlight=False,
-        )
-        if result.ekf_record is not None:
-            rec = result.ekf_record
-
-            def q(p) -> str:
-                return (f"q_roll {p['q_roll_rad2_per_rad']:g} rad²/rad, q_bend {p['q_bend_rad2_per_m']:g} rad²/m, "
-                        f"q_pos {p['q_pos_m2_per_m']:g} m²/m")
-
-            p = rec["params"]
-            console.print(f"EKF tuned on the training split, κ {p['kappa_per_m']:g} /m:", highlight=False)
-            if "params_likelihood" in rec:
-                console.print(f"  ekf (ranked by its innovations' likelihood): {q(rec['params_likelihood'])} "
-                              f"(training RMSE {rec['likelihood_rmse']:.4f})", highlight=False)
-            console.print(f"  ekf-informed (ranked by roll RMSE): {q(p)} (training RMSE {rec['best_rmse']:.4f})",
-                          highlight=False)
+        _print_trained(result, threads)
         console.print(f"model written to {out}", highlight=False)
 
     @app.command()
@@ -157,95 +108,11 @@ def register(app: typer.Typer) -> None:
         prewind_rad: Annotated[float | None, typer.Option("--prewind-rad", help="torsion: the twist each insertion carries in (rad); default on a recording: the preset's [recording] prewind_rad, on a simulated dataset 0.")] = None,
     ) -> None:
         """Offline RMSE of (sin θ, cos θ) and mean angular error Ω, per insertion and overall."""
-        from rich.table import Table
+        from estimation.training import load, score_estimator
 
-        from estimation.registry import available, make_estimator
-        from estimation.training import load, manifest_ekf_options, score_estimator
-
-        if kappa_per_m is not None and (not math.isfinite(kappa_per_m) or kappa_per_m <= 0):
-            raise UserError(f"--kappa-per-m must be a positive finite number, got {kappa_per_m}")
-        if model_dir is not None and not model_dir.is_dir():
-            raise UserError(f"--model-dir {model_dir} is not a directory")
-        if model in ("ekf", "ekf-informed") and model_dir is not None and not (model_dir / "ekf.json").is_file():
-            # refused rather than falling back: the user asked for that model's tuned Q
-            raise UserError(
-                f"--model-dir {model_dir} has no ekf.json (the EKF's Q tuned on that model's training split); "
-                "leave out --model-dir for the default Q, or train the model with --tune-ekf"
-            )
-        if (preset is not None or calibration is not None or prewind_rad is not None) and model != "torsion":
-            raise UserError("--preset, --calibration and --prewind-rad are options of the torsion estimator")
-        if prewind_rad is not None:
-            from needle_mj import constants as C
-            from needle_mj.config import check_plausible
-
-            if not math.isfinite(prewind_rad):
-                raise UserError(f"--prewind-rad must be finite, got {prewind_rad}")
-            try:
-                check_plausible(prewind_rad, C.PREWIND_BOUNDS, "--prewind-rad")
-            except ValueError as err:
-                raise UserError(f"--prewind-rad: {err}") from None
+        _check_score_options(model, model_dir, kappa_per_m, preset, calibration, prewind_rad)
         ds, insertions = load(dataset)
-        path = Path(model)
-        as_name = model in available() and not _looks_like_path(model)
-        if path.is_dir() and not as_name:
-            from estimation.lstm import LSTMEstimator
-
-            if model_dir is not None:
-                raise UserError("give the model directory either as MODEL or as --model-dir, not both")
-            estimator, label = LSTMEstimator.from_model_dir(path), f"lstm ({path})"
-        elif model in available():
-            opts: dict = {}
-            if model in ("ekf", "ekf-informed"):
-                from needle_mj.config import SensorParams
-
-                man = manifest_ekf_options(ds.manifest)
-                opts["kappa_per_m"] = kappa_per_m if kappa_per_m is not None else man.get("kappa_per_m")
-                if "position_rms_m" in man or "angle_rms_rad" in man:
-                    d = SensorParams()
-                    opts["sensor"] = SensorParams(
-                        position_rms_5dof_m=man.get("position_rms_m", d.position_rms_5dof_m),
-                        angle_rms_5dof_rad=man.get("angle_rms_rad", d.angle_rms_5dof_rad),
-                    )
-            if model == "torsion":
-                from estimation.torsion_aware import options_from_manifest
-                from needle_mj.config import ConfigError, load_tissue
-
-                opts.update(options_from_manifest(ds.manifest))
-                if kappa_per_m is not None:
-                    opts["kappa_per_m"] = kappa_per_m
-                if preset is not None:
-                    try:
-                        opts["preset"] = load_tissue(preset)
-                    except ConfigError as err:
-                        raise UserError(str(err)) from None
-                    opts.pop("setup", None)  # the preset's own scenario (route) then
-                from needle_mj.experiments.realdata.replay import is_simulated
-
-                if calibration is None and not is_simulated(ds.manifest):
-                    # a recording: its coil frame, tracker latency and the set-up's expected
-                    # pre-wind, from the preset (estimation.torsion_aware.recording_options)
-                    from estimation.torsion_aware import recording_options
-
-                    opts.update(recording_options(opts.get("preset") or opts.get("tissue") or load_tissue("gelatin")))
-                if calibration is not None:
-                    from needle_mj.experiments.realdata.calibrate import CalibrationError, read_calibration
-
-                    try:
-                        rec = read_calibration(calibration)
-                    except CalibrationError as err:
-                        raise UserError(str(err)) from None
-                    tp = opts.get("preset") or opts.get("tissue") or load_tissue("gelatin")
-                    sens = tp.sensor_params()
-                    opts["setup"] = rec.setup_for(opts.get("setup") or tp.setup_params())
-                    opts.update(prewind_rad=rec.prewind_rad, coil_roll_offset_rad=sens.roll_offset_rad,
-                                output_latency_steps=sens.latency_steps)
-                if prewind_rad is not None:
-                    opts["prewind_rad"] = prewind_rad
-            estimator, label = make_estimator(model, model_dir=model_dir, **opts), model
-        elif path.exists():
-            raise UserError(f"MODEL {model} is a file, not a model directory")
-        else:
-            raise UserError(f"MODEL {model!r} is neither a model directory nor an estimator name ({', '.join(available())})")
+        estimator, label = _scored_estimator(model, ds, model_dir, kappa_per_m, preset, calibration, prewind_rad)
         t0 = time.perf_counter()
         res = score_estimator(estimator, insertions)
         wall = time.perf_counter() - t0
@@ -259,19 +126,202 @@ def register(app: typer.Typer) -> None:
         if as_json:
             sys.stdout.write(json.dumps(res.to_json(), allow_nan=False) + "\n")
             return
-        table = Table(title=f"{label} on {dataset}: {len(res.per_insertion)} insertions")
-        for col in ("insertion", "RMSE (sin θ, cos θ)", "mean Ω (deg)"):
-            table.add_column(col, justify="right")
-        for r in res.per_insertion:
-            table.add_row(str(r["insertion"]), f"{r['rmse']:.4f}", f"{math.degrees(r['mean_angular_error_rad']):.2f}")
-        table.add_section()
-        table.add_row("all", f"{res.rmse:.4f}", f"{math.degrees(res.mean_angular_error_rad):.2f}")
-        console.print(table)
-        console.print(
-            f"overall: rmse {res.rmse:.4f}, mean angular error {res.mean_angular_error_rad:.4f} rad "
-            f"({math.degrees(res.mean_angular_error_rad):.2f}°), pooled over all samples ({wall:.1f} s)",
-            highlight=False,
+        _print_scores(res, label, dataset, wall)
+
+
+def _train_request(out, seed, epochs, patience, hidden_size, ensemble, batch_size, learning_rate, dropout, threads,
+                   tune_ekf, init, freeze, finetune_lr, target, check_out):
+    """`train`'s options checked (one line each, before any work): (architecture, the warm
+    start or None, the training settings)."""
+    from estimation.lstm import Architecture
+    from estimation.lstm_spec import TRAINING_TARGETS
+    from estimation.training import TrainSettings
+    from needle_mj.cli.support import UserError, console
+    from needle_mj.config import validated
+
+    if not math.isfinite(learning_rate) or learning_rate <= 0:
+        raise UserError(f"--learning-rate must be a positive finite number, got {learning_rate}")
+    _check_learning_rate(learning_rate, "--learning-rate")
+    if not (0.0 <= dropout < 1.0):
+        raise UserError(f"--dropout must be in [0, 1), got {dropout}")
+    if target not in TRAINING_TARGETS:
+        raise UserError(f"--target must be one of {', '.join(TRAINING_TARGETS)}, got {target!r}")
+    check_out(out)  # fail before any work
+    arch = validated(Architecture, "architecture", hidden_size=hidden_size, dropout=dropout, n_members=ensemble)
+    warm = None
+    if init is None and (freeze is not None or finetune_lr is not None):
+        raise UserError("--freeze and --finetune-lr need --init MODEL")
+    if init is not None:
+        from estimation.finetune import DEFAULT_FINETUNE_LR, prepare_warm_start
+
+        # every --init check before any training; the layer sizes this command cannot set come from the base
+        warm = prepare_warm_start(init, arch, freeze, out, inherit=("fc_size", "fc_activation"))
+        arch = warm.architecture
+        if finetune_lr is not None:
+            _check_learning_rate(finetune_lr, "--finetune-lr")
+        learning_rate = DEFAULT_FINETUNE_LR if finetune_lr is None else finetune_lr
+        console.print(f"fine-tuning {init} (frozen: {', '.join(warm.freeze) or 'none'}), learning rate {learning_rate:g}",
+                      highlight=False)
+    settings = validated(
+        TrainSettings, "training settings", seed=seed, max_epochs=epochs, patience=patience, batch_size=batch_size,
+        learning_rate=learning_rate, threads=threads, tune_ekf=tune_ekf, target=target,
+    )
+    return arch, warm, settings
+
+
+def _print_trained(result, threads: int) -> None:
+    """The trained model's figures and, when tuned, the EKF's two Q optima."""
+    from needle_mj.cli.support import console
+
+    m = result.metrics()
+    console.print(
+        f"validation RMSE {m['val_rmse']:.4f} (paper: {PAPER_VAL_RMSE}), training RMSE {m['train_rmse']:.4f}, "
+        f"{m['epochs']} epochs (best {m['best_epoch']}), {m['n_train']} train / {m['n_val']} val insertions; "
+        f"{m['lstm_wall_s']:.1f} s LSTM + {m['ekf_tuning_wall_s']:.1f} s EKF tuning on {threads} thread(s)",
+        highlight=False,
+    )
+    if result.ekf_record is None:
+        return
+    rec = result.ekf_record
+
+    def q(p) -> str:
+        return (f"q_roll {p['q_roll_rad2_per_rad']:g} rad²/rad, q_bend {p['q_bend_rad2_per_m']:g} rad²/m, "
+                f"q_pos {p['q_pos_m2_per_m']:g} m²/m")
+
+    p = rec["params"]
+    console.print(f"EKF tuned on the training split, κ {p['kappa_per_m']:g} /m:", highlight=False)
+    if "params_likelihood" in rec:
+        inputs = " on the commanded rates" if rec.get("likelihood_roll_input") == "commanded" else ""
+        console.print(f"  ekf (ranked by its innovations' likelihood{inputs}): {q(rec['params_likelihood'])} "
+                      f"(training RMSE {rec['likelihood_rmse']:.4f})", highlight=False)
+    console.print(f"  ekf-informed (ranked by roll RMSE): {q(p)} (training RMSE {rec['best_rmse']:.4f})",
+                  highlight=False)
+
+
+def _check_score_options(model: str, model_dir, kappa_per_m, preset, calibration, prewind_rad) -> None:
+    """`score`'s options checked before the dataset is read (one line each)."""
+    from needle_mj.cli.support import UserError
+
+    if kappa_per_m is not None and (not math.isfinite(kappa_per_m) or kappa_per_m <= 0):
+        raise UserError(f"--kappa-per-m must be a positive finite number, got {kappa_per_m}")
+    if model_dir is not None and not model_dir.is_dir():
+        raise UserError(f"--model-dir {model_dir} is not a directory")
+    if model in ("ekf", "ekf-informed") and model_dir is not None and not (model_dir / "ekf.json").is_file():
+        # refused rather than falling back: the user asked for that model's tuned Q
+        raise UserError(
+            f"--model-dir {model_dir} has no ekf.json (the EKF's Q tuned on that model's training split); "
+            "leave out --model-dir for the default Q, or train the model with --tune-ekf"
         )
+    if (preset is not None or calibration is not None or prewind_rad is not None) and model != "torsion":
+        raise UserError("--preset, --calibration and --prewind-rad are options of the torsion estimator")
+    if prewind_rad is not None:
+        from needle_mj import constants as C
+        from needle_mj.config import check_plausible
+
+        if not math.isfinite(prewind_rad):
+            raise UserError(f"--prewind-rad must be finite, got {prewind_rad}")
+        try:
+            check_plausible(prewind_rad, C.PREWIND_BOUNDS, "--prewind-rad")
+        except ValueError as err:
+            raise UserError(f"--prewind-rad: {err}") from None
+
+
+def _scored_estimator(model: str, ds, model_dir, kappa_per_m, preset, calibration, prewind_rad):
+    """The estimator `score` runs and its label: a model directory (the LSTM) or a registered
+    name with its options from the dataset's manifest (and, for torsion, the preset, the
+    calibration record, or on a recording the preset's recording defaults)."""
+    from estimation.registry import available, make_estimator
+    from estimation.training import manifest_ekf_options
+    from needle_mj.cli.support import UserError
+
+    path = Path(model)
+    as_name = model in available() and not _looks_like_path(model)
+    if path.is_dir() and not as_name:
+        from estimation.lstm import LSTMEstimator
+
+        if model_dir is not None:
+            raise UserError("give the model directory either as MODEL or as --model-dir, not both")
+        estimator, label = LSTMEstimator.from_model_dir(path), f"lstm ({path})"
+    elif model in available():
+        opts: dict = {}
+        if model in ("ekf", "ekf-informed"):
+            from needle_mj.config import SensorParams
+
+            man = manifest_ekf_options(ds.manifest)
+            opts["kappa_per_m"] = kappa_per_m if kappa_per_m is not None else man.get("kappa_per_m")
+            if "position_rms_m" in man or "angle_rms_rad" in man:
+                d = SensorParams()
+                opts["sensor"] = SensorParams(
+                    position_rms_5dof_m=man.get("position_rms_m", d.position_rms_5dof_m),
+                    angle_rms_5dof_rad=man.get("angle_rms_rad", d.angle_rms_5dof_rad),
+                )
+        if model == "torsion":
+            opts.update(_torsion_options(ds, kappa_per_m, preset, calibration, prewind_rad))
+        estimator, label = make_estimator(model, model_dir=model_dir, **opts), model
+    elif path.exists():
+        raise UserError(f"MODEL {model} is a file, not a model directory")
+    else:
+        raise UserError(f"MODEL {model!r} is neither a model directory nor an estimator name ({', '.join(available())})")
+    return estimator, label
+
+
+def _torsion_options(ds, kappa_per_m, preset, calibration, prewind_rad) -> dict:
+    """The torsion filter's options for `score`: the dataset manifest's parameters, then the
+    preset, on a recording the preset's recording defaults, the calibration record, the
+    pre-wind (each later one wins)."""
+    from estimation.torsion_aware import options_from_manifest, recording_options
+    from needle_mj.cli.support import UserError
+    from needle_mj.config import ConfigError, load_tissue
+    from needle_mj.experiments.realdata.replay import is_simulated
+
+    opts = dict(options_from_manifest(ds.manifest))
+    if kappa_per_m is not None:
+        opts["kappa_per_m"] = kappa_per_m
+    if preset is not None:
+        try:
+            opts["preset"] = load_tissue(preset)
+        except ConfigError as err:
+            raise UserError(str(err)) from None
+        opts.pop("setup", None)  # the preset's own scenario (route) then
+    if calibration is None and not is_simulated(ds.manifest):
+        # a recording: its coil frame, tracker latency and the set-up's expected
+        # pre-wind, from the preset (estimation.torsion_aware.recording_options)
+        opts.update(recording_options(opts.get("preset") or opts.get("tissue") or load_tissue("gelatin")))
+    if calibration is not None:
+        from needle_mj.experiments.realdata.calibrate import CalibrationError, read_calibration
+
+        try:
+            rec = read_calibration(calibration)
+        except CalibrationError as err:
+            raise UserError(str(err)) from None
+        tp = opts.get("preset") or opts.get("tissue") or load_tissue("gelatin")
+        sens = tp.sensor_params()
+        opts["setup"] = rec.setup_for(opts.get("setup") or tp.setup_params())
+        opts.update(prewind_rad=rec.prewind_rad, coil_roll_offset_rad=sens.roll_offset_rad,
+                    output_latency_steps=sens.latency_steps)
+    if prewind_rad is not None:
+        opts["prewind_rad"] = prewind_rad
+    return opts
+
+
+def _print_scores(res, label: str, dataset, wall: float) -> None:
+    from rich.table import Table
+
+    from needle_mj.cli.support import console
+
+    table = Table(title=f"{label} on {dataset}: {len(res.per_insertion)} insertions")
+    for col in ("insertion", "RMSE (sin θ, cos θ)", "mean Ω (deg)"):
+        table.add_column(col, justify="right")
+    for r in res.per_insertion:
+        table.add_row(str(r["insertion"]), f"{r['rmse']:.4f}", f"{math.degrees(r['mean_angular_error_rad']):.2f}")
+    table.add_section()
+    table.add_row("all", f"{res.rmse:.4f}", f"{math.degrees(res.mean_angular_error_rad):.2f}")
+    console.print(table)
+    console.print(
+        f"overall: rmse {res.rmse:.4f}, mean angular error {res.mean_angular_error_rad:.4f} rad "
+        f"({math.degrees(res.mean_angular_error_rad):.2f}°), pooled over all samples ({wall:.1f} s)",
+        highlight=False,
+    )
 
 
 def _train_with_bar(run_train, ds, insertions, arch, settings, warm, ensemble: int):
