@@ -200,7 +200,7 @@ def _print_trained(result, threads: int) -> None:
 
 def _check_score_options(model: str, model_dir, kappa_per_m, preset, calibration, prewind_rad) -> None:
     """`score`'s options checked before the dataset is read (one line each)."""
-    from needle_mj.cli.support import UserError
+    from needle_mj.cli.support import UserError, check_prewind_option
 
     if kappa_per_m is not None and (not math.isfinite(kappa_per_m) or kappa_per_m <= 0):
         raise UserError(f"--kappa-per-m must be a positive finite number, got {kappa_per_m}")
@@ -214,16 +214,7 @@ def _check_score_options(model: str, model_dir, kappa_per_m, preset, calibration
         )
     if (preset is not None or calibration is not None or prewind_rad is not None) and model != "torsion":
         raise UserError("--preset, --calibration and --prewind-rad are options of the torsion estimator")
-    if prewind_rad is not None:
-        from needle_mj import constants as C
-        from needle_mj.config import check_plausible
-
-        if not math.isfinite(prewind_rad):
-            raise UserError(f"--prewind-rad must be finite, got {prewind_rad}")
-        try:
-            check_plausible(prewind_rad, C.PREWIND_BOUNDS, "--prewind-rad")
-        except ValueError as err:
-            raise UserError(f"--prewind-rad: {err}") from None
+    check_prewind_option(prewind_rad)
 
 
 def _scored_estimator(model: str, ds, model_dir, kappa_per_m, preset, calibration, prewind_rad):

@@ -80,6 +80,19 @@ class _RichReporter:
         self.progress.console.print(f"[green]done[/] {desc}: {note}", highlight=False)
 
 
+def _record_hz(text: str) -> float:
+    """--record-hz: the rate of the recordings' 3-D entities, in (0, 40] Hz."""
+    from needle_mj.cli.support import UserError
+
+    try:
+        hz = float(text)
+    except ValueError:
+        raise UserError(f"--record-hz must be a number, got {text!r}") from None
+    if not math.isfinite(hz) or not 0 < hz <= 40:
+        raise UserError(f"--record-hz must be in (0, 40], got {text}")
+    return hz
+
+
 def register(app: typer.Typer) -> None:
     from needle_mj.cli.support import guarded, int_option
 
@@ -109,12 +122,7 @@ def register(app: typer.Typer) -> None:
         k = int_option("--workers", workers, 1)
         if out is None:
             raise UserError("--out is required")
-        try:
-            hz = float(record_hz)
-        except ValueError:
-            raise UserError(f"--record-hz must be a number, got {record_hz!r}") from None
-        if not math.isfinite(hz) or not 0 < hz <= 40:
-            raise UserError(f"--record-hz must be in (0, 40], got {record_hz}")
+        hz = _record_hz(record_hz)
         names = _estimator_list(estimators)
         check_out(out)
         spec = EvaluateSpec.create(tissue, seed=s, n_trials=n, estimators=names, model_dir=model,

@@ -51,62 +51,16 @@ def register(app: typer.Typer) -> None:
         """Drive the simulator open loop with each insertion's recorded α(t) and insertion
         length; compare simulated and recorded roll, with θ = α and a fitted backlash."""
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-        from rich.table import Table
 
-        from needle_mj.config import NeedleParams
         from needle_mj.experiments.realdata import replay as rp
 
-        if play_width_rad is not None and not (math.isfinite(play_width_rad) and play_width_rad >= 0):
-            raise UserError(f"--play-width-rad must be a finite non-negative number, got {play_width_rad}")
-        if prewind_rad is not None:
-            from needle_mj import constants as C
-            from needle_mj.config import check_plausible
-
-            if not math.isfinite(prewind_rad):
-                raise UserError(f"--prewind-rad must be finite, got {prewind_rad}")
-            try:  # it sizes the wind-up drive: the needle's elastic limit bounds it
-                check_plausible(prewind_rad, C.PREWIND_BOUNDS, "--prewind-rad")
-            except ValueError as err:
-                raise UserError(f"--prewind-rad: {err}") from None
-        if play_width_rad is not None and fit_on is not None:
-            raise UserError("give either --fit-on or --play-width-rad, not both")
-        if part not in ("all", "heldout", "fit"):
-            raise UserError(f"--part must be all, heldout or fit, got {part!r}")
-        if not (math.isfinite(holdout) and 0.0 < holdout < 1.0):
-            raise UserError(f"--holdout must lie strictly between 0 and 1, got {holdout}")
-        if part != "all" and fit_on is not None:
-            raise UserError("--part already names the backlash's fitting set (the other part); drop --fit-on")
+        _check_replay_options(play_width_rad, prewind_rad, fit_on, part, holdout)
         if out is not None:
             rp.check_out(out)  # before any work
-        ds, insertions = _load(dataset, "DATASET")
-        other = None
-        if part != "all":
-            from needle_mj.experiments.realdata.split import holdout_split
-
-            fit_ids, held_ids = holdout_split([int(c["insertion"][0]) for c in insertions], seed=seed, fraction=holdout)
-            keep, rest = (held_ids, fit_ids) if part == "heldout" else (fit_ids, held_ids)
-            other = [c for c in insertions if int(c["insertion"][0]) in set(rest)]
-            insertions = [c for c in insertions if int(c["insertion"][0]) in set(keep)]
-        rp.resolve_realization(realization, ds.manifest)
-        if tissue == "dataset":
-            own = (ds.manifest.get("params") or {}).get("needle")
-            needle = NeedleParams(**{**own, "n_links": links}) if links is not None and isinstance(own, dict) else None
-            model = rp.ReplayModel.from_manifest(ds.manifest, needle=needle)
-        else:
-            model = rp.ReplayModel.from_tissue(tissue, needle=NeedleParams(n_links=links) if links else None)
-        record = None
-        if calibration is not None:
-            from needle_mj.experiments.realdata.calibrate import read_calibration
-
-            record = read_calibration(calibration)
-            model = rp.ReplayModel(model.preset, model.needle, record.setup_for(model.setup), model.sensor,
-                                   model.numerics, model.label)
-            if prewind_rad is None:
-                prewind_rad = record.prewind_rad
-        fit_cols = _load(fit_on, "--fit-on")[1] if fit_on is not None else other
-        fit_label = str(fit_on) if fit_on is not None else (
-            f"the {'fit' if part == 'heldout' else 'held-out'} part (seed {seed}, holdout {holdout})" if other is not None else None)
-
+        ds, insertions, model, record, fit_cols, fit_label = _replay_inputs(dataset, tissue, calibration, fit_on, part, seed,
+                                                                             holdout, realization, links)
+        if record is not None and prewind_rad is None:
+            prewind_rad = record.prewind_rad
         with Progress(TextColumn("[bold]replay"), BarColumn(), TextColumn("{task.completed}/{task.total} periods"),
                       TimeElapsedColumn(), console=console, transient=True, disable=as_json) as bar:
             task = bar.add_task("replay", total=None)
@@ -129,38 +83,7 @@ def register(app: typer.Typer) -> None:
         if as_json:
             sys.stdout.write(json.dumps(r, allow_nan=False) + "\n")
             return
-        t = Table(title=f"replay of {dataset} on {model.label} ({r['n_insertions']} insertions, {r['realization']} realization)")
-        for col in ("prediction", "RMSE (sin θ, cos θ)", "mean Ω (deg)"):
-            t.add_column(col, justify="right")
-        b = r["baselines"]
-        t.add_row("physics (open-loop replay)", f"{r['rmse']:.4f}", f"{math.degrees(r['mean_angular_error_rad']):.2f}")
-        t.add_row("θ = α", f"{b['rigid']['rmse']:.4f}", f"{math.degrees(b['rigid']['mean_angular_error_rad']):.2f}")
-        bl = b["backlash"]
-        t.add_row(f"backlash, w = {bl['width_deg']:.1f}° ({'in-sample' if bl['in_sample'] else bl['fit_on']})",
-                  f"{bl['rmse']:.4f}", f"{math.degrees(bl['mean_angular_error_rad']):.2f}")
-        console.print(t)
-        lt = Table(title="|θ − α| (deg)")
-        for col in ("", "mean", "p50", "p95", "max"):
-            lt.add_column(col, justify="right")
-        for side in ("real", "sim"):
-            s = r["lag"][side]
-            lt.add_row("recorded" if side == "real" else "simulated", *(f"{s[k]:.1f}" for k in ("mean_deg", "p50_deg", "p95_deg", "max_deg")))
-        console.print(lt)
-        db = r["dead_band"]
-        dt = Table(title="dead band per reversal (deg) against inserted depth")
-        for col in ("depth (mm)", "n rec", "recorded", "n sim", "simulated"):
-            dt.add_column(col, justify="right")
-        for row in db["bins"]:
-            if row["n_real"] or row["n_sim"]:
-                fmt = lambda v: "–" if v is None else f"{v:.1f}"  # noqa: E731
-                dt.add_row(f"{row['depth_lo_mm']:.0f}–{row['depth_hi_mm']:.0f}", str(row["n_real"]), fmt(row["real_mean_deg"]),
-                           str(row["n_sim"]), fmt(row["sim_mean_deg"]))
-        console.print(dt)
-        console.print(
-            f"lag Wasserstein distance {r['lag']['wasserstein_deg']:.2f}°; replay {r['wall_s']:.1f} s"
-            + (f"; wrote {out} ({len(files)} files)" if out is not None else ""),
-            highlight=False,
-        )
+        _print_replay(r, dataset, model.label, out, files)
 
     @app.command()
     @guarded
@@ -224,3 +147,97 @@ def register(app: typer.Typer) -> None:
             f"calibration {time.perf_counter() - t0:.1f} s; wrote {', '.join(str(p) for p in paths)}",
             highlight=False,
         )
+
+
+def _check_replay_options(play_width_rad, prewind_rad, fit_on, part: str, holdout: float) -> None:
+    """`replay`'s options checked before any work (one line each)."""
+    from needle_mj.cli.support import UserError, check_prewind_option
+
+    if play_width_rad is not None and not (math.isfinite(play_width_rad) and play_width_rad >= 0):
+        raise UserError(f"--play-width-rad must be a finite non-negative number, got {play_width_rad}")
+    check_prewind_option(prewind_rad)
+    if play_width_rad is not None and fit_on is not None:
+        raise UserError("give either --fit-on or --play-width-rad, not both")
+    if part not in ("all", "heldout", "fit"):
+        raise UserError(f"--part must be all, heldout or fit, got {part!r}")
+    if not (math.isfinite(holdout) and 0.0 < holdout < 1.0):
+        raise UserError(f"--holdout must lie strictly between 0 and 1, got {holdout}")
+    if part != "all" and fit_on is not None:
+        raise UserError("--part already names the backlash's fitting set (the other part); drop --fit-on")
+
+
+def _replay_inputs(dataset, tissue: str, calibration, fit_on, part: str, seed: int, holdout: float, realization: str,
+                   links):
+    """What `replay` replays: the dataset, its insertions (one part of the split, or all), the
+    replay model (a preset, or the dataset's own parameters; with a calibration record's
+    setup), the record, and the backlash's fitting set and its label."""
+    from needle_mj.config import NeedleParams
+    from needle_mj.experiments.realdata import replay as rp
+
+    ds, insertions = _load(dataset, "DATASET")
+    other = None
+    if part != "all":
+        from needle_mj.experiments.realdata.split import holdout_split
+
+        fit_ids, held_ids = holdout_split([int(c["insertion"][0]) for c in insertions], seed=seed, fraction=holdout)
+        keep, rest = (held_ids, fit_ids) if part == "heldout" else (fit_ids, held_ids)
+        other = [c for c in insertions if int(c["insertion"][0]) in set(rest)]
+        insertions = [c for c in insertions if int(c["insertion"][0]) in set(keep)]
+    rp.resolve_realization(realization, ds.manifest)
+    if tissue == "dataset":
+        own = (ds.manifest.get("params") or {}).get("needle")
+        needle = NeedleParams(**{**own, "n_links": links}) if links is not None and isinstance(own, dict) else None
+        model = rp.ReplayModel.from_manifest(ds.manifest, needle=needle)
+    else:
+        model = rp.ReplayModel.from_tissue(tissue, needle=NeedleParams(n_links=links) if links else None)
+    record = None
+    if calibration is not None:
+        from needle_mj.experiments.realdata.calibrate import read_calibration
+
+        record = read_calibration(calibration)
+        model = rp.ReplayModel(model.preset, model.needle, record.setup_for(model.setup), model.sensor,
+                               model.numerics, model.label)
+    fit_cols = _load(fit_on, "--fit-on")[1] if fit_on is not None else other
+    fit_label = str(fit_on) if fit_on is not None else (
+        f"the {'fit' if part == 'heldout' else 'held-out'} part (seed {seed}, holdout {holdout})" if other is not None else None)
+    return ds, insertions, model, record, fit_cols, fit_label
+
+
+def _print_replay(r: dict, dataset, label: str, out, files) -> None:
+    """replay's tables: the predictions against the baselines, the lag, the dead band by depth."""
+    from rich.table import Table
+
+    from needle_mj.cli.support import console
+
+    t = Table(title=f"replay of {dataset} on {label} ({r['n_insertions']} insertions, {r['realization']} realization)")
+    for col in ("prediction", "RMSE (sin θ, cos θ)", "mean Ω (deg)"):
+        t.add_column(col, justify="right")
+    b = r["baselines"]
+    t.add_row("physics (open-loop replay)", f"{r['rmse']:.4f}", f"{math.degrees(r['mean_angular_error_rad']):.2f}")
+    t.add_row("θ = α", f"{b['rigid']['rmse']:.4f}", f"{math.degrees(b['rigid']['mean_angular_error_rad']):.2f}")
+    bl = b["backlash"]
+    t.add_row(f"backlash, w = {bl['width_deg']:.1f}° ({'in-sample' if bl['in_sample'] else bl['fit_on']})",
+              f"{bl['rmse']:.4f}", f"{math.degrees(bl['mean_angular_error_rad']):.2f}")
+    console.print(t)
+    lt = Table(title="|θ − α| (deg)")
+    for col in ("", "mean", "p50", "p95", "max"):
+        lt.add_column(col, justify="right")
+    for side in ("real", "sim"):
+        s = r["lag"][side]
+        lt.add_row("recorded" if side == "real" else "simulated", *(f"{s[k]:.1f}" for k in ("mean_deg", "p50_deg", "p95_deg", "max_deg")))
+    console.print(lt)
+    db = r["dead_band"]
+    dt = Table(title="dead band per reversal (deg) against inserted depth")
+    for col in ("depth (mm)", "n rec", "recorded", "n sim", "simulated"):
+        dt.add_column(col, justify="right")
+    for row in db["bins"]:
+        if row["n_real"] or row["n_sim"]:
+            fmt = lambda v: "–" if v is None else f"{v:.1f}"  # noqa: E731
+            dt.add_row(f"{row['depth_lo_mm']:.0f}–{row['depth_hi_mm']:.0f}", str(row["n_real"]), fmt(row["real_mean_deg"]),
+                       str(row["n_sim"]), fmt(row["sim_mean_deg"]))
+    console.print(dt)
+    console.print(
+        f"lag Wasserstein distance {r['lag']['wasserstein_deg']:.2f}°; replay {r['wall_s']:.1f} s"
+        + (f"; wrote {out} ({len(files)} files)" if out is not None else ""),
+        highlight=False,
+    )

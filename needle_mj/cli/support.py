@@ -175,3 +175,19 @@ class ProgressLines:
                        highlight=False, soft_wrap=True)
         self.last = now
         self.lines += 1
+
+
+def check_prewind_option(value: float | None) -> None:
+    """--prewind-rad: finite and within the needle's plausible wind-up (it sizes the wind-up
+    drive, and the needle's elastic limit bounds it); one line otherwise."""
+    if value is None:
+        return
+    from needle_mj import constants as C
+    from needle_mj.config import check_plausible
+
+    if not math.isfinite(value):
+        raise UserError(f"--prewind-rad must be finite, got {value}")
+    try:
+        check_plausible(value, C.PREWIND_BOUNDS, "--prewind-rad")
+    except ValueError as err:
+        raise UserError(f"--prewind-rad: {err}") from None
