@@ -55,3 +55,27 @@ def test_example_page_runs(page: Path, tmp_path, monkeypatch):
     namespace: dict = {"__name__": "__docs_example__"}
     for c in code:
         exec(c, namespace)  # noqa: S102 - running the documentation's own code is the test
+
+
+def readme_test_command(readme: str) -> str:
+    """The line after "# 2. run the test suite" in the README's set-up block."""
+    m = re.search(r"^# 2\. run the test suite[^\n]*\n([^\n]+)$", readme, re.M)
+    assert m, "README lost its '# 2. run the test suite' step"
+    return m.group(1).strip()
+
+
+def test_ci_runs_exactly_the_readmes_test_command():
+    """.ci/run's test step is the README's command 2, character for character, and it runs on
+    every core (issue 22: the suite's wall time on the 2-core machine)."""
+    command = readme_test_command((ROOT / "README.md").read_text())
+    ci = [ln.strip() for ln in (ROOT / ".ci" / "run").read_text().splitlines()]
+    runs = [ln for ln in ci if "-m pytest" in ln and not ln.startswith("#")]
+    assert runs == [command], (runs, command)
+    assert re.search(r"(^|\s)-n\s+\S+", command), command
+
+
+def test_readme_test_command_parser_finds_the_command_and_notices_its_loss():
+    text = "```bash\n# 2. run the test suite (on every core)\n.venv/bin/python -m pytest -q -n 2\n```\n"
+    assert readme_test_command(text) == ".venv/bin/python -m pytest -q -n 2"
+    with pytest.raises(AssertionError, match="lost"):
+        readme_test_command(text.replace("# 2.", "# 3."))

@@ -9,6 +9,8 @@ import sys
 
 import pytest
 
+from tests.shared import build_once
+
 SCORE_KEYS = {"rmse", "mean_angular_error_rad", "n_insertions", "per_insertion"}
 
 
@@ -36,14 +38,19 @@ def _score(*args):
     return obj
 
 
-@pytest.fixture(scope="module")
-def tiny_model(gel24, tmp_path_factory):
-    out = tmp_path_factory.mktemp("cli") / "model"
+def _train_tiny_model(gel24, root):
+    out = root / "model"
     proc = cli("train", gel24, "--out", out, "--seed", 0, "--epochs", 40, "--learning-rate", 0.01, "--no-tune-ekf",
                "--threads", 1)  # one thread: the suite shares 2 cores
     assert proc.returncode == 0, proc.stderr
     assert "validation RMSE" in proc.stdout
     return out
+
+
+@pytest.fixture(scope="module")
+def tiny_model(gel24, tmp_path_factory):
+    # once per run: xdist may hand this module's tests to both workers
+    return build_once(tmp_path_factory, "cli_model", lambda root: _train_tiny_model(gel24, root))
 
 
 def test_train_writes_the_model_directory_contract(tiny_model):

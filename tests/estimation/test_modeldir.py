@@ -81,22 +81,29 @@ def test_unexpected_file_is_refused(copy):
 
 
 class _Boom:
+    """Unpickling it creates the directory `marker`: the proof that the pickle ran."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
     def __reduce__(self):
         import os
 
-        return (os.mkdir, ("/tmp/needle_mj_pickle_was_run",))
+        return (os.mkdir, (self.marker,))
 
 
-def test_a_pickle_disguised_as_safetensors_is_refused_without_running_it(copy):
+def test_a_pickle_disguised_as_safetensors_is_refused_without_running_it(copy, tmp_path):
     import os
 
-    marker = "/tmp/needle_mj_pickle_was_run"
-    if os.path.isdir(marker):
-        os.rmdir(marker)
-    (copy / "weights.safetensors").write_bytes(pickle.dumps(_Boom()))
+    # the marker is this test's own path: a fixed /tmp name would be shared by parallel runs
+    marker = tmp_path / "pickle_was_run"
+    pickle.loads(pickle.dumps(_Boom(marker)))  # the payload is live: unpickling it runs the code
+    assert marker.is_dir()
+    os.rmdir(marker)
+    (copy / "weights.safetensors").write_bytes(pickle.dumps(_Boom(marker)))
     with pytest.raises(ModelDirError, match="corrupt weights"):
         load_model_dir(copy)
-    assert not os.path.exists(marker)
+    assert not marker.exists()
 
 
 @pytest.mark.parametrize(
