@@ -32,7 +32,10 @@ from needle_mj.io import OutputError, Writer, publishing
 from needle_mj.proctable import child_pids, cmdline, is_alive
 
 KINDS = ("replace", "rename", "mkdir", "open-write")
-GEN = GenerateSpec.create("gelatin", seed=3, n_insertions=3)
+SHALLOW = Workspace(depth_min_m=0.005, depth_max_m=0.01)
+"""Targets 5–10 mm deep: the faults hit the writes, whose sequence does not depend on how long
+each insertion runs, so the insertions are kept short."""
+GEN = GenerateSpec.create("gelatin", seed=3, n_insertions=3, workspace=SHALLOW)
 
 
 class Faults:
@@ -197,7 +200,7 @@ def test_generate_resume_with_a_fault_keeps_the_shards_already_there(gen_referen
     each_fault(monkeypatch, "replace", prepare, lambda: generate(GEN, out), check)
 
 
-KILL_SPEC = GenerateSpec.create("gelatin", seed=3, n_insertions=8, workspace=Workspace(depth_min_m=0.005, depth_max_m=0.01))
+KILL_SPEC = GenerateSpec.create("gelatin", seed=3, n_insertions=8, workspace=SHALLOW)
 """Eight short insertions (5–10 mm deep): four batches of two on two workers, so that a run
 is mostly the workers' start-up and kills land in every phase."""
 KILLS = 50
@@ -391,8 +394,8 @@ def test_train_leaves_the_old_model_or_the_new_one(two_models, tmp_path, monkeyp
 @pytest.mark.parametrize("kind", KINDS)
 def test_evaluate_leaves_the_old_evaluation_or_the_new_one(tmp_path, monkeypatch, kind):
     # without recordings: a .rrd's bytes differ between identical runs (rerun stamps them)
-    spec_old = EvaluateSpec.create("gelatin", seed=0, n_trials=1, estimators=("rigid",), figures=False, recordings=False)
-    spec_new = EvaluateSpec.create("gelatin", seed=1, n_trials=1, estimators=("rigid",), figures=False, recordings=False)
+    spec_old, spec_new = (EvaluateSpec.create("gelatin", seed=s, n_trials=1, estimators=("rigid",), figures=False,
+                                              recordings=False, workspace=SHALLOW) for s in (0, 1))
     out = tmp_path / "eval"
 
     def state():
