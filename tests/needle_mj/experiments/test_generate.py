@@ -237,9 +237,18 @@ def test_a_ray_address_that_answers_nothing_or_http_fails_within_seconds_in_one_
             [sys.executable, "-m", "needle_mj.cli", "generate", "--tissue", "gelatin", "--insertions", "1", "--seed", "0",
              "--out", str(tmp_path / name), "--backend", "ray", "--address", addr],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for name, addr in (("s", silent), ("h", http))}
-        res = {addr: subprocess.CompletedProcess(p.args, p.wait(timeout=60), *p.communicate()) for addr, p in procs.items()}
-        elapsed = time.monotonic() - t0
-    assert elapsed < 15 + 5  # the probe's 10 s, and the start of two interpreters on a busy machine
+        done: dict[str, float] = {}
+        while len(done) < len(procs):  # each one's end, to compare the two under the same load
+            for addr, p in procs.items():
+                if addr not in done and p.poll() is not None:
+                    done[addr] = time.monotonic() - t0
+            assert time.monotonic() - t0 < 60, f"still running after 60 s: {sorted(set(procs) - set(done))}"
+            time.sleep(0.05)
+        res = {addr: subprocess.CompletedProcess(p.args, p.returncode, *p.communicate()) for addr, p in procs.items()}
+    # both started together, so their interpreters' start-up (seconds under -n auto on a busy
+    # machine) cancels: the HTTP answer is refused at once (it took 22 s), the silent one after
+    # the probe's 10 s timeout, not later
+    assert done[http] < done[silent] and done[silent] - done[http] < 10 + 5, done
     assert_refused(res[silent], f"cannot reach the Ray cluster at {silent} (it accepted the connection but did not answer")
     assert_refused(res[http], f"{http} is not a Ray cluster: it answered in another protocol ('HTTP/1.1 400 Bad Request')")
     assert all(r.returncode == 2 for r in res.values())
