@@ -94,7 +94,7 @@ def test_score_baselines_by_name(gel_test, synthetic):
     ],
 )
 def test_bad_input_gives_one_error_line_and_exit_2(tmp_path, synthetic, args, match):
-    from .helpers import synthetic_dataset
+    from tests.estimation.helpers import synthetic_dataset
 
     missing = synthetic_dataset(tmp_path / "missing_alpha", n_insertions=1, n_steps=20, drop_column="alpha")
     (tmp_path / "occupied").mkdir()
@@ -142,7 +142,7 @@ def test_score_oracle_refuses_nan_in_the_6dof_columns_naming_file_and_column(tmp
     """Issue 14 case 7: it printed rmse nan with exit 0 (and --json named neither file nor column)."""
     from tests.cli import run
 
-    from .helpers import synthetic_dataset
+    from tests.estimation.helpers import synthetic_dataset
 
     clean = _with_sensor6(synthetic_dataset(tmp_path / "clean", n_insertions=2, n_steps=30))
     assert _score("oracle", clean)["rmse"] == pytest.approx(0, abs=1e-9)  # the oracle reads the truth here
@@ -218,7 +218,7 @@ def test_score_refuses_an_estimator_that_returns_nan(synthetic, monkeypatch):
 
 def test_train_target_tracker_is_recorded_in_config(tmp_path):
     """`--target tracker` on a dataset with the 6-DOF columns trains and says so in training.target."""
-    from .helpers import synthetic_dataset
+    from tests.estimation.helpers import synthetic_dataset
 
     data = _with_sensor6(synthetic_dataset(tmp_path / "syn6", n_insertions=3, n_steps=40))
     out = tmp_path / "m"
