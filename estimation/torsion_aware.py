@@ -67,40 +67,14 @@ Cost
 ----
 One update is an active-set iteration of tridiagonal solves over the M links (one solve in
 most periods; up to 7 at the end of a dead band, when the breakaway runs down the shaft;
-capped at 2M + 4), a 7×7 covariance propagation and a 5×5 innovation solve. At M = 8
+capped at 2M + 4), a 7×7 covariance propagation and a 5×5 innovation solve.
 `TorsionEstimator` (one insertion) is a scalar fast path of the same maths (Python floats
 for the chain; the tests check it against the batch to 1e-9 rad); `batch(n)` vectorises
-over insertions. Measured on the shared 2-core machine (load 6–10, so plain p99s there are
-the machine's: 4–5 ms for the EKF too): the per-sample minimum over 25 replays of the
-benchmark insertion, i.e. the cost of the work itself, is p50 54 µs, p99 81 µs, max 82 µs
-(the EKF: 42 / 44 / 67 µs); plain p50 59–66 µs against the EKF's 45. The slowest periods
-are those with several active-set solves. Vectorised over 30 insertions: p50 20–33 µs per
-insertion. benchmarks/bench_estimators.py has the rows.
-
-Measured (offline `needle-mj score`, pooled RMSE of (sin θ, cos θ); 30 closed-loop test
-insertions per tissue, seed 1313; real: the 17 held-out insertions of Emerson et al.'s public
-gelatin recordings, pts1to60_v2.mat; LSTM trained on 270 simulated gelatin insertions)
-
-    data                                     torsion   EKF     LSTM    θ̃ = α
-    simulated gelatin                        0.027     0.442   0.036   0.651
-    simulated brain                          0.016     0.464   0.087   0.607
-    simulated lung                           0.011     0.536   0.201   0.751
-    real gelatin, former literature preset   0.440     0.924   0.431   0.515
-    real gelatin, calibrated on the fit part 0.111     0.914 (κ 7.8)
-    real gelatin, today's shipped preset     0.253     0.924   0.266*  0.515
-
-(*the LSTM trained on 270 insertions simulated with today's preset. These rows start
-untwisted in the bevel's frame; on recordings `score torsion` now starts from the preset's
-expected pre-wind in the coil's frame, `recording_options`, README.) The simulated rows and
-the first two real rows were measured with the former gelatin preset; today's preset adds the
-1.5 mm coil setback and the latencies, under which the heading tells the filter even less.
-
-In simulation the reduced chain is the simulator's own physics with nominal friction, so it
-is nearly exact (an inverse crime, stated): with the channel friction 0.7× or 1.4× the
-assumed value its RMSE rises to 0.22/0.27 (open loop, 10 insertions), and `scale_std=0.3`
-brings it back to 0.12/0.10. On the recordings the former preset's friction was wrong and
-the filter only matched the LSTM; with the calibration (`score --preset CAL.toml
---calibration CAL.calibration.json`) it is 4× better.
+over insertions. Its latency and its offline scores (simulated gelatin, brain and lung; the
+authors' held-out gelatin recordings) are measured in benchmarks/RESULTS.md, "Torsion-aware
+filter: offline scores and the noise search". In simulation the reduced chain is the
+simulator's own physics with nominal friction, so it is nearly exact there (an inverse crime,
+stated); the friction-scale state (`scale_std` > 0) is what recovers a miscalibrated friction.
 
 Frames and units: insertion frame, SI (m, rad, s, N·m). Shapes: batch arrays lead with the
 number of insertions n; chain arrays are (n, M), base (link 1) to tip (link M).
@@ -182,33 +156,15 @@ DEFAULTS: dict[str, float] = {
 Chosen, like the EKF's Q, on training data only: the first 60 insertions of the 270-insertion
 simulated gelatin set (seed 0; the LSTM's training data) and the *fit* part of the real
 recordings (Emerson et al., pts1to60_v2.mat; `holdout_split(seed=0, fraction=0.3)`, 41
-insertions). Pooled RMSE of (sin θ, cos θ):
-
-    q_roll, q_twist, scale_std (P0 roll 0.05)   0, 0, 0    1e-4, 0, 0    0, 1e-3, 0    0, 0, 0.1 / 0.3
-    simulated gelatin (60)                      0.036      0.046         0.080         0.143 / 0.149
-    real fit split, shipped gelatin preset      0.338      –             –             0.58 / 0.70
-
-    P0 roll std (rad), q = 0                     0.05       0.01          1e-3          1e-6
-    simulated gelatin (60)                      0.036      0.029         0.026         0.026
-    real fit split, calibrated preset*          0.397      0.298         0.107         0.104
-    real fit split, shipped gelatin preset      0.338      0.334         0.447         0.459
-
-(*the preset and .calibration.json that `needle-mj calibrate` wrote on the same fit split:
-channel friction, pre-wind, coil offset, tracker latency. "Shipped gelatin preset" here is
-the literature preset shipped before gelatin was recalibrated to these recordings.) Every
-amount of heading-driven roll correction made the roll worse wherever the shaft model is
-right (the EKF, which lives on it, scores 0.92 on the real fit split, worse than θ̃ = α at
-0.52): the 5-DOF heading carries little roll information through the unicycle, its error
-is slow (Gauss–Markov in the simulator), and a real coil rides behind the bevel, so the
-bending answers a roll with a delay in inserted length (docs/design.md "Sensors"). Hence no
-roll process noise and P0's roll at 1e-3 rad: an insertion starts with θ0 = α0 (−
-coil_roll_offset_rad). Only with a wrong friction model (the shipped preset on the real
-recordings) did the heading's pull help a little (0.338 at P0 0.05 against 0.447).
-The friction-scale state is kept as an option (`scale_std` > 0, with `q_scale_per_m` for
-friction that varies along depth): with a clean heading it recovers a wrong friction level
-(1.5× → 1.46, roll error 31° → 1.4°; tests/estimation/test_torsion_aware.py), and with
-the channel friction 0.7×/1.4× the assumed value it brings the simulated RMSE from
-0.22/0.27 back to 0.12/0.10."""
+insertions); the search's scores are in benchmarks/RESULTS.md ("Torsion-aware filter:
+offline scores and the noise search"). Every amount of heading-driven roll correction made
+the roll worse wherever the shaft model is right: the 5-DOF heading carries little roll
+information through the unicycle, its error is slow (Gauss–Markov in the simulator), and a
+real coil rides behind the bevel, so the bending answers a roll with a delay in inserted
+length (docs/design.md "Sensors"). Hence no roll process noise and P0's roll at 1e-3 rad: an
+insertion starts with θ0 = α0 (− coil_roll_offset_rad). The friction-scale state is kept as
+an option (`scale_std` > 0, with `q_scale_per_m` for friction that varies along depth): with
+a clean heading it recovers a wrong friction level (tests/estimation/test_torsion_aware.py)."""
 
 
 class TorsionParams(BaseModel):
