@@ -69,7 +69,7 @@ import numpy as np
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 
 from needle_mj import constants as C
-from needle_mj.config import NeedleParams, SetupParams, TissuePreset, check_plausible, load_tissue, validation_error_line
+from needle_mj.config import NeedleParams, RecordingPriors, SetupParams, TissuePreset, check_plausible, load_tissue, validation_error_line
 from needle_mj.experiments.realdata import replay as rp
 from needle_mj.experiments.realdata.split import holdout_split
 from needle_mj.geometry import quat_to_mat, relative_roll
@@ -637,8 +637,10 @@ def _calibrate_with(ds, base, fit_model, objective, pool, data, ids, fit_ids, he
     pname = name or f"{p0.name}-calibrated"
     # the fitted channel friction is the set-up's: it goes into the preset's [setup] table
     setup_fit = {**p0.setup, "coulomb_nm_per_m": setup.coulomb_nm_per_m, "coulomb_curvature_nm": setup.coulomb_curvature_nm}
+    # what recordings of this set-up start with: the fitted pre-wind, for `score torsion` on recordings
+    recording = RecordingPriors(prewind_rad=prewind) if sensed else p0.recording
     preset = with_friction(p0, v["tissue_coulomb_nm_per_m"], v["tissue_viscous_nms_per_m"], v.get("presliding_rad")).model_copy(
-        update={"curvature": cur, "sensor": sensor, "setup": setup_fit, "name": pname})
+        update={"curvature": cur, "sensor": sensor, "setup": setup_fit, "name": pname, "recording": recording})
     preset = TissuePreset.model_validate(preset.model_dump(by_alias=True))  # re-validated as a whole
 
     # held-out figures: base preset, calibrated, θ = α, backlash fitted on the fit part
@@ -754,7 +756,7 @@ def preset_toml(preset: TissuePreset, record: Mapping[str, Any]) -> str:
         f"# Held-out replay RMSE: calibrated {h['calibrated']['rmse']:.4f}, base {h['base']['rmse']:.4f}, "
         f"θ = α {h['rigid']['rmse']:.4f}, backlash {h['backlash']['rmse']:.4f}.",
         "# The pre-wind (the twist the recordings start with) is a property of the recordings, not of the",
-        "# simulated world: it is in the .calibration.json beside this file, which `replay --calibration` applies.",
+        "# simulated world: it is in [recording] and in the .calibration.json beside this file.",
         "",
     ]
     for key in ("schema", "name", "description"):
@@ -769,6 +771,9 @@ def preset_toml(preset: TissuePreset, record: Mapping[str, Any]) -> str:
             lines += ["", f"[{table}]"] + [f"{k} = {_toml_value(v)}" for k, v in d[table].items()]
     for seg in d.get("route") or []:
         lines += ["", "[[route]]"] + [f"{k} = {_toml_value(v)}" for k, v in seg.items()]
+    if preset.recording is not None:  # left out of the dump (not the simulated world): written here
+        lines += ["", "[recording]", "# the twist a recording of this set-up starts with (score torsion on recordings)",
+                  f"prewind_rad = {_toml_value(preset.recording.prewind_rad)}"]
     return "\n".join(lines) + "\n"
 
 

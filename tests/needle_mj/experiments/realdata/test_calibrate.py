@@ -136,6 +136,14 @@ def test_written_preset_loads_and_replays_with_its_calibration_record(perturbed,
     assert p.setup_params().coulomb_nm_per_m == pytest.approx(rec.setup["coulomb_nm_per_m"], rel=1e-12)
     assert p.setup_params().coulomb_curvature_nm == pytest.approx(rec.setup["coulomb_curvature_nm"], rel=1e-12)
     assert rec.setup_for(SetupParams()).coulomb_nm_per_m == pytest.approx(SetupParams().coulomb_nm_per_m * report.record["fitted"]["torsion (replay objective)"]["channel_scale"])
+    # a calibration on simulated data fits no pre-wind: no [recording] table; on recordings the
+    # fitted pre-wind is written there, and the preset loads it back (score torsion's default)
+    assert p.recording is None and report.preset.recording is None
+    from needle_mj.config import RecordingPriors
+
+    wound = report.preset.model_copy(update={"recording": RecordingPriors(prewind_rad=0.37)})
+    (tmp_path / "wound.toml").write_text(cal.preset_toml(wound, report.record))
+    assert load_tissue(tmp_path / "wound.toml").recording.prewind_rad == 0.37
     # rewriting our own files is allowed; a file calibrate did not write is refused
     cal.write_calibration(out, report)
     foreign = tmp_path / "mine.toml"
