@@ -51,7 +51,8 @@ def _rewrite(shard, fn):
 def test_columns_are_the_observations(observations):
     cols = observations_to_columns(7, observations, np.array([0.001, 0.0, 0.05]))
     assert list(cols)[: len(COLUMN_UNITS)] == list(COLUMN_UNITS)
-    assert set(cols) == set(COLUMN_UNITS) | set(EXTRA_COLUMN_UNITS)
+    # every extra but the commanded roll rate, which only the closed loop knows (the runner's record)
+    assert set(cols) == set(COLUMN_UNITS) | set(EXTRA_COLUMN_UNITS) - {"u_roll_command"}
     n = len(observations)
     assert all(len(v) == n for v in cols.values()) and np.all(cols["insertion"] == 7)
     quat = np.stack([cols[f"tip_quat_{a}"] for a in "wxyz"], -1)

@@ -51,6 +51,7 @@ def _columns(i: int) -> dict[str, np.ndarray]:
     for j, a in enumerate("wxyz"):
         cols[f"tip_quat_{a}"] = cols[f"sensor6_quat_{a}"] = q[:, j]
     cols["sensor_valid"] = np.ones(N_STEPS, bool)
+    cols["u_roll_command"] = np.ones(N_STEPS)
     cols["note"] = np.array(["x"] * N_STEPS)  # an extra column no estimator reads
     return cols
 
