@@ -16,7 +16,7 @@ vector form for `gymnasium.make_vec`) by name only: the environment modules, and
 with them, load on the first `gymnasium.make`.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 from needle_mj.config import (
     ChannelSegment,
