@@ -498,11 +498,21 @@ def dataset_fingerprint(directory: str | Path) -> str:
 _STALE_TEMPORARY = re.compile(r"\.(insertion_\d+\.parquet|manifest\.json)\.[A-Za-z0-9_]+\.tmp")
 
 
+def _is_our_temporary(p: Path) -> bool:
+    return is_stale_temporary(p.name) and p.is_file() and not p.is_symlink()
+
+
+def _remove_temporaries(directory: Path) -> None:
+    for p in directory.iterdir():
+        if _is_our_temporary(p):
+            p.unlink(missing_ok=True)
+
+
 def _only_temporaries(directory: Path) -> bool:
     """Whether `directory` holds nothing but a manifest's temporary file (a writer that has not
     yet renamed its manifest into place)."""
     entries = list(directory.iterdir())
-    return bool(entries) and all(is_stale_temporary(p.name) and p.is_file() and not p.is_symlink() for p in entries)
+    return bool(entries) and all(_is_our_temporary(p) for p in entries)
 
 
 def is_stale_temporary(name: str) -> bool:
@@ -584,17 +594,13 @@ def prepare_dataset_dir(plan: ResumePlan, manifest: Mapping[str, Any]) -> None:
             out.mkdir(parents=True)
             created.append(out)
         if not plan.resumed:
-            for tmp in out.iterdir():  # a killed writer's manifest temporary (plan_resume allowed only those)
-                if is_stale_temporary(tmp.name) and tmp.is_file() and not tmp.is_symlink():
-                    tmp.unlink(missing_ok=True)
+            _remove_temporaries(out)  # a killed writer's manifest temporary (plan_resume allowed only those)
             write_manifest(out, manifest)
         data = out / "data"
         if not data.exists():
             data.mkdir()
             created.append(data)
-        for tmp in data.iterdir():
-            if is_stale_temporary(tmp.name) and tmp.is_file() and not tmp.is_symlink():
-                tmp.unlink(missing_ok=True)
+        _remove_temporaries(data)
     except BaseException:
         for d in reversed(created):
             with contextlib.suppress(OSError):

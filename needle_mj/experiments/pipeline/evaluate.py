@@ -664,11 +664,12 @@ def _one_trial(spec: EvaluateSpec, k: int, estimators: Mapping[str, Estimator], 
     return k, trial_rows(outcome, rrd), {n: RunSeries.of(r) for n, r in outcome.records.items()}, rrd
 
 
-def _run_trials(spec: EvaluateSpec, tmp: Path, workers: int, take: Callable[..., None]) -> None:
-    """Every trial of `spec`, in this process (workers = 1) or on a worker pool; `take(k, rows,
-    series, recording)` is called here as each finishes."""
+def _run_trials(spec: EvaluateSpec, estimators: Mapping[str, Estimator], tmp: Path, workers: int,
+                take: Callable[..., None]) -> None:
+    """Every trial of `spec`, in this process with `estimators` (workers = 1) or on a worker
+    pool, each worker with its own; `take(k, rows, series, recording)` is called here as each
+    finishes."""
     if workers <= 1 or spec.n_trials == 1:
-        estimators = build_estimators(spec)
         sims = {n: spec.simulator() for n in spec.estimators}
         for k in range(spec.n_trials):
             take(*_one_trial(spec, k, estimators, sims, tmp))
@@ -695,7 +696,7 @@ def evaluate(spec: EvaluateSpec, out: str | Path, *, on_progress: ProgressFn | N
     out = Path(out)
     check_out(out)
     names = list(spec.estimators)
-    build_estimators(spec)  # a bad model or estimator fails here, before anything is written
+    estimators = build_estimators(spec)  # a bad model or estimator fails here, before anything is written
     # locked for the whole run; published only complete (needle_mj.io.publishing)
     with publishing(out, EVALUATION_WRITER) as tmp:
         done: dict[int, tuple[list[dict[str, Any]], dict[str, RunSeries], str | None]] = {}
@@ -707,7 +708,7 @@ def evaluate(spec: EvaluateSpec, out: str | Path, *, on_progress: ProgressFn | N
             if on_progress:
                 on_progress(len(done), spec.n_trials, {r["estimator"]: r for r in trial_r})
 
-        _run_trials(spec, tmp, workers, take)
+        _run_trials(spec, estimators, tmp, workers, take)
         rows = [r for k in sorted(done) for r in done[k][0]]
         series = {k: done[k][1] for k in sorted(done)}
         recordings = [out / done[k][2] for k in sorted(done) if done[k][2] is not None]
