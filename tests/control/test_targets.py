@@ -178,3 +178,18 @@ def test_curvature_floor_is_mean_minus_two_spreads(tissue):
     assert floor == pytest.approx(max(c.mean_per_m - 2 * c.spread_per_m, 0.25 * c.mean_per_m))
     assert 0 < floor <= c.mean_per_m
     assert needle_curvature_floor_per_m(load_tissue(tissue), 0.0) == c.mean_per_m
+
+
+@pytest.mark.parametrize("tissue", ["gelatin", "brain"])
+def test_presets_whose_targets_fill_the_paper_workspace_can_reach_its_rim(tissue):
+    """Emerson et al. drew the gelatin and brain targets from the cone bounded by 200 mm arcs
+    and reached them: the preset's curvature floor (mean − 2 spreads, which `RunSpec.target`
+    draws against) must bend at least that hard, and a point on the cone's rim at the deepest
+    target depth must then be reachable (models/README.md "Brain's curvature")."""
+    preset = load_tissue(tissue)
+    floor = needle_curvature_floor_per_m(preset)
+    assert floor >= 1.0 / R - 1e-12
+    z = W.depth_max_m
+    assert reachable(np.array([W.max_radius_m(z) * (1 - 1e-9), 0.0, z]), floor).ok
+    # softer tissue bends less: brain's mean stays below the calibrated gel's
+    assert preset.curvature.mean_per_m <= load_tissue("gelatin").curvature.mean_per_m
