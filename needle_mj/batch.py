@@ -157,6 +157,7 @@ class BatchSimulator:
         self._channel = s0.channel
         self._substeps = s0.numerics.substeps
         fr = s0.preset.friction
+        self._slip = np.array(s0.preset.curvature.sideslip_rad, dtype=float)
         self._ratio = fr.stick_slip_ratio
         self._stick_v = fr.stick_velocity_rad_per_s
         self._visc_setup = s0.setup.viscous_nms_per_m
@@ -359,7 +360,7 @@ class BatchSimulator:
         R = self._R[sel] if not full else self._R  # (in place for a full batch, as the Simulator's pose)
         p = self._p[sel] if not full else self._p
         ins_raw, F = np.empty((2, len(I))), np.empty((len(I), 3, 3))
-        advance_tip_rows(R, p, tip, u1, q0, q1, self._grid, self._kappa_flat, row0, T, ins_raw, F)
+        advance_tip_rows(R, p, tip, u1, q0, q1, self._grid, self._kappa_flat, row0, T, self._slip, ins_raw, F)
         ins, raw = ins_raw
         if full:  # the observations hold their own rows
             p, R = p.copy(), R.copy()

@@ -333,6 +333,22 @@ class TissueCurvature(_Frozen):
     depth_variation: Annotated[NonNegFloat, _plausible(C.DEPTH_VARIATION_BOUNDS, "curvature.depth_variation")] = 0.0
     """Relative std of κ along depth within one insertion."""
     correlation_length_m: Annotated[PositiveFloat, _plausible(C.CORRELATION_LENGTH_BOUNDS, "curvature.correlation_length_m")] = 0.02
+    sideslip_rad: tuple[Annotated[float, Field(ge=-0.3, le=0.3, allow_inf_nan=False)],
+                        Annotated[float, Field(ge=-0.3, le=0.3, allow_inf_nan=False)]] = (0.0, 0.0)
+    """Sideslip (β_x, β_y) of the tip in its own frame (rad): the tip's displacement runs along
+    (β_x, β_y, 1)/‖·‖ instead of its axis e_z, the inserted length unchanged, while its frame
+    turns as the unicycle says. The needle bends toward −y, so β_y < 0 slips toward the bending
+    side. Identified, not explained: the recordings' track runs off the coil's axis by far more
+    than the coil's precession allows (models/README.md "The tip's sideslip"). Bounded at
+    ±0.3 rad (17°): a track further off its axis would be a different kind of tip."""
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: Any) -> dict[str, Any]:
+        # left out at its default, so that manifests written before it existed still match
+        out = handler(self)
+        if tuple(self.sideslip_rad) == (0.0, 0.0):
+            out.pop("sideslip_rad", None)
+        return out
 
 
 class TissueFriction(_Frozen):

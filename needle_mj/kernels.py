@@ -192,23 +192,37 @@ def twist_angle_fast(R):
 
 
 @_njit()
-def advance_tip_rows(R, p, tip_sigma, u1, q0, q1, grid, kappa_flat, row0, dt, ins_raw, F):
+def advance_tip_rows(R, p, tip_sigma, u1, q0, q1, grid, kappa_flat, row0, dt, slip, ins_raw, F):
     """The tip's step with the simulated tip roll rate, per row: κ at mid-period depth from
     each row's table, the unicycle increment with u2 = (q1 − q0)/dt, p ← p + R·dp, R ← R·dR,
     the insertion length, the path frame F = R·Rz(−q1) under the tip, and the raw roll
     (`twist_angle_fast`).
 
     R (b, 3, 3), p (b, 3): the tip poses, updated in place; tip_sigma, u1 (m/s), q0, q1 (rad)
-    (b,); grid (G,), kappa_flat (B·G,), row0 (b,): the curvature tables (1/m). Writes
-    ins_raw (2, b): insert_len_m and raw_roll_rad, and F (b, 3, 3): the path frames."""
+    (b,); grid (G,), kappa_flat (B·G,), row0 (b,): the curvature tables (1/m); slip (2,): the
+    sideslip (β_x, β_y) (rad, `TissueCurvature.sideslip_rad`): the tip's displacement runs
+    along (β_x, β_y, 1)/‖·‖ in its own frame instead of its axis, the lateral part in the frame
+    at the period's middle (turned by half the period's roll), to first order in the period's
+    turn. Writes ins_raw (2, b): insert_len_m and raw_roll_rad, and F (b, 3, 3): the
+    path frames."""
     b = len(tip_sigma)
     ins, raw = ins_raw[0], ins_raw[1]
     dR, dp, Rn, dpw, Z = np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(3), np.zeros((3, 3))
     Z[2, 2] = 1.0
+    bx, by = slip[0], slip[1]
+    slipping = bx != 0.0 or by != 0.0  # a tip on its axis keeps the unicycle's bits
+    unit = 1.0 / math.sqrt(1.0 + bx * bx + by * by)
     for r in range(b):
         tip, v = tip_sigma[r], u1[r]
         kappa = interp_row(tip + 0.5 * v * dt, grid, kappa_flat, row0[r])
         unicycle_increment(v, (q1[r] - q0[r]) / dt, kappa, dt, dR, dp)
+        if slipping:  # v·dt along the slipped direction (the inserted length), which turns with
+            # the roll: taken at the period's middle, Rz(Δq/2)·β
+            h = 0.5 * (q1[r] - q0[r])
+            ch, sh = math.cos(h), math.sin(h)
+            dp[0] = (dp[0] + (ch * bx - sh * by) * v * dt) * unit
+            dp[1] = (dp[1] + (sh * bx + ch * by) * v * dt) * unit
+            dp[2] = dp[2] * unit
         Rr = R[r]
         mv3(Rr, dp[0], dp[1], dp[2], dpw)
         for i in range(3):

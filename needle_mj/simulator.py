@@ -301,6 +301,7 @@ class Simulator:
         ss = as_seed_sequence(seed)
         self.seed = ss
         self.tissue = TissueRealization.draw(self.preset, self.setup, self.channel, stream(ss, "tissue"))
+        self._slip = np.array(self.preset.curvature.sideslip_rad, dtype=float)
         self.tracker.reset(stream(ss, "sensor_5dof"), stream(ss, "sensor_6dof"), stream(ss, "sensor_faults"))
         if target is not None:
             target = np.asarray(target, dtype=float).reshape(3)
@@ -388,7 +389,7 @@ class Simulator:
         tis = self.tissue
         ins_raw, F = np.empty((2, 1)), np.empty((1, 3, 3))
         advance_tip_rows(self._R[None], self._p[None], tip_row, np.array((u_insert,)), np.array((q0,)), np.array((q1,)),
-                         tis.grid_m, tis.kappa_per_m, _ROW0, T, ins_raw, F)
+                         tis.grid_m, tis.kappa_per_m, _ROW0, T, self._slip, ins_raw, F)
         self._insert_len = float(ins_raw[0, 0])
         self.tissue_path.append(self._insert_len, self._p, F[0])
         self._step += 1

@@ -83,6 +83,9 @@ def test_link_friction_is_the_numpy_reference_bit_for_bit():
                 assert got.tobytes() == ref.tobytes(), (preset, tip)
 
 
+NO_SLIP = np.zeros(2)
+
+
 def test_the_tip_step_is_the_unicycle_exactly():
     """With no roll, one period moves the tip along a circle of radius 1/κ toward −y
     (docs/conventions.md): p = R·(0, −(1 − cos κs)/κ, sin κs / κ), R·Rx(κs); with roll too it
@@ -102,7 +105,7 @@ def test_the_tip_step_is_the_unicycle_exactly():
         q1 = q0 + (rng.normal(0, 0.3, n) if roll else 0.0)
         R, p = R0.copy(), p0.copy()
         ins_raw, F = np.empty((2, n)), np.empty((n, 3, 3))
-        K.advance_tip_rows(R, p, tip, u1, q0, q1, grid, tables, np.arange(n) * len(grid), dt, ins_raw, F)
+        K.advance_tip_rows(R, p, tip, u1, q0, q1, grid, tables, np.arange(n) * len(grid), dt, NO_SLIP, ins_raw, F)
         np.testing.assert_array_equal(ins_raw[0], tip + u1 * dt)
         if not roll:
             s = u1 * dt
@@ -117,6 +120,50 @@ def test_the_tip_step_is_the_unicycle_exactly():
         np.testing.assert_allclose(p, pr, rtol=0, atol=1e-15)
         np.testing.assert_allclose(F, R @ g.rot_z(-q1), rtol=0, atol=1e-14)
         np.testing.assert_allclose(ins_raw[1], g.twist_angle(R), rtol=0, atol=1e-10)
+
+
+def test_a_slipping_tip_travels_off_its_axis_by_the_sideslip():
+    """Closed form with κ = 0 and no roll: the tip runs straight, at the angle atan|β| off its
+    axis, toward R·(β_x, β_y, 0), one inserted length per period (the track keeps the
+    inserted length); its frame does not turn. With κ > 0 and no roll, the track in the tip's
+    frame is the unicycle's chord turned by the same sideslip: dp = (c + v·dt·(β, 0))/‖(β, 1)‖;
+    rolling, the lateral part turns by half the period's roll."""
+    rng = np.random.default_rng(5)
+    n, dt = 16, 0.025
+    grid = np.arange(0.0, 0.3 + 5e-5, 1e-4)
+    R0 = np.array([g.so3_exp_scalar(*w) for w in rng.normal(size=(n, 3))])
+    p0 = rng.normal(size=(n, 3)) * 0.01
+    tip, u1, q = rng.uniform(0, 0.1, n), rng.uniform(1e-3, 0.01, n), rng.normal(size=n)
+    beta = np.array([0.004, -0.085])
+    for kappa in (0.0, 7.0):
+        tables = np.full(n * len(grid), kappa)
+        R, p = R0.copy(), p0.copy()
+        ins_raw, F = np.empty((2, n)), np.empty((n, 3, 3))
+        K.advance_tip_rows(R, p, tip, u1, q, q, grid, tables, np.arange(n) * len(grid), dt, beta, ins_raw, F)
+        body = np.einsum("nji,nj->ni", R0, p - p0)  # the displacement in the start frame
+        s = u1 * dt
+        if kappa == 0.0:
+            np.testing.assert_allclose(np.linalg.norm(p - p0, axis=1), s, rtol=1e-12)
+            np.testing.assert_allclose(body[:, :2] / body[:, 2:], np.broadcast_to(beta, (n, 2)), rtol=0, atol=1e-10)
+            np.testing.assert_allclose(R, R0, rtol=0, atol=1e-15)
+        else:
+            chord = np.stack([np.zeros(n), -(1 - np.cos(kappa * s)) / kappa, np.sin(kappa * s) / kappa], 1)
+            want = (chord + s[:, None] * np.array([*beta, 0.0])) / math.sqrt(1 + beta @ beta)
+            np.testing.assert_allclose(body, want, rtol=0, atol=1e-15)
+    # rolling: the frame is the unicycle's, the displacement its chord plus the slip turned by
+    # half the period's roll (the slipped direction turns with the tip)
+    tables = np.full(n * len(grid), 7.0)
+    q1 = q + rng.normal(0, 0.3, n)
+    R, p = R0.copy(), p0.copy()
+    ins_raw, F = np.empty((2, n)), np.empty((n, 3, 3))
+    K.advance_tip_rows(R, p, tip, u1, q, q1, grid, tables, np.arange(n) * len(grid), dt, beta, ins_raw, F)
+    Rr, pr = g.unicycle_step(R0, p0, u1, (q1 - q) / dt, np.full(n, 7.0), dt)
+    np.testing.assert_allclose(R, Rr, rtol=0, atol=1e-14)
+    h = 0.5 * (q1 - q)
+    lat = np.stack([np.cos(h) * beta[0] - np.sin(h) * beta[1], np.sin(h) * beta[0] + np.cos(h) * beta[1], 0 * h], 1)
+    chord = np.einsum("nji,nj->ni", R0, pr - p0)
+    want = (chord + (u1 * dt)[:, None] * lat) / math.sqrt(1 + beta @ beta)
+    np.testing.assert_allclose(np.einsum("nji,nj->ni", R0, p - p0), want, rtol=0, atol=1e-14)
 
 
 def test_twist_angle_leaves_half_turns_to_the_reference():

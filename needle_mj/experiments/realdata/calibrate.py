@@ -69,10 +69,12 @@ import numpy as np
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 
 from needle_mj import constants as C
-from needle_mj.config import NeedleParams, RecordingPriors, SetupParams, TissuePreset, check_plausible, load_tissue, validation_error_line
+from needle_mj.config import (NeedleParams, RecordingPriors, SensorParams, SetupParams, TissuePreset, check_plausible, load_tissue,
+                              validation_error_line)
 from needle_mj.experiments.realdata import replay as rp
 from needle_mj.experiments.realdata.split import holdout_split
 from needle_mj.geometry import quat_to_mat, relative_roll
+from needle_mj.sensors import coil_mount
 
 CALIBRATION_SCHEMA = "needle-mj/calibration/1"
 MARKER = "# written by needle-mj calibrate"
@@ -179,6 +181,82 @@ def _pooled(headings: Sequence[_Heading], lag: int, sign: int = 0, first: int | 
     return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]), parts
 
 
+def _positions(cols: Mapping[str, np.ndarray]) -> np.ndarray | None:
+    """The sensed position (n, 3) m of the coil whose frame `_quats` reads: sensor6_pos_* where
+    present, else sensor_pos_* (one coil gives both), else None."""
+    for pre in ("sensor6_pos", "sensor_pos"):
+        if all(f"{pre}_{a}" in cols for a in "xyz"):
+            return np.stack([np.asarray(cols[f"{pre}_{a}"], dtype=float) for a in "xyz"], -1)
+    return None
+
+
+def _mount(roll_offset_rad: float, axis_tilt_rad: Sequence[float]) -> np.ndarray:
+    M = coil_mount(SensorParams(roll_offset_rad=roll_offset_rad, axis_tilt_rad=tuple(axis_tilt_rad)))
+    return np.eye(3) if M is None else M
+
+
+STILL_RATE_RAD_PER_S = 1.0
+"""`tip_sideslip` reads the slip where the coil's own roll rate, averaged over five periods
+(which cuts the 6-DOF roll noise, about 1.8 rad/s per period at pts1to60's 0.032 rad, to
+0.4 rad/s), stays below this: the dead bands, where friction holds the tip while the drive
+turns. A rolling tip turns the slip by however long its roll reading lags the track, which
+differs between the recordings and the simulated coil (models/README.md "The tip's
+sideslip"); a tip at rest reads the slip itself."""
+
+
+def _sideslip_sums(cols: Mapping[str, np.ndarray], M: np.ndarray, kappa_per_m: float):
+    """Per period of one insertion: the displacement v (m, 3) in the tip frame at the period's
+    middle (the chord's own turn κ·Δs/2 removed), the coil's five-period mean roll rate
+    (rad/s) and which periods advance; None without positions."""
+    p = _positions(cols)
+    if p is None:
+        return None
+    q = _quats(cols)
+    R = quat_to_mat(q) @ M.T  # the tip frames the coil's readings imply
+    th = relative_roll(q)
+    dth = np.diff(th)
+    ds = np.diff(np.asarray(cols["insert_len"], dtype=float))
+    v = np.einsum("nji,nj->ni", R[:-1], np.diff(p, axis=0))
+    c, sn = np.cos(-0.5 * dth), np.sin(-0.5 * dth)
+    v = np.stack([c * v[:, 0] - sn * v[:, 1], sn * v[:, 0] + c * v[:, 1] + 0.5 * kappa_per_m * ds * v[:, 2], v[:, 2]], -1)
+    k = np.arange(len(dth))
+    lo, hi = np.maximum(k - 2, 0), np.minimum(k + 3, len(th) - 1)
+    rate = (th[hi] - th[lo]) / ((hi - lo) * C.CONTROL_PERIOD_S)
+    return v, rate, (ds > 1e-6) & np.all(np.isfinite(v), axis=1)
+
+
+def tip_sideslip(insertions: Sequence[Mapping[str, np.ndarray]], roll_offset_rad: float, axis_tilt_rad: Sequence[float],
+                 kappa_per_m: float) -> dict[str, Any] | None:
+    """The tip's sideslip (β_x, β_y) (rad, `TissueCurvature.sideslip_rad`) from where the sensed
+    track runs in the tip's frame, given the coil's mount (δ, ε; `sensors.coil_mount` M): each
+    period's displacement in the tip frame at the period's middle, v = Rz(−Δθ/2)·(R_c,k·Mᵀ)ᵀ·Δp_k,
+    plus the chord's own turn κ·Δs/2 toward −y (an arc's chord is parallel to its midpoint
+    tangent), pooled as β = Σ v_xy / Σ v_z over the periods that advance with the tip at rest
+    (`STILL_RATE_RAD_PER_S`). Returns {"sideslip_rad", "sideslip_se_rad" (from the spread
+    between insertions), "sideslip_by_roll_rad": the same over rolling periods by the sign of
+    the roll rate (diagnostic)}, or None when the insertions carry no positions or no tip rests."""
+    M = _mount(roll_offset_rad, axis_tilt_rad)
+    sums = {"still": [np.zeros(2), 0.0], "positive_rate": [np.zeros(2), 0.0], "negative_rate": [np.zeros(2), 0.0]}
+    per = []
+    for cols in insertions:
+        got = _sideslip_sums(cols, M, kappa_per_m)
+        if got is None:
+            return None
+        v, rate, ok = got
+        for name, sel in (("still", np.abs(rate) < STILL_RATE_RAD_PER_S), ("positive_rate", rate > 2.0), ("negative_rate", rate < -2.0)):
+            sel = sel & ok
+            sums[name][0] += v[sel, :2].sum(0)
+            sums[name][1] += float(v[sel, 2].sum())
+            if name == "still" and sel.sum() >= 10:
+                per.append(v[sel, :2].sum(0) / v[sel, 2].sum())
+    if not per or sums["still"][1] <= 0.0:
+        return None
+    per_a = np.array(per)
+    se = per_a.std(0, ddof=1) / math.sqrt(len(per_a)) if len(per_a) > 1 else np.full(2, math.nan)
+    return {"sideslip_rad": (sums["still"][0] / sums["still"][1]).tolist(), "sideslip_se_rad": se.tolist(),
+            "sideslip_by_roll_rad": {k: (a / d).tolist() for k, (a, d) in sums.items() if k != "still" and d > 0}}
+
+
 def curvature_and_offset(insertions: Sequence[Mapping[str, np.ndarray]]) -> dict[str, Any]:
     """κ (1/m: pooled, per insertion, spread), the sensor roll offset δ (rad), the sensor axis
     tilt (ε_x, ε_y) (rad) and the coil setback (m) from the tip path (module docstring): the
@@ -216,6 +294,9 @@ def curvature_and_offset(insertions: Sequence[Mapping[str, np.ndarray]]) -> dict
         "coil_setback_m": lag * max(step_m, 0.0),
         "residual_by_setback_steps": {k: s2 for s2, k in scan},
     }
+    slip = tip_sideslip(insertions, out["roll_offset_rad"], out["axis_tilt_rad"], out["kappa_per_m"])
+    if slip is not None:  # where the track runs against the tip's axis
+        out.update(slip)
     # the same fit by the sign of the roll rate: a heading that lags the roll in inserted
     # length shifts δ by ∓(dθ/ds)·lag, so δ₊ ≠ δ₋ says a delay is left unmodelled
     for name, sign in (("positive_rate", 1), ("negative_rate", -1)):
@@ -628,7 +709,8 @@ def _calibrate_with(ds, base, fit_model, objective, pool, data, ids, fit_ids, he
 
     # the calibrated preset: fitted values over the base preset's priors
     p0 = base.preset
-    cur = p0.curvature.model_copy(update={"mean_per_m": geo["kappa_per_m"], "spread_per_m": geo["spread_per_m"]})
+    cur = p0.curvature.model_copy(update={"mean_per_m": geo["kappa_per_m"], "spread_per_m": geo["spread_per_m"],
+                                          **({"sideslip_rad": tuple(geo["sideslip_rad"])} if "sideslip_rad" in geo else {})})
     sensor = {**p0.sensor, "position_rms_5dof_m": noise["position_rms_5dof_m"], "angle_rms_5dof_rad": noise["angle_rms_5dof_rad"],
               "roll_offset_rad": geo["roll_offset_rad"], "axis_tilt_rad": geo["axis_tilt_rad"],
               "coil_setback_m": geo["coil_setback_m"], "latency_steps": tor.latency_steps}
@@ -683,6 +765,7 @@ def _calibrate_with(ds, base, fit_model, objective, pool, data, ids, fit_ids, he
                 **({"prewind_rad": prewind, "sensor.latency_steps": tor.latency_steps} if sensed else {}),
             },
             "tip path (closed form)": {"curvature.mean_per_m": geo["kappa_per_m"], "curvature.spread_per_m": geo["spread_per_m"],
+                                       **({"curvature.sideslip_rad": geo["sideslip_rad"]} if "sideslip_rad" in geo else {}),
                                        "sensor.roll_offset_rad": geo["roll_offset_rad"],
                                        "sensor.axis_tilt_rad": geo["axis_tilt_rad"],
                                        "sensor.coil_setback_m": geo["coil_setback_m"], "kappa_se_per_m": geo["kappa_se_per_m"]},
@@ -701,7 +784,7 @@ def _calibrate_with(ds, base, fit_model, objective, pool, data, ids, fit_ids, he
         "not_identifiable": "G and friction only enter the roll as friction/GJ; the values above are effective "
                             "values for G at its prior",
         "diagnostics": {k: geo[k] for k in geo if k.startswith(("roll_offset_", "kappa_", "sensor_axis_tilt", "coil_setback_steps",
-                                                                "residual_by_"))
+                                                                "residual_by_", "sideslip_se", "sideslip_by_"))
                         and k != "kappa_per_insertion_per_m"},
         "setup": {"coulomb_nm_per_m": setup.coulomb_nm_per_m, "coulomb_curvature_nm": setup.coulomb_curvature_nm,
                   "viscous_nms_per_m": setup.viscous_nms_per_m},

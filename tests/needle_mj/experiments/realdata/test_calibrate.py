@@ -26,6 +26,7 @@ TRUTH = {
     "setback_steps": 4,                # coil 0.5 mm behind the bevel (prior 0)
     "position_rms": 1.0e-3,            # prior 0.7 mm
     "angle_rms": math.radians(0.3),    # prior 0.2°
+    "sideslip": (0.0, -0.08),          # prior on the axis
 }
 
 
@@ -35,7 +36,7 @@ STEP_M = 0.005 * 0.025  # insertion per control period at the default 5 mm/s
 def truth_preset() -> TissuePreset:
     """Homogeneous tissue (no spread, no depth variation): the realization is the nominal one."""
     return TissuePreset(
-        name="perturbed", curvature=TissueCurvature(mean_per_m=TRUTH["kappa"]),
+        name="perturbed", curvature=TissueCurvature(mean_per_m=TRUTH["kappa"], sideslip_rad=TRUTH["sideslip"]),
         friction=TissueFriction(coulomb_nm_per_m=TRUTH["coulomb"], viscous_nms_per_m=TRUTH["viscous"], stick_slip_ratio=1.3),
     )
 
@@ -75,6 +76,11 @@ def test_calibration_recovers_the_identifiable_parameters_within_10_percent(pert
     assert abs(geo["sensor.coil_setback_m"] / STEP_M - TRUTH["setback_steps"]) <= 2.0 + 1e-9
     assert report.preset.sensor["axis_tilt_rad"] == geo["sensor.axis_tilt_rad"]
     assert report.preset.sensor["coil_setback_m"] == geo["sensor.coil_setback_m"]
+    # the sideslip, read where the tip rests, within four standard errors (and 0.01 rad for the
+    # setback's d·κ, which the closed form leaves in)
+    se = np.array(report.record["diagnostics"]["sideslip_se_rad"])
+    assert np.all(np.abs(np.array(geo["curvature.sideslip_rad"]) - TRUTH["sideslip"]) <= 4 * se + 0.01)
+    assert report.preset.curvature.sideslip_rad == tuple(geo["curvature.sideslip_rad"])
     assert noise["sensor.position_rms_5dof_m"] == pytest.approx(TRUTH["position_rms"], rel=0.10)
     assert noise["sensor.angle_rms_5dof_rad"] == pytest.approx(TRUTH["angle_rms"], rel=0.10)
     # the held-out insertions were never fitted on, and the calibrated preset predicts them
@@ -119,6 +125,40 @@ def test_closed_form_fit_is_exact_on_a_noise_free_unicycle_with_offset_tilt_and_
     assert g["roll_offset_rad"] == pytest.approx(delta, abs=1e-3)
     np.testing.assert_allclose(g["axis_tilt_rad"], tilt, atol=2e-4)
     assert g["sensor_axis_tilt_rad"] == pytest.approx(float(np.hypot(*tilt)), rel=1e-2)
+
+
+@pytest.mark.parametrize("beta", [(0.0, 0.0), (0.004, -0.085), (0.05, 0.03)])
+def test_closed_form_recovers_the_tip_sideslip_on_a_noise_free_unicycle(beta):
+    """A tip that slips by β (`TissueCurvature.sideslip_rad`, the kernel's displacement
+    (chord + Δs·Rz(Δθ/2)·(β, 0))/‖(β, 1)‖ in the tip frame), seen through a coil rolled by δ and tilted by
+    ε at the bevel: the closed form reads the track's direction in the coil frame and turns it
+    back through the mount (rolling about the tip's axis, not the tilted coil's), so β is
+    recovered to well under the recordings' standard error (0.002 rad)."""
+    from needle_mj.geometry import mat_to_quat, unicycle_increment_scalar
+    from needle_mj.sensors import coil_mount
+
+    kappa, delta, tilt = 6.0, 0.5, (-0.025, 0.03)
+    M = coil_mount(SensorParams(roll_offset_rad=delta, axis_tilt_rad=tilt))
+    b = np.array([*beta, 0.0])
+    R, p, L = np.eye(3), np.zeros(3), 0.0
+    rng = np.random.default_rng(4)
+    u2, rows = 0.0, []
+    for k in range(800):
+        if k % 25 == 0:
+            u2 = rng.choice([-2 * math.pi, 0.0, 2 * math.pi])
+        rows.append((mat_to_quat(R @ M), p.copy(), L))
+        dR, dp = unicycle_increment_scalar(0.005, u2, kappa, 0.025)
+        h = 0.5 * u2 * 0.025  # the slip turns with the roll: the kernel takes it at mid-period
+        mid = np.array([[math.cos(h), -math.sin(h), 0.0], [math.sin(h), math.cos(h), 0.0], [0.0, 0.0, 1.0]])
+        p = p + R @ ((dp + 0.005 * 0.025 * (mid @ b)) / math.sqrt(1 + b @ b))
+        R, L = R @ dR, L + 0.005 * 0.025
+    q = np.array([r[0] for r in rows])
+    pos = np.array([r[1] for r in rows])
+    cols = {f"tip_quat_{a}": q[:, j] for j, a in enumerate("wxyz")}
+    cols |= {f"sensor_pos_{a}": pos[:, j] for j, a in enumerate("xyz")}
+    cols.update(insert_len=np.array([r[2] for r in rows]))
+    g = cal.curvature_and_offset([cols])
+    np.testing.assert_allclose(g["sideslip_rad"], beta, atol=1e-4)
 
 
 @pytest.mark.slow
