@@ -191,6 +191,18 @@ def reachable_mask(targets_m: np.ndarray, kappa_per_m: float, lead_m: float = 0.
     return finite & (e[..., 2] > 0.0) & (required_curvature_per_m(np.where(finite[..., None], e, 0.0)) <= kappa_per_m)
 
 
+def draw_target(rng: np.random.Generator, kappa_per_m: float, lead_m: float = 0.0, workspace: Workspace | None = None,
+                difficulty: float = 1.0) -> np.ndarray:
+    """One target (3,) m: uniform in `workspace` (the paper's by default), rejected unless a
+    needle of curvature `kappa_per_m` reaches it after a straight lead of `lead_m` (`reachable`);
+    the lateral offset then scaled by `difficulty` (1: as drawn; the RL curriculum's easier
+    targets lie nearer the axis). The one target draw of `generate`, `evaluate` and the RL
+    environment, each from its own "targets" stream."""
+    w = workspace if workspace is not None else Workspace()
+    t = w.sample(rng, 1, accept=lambda p: reachable_mask(p, kappa_per_m, lead_m))[0]
+    return t if difficulty == 1.0 else np.array([t[0] * difficulty, t[1] * difficulty, t[2]])
+
+
 def needle_curvature_floor_per_m(preset: TissuePreset, n_sigma: float = 2.0) -> float:
     """The curvature (1/m) a preset's needle can be relied on to reach: mean − n_sigma·spread
     of its between-insertion draw (a 2σ floor misses ~2 % of insertions), never below the
@@ -201,4 +213,4 @@ def needle_curvature_floor_per_m(preset: TissuePreset, n_sigma: float = 2.0) -> 
     return max(c.mean_per_m - n_sigma * c.spread_per_m, 0.25 * c.mean_per_m)
 
 
-__all__ = ["Reachability", "Workspace", "needle_curvature_floor_per_m", "reachable", "reachable_mask"]
+__all__ = ["Reachability", "Workspace", "draw_target", "needle_curvature_floor_per_m", "reachable", "reachable_mask"]

@@ -21,6 +21,8 @@ from pathlib import Path
 from typing import Any
 
 from estimation.base import Estimator, OracleEstimator, RigidEstimator
+from needle_mj.config import load_tissue
+from needle_mj.world import CALIBRATION_TISSUE, World
 
 
 def _ekf_base(model_dir: str | Path | None, objective: str):
@@ -90,6 +92,42 @@ def _make_torsion(model_dir: str | Path | None = None, **options: Any) -> Estima
     from estimation.torsion_aware import make_torsion
 
     return make_torsion(model_dir=model_dir, **options)
+
+
+def calibrated_kappa_per_m(model_dir: str | Path | None = None) -> float:
+    """The κ (1/m) the paper's EKF assumes in every tissue, calibrated in the lab's training
+    medium: the model directory's ekf.json κ (its gelatin training set's) when it has one, else
+    the shipped gelatin preset's mean curvature (`needle_mj.world.CALIBRATION_TISSUE`)."""
+    if model_dir is not None and (Path(model_dir) / "ekf.json").is_file():
+        from estimation.ekf import load_params
+
+        return load_params(Path(model_dir) / "ekf.json")[0].kappa_per_m
+    return load_tissue(CALIBRATION_TISSUE).curvature.mean_per_m
+
+
+def estimator_options(name: str, world: World) -> dict[str, Any]:
+    """The factory options of estimator `name` in `world`: the one place that decides what an
+    estimator is told (`evaluate`, the RL environment, `score` and `benchmark` all call it).
+
+    Every estimator is offered the tissue, needle, set-up and sensor (its factory takes what it
+    uses: `make_estimator` drops the rest), the tissue's nominal κ as `kappa_per_m`, and the
+    lab's gelatin-calibrated κ as `calibrated_kappa_per_m` (the paper's EKF takes that one;
+    `ekf-informed` the nominal). The torsion filter, which models the shaft's twist, also gets
+    what it cannot read from the first reading: on a recording, the recording's coil frame,
+    tracker latency and expected pre-wind (`estimation.torsion_aware.recording_options`); in a
+    trial that starts pre-wound by a draw, the set-up's expected pre-wind."""
+    opts: dict[str, Any] = {k: v for k, v in (("tissue", world.tissue), ("needle", world.needle), ("setup", world.setup),
+                                               ("sensor", world.sensor)) if v is not None}
+    if world.kappa_nominal_per_m is not None:
+        opts["kappa_per_m"] = world.kappa_nominal_per_m
+    if world.kappa_calibrated_per_m is not None:
+        opts["calibrated_kappa_per_m"] = world.kappa_calibrated_per_m
+    if name == "torsion" and (world.recording or world.prewind_unknown):
+        from estimation.torsion_aware import expected_prewind_rad, recording_options
+
+        preset = world.tissue or load_tissue(CALIBRATION_TISSUE)
+        opts.update(recording_options(preset) if world.recording else {"prewind_rad": expected_prewind_rad(preset)})
+    return opts
 
 
 _FACTORIES: dict[str, Callable[..., Estimator]] = {

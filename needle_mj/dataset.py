@@ -606,3 +606,15 @@ def prepare_dataset_dir(plan: ResumePlan, manifest: Mapping[str, Any]) -> None:
             with contextlib.suppress(OSError):
                 d.rmdir()
         raise
+
+
+def is_simulated(manifest: Mapping[str, Any]) -> bool:
+    """True for a dataset `needle-mj generate` wrote (its manifest has the seeding rule, a
+    seed and the full parameters); recordings (`needle-mj import`) are not."""
+    gen = manifest.get("generator")
+    seed = manifest.get("seed")
+    return (
+        isinstance(gen, Mapping) and gen.get("name") == "needle-mj" and "seeding" in manifest
+        and isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0
+        and isinstance(manifest.get("params"), Mapping) and "tissue" in manifest["params"]
+    )

@@ -14,6 +14,7 @@ sensor parameters when the manifest has them.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import sys
@@ -219,11 +220,12 @@ def _check_score_options(model: str, model_dir, kappa_per_m, preset, calibration
 
 def _scored_estimator(model: str, ds, model_dir, kappa_per_m, preset, calibration, prewind_rad):
     """The estimator `score` runs and its label: a model directory (the LSTM) or a registered
-    name with its options from the dataset's manifest (and, for torsion, the preset, the
-    calibration record, or on a recording the preset's recording defaults)."""
-    from estimation.registry import available, make_estimator
-    from estimation.training import manifest_ekf_options
+    name told what the registry's `estimator_options` tells it on the world the dataset's
+    manifest records, with the command's overrides (--kappa-per-m; for torsion the preset, the
+    calibration record and the pre-wind)."""
+    from estimation.registry import available, estimator_options, make_estimator
     from needle_mj.cli.support import UserError
+    from needle_mj.world import World
 
     path = Path(model)
     as_name = model in available() and not _looks_like_path(model)
@@ -234,20 +236,14 @@ def _scored_estimator(model: str, ds, model_dir, kappa_per_m, preset, calibratio
             raise UserError("give the model directory either as MODEL or as --model-dir, not both")
         estimator, label = LSTMEstimator.from_model_dir(path), f"lstm ({path})"
     elif model in available():
-        opts: dict = {}
-        if model in ("ekf", "ekf-informed"):
-            from needle_mj.config import SensorParams
-
-            man = manifest_ekf_options(ds.manifest)
-            opts["kappa_per_m"] = kappa_per_m if kappa_per_m is not None else man.get("kappa_per_m")
-            if "position_rms_m" in man or "angle_rms_rad" in man:
-                d = SensorParams()
-                opts["sensor"] = SensorParams(
-                    position_rms_5dof_m=man.get("position_rms_m", d.position_rms_5dof_m),
-                    angle_rms_5dof_rad=man.get("angle_rms_rad", d.angle_rms_5dof_rad),
-                )
+        world = World.from_manifest(ds.manifest)
+        if model == "torsion" and preset is not None:
+            world = dataclasses.replace(world, tissue=_load_preset(preset), setup=None)  # the preset's own route then
+        opts = estimator_options(model, world)
+        if kappa_per_m is not None:
+            opts["kappa_per_m"] = kappa_per_m
         if model == "torsion":
-            opts.update(_torsion_options(ds, kappa_per_m, preset, calibration, prewind_rad))
+            opts.update(_torsion_overrides(opts, calibration, prewind_rad))
         estimator, label = make_estimator(model, model_dir=model_dir, **opts), model
     elif path.exists():
         raise UserError(f"MODEL {model} is a file, not a model directory")
@@ -256,28 +252,23 @@ def _scored_estimator(model: str, ds, model_dir, kappa_per_m, preset, calibratio
     return estimator, label
 
 
-def _torsion_options(ds, kappa_per_m, preset, calibration, prewind_rad) -> dict:
-    """The torsion filter's options for `score`: the dataset manifest's parameters, then the
-    preset, on a recording the preset's recording defaults, the calibration record, the
-    pre-wind (each later one wins)."""
-    from estimation.torsion_aware import options_from_manifest, recording_options
+def _load_preset(preset):
     from needle_mj.cli.support import UserError
     from needle_mj.config import ConfigError, load_tissue
-    from needle_mj.experiments.realdata.replay import is_simulated
 
-    opts = dict(options_from_manifest(ds.manifest))
-    if kappa_per_m is not None:
-        opts["kappa_per_m"] = kappa_per_m
-    if preset is not None:
-        try:
-            opts["preset"] = load_tissue(preset)
-        except ConfigError as err:
-            raise UserError(str(err)) from None
-        opts.pop("setup", None)  # the preset's own scenario (route) then
-    if calibration is None and not is_simulated(ds.manifest):
-        # a recording: its coil frame, tracker latency and the set-up's expected
-        # pre-wind, from the preset (estimation.torsion_aware.recording_options)
-        opts.update(recording_options(opts.get("preset") or opts.get("tissue") or load_tissue("gelatin")))
+    try:
+        return load_tissue(preset)
+    except ConfigError as err:
+        raise UserError(str(err)) from None
+
+
+def _torsion_overrides(opts: dict, calibration, prewind_rad) -> dict:
+    """What `score torsion`'s options change over the registry's: the calibration record's
+    set-up, pre-wind, coil frame and latency, then --prewind-rad (each later one wins)."""
+    from needle_mj.cli.support import UserError
+    from needle_mj.config import load_tissue
+
+    out: dict = {}
     if calibration is not None:
         from needle_mj.experiments.realdata.calibrate import CalibrationError, read_calibration
 
@@ -285,14 +276,14 @@ def _torsion_options(ds, kappa_per_m, preset, calibration, prewind_rad) -> dict:
             rec = read_calibration(calibration)
         except CalibrationError as err:
             raise UserError(str(err)) from None
-        tp = opts.get("preset") or opts.get("tissue") or load_tissue("gelatin")
+        tp = opts.get("tissue") or load_tissue("gelatin")
         sens = tp.sensor_params()
-        opts["setup"] = rec.setup_for(opts.get("setup") or tp.setup_params())
-        opts.update(prewind_rad=rec.prewind_rad, coil_roll_offset_rad=sens.roll_offset_rad,
-                    output_latency_steps=sens.latency_steps)
+        out["setup"] = rec.setup_for(opts.get("setup") or tp.setup_params())
+        out.update(prewind_rad=rec.prewind_rad, coil_roll_offset_rad=sens.roll_offset_rad,
+                   output_latency_steps=sens.latency_steps)
     if prewind_rad is not None:
-        opts["prewind_rad"] = prewind_rad
-    return opts
+        out["prewind_rad"] = prewind_rad
+    return out
 
 
 def _print_scores(res, label: str, dataset, wall: float) -> None:

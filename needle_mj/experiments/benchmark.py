@@ -23,8 +23,8 @@ so figures under one version are comparable across estimators, machines and time
 The built-in estimators (oracle, rigid, ekf, and lstm when a model is given) are always
 run beside the requested ones, so benchmark.md puts a new estimator side by side with them.
 An estimator gets the options `evaluate` gives it in the closed loop, and offline what
-`score` gives it (`offline_options`: the manifest's κ and sensor noise, tissue, needle and
-setup), and the model directory.
+`score` gives it (`offline_options`: `estimation.registry.estimator_options` on the world the
+dataset's manifest records), and the model directory.
 
 Output (DIR is locked for the run; every file is written atomically; nothing is deleted):
     DIR/benchmark.json      schema_version, protocol (version and every seed and size),
@@ -51,6 +51,7 @@ from typing import Any
 
 from needle_mj import __version__
 from needle_mj.io import atomic_path, check_output_path, output_lock, write_json_atomic
+from needle_mj.world import World
 
 SCHEMA = "needle-mj/benchmark/1"
 BUILTINS = ("oracle", "rigid", "ekf")
@@ -100,50 +101,13 @@ class BenchmarkResult:
 
 
 # ------------------------------------------------------------------------------ pieces
-def dataset_options(manifest: dict[str, Any]) -> dict[str, Any]:
-    """Estimator options from a dataset manifest, as `needle-mj score` gives the EKF: the
-    nominal curvature and the 5-DOF sensor noise when the manifest has them."""
-    from estimation.training import manifest_ekf_options
-    from needle_mj.config import SensorParams
-
-    man = manifest_ekf_options(manifest)
-    opts: dict[str, Any] = {}
-    if man.get("kappa_per_m") is not None:
-        opts["kappa_per_m"] = man["kappa_per_m"]
-    if "position_rms_m" in man or "angle_rms_rad" in man:
-        d = SensorParams()
-        opts["sensor"] = SensorParams(position_rms_5dof_m=man.get("position_rms_m", d.position_rms_5dof_m),
-                                      angle_rms_5dof_rad=man.get("angle_rms_rad", d.angle_rms_5dof_rad))
-    return opts
-
-
-def manifest_parameters(manifest: dict[str, Any]) -> dict[str, Any]:
-    """The tissue, needle and setup of a dataset manifest's `params` (those present), as
-    `evaluate` gives them to every estimator; validated by the presets' models, an invalid one
-    refused (`needle_mj.config.params_sections`)."""
-    from needle_mj.config import params_sections
-
-    params = manifest.get("params") if isinstance(manifest, dict) else None
-    if params is None:
-        return {}
-    sections = params_sections(params, "dataset manifest")
-    return {k: sections[k] for k in ("tissue", "needle", "setup") if k in sections}
-
-
 def offline_options(name: str, manifest: dict[str, Any]) -> dict[str, Any]:
-    """Factory options for scoring `name` on a dataset: what `score` gives it (the EKF's κ and
-    sensor noise; the torsion filter's manifest parameters), and for any other estimator the
-    same κ and sensor plus the manifest's tissue, needle and setup (what `evaluate` gives)."""
-    if name == "torsion":  # score's own rule for it (only registered when that module exists)
-        from estimation.torsion_aware import options_from_manifest, recording_options
-        from needle_mj.config import load_tissue
-        from needle_mj.experiments.realdata.replay import is_simulated
+    """Factory options for scoring `name` on a dataset: what `score` gives it, the registry's
+    `estimator_options` on the world the manifest records (`needle_mj.world.World.from_manifest`:
+    its tissue, needle, set-up and sensor, and whether it is a recording)."""
+    from estimation.registry import estimator_options
 
-        opts = dict(options_from_manifest(manifest))
-        if not is_simulated(manifest):  # a recording: its frame, latency and expected pre-wind
-            opts.update(recording_options(opts.get("tissue") or load_tissue("gelatin")))
-        return opts
-    return manifest_parameters(manifest) | dataset_options(manifest)
+    return estimator_options(name, World.from_manifest(manifest))
 
 
 def score_dataset(name: str, dataset: str | Path, model_dir: str | Path | None = None) -> dict[str, Any]:
@@ -400,6 +364,6 @@ def markdown(doc: dict[str, Any]) -> str:
 
 
 __all__ = [
-    "BUILTINS", "PROTOCOL", "SCHEMA", "BenchmarkError", "BenchmarkResult", "Protocol", "dataset_options",
-    "estimator_identity", "manifest_parameters", "markdown", "offline_options", "run_benchmark", "score_dataset",
+    "BUILTINS", "PROTOCOL", "SCHEMA", "BenchmarkError", "BenchmarkResult", "Protocol",
+    "estimator_identity", "markdown", "offline_options", "run_benchmark", "score_dataset",
 ]

@@ -167,3 +167,49 @@ def test_evaluate_spec_accepts_a_plugin_name(plugin_dir):
     spec = EvaluateSpec.create("gelatin", seed=0, n_trials=1, estimators=("offset", "rigid"), recordings=False, figures=False)
     ests = build_estimators(spec)
     assert type(ests["offset"]).__name__ == "Offset"
+
+
+# ------------------------------------------------------------------------------ what an estimator is told
+def test_estimator_options_tell_the_papers_ekf_the_gelatin_kappa_and_the_informed_one_the_tissues():
+    """One world, two EKFs: `ekf` assumes the lab's gelatin-calibrated κ in brain, `ekf-informed`
+    brain's own; both read the tissue's 5-DOF noise as R (docs/closed-loop.md)."""
+    from needle_mj.config import load_tissue
+    from needle_mj.world import World
+
+    brain, gel = load_tissue("brain"), load_tissue("gelatin")
+    world = World(tissue=brain, sensor=brain.sensor_params(), kappa_calibrated_per_m=registry.calibrated_kappa_per_m(None))
+    assert registry.calibrated_kappa_per_m(None) == gel.curvature.mean_per_m
+    paper = make_estimator("ekf", **registry.estimator_options("ekf", world))
+    informed = make_estimator("ekf-informed", **registry.estimator_options("ekf-informed", world))
+    assert paper.params.kappa_per_m == gel.curvature.mean_per_m
+    assert informed.params.kappa_per_m == brain.curvature.mean_per_m != gel.curvature.mean_per_m
+    from estimation.training import ekf_params
+
+    r = ekf_params(None, position_rms_m=brain.sensor_params().position_rms_5dof_m).position_std_m
+    assert paper.params.position_std_m == informed.params.position_std_m == r != ekf_params(None).position_std_m
+
+
+def test_estimator_options_give_the_torsion_filter_what_it_cannot_read():
+    """On a recording the torsion filter gets the recording's coil frame, latency and the
+    set-up's expected pre-wind; in a trial pre-wound by a draw only the expected pre-wind; in
+    a plain trial nothing beyond the world. No other estimator is given any of it."""
+    from estimation.torsion_aware import expected_prewind_rad, recording_options
+    from needle_mj.config import load_tissue
+    from needle_mj.world import World
+
+    gel = load_tissue("gelatin")
+    rec = World(tissue=gel, recording=True)
+    assert registry.estimator_options("torsion", rec).items() >= recording_options(gel).items()
+    drawn = registry.estimator_options("torsion", World(tissue=gel, prewind_unknown=True))
+    assert drawn["prewind_rad"] == expected_prewind_rad(gel) and "coil_roll_offset_rad" not in drawn
+    assert "prewind_rad" not in registry.estimator_options("torsion", World(tissue=gel))
+    for name in ("ekf", "lstm", "rigid"):
+        assert not {"prewind_rad", "coil_roll_offset_rad"} & registry.estimator_options(name, rec).keys()
+
+
+def test_a_manifest_world_is_a_recording_unless_generate_wrote_it(tmp_path):
+    from needle_mj.world import World
+
+    ds = load(synthetic_dataset(tmp_path / "d", n_insertions=1))[0]
+    assert World.from_manifest(ds.manifest).recording
+    assert World.from_manifest({}).tissue is None

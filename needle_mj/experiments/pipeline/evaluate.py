@@ -90,14 +90,13 @@ from needle_mj.geometry import angular_error
 from needle_mj.io import Writer, atomic_path, prepare_publish, publishing
 from needle_mj.registration import Registration, simulate_registration
 from needle_mj.seeding import stream
+from needle_mj.world import World
 from needle_mj.simulator import Simulator
 from needle_mj.workers import WorkerDied, WorkerFailed, run_jobs
 
 RESULTS_SCHEMA = "needle-mj/results/1"
 RESULTS_FILE = "results.json"
 MAX_TRIALS = 10_000
-CALIBRATION_TISSUE = "gelatin"
-"""Where the paper's lab calibrated the EKF's curvature: its training medium."""
 ESTIMATORS_USING_MODEL = ("lstm", "ekf", "ekf-informed")
 """Estimators that read the model directory: the LSTM its weights, the EKF its tuned Q."""
 
@@ -207,16 +206,18 @@ class EvaluateSpec(RunSpec):
     @property
     def kappa_calibrated_per_m(self) -> float:
         """The κ the paper's EKF assumes in every tissue: calibrated in gelatin, the lab's
-        training medium (docs/closed-loop.md, "What the paper's EKF knew"). The model's ekf.json
-        κ (its gelatin training set's) when the model directory has one, else the shipped
-        gelatin preset's mean curvature."""
-        if self.model_dir is not None and (Path(self.model_dir) / "ekf.json").is_file():
-            from estimation.ekf import load_params
+        training medium (docs/closed-loop.md, "What the paper's EKF knew";
+        `estimation.registry.calibrated_kappa_per_m`)."""
+        from estimation.registry import calibrated_kappa_per_m
 
-            return load_params(Path(self.model_dir) / "ekf.json")[0].kappa_per_m
-        from needle_mj.config import load_tissue
+        return calibrated_kappa_per_m(self.model_dir)
 
-        return load_tissue(CALIBRATION_TISSUE).curvature.mean_per_m
+    def world(self) -> World:
+        """What the trials show their estimators (`needle_mj.world.World`): the tissue, needle,
+        set-up and sensor, the gelatin-calibrated κ, and whether trials start pre-wound by a draw."""
+        return World(tissue=self.tissue, needle=self.needle, setup=self.setup, sensor=self.sensor,
+                     kappa_calibrated_per_m=self.kappa_calibrated_per_m,
+                     prewind_unknown=self.randomize is not None and self.randomize.prewind_rad is not None)
 
     def params(self) -> dict[str, Any]:
         """The full parameters as JSON-ready data (SI units), keys in PARAMS_ORDER first."""
@@ -273,25 +274,15 @@ def model_hash(model_dir: str | Path) -> str:
 
 def build_estimators(spec: EvaluateSpec) -> dict[str, Estimator]:
     """One estimator per name, built once (the LSTM's weights are loaded once); trials use
-    clones. The paper's EKF (`ekf`) gets the gelatin-calibrated curvature, `ekf-informed` the
-    tissue's own; both get the tissue's 5-DOF sensor noise and their Q from the model's
-    ekf.json when it has one (tuned on its training split), else the module defaults
-    (estimation.registry)."""
-    from estimation.registry import make_estimator
+    clones. What each is told comes from `estimation.registry.estimator_options` on the
+    trial's world (`EvaluateSpec.world`): the paper's EKF (`ekf`) the gelatin-calibrated
+    curvature, `ekf-informed` the tissue's own; both the tissue's 5-DOF sensor noise and their
+    Q from the model's ekf.json when it has one (tuned on its training split), else the module
+    defaults."""
+    from estimation.registry import estimator_options, make_estimator
 
-    opts = {"kappa_per_m": spec.kappa_nominal_per_m, "calibrated_kappa_per_m": spec.kappa_calibrated_per_m,
-            "sensor": spec.sensor}
-    # the torsion-aware filter models the shaft: it also needs the needle, setup and tissue
-    opts.update(tissue=spec.tissue, needle=spec.needle, setup=spec.setup)
-    # trials that start as real insertions do carry a twist the filter cannot read at reset:
-    # it starts from the set-up's expected one (estimation.torsion_aware.expected_prewind_rad)
-    torsion = {}
-    if spec.randomize is not None and spec.randomize.prewind_rad is not None:
-        from estimation.torsion_aware import expected_prewind_rad
-
-        torsion = {"prewind_rad": expected_prewind_rad(spec.tissue)}
-    return {n: make_estimator(n, model_dir=spec.model_dir, **opts, **(torsion if n == "torsion" else {}))
-            for n in spec.estimators}
+    world = spec.world()
+    return {n: make_estimator(n, model_dir=spec.model_dir, **estimator_options(n, world)) for n in spec.estimators}
 
 
 # ------------------------------------------------------------------------------ one trial

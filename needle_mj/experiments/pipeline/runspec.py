@@ -21,7 +21,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from control.sliding_mode import SlidingModeConfig
-from control.targets import Workspace, needle_curvature_floor_per_m, reachable_mask
+from control.targets import Workspace, draw_target, needle_curvature_floor_per_m
 from needle_mj.config import (
     ConfigError,
     NeedleParams,
@@ -202,9 +202,8 @@ class RunSpec(BaseModel):
     def target(self, index: int) -> np.ndarray:
         """Insertion `index`'s target (3,) m: uniform in the workspace, reachable by the
         preset's needle; drawn from the "targets" stream of `child(seed, index)`."""
-        kappa, lead = self.curvature_floor_per_m, self.alignment_lead_m
-        rng = stream(self.insertion_seed(index), "targets")
-        return self.workspace.sample(rng, 1, accept=lambda p: reachable_mask(p, kappa, lead))[0]
+        return draw_target(stream(self.insertion_seed(index), "targets"), self.curvature_floor_per_m,
+                           self.alignment_lead_m, self.workspace)
 
     def workspace_record(self) -> dict[str, float]:
         """The workspace as outputs record it (SI units)."""

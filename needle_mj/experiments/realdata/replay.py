@@ -65,6 +65,7 @@ from needle_mj.config import (
     load_tissue,
     params_sections,
 )
+from needle_mj.dataset import is_simulated  # noqa: F401 (re-exported: replay's callers ask it)
 from needle_mj.geometry import from_swing_twist
 from needle_mj.io import Writer, atomic_path, prepare_publish, publishing, write_bytes_atomic
 from needle_mj.seeding import child
@@ -139,18 +140,6 @@ def nominal_preset(preset: TissuePreset) -> TissuePreset:
     cur = preset.curvature.model_copy(update={"spread_per_m": 0.0, "depth_variation": 0.0})
     fr = preset.friction.model_copy(update={"coulomb_spread": 0.0, "depth_variation": 0.0})
     return preset.model_copy(update={"curvature": cur, "friction": fr})
-
-
-def is_simulated(manifest: Mapping[str, Any]) -> bool:
-    """True for a dataset `needle-mj generate` wrote (its manifest has the seeding rule, a
-    seed and the full parameters); recordings (`needle-mj import`) are not."""
-    gen = manifest.get("generator")
-    seed = manifest.get("seed")
-    return (
-        isinstance(gen, Mapping) and gen.get("name") == "needle-mj" and "seeding" in manifest
-        and isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0
-        and isinstance(manifest.get("params"), Mapping) and "tissue" in manifest["params"]
-    )
 
 
 def resolve_realization(realization: str, manifest: Mapping[str, Any]) -> str:

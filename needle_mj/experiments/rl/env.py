@@ -73,12 +73,14 @@ from dm_env import specs  # noqa: E402
 from pydantic import BaseModel, ConfigDict, Field  # noqa: E402
 
 from control.sliding_mode import roll_rate_command, sliding_variable  # noqa: E402
-from control.targets import Workspace, needle_curvature_floor_per_m, reachable_mask  # noqa: E402
+from control.targets import draw_target as draw_reachable_target  # noqa: E402
+from control.targets import needle_curvature_floor_per_m  # noqa: E402
 from estimation.base import Estimate, Estimator, Measurement  # noqa: E402
 from needle_mj import constants as C  # noqa: E402
 from needle_mj.config import NeedleParams  # noqa: E402
 from needle_mj.geometry import from_swing_twist_scalar  # noqa: E402
 from needle_mj.seeding import as_seed_sequence, child, stream  # noqa: E402
+from needle_mj.world import World  # noqa: E402
 from needle_mj.simulator import Observation, Simulator  # noqa: E402
 
 END_TARGET_PLANE = "target_plane"
@@ -135,24 +137,25 @@ class SteerConfig(BaseModel):
 
 
 def build_estimator(cfg: SteerConfig, sim: Simulator) -> Estimator | None:
-    """The estimator in the loop, given what `evaluate` gives it: the tissue's nominal κ, the
-    sensor parameters, and the tissue, needle and setup (for shaft-model estimators)."""
+    """The estimator in the loop, told what `evaluate` tells it (`estimation.registry.
+    estimator_options` on the episode's world): the tissue, needle, set-up and sensor, the
+    tissue's nominal κ, and the gelatin-calibrated κ the paper's EKF assumes."""
     if cfg.estimator is None:
         return None
-    from estimation.registry import make_estimator
+    from estimation.registry import calibrated_kappa_per_m, estimator_options, make_estimator
 
-    return make_estimator(cfg.estimator, model_dir=cfg.model_dir, kappa_per_m=sim.preset.curvature.mean_per_m,
-                          sensor=sim.sensor_params, tissue=sim.preset, needle=sim.needle, setup=sim.setup)
+    world = World(tissue=sim.preset, needle=sim.needle, setup=sim.setup, sensor=sim.sensor_params,
+                  kappa_calibrated_per_m=calibrated_kappa_per_m(cfg.model_dir))
+    return make_estimator(cfg.estimator, model_dir=cfg.model_dir, **estimator_options(cfg.estimator, world))
 
 
 def draw_target(sim: Simulator, episode_seed: np.random.SeedSequence, difficulty: float = 1.0,
                 margin_sigmas: float = 2.0, lead_m: float | None = None) -> np.ndarray:
-    """The target (3,) m of an episode: uniform in the reachable workspace (as `evaluate`'s
-    trial targets), its lateral offset scaled by `difficulty`."""
+    """The target (3,) m of an episode: `control.targets.draw_target`, as `evaluate`'s trial
+    targets, its lateral offset scaled by `difficulty`."""
     kappa = needle_curvature_floor_per_m(sim.preset, margin_sigmas)
     lead = C.INSERTION_SPEED_M_PER_S * math.pi / C.ROLL_SPEED_RAD_PER_S if lead_m is None else lead_m
-    t = Workspace().sample(stream(episode_seed, "targets"), 1, accept=lambda p: reachable_mask(p, kappa, lead))[0]
-    return np.array([t[0] * difficulty, t[1] * difficulty, t[2]])
+    return draw_reachable_target(stream(episode_seed, "targets"), kappa, lead, difficulty=difficulty)
 
 
 def observation_keys(with_estimate: bool) -> dict[str, tuple[int, ...]]:

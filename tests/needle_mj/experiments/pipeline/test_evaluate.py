@@ -167,7 +167,9 @@ def test_every_estimator_of_a_trial_meets_the_same_tissue_target_and_noise(tissu
     # distance between the runs' tips; unshared noise would differ by ~1 mm from the start.
     # With the coil a setback d behind the bevel, the reading is the coil pose extrapolated by
     # d along its axis: its geometric part differs from the tip by at most ~κ·d²/2 (a few µm),
-    # which differs between runs by up to κ·d², still far below unshared noise.
+    # which differs between runs by up to κ·d², still far below unshared noise. A tip that
+    # slips by β (`curvature.sideslip_rad`) lies d along its track, not along the coil's axis:
+    # d·|β| more (57 µm at the shipped 0.115 rad), up to twice that between runs.
     # A tracker latency of L periods reports the pose of L periods ago: the error is taken
     # against that pose (the first L readings repeat the start).
     recs = list(outcome.records.values())
@@ -179,6 +181,7 @@ def test_every_estimator_of_a_trial_meets_the_same_tissue_target_and_noise(tissu
         gap = np.linalg.norm(e - err[0], axis=1)
         d = sims[ALL[0]].sensor_params.coil_setback_m
         setback = 2.0 * sims[ALL[0]].preset.curvature.mean_per_m * d * d
+        setback += 2.0 * d * float(np.hypot(*sims[ALL[0]].preset.curvature.sideslip_rad))
         bound = (1e-15 if tissue == "gelatin" else 0.1 * np.linalg.norm(t - tip[0], axis=1) + 1e-15) + setback
         assert np.all(gap <= bound)
     tissues = [sims[n].tissue for n in ALL]
