@@ -42,7 +42,9 @@ output of a reduced copy of the physics instead:
    turns under insertion (Tully et al.), exactly as for the EKF.
 3. **Measurement and update**: the EKF's (`estimation.ekf.innovation`: position plus the
    sensed axis on the tangent plane of the predicted tip frame), Joseph form, error state
-   re-centred after every update. Dropouts (Measurement.valid False) skip the update; the
+   re-centred after every update. The sensed axis is the coil's: where the preset's coil is
+   tilted off the tangent (`axis_tilt_rad`), it is predicted as R·M·e_z with the mount M, so
+   the axis circling the tangent as the needle rolls reads as roll, not as bending. Dropouts (Measurement.valid False) skip the update; the
    chain keeps predicting from α and the insertion length.
 
 A particle filter over the torsion state was the alternative; with one scalar unknown the
@@ -56,8 +58,8 @@ the channel route, its Coulomb (base + curvature) and viscous densities from `Se
 tissue Coulomb and viscous densities and the stick–slip ratio from the tissue preset
 (its nominal values: the per-insertion scale is what s estimates); κ the preset's mean
 curvature; R from the 5-DOF sensor RMS exactly as in the EKF (`EKFParams.from_sensor`).
-Filter noise: q_pos and q_bend are the EKF's tuned defaults (`estimation.ekf.DEFAULT_Q`,
-flat at their floors there). q_roll (rad² per rad of modelled tip rotation: unmodelled
+Filter noise: q_pos is the EKF's tuned default (`estimation.ekf.DEFAULT_Q`, flat at its
+floor there); q_bend follows from the preset's curvature spread (`CURVATURE_MEMORY_M`). q_roll (rad² per rad of modelled tip rotation: unmodelled
 geometric and tissue effects), q_twist (rad² per rad of modelled windup change: the lag's
 sensitivity to unmodelled friction), the scale's prior `scale_std` and its random walk
 q_scale (1/m inserted: friction varying along depth) were chosen on training data only;
@@ -119,11 +121,17 @@ from needle_mj.geometry import (
 DIM_X = 7  # (δp (3), δφ (3), δs)
 
 
-def report_late(held: list, now, lag: int):
-    """The output `lag` samples late: `now` is queued in `held` (kept at lag + 1 entries) and
-    the oldest is returned, so the first output is held until the queue fills."""
-    if not lag:
-        return now
+def encoders_late(held: list, now, lag: int):
+    """The encoder readings `lag` samples late: `now` is queued in `held` (kept at lag + 1
+    entries) and the oldest is returned; `held` starts with the first sample at rest (zero
+    rates), so the shaft waits at its first pose until the queue fills.
+
+    Why the encoders and not the output: a recording's truth and its 5-DOF reading are the same
+    tracker, `lag` periods behind the encoders. Delaying the estimate alone (as before) ran the
+    filter on the encoders' time and corrected it with a reading `lag` periods older, a roll
+    mismatch of up to 2π rad/s × 50 ms = 0.3 rad after each reversal, which a tilted coil's
+    axis shows and the friction scale then absorbs. Delaying the encoders runs the whole filter
+    at the tracker's time, where reading and truth agree; the open-loop roll is the same."""
     held.append(now)
     if len(held) > lag + 1:
         held.pop(0)
@@ -140,6 +148,19 @@ TABLE_MAX_INSERT_M = 0.30
 """The per-link friction table: 0.1 mm in insertion length (a link's friction is linear in
 it between kinks, so the table is exact at its nodes and off by < 0.1 mm of one link's
 span elsewhere), up to the simulator's deepest tissue (needle_mj.tissue, 0.30 m)."""
+
+CURVATURE_MEMORY_M = 0.015
+"""The bending noise q_bend (rad²/m) is the preset's between-insertion curvature spread σ_κ²
+times this length. Why: the filter bends with the preset's mean κ, and one insertion's κ is
+off by about σ_κ (0.84 /m, 11 %, in the shipped gelatin), which turns the heading by σ_κ per
+metre inserted, 2 mrad in a 2.5 mm stretch, ten times the axis noise. With q_bend at the EKF's
+floor (1e-7) the filter trusts its bending to 1e-4 rad and pushes the whole residual into
+whatever else moves the heading: with a tilted coil, the roll, and so the friction scale
+(on the 41 fit insertions of the authors' gelatin recordings the scale ran to 1.7–2.2 with the
+calibrated preset). A random walk that keeps up with a constant κ error over a length ℓ has
+q = σ_κ²·ℓ; ℓ = 1.5 cm, a fifth of the deepest insertion, was the best of 1e-3, 1e-2 and
+4.5e-2 rad²/m (ℓ 0.14, 1.4 and 6.5 cm) on the fit part only (benchmarks/RESULTS.md). With the
+friction scale off it changes the roll by nothing measurable (0.103 either way on that part)."""
 
 SCALE_BOUNDS = (0.1, 10.0)
 """The friction scale is kept in this range (a filter excursion must not give negative or
@@ -202,9 +223,23 @@ class TorsionParams(BaseModel):
     """Roll of the frame the estimate is reported in (a recording's 6-DOF coil, whose first
     pose defines θ = 0) against the bevel that sets the bending direction; the filter runs in
     the bevel frame and reports in the coil's. 0 for simulated truth (the bevel's roll)."""
+    axis_mount_roll_rad: float = Field(default=0.0, allow_inf_nan=False)
+    """Roll of the coil whose axis is sensed against the bevel (δ of `needle_mj.sensors.coil_mount`,
+    the preset's sensor roll_offset_rad). It matters for the measurement only together with a
+    tilt: it turns the tilt's direction in the bevel frame."""
+    axis_tilt_rad: tuple[Annotated[float, Field(ge=-0.2, le=0.2, allow_inf_nan=False)],
+                         Annotated[float, Field(ge=-0.2, le=0.2, allow_inf_nan=False)]] = (0.0, 0.0)
+    """Tilt (ε_x, ε_y) of the sensed coil axis off the needle's tangent, in the coil frame (the
+    preset's sensor axis_tilt_rad). Why it is in the measurement model: a tilted coil's axis
+    circles the tangent as the needle rolls (2.3° on the authors' gelatin recordings, so 0.04 rad
+    of heading per radian of roll, against 0.001 rad of bending per period). A filter that takes
+    the sensed axis for the tangent reads that circling as a wrong bending and pushes the only
+    free state it has, the friction scale, to explain it; a filter that predicts it reads the
+    roll from it."""
     output_latency_steps: int = Field(default=0, ge=0, le=400)
-    """Report the estimate this many samples late: the truth of a recording is a tracker
-    reading with this latency. 0 for simulated truth."""
+    """How many samples the tracker (the 5-DOF reading, and a recording's truth) lags the
+    encoders: the filter takes α and the insertion length this many samples late, so that it
+    runs at the tracker's time (`encoders_late`). 0 for simulated truth."""
 
     @classmethod
     def from_preset(
@@ -242,9 +277,31 @@ class TorsionParams(BaseModel):
             position_std_m=r.position_std_m,
             axis_std_rad=r.axis_std_rad,
             q_pos_m2_per_m=DEFAULT_Q["q_pos_m2_per_m"],
-            q_bend_rad2_per_m=DEFAULT_Q["q_bend_rad2_per_m"],
+            q_bend_rad2_per_m=max(DEFAULT_Q["q_bend_rad2_per_m"], preset.curvature.spread_per_m**2 * CURVATURE_MEMORY_M),
+            # the 5-DOF reading is the coil's axis, simulated or recorded (needle_mj.sensors)
+            axis_mount_roll_rad=sensor.roll_offset_rad,
+            axis_tilt_rad=tuple(float(v) for v in sensor.axis_tilt_rad),
         )
         return cls(**{**base, **values})
+
+    def axis_mount(self) -> np.ndarray | None:
+        """The rotation M (3, 3) that takes the bevel frame to the frame whose z axis is sensed
+        (`needle_mj.sensors.coil_mount`'s convention), or None for a coaxial coil (the axis is
+        the tangent whatever the roll offset)."""
+        ex, ey = (float(v) for v in self.axis_tilt_rad)
+        if ex == 0.0 and ey == 0.0:
+            return None
+        return rot_z_scalar(self.axis_mount_roll_rad) @ so3_exp_scalar(-ey, ex, 0.0)
+
+    def measurement_jacobian(self) -> np.ndarray:
+        """H (5, 7): the position and the sensed axis against (δp, δφ, δs). With a mount M the
+        axis is read in the frame R·M, where the error rotation δφ (of R) is Mᵀ·δφ, so the
+        axis rows become H_axis·Mᵀ: a tilted axis gives the roll error δφ_z a column."""
+        H = _H.copy()
+        M = self.axis_mount()
+        if M is not None:
+            H[3:5, 3:6] = _H[3:5, 3:6] @ M.T
+        return H
 
     def measurement_cov(self) -> np.ndarray:
         return np.diag([self.position_std_m**2] * 3 + [self.axis_std_rad**2] * 2)
@@ -415,6 +472,30 @@ class LumpedChain:
 # ---------------------------------------------------------------------------- the filter
 
 
+def start_frame(axis: np.ndarray, roll_rad: float, mount: np.ndarray | None) -> np.ndarray:
+    """The bevel frame R = S(η)·Rz(θ0) (3, 3) whose sensed axis R·M·e_z is the first reading
+    `axis` (3,), with roll θ0 on the tangent η. Without a mount η is the reading; with a tilted
+    coil the tangent sits the tilt (2.3° on the shipped presets) off it, twenty times the
+    sensed axis's noise, so it is found by a fixed-point iteration (each pass turns η by the
+    residual rotation; the residual shrinks by about the tilt per pass)."""
+    axis = np.asarray(axis, dtype=float)
+    R = from_swing_twist_scalar(axis, roll_rad)
+    if mount is None:
+        return R
+    m = mount[:, 2]
+    eta = axis
+    for _ in range(4):
+        a = R @ m
+        w = np.cross(a, axis)
+        sw = float(np.linalg.norm(w))
+        if sw < 1e-15:
+            break
+        eta = so3_exp_scalar(*(w / sw * math.atan2(sw, float(a @ axis)))) @ eta
+        eta = eta / np.linalg.norm(eta)
+        R = from_swing_twist_scalar(eta, roll_rad)
+    return R
+
+
 def _roll_of(R: np.ndarray) -> np.ndarray:
     """Swing–twist roll of R (..., 3, 3), wrapped (as `estimation.ekf.roll_of`)."""
     return 2.0 * np.arctan2(R[..., 1, 0] - R[..., 0, 1], 1.0 + R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2])
@@ -433,6 +514,8 @@ class TorsionBatch(BatchEstimator):
         self.n = n
         self.model = LumpedChain(params)
         self._Rm = params.measurement_cov()
+        self._Hm = params.measurement_jacobian()
+        self._M = params.axis_mount()
 
     # ------------------------------------------------------------------ interface
     def reset(self, ms: Sequence[Measurement]) -> list[Estimate]:
@@ -442,7 +525,8 @@ class TorsionBatch(BatchEstimator):
         axis = np.array([m.axis for m in ms], dtype=float)
         alpha = np.array([m.alpha_rad for m in ms], dtype=float)
         b0 = alpha - pr.coil_roll_offset_rad  # the bevel's roll when the coil reads α0
-        self.R = swing(axis) @ rot_z(b0)
+        self.R = (swing(axis) @ rot_z(b0) if self._M is None
+                  else np.stack([start_frame(a, float(b), self._M) for a, b in zip(axis, b0)]))
         self.p = pos
         self.P = np.broadcast_to(pr.initial_cov(), (self.n, DIM_X, DIM_X)).copy()
         init = [self.model.prewound(float(a), float(m.insert_len_m)) for a, m in zip(alpha, ms)]
@@ -452,7 +536,9 @@ class TorsionBatch(BatchEstimator):
         self.scale = np.ones(self.n)
         self.alpha_rad = alpha
         self.theta_rad = b0 + wrap_angle(_roll_of(self.R) - b0)
-        self._held: list[list[Estimate]] = []
+        rest = (np.zeros(self.n), np.array([m.dt_s for m in ms], dtype=float), alpha,
+                np.array([m.insert_len_m for m in ms], dtype=float))
+        self._held: list[tuple[np.ndarray, ...]] = [rest] * pr.output_latency_steps
         return self._estimates()
 
     def update(self, ms: Sequence[Measurement]) -> list[Estimate]:
@@ -462,6 +548,8 @@ class TorsionBatch(BatchEstimator):
         alpha = np.array([m.alpha_rad for m in ms], dtype=float)
         L = np.array([m.insert_len_m for m in ms], dtype=float)
         valid = np.array([m.valid for m in ms], dtype=bool)
+        if self.params.output_latency_steps:
+            u1, dt, alpha, L = encoders_late(self._held, (u1, dt, alpha, L), self.params.output_latency_steps)
         self._predict(u1, dt, alpha, L)
         pos = np.array([m.position_m for m in ms], dtype=float)
         axis = np.array([m.axis for m in ms], dtype=float)
@@ -509,13 +597,15 @@ class TorsionBatch(BatchEstimator):
             return
         P = self.P
         # a dropout's held (or NaN) reading must not reach the state: zero its innovation
-        y = np.where(valid[:, None], innovation(self.R, self.p, np.where(valid[:, None], pos, self.p),
-                                                 np.where(valid[:, None], axis, self.R[:, :, 2])), 0.0)
-        PHt = P @ _H.T
-        S = _H @ PHt + self._Rm
+        H = self._Hm
+        Rs = self.R if self._M is None else self.R @ self._M  # the frame whose z axis is sensed
+        y = np.where(valid[:, None], innovation(Rs, self.p, np.where(valid[:, None], pos, self.p),
+                                                 np.where(valid[:, None], axis, Rs[:, :, 2])), 0.0)
+        PHt = P @ H.T
+        S = H @ PHt + self._Rm
         K = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, -1, -2)), -1, -2) * valid[:, None, None]
         delta = (K @ y[..., None])[..., 0]
-        IKH = np.eye(DIM_X) - K @ _H
+        IKH = np.eye(DIM_X) - K @ H
         P = IKH @ P @ np.swapaxes(IKH, -1, -2) + K @ self._Rm @ np.swapaxes(K, -1, -2)
         self.p = self.p + delta[:, 0:3]
         self.R = self.R @ so3_exp(delta[:, 3:6])
@@ -535,8 +625,7 @@ class TorsionBatch(BatchEstimator):
     def _estimates(self) -> list[Estimate]:
         d = self.params.coil_roll_offset_rad
         R = self.R @ rot_z(d) if d else self.R
-        now = [Estimate(float(self.theta_rad[i] + d), self.p[i].copy(), R[i].copy()) for i in range(self.n)]
-        return report_late(self._held, now, self.params.output_latency_steps)
+        return [Estimate(float(self.theta_rad[i] + d), self.p[i].copy(), R[i].copy()) for i in range(self.n)]
 
     @property
     def model_tip_roll(self) -> np.ndarray:
@@ -625,6 +714,9 @@ class TorsionEstimator(Estimator):
         self.params = params or TorsionParams()
         self.model = LumpedChain(self.params)
         self._Rm = self.params.measurement_cov()
+        self._Hm = self.params.measurement_jacobian()
+        self._HmT = self._Hm.T.copy()
+        self._M = self.params.axis_mount()
         self._P0 = self.params.initial_cov()
         self._k = self.model.k_nm_per_rad
         # the tangent ∂q/∂s matters only where the scale can move
@@ -634,7 +726,7 @@ class TorsionEstimator(Estimator):
     def reset(self, m: Measurement) -> Estimate:
         a = float(m.alpha_rad)
         b0 = a - self.params.coil_roll_offset_rad  # the bevel's roll when the coil reads α0
-        self.R = from_swing_twist_scalar(np.asarray(m.axis, dtype=float), b0)
+        self.R = start_frame(np.asarray(m.axis, dtype=float), b0, self._M)
         self.p = np.array(m.position_m, dtype=float)
         self.P = self._P0.copy()
         q, J, sign = self.model.prewound(a, float(m.insert_len_m))
@@ -643,13 +735,16 @@ class TorsionEstimator(Estimator):
         self.alpha_rad = a
         self.theta_rad = unwrap_next_scalar(b0, twist_angle_scalar(self.R))
         self._started = True
-        self._held: list[Estimate] = []
+        self._held: list[tuple[float, float, float, float]] = [(0.0, float(m.dt_s), a, float(m.insert_len_m))] * self.params.output_latency_steps
         return self._output()
 
     def update(self, m: Measurement) -> Estimate:
         if not self._started:
             raise RuntimeError("call reset() with the first measurement before update()")
-        self._predict(float(m.u_insert_m_per_s), float(m.dt_s), float(m.alpha_rad), float(m.insert_len_m))
+        enc = (float(m.u_insert_m_per_s), float(m.dt_s), float(m.alpha_rad), float(m.insert_len_m))
+        if self.params.output_latency_steps:
+            enc = encoders_late(self._held, enc, self.params.output_latency_steps)
+        self._predict(*enc)
         if m.valid:
             self._correct(np.asarray(m.position_m, dtype=float), np.asarray(m.axis, dtype=float))
         self.theta_rad = unwrap_next_scalar(self.theta_rad, twist_angle_scalar(self.R))
@@ -657,8 +752,7 @@ class TorsionEstimator(Estimator):
 
     def _output(self) -> Estimate:
         d = self.params.coil_roll_offset_rad
-        now = Estimate(self.theta_rad + d, self.p.copy(), self.R @ rot_z_scalar(d) if d else self.R.copy())
-        return report_late(self._held, now, self.params.output_latency_steps)
+        return Estimate(self.theta_rad + d, self.p.copy(), self.R @ rot_z_scalar(d) if d else self.R.copy())
 
     def _predict(self, u1: float, dt: float, alpha: float, insert_len: float) -> None:
         pr = self.params
@@ -697,18 +791,18 @@ class TorsionEstimator(Estimator):
 
     def _correct(self, position: np.ndarray, axis: np.ndarray) -> None:
         R = self.R
-        vx, vy, vz = (R.T @ axis).tolist()
+        vx, vy, vz = ((R if self._M is None else R @ self._M).T @ axis).tolist()
         s = math.hypot(vx, vy)
         fa = math.atan2(s, vz) / s if s > 1e-12 else 1.0
         px, py, pz = self.p.tolist()
         qx, qy, qz = position.tolist()
         y = np.array((qx - px, qy - py, qz - pz, vx * fa, vy * fa))
         P = self.P
-        PHt = P @ _HT
-        S = _H @ PHt + self._Rm
+        PHt = P @ self._HmT
+        S = self._Hm @ PHt + self._Rm
         K = np.linalg.solve(S, PHt.T).T
         d = (K @ y).tolist()
-        IKH = _EYE - K @ _H
+        IKH = _EYE - K @ self._Hm
         P = IKH @ P @ IKH.T + K @ self._Rm @ K.T
         self.p = np.array((px + d[0], py + d[1], pz + d[2]))
         self.R = R @ so3_exp_scalar(d[3], d[4], d[5])

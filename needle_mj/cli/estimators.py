@@ -106,13 +106,15 @@ def register(app: typer.Typer) -> None:
         preset: Annotated[str | None, typer.Option("--preset", help="torsion: tissue preset (name or .toml) for its shaft model; default the dataset manifest's parameters.")] = None,
         calibration: Annotated[Path | None, typer.Option("--calibration", help="torsion: a `calibrate` record (.calibration.json): its channel friction and pre-wind; the estimate is then reported in the recording's coil frame and tracker latency (the preset's sensor roll_offset_rad, latency_steps).")] = None,
         prewind_rad: Annotated[float | None, typer.Option("--prewind-rad", help="torsion: the twist each insertion carries in (rad); default on a recording: the preset's [recording] prewind_rad, on a simulated dataset 0.")] = None,
+        friction_scale_std: Annotated[float | None, typer.Option("--friction-scale-std", help="torsion: adapt the shaft's friction per insertion from the heading, with this prior std of its scale about the preset's (e.g. 0.3 for a preset whose friction may be off by ±30 %); default 0: the preset's friction as it is.")] = None,
     ) -> None:
         """Offline RMSE of (sin θ, cos θ) and mean angular error Ω, per insertion and overall."""
         from estimation.training import load, score_estimator
 
-        _check_score_options(model, model_dir, kappa_per_m, preset, calibration, prewind_rad)
+        _check_score_options(model, model_dir, kappa_per_m, preset, calibration, prewind_rad, friction_scale_std)
         ds, insertions = load(dataset)
-        estimator, label = _scored_estimator(model, ds, model_dir, kappa_per_m, preset, calibration, prewind_rad)
+        estimator, label = _scored_estimator(model, ds, model_dir, kappa_per_m, preset, calibration, prewind_rad,
+                                             friction_scale_std)
         t0 = time.perf_counter()
         res = score_estimator(estimator, insertions)
         wall = time.perf_counter() - t0
@@ -198,7 +200,8 @@ def _print_trained(result, threads: int) -> None:
                   highlight=False)
 
 
-def _check_score_options(model: str, model_dir, kappa_per_m, preset, calibration, prewind_rad) -> None:
+def _check_score_options(model: str, model_dir, kappa_per_m, preset, calibration, prewind_rad,
+                         friction_scale_std=None) -> None:
     """`score`'s options checked before the dataset is read (one line each)."""
     from needle_mj.cli.support import UserError, check_prewind_option
 
@@ -212,12 +215,15 @@ def _check_score_options(model: str, model_dir, kappa_per_m, preset, calibration
             f"--model-dir {model_dir} has no ekf.json (the EKF's Q tuned on that model's training split); "
             "leave out --model-dir for the default Q, or train the model with --tune-ekf"
         )
-    if (preset is not None or calibration is not None or prewind_rad is not None) and model != "torsion":
-        raise UserError("--preset, --calibration and --prewind-rad are options of the torsion estimator")
+    if (preset is not None or calibration is not None or prewind_rad is not None
+            or friction_scale_std is not None) and model != "torsion":
+        raise UserError("--preset, --calibration, --prewind-rad and --friction-scale-std are options of the torsion estimator")
+    if friction_scale_std is not None and not (math.isfinite(friction_scale_std) and 0.0 <= friction_scale_std <= 2.0):
+        raise UserError(f"--friction-scale-std must be in [0, 2] (a std of the friction scale, 1 = the preset's), got {friction_scale_std}")
     check_prewind_option(prewind_rad)
 
 
-def _scored_estimator(model: str, ds, model_dir, kappa_per_m, preset, calibration, prewind_rad):
+def _scored_estimator(model: str, ds, model_dir, kappa_per_m, preset, calibration, prewind_rad, friction_scale_std=None):
     """The estimator `score` runs and its label: a model directory (the LSTM) or a registered
     name with its options from the dataset's manifest (and, for torsion, the preset, the
     calibration record, or on a recording the preset's recording defaults)."""
@@ -248,6 +254,8 @@ def _scored_estimator(model: str, ds, model_dir, kappa_per_m, preset, calibratio
                 )
         if model == "torsion":
             opts.update(_torsion_options(ds, kappa_per_m, preset, calibration, prewind_rad))
+            if friction_scale_std is not None:
+                opts["scale_std"] = friction_scale_std
         estimator, label = make_estimator(model, model_dir=model_dir, **opts), model
     elif path.exists():
         raise UserError(f"MODEL {model} is a file, not a model directory")

@@ -284,23 +284,25 @@ def test_prewind_leaves_the_steady_windup():
 
 def test_coil_frame_and_tracker_latency():
     """Frictionless needle: the bevel follows α. With the estimate reported in a coil frame
-    rolled by δ whose first reading defines θ = α0, and 2 samples late, the output is α two
-    samples back, and R̃ is the bevel frame rolled by δ."""
+    rolled by δ whose first reading defines θ = α0, and the encoders taken 2 samples late, the
+    output is α two samples back, and R̃ is the bevel frame rolled by δ."""
     from needle_mj.geometry import twist_angle
 
     tissue, setup = _frictionless()
     obs = run_open_loop(Simulator(tissue, setup=setup, sensor=NOISE_FREE), 5, 0.02)
     ms = [Measurement.from_observation(o) for o in obs]
     delta = 0.3
-    for est in (make_estimator("torsion", tissue=tissue, setup=setup, coil_roll_offset_rad=delta, output_latency_steps=2),
-                make_estimator("torsion", tissue=tissue, setup=setup, coil_roll_offset_rad=delta,
-                               output_latency_steps=2).batch(1)):
+    # NOISE_FREE's coil is coaxial: the filter is told so (its default is the preset's tilted mount)
+    opts = dict(tissue=tissue, setup=setup, coil_roll_offset_rad=delta, output_latency_steps=2, axis_tilt_rad=(0.0, 0.0))
+    for est in (make_estimator("torsion", **opts), make_estimator("torsion", **opts).batch(1)):
         one = not hasattr(est, "n")
         es = [est.reset(ms[0]) if one else est.reset(ms[:1])[0]]
         es += [est.update(m) if one else est.update([m])[0] for m in ms[1:]]
         theta = np.array([e.theta_rad for e in es])
         alpha = np.array([m.alpha_rad for m in ms])
-        np.testing.assert_allclose(theta[:3], alpha[0], atol=1e-9)
+        # the encoders wait at rest for 2 samples; this simulated reading has no latency, so it
+        # moves meanwhile and the position update touches the roll, by ~1e-8 rad
+        np.testing.assert_allclose(theta[:3], alpha[0], atol=1e-6)
         np.testing.assert_allclose(theta[2:], alpha[:-2], atol=0.02)
         np.testing.assert_allclose(twist_angle(np.array([e.rotation for e in es])), (theta + np.pi) % (2 * np.pi) - np.pi,
                                    atol=1e-6)
@@ -370,3 +372,47 @@ def test_score_torsion_on_a_recording_starts_from_the_expected_prewind(tmp_path)
     assert default == pytest.approx(explicit, rel=1e-12)
     assert default < 0.5 * untwisted
     assert_refused(cli("score", "ekf", rec, "--prewind-rad", "0.4"), "options of the torsion estimator")
+
+
+def test_start_frame_puts_the_tilted_coil_axis_on_the_first_reading():
+    """The starting bevel frame of a tilted coil: its sensed axis R·M·e_z is the reading and its
+    roll the one asked for; a coaxial coil starts on the reading itself."""
+    from estimation.torsion_aware import start_frame
+    from needle_mj.geometry import twist_angle_scalar
+
+    p = TorsionParams(axis_mount_roll_rad=0.53, axis_tilt_rad=(-0.026, 0.031))
+    M = p.axis_mount()
+    axis = np.array([0.1, -0.2, 0.97]) / np.linalg.norm([0.1, -0.2, 0.97])
+    R = start_frame(axis, 0.7, M)
+    np.testing.assert_allclose(R @ M[:, 2], axis, atol=1e-12)
+    assert twist_angle_scalar(R) == pytest.approx(0.7, abs=1e-12)
+    assert np.linalg.norm(R[:, 2] - axis) == pytest.approx(math.hypot(0.026, 0.031), rel=0.05)  # the tangent is the tilt off
+    np.testing.assert_allclose(start_frame(axis, 0.7, None)[:, 2], axis, atol=1e-12)
+    assert TorsionParams().axis_mount() is None
+
+
+def test_friction_scale_is_recovered_through_a_tilted_coil():
+    """1.5× the modelled friction, read through a coil tilted 3.4° off the tangent (noise-free).
+    The filter that knows the mount recovers the scale and the roll; told the coil is coaxial,
+    it reads the axis's circling as bending and ends far from the true scale."""
+    tilted = NOISE_FREE.model_copy(
+        update={"axis_tilt_rad": (-0.04, 0.045), "roll_offset_rad": 0.5})
+    g = load_tissue("gelatin")
+    fr = g.friction.model_copy(update={"coulomb_spread": 0.0, "depth_variation": 0.0, "stick_slip_ratio": 1.0,
+                                       "presliding_rad": 0.0})
+    nominal = g.model_copy(update={"friction": fr, "setup": {}})
+    true = nominal.model_copy(update={"friction": fr.model_copy(update={"coulomb_nm_per_m": fr.coulomb_nm_per_m * 1.5})})
+    d = SetupParams()
+    setup = SetupParams(coulomb_nm_per_m=d.coulomb_nm_per_m * 1.5, coulomb_curvature_nm=d.coulomb_curvature_nm * 1.5)
+    obs = run_open_loop(Simulator(true, setup=setup, sensor=tilted), 3, 0.06)
+    opts = dict(sensor=tilted, axis_std_rad=1e-3, position_std_m=1e-4, scale_std=0.3)
+    known = TorsionEstimator(TorsionParams.from_preset(nominal, **opts))
+    assert known.params.axis_tilt_rad == (-0.04, 0.045)  # the mount comes from the sensor
+    err_known = _run(known, obs)
+    blind = TorsionEstimator(TorsionParams.from_preset(nominal, axis_tilt_rad=(0.0, 0.0), **opts))
+    err_blind = _run(blind, obs)
+    half = len(obs) // 2
+    assert known.scale == pytest.approx(1.5, rel=0.05)
+    assert err_known[half:].mean() < math.radians(3.0)
+    assert abs(blind.scale - 1.5) > 3 * abs(known.scale - 1.5)
+    assert err_blind[half:].mean() > 2 * err_known[half:].mean()
