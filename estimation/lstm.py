@@ -28,13 +28,17 @@ to well within 1e-5 (tests/estimation/test_lstm.py).
 Ensembles. A model directory may hold K members trained on different validation folds
 (the authors' demo uses 3). The estimate averages the members' (sin, cos) outputs; the
 spread, the RMS angular deviation of the members' θ̃ from the ensemble's (rad), is kept in
-`LSTMEstimator.spread_rad` (and `LSTMBatch.spread_rad`) as a confidence; 0 for K = 1.
+`LSTMEstimator.spread_rad` (and `LSTMBatch.spread_rad`); 0 for K = 1. The spread ranks the real
+error poorly; a model directory calibrated by `needle-mj confidence` (estimation.confidence)
+also gives `interval_rad`: the bound on |θ̃ − θ| that the stated share of steps stays under
+(NaN without a calibration).
 
 Shapes: T samples of one insertion, n insertions, K members, H hidden units.
 """
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Mapping, Sequence
 
@@ -246,11 +250,19 @@ class LSTMEstimator(Estimator):
 
     name = "lstm"
 
-    def __init__(self, arch: Architecture, members: Sequence[Mapping[str, np.ndarray]], z_max_m: float = Z_MAX_M):
+    def __init__(self, arch: Architecture, members: Sequence[Mapping[str, np.ndarray]], z_max_m: float = Z_MAX_M,
+                 confidence=None):
         self.arch = arch
         self.core = NumpyEnsemble(arch, members)
         self.z_max_m = float(z_max_m)
         self.spread_rad = 0.0
+        self.confidence = confidence  # estimation.confidence.Calibration or None
+        self.interval_rad = math.nan
+        if confidence is not None:
+            from estimation.confidence import ReversalClock
+
+            self._clock = ReversalClock()
+            self._edges, self._bounds = list(confidence.edges), list(confidence.bounds_rad)
         self._members = [dict(m) for m in members]
         self._h: list[np.ndarray] | None = None
         self._c: list[np.ndarray] | None = None
@@ -260,13 +272,17 @@ class LSTMEstimator(Estimator):
     def from_model_dir(cls, path) -> "LSTMEstimator":
         from estimation.modeldir import load_model_dir
 
+        from estimation.confidence import read as read_confidence
+
         bundle = load_model_dir(path)
-        return cls(bundle.architecture, bundle.members, bundle.z_max_m)
+        return cls(bundle.architecture, bundle.members, bundle.z_max_m, read_confidence(path))
 
     def reset(self, m: Measurement) -> Estimate:
         self._h = [np.zeros(self.core.H) for _ in range(self.core.K)]
         self._c = [np.zeros(self.core.H) for _ in range(self.core.K)]
         self._theta = None
+        if self.confidence is not None:
+            self._clock.reset()
         return self.update(m)
 
     def update(self, m: Measurement) -> Estimate:
@@ -291,6 +307,11 @@ class LSTMEstimator(Estimator):
             raw = math.atan2(sum(v[0] for v in ys), sum(v[1] for v in ys))
             dev = [wrap_angle_scalar(math.atan2(v[0], v[1]) - raw) for v in ys]
             self.spread_rad = math.sqrt(sum(d * d for d in dev) / len(dev))
+        if self.confidence is not None:
+            cond = self.confidence.condition
+            since = self._clock.update(al, 0.0 if self._theta is None else float(m.dt_s))
+            f = self.spread_rad if cond == "spread_rad" else (since if cond == "time_since_reversal_s" else 0.0)
+            self.interval_rad = self._bounds[bisect.bisect_right(self._edges, f)]
         # unwrap along the insertion; the first estimate goes on α's branch (θ starts at α)
         self._theta = unwrap_next_scalar(al if self._theta is None else self._theta, raw)
         return Estimate(self._theta, np.array((px, py, pz)), from_swing_twist_scalar((ex, ey, ez), self._theta))
@@ -299,7 +320,7 @@ class LSTMEstimator(Estimator):
         return LSTMBatch(self, n)
 
     def clone(self) -> "LSTMEstimator":
-        return LSTMEstimator(self.arch, self._members, self.z_max_m)
+        return LSTMEstimator(self.arch, self._members, self.z_max_m, self.confidence)
 
 
 class LSTMBatch(BatchEstimator):
@@ -310,10 +331,16 @@ class LSTMBatch(BatchEstimator):
         self.z_max_m = est.z_max_m
         self.n = n
         self.spread_rad = np.zeros(n)
+        self.confidence = est.confidence
+        self.interval_rad = np.full(n, math.nan)
 
     def reset(self, ms: Sequence[Measurement]) -> list[Estimate]:
         self._h, self._c = self.core.zero_state(self.n)
         self._theta = None
+        if self.confidence is not None:
+            from estimation.confidence import ReversalClock
+
+            self._clocks = [ReversalClock() for _ in range(self.n)]
         return self.update(ms)
 
     def update(self, ms: Sequence[Measurement]) -> list[Estimate]:
@@ -324,6 +351,12 @@ class LSTMBatch(BatchEstimator):
         alpha = np.array([m.alpha_rad for m in ms], dtype=float)
         y, self._h, self._c = self.core.step(features(pos, axis, alpha, self.z_max_m), self._h, self._c)
         raw, self.spread_rad = combine(y)
+        if self.confidence is not None:
+            cond = self.confidence.condition
+            since = np.array([c.update(float(a), 0.0 if self._theta is None else float(m.dt_s))
+                              for c, a, m in zip(self._clocks, alpha, ms)])
+            f = self.spread_rad if cond == "spread_rad" else (since if cond == "time_since_reversal_s" else np.zeros(self.n))
+            self.interval_rad = self.confidence.interval_rad(f)
         prev = alpha if self._theta is None else self._theta
         d = raw - prev
         self._theta = prev + wrap_angle(d)

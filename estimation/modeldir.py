@@ -9,6 +9,8 @@
     MODEL/metrics.json         val_rmse, train_rmse, epochs, n_train, n_val, ... (+ history)
     MODEL/ekf.json             optional: the EKF's Q tuned on the same training split
     MODEL/README.md            optional: a human-readable note
+    MODEL/confidence.json      optional: the calibrated roll-error interval
+                               (estimation.confidence; written by `needle-mj confidence`)
 
 Loading reads only JSON and safetensors, so it never runs code. A directory is refused,
 with one line naming the problem, when a required file is missing, when it holds a
@@ -36,9 +38,10 @@ WEIGHTS_FILE = "weights.safetensors"
 METRICS_FILE = "metrics.json"
 EKF_FILE = "ekf.json"
 NOTE_FILE = "README.md"
+CONFIDENCE_FILE = "confidence.json"  # estimation.confidence (kept in step there)
 
 REQUIRED_FILES = (CONFIG_FILE, WEIGHTS_FILE, METRICS_FILE)
-OPTIONAL_FILES = (EKF_FILE, NOTE_FILE)
+OPTIONAL_FILES = (EKF_FILE, NOTE_FILE, CONFIDENCE_FILE)
 PICKLE_LIKE_SUFFIXES = (".pt", ".pth", ".pkl", ".pickle", ".bin", ".ckpt", ".joblib", ".npy", ".npz", ".h5", ".keras")
 REQUIRED_METRICS = ("val_rmse", "train_rmse", "epochs", "n_train", "n_val")
 REQUIRED_CONFIG_KEYS = ("schema_version", "kind", "architecture", "features", "target", "split", "training", "metrics")
@@ -260,6 +263,13 @@ def load_model_dir(directory: str | Path) -> ModelBundle:
         try:
             load_params(d / EKF_FILE)
         except ValueError as err:
+            raise ModelDirError(str(err)) from None
+    if (d / CONFIDENCE_FILE).is_file():
+        from estimation.confidence import ConfidenceError, read as read_confidence
+
+        try:
+            read_confidence(d)
+        except ConfidenceError as err:
             raise ModelDirError(str(err)) from None
     return ModelBundle(path=d, config=cfg, architecture=arch, members=members, metrics=metrics)
 

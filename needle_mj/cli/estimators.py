@@ -2,6 +2,7 @@
 
     needle-mj train DATASET --out MODEL [--seed S] [--epochs E] [--target roll|tracker] [...]
     needle-mj score MODEL DATASET [--json] [--model-dir DIR] [--kappa-per-m K]
+    needle-mj confidence MODEL DATASET [--coverage 0.9] [--condition spread_rad] [--bins 4]
 
 `score`'s MODEL is a model directory (the LSTM) or the name of a registered estimator
 ("rigid", "ekf", "oracle", ...), so baselines are scored by the same command on the same
@@ -125,10 +126,40 @@ def register(app: typer.Typer) -> None:
                 f"{label} gave non-finite estimates on {dataset}"
                 + (f" (insertion {bad[0]}, {len(bad)} insertion(s) in all)" if bad else "")
             )
+        conf = _confidence_of(model, insertions) if label.startswith("lstm (") else None
         if as_json:
-            sys.stdout.write(json.dumps(res.to_json(), allow_nan=False) + "\n")
+            # the contract's keys unchanged; a calibrated model adds its interval's record
+            sys.stdout.write(json.dumps({**res.to_json(), **({"confidence": conf} if conf else {})}, allow_nan=False) + "\n")
             return
         _print_scores(res, label, dataset, wall)
+        if conf:
+            _print_confidence(conf)
+
+    @app.command()
+    @guarded
+    def confidence(
+        model: Annotated[Path, typer.Argument(help="Model directory (an LSTM; --condition spread_rad needs an ensemble).")],
+        dataset: Annotated[Path, typer.Argument(help="Calibration insertions the model never trained on (e.g. the rest of your recordings: needle-mj subset).")],
+        coverage: Annotated[float, typer.Option(help="Share of steps whose roll error the interval must cover.")] = 0.9,
+        condition: Annotated[str, typer.Option(help="What the interval's width follows: spread_rad (the ensemble's spread), time_since_reversal_s, or none (one width).")] = "spread_rad",
+        bins: Annotated[int, typer.Option(min=1, max=32, help="Bins of the condition (each at least 20 calibration samples).")] = 4,
+    ) -> None:
+        """Calibrate the model's confidence: split-conformal bounds on its roll error, written to
+        MODEL/confidence.json (then `score` reports coverage and LSTMEstimator.interval_rad the bound)."""
+        from estimation.confidence import ConfidenceError, calibrate_model, write
+        from estimation.modeldir import ModelDirError
+
+        if not (math.isfinite(coverage) and 0.5 <= coverage < 1.0):
+            raise UserError(f"--coverage must be in [0.5, 1), got {coverage}")
+        try:
+            cal, stats = calibrate_model(model, dataset, coverage, condition, bins)
+        except (ConfidenceError, ModelDirError) as err:
+            raise UserError(str(err)) from None
+        path = write(model, cal)
+        widths = ", ".join(f"{math.degrees(b):.1f}°" for b in cal.bounds_rad)
+        console.print(f"{cal.condition}: {len(cal.bounds_rad)} bin(s), bounds {widths} at {coverage:.0%} "
+                      f"({stats['n_samples']} samples of {len(cal.source['insertions'])} insertions); written to {path}",
+                      highlight=False)
 
 
 def _train_request(out, seed, epochs, patience, hidden_size, ensemble, batch_size, learning_rate, dropout, threads,
@@ -301,6 +332,27 @@ def _torsion_options(ds, kappa_per_m, preset, calibration, prewind_rad) -> dict:
     if prewind_rad is not None:
         opts["prewind_rad"] = prewind_rad
     return opts
+
+
+def _confidence_of(model: str, insertions) -> dict | None:
+    """The model directory's calibrated interval assessed on the scored insertions, or None."""
+    from estimation.confidence import assess_model
+
+    return assess_model(Path(model), insertions)
+
+
+def _print_confidence(conf: dict) -> None:
+    from needle_mj.cli.support import console
+
+    def rho(v) -> str:
+        return "n/a" if v is None else f"{v:.2f}"
+
+    console.print(
+        f"confidence ({conf['condition']}): {conf['coverage']:.1%} of samples inside the stated {conf['coverage_target']:.0%} "
+        f"interval, mean width ±{math.degrees(conf['mean_interval_rad']):.1f}°; Spearman with the error: "
+        f"spread {rho(conf['spearman_spread_error'])}, interval {rho(conf['spearman_interval_error'])}",
+        highlight=False,
+    )
 
 
 def _print_scores(res, label: str, dataset, wall: float) -> None:
