@@ -146,7 +146,8 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Calibrate the model's confidence: split-conformal bounds on its roll error, written to
         MODEL/confidence.json (then `score` reports coverage and LSTMEstimator.interval_rad the bound)."""
-        from estimation.confidence import ConfidenceError, calibrate_model, write
+        from estimation.confidence import ConfidenceError
+        from estimation.confidence_run import calibrate_model, write
         from estimation.modeldir import ModelDirError
 
         if not (math.isfinite(coverage) and 0.5 <= coverage < 1.0):
@@ -336,7 +337,7 @@ def _torsion_options(ds, kappa_per_m, preset, calibration, prewind_rad) -> dict:
 
 def _confidence_of(model: str, insertions) -> dict | None:
     """The model directory's calibrated interval assessed on the scored insertions, or None."""
-    from estimation.confidence import assess_model
+    from estimation.confidence_run import assess_model
 
     return assess_model(Path(model), insertions)
 

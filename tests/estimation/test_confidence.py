@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from estimation import confidence as cf
+from estimation.confidence_run import ensemble_outputs
 from estimation.lstm import LSTMEstimator
 from estimation.training import load, measurements
 from tests.cli import run as cli
@@ -130,7 +131,7 @@ def test_cli_calibrates_reports_and_steps_the_interval(ensemble, tmp_path):
     # the online estimator states the same bound at each step as the offline run
     est = LSTMEstimator.from_model_dir(model)
     _, ins = load(cal_dir)
-    (theta, spread), = cf.ensemble_outputs(est.core, ins[:1])
+    (theta, spread), = ensemble_outputs(est.core, ins[:1])
     ms = measurements(ins[0])
     got = []
     for k, m in enumerate(ms):
