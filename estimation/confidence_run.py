@@ -64,26 +64,48 @@ def samples(core, insertions: Sequence[Mapping[str, np.ndarray]], condition: str
     return np.concatenate(errs), feat, np.concatenate(spreads), errs
 
 
-def check_not_in_sample(config: Mapping[str, Any], dataset_dir: Path, ids: Sequence[int]) -> None:
-    """Refuse calibration insertions that trained the model: their errors understate the error
-    on new insertions, and the interval would undercover. Detected where the model's config
-    names the dataset (its path; a fine-tuned model's lineage also its fingerprint)."""
+def family(dataset_dir: str | Path) -> set[str]:
+    """The fingerprints of a dataset and of every dataset it was cut from (`needle-mj subset`
+    records its parent's, and the parent's own subset record, in the manifest). Subsets keep
+    the insertion ids, so two datasets of one family share an id only where they share that
+    insertion."""
     from needle_mj.dataset import dataset_fingerprint
 
-    here = str(Path(dataset_dir).resolve())
+    d = Path(dataset_dir)
+    out = {dataset_fingerprint(d)}
+    try:
+        sub = json.loads((d / "manifest.json").read_text()).get("subset")
+    except (OSError, ValueError, AttributeError):
+        sub = None
+    while isinstance(sub, dict):
+        if isinstance(sub.get("parent_fingerprint"), str):
+            out.add(sub["parent_fingerprint"])
+        sub = sub.get("parent_subset")
+    return out
+
+
+def check_not_in_sample(config: Mapping[str, Any], dataset_dir: Path, ids: Sequence[int]) -> None:
+    """Refuse calibration insertions that trained the model: their errors understate the error
+    on new insertions, and the interval would undercover. Detected where the model's training
+    dataset (config.json's dataset path, a fine-tuned model's lineage fingerprint) is the
+    calibration dataset or of its family (`family`: a subset of it, or cut from the same parent)."""
     trained: set[int] = set()
     for m in (config.get("split") or {}).get("members") or []:
         trained.update(int(i) for i in m.get("train", []) + m.get("val", []))
-    same = (config.get("dataset") or {}).get("path") == here
-    lineage = config.get("lineage") or {}
-    lin_ds = lineage.get("dataset") or {}
-    if lin_ds.get("path") == here or (lin_ds.get("fingerprint") and lin_ds.get("fingerprint") == dataset_fingerprint(dataset_dir)):
-        same = True
-    if same and trained & set(ids):
+    mine = family(dataset_dir)
+    theirs: set[str] = set()
+    path = (config.get("dataset") or {}).get("path")
+    if isinstance(path, str) and (Path(path) / "manifest.json").is_file():
+        theirs |= family(path)
+    fp = ((config.get("lineage") or {}).get("dataset") or {}).get("fingerprint")
+    if isinstance(fp, str):
+        theirs.add(fp)
+    same_path = isinstance(path, str) and path == str(Path(dataset_dir).resolve())
+    overlap = trained & set(ids)
+    if overlap and (same_path or mine & theirs):
         raise ConfidenceError(
-            f"{dataset_dir} trained this model ({len(trained & set(ids))} of its insertions were in its training or "
-            "validation split): calibrate on insertions it never saw, e.g. the rest of your recordings "
-            "(needle-mj subset)")
+            f"{dataset_dir} holds {len(overlap)} insertion(s) that trained or validated this model: calibrate on "
+            "insertions it never saw, e.g. the rest of your recordings (needle-mj subset)")
 
 
 def calibrate_model(model_dir: str | Path, dataset_dir: str | Path, coverage: float = DEFAULT_COVERAGE,

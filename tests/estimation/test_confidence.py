@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from estimation import confidence as cf
+from estimation import confidence_run as cf_run
 from estimation.confidence_run import ensemble_outputs
 from estimation.lstm import LSTMEstimator
 from estimation.training import load, measurements
@@ -118,7 +119,7 @@ def test_cli_calibrates_reports_and_steps_the_interval(ensemble, tmp_path):
     model = tmp_path / "model"
     shutil.copytree(src, model)
     refused = cli("confidence", str(model), str(train_dir))
-    assert refused.returncode != 0 and "trained this model" in refused.stderr
+    assert refused.returncode != 0 and "trained or validated this model" in refused.stderr
     ok = cli("confidence", str(model), str(cal_dir), "--coverage", "0.8", "--bins", "2")
     assert ok.returncode == 0, ok.stderr
     cal = cf.read(model)
@@ -150,3 +151,20 @@ def test_cli_calibrates_reports_and_steps_the_interval(ensemble, tmp_path):
                   "--no-tune-ekf", "--threads", "1")
     assert retrain.returncode == 0, retrain.stderr
     assert not (model / cf.CONFIDENCE_FILE).exists()
+
+
+def test_in_sample_calibration_is_refused_across_subsets(tmp_path):
+    """A model trained on one part of a split may be calibrated on the other part, not on the
+    whole dataset (it holds the training insertions) nor on the part itself."""
+    from needle_mj.experiments.realdata.importing import write_subset
+    from tests.estimation.helpers import synthetic_dataset
+
+    parent = synthetic_dataset(tmp_path / "all", n_insertions=6, n_steps=40)
+    fit_ids, _ = write_subset(parent, tmp_path / "fit", part="fit", seed=0, fraction=0.5)
+    held_ids, _ = write_subset(parent, tmp_path / "held", part="heldout", seed=0, fraction=0.5)
+    config = {"split": {"members": [{"train": fit_ids[:-1], "val": fit_ids[-1:]}]},
+              "dataset": {"path": str((tmp_path / "fit").resolve())}}
+    cf_run.check_not_in_sample(config, tmp_path / "held", held_ids)  # never trained: fine
+    for where, ids in ((parent, list(range(6))), (tmp_path / "fit", fit_ids)):
+        with pytest.raises(cf.ConfidenceError, match="trained or validated this model"):
+            cf_run.check_not_in_sample(config, where, ids)
