@@ -263,6 +263,12 @@ def test_score_torsion_from_the_manifest(gel6, synthetic):
     assert_refused(cli("score", "torsion", str(gel6), "--preset", "no_such_tissue"), "unknown tissue")
     assert_refused(cli("score", "torsion", str(gel6), "--calibration", str(gel6 / "nope.json")), "calibration record not found")
     assert_refused(cli("score", "ekf", str(gel6), "--preset", "gelatin"), "options of the torsion estimator")
+    # the friction adaptation is the torsion filter's, and a std of a scale
+    adapted = cli("score", "torsion", str(gel6), "--json", "--friction-scale-std", "0.3")
+    assert adapted.returncode == 0, adapted.stderr
+    assert json.loads(adapted.stdout)["rmse"] != res["rmse"]  # the scale state moved the estimate
+    assert_refused(cli("score", "rigid", str(gel6), "--friction-scale-std", "0.3"), "options of the torsion estimator")
+    assert_refused(cli("score", "torsion", str(gel6), "--friction-scale-std", "-1"), "--friction-scale-std must be in [0, 2]")
 
 
 def test_prewind_leaves_the_steady_windup():
