@@ -59,7 +59,8 @@ tissue Coulomb and viscous densities and the stick–slip ratio from the tissue 
 (its nominal values: the per-insertion scale is what s estimates); κ the preset's mean
 curvature; R from the 5-DOF sensor RMS exactly as in the EKF (`EKFParams.from_sensor`).
 Filter noise: q_pos is the EKF's tuned default (`estimation.ekf.DEFAULT_Q`, flat at its
-floor there); q_bend follows from the preset's curvature spread (`CURVATURE_MEMORY_M`). q_roll (rad² per rad of modelled tip rotation: unmodelled
+floor there); q_bend too, except with the friction scale estimated, where it follows from the
+preset's curvature spread (`CURVATURE_MEMORY_M`). q_roll (rad² per rad of modelled tip rotation: unmodelled
 geometric and tissue effects), q_twist (rad² per rad of modelled windup change: the lag's
 sensitivity to unmodelled friction), the scale's prior `scale_std` and its random walk
 q_scale (1/m inserted: friction varying along depth) were chosen on training data only;
@@ -159,8 +160,11 @@ whatever else moves the heading: with a tilted coil, the roll, and so the fricti
 (on the 41 fit insertions of the authors' gelatin recordings the scale ran to 1.7–2.2 with the
 calibrated preset). A random walk that keeps up with a constant κ error over a length ℓ has
 q = σ_κ²·ℓ; ℓ = 1.5 cm, a fifth of the deepest insertion, was the best of 1e-3, 1e-2 and
-4.5e-2 rad²/m (ℓ 0.14, 1.4 and 6.5 cm) on the fit part only (benchmarks/RESULTS.md). With the
-friction scale off it changes the roll by nothing measurable (0.103 either way on that part)."""
+4.5e-2 rad²/m (ℓ 0.14, 1.4 and 6.5 cm) on the fit part only (benchmarks/RESULTS.md). It is used
+only where the scale is estimated. With the scale off, the roll has no state to absorb the
+residual, and the larger q_bend only lets unmodelled heading errors reach the roll through the
+kinematics' cross-covariance: nothing measurable on the real fit part (0.103 either way), worse on
+30 randomized simulated gelatin insertions (generate --randomize seed 1: 0.259 → 0.294)."""
 
 SCALE_BOUNDS = (0.1, 10.0)
 """The friction scale is kept in this range (a filter excursion must not give negative or
@@ -264,6 +268,9 @@ class TorsionParams(BaseModel):
         bounds = np.concatenate([[0.0], np.cumsum(lengths)]) - lengths.sum()
         dens = [setup.coulomb_nm_per_m + setup.coulomb_curvature_nm * seg.curvature_per_m for seg in setup.route]
         r = EKFParams.from_sensor(sensor.position_rms_5dof_m, sensor.angle_rms_5dof_rad)
+        # the curvature's share of the bending noise where the friction scale is estimated
+        # (CURVATURE_MEMORY_M says why, and why not otherwise)
+        adapting = values.get("scale_std", DEFAULTS["scale_std"]) > 0 or values.get("q_scale_per_m", DEFAULTS["q_scale_per_m"]) > 0
         base = dict(
             length_m=needle.length_m,
             torsional_rigidity_nm2=needle.torsional_rigidity_nm2,
@@ -277,7 +284,8 @@ class TorsionParams(BaseModel):
             position_std_m=r.position_std_m,
             axis_std_rad=r.axis_std_rad,
             q_pos_m2_per_m=DEFAULT_Q["q_pos_m2_per_m"],
-            q_bend_rad2_per_m=max(DEFAULT_Q["q_bend_rad2_per_m"], preset.curvature.spread_per_m**2 * CURVATURE_MEMORY_M),
+            q_bend_rad2_per_m=(max(DEFAULT_Q["q_bend_rad2_per_m"], preset.curvature.spread_per_m**2 * CURVATURE_MEMORY_M)
+                               if adapting else DEFAULT_Q["q_bend_rad2_per_m"]),
             # the 5-DOF reading is the coil's axis, simulated or recorded (needle_mj.sensors)
             axis_mount_roll_rad=sensor.roll_offset_rad,
             axis_tilt_rad=tuple(float(v) for v in sensor.axis_tilt_rad),
