@@ -20,7 +20,7 @@ from typer.testing import CliRunner
 from needle_mj.cli import app as cli
 
 ROOT = Path(__file__).resolve().parents[3]
-HELP_ORDER = ["tissues", "demo", "view", "generate", "train", "score", "evaluate", "reproduce", "import", "subset",
+HELP_ORDER = ["tissues", "demo", "view", "generate", "train", "score", "confidence", "evaluate", "reproduce", "import", "subset",
               "replay", "calibrate", "export", "benchmark", "learning-curve"]
 
 
