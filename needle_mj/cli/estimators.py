@@ -2,6 +2,7 @@
 
     needle-mj train DATASET --out MODEL [--seed S] [--epochs E] [--target roll|tracker] [...]
     needle-mj score MODEL DATASET [--json] [--model-dir DIR] [--kappa-per-m K]
+    needle-mj confidence MODEL DATASET [--coverage 0.9] [--condition spread_rad] [--bins 4]
 
 `score`'s MODEL is a model directory (the LSTM) or the name of a registered estimator
 ("rigid", "ekf", "oracle", ...), so baselines are scored by the same command on the same
@@ -107,13 +108,15 @@ def register(app: typer.Typer) -> None:
         preset: Annotated[str | None, typer.Option("--preset", help="torsion: tissue preset (name or .toml) for its shaft model; default the dataset manifest's parameters.")] = None,
         calibration: Annotated[Path | None, typer.Option("--calibration", help="torsion: a `calibrate` record (.calibration.json): its channel friction and pre-wind; the estimate is then reported in the recording's coil frame and tracker latency (the preset's sensor roll_offset_rad, latency_steps).")] = None,
         prewind_rad: Annotated[float | None, typer.Option("--prewind-rad", help="torsion: the twist each insertion carries in (rad); default on a recording: the preset's [recording] prewind_rad, on a simulated dataset 0.")] = None,
+        friction_scale_std: Annotated[float | None, typer.Option("--friction-scale-std", help="torsion: adapt the shaft's friction per insertion from the heading, with this prior std of its scale about the preset's (e.g. 0.3 for a preset whose friction may be off by ±30 %); default 0: the preset's friction as it is.")] = None,
     ) -> None:
         """Offline RMSE of (sin θ, cos θ) and mean angular error Ω, per insertion and overall."""
         from estimation.training import load, score_estimator
 
-        _check_score_options(model, model_dir, kappa_per_m, preset, calibration, prewind_rad)
+        _check_score_options(model, model_dir, kappa_per_m, preset, calibration, prewind_rad, friction_scale_std)
         ds, insertions = load(dataset)
-        estimator, label = _scored_estimator(model, ds, model_dir, kappa_per_m, preset, calibration, prewind_rad)
+        estimator, label = _scored_estimator(model, ds, model_dir, kappa_per_m, preset, calibration, prewind_rad,
+                                             friction_scale_std)
         t0 = time.perf_counter()
         res = score_estimator(estimator, insertions)
         wall = time.perf_counter() - t0
@@ -124,10 +127,41 @@ def register(app: typer.Typer) -> None:
                 f"{label} gave non-finite estimates on {dataset}"
                 + (f" (insertion {bad[0]}, {len(bad)} insertion(s) in all)" if bad else "")
             )
+        conf = _confidence_of(model, insertions) if label.startswith("lstm (") else None
         if as_json:
-            sys.stdout.write(json.dumps(res.to_json(), allow_nan=False) + "\n")
+            # the contract's keys unchanged; a calibrated model adds its interval's record
+            sys.stdout.write(json.dumps({**res.to_json(), **({"confidence": conf} if conf else {})}, allow_nan=False) + "\n")
             return
         _print_scores(res, label, dataset, wall)
+        if conf:
+            _print_confidence(conf)
+
+    @app.command()
+    @guarded
+    def confidence(
+        model: Annotated[Path, typer.Argument(help="Model directory (an LSTM; --condition spread_rad needs an ensemble).")],
+        dataset: Annotated[Path, typer.Argument(help="Calibration insertions the model never trained on (e.g. the rest of your recordings: needle-mj subset).")],
+        coverage: Annotated[float, typer.Option(help="Share of steps whose roll error the interval must cover.")] = 0.9,
+        condition: Annotated[str, typer.Option(help="What the interval's width follows: spread_rad (the ensemble's spread), time_since_reversal_s, or none (one width).")] = "spread_rad",
+        bins: Annotated[int, typer.Option(min=1, max=32, help="Bins of the condition (each at least 20 calibration samples).")] = 4,
+    ) -> None:
+        """Calibrate the model's confidence: split-conformal bounds on its roll error, written to
+        MODEL/confidence.json (then `score` reports coverage and LSTMEstimator.interval_rad the bound)."""
+        from estimation.confidence import ConfidenceError
+        from estimation.confidence_run import calibrate_model, write
+        from estimation.modeldir import ModelDirError
+
+        if not (math.isfinite(coverage) and 0.5 <= coverage < 1.0):
+            raise UserError(f"--coverage must be in [0.5, 1), got {coverage}")
+        try:
+            cal, stats = calibrate_model(model, dataset, coverage, condition, bins)
+        except (ConfidenceError, ModelDirError) as err:
+            raise UserError(str(err)) from None
+        path = write(model, cal)
+        widths = ", ".join(f"{math.degrees(b):.1f}°" for b in cal.bounds_rad)
+        console.print(f"{cal.condition}: {len(cal.bounds_rad)} bin(s), bounds {widths} at {coverage:.0%} "
+                      f"({stats['n_samples']} samples of {len(cal.source['insertions'])} insertions); written to {path}",
+                      highlight=False)
 
 
 def _train_request(out, seed, epochs, patience, hidden_size, ensemble, batch_size, learning_rate, dropout, threads,
@@ -199,7 +233,8 @@ def _print_trained(result, threads: int) -> None:
                   highlight=False)
 
 
-def _check_score_options(model: str, model_dir, kappa_per_m, preset, calibration, prewind_rad) -> None:
+def _check_score_options(model: str, model_dir, kappa_per_m, preset, calibration, prewind_rad,
+                         friction_scale_std=None) -> None:
     """`score`'s options checked before the dataset is read (one line each)."""
     from needle_mj.cli.support import UserError, check_prewind_option
 
@@ -213,12 +248,15 @@ def _check_score_options(model: str, model_dir, kappa_per_m, preset, calibration
             f"--model-dir {model_dir} has no ekf.json (the EKF's Q tuned on that model's training split); "
             "leave out --model-dir for the default Q, or train the model with --tune-ekf"
         )
-    if (preset is not None or calibration is not None or prewind_rad is not None) and model != "torsion":
-        raise UserError("--preset, --calibration and --prewind-rad are options of the torsion estimator")
+    if (preset is not None or calibration is not None or prewind_rad is not None
+            or friction_scale_std is not None) and model != "torsion":
+        raise UserError("--preset, --calibration, --prewind-rad and --friction-scale-std are options of the torsion estimator")
+    if friction_scale_std is not None and not (math.isfinite(friction_scale_std) and 0.0 <= friction_scale_std <= 2.0):
+        raise UserError(f"--friction-scale-std must be in [0, 2] (a std of the friction scale, 1 = the preset's), got {friction_scale_std}")
     check_prewind_option(prewind_rad)
 
 
-def _scored_estimator(model: str, ds, model_dir, kappa_per_m, preset, calibration, prewind_rad):
+def _scored_estimator(model: str, ds, model_dir, kappa_per_m, preset, calibration, prewind_rad, friction_scale_std=None):
     """The estimator `score` runs and its label: a model directory (the LSTM) or a registered
     name told what the registry's `estimator_options` tells it on the world the dataset's
     manifest records, with the command's overrides (--kappa-per-m; for torsion the preset, the
@@ -244,6 +282,8 @@ def _scored_estimator(model: str, ds, model_dir, kappa_per_m, preset, calibratio
             opts["kappa_per_m"] = kappa_per_m
         if model == "torsion":
             opts.update(_torsion_overrides(opts, calibration, prewind_rad))
+            if friction_scale_std is not None:
+                opts["scale_std"] = friction_scale_std
         estimator, label = make_estimator(model, model_dir=model_dir, **opts), model
     elif path.exists():
         raise UserError(f"MODEL {model} is a file, not a model directory")
@@ -284,6 +324,27 @@ def _torsion_overrides(opts: dict, calibration, prewind_rad) -> dict:
     if prewind_rad is not None:
         out["prewind_rad"] = prewind_rad
     return out
+
+
+def _confidence_of(model: str, insertions) -> dict | None:
+    """The model directory's calibrated interval assessed on the scored insertions, or None."""
+    from estimation.confidence_run import assess_model
+
+    return assess_model(Path(model), insertions)
+
+
+def _print_confidence(conf: dict) -> None:
+    from needle_mj.cli.support import console
+
+    def rho(v) -> str:
+        return "n/a" if v is None else f"{v:.2f}"
+
+    console.print(
+        f"confidence ({conf['condition']}): {conf['coverage']:.1%} of samples inside the stated {conf['coverage_target']:.0%} "
+        f"interval, mean width ±{math.degrees(conf['mean_interval_rad']):.1f}°; Spearman with the error: "
+        f"spread {rho(conf['spearman_spread_error'])}, interval {rho(conf['spearman_interval_error'])}",
+        highlight=False,
+    )
 
 
 def _print_scores(res, label: str, dataset, wall: float) -> None:
