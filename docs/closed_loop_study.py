@@ -10,7 +10,8 @@ of knowledge at a time, in gelatin, brain and lung:
 - H1, the EKF's knowledge: κ (gelatin-calibrated or the tissue's own), the roll's start (the
   tracker's first reading or the bevel's true roll) and the Q ranking (innovation likelihood
   or roll RMSE against the 6-DOF truth), both Q from the model's ekf.json;
-- H4, the coil's mount: the same trials with the coil axis on the tangent (no tilt);
+- H4, the needle's structure: the same trials with the coil axis on the tangent (no tilt),
+  and with the tip travelling along its axis (no sideslip);
 - H5, the start state: the same trials without the `[randomize]` draws.
 Writes OUT/study.json (every trial row) and OUT/study.md (the tables with 95 % confidence
 intervals of the mean and of the paired difference against the paper's EKF). Nothing here
@@ -121,11 +122,15 @@ def estimators_for(spec: EvaluateSpec, model: Path, with_variants: bool) -> dict
     return ests
 
 
-def run(tissue: str, n: int, model: Path, *, randomize: bool = True, tilt: bool = True, variants: bool = True) -> list[dict]:
+def run(tissue: str, n: int, model: Path, *, randomize: bool = True, tilt: bool = True, slip: bool = True,
+        variants: bool = True) -> list[dict]:
     spec = EvaluateSpec.create(tissue, seed=SEEDS[tissue], n_trials=n, estimators=("lstm", "ekf", "ekf-informed", "rigid", "oracle"),
                                model_dir=model, recordings=False, figures=False, randomize=randomize)
     if not tilt:
         spec = spec.model_copy(update={"sensor": spec.sensor.model_copy(update={"axis_tilt_rad": (0.0, 0.0)})})
+    if not slip:  # the tip on its axis: Webster's unicycle exactly
+        cur = spec.tissue.curvature.model_copy(update={"sideslip_rad": (0.0, 0.0)})
+        spec = spec.model_copy(update={"tissue": spec.tissue.model_copy(update={"curvature": cur})})
     ests = estimators_for(spec, model, variants)
     rows = []
     for k in range(n):
@@ -233,6 +238,7 @@ def main() -> int:
     for tissue in a.tissues.split(","):
         for label, kw in (("H1: the EKF's knowledge (start state drawn, coil tilted)", {}),
                           ("H4: the coil's axis on the tangent (no tilt)", {"tilt": False, "variants": False}),
+                          ("H4: the tip on its axis (no sideslip)", {"slip": False, "variants": False}),
                           ("H5: no start-state draws (every trial at the preset's values)", {"randomize": False, "variants": False})):
             rows = run(tissue, a.trials, a.model, **kw)
             results[f"{tissue}: {label}"] = rows
