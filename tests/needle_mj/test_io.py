@@ -448,38 +448,38 @@ def test_every_command_refuses_an_out_it_may_not_write_and_touches_nothing(comma
 def test_a_linked_out_directory_is_not_written_through(command, walk_inputs, tmp_path):
     """Defect 2: `ln -s /some/dir L; needle-mj subset ds6 --out L` put manifest.json and data/ in
     the link's target (import and learning-curve too)."""
-    from tests.cli import assert_refused, run
+    from tests.cli import assert_refused, invoke
 
     target = tmp_path / "some_dir"
     target.mkdir()
     link = tmp_path / "L"
     link.symlink_to(target)
     args = [a.format(**walk_inputs) for a in WALK[command][0]]
-    assert_refused(run(*args, "--out", str(link)), "is a symbolic link")
+    assert_refused(invoke(*args, "--out", str(link)), "is a symbolic link")
     assert list(target.iterdir()) == [] and link.is_symlink()
 
 
 def test_demo_never_replaces_a_recording_it_did_not_write(tmp_path):
     """Defect 3: `mkdir dm1; echo mine > dm1/demo_gelatin_seed0.rrd; needle-mj demo ... --out dm1`
     replaced the file. Its own recordings are kept and replaced, one per preset and seed."""
-    from tests.cli import assert_refused, run
+    from tests.cli import assert_refused, invoke
 
     dm1 = tmp_path / "dm1"
     dm1.mkdir()
     (dm1 / "demo_gelatin_seed0.rrd").write_text("mine\n")
-    assert_refused(run("demo", "--insertions", "1", "--depth-mm", "10", "--out", str(dm1)), "is not a demo directory")
+    assert_refused(invoke("demo", "--insertions", "1", "--depth-mm", "10", "--out", str(dm1)), "is not a demo directory")
     assert (dm1 / "demo_gelatin_seed0.rrd").read_text() == "mine\n" and [p.name for p in dm1.iterdir()] == ["demo_gelatin_seed0.rrd"]
     dm2 = tmp_path / "dm2"
     for seed in ("0", "1", "0"):
-        res = run("demo", "--insertions", "1", "--depth-mm", "5", "--seed", seed, "--out", str(dm2))
+        res = invoke("demo", "--insertions", "1", "--depth-mm", "5", "--seed", seed, "--out", str(dm2))
         assert res.returncode == 0, res.stderr
     assert sorted(p.name for p in dm2.iterdir()) == [OWNERSHIP_FILE, "demo_gelatin_seed0.rrd", "demo_gelatin_seed1.rrd"]
 
 
 def test_a_non_utf8_out_is_refused_before_generate_creates_anything(tmp_path):
     """Defect 21: generate failed on a non-UTF-8 --out only after creating manifest.json and data/."""
-    from tests.cli import assert_refused, run
+    from tests.cli import assert_refused, invoke
 
-    res = run("generate", "--tissue", "gelatin", "--insertions", "1", "--seed", "0", "--out", str(tmp_path / "bad\udcffdir"))
+    res = invoke("generate", "--tissue", "gelatin", "--insertions", "1", "--seed", "0", "--out", str(tmp_path / "bad\udcffdir"))
     assert_refused(res, r"bad\xffdir is not valid UTF-8")
     assert list(tmp_path.iterdir()) == []

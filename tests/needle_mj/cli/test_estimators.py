@@ -1,22 +1,22 @@
 """`needle-mj train` and `needle-mj score` as a user runs them: exit codes, one-line errors,
-the JSON contract, and a tiny training run that clearly beats the rigid baseline."""
+the JSON contract, and a tiny training run that clearly beats the rigid baseline. The commands
+run in-process (`tests.cli.invoke`, the same `main()`)."""
 
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
 
+from tests.cli import invoke
 from tests.shared import build_once
 
 SCORE_KEYS = {"rmse", "mean_angular_error_rad", "n_insertions", "per_insertion"}
 
 
-def cli(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "needle_mj.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout)
+def cli(*args):
+    # in-process (the same main(), its exit code and stderr); torch and the CLI load once per worker
+    return invoke(*args)
 
 
 def _one_error_line(proc):
@@ -140,45 +140,37 @@ def _with_sensor6(path, nan_at=None):
 
 def test_score_oracle_refuses_nan_in_the_6dof_columns_naming_file_and_column(tmp_path):
     """Issue 14 case 7: it printed rmse nan with exit 0 (and --json named neither file nor column)."""
-    from tests.cli import run
-
     from tests.estimation.helpers import synthetic_dataset
 
     clean = _with_sensor6(synthetic_dataset(tmp_path / "clean", n_insertions=2, n_steps=30))
     assert _score("oracle", clean)["rmse"] == pytest.approx(0, abs=1e-9)  # the oracle reads the truth here
     bad = _with_sensor6(synthetic_dataset(tmp_path / "bad", n_insertions=2, n_steps=30), nan_at=7)
     for extra in ([], ["--json"]):
-        res = run("score", "oracle", str(bad), *extra)
+        res = invoke("score", "oracle", str(bad), *extra)
         _refused(res, "insertion_000001.parquet: column 'sensor6_quat_w' has non-finite values")
         assert res.stdout == ""
 
 
 def test_score_ekf_with_a_model_dir_lacking_ekf_json_is_refused(tmp_path, synthetic):
     """Issue 14 case 11: it fell back to the default Q silently. Refused, with what to do."""
-    from tests.cli import run
-
     (tmp_path / "m").mkdir()
-    line = _refused(run("score", "ekf", str(synthetic), "--model-dir", str(tmp_path / "m")), "has no ekf.json")
+    line = _refused(invoke("score", "ekf", str(synthetic), "--model-dir", str(tmp_path / "m")), "has no ekf.json")
     assert "leave out --model-dir" in line
 
 
 def test_an_estimator_name_wins_over_a_directory_of_that_name_unless_written_as_a_path(tmp_path, synthetic):
     """Issue 14 case 11: a directory `rigid` in the working directory shadowed the estimator."""
-    from tests.cli import run
-
     (tmp_path / "rigid").mkdir()
-    by_name = run("score", "rigid", str(synthetic), "--json", cwd=tmp_path)
+    by_name = invoke("score", "rigid", str(synthetic), "--json", cwd=tmp_path)
     assert by_name.returncode == 0, by_name.stderr
     assert json.loads(by_name.stdout)["rmse"] == pytest.approx(0, abs=1e-12)  # roll = α in `synthetic`
-    _refused(run("score", "./rigid", str(synthetic), cwd=tmp_path), "lacks config.json")
-    assert "./rigid" in run("score", "--help").stdout  # the rule is stated where users look
+    _refused(invoke("score", "./rigid", str(synthetic), cwd=tmp_path), "lacks config.json")
+    assert "./rigid" in invoke("score", "--help").stdout  # the rule is stated where users look
 
 
 def test_absurd_learning_rate_is_refused_before_training(tmp_path, synthetic):
     """Issue 14 case 10: `train --learning-rate 1e6` ran and printed nonsense."""
-    from tests.cli import run
-
-    _refused(run("train", str(synthetic), "--out", str(tmp_path / "m"), "--learning-rate", "1e6"),
+    _refused(invoke("train", str(synthetic), "--out", str(tmp_path / "m"), "--learning-rate", "1e6"),
              "--learning-rate: 1e+06 cannot train")
     assert not (tmp_path / "m").exists()
 

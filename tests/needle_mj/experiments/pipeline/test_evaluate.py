@@ -396,7 +396,7 @@ def _snapshot(d):
 
 def test_evaluating_a_model_inside_out_is_refused_and_the_model_kept(tiny_model, tmp_path):
     """Issue 14, defect 3: `evaluate --model ev1/model --out ev1` deleted the model."""
-    from tests.cli import assert_refused, run
+    from tests.cli import assert_refused, invoke
 
     ev1 = tmp_path / "ev1"
     shutil.copytree(tiny_model, ev1 / "model")
@@ -405,7 +405,7 @@ def test_evaluating_a_model_inside_out_is_refused_and_the_model_kept(tiny_model,
     spec = EvaluateSpec.create("gelatin", seed=0, n_trials=1, estimators=("lstm",), model_dir=ev1 / "model", **_no_figures())
     with pytest.raises(OutputError, match="exists and is not an evaluation"):
         evaluate(spec, ev1)
-    assert_refused(run("evaluate", "--model", str(ev1 / "model"), "--out", str(ev1), "--estimators", "lstm", "--trials", "1"),
+    assert_refused(invoke("evaluate", "--model", str(ev1 / "model"), "--out", str(ev1), "--estimators", "lstm", "--trials", "1"),
                    "exists and is not an evaluation")
     assert _snapshot(ev1) == before
 
