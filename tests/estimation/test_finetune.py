@@ -23,7 +23,7 @@ from estimation.finetune import (
 from estimation.lstm import Architecture, NumpyEnsemble, features_from_columns, targets_from_columns
 from estimation.modeldir import load_model_dir
 from estimation.training import TrainSettings, load, train, write_model
-from tests.cli import assert_refused, run
+from tests.cli import assert_refused, invoke
 
 from .helpers import synthetic_dataset
 
@@ -110,7 +110,7 @@ def test_dataset_fingerprint_follows_content_not_path(data, tmp_path):
 
 def test_train_init_writes_a_complete_lineage(data, tmp_path):
     out = tmp_path / "tuned"
-    proc = run("train", str(data["shifted"]), "--init", str(data["base"]), "--out", str(out), "--hidden-size", "8",
+    proc = invoke("train", str(data["shifted"]), "--init", str(data["base"]), "--out", str(out), "--hidden-size", "8",
                "--freeze", "lstm", "--finetune-lr", "0.004", "--epochs", "3", "--no-tune-ekf", "--threads", "1")
     assert proc.returncode == 0, proc.stderr
     lin = lineage_of(out)
@@ -147,16 +147,16 @@ def test_bad_init_is_refused_with_one_line_before_training(data, tmp_path):
     for init, fragment in cases:
         out = tmp_path / "never"
         # the dataset does not exist either: the --init check must come first
-        res = run("train", str(tmp_path / "no_dataset"), "--out", str(out), "--init", *init)
+        res = invoke("train", str(tmp_path / "no_dataset"), "--out", str(out), "--init", *init)
         assert_refused(res, fragment)
         assert "--init" in res.stderr
         assert not out.exists()
 
 
 def test_freeze_without_init_and_out_equal_to_init_are_refused(data):
-    res = run("train", str(data["shifted"]), "--out", str(data["dir"] / "x"), "--freeze", "lstm")
+    res = invoke("train", str(data["shifted"]), "--out", str(data["dir"] / "x"), "--freeze", "lstm")
     assert_refused(res, "need --init")
     before = file_sha256(data["base"] / "weights.safetensors")
-    res = run("train", str(data["shifted"]), "--out", str(data["base"]), "--init", str(data["base"]), "--hidden-size", "8")
+    res = invoke("train", str(data["shifted"]), "--out", str(data["base"]), "--init", str(data["base"]), "--hidden-size", "8")
     assert_refused(res, "is the --init model")
     assert file_sha256(data["base"] / "weights.safetensors") == before

@@ -17,7 +17,7 @@ from estimation.lstm import FEATURE_SPEC, TARGET_SPEC, Architecture, LSTMEstimat
 from estimation.modeldir import MODEL_SCHEMA, save_model_dir
 from estimation.onnx_export import EXPORT_SCHEMA, OPSET, OnnxStep, export_onnx, model_fingerprint
 from estimation.training import load, measurements
-from tests.cli import assert_refused, run
+from tests.cli import assert_refused, invoke
 
 from .helpers import open_loop_dataset
 
@@ -123,17 +123,17 @@ def test_sidecar_and_determinism(tmp_path):
 def test_cli_export_and_refusals(tmp_path):
     model = random_model(tmp_path / "model", Architecture(hidden_size=6, fc_size=4))
     out = tmp_path / "est.onnx"
-    res = run("export", str(model), "--format", "onnx", "--out", str(out))
+    res = invoke("export", str(model), "--format", "onnx", "--out", str(out))
     assert res.returncode == 0, res.stderr
     assert out.is_file() and (tmp_path / "est.json").is_file()
     good = out.read_bytes()
     # bad MODEL: one line, and the existing export is untouched
     (tmp_path / "notamodel").mkdir()
-    assert_refused(run("export", str(tmp_path / "notamodel"), "--format", "onnx", "--out", str(out)), "lacks config.json")
-    assert_refused(run("export", str(tmp_path / "missing"), "--format", "onnx", "--out", str(out)), "not found")
-    assert_refused(run("export", str(model), "--format", "tflite", "--out", str(out)), "onnx")
-    assert_refused(run("export", str(model), "--format", "onnx", "--out", str(tmp_path / "x.json")), "sidecar")
-    assert_refused(run("export", str(model), "--format", "onnx", "--out", str(tmp_path / "nodir" / "x.onnx")), "does not exist")
+    assert_refused(invoke("export", str(tmp_path / "notamodel"), "--format", "onnx", "--out", str(out)), "lacks config.json")
+    assert_refused(invoke("export", str(tmp_path / "missing"), "--format", "onnx", "--out", str(out)), "not found")
+    assert_refused(invoke("export", str(model), "--format", "tflite", "--out", str(out)), "onnx")
+    assert_refused(invoke("export", str(model), "--format", "onnx", "--out", str(tmp_path / "x.json")), "sidecar")
+    assert_refused(invoke("export", str(model), "--format", "onnx", "--out", str(tmp_path / "nodir" / "x.onnx")), "does not exist")
     assert out.read_bytes() == good
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
 
@@ -150,15 +150,15 @@ def test_export_replaces_only_the_graph_and_sidecar_it_wrote(tmp_path):
     link = tmp_path / "link.onnx"
     link.symlink_to(mine)
     before = {p: p.read_bytes() for p in (foreign, mydata_js, mine, weights)}
-    assert_refused(run("export", str(model), "--out", str(foreign)), "foreign.onnx exists and was not written by needle-mj export")
-    assert_refused(run("export", str(model), "--out", str(tmp_path / "mydata.onnx")), "mydata.json exists and was not written")
-    assert_refused(run("export", str(model), "--out", str(weights)), "weights.safetensors")
-    assert_refused(run("export", str(model), "--out", str(link)), "is a symbolic link")
+    assert_refused(invoke("export", str(model), "--out", str(foreign)), "foreign.onnx exists and was not written by needle-mj export")
+    assert_refused(invoke("export", str(model), "--out", str(tmp_path / "mydata.onnx")), "mydata.json exists and was not written")
+    assert_refused(invoke("export", str(model), "--out", str(weights)), "weights.safetensors")
+    assert_refused(invoke("export", str(model), "--out", str(link)), "is a symbolic link")
     assert {p: p.read_bytes() for p in before} == before and link.is_symlink()
     assert not (tmp_path / "mydata.onnx").exists() and not (tmp_path / "foreign.json").exists()
     out = tmp_path / "est.onnx"
     export_onnx(model, out)
     (tmp_path / "est.json").write_text(json.dumps({**json.loads((tmp_path / "est.json").read_text()), "opset": -1}))
-    res = run("export", str(model), "--out", str(out))  # its own export, graph and sidecar, is replaced
+    res = invoke("export", str(model), "--out", str(out))  # its own export, graph and sidecar, is replaced
     assert res.returncode == 0, res.stderr
     assert json.loads((tmp_path / "est.json").read_text())["opset"] == OPSET

@@ -17,7 +17,7 @@ from estimation.torsion_aware import LumpedChain, TorsionEstimator, TorsionParam
 from needle_mj.config import ConfigError, NeedleParams, SensorParams, SetupParams, load_tissue
 from needle_mj.experiments.pipeline.demo import run_open_loop
 from needle_mj.simulator import Simulator
-from tests.cli import assert_refused, run as cli
+from tests.cli import assert_refused, invoke
 from needle_mj.validation import dead_band, rotate, steady_lag, straight_chain
 
 from .helpers import NOISE_FREE
@@ -256,13 +256,13 @@ def test_parameters_come_from_the_preset_and_manifest():
 
 
 def test_score_torsion_from_the_manifest(gel6, synthetic):
-    proc = cli("score", "torsion", str(gel6), "--json")
+    proc = invoke("score", "torsion", str(gel6), "--json")
     assert proc.returncode == 0, proc.stderr
     res = json.loads(proc.stdout)
     assert res["n_insertions"] == 6 and 0 <= res["rmse"] < 0.5
-    assert_refused(cli("score", "torsion", str(gel6), "--preset", "no_such_tissue"), "unknown tissue")
-    assert_refused(cli("score", "torsion", str(gel6), "--calibration", str(gel6 / "nope.json")), "calibration record not found")
-    assert_refused(cli("score", "ekf", str(gel6), "--preset", "gelatin"), "options of the torsion estimator")
+    assert_refused(invoke("score", "torsion", str(gel6), "--preset", "no_such_tissue"), "unknown tissue")
+    assert_refused(invoke("score", "torsion", str(gel6), "--calibration", str(gel6 / "nope.json")), "calibration record not found")
+    assert_refused(invoke("score", "ekf", str(gel6), "--preset", "gelatin"), "options of the torsion estimator")
 
 
 def test_prewind_leaves_the_steady_windup():
@@ -360,7 +360,7 @@ def test_score_torsion_on_a_recording_starts_from_the_expected_prewind(tmp_path)
     rec = str(tmp_path / "recorded")
 
     def score(*extra: str) -> float:
-        proc = cli("score", "torsion", rec, "--preset", str(preset_path), "--json", *extra)
+        proc = invoke("score", "torsion", rec, "--preset", str(preset_path), "--json", *extra)
         assert proc.returncode == 0, proc.stderr
         return json.loads(proc.stdout)["rmse"]
 
@@ -369,4 +369,4 @@ def test_score_torsion_on_a_recording_starts_from_the_expected_prewind(tmp_path)
     explicit = score_estimator(make_estimator("torsion", preset=preset, prewind_rad=0.4), ins).rmse
     assert default == pytest.approx(explicit, rel=1e-12)
     assert default < 0.5 * untwisted
-    assert_refused(cli("score", "ekf", rec, "--prewind-rad", "0.4"), "options of the torsion estimator")
+    assert_refused(invoke("score", "ekf", rec, "--prewind-rad", "0.4"), "options of the torsion estimator")

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from needle_mj.experiments.benchmark import PROTOCOL, SCHEMA, BenchmarkError, Protocol, run_benchmark
-from tests.cli import assert_refused, run
+from tests.cli import assert_refused, invoke, run
 
 def score_json(name, dataset) -> dict:
     """`needle-mj score NAME DATASET --json`, in process (the same command as the CLI's)."""
@@ -116,11 +116,12 @@ def test_refusals_touch_nothing(tmp_path):
         run_benchmark(["rigid"], mine, protocol=TINY)
     assert [p.name for p in mine.iterdir()] == ["notes.txt"]
     # the CLI: one line, exit 2, before any work
-    assert_refused(run("benchmark", "nope", "--out", str(tmp_path / "y")), "unknown estimator 'nope'")
-    assert_refused(run("benchmark", "rigid", "--out", str(mine)), "did not write")
-    assert_refused(run("benchmark", "rigid", "--out", str(tmp_path / "y"), "--real", str(tmp_path / "missing")), "missing")
+    assert_refused(invoke("benchmark", "nope", "--out", str(tmp_path / "y")), "unknown estimator 'nope'")
+    assert_refused(invoke("benchmark", "rigid", "--out", str(mine)), "did not write")
+    assert_refused(invoke("benchmark", "rigid", "--out", str(tmp_path / "y"), "--real", str(tmp_path / "missing")), "missing")
     assert not (tmp_path / "y").exists() and (mine / "notes.txt").read_text() == "keep me"
-    # a second writer of the same DIR is refused at once, naming the holder
+    # a second writer of the same DIR is refused at once, naming the holder: this process holds
+    # the lock, so the command must be another process (`run`, not `invoke`)
     from needle_mj.io import output_lock
 
     with output_lock(tmp_path / "z"):

@@ -45,6 +45,7 @@ from needle_mj.experiments.pipeline.generate import (
     simulate_insertion,
 )
 
+from tests.cli import invoke
 from tests.needle_mj.helpers import lock_held_by_another_process
 
 SEED, N = 3, 4
@@ -61,6 +62,8 @@ def contents(d: Path) -> dict[str, bytes]:
 
 
 def cli(*args, timeout=300):
+    """A real `needle-mj` process: for the tests where Ray (its global connection) or a kill is
+    involved. The others run the same main() in-process (`tests.cli.invoke`)."""
     return subprocess.run([sys.executable, "-m", "needle_mj.cli", *args], capture_output=True, text=True, timeout=timeout)
 
 
@@ -330,7 +333,7 @@ def test_a_killed_generation_resumes_to_the_uninterrupted_dataset(tmp_path):
     assert 1 <= done < n, "the kill should have interrupted the run"
     with pytest.raises(DatasetError, match=f"manifest says {n} insertions"):
         read_dataset(out)  # incomplete, and the reader says so
-    res = cli(*args)
+    res = invoke(*args)
     assert res.returncode == 0, res.stderr
     assert f"kept {done} already present" in res.stdout
     assert contents(out) == contents(uninterrupted)
@@ -429,11 +432,11 @@ def test_spec_refuses_bad_counts_and_seeds():
 def test_cli_generates_then_resumes(tmp_path):
     out = tmp_path / "cli"
     args = ["generate", "--tissue", "brain", "--insertions", "2", "--seed", "5", "--out", str(out)]
-    first = cli(*args)
+    first = invoke(*args)
     assert first.returncode == 0, first.stderr
     assert "wrote 2 insertion(s), kept 0" in first.stdout and "targeting error" in first.stdout
     assert read_dataset(out).manifest["tissue"] == "brain"
-    second = cli(*args)
+    second = invoke(*args)
     assert second.returncode == 0 and "wrote 0 insertion(s), kept 2" in second.stdout
 
 
@@ -453,21 +456,21 @@ def test_cli_generates_then_resumes(tmp_path):
 )
 def test_cli_bad_input_is_refused_with_one_line(tmp_path, args, fragment):
     out = tmp_path / "never"
-    assert_refused(cli("generate", *args, "--out", str(out)), fragment)
+    assert_refused(invoke("generate", *args, "--out", str(out)), fragment)
     assert not out.exists()
 
 
 def test_cli_refuses_unwritable_and_different_outputs(reference, tmp_path):
     blocker = tmp_path / "a-file"
     blocker.write_text("keep me")
-    assert_refused(cli("generate", "--tissue", "gelatin", "--insertions", "2", "--seed", "0", "--out", str(blocker / "ds")),
+    assert_refused(invoke("generate", "--tissue", "gelatin", "--insertions", "2", "--seed", "0", "--out", str(blocker / "ds")),
                    "cannot write to --out")
     assert blocker.read_text() == "keep me"
     before = snapshot(reference)
-    assert_refused(cli("generate", "--tissue", "gelatin", "--insertions", str(N), "--seed", "9", "--out", str(reference)),
+    assert_refused(invoke("generate", "--tissue", "gelatin", "--insertions", str(N), "--seed", "9", "--out", str(reference)),
                    "holds a different dataset (seed: 3 in the dataset, 9 requested)")
     assert snapshot(reference) == before
-    assert_refused(cli("generate", "--tissue", "gelatin", "--insertions", "2", "--seed", "0"), "--out is required")
+    assert_refused(invoke("generate", "--tissue", "gelatin", "--insertions", "2", "--seed", "0"), "--out is required")
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root ignores directory permissions")
@@ -476,7 +479,7 @@ def test_cli_refuses_a_read_only_parent(tmp_path):
     ro.mkdir()
     ro.chmod(0o500)
     try:
-        assert_refused(cli("generate", "--tissue", "gelatin", "--insertions", "1", "--seed", "0", "--out", str(ro / "ds")),
+        assert_refused(invoke("generate", "--tissue", "gelatin", "--insertions", "1", "--seed", "0", "--out", str(ro / "ds")),
                        "cannot write to --out")
         assert not (ro / "ds").exists()
     finally:
@@ -487,7 +490,7 @@ def test_cli_refuses_a_read_only_parent(tmp_path):
 def test_a_locked_output_is_refused_at_once_naming_the_holder(tmp_path):
     out = tmp_path / "ds"
     with lock_held_by_another_process(out) as holder:
-        res = cli("generate", "--tissue", "gelatin", "--insertions", "1", "--seed", "7", "--out", str(out))
+        res = invoke("generate", "--tissue", "gelatin", "--insertions", "1", "--seed", "7", "--out", str(out))
         assert_refused(res, f"{out} is being written by another needle-mj process (pid {holder.pid})")
     assert not out.exists()
 
@@ -737,7 +740,7 @@ def test_cli_refuses_bad_randomize_ranges_with_one_line(tmp_path, table, fragmen
     p = tmp_path / "phantom.toml"
     p.write_text(BARE + "[randomize]\n" + table + "\n")
     out = tmp_path / "never"
-    assert_refused(cli("generate", "--tissue", str(p), "--insertions", "2", "--seed", "0", "--randomize", "--out", str(out)), fragment)
+    assert_refused(invoke("generate", "--tissue", str(p), "--insertions", "2", "--seed", "0", "--randomize", "--out", str(out)), fragment)
     assert not out.exists()
 
 
@@ -746,7 +749,7 @@ def test_randomize_needs_the_presets_ranges(tmp_path):
     text = (Path(__file__).parents[4] / "needle_mj" / "presets" / "brain.toml").read_text()
     bare.write_text(text[: text.index("[randomize]")].replace('name = "brain"', 'name = "bare"'))
     out = tmp_path / "never"
-    assert_refused(cli("generate", "--tissue", str(bare), "--insertions", "2", "--seed", "0", "--randomize", "--out", str(out)),
+    assert_refused(invoke("generate", "--tissue", str(bare), "--insertions", "2", "--seed", "0", "--randomize", "--out", str(out)),
                    "declares no randomize ranges")
     assert not out.exists()
     with pytest.raises(GenerateError, match="declares no"):

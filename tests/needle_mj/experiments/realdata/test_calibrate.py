@@ -13,7 +13,7 @@ from estimation.training import load
 from needle_mj.config import NeedleParams, PlausibilityWarning, SensorParams, SetupParams, TissueCurvature, TissueFriction, TissuePreset, load_tissue
 from needle_mj.experiments.realdata import calibrate as cal
 from needle_mj.experiments.realdata import replay as rp
-from tests.cli import assert_refused, run
+from tests.cli import assert_refused, invoke
 from tests.needle_mj.experiments.realdata.test_replay import LINKS, make_dataset, small_preset
 
 TRUTH = {
@@ -151,7 +151,7 @@ def test_written_preset_loads_and_replays_with_its_calibration_record(perturbed,
     with pytest.raises(cal.CalibrationError, match="not written by needle-mj calibrate"):
         cal.check_preset_out(foreign)
     # the CLI replays the held-out part with the preset and the record, as the report did
-    res = run("replay", str(path), "--tissue", str(toml), "--calibration", str(side), "--links", str(LINKS), "--json",
+    res = invoke("replay", str(path), "--tissue", str(toml), "--calibration", str(side), "--links", str(LINKS), "--json",
               "--realization", "nominal", "--play-width-rad", "1.0")
     assert res.returncode == 0, res.stderr
     import json
@@ -175,7 +175,7 @@ def test_written_preset_loads_and_replays_with_its_calibration_record(perturbed,
     (["calibrate", "{ds}", "--out", "{tmp}/x.toml", "--base-tissue", "no-such-tissue"], "unknown tissue"),
 ])
 def test_cli_refusals(perturbed_dataset, tmp_path, args, fragment):
-    res = run(*[a.format(ds=perturbed_dataset, tmp=tmp_path) for a in args])
+    res = invoke(*[a.format(ds=perturbed_dataset, tmp=tmp_path) for a in args])
     assert_refused(res, fragment)
     assert not (tmp_path / "x.toml").exists()
 
@@ -201,7 +201,7 @@ def test_a_bad_calibration_record_is_one_line_in_replay_and_score_torsion(one_in
     rec.write_text(json.dumps({**RECORD, **change}))
     for cmd in (["replay", str(one_insertion), "--tissue", "gelatin", "--calibration", str(rec)],
                 ["score", "torsion", str(one_insertion), "--calibration", str(rec)]):
-        assert_refused(run(*cmd), f"invalid calibration record {rec}: {fragment}")
+        assert_refused(invoke(*cmd), f"invalid calibration record {rec}: {fragment}")
 
 
 @pytest.mark.parametrize("change,fragment", [
@@ -244,38 +244,31 @@ def test_calibration_recovers_the_presliding_angle(tmp_path):
         fit_links=LINKS, dataset_label=str(path)).record["fitted"]["torsion (replay objective)"]
 
 
-def test_an_unwritable_out_is_refused_before_the_fit(perturbed_dataset, tmp_path):
+def test_an_unwritable_out_is_refused_before_the_fit(perturbed_dataset, tmp_path, monkeypatch):
     """Issue 24, defect 14: `calibrate ds6 --out READONLY/cal.toml` fitted for 16 s and only then
     said it could not write. The preset and its calibration record beside it are checked first."""
-    import subprocess
-    import sys
+    import os
 
     ro = tmp_path / "READONLY"
     ro.mkdir()
     ro.chmod(0o555)
-    # root ignores mode bits (and a read-only mount needs privileges): then the command sees
-    # the directory as an unprivileged user would, through access(2)
-    code = (
-        "import os, sys\n"
-        f"ro = {str(ro)!r}\n"
-        "if os.geteuid() == 0:\n"
-        "    real = os.access\n"
-        "    os.access = lambda p, m, **k: False if os.path.abspath(p) == ro and m & os.W_OK else real(p, m, **k)\n"
-        "from needle_mj.cli import main\n"
-        "sys.argv = ['needle-mj', *sys.argv[1:]]\n"
-        "main()\n"
-    )
+    if os.geteuid() == 0:
+        # root ignores mode bits (and a read-only mount needs privileges): then the command sees
+        # the directory as an unprivileged user would, through access(2)
+        real = os.access
+        monkeypatch.setattr(os, "access", lambda p, m, **k: False if os.path.abspath(p) == str(ro) and m & os.W_OK
+                            else real(p, m, **k))
     try:
-        res = subprocess.run([sys.executable, "-c", code, "calibrate", str(perturbed_dataset), "--out", str(ro / "cal.toml")],
-                             capture_output=True, text=True, timeout=300)
+        res = invoke("calibrate", str(perturbed_dataset), "--out", str(ro / "cal.toml"))
     finally:
+        monkeypatch.undo()
         ro.chmod(0o755)
     assert_refused(res, f"{ro} is not writable")
     assert res.stdout.strip() == "", "the fit started"  # its progress bar would be here
     assert list(ro.iterdir()) == []
     side = tmp_path / "cal.calibration.json"
     side.write_text("mine\n")
-    assert_refused(run("calibrate", str(perturbed_dataset), "--out", str(tmp_path / "cal.toml")),
+    assert_refused(invoke("calibrate", str(perturbed_dataset), "--out", str(tmp_path / "cal.toml")),
                    "cal.calibration.json exists and was not written by needle-mj calibrate")
     assert side.read_text() == "mine\n" and not (tmp_path / "cal.toml").exists()
 

@@ -22,7 +22,7 @@ from needle_mj.experiments.realdata.importing import (
 )
 from needle_mj.experiments.realdata.split import holdout_split
 from needle_mj.geometry import from_swing_twist, mat_to_quat, quat_to_mat, so3_exp
-from tests.cli import assert_refused, run
+from tests.cli import assert_refused, invoke
 from tests.needle_mj.helpers import lock_held_by_another_process
 
 DT = 0.025
@@ -240,14 +240,14 @@ def test_cli_emerson_hdf5_that_is_no_matlab_struct_is_one_line_naming_file_and_f
     with h5py.File(src, "a") as f:
         mutate(f)
     out = tmp_path / "ds"
-    assert_refused(run("import", "emerson-mat", str(src), "--out", str(out)), fragment.format(src=src))
+    assert_refused(invoke("import", "emerson-mat", str(src), "--out", str(out)), fragment.format(src=src))
     assert not out.exists()
 
 
 def test_cli_a_directory_as_source_is_named_a_directory(tmp_path):
     """Issue 24 (20): it said "source file not found"."""
     out = tmp_path / "ds"
-    assert_refused(run("import", "emerson-mat", str(tmp_path), "--out", str(out)), f"source {tmp_path} is a directory, not a file")
+    assert_refused(invoke("import", "emerson-mat", str(tmp_path), "--out", str(out)), f"source {tmp_path} is a directory, not a file")
     assert not out.exists()
 
 
@@ -402,7 +402,7 @@ def imported_against_truth(tmp_path: Path, tracker: Path, frames: np.ndarray, ra
     t_act = t_tr[0] - 0.3 + np.arange(int((t_tr[-1] - t_tr[0] + 0.2) * 100)) / 100.0  # 100 Hz, same clock
     act = tmp_path / "act.csv"
     write_actuator(act, t_act, 10.0 + 5.0 * (t_act - t_tr[0]), 1.7 * (t_act - t_tr[0]))
-    res = run("import", "ndi-csv", str(tracker), str(act), "--out", str(tmp_path / "ds"), "--frame-rate-hz", repr(rate_hz))
+    res = invoke("import", "ndi-csv", str(tracker), str(act), "--out", str(tmp_path / "ds"), "--frame-rate-hz", repr(rate_hz))
     assert res.returncode == 0, res.stderr
     cols = next(read_dataset(tmp_path / "ds").insertions())
     t0, t1 = t_tr[0], min(t_tr[-1], t_act[-1])
@@ -496,7 +496,7 @@ def test_cli_ndi_csv_field_over_the_csv_limit_names_file_and_line(tmp_path):
     huge = lambda ls: ls[:40] + [ls[40].rsplit(",", 1)[0] + "," + "9" * 200_000] + ls[41:]  # noqa: E731
     tracker, act, _, _ = ndi_files(tmp_path, edit=huge)
     out = tmp_path / "ds"
-    assert_refused(run("import", "ndi-csv", str(tracker), str(act), "--out", str(out)),
+    assert_refused(invoke("import", "ndi-csv", str(tracker), str(act), "--out", str(out)),
                    f"{tracker}: line 41: not a readable CSV row (field larger than field limit")
     assert not out.exists()
 
@@ -566,17 +566,17 @@ def test_resume_is_exact_and_a_different_import_is_refused_untouched(tmp_path):
 
 def test_cli_import_and_subset_one_line_errors(tmp_path):
     src = _bad_emerson(tmp_path, _non_unit)
-    res = run("import", "emerson-mat", str(src), "--out", str(tmp_path / "ds"))
+    res = invoke("import", "emerson-mat", str(src), "--out", str(tmp_path / "ds"))
     assert res.returncode == 2
     assert_refused(res, "not unit")
     good = tmp_path / "good.mat"
     write_emerson(good, [emerson_element(emerson_truth(40)) for _ in range(4)])
-    res = run("import", "emerson-mat", str(good), "--out", str(tmp_path / "ds"))
+    res = invoke("import", "emerson-mat", str(good), "--out", str(tmp_path / "ds"))
     assert res.returncode == 0, res.stderr
-    res = run("subset", str(tmp_path / "ds"), "--part", "fit", "--holdout", "0.5", "--seed", "3", "--out", str(tmp_path / "fit"))
+    res = invoke("subset", str(tmp_path / "ds"), "--part", "fit", "--holdout", "0.5", "--seed", "3", "--out", str(tmp_path / "fit"))
     assert res.returncode == 0, res.stderr
     assert json.loads((tmp_path / "fit" / "manifest.json").read_text())["subset"]["insertions"] == holdout_split(range(4), 3, 0.5)[0]
-    res = run("subset", str(tmp_path / "ds"), "--part", "both", "--out", str(tmp_path / "x"))
+    res = invoke("subset", str(tmp_path / "ds"), "--part", "both", "--out", str(tmp_path / "x"))
     assert res.returncode == 2
     assert_refused(res, "--part must be fit or heldout")
 

@@ -29,7 +29,7 @@ from needle_mj.experiments.realdata.learning_curve import (
 )
 from needle_mj import proctable
 from needle_mj.experiments.realdata.split import holdout_split
-from tests.cli import assert_refused, run
+from tests.cli import assert_refused, invoke
 from tests.estimation.helpers import synthetic_dataset
 
 SHIFT_RAD = 0.3
@@ -137,7 +137,7 @@ def test_split_subsets_the_held_out_part_never_trains(world, tmp_path):
 @pytest.mark.slow  # spawns worker processes that each import torch
 def test_cli_with_workers_and_an_ensemble_and_its_refusals(world, tmp_path):
     out = tmp_path / "cli"
-    res = run("learning-curve", str(world["real"]), "--sim", str(world["base"]), "--out", str(out), "--sizes", "4",
+    res = invoke("learning-curve", str(world["real"]), "--sim", str(world["base"]), "--out", str(out), "--sizes", "4",
               "--draws", "1", "--workers", "2", "--ensemble", "2", "--epochs", "2")
     assert res.returncode == 0, res.stderr
     c = json.loads((out / "curve.json").read_text())
@@ -147,10 +147,10 @@ def test_cli_with_workers_and_an_ensemble_and_its_refusals(world, tmp_path):
     occupied = tmp_path / "occupied"
     occupied.mkdir()
     (occupied / "notes.txt").write_text("mine")
-    assert_refused(run("learning-curve", str(world["real"]), "--sim", str(world["base"]), "--out", str(occupied)),
+    assert_refused(invoke("learning-curve", str(world["real"]), "--sim", str(world["base"]), "--out", str(occupied)),
                    "is not a learning-curve directory")
     assert (occupied / "notes.txt").read_text() == "mine"
-    assert_refused(run("learning-curve", str(world["real"]), "--sim", str(tmp_path), "--out", str(tmp_path / "x"), "--sizes", "3"),
+    assert_refused(invoke("learning-curve", str(world["real"]), "--sim", str(tmp_path), "--out", str(tmp_path / "x"), "--sizes", "3"),
                    "neither a model nor a dataset")
 
 
@@ -181,14 +181,14 @@ def test_cli_a_damaged_request_or_run_file_is_one_line_naming_it(world, tmp_path
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "request.json").write_text("[1, 2]")
-    assert_refused(run(*args(bad)), f"corrupt learning-curve request {bad / 'request.json'}: a JSON list, not an object")
+    assert_refused(invoke(*args(bad)), f"corrupt learning-curve request {bad / 'request.json'}: a JSON list, not an object")
     out = tmp_path / "lc"
     cli_settings = CurveSettings(max_epochs=1)  # what the command line above asks for
     learning_curve(world["real"], str(world["base"]), out, sizes="2", draws=1, settings=cli_settings)
     good = run_path(out, "finetuned", 2, 0).read_text()
     damaged = run_path(out, "scratch", 2, 0)
     damaged.write_text('{"arm": "scratch", "n": 2')
-    assert_refused(run(*args(out)), f"corrupt learning-curve run {damaged}: ")
+    assert_refused(invoke(*args(out)), f"corrupt learning-curve run {damaged}: ")
     for text, fragment in [
         (json.dumps({**json.loads(good), "arm": "scratch", "heldout": {}}),
          f"invalid learning-curve run {damaged}: heldout.rmse: Field required"),
@@ -208,7 +208,7 @@ def test_a_corrupt_sim_model_is_one_line_with_the_default_workers(world, tmp_pat
     bad = shutil.copytree(world["base"], tmp_path / "truncated")
     weights = bad / "weights.safetensors"
     weights.write_bytes(weights.read_bytes()[:100])
-    res = run("learning-curve", str(world["real"]), "--sim", str(bad), "--out", str(tmp_path / "lc"), "--sizes", "3",
+    res = invoke("learning-curve", str(world["real"]), "--sim", str(bad), "--out", str(tmp_path / "lc"), "--sizes", "3",
               "--draws", "1", "--epochs", "1")
     assert_refused(res, f"corrupt weights {weights}")
     assert res.returncode == 2 and not list((tmp_path / "lc").glob("runs/*.json"))

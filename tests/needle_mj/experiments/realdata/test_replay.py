@@ -16,7 +16,7 @@ from needle_mj.io import OWNERSHIP_FILE
 from needle_mj.config import NeedleParams, TissueCurvature, TissueFriction, TissuePreset
 from needle_mj.dataset import shard_name, write_manifest, write_shard
 from needle_mj.experiments.realdata import replay as rp
-from tests.cli import assert_refused, run
+from tests.cli import assert_refused, invoke
 
 LINKS = 4
 
@@ -136,7 +136,7 @@ def test_delayed_roll_is_the_tracker_latency():
 
 def test_cli_json_contract_and_outputs(sim_dataset, tmp_path):
     out = tmp_path / "rep"
-    res = run("replay", str(sim_dataset), "--tissue", "dataset", "--json", "--out", str(out))
+    res = invoke("replay", str(sim_dataset), "--tissue", "dataset", "--json", "--out", str(out))
     assert res.returncode == 0, res.stderr
     r = json.loads(res.stdout)
     for k in ("rmse", "mean_angular_error_rad", "n_insertions", "per_insertion"):
@@ -151,14 +151,14 @@ def test_cli_json_contract_and_outputs(sim_dataset, tmp_path):
     foreign = tmp_path / "mine"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("keep")
-    assert_refused(run("replay", str(sim_dataset), "--tissue", "dataset", "--out", str(foreign)), "refusing")
+    assert_refused(invoke("replay", str(sim_dataset), "--tissue", "dataset", "--out", str(foreign)), "refusing")
     assert (foreign / "notes.txt").read_text() == "keep"
 
 
 def test_cli_part_replays_the_held_out_insertions_of_the_canonical_split(sim_dataset):
     from needle_mj.experiments.realdata.split import holdout_split
 
-    res = run("replay", str(sim_dataset), "--tissue", "dataset", "--json", "--part", "heldout", "--holdout", "0.4")
+    res = invoke("replay", str(sim_dataset), "--tissue", "dataset", "--json", "--part", "heldout", "--holdout", "0.4")
     assert res.returncode == 0, res.stderr
     r = json.loads(res.stdout)
     fit_ids, held_ids = holdout_split([0, 1, 2], seed=0, fraction=0.4)
@@ -179,7 +179,7 @@ def test_cli_part_replays_the_held_out_insertions_of_the_canonical_split(sim_dat
     (["replay", "{ds}", "--tissue", "gelatin", "--prewind-rad", "1e12"], "--prewind-rad: 1e+12 rad cannot be physical"),
 ])
 def test_cli_refusals(sim_dataset, args, fragment):
-    assert_refused(run(*[a.format(ds=sim_dataset) for a in args]), fragment)
+    assert_refused(invoke(*[a.format(ds=sim_dataset) for a in args]), fragment)
 
 
 def test_simulate_refuses_a_prewind_past_the_elastic_twist_before_sizing_the_drive():
@@ -254,12 +254,12 @@ def test_replay_of_a_recording_estimates_each_pre_wind_unless_given(tmp_path):
     preset = tmp_path / "gel-nominal.toml"
     preset.write_text(NOMINAL_TOML)
     rec = str(tmp_path / "rec")
-    res = run("replay", rec, "--tissue", str(preset), "--links", str(LINKS), "--json")
+    res = invoke("replay", rec, "--tissue", str(preset), "--links", str(LINKS), "--json")
     assert res.returncode == 0, res.stderr
     r = json.loads(res.stdout)
     assert r["prewind"]["source"].startswith("estimated") and len(r["prewind"]["estimates"]) == 2
     assert [row["prewind_rad"] for row in r["per_insertion"]] == pytest.approx([0.4, 0.4], abs=0.026)
-    given = json.loads(run("replay", rec, "--tissue", str(preset), "--links", str(LINKS), "--json", "--prewind-rad", "0").stdout)
+    given = json.loads(invoke("replay", rec, "--tissue", str(preset), "--links", str(LINKS), "--json", "--prewind-rad", "0").stdout)
     assert given["prewind"]["source"] == "given" and given["prewind_rad"] == 0.0
     assert r["rmse"] < 0.1 * given["rmse"]  # an untwisted start misses the first dead band
 
