@@ -53,6 +53,7 @@ from estimation.modeldir import (
     load_model_dir,
     training_target,
 )
+from needle_mj import constants as C
 from needle_mj.dataset import dataset_fingerprint, file_sha256  # noqa: F401  (re-exported for the lineage's users)
 
 FREEZE_GROUPS: tuple[str, ...] = ("lstm", "fc", "out")
@@ -61,9 +62,8 @@ FREEZE_GROUPS: tuple[str, ...] = ("lstm", "fc", "out")
 SHAPE_FIELDS: tuple[str, ...] = ("hidden_size", "fc_size", "fc_activation")
 """Architecture fields that must match the base model's (they shape or read the weights)."""
 
-DEFAULT_FINETUNE_LR = 1e-3
-"""Adam learning rate for fine-tuning: a fifth of the from-scratch 5e-3, so that the first
-steps on a handful of real insertions refine the pretrained weights instead of erasing them."""
+DEFAULT_FINETUNE_LR = C.DEFAULT_FINETUNE_LR
+"""Adam learning rate for fine-tuning (`needle_mj.constants.DEFAULT_FINETUNE_LR`, 1e-3)."""
 
 
 class InitError(ModelDirError):

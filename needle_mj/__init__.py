@@ -18,30 +18,63 @@ with them, load on the first `gymnasium.make`.
 
 __version__ = "0.2.0"
 
-from needle_mj.config import (
-    ChannelSegment,
-    ConfigError,
-    NeedleParams,
-    NumericsParams,
-    SensorParams,
-    SetupParams,
-    TissuePreset,
-    load_tissue,
-    preset_names,
-)
-from needle_mj.dataset import (
-    Dataset,
-    DatasetError,
-    make_manifest,
-    observations_to_columns,
-    read_dataset,
-    read_manifest,
-    read_shard,
-    write_manifest,
-    write_shard,
-)
-from needle_mj.simulator import Observation, Simulator
-from needle_mj.batch import BatchSimulator
+import importlib
+from typing import TYPE_CHECKING
+
+# The public names load on first use (PEP 562 `__getattr__` below), not on `import needle_mj`:
+# the simulator pulls in MuJoCo and numba and the datasets pyarrow and pydantic (about 0.6 s of
+# the 0.8 s an `import needle_mj` took, benchmarks/RESULTS.md 2026-12-22 session 2), which
+# `needle-mj --help`, a refused argument and every module that only needs `__version__` do not
+# use (docs/conventions.md "Code layout"). `from needle_mj import Simulator` is unchanged.
+_PUBLIC = {
+    "needle_mj.config": ("ChannelSegment", "ConfigError", "NeedleParams", "NumericsParams", "SensorParams",
+                         "SetupParams", "TissuePreset", "load_tissue", "preset_names"),
+    "needle_mj.dataset": ("Dataset", "DatasetError", "make_manifest", "observations_to_columns", "read_dataset",
+                          "read_manifest", "read_shard", "write_manifest", "write_shard"),
+    "needle_mj.simulator": ("Observation", "Simulator"),
+    "needle_mj.batch": ("BatchSimulator",),
+}
+_MODULE_OF = {name: module for module, names in _PUBLIC.items() for name in names}
+
+if TYPE_CHECKING:  # what type checkers and the API reference (griffe) read as this package's names
+    from needle_mj.batch import BatchSimulator
+    from needle_mj.config import (
+        ChannelSegment,
+        ConfigError,
+        NeedleParams,
+        NumericsParams,
+        SensorParams,
+        SetupParams,
+        TissuePreset,
+        load_tissue,
+        preset_names,
+    )
+    from needle_mj.dataset import (
+        Dataset,
+        DatasetError,
+        make_manifest,
+        observations_to_columns,
+        read_dataset,
+        read_manifest,
+        read_shard,
+        write_manifest,
+        write_shard,
+    )
+    from needle_mj.simulator import Observation, Simulator
+
+
+def __getattr__(name: str):
+    module = _MODULE_OF.get(name)
+    if module is None:
+        raise AttributeError(f"module 'needle_mj' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # once loaded, a plain attribute
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_MODULE_OF))
+
 
 GYM_ENV_ID = "needle_mj/Steer-v0"
 """The Gymnasium id of the steering environment (the contract, docs/design.md)."""

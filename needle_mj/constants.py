@@ -260,6 +260,12 @@ LEARNING_RATE_BOUNDS = PlausibleRange(
 scale of the initial weights (1/√30 ≈ 0.18). Kingma & Ba (2015) recommend 1e-3 and the default
 here is 5e-3, so above 0.1 is unusual."""
 
+DEFAULT_FINETUNE_LR = 1e-3
+"""Adam learning rate for fine-tuning (`train --init`, `learning-curve`): a fifth of the
+from-scratch 5e-3, so that the first steps on a handful of real insertions refine the pretrained
+weights instead of erasing them. Kept here, beside LEARNING_RATE_BOUNDS, so that the command line
+shows it as a default without importing the estimators (docs/conventions.md "Code layout")."""
+
 # Issue 24: bounds on the inputs that size loops or memory, or that no physical setup can have
 # (pre-wind, spreads, noise levels), in the same scheme.
 

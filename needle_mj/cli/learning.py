@@ -15,7 +15,7 @@ import typer
 
 
 def register(app: typer.Typer) -> None:
-    from estimation.finetune import DEFAULT_FINETUNE_LR
+    from needle_mj import constants as C
     from needle_mj.cli.support import guarded
 
     @app.command("learning-curve")
@@ -31,7 +31,7 @@ def register(app: typer.Typer) -> None:
         ensemble: Annotated[int, typer.Option("--ensemble", min=1, max=16, help="Members per network (their spread is a confidence).")] = 1,
         heldout: Annotated[Path | None, typer.Option("--heldout", help="The held-out part, when REAL is the fitting part of a split.")] = None,
         freeze: Annotated[str | None, typer.Option("--freeze", help="Fine-tuned arm: frozen layer groups (lstm, fc, out).")] = None,
-        finetune_lr: Annotated[float, typer.Option("--finetune-lr", help="Fine-tuned arm: Adam learning rate.")] = DEFAULT_FINETUNE_LR,
+        finetune_lr: Annotated[float, typer.Option("--finetune-lr", help="Fine-tuned arm: Adam learning rate.")] = C.DEFAULT_FINETUNE_LR,
         epochs: Annotated[int, typer.Option("--epochs", min=1, help="Maximum epochs per run (early stopping on the validation insertions).")] = 300,
         patience: Annotated[int, typer.Option("--patience", min=1, help="Epochs without a better validation RMSE before stopping.")] = 40,
         sim_insertions: Annotated[int, typer.Option("--sim-insertions", min=2, help="Preset --sim: insertions to generate.")] = 270,

@@ -31,12 +31,15 @@ def fail(message: str, code: int = 2) -> None:
 
 def guarded(fn: Callable) -> Callable:
     """Turn expected failures into one clear line and exit code 2."""
-    from pydantic import ValidationError
-
-    from needle_mj.config import ConfigError
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        # imported when a command runs, not when the app registers it: pydantic and the
+        # configuration models are most of what `needle-mj --help` would otherwise load
+        from pydantic import ValidationError
+
+        from needle_mj.config import ConfigError
+
         try:
             return fn(*args, **kwargs)
         except typer.Exit:
