@@ -140,3 +140,47 @@ def test_main_refuses_to_run_with_a_broken_plugin(monkeypatch, capsys):
     assert ex.value.code == 2
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert err == ["error: the command plugin 'x' (m:register) cannot be loaded: ImportError (and 1 more)"]
+
+
+# ------------------------------------------------------------------------------ issue 22: start-up
+HEAVY = ("torch", "mujoco", "numba", "pyarrow", "pydantic", "scipy", "filterpy", "dm_control", "rerun", "onnxruntime",
+         "matplotlib", "ray", "safetensors")
+"""Dependencies that only some commands use and that each cost a measurable start-up (torch
+about 2.4 s, the others tens to hundreds of ms: benchmarks/RESULTS.md, 2026-12-22 session 2)."""
+
+
+def _heavy_loaded_by(code: str) -> list[str]:
+    """The HEAVY modules a fresh interpreter holds after running `code` (a new process: this
+    one has imported most of them already)."""
+    probe = (f"{code}\nimport sys\n"
+             f"print('LOADED:', *sorted(m for m in {HEAVY!r} if m in sys.modules), file=sys.stderr)\n")
+    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    (line,) = [ln for ln in res.stderr.splitlines() if ln.startswith("LOADED:")]
+    return line.split()[1:]
+
+
+def test_the_app_and_its_help_load_no_heavy_dependency():
+    """`needle-mj --help`, a typo and a refused option answer at once: the commands import what
+    they use when they run (docs/conventions.md "Code layout")."""
+    assert _heavy_loaded_by("import needle_mj.cli.app") == []
+    assert _heavy_loaded_by("import sys\nfrom needle_mj.cli.app import main\nsys.argv = ['needle-mj', '--help']\n"
+                            "try:\n    main()\nexcept SystemExit as e:\n    assert not e.code, e.code") == []
+    # the probe sees what it looks for: the public API still loads the simulator on first use
+    loaded = _heavy_loaded_by("import needle_mj\nassert callable(needle_mj.Simulator)")
+    assert {"mujoco", "numba", "pydantic"} <= set(loaded) and "torch" not in loaded, loaded
+
+
+def test_the_public_api_is_the_same_names_loaded_on_first_use():
+    import needle_mj
+    from needle_mj.batch import BatchSimulator
+    from needle_mj.dataset import read_dataset
+    from needle_mj.simulator import Simulator
+
+    assert (needle_mj.Simulator, needle_mj.BatchSimulator, needle_mj.read_dataset) == (Simulator, BatchSimulator, read_dataset)
+    assert set(needle_mj.__all__) <= set(dir(needle_mj))
+    namespace: dict = {}
+    exec("from needle_mj import *", namespace)
+    assert set(needle_mj.__all__) <= set(namespace)
+    with pytest.raises(AttributeError, match="no attribute 'Simulater'"):
+        needle_mj.Simulater  # noqa: B018
