@@ -15,7 +15,7 @@ from estimation import confidence_run as cf_run
 from estimation.confidence_run import ensemble_outputs
 from estimation.lstm import LSTMEstimator
 from estimation.training import load, measurements
-from tests.cli import run as cli
+from tests.cli import invoke as cli
 from tests.shared import build_once
 
 Z90 = 1.6448536269514722  # the standard normal's 95th percentile: |N(0, σ)| has its 90 % quantile at Z90·σ
