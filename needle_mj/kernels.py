@@ -244,6 +244,45 @@ def _so3_exp(wx, wy, wz, S):
 
 
 @_njit()
+def _tracker_row(pos, R, distortion, bias, mount, mounted, g5, g6, w5, w6, a, bw, slow, jitter, sigma5, sigma6, out):
+    """`tracker_rows` for one reading: pos (3,), R (3, 3), distortion (9,) row-major, bias (3,),
+    g5 (5,), g6 (6,) updated in place, w5 (10,), w6 (12,); writes out (18,)."""
+    Rc, S, seen, ax, R6 = np.empty((3, 3)), np.empty((3, 3)), np.empty(3), np.empty(3), np.empty((3, 3))
+    e5, e6 = np.empty(5), np.empty(6)
+    p0, p1, p2 = pos[0], pos[1], pos[2]
+    for i in range(3):  # the distortion's product in `mv3`'s order
+        seen[i] = fma(distortion[3 * i + 2], p2, fma(distortion[3 * i], p0, distortion[3 * i + 1] * p1))
+    for i in range(3):
+        seen[i] = seen[i] + bias[i]
+    for i in range(5):
+        g = a * g5[i] + bw * w5[i]
+        g5[i] = g
+        e5[i] = sigma5[i] * (slow * g + jitter * w5[5 + i])
+    for i in range(6):
+        g = a * g6[i] + bw * w6[i]
+        g6[i] = g
+        e6[i] = sigma6[i] * (slow * g + jitter * w6[6 + i])
+    if mounted:
+        mm3(R, mount, Rc)
+    else:
+        Rc[:, :] = R
+    # axis noise: a rotation about an axis perpendicular to η (coil x/y): w = Rc[:, 0]·n_x + Rc[:, 1]·n_y
+    nx, ny = e5[3], e5[4]
+    _so3_exp(Rc[0, 0] * nx + Rc[0, 1] * ny, Rc[1, 0] * nx + Rc[1, 1] * ny, Rc[2, 0] * nx + Rc[2, 1] * ny, S)
+    mv3(S, Rc[0, 2], Rc[1, 2], Rc[2, 2], ax)
+    norm = math.sqrt(ax[0] * ax[0] + ax[1] * ax[1] + ax[2] * ax[2])
+    for i in range(3):
+        out[i] = seen[i] + e5[i]
+        out[3 + i] = ax[i] / norm
+        out[6 + i] = seen[i] + e6[i]
+    _so3_exp(e6[3], e6[4], e6[5], S)
+    mm3(Rc, S, R6)
+    for i in range(3):
+        for j in range(3):
+            out[9 + 3 * i + j] = R6[i, j]
+
+
+@_njit()
 def tracker_rows(pos, R, distortion, bias, mount, g5, g6, w5, w6, a, bw, slow, jitter, sigma5, sigma6, out):
     """The EM tracker's arithmetic for one reading per row (`sensors.EMTracker.measure` and
     `sensors.NoiseModel`): the distorted, biased position, the Gauss–Markov errors, the 5-DOF
@@ -254,42 +293,449 @@ def tracker_rows(pos, R, distortion, bias, mount, g5, g6, w5, w6, a, bw, slow, j
     (b, 6): the slow errors, updated in place; w5 (b, 10), w6 (b, 12): this period's white
     draws; a, bw, slow, jitter, sigma5 (5,), sigma6 (6,): `NoiseModel`'s constants. Writes
     out (b, 18): per row p5 (m), axis5 (unit), p6 (m) and R6 row-major (`split_readings`)."""
-    b = len(pos)
-    Rc, S, seen, ax, R6 = np.empty((3, 3)), np.empty((3, 3)), np.empty(3), np.empty(3), np.empty((3, 3))
-    e5, e6 = np.empty(5), np.empty(6)
     mounted = mount.shape[0] == 3
-    for r in range(b):
-        mv3(distortion[r], pos[r, 0], pos[r, 1], pos[r, 2], seen)
-        for i in range(3):
-            seen[i] = seen[i] + bias[r, i]
-        for i in range(5):
-            g = a * g5[r, i] + bw * w5[r, i]
-            g5[r, i] = g
-            e5[i] = sigma5[i] * (slow * g + jitter * w5[r, 5 + i])
-        for i in range(6):
-            g = a * g6[r, i] + bw * w6[r, i]
-            g6[r, i] = g
-            e6[i] = sigma6[i] * (slow * g + jitter * w6[r, 6 + i])
-        if mounted:
-            mm3(R[r], mount, Rc)
-        else:
-            Rc[:, :] = R[r]
-        # axis noise: a rotation about an axis perpendicular to η (coil x/y): w = Rc[:, 0]·n_x + Rc[:, 1]·n_y
-        nx, ny = e5[3], e5[4]
-        _so3_exp(Rc[0, 0] * nx + Rc[0, 1] * ny, Rc[1, 0] * nx + Rc[1, 1] * ny, Rc[2, 0] * nx + Rc[2, 1] * ny, S)
-        mv3(S, Rc[0, 2], Rc[1, 2], Rc[2, 2], ax)
-        norm = math.sqrt(ax[0] * ax[0] + ax[1] * ax[1] + ax[2] * ax[2])
-        for i in range(3):
-            out[r, i] = seen[i] + e5[i]
-            out[r, 3 + i] = ax[i] / norm
-            out[r, 6 + i] = seen[i] + e6[i]
-        _so3_exp(e6[3], e6[4], e6[5], S)
-        mm3(Rc, S, R6)
-        for i in range(3):
-            for j in range(3):
-                out[r, 9 + 3 * i + j] = R6[i, j]
+    for r in range(len(pos)):
+        _tracker_row(pos[r], R[r], distortion[r].ravel(), bias[r], mount, mounted, g5[r], g6[r], w5[r], w6[r], a, bw, slow,
+                     jitter, sigma5, sigma6, out[r])
 
 
 def split_readings(out):
     """`tracker_rows`'s out (b, 18) as views: p5 (b, 3), axis5 (b, 3), p6 (b, 3), R6 (b, 3, 3)."""
     return out[:, 0:3], out[:, 3:6], out[:, 6:9], out[:, 9:18].reshape(len(out), 3, 3)
+
+
+# ------------------------------------------------------------------------------ the whole period
+# The period of `needle_mj.period.PeriodRows`, for a batch of one (a `Simulator`) and of B (a
+# `BatchSimulator`) alike: `period_begin` (the drive, every link's friction into MuJoCo's
+# arrays), MuJoCo's own step between (with `stick_slip_levels` before each substep where a row
+# sticks), then `period_end` (the tip, the cut path, the coil pose, the tracker, the outputs).
+# The state is in a few packed arrays, because numba's dispatch costs ≈ 0.15 µs per argument.
+#
+# Layouts (B rows; the column constants below name them):
+#   icfg: int config (I_* indices); fcfg: float config (F_* indices);
+#   ist (B, 4) int: step, latency-ring count, had a static friction level, tissue-table start;
+#   kin (B, 4): insert_len_m, roll_rad (unwrapped θ), alpha_ref_rad, the rate executed last;
+#   P (B, 3), R (B, 3, 3): the tip pose; pend (B, max(latency, 1)): the latency ring;
+#   fric (3, B, N): kinetic level, tissue (collar) level, static extra;
+#   tables (2, B·G): the tissue's cumulative Coulomb and curvature tables, raveled per row;
+#   fl, damp (B, nv), gk, gd (B, ntendon), qpos (B, nq), qvel (B, nv), ctrl (B, nu), act (B, na):
+#   MuJoCo's per-row arrays (views into one MjModel/MjData, or into a mujoco.batch.Batch);
+#   trk (B, 23): bias (3), distortion (9), g5 (5), g6 (6); line (B, L1, 12): the tracker's
+#   latency line (position 3, rotation 9); noise (B, NOISE_BLOCK, 23): w5 (10), w6 (12), uf (1);
+#   tint (B, 2) int: latency-line count, noise periods used.
+I_LATENCY, I_SKIPS, I_PREWOUND, I_DOF0, I_NLINKS, I_COLLAR0, I_GRIP0, I_TIPQ, I_ACT_ID, I_ACT_ADR, I_GRIP, I_STICK, I_L1, I_NOISE_BLOCK = range(14)
+F_LENGTH, F_VISC_SETUP, F_VISC_TISSUE, F_RATIO, F_STICK_V, F_PHI, F_GRIP_TAU, F_SETBACK, F_DT, F_DROPOUT, F_A, F_BW, F_SLOW, F_JITTER, F_MAX_DEPTH = range(15)
+F_SIGMA5 = 15  # 5 entries
+F_SIGMA6 = 20  # 6 entries
+N_FCFG = 26
+OUT_COLS = 40
+"""`period_end`'s output row: step, t_s, alpha_rad, insert_len_m, u_insert, u_roll, p (3), R (9),
+roll_rad, tip_link_roll_rad, 5-DOF position (3) and axis (3), 6-DOF position (3) and rotation (9),
+dropped (1.0/0.0), raw roll (NaN where `twist_angle_fast` left it to `geometry.twist_angle`)."""
+
+BEGIN_STICK, BEGIN_NOISE, BEGIN_GROW, BEGIN_TOO_DEEP = 1, 2, 4, 8
+END_HALF_TURN, END_DROPPED = 1, 2
+
+
+@_njit()
+def _link_friction_row(r, bounds_s, length_m, tip, ch_bounds, ch_cum, visc_setup, visc_tissue, grid, tissue_cum, off,
+                       coul, tis, visc, tvisc):
+    """`link_friction_rows` for one row r, into the row r of its outputs (any 2-D arrays)."""
+    n1 = len(bounds_s)
+    c0 = ch_bounds[0]
+    lag = length_m - tip
+    prev_ch = prev_t = prev_in_t = prev_in_ch = 0.0
+    for k in range(n1):
+        s = bounds_s[k] - lag
+        cum_ch = interp_row(s, ch_bounds, ch_cum, 0)
+        in_t = _min(_max(s, 0.0), tip)
+        cum_t = interp_row(in_t, grid, tissue_cum, off)
+        in_ch = _min(_max(s, c0), 0.0)
+        if k:
+            t = cum_t - prev_t
+            tis[r, k - 1] = t
+            coul[r, k - 1] = (cum_ch - prev_ch) + t
+            tv = visc_tissue * (in_t - prev_in_t)
+            visc[r, k - 1] = visc_setup * (in_ch - prev_in_ch) + tv
+            tvisc[r, k - 1] = tv
+        prev_ch, prev_t, prev_in_t, prev_in_ch = cum_ch, cum_t, in_t, in_ch
+
+
+@_njit()
+def period_begin(rows, u_roll, drive, sc, stick, icfg, fcfg, bounds_s, ch_bounds, ch_cum, grid, tables, ist, kin, pend,
+                 fric, fl, damp, gk, gd, qpos, ctrl, path_n, path_cap, tint):
+    """Steps 1–2 of a period for the rows `rows` (b,), up to MuJoCo's step: with `drive`, the
+    actuator's latency ring and timing (`simulator.drive_executed_rate`; otherwise u_roll is
+    executed as it is: the pre-wind), every link's friction from where its material is
+    (`link_friction_rows`; `TorsionChain.set_friction`, `set_grip`: the elastic grip moves the
+    tissue's share onto the collars), the stick–slip static extra, and the drive's command.
+    Writes sc (3, b): tip σ, executed rate, tip roll before; stick (b,): 1 where a row has a static
+    extra this period (its substeps need `stick_slip_levels`). Returns BEGIN_* flags (any row
+    sticking, out of noise, with a full path; BEGIN_TOO_DEEP alone, before any write)."""
+    b = len(rows)
+    for j in range(b):
+        if kin[rows[j], 0] > fcfg[F_MAX_DEPTH]:
+            return BEGIN_TOO_DEEP
+    La, n = icfg[I_LATENCY], icfg[I_NLINKS]
+    d0, c0, g0 = icfg[I_DOF0], icfg[I_COLLAR0], icfg[I_GRIP0]
+    grip, stick_slip = icfg[I_GRIP] != 0, icfg[I_STICK] != 0
+    ratio, phi, tau = fcfg[F_RATIO], fcfg[F_PHI], fcfg[F_GRIP_TAU]
+    coul, tis, visc, tvisc = np.empty((1, n)), np.empty((1, n)), np.empty((1, n)), np.empty((1, n))
+    kinetic, held, extra = fric[0], fric[1], fric[2]
+    flags = 0
+    for j in range(b):
+        r = rows[j]
+        u2 = u_roll[j]
+        if drive and La:  # the actuator executes the command of `latency` periods ago
+            k = ist[r, 1]
+            slot = k % La
+            executed = pend[r, slot]
+            pend[r, slot] = u2
+            ist[r, 1] = k + 1
+            u2 = executed
+            if icfg[I_SKIPS]:  # a one-period reversal due in a short (even) period is not executed
+                prev, nxt = kin[r, 3], pend[r, (k + 1) % La]
+                if ist[r, 0] % 2 == 0 and u2 * prev < 0.0 and nxt * prev > 0.0:
+                    u2 = prev
+                kin[r, 3] = u2
+        tip = kin[r, 0]
+        _link_friction_row(0, bounds_s, fcfg[F_LENGTH], tip, ch_bounds, ch_cum, fcfg[F_VISC_SETUP], fcfg[F_VISC_TISSUE],
+                           grid, tables[0], ist[r, 3], coul, tis, visc, tvisc)
+        any_extra = False
+        for i in range(n):
+            c, t = coul[0, i], tis[0, i]
+            if grip:
+                lc = c - t
+                fl[r, d0 + i] = lc
+                kinetic[r, i] = lc
+                damp[r, d0 + i] = visc[0, i] - tvisc[0, i]
+                held[r, i] = t
+                fl[r, c0 + i] = t
+                damp[r, c0 + i] = tvisc[0, i]
+                kg = t / phi
+                gk[r, g0 + i] = kg
+                gd[r, g0 + i] = tau * kg
+            else:
+                fl[r, d0 + i] = c
+                kinetic[r, i] = c
+                damp[r, d0 + i] = visc[0, i]
+            e = (ratio - 1.0) * t if stick_slip and tip > 0 else 0.0
+            extra[r, i] = e
+            any_extra = any_extra or e != 0.0
+        if stick_slip and tip > 0:
+            ist[r, 2] = 1
+        stick[j] = 1 if any_extra else 0
+        if any_extra:
+            flags |= BEGIN_STICK
+        sc[0, j], sc[1, j], sc[2, j] = tip, u2, qpos[r, icfg[I_TIPQ]]
+        ctrl[r, icfg[I_ACT_ID]] = u2
+        if tint[r, 1] >= icfg[I_NOISE_BLOCK]:
+            flags |= BEGIN_NOISE
+        if path_n[r] >= path_cap:
+            flags |= BEGIN_GROW
+    return flags
+
+
+@_njit()
+def stick_slip_levels(rows, icfg, fcfg, fric, fl, qvel):
+    """A substep's dry-friction level of every link of the rows (`torsion.stick_slip_frictionloss`):
+    kinetic + extra where |q̇| < the stick velocity; on the collars with the elastic grip."""
+    grip = icfg[I_GRIP] != 0
+    d = icfg[I_COLLAR0] if grip else icfg[I_DOF0]
+    base = fric[1] if grip else fric[0]
+    extra, v = fric[2], fcfg[F_STICK_V]
+    for j in range(len(rows)):
+        r = rows[j]
+        for i in range(icfg[I_NLINKS]):
+            fl[r, d + i] = base[r, i] + (1.0 if abs(qvel[r, d + i]) < v else 0.0) * extra[r, i]
+
+
+@_njit()
+def so3_log_into(M, out):
+    """`geometry.so3_log_scalar` of M (3, 3) into out (3,), with libm's acos and sin."""
+    cos = _min(_max((M[0, 0] + M[1, 1] + M[2, 2] - 1.0) / 2.0, -1.0), 1.0)
+    th = math.acos(cos)
+    f = 0.5 + th * th / 12.0 if th < 1e-8 else th / (2.0 * math.sin(th))
+    out[0], out[1], out[2] = f * (M[2, 1] - M[1, 2]), f * (M[0, 2] - M[2, 0]), f * (M[1, 0] - M[0, 1])
+
+
+@_njit()
+def path_pose_at_row(sigma, positions, frames, n, s_in, pos, F):
+    """`path.TissuePath.pose_at` of one path (its first n samples: sigma (≥ n,), positions,
+    frames) at σ = s_in, into pos (3,), F (3, 3): position linear between the samples, the
+    frame along the geodesic F_j·exp(t·log(F_jᵀF_{j+1})); at or past the last sample, its pose."""
+    last = n - 1
+    s = _min(_max(s_in, sigma[0]), sigma[last])
+    j = np.searchsorted(sigma[:n], s, side="right") - 1
+    if j >= last:
+        for i in range(3):
+            pos[i] = positions[last, i]
+        F[:, :] = frames[last]
+        return
+    s0 = sigma[j]
+    t = (s - s0) / (sigma[j + 1] - s0)
+    for i in range(3):
+        pos[i] = positions[j, i] + t * (positions[j + 1, i] - positions[j, i])
+    F0 = frames[j]
+    M, E, w = np.empty((3, 3)), np.empty((3, 3)), np.empty(3)
+    mm3(F0.T, frames[j + 1], M)
+    so3_log_into(M, w)
+    _so3_exp(t * w[0], t * w[1], t * w[2], E)
+    mm3(F0, E, F)
+
+
+@_njit()
+def path_pose_at_rows(rows, sigma_in, sigma, positions, frames, n, pos, F):
+    """`path_pose_at_row` for the rows `rows` of stacked paths (B, cap, ...) at sigma_in (b,)."""
+    for j in range(len(rows)):
+        r = rows[j]
+        path_pose_at_row(sigma[r], positions[r], frames[r], n[r], sigma_in[j], pos[j], F[j])
+
+
+@_njit()
+def nearest_row(xp, fp, n, s_in, pos):
+    """`path._interp_nearest` at one σ on the first n samples (xp increasing, fp (≥ n, 3)), σ
+    clipped to them first: the position by np.interp's arithmetic into pos (3,); returns the
+    nearest-frame index (the sample at or above σ)."""
+    s = _min(_max(s_in, xp[0]), xp[n - 1])
+    j = np.searchsorted(xp[:n], s, side="right") - 1
+    if n == 1:
+        for i in range(3):
+            pos[i] = fp[0, i]
+        return 0
+    first = np.searchsorted(xp[:n], s)
+    if first == j:
+        for i in range(3):
+            pos[i] = fp[j, i]
+    else:
+        jc = j if j < n - 2 else n - 2
+        x0 = xp[jc]
+        for i in range(3):
+            p0 = fp[jc, i]
+            pos[i] = (fp[jc + 1, i] - p0) / (xp[jc + 1] - x0) * (s - x0) + p0
+    return first if first < n - 1 else n - 1
+
+
+@_njit()
+def channel_pose_row(s_in, ch_sigma, ch_pos, ch_frames, pos):
+    """`path.ChannelPath.pose` at one σ ≤ 0: the position into pos (3,) (proximal of the
+    channel, straight back along its entry tangent); returns the index of the frame."""
+    idx = nearest_row(ch_sigma, ch_pos, len(ch_sigma), s_in, pos)
+    if s_in < ch_sigma[0]:
+        for i in range(3):
+            pos[i] = ch_pos[0, i] + (s_in - ch_sigma[0]) * ch_frames[0, i, 2]
+    return idx
+
+
+@_njit()
+def mat_to_quat_row(R, q):
+    """`geometry.mat_to_quat_scalar` of R (3, 3) into q (4,) (w, x, y, z), with its bits."""
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1], R[2, 2]
+    tr = m00 + m11 + m22
+    branch, best = 0, tr
+    if m00 > best:
+        branch, best = 1, m00
+    if m11 > best:
+        branch, best = 2, m11
+    if m22 > best:
+        branch = 3
+    if branch == 0:
+        d = tr + 1.0
+    elif branch == 1:
+        d = 1.0 + m00 - m11 - m22
+    elif branch == 2:
+        d = 1.0 + m11 - m00 - m22
+    else:
+        d = 1.0 + m22 - m00 - m11
+    sq = 2.0 * math.sqrt(_max(d, 1e-300))
+    n0, n1, n2, n3, n4, n5 = m21 - m12, m02 - m20, m10 - m01, m01 + m10, m02 + m20, m12 + m21
+    if branch == 0:
+        w, x, y, z = 0.25 * sq, n0 / sq, n1 / sq, n2 / sq
+    elif branch == 1:
+        w, x, y, z = n0 / sq, 0.25 * sq, n3 / sq, n4 / sq
+    elif branch == 2:
+        w, x, y, z = n1 / sq, n3 / sq, 0.25 * sq, n5 / sq
+    else:
+        w, x, y, z = n2 / sq, n4 / sq, n5 / sq, 0.25 * sq
+    if w < 0:
+        w, x, y, z = -w, -x, -y, -z
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    q[0], q[1], q[2], q[3] = w / norm, x / norm, y / norm, z / norm
+
+
+@_njit()
+def path_pose_quat_row(r, sigma, psig, ppos, pfr, pn, pquats, pnq, pos, quat):
+    """`path.TissuePath.pose_quat` of row r of stacked paths at one σ: the position into pos (3,),
+    the nearest frame's quaternion into quat (4,), from the per-sample cache (pquats, valid for
+    the first pnq[r] samples; the rest converted here, once)."""
+    if pnq[r] < pn[r]:
+        for k in range(pnq[r], pn[r]):
+            mat_to_quat_row(pfr[r, k], pquats[r, k])
+        pnq[r] = pn[r]
+    quat[:] = pquats[r, nearest_row(psig[r], ppos[r], pn[r], sigma, pos)]
+
+
+@_njit()
+def path_pose_quat_rows(rows, sigma, psig, ppos, pfr, pn, pquats, pnq, pos, quat):
+    """`path_pose_quat_row` for (row, σ) pairs rows (m,), sigma (m,) → pos (m, 3), quat (m, 4)."""
+    for j in range(len(rows)):
+        path_pose_quat_row(rows[j], sigma[j], psig, ppos, pfr, pn, pquats, pnq, pos[j], quat[j])
+
+
+@_njit()
+def link_frames_rows(rows, insert_len, length_m, node_s, ch_sigma, ch_pos, ch_frames, ch_quats, psig, ppos, pfr, pn,
+                     pquats, pnq, pos, quat):
+    """The path pose under every roll node of the rows (`Simulator.link_sigma`: σ = L_ins − (L − s)):
+    positions pos (b, N, 3) and the frames as quaternions quat (b, N, 4): the channel's for
+    σ ≤ 0 (`ChannelPath.pose_quat`), else the tissue path's nearest frame (`path_pose_quat_row`)."""
+    for j in range(len(rows)):
+        r = rows[j]
+        for i in range(len(node_s)):
+            sig = insert_len[j] - (length_m - node_s[i])
+            if sig > 0:
+                path_pose_quat_row(r, sig, psig, ppos, pfr, pn, pquats, pnq, pos[j, i], quat[j, i])
+            else:
+                quat[j, i] = ch_quats[channel_pose_row(sig, ch_sigma, ch_pos, ch_frames, pos[j, i])]
+
+
+@_njit()
+def coil_pose_row(tip_sigma, setback, psig, ppos, pfr, n, ch_sigma, ch_pos, ch_frames, node_s, qpos_row, qadr, length_m,
+                  pos, R):
+    """`simulator.coil_pose` for one insertion into pos (3,), R (3, 3): the path pose d behind
+    the tip (the channel's while σ_c < 0), rolled by the shaft's roll at material coordinate
+    L − d (np.interp's arithmetic between the roll nodes), the position d ahead along its axis."""
+    sc = tip_sigma - setback
+    F = np.empty((3, 3))
+    if sc >= 0.0:
+        path_pose_at_row(psig, ppos, pfr, n, sc, pos, F)
+    else:
+        F[:, :] = ch_frames[channel_pose_row(sc, ch_sigma, ch_pos, ch_frames, pos)]
+    x = length_m - setback
+    m = len(node_s)
+    j = np.searchsorted(node_s, x, side="right") - 1
+    if j < 0:
+        q = qpos_row[qadr[0]]
+    elif j >= m - 1:
+        q = qpos_row[qadr[m - 1]]
+    else:
+        x0, f0 = node_s[j], qpos_row[qadr[j]]
+        q = f0 if x0 == x else (qpos_row[qadr[j + 1]] - f0) / (node_s[j + 1] - x0) * (x - x0) + f0
+    c, s = math.cos(q), math.sin(q)
+    Z = np.zeros((3, 3))
+    Z[0, 0], Z[0, 1], Z[1, 0], Z[1, 1], Z[2, 2] = c, -s, s, c, 1.0
+    mm3(F, Z, R)
+    for i in range(3):
+        pos[i] = pos[i] + setback * R[i, 2]
+
+
+@_njit()
+def path_append_row(r, sigma, pos, F, psig, ppos, pfr, pn, pnq):
+    """`path.TissuePath.append` on row r of stacked paths (`path.append_slot`: a sample that cuts
+    no new length replaces the last one); pnq (B,): the count of valid cached quaternions."""
+    n = pn[r]
+    slot = n - 1 if n > 0 and sigma <= psig[r, n - 1] else n
+    psig[r, slot] = sigma
+    for i in range(3):
+        ppos[r, slot, i] = pos[i]
+    pfr[r, slot] = F
+    pn[r] = slot + 1
+    if pnq[r] > slot:  # its cached quaternion is stale
+        pnq[r] = slot
+
+
+@_njit()
+def path_append_rows(rows, sigma, pos, F, psig, ppos, pfr, pn, pnq):
+    """`path_append_row` for the rows `rows` (b,): sigma (b,), pos (b, 3), F (b, 3, 3)."""
+    for j in range(len(rows)):
+        path_append_row(rows[j], sigma[j], pos[j], F[j], psig, ppos, pfr, pn, pnq)
+
+
+@_njit()
+def period_end(rows, u1, advance, sc, out, icfg, fcfg, grid, tables, ist, kin, P, R, qpos, act, psig, ppos, pfr, pn, pnq,
+               ch_sigma, ch_pos, ch_frames, node_s, qadr, mount, trk, line, noise, tint):
+    """Steps 3–4 of a period for the rows `rows` after MuJoCo's step (with `advance` False: the
+    observation of the current state, as at a reset): the tip's unicycle step with the simulated
+    tip roll rate (`advance_tip_rows`), the cut path's new sample (`path.append_slot`), the
+    unwrapped roll, the coil pose (`coil_pose_row`; the tip's own with no setback), the tracker
+    (its latency line, this period's noise, `tracker_rows`), and out (b, OUT_COLS). Returns END_*
+    flags: some raw roll was near a half turn (θ left for the caller), some reading dropped out."""
+    b = len(rows)
+    dt, setback, L = fcfg[F_DT], fcfg[F_SETBACK], fcfg[F_LENGTH]
+    La1, tipq = icfg[I_L1], icfg[I_TIPQ]
+    dR, dp, Rn, dpw, Z = np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(3), np.zeros((3, 3))
+    Fp, cpos, cR = np.empty((3, 3)), np.empty(3), np.empty((3, 3))
+    mounted = mount.shape[0] == 3
+    flags = 0
+    for j in range(b):
+        r = rows[j]
+        Rr, pr = R[r], P[r]
+        q1 = qpos[r, tipq]
+        if advance:
+            tip, v = sc[0, j], u1[j]
+            kappa = interp_row(tip + 0.5 * v * dt, grid, tables[1], ist[r, 3])
+            unicycle_increment(v, (q1 - sc[2, j]) / dt, kappa, dt, dR, dp)
+            mv3(Rr, dp[0], dp[1], dp[2], dpw)
+            for i in range(3):
+                pr[i] = pr[i] + dpw[i]
+            mm3(Rr, dR, Rn)
+            Rr[:, :] = Rn
+            ins = tip + v * dt
+            kin[r, 0] = ins
+            c, s = math.cos(-q1), math.sin(-q1)
+            Z[0, 0], Z[0, 1], Z[1, 0], Z[1, 1], Z[2, 2] = c, -s, s, c, 1.0
+            mm3(Rn, Z, Fp)
+            path_append_row(r, ins, pr, Fp, psig, ppos, pfr, pn, pnq)
+            ist[r, 0] += 1
+            u_exec = sc[1, j]
+        else:
+            v, u_exec = 0.0, 0.0
+        ins = kin[r, 0]
+        raw = twist_angle_fast(Rr)
+        o = out[j]
+        if raw == raw:
+            prev = kin[r, 1]
+            d = raw - prev
+            kin[r, 1] = prev + (d - 2.0 * math.pi * math.floor((d + math.pi) / (2.0 * math.pi)))
+        else:
+            flags |= END_HALF_TURN
+        # the pose the tracker sees: the coil d behind the tip, or the tip itself
+        if setback > 0.0:
+            coil_pose_row(ins, setback, psig[r], ppos[r], pfr[r], pn[r], ch_sigma, ch_pos, ch_frames, node_s, qpos[r],
+                          qadr, L, cpos, cR)
+        else:
+            cpos[:] = pr
+            cR[:, :] = Rr
+        # the tracker's latency line (a ring: sample c in slot c % L1), then its oldest sample
+        c = tint[r, 0]
+        ln = line[r, c % La1]
+        for i in range(3):
+            ln[i] = cpos[i]
+        for i in range(9):
+            ln[3 + i] = cR[i // 3, i % 3]
+        tint[r, 0] = c + 1
+        old = line[r, (c + 1 - La1 if c + 1 > La1 else 0) % La1]
+        for i in range(3):
+            cpos[i] = old[i]
+        for i in range(9):
+            cR[i // 3, i % 3] = old[3 + i]
+        k = tint[r, 1]
+        tint[r, 1] = k + 1
+        w = noise[r, k]
+        t_r = trk[r]
+        _tracker_row(cpos, cR, t_r[3:12], t_r[0:3], mount, mounted, t_r[12:17], t_r[17:23], w[0:10],
+                     w[10:22], fcfg[F_A], fcfg[F_BW], fcfg[F_SLOW], fcfg[F_JITTER], fcfg[F_SIGMA5:F_SIGMA5 + 5],
+                     fcfg[F_SIGMA6:F_SIGMA6 + 6], o[20:38])
+        dropped = fcfg[F_DROPOUT] > 0 and w[22] < fcfg[F_DROPOUT]
+        if dropped:
+            flags |= END_DROPPED
+        step = ist[r, 0]
+        alpha = act[r, icfg[I_ACT_ADR]]
+        if icfg[I_PREWOUND]:  # α measured from the first sample
+            alpha = alpha - kin[r, 2]
+        o[0], o[1], o[2], o[3], o[4], o[5] = step, step * dt, alpha, ins, v, u_exec
+        for i in range(3):
+            o[6 + i] = pr[i]
+        for i in range(9):
+            o[9 + i] = Rr[i // 3, i % 3]
+        o[18], o[19], o[38], o[39] = kin[r, 1], q1, 1.0 if dropped else 0.0, raw
+    return flags

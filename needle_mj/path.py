@@ -15,16 +15,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from needle_mj.config import ChannelSegment
-from needle_mj.geometry import (
-    mat_to_quat,
-    mat_to_quat_scalar,
-    rot_z,
-    se3_exp,
-    so3_exp_rows,
-    so3_exp_scalar,
-    so3_log_rows,
-    so3_log_scalar,
-)
+from needle_mj.geometry import mat_to_quat, mat_to_quat_scalar, rot_z, se3_exp
+from needle_mj.kernels import path_append_rows, path_pose_at_row, path_pose_at_rows, path_pose_quat_rows
 
 _SAMPLE_M = 1e-3  # channel centreline sampling for poses (display and collisions only)
 
@@ -236,137 +228,76 @@ class TissuePath:
         between the recorded samples: position linearly, the frame along the geodesic
         F_j·exp(t·log(F_jᵀF_{j+1})). For what rides the cut path between samples (the EM
         coil behind the tip), where the nearest sample's frame would be off by a period's
-        turn of the heading."""
-        n, sg = self._n, self._sigma
-        s = min(max(float(sigma), float(sg[0])), float(sg[n - 1]))
-        j = int(sg[:n].searchsorted(s, side="right")) - 1
-        if j >= n - 1:
-            return self._pos[n - 1].copy(), self._frames[n - 1].copy()
-        # (Python floats: the same IEEE operations, elementwise, as numpy's on these 3-vectors, cheaper)
-        s0, s1 = sg[j : j + 2].tolist()
-        t = (s - s0) / (s1 - s0)
-        (ax, ay, az), (bx, by, bz) = self._pos[j : j + 2].tolist()
-        pos = np.array((ax + t * (bx - ax), ay + t * (by - ay), az + t * (bz - az)))
-        F0, F1 = self._frames[j : j + 2]
-        lx, ly, lz = so3_log_scalar(F0.T @ F1)
-        return pos, F0 @ so3_exp_scalar(t * lx, t * ly, t * lz)
+        turn of the heading. (`kernels.path_pose_at_row`, the period's own lookup.)"""
+        pos, F = np.empty(3), np.empty((3, 3))
+        path_pose_at_row(self._sigma, self._pos, self._frames, self._n, float(sigma), pos, F)
+        return pos, F
 
 
 class PathRows:
     """B tissue paths stored as rows (σ (B, cap), positions (B, cap, 3), frames (B, cap, 3, 3),
     counts n (B,)), appended to together by the batched simulator with `append_slot`, the
-    rule of `TissuePath.append`; grown on demand. The unused σ slots hold +inf, so a row
-    stays sorted over its whole capacity and `pose_at` counts without a mask."""
+    rule of `TissuePath.append`; grown on demand (`grow`). The unused σ slots hold +inf, so a row
+    stays sorted over its whole capacity. `n_quats` (B,): how many of a row's samples have their
+    quaternion cached (`pose_quat_rows`). The period kernel (`needle_mj.period`) appends to and
+    reads these arrays directly."""
 
     def __init__(self, n: int, capacity: int = 512):
         self.sigma_m = np.full((n, capacity), np.inf)
         self.positions_m = np.zeros((n, capacity, 3))
         self.frames = np.zeros((n, capacity, 3, 3))
         self.n = np.zeros(n, dtype=np.int64)
-        self._quats = np.zeros((n, capacity, 4))  # as TissuePath's: mat_to_quat of the frames, valid for the first _nq[i]
-        self._nq = np.zeros(n, dtype=np.int64)
+        self.quats = np.zeros((n, capacity, 4))  # as TissuePath's: mat_to_quat of the frames, valid for the first _nq[i]
+        self.n_quats = np.zeros(n, dtype=np.int64)
         self._all = np.arange(n)
 
     def load(self, i: int, path: TissuePath) -> None:
         k = len(path)
         while k > self.sigma_m.shape[1]:
-            self._grow()
+            self.grow()
         self.sigma_m[i, :k], self.positions_m[i, :k], self.frames[i, :k] = path.sigma_m, path.positions_m, path.frames
         self.sigma_m[i, k:] = np.inf
         self.n[i] = k
-        self._nq[i] = 0
+        self.n_quats[i] = 0
 
     def path(self, i: int, copy: bool = True) -> TissuePath:
         """Row i as a TissuePath: its own copy, or (copy=False) a view for queries."""
         k = int(self.n[i])
         return TissuePath.from_arrays(self.sigma_m[i, :k], self.positions_m[i, :k], self.frames[i, :k], copy=copy)
 
-    def _grow(self) -> None:
+    def grow(self) -> None:
         grow, B = self.sigma_m.shape[1], len(self.n)
         self.sigma_m = np.concatenate([self.sigma_m, np.full((B, grow), np.inf)], 1)
         self.positions_m = np.concatenate([self.positions_m, np.zeros((B, grow, 3))], 1)
         self.frames = np.concatenate([self.frames, np.zeros((B, grow, 3, 3))], 1)
-        self._quats = np.concatenate([self._quats, np.zeros((B, grow, 4))], 1)
+        self.quats = np.concatenate([self.quats, np.zeros((B, grow, 4))], 1)
 
     def append(self, sel, sigma: np.ndarray, positions: np.ndarray, frames: np.ndarray) -> None:
         """`TissuePath.append` on the rows `sel` (a slice or sorted indices): sigma (b,),
-        positions (b, 3), frames (b, 3, 3)."""
-        n = self.n[sel].copy()
-        if (n >= self.sigma_m.shape[1]).any():
-            self._grow()
-        rows = self._all[sel]
-        n = append_slot(n, self.sigma_m[rows, np.maximum(n - 1, 0)], sigma)
-        self.sigma_m[rows, n] = sigma
-        self.positions_m[rows, n] = positions
-        self.frames[rows, n] = frames
-        self.n[sel] = n + 1
-        self._nq[sel] = np.minimum(self._nq[sel], n)  # a replaced sample's quaternion is stale
+        positions (b, 3), frames (b, 3, 3) (`kernels.path_append_rows`)."""
+        if (self.n[sel] >= self.sigma_m.shape[1]).any():
+            self.grow()
+        path_append_rows(self._all[sel], np.asarray(sigma, dtype=float), np.ascontiguousarray(positions, dtype=float),
+                         np.ascontiguousarray(frames, dtype=float), self.sigma_m, self.positions_m, self.frames, self.n,
+                         self.n_quats)
 
     def pose_quat_rows(self, rows: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """`pose_quat` of many (row, σ) pairs at once: rows (m,) int, sigma (m,) with 0 < σ ≤
-        σ_tip of their row (the links inside the tissue; each row then has ≥ 2 samples) →
-        positions (m, 3), quaternions (m, 4), with the bits of `TissuePath.pose_quat`.
-
-        The row-wise searchsorted is a bisection over all pairs together (exact: it counts
-        the samples ≤ σ, as np.searchsorted(side="right") does); the interpolation is
-        `_interp_nearest`'s arithmetic, elementwise."""
-        cap = self.sigma_m.shape[1]
-        n = self.n[rows]
-        flat = self.sigma_m.reshape(-1)
-        base = rows * cap
-        s = np.minimum(np.maximum(sigma, flat[base]), flat[base + n - 1])
-        lo, hi = np.zeros_like(n), n.copy()
-        while True:
-            open_ = lo < hi
-            if not open_.any():
-                break
-            mid = (lo + hi) >> 1
-            go = open_ & (flat[base + np.minimum(mid, cap - 1)] <= s)
-            lo = np.where(go, mid + 1, lo)
-            hi = np.where(open_ & ~go, mid, hi)
-        j = lo - 1  # the last sample ≤ s
-        jc = np.minimum(j, n - 2)
-        x0, x1 = flat[base + jc], flat[base + jc + 1]
-        P = self.positions_m.reshape(-1, 3)
-        P0 = P[base + jc]
-        pos = (P[base + jc + 1] - P0) / (x1 - x0)[:, None] * (s - x0)[:, None] + P0
-        at = s == flat[base + j]
-        if at.any():
-            pos[at] = P[(base + j)[at]]
-        idx = np.where(at, j, np.minimum(j + 1, n - 1))
-        # the quaternions of samples not converted yet, in one call (mat_to_quat is row-wise)
-        ur = np.unique(rows)
-        stale = ur[self._nq[ur] < self.n[ur]]
-        if len(stale):
-            counts = self.n[stale] - self._nq[stale]
-            rr = np.repeat(stale, counts)
-            kk = np.arange(len(rr)) - np.repeat(np.cumsum(counts) - counts, counts) + np.repeat(self._nq[stale], counts)
-            self._quats[rr, kk] = mat_to_quat(self.frames[rr, kk])
-            self._nq[stale] = self.n[stale]
-        return pos, self._quats[rows, idx]
+        σ_tip of their row → positions (m, 3), quaternions (m, 4), with the bits of
+        `TissuePath.pose_quat` (`kernels.path_pose_quat_rows`)."""
+        m = len(rows)
+        pos, quat = np.empty((m, 3)), np.empty((m, 4))
+        path_pose_quat_rows(np.asarray(rows, dtype=np.int64), np.asarray(sigma, dtype=float), self.sigma_m,
+                            self.positions_m, self.frames, self.n, self.quats, self.n_quats, pos, quat)
+        return pos, quat
 
     def pose_at(self, sel, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """`TissuePath.pose_at` on the rows `sel` (a slice or sorted indices) at sigma (b,):
-        positions (b, 3) and frames (b, 3, 3), with its bits (the same elementwise operations;
-        the geodesic through `so3_log_rows`/`so3_exp_rows`, the `_scalar` functions' twins;
-        stacked matmul, which runs the 2-D product's routine on every slice)."""
+        positions (b, 3) and frames (b, 3, 3), with its bits (the same kernel,
+        `kernels.path_pose_at_row`, on each row)."""
         rows = self._all[sel]
-        n = self.n[sel]
-        last = n - 1
-        s = np.minimum(np.maximum(sigma, self.sigma_m[rows, 0]), self.sigma_m[rows, last])
-        # searchsorted(σ_row, s, side="right") − 1: the count of samples ≤ s (the +inf tail never counts)
-        j = (self.sigma_m[sel, : int(n.max())] <= s[:, None]).sum(1) - 1
-        end = j >= last
-        j1 = np.minimum(j + 1, last)
-        s0 = self.sigma_m[rows, j]
-        t = (s - s0) / np.where(end, 1.0, self.sigma_m[rows, j1] - s0)
-        P0 = self.positions_m[rows, j]
-        pos = P0 + t[:, None] * (self.positions_m[rows, j1] - P0)
-        F0 = self.frames[rows, j]
-        lx, ly, lz = so3_log_rows(F0.transpose(0, 2, 1) @ self.frames[rows, j1])
-        F = F0 @ so3_exp_rows(t * lx, t * ly, t * lz)
-        if end.any():  # at the last sample: its pose itself
-            pos[end], F[end] = P0[end], F0[end]
+        pos, F = np.empty((len(rows), 3)), np.empty((len(rows), 3, 3))
+        path_pose_at_rows(rows, np.asarray(sigma, dtype=float), self.sigma_m, self.positions_m, self.frames, self.n, pos, F)
         return pos, F
 
 

@@ -10,20 +10,20 @@ Frames: readings are in the insertion frame (m, unit axis, rotation tip→insert
 is mounted on the tip by `coil_mount` (a roll offset and an axis tilt; none by default): both
 readings see the coil's frame R·M, the position the tracker's pivot-calibrated tip.
 
-One sensor model, two drivers: `EMTracker` reads one insertion; `TrackerRows` reads many at
-once (for `needle_mj.batch`) with the bits of `EMTracker`. They share the noise kernel
-(`NoiseModel.step`), the state (`TrackerState`) and the noise supply: every tracker draws its
-white noise `NOISE_BLOCK` periods at a time from its own Generators (`EMTracker.draw_noise`),
-and numpy's Generators fill a block with the same values as that many single draws, so the
-block size and the driver never change a value, and handing state between the drivers never
-has to rewind a Generator.
+One sensor model: `EMTracker` is the component (its Generators, bias, distortion and state,
+and `measure` for a reading on its own); the control period reads every tracker, of one
+insertion or of a batch, through `TrackerRows` (their states as rows) and the period kernel
+(`kernels.period_end`), with the arithmetic of `kernels.tracker_rows`, which `measure` runs too.
+Every tracker draws its white noise `NOISE_BLOCK` periods at a time from its own Generators
+(`EMTracker.draw_noise`), and numpy's Generators fill a block with the same values as that many
+single draws, so the block size never changes a value, and handing state between `EMTracker`
+and `TrackerRows` never has to rewind a Generator.
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
-from itertools import repeat
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,7 +31,7 @@ import numpy as np
 from needle_mj import constants as C
 from needle_mj.config import SensorParams
 from needle_mj.geometry import rot_z_scalar, so3_exp_scalar
-from needle_mj.kernels import split_readings, tracker_rows
+from needle_mj.kernels import tracker_rows
 
 
 @dataclass(frozen=True)
@@ -222,113 +222,64 @@ _NO_MOUNT = np.zeros((0, 0))  # `kernels.tracker_rows`'s "coaxial coil, no roll 
 
 
 class TrackerRows:
-    """B trackers of one `SensorParams` read together, with the bits of each one's
-    `EMTracker.measure`: the same kernel and operations over a leading batch axis (small
-    products as stacked matmul, sin/cos from `math`, see `geometry`).
+    """The state of B trackers of one `SensorParams`, as rows, for the period kernel
+    (`kernels.period_end` reads them with the arithmetic of `EMTracker.measure`, for a batch of
+    one and of B alike). Public arrays (layouts in `needle_mj.kernels`): `trk` (B, 23) bias,
+    distortion, slow errors; `line` (B, L1, 12) the latency line; `noise` (B, NOISE_BLOCK, 23)
+    the current noise block; `counts` (B, 2) samples in the line, noise periods used; `last5`,
+    `last6` the readings a dropout holds.
 
     `load(i, tracker)` takes over tracker i's state (and its Generators, for noise blocks);
     `store(i)` hands it back, after which the EMTracker reads on as if it had read every
-    sample itself. Rows are selected by `sel`: a slice or sorted indices into 0…B−1.
+    sample itself.
     """
 
     def __init__(self, params: SensorParams, n: int):
         self.params, self.model, self.n = params, NoiseModel.from_params(params), n
-        L1 = params.latency_steps + 1
-        self._L1 = L1
-        self._all = np.arange(n)
+        self.latency_line = L1 = params.latency_steps + 1
         self._trackers: list[EMTracker | None] = [None] * n
-        self._bias, self._dist = np.zeros((n, 3)), np.zeros((n, 3, 3))
-        self._g5, self._g6 = np.zeros((n, 5)), np.zeros((n, 6))
-        self._line_p, self._line_R = np.zeros((n, L1, 3)), np.zeros((n, L1, 3, 3))  # ring: sample c in slot c % L1
-        self._count = np.zeros(n, dtype=np.int64)
-        self._w5, self._w6, self._uf = np.zeros((n, NOISE_BLOCK, 10)), np.zeros((n, NOISE_BLOCK, 12)), np.zeros((n, NOISE_BLOCK))
-        self._used = np.full(n, NOISE_BLOCK, dtype=np.int64)
-        self._last5: list[Reading5 | None] = [None] * n
-        self._last6: list[Reading6 | None] = [None] * n
-        self._mount = coil_mount(params)
+        self.trk = np.zeros((n, 23))
+        self.line = np.zeros((n, L1, 12))  # ring: sample c in slot c % L1
+        self.noise = np.zeros((n, NOISE_BLOCK, 23))
+        self.counts = np.zeros((n, 2), dtype=np.int64)
+        self.counts[:, 1] = NOISE_BLOCK
+        self.last5: list[Reading5 | None] = [None] * n
+        self.last6: list[Reading6 | None] = [None] * n
+        self.mount = coil_mount(params)
 
     def load(self, i: int, tracker: EMTracker) -> None:
         st = tracker.state
         self._trackers[i] = tracker
-        self._bias[i], self._dist[i] = tracker.bias_m, tracker.distortion
-        self._g5[i], self._g6[i] = st.g5, st.g6
+        t = self.trk[i]
+        t[0:3], t[3:12], t[12:17], t[17:23] = tracker.bias_m, tracker.distortion.ravel(), st.g5, st.g6
+        L1 = self.latency_line
         for c, (p, R) in enumerate(st.delay):  # held samples as samples 0…m−1 (only their order matters)
-            self._line_p[i, c % self._L1], self._line_R[i, c % self._L1] = p, R
-        self._count[i] = len(st.delay)
+            self.line[i, c % L1, 0:3], self.line[i, c % L1, 3:12] = p, R.ravel()
+        self.counts[i, 0] = len(st.delay)
         if st.noise is not None:
-            self._w5[i], self._w6[i], self._uf[i] = st.noise.w5, st.noise.w6, st.noise.uf
-        self._used[i] = st.noise_used
-        self._last5[i], self._last6[i] = st.last5, st.last6
+            self._fill(i, st.noise)
+        self.counts[i, 1] = st.noise_used
+        self.last5[i], self.last6[i] = st.last5, st.last6
+
+    def _fill(self, i: int, blk: NoiseBlock) -> None:
+        self.noise[i, :, 0:10], self.noise[i, :, 10:22], self.noise[i, :, 22] = blk.w5, blk.w6, blk.uf
 
     def store(self, i: int) -> None:
-        c, L1 = int(self._count[i]), self._L1
-        delay = tuple((self._line_p[i, j % L1].copy(), self._line_R[i, j % L1].copy()) for j in range(max(0, c - L1), c))
-        used = int(self._used[i])
-        noise = NoiseBlock(self._w5[i].copy(), self._w6[i].copy(), self._uf[i].copy()) if used < NOISE_BLOCK else None
+        c, L1 = int(self.counts[i, 0]), self.latency_line
+        line = self.line[i]
+        delay = tuple((line[j % L1, 0:3].copy(), line[j % L1, 3:12].reshape(3, 3).copy()) for j in range(max(0, c - L1), c))
+        used = int(self.counts[i, 1])
+        nz = self.noise[i]
+        noise = NoiseBlock(nz[:, 0:10].copy(), nz[:, 10:22].copy(), nz[:, 22].copy()) if used < NOISE_BLOCK else None
         self._trackers[i].state = TrackerState(
-            self._g5[i].copy(), self._g6[i].copy(), delay, self._last5[i], self._last6[i], noise, used,
+            self.trk[i, 12:17].copy(), self.trk[i, 17:23].copy(), delay, self.last5[i], self.last6[i], noise, used,
         )
 
-    def _noise(self, rows: np.ndarray):
-        k = self._used[rows]
-        if (k >= NOISE_BLOCK).any():
-            for i in rows[k >= NOISE_BLOCK].tolist():
-                blk = self._trackers[i].draw_noise()
-                self._w5[i], self._w6[i], self._uf[i] = blk.w5, blk.w6, blk.uf
-                self._used[i] = 0
-            k = self._used[rows]
-        self._used[rows] = k + 1
-        return self._w5[rows, k], self._w6[rows, k], self._uf[rows, k]
-
-    def measure(self, sel, position: np.ndarray, rotation: np.ndarray) -> tuple[list[Reading5], list[Reading6]]:
-        """`EMTracker.measure` for the rows `sel`, whose true poses are (b, 3), (b, 3, 3)."""
-        rows = self._all[sel]
-        L1 = self._L1
-        c = self._count[rows]
-        self._line_p[rows, c % L1], self._line_R[rows, c % L1] = position, rotation
-        self._count[rows] = c + 1
-        if L1 == 1:
-            pos, R = position, rotation
-        else:  # the oldest held sample
-            oldest = np.maximum(c + 1 - L1, 0) % L1
-            pos, R = self._line_p[rows, oldest], self._line_R[rows, oldest]
-        w5, w6, uf = self._noise(rows)
-        nm = self.model
-        full = isinstance(sel, slice) and sel == slice(None)
-        g5, g6 = (self._g5, self._g6) if full else (self._g5[rows], self._g6[rows])  # (the full rows in place)
-        out = np.empty((len(rows), 18))
-        tracker_rows(
-            np.ascontiguousarray(pos), np.ascontiguousarray(R), self._dist[sel], self._bias[sel],
-            _NO_MOUNT if self._mount is None else self._mount, g5, g6, w5, w6, nm.a, nm.b, nm.slow, nm.jitter,
-            nm.sigma5, nm.sigma6, out,
-        )
-        p5, axis, p6, R6 = split_readings(out)
-        if not full:
-            self._g5[rows], self._g6[rows] = g5, g6
-        b = len(rows)
-        last5, last6 = self._last5, self._last6
-        dropout = self.params.dropout_probability
-        if dropout <= 0:  # no dropouts: every reading is new (map: the same objects, without a Python loop body)
-            r5s = list(map(Reading5, p5, axis, repeat(True, b)))
-            r6s = list(map(Reading6, p6, R6, repeat(True, b)))
-            if b == self.n:
-                self._last5, self._last6 = r5s.copy(), r6s.copy()
-            else:
-                for j, i in enumerate(rows.tolist()):
-                    last5[i], last6[i] = r5s[j], r6s[j]
-            return r5s, r6s
-        r5s, r6s = [], []
-        dropped = (uf < dropout).tolist()
-        for j, i in enumerate(rows.tolist()):
-            if dropped[j] and last5[i] is not None:
-                l5, l6 = last5[i], last6[i]
-                r5, r6 = Reading5(l5.position_m, l5.axis, False), Reading6(l6.position_m, l6.rotation, False)
-            else:
-                r5, r6 = Reading5(p5[j], axis[j], True), Reading6(p6[j], R6[j], True)
-                last5[i], last6[i] = r5, r6
-            r5s.append(r5)
-            r6s.append(r6)
-        return r5s, r6s
+    def refill(self, rows: np.ndarray) -> None:
+        """Draw the next noise block (`EMTracker.draw_noise`) for those of `rows` that used theirs up."""
+        for i in rows[self.counts[rows, 1] >= NOISE_BLOCK].tolist():
+            self._fill(i, self._trackers[i].draw_noise())
+            self.counts[i, 1] = 0
 
 
 __all__ = ["NOISE_BLOCK", "EMTracker", "coil_mount", "coil_mount_angle_rad", "NoiseBlock", "NoiseModel", "Reading5", "Reading6", "TrackerRows", "TrackerState"]

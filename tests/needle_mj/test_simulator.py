@@ -274,18 +274,22 @@ actuator_latency_steps = 2
         assert ("setup" in t.model_dump(by_alias=True)) == bool(t.setup)
 
 
-def test_coil_pose_rows_has_coil_poses_bits_in_the_channel_and_the_tissue():
-    """The batch's coil pose (all rows at once) is `coil_pose` of each row, as raw bits: coils
-    still in the channel (σ_tip < setback), at the tip's own sample and between samples."""
+def test_the_coil_pose_is_its_definition_bit_for_bit_in_the_channel_and_the_tissue():
+    """The period's coil pose (`kernels.coil_pose_row`, on stacked paths as the period runs it)
+    is its definition written in numpy, as raw bits: the path pose d behind the tip (linear in
+    position, the geodesic between the samples' frames; the channel's pose while σ_c < 0),
+    rolled by np.interp of the node rolls, reported d ahead along its axis. Coils still in the
+    channel (σ_tip < setback), at the tip's own sample and between samples."""
     from needle_mj.config import default_route
-    from needle_mj.geometry import rot_z_scalar, so3_exp
+    from needle_mj.geometry import rot_z_scalar, so3_exp, so3_exp_scalar, so3_log_scalar
+    from needle_mj.kernels import coil_pose_row
     from needle_mj.model import node_positions_m
     from needle_mj.path import ChannelPath, PathRows, TissuePath
-    from needle_mj.simulator import coil_pose, coil_pose_rows
 
     rng = np.random.default_rng(4)
     needle = NeedleParams()
     node_s = node_positions_m(needle)
+    qadr = np.arange(len(node_s), dtype=np.int64)
     channel = ChannelPath.from_route(default_route())
     B, d = 6, 1.5e-3
     paths = []
@@ -302,17 +306,31 @@ def test_coil_pose_rows_has_coil_poses_bits_in_the_channel_and_the_tissue():
     tip = np.array([float(tp.sigma_m[-1]) for tp in paths])
     assert (tip < d).any() and (tip > d).any()
     rolls = rng.normal(size=(B, len(node_s)))
-    pos, R = coil_pose_rows(tip, d, rows, slice(None), channel, node_s, rolls, needle.length_m)
+    between = 0
     for i, tp in enumerate(paths):
-        p1, R1 = coil_pose(float(tip[i]), d, tp, channel, node_s, rolls[i], needle.length_m)
-        np.testing.assert_array_equal(pos[i].view(np.int64), p1.view(np.int64))
-        np.testing.assert_array_equal(R[i].view(np.int64), R1.view(np.int64))
-        # and coil_pose is its definition: the path pose behind the tip, rolled by np.interp of the node rolls
+        p1, R1 = np.empty(3), np.empty((3, 3))
+        coil_pose_row(float(tip[i]), d, rows.sigma_m[i], rows.positions_m[i], rows.frames[i], int(rows.n[i]),
+                      channel.sigma_m, channel.positions_m, channel.frames, node_s, rolls[i], qadr, needle.length_m, p1, R1)
         sc = float(tip[i]) - d
-        pc, F = tp.pose_at(sc) if sc >= 0 else (channel.pose(np.array([sc]))[0][0], channel.pose(np.array([sc]))[1][0])
+        if sc >= 0:
+            sg = tp.sigma_m
+            j = int(sg.searchsorted(sc, side="right")) - 1
+            if j >= len(sg) - 1:
+                pc, F = tp.positions_m[-1], tp.frames[-1]
+            else:
+                between += 1
+                t = (sc - sg[j]) / (sg[j + 1] - sg[j])
+                P0, P1 = tp.positions_m[j], tp.positions_m[j + 1]
+                pc = P0 + t * (P1 - P0)
+                F0, F1 = tp.frames[j], tp.frames[j + 1]
+                lx, ly, lz = so3_log_scalar(F0.T @ F1)
+                F = F0 @ so3_exp_scalar(t * lx, t * ly, t * lz)
+        else:
+            pc, F = channel.pose(np.array([sc]))[0][0], channel.pose(np.array([sc]))[1][0]
         Rr = F @ rot_z_scalar(float(np.interp(needle.length_m - d, node_s, rolls[i])))
         np.testing.assert_array_equal(R1.view(np.int64), Rr.view(np.int64))
         np.testing.assert_array_equal(p1.view(np.int64), (pc + d * Rr[:, 2]).view(np.int64))
+    assert between  # the geodesic between two samples was exercised
 
 
 @pytest.mark.parametrize("flip_at", [10, 11])

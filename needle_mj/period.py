@@ -1,0 +1,387 @@
+"""The control period, once: B insertions' state as rows, advanced by compiled kernels, for a
+`Simulator` (a batch of one) and a `BatchSimulator` (a batch of B) alike.
+
+    rows = PeriodRows(sims, DataRows(model, data))    # one insertion, on its own MjData
+    rows = PeriodRows(sims, BatchRows(batch))         # B insertions, rows of a mujoco.batch.Batch
+    rows.load(i, state, tissue, path, tracker, stick_velocity)
+    obs = rows.step(ids, u_insert, u_roll)            # one 25 ms period of the rows `ids`
+
+A period (`step`): `kernels.period_begin` (the drive's latency and timing, every link's friction
+from where its material is, into MuJoCo's per-row arrays), MuJoCo's own step (`mj_step` on the
+MjData, or `Batch.step`; per substep with `kernels.stick_slip_levels` where a row sticks), then
+`kernels.period_end` (the tip, the cut path, the coil pose, the tracker, the outputs), and the
+Observation objects. Python does only what the kernels cannot: the Generators' noise blocks
+(every `NOISE_BLOCK` periods), growing the path storage, the rare half-turn roll
+(`geometry.twist_angle`), dropouts' held readings, and the lung's contact query.
+
+The state: the kernels' packed arrays (layouts in `needle_mj.kernels`), `path.PathRows` and
+`sensors.TrackerRows`; MuJoCo's state stays in MuJoCo (`DataRows`, `BatchRows`). `load` takes an
+insertion's state over from its components' public accessors and `store` hands it back, so
+an insertion's trajectory depends only on its seed, target and commands, never on the batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import repeat
+
+import mujoco
+import numpy as np
+
+from needle_mj import constants as C
+from needle_mj import kernels as K
+from needle_mj.geometry import mat_to_quat, twist_angle, unwrap_next
+from needle_mj.path import PathRows, TissuePath
+from needle_mj.sensors import NOISE_BLOCK, EMTracker, Reading5, Reading6, TrackerRows
+from needle_mj.tissue import MAX_DEPTH_M
+from needle_mj.torsion import FrictionState, GripState
+
+
+@dataclass(frozen=True)
+class Observation:
+    """Everything known after a control period. SI units, each in its field's name (the
+    rule of docs/conventions.md); frames as there.
+
+    tip_rotation maps tip-frame vectors to the insertion frame; tip_quat is its (w, x, y, z).
+    roll_rad is the true swing–twist θ, unwrapped; alpha_rad is the actuator roll α = ∫u_roll dt
+    since the first sample (the drive's activation less `InsertionState.alpha_ref_rad`, the twist
+    a pre-wound needle carries in: `SetupParams.prewind_rad`), and u_roll_rad_per_s the rate the
+    actuator executed this period (the command of `SetupParams.actuator_latency_steps` periods
+    ago; the command itself when that is 0).
+    """
+
+    step: int
+    t_s: float
+    alpha_rad: float
+    insert_len_m: float
+    u_insert_m_per_s: float
+    u_roll_rad_per_s: float
+    tip_position_m: np.ndarray
+    tip_rotation: np.ndarray
+    roll_rad: float
+    tip_link_roll_rad: float
+    sensor5: Reading5
+    sensor6: Reading6
+    obstacle_contacts: tuple[int, ...] = ()
+    """Obstacles (indices into `Simulator.obstacles`) touched by a link this period."""
+
+    @property
+    def tip_quat(self) -> np.ndarray:
+        return mat_to_quat(self.tip_rotation)
+
+
+@dataclass(frozen=True)
+class InsertionState:
+    """An insertion's own state besides its components': the period count, the insertion
+    length (m), the true tip pose (position (3,) m, rotation (3, 3)), the unwrapped roll θ
+    (rad), the latest observation, and the roll commands the actuator has not executed yet
+    (rad/s, oldest first; `SetupParams.actuator_latency_steps` long), and the encoder's
+    reference alpha_ref_rad: the drive's activation at the first sample, which
+    `Observation.alpha_rad` is measured from (the carried twist of a pre-wound start, ≥ 0;
+    0 otherwise)."""
+
+    step: int
+    insert_len_m: float
+    tip_position_m: np.ndarray
+    tip_rotation: np.ndarray
+    roll_rad: float
+    observation: Observation | None
+    pending_roll_rad_per_s: tuple[float, ...] = ()
+    alpha_ref_rad: float = 0.0
+
+
+# ------------------------------------------------------------------------------ MuJoCo's rows
+class DataRows:
+    """MuJoCo's per-insertion arrays of one MjModel/MjData as rows of one (views: the kernels
+    write the model's friction and the data's control in place), stepped by `mj_step`."""
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData):
+        self.model, self.data = model, data
+        self.fl, self.damp = model.dof_frictionloss.reshape(1, -1), model.dof_damping.reshape(1, -1)
+        self.gk, self.gd = model.tendon_stiffness.reshape(1, -1), model.tendon_damping.reshape(1, -1)
+        self.qpos, self.qvel = data.qpos.reshape(1, -1), data.qvel.reshape(1, -1)
+        self.ctrl, self.act = data.ctrl.reshape(1, -1), data.act.reshape(1, -1)
+        self.mocap_pos, self.mocap_quat = data.mocap_pos.reshape(1, -1, 3), data.mocap_quat.reshape(1, -1, 4)
+
+    def step(self, ids: np.ndarray | None, nstep: int) -> None:
+        mujoco.mj_step(self.model, self.data, nstep=nstep)
+
+
+class BatchRows:
+    """MuJoCo's per-insertion arrays of a `mujoco.batch.Batch` (its state rows and expanded
+    model fields), stepped by `Batch.step`. MuJoCo documents, and tests/needle_mj/test_batch.py
+    checks, that a row steps exactly as an MjData would."""
+
+    def __init__(self, batch, grip: bool):
+        self.batch = batch
+        self.fl, self.damp = batch.expand("dof_frictionloss"), batch.expand("dof_damping")
+        if grip:
+            self.gk, self.gd = batch.expand("tendon_stiffness"), batch.expand("tendon_damping")
+        else:  # (the kernels touch the tendons only with the elastic grip)
+            self.gk = self.gd = np.zeros((1, 1))
+        self.qpos, self.qvel = batch.bind("qpos"), batch.bind("qvel")
+        self.ctrl, self.act = batch.bind("ctrl"), batch.bind("act")
+        self.mocap_pos, self.mocap_quat = batch.bind("mocap_pos"), batch.bind("mocap_quat")
+
+    def step(self, ids: np.ndarray | None, nstep: int) -> None:
+        self.batch.step(ids=None if ids is None else ids.astype(np.int32), nstep=nstep)
+
+
+# ------------------------------------------------------------------------------ the period
+class PeriodRows:
+    """The period of B insertions of one configuration (that of `sims[0]`).
+
+    Args:
+        sims: the B Simulators the rows belong to (their configuration; the lung's contact
+            query is each one's `contacts_at`).
+        mj: MuJoCo's rows (`DataRows` for one insertion, `BatchRows` for a batch).
+
+    Rows are selected by `rows`: a sorted int64 array of distinct indices into 0…B−1.
+    """
+
+    def __init__(self, sims, mj):
+        s0 = sims[0]
+        self.sims, self.mj = list(sims), mj
+        self.n = B = len(self.sims)
+        ch = s0.chain
+        needle, setup, fr, sp = s0.needle, s0.setup, s0.preset.friction, s0.sensor_params
+        n = needle.n_links
+        self.dofs, self.qadr, self.substeps = ch.dofs, np.ascontiguousarray(ch.qadr, dtype=np.int64), s0.numerics.substeps
+        self.collars, self.grips = ch.collar_dofs, ch.grip_tendons
+        self.grip = fr.presliding_rad > 0.0
+        self.latency = La = setup.actuator_latency_steps
+        self.obstacles = s0.n_obstacles > 0
+        self.mocap = s0.link_mocap_ids
+        self.length_m = needle.length_m
+        self.channel = s0.channel
+        self.sensors = TrackerRows(sp, B)
+        self.paths = PathRows(B)
+        nm = self.sensors.model
+        self.icfg = np.zeros(14, dtype=np.int64)
+        self.icfg[:] = (La, setup.drive_skips_short_slot_reversals, setup.prewind_rad > 0.0, self.dofs.start, n,
+                        self.collars.start if self.grip else 0, self.grips.start if self.grip else 0, ch.tip_qadr,
+                        ch.act_id, ch.act_adr, self.grip, fr.stick_slip_ratio > 1.0, self.sensors.latency_line,
+                        NOISE_BLOCK)
+        self.fcfg = np.zeros(K.N_FCFG)
+        self.fcfg[:K.F_SIGMA5] = (needle.length_m, setup.viscous_nms_per_m, fr.viscous_nms_per_m, fr.stick_slip_ratio,
+                                  fr.stick_velocity_rad_per_s, fr.presliding_rad, s0.numerics.twist_damping_time_s,
+                                  sp.coil_setback_m, C.CONTROL_PERIOD_S, sp.dropout_probability, nm.a, nm.b, nm.slow,
+                                  nm.jitter, MAX_DEPTH_M)
+        self.fcfg[K.F_SIGMA5:K.F_SIGMA6], self.fcfg[K.F_SIGMA6:] = nm.sigma5, nm.sigma6
+        self.dropout = sp.dropout_probability > 0
+        self.bounds_s = s0.link_bounds_m
+        self.node_s = s0.node_positions_m
+        self.mount = np.zeros((0, 0)) if self.sensors.mount is None else self.sensors.mount
+        self.grid = self.ch_bounds = self.ch_cum = None  # the tables: from the first `load`
+        self.tables = np.zeros((2, 0))
+        self.ist = np.zeros((B, 4), dtype=np.int64)
+        self.kin = np.zeros((B, 4))
+        self.P, self.R = np.zeros((B, 3)), np.zeros((B, 3, 3))
+        self.pend = np.zeros((B, max(La, 1)))
+        self.fric = np.zeros((3, B, n))
+        self.stick0 = np.full(B, np.inf)  # each insertion's stick velocity before it first stuck
+        self.last: list[Observation | None] = [None] * B
+        self.all = np.arange(B, dtype=np.int64)
+        self._sc, self._stick = np.zeros((3, B)), np.zeros(B, dtype=np.int64)
+
+    # ------------------------------------------------------------------ state in and out
+    def load(self, i: int, state: InsertionState, tissue, path: TissuePath, tracker: EMTracker,
+             stick_velocity_rad_per_s: float) -> None:
+        """Take insertion i over: its own state, its tissue realization's tables (the channel's
+        and the grid must be every row's), its cut path and its tracker; MuJoCo's state is
+        the caller's (already in `mj`)."""
+        G = len(tissue.grid_m)
+        if self.grid is None:
+            self.grid, self.ch_bounds, self.ch_cum = tissue.grid_m, tissue.channel.bounds_m, tissue.channel_cum_nm
+            self.tables = np.zeros((2, self.n * G))
+        elif not (np.array_equal(tissue.grid_m, self.grid) and np.array_equal(tissue.channel_cum_nm, self.ch_cum)):
+            raise ValueError("the insertions of a batch must share the channel and the tissue grid")
+        self.tables[0, i * G:(i + 1) * G], self.tables[1, i * G:(i + 1) * G] = tissue.tissue_cum_nm, tissue.kappa_per_m
+        self.ist[i] = (0, 0, 0, i * G)
+        self.set_state(i, state)
+        self.fric[:, i] = 0.0
+        self.stick0[i] = stick_velocity_rad_per_s
+        self.paths.load(i, path)
+        self.sensors.load(i, tracker)
+
+    def set_state(self, i: int, s: InsertionState) -> None:
+        """Insertion i's own state (`InsertionState`), its components left as they are."""
+        if len(s.pending_roll_rad_per_s) != self.latency:
+            raise ValueError(f"need {self.latency} pending roll commands, got {len(s.pending_roll_rad_per_s)}")
+        self.ist[i, 0], self.ist[i, 1] = s.step, 0
+        u_exec = s.observation.u_roll_rad_per_s if s.observation is not None else 0.0
+        self.kin[i] = (s.insert_len_m, s.roll_rad, s.alpha_ref_rad, u_exec)
+        self.P[i], self.R[i] = s.tip_position_m, s.tip_rotation
+        if self.latency:
+            self.pend[i] = s.pending_roll_rad_per_s
+        self.last[i] = s.observation
+
+    def state(self, i: int) -> InsertionState:
+        k0, La = int(self.ist[i, 1]), self.latency
+        ins, theta, a0, _ = self.kin[i].tolist()
+        return InsertionState(int(self.ist[i, 0]), ins, self.P[i].copy(), self.R[i].copy(), theta, self.last[i],
+                              tuple(float(self.pend[i, (k0 + j) % La]) for j in range(La)), a0)
+
+    def set_alpha_ref(self, i: int, alpha_ref_rad: float) -> None:
+        self.kin[i, 2] = alpha_ref_rad
+
+    def friction_states(self, i: int) -> tuple[FrictionState, GripState | None]:
+        """Insertion i's friction as its TorsionChain holds it (`TorsionChain.friction_state`,
+        `grip_state`)."""
+        mj, d = self.mj, self.dofs
+        stick_v = self.fcfg[K.F_STICK_V] if self.ist[i, 2] else float(self.stick0[i])
+        f = FrictionState(mj.fl[i, d].copy(), mj.damp[i, d].copy(), self.fric[0, i].copy(), self.fric[2, i].copy(), stick_v)
+        if not self.grip:
+            return f, None
+        c, g = self.collars, self.grips
+        return f, GripState(mj.fl[i, c].copy(), mj.damp[i, c].copy(), self.fric[1, i].copy(), mj.gk[i, g].copy(),
+                            mj.gd[i, g].copy())
+
+    # ------------------------------------------------------------------ the period
+    def physics(self, rows: np.ndarray, u_roll: np.ndarray, drive: bool = True) -> np.ndarray:
+        """Steps 1–2 for the rows: friction, the drive (with `drive`: its latency and timing;
+        without, u_roll is executed as given: the pre-wind), MuJoCo. Returns the kernels'
+        scratch (3, b): tip σ, executed rate, tip roll before."""
+        b = len(rows)
+        sc, stick, mj = self._sc[:, :b], self._stick[:b], self.mj
+        flags = K.period_begin(rows, u_roll, drive, sc, stick, self.icfg, self.fcfg, self.bounds_s, self.ch_bounds,
+                               self.ch_cum, self.grid, self.tables, self.ist, self.kin, self.pend, self.fric, mj.fl,
+                               mj.damp, mj.gk, mj.gd, mj.qpos, mj.ctrl, self.paths.n, self.paths.sigma_m.shape[1],
+                               self.sensors.counts)
+        if flags:
+            if flags & K.BEGIN_TOO_DEEP:
+                deepest = float(self.kin[rows, 0].max())
+                raise ValueError(f"insertion depth {deepest:.3f} m is beyond the modelled {MAX_DEPTH_M} m of tissue")
+            if flags & K.BEGIN_GROW:
+                self.paths.grow()
+            if flags & K.BEGIN_NOISE:
+                self.sensors.refill(rows)
+        full = b == self.n
+        if not flags & K.BEGIN_STICK:
+            mj.step(None if full else rows, self.substeps)
+            return sc
+        # stick–slip: the static level is re-evaluated every substep where a row sticks
+        ss = stick.astype(bool)
+        plain, sticky = rows[~ss], rows[ss]
+        if len(plain):
+            mj.step(plain, self.substeps)
+        whole = None if full and len(plain) == 0 else sticky
+        for _ in range(self.substeps):
+            K.stick_slip_levels(sticky, self.icfg, self.fcfg, self.fric, mj.fl, mj.qvel)
+            mj.step(whole, 1)
+        return sc
+
+    def step(self, rows: np.ndarray, u_insert: np.ndarray, u_roll: np.ndarray) -> list[Observation]:
+        """One control period of the rows (the commands in their order); their Observations."""
+        sc = self.physics(rows, u_roll)
+        return self._finish(rows, u_insert, sc, True)
+
+    def observe(self, rows: np.ndarray) -> list[Observation]:
+        """The observation of the rows' current state without a period (a reset's first
+        reading; it takes a sample of the tracker's noise as every reading does)."""
+        b = len(rows)
+        if (self.sensors.counts[rows, 1] >= NOISE_BLOCK).any():
+            self.sensors.refill(rows)
+        return self._finish(rows, np.zeros(b), np.zeros((3, b)), False)
+
+    def _finish(self, rows, u_insert, sc, advance: bool) -> list[Observation]:
+        b, mj, paths, sens = len(rows), self.mj, self.paths, self.sensors
+        out = np.empty((b, K.OUT_COLS))
+        flags = K.period_end(rows, u_insert, advance, sc, out, self.icfg, self.fcfg, self.grid, self.tables, self.ist,
+                             self.kin, self.P, self.R, mj.qpos, mj.act, paths.sigma_m, paths.positions_m, paths.frames,
+                             paths.n, paths.n_quats, self.channel.sigma_m, self.channel.positions_m, self.channel.frames,
+                             self.node_s, self.qadr, self.mount, sens.trk, sens.line, sens.noise, sens.counts)
+        if flags & K.END_HALF_TURN:  # near a half turn: the reference swing–twist split
+            for j in np.flatnonzero(np.isnan(out[:, 39])).tolist():
+                r = int(rows[j])
+                theta = float(unwrap_next(self.kin[r, 1], twist_angle(self.R[r][None])[0]))
+                self.kin[r, 1] = out[j, 18] = theta
+        contacts = self._contacts(rows, out[:, 3]) if advance and self.obstacles else None
+        last5, last6 = sens.last5, sens.last6
+        if b == 1:  # a single insertion: the objects built directly
+            r = int(rows[0])
+            o = out[0]
+            v = o[:20].tolist()
+            if flags & K.END_DROPPED and last5[r] is not None:
+                l5, l6 = last5[r], last6[r]
+                r5, r6 = Reading5(l5.position_m, l5.axis, False), Reading6(l6.position_m, l6.rotation, False)
+            else:
+                r5, r6 = Reading5(o[20:23], o[23:26], True), Reading6(o[26:29], o[29:38].reshape(3, 3), True)
+                last5[r], last6[r] = r5, r6
+            obs = Observation(  # (positional, in field order: keywords cost a per-period call ~0.5 µs)
+                int(self.ist[r, 0]), v[1], v[2], v[3], v[4], v[5], o[6:9], o[9:18].reshape(3, 3), v[18], v[19], r5, r6,
+                contacts[0] if contacts else (),
+            )
+            self.last[r] = obs
+            return [obs]
+        p5, ax5, p6, R6 = out[:, 20:23], out[:, 23:26], out[:, 26:29], out[:, 29:38].reshape(b, 3, 3)
+        ilist = rows.tolist()
+        if not flags & K.END_DROPPED:  # every reading is new (map: the same objects, without a Python loop body)
+            r5s = list(map(Reading5, p5, ax5, repeat(True, b)))
+            r6s = list(map(Reading6, p6, R6, repeat(True, b)))
+            if b == self.n:
+                sens.last5, sens.last6 = r5s.copy(), r6s.copy()
+            else:
+                for j, i in enumerate(ilist):
+                    last5[i], last6[i] = r5s[j], r6s[j]
+        else:
+            r5s, r6s = [], []
+            dropped = (out[:, 38] != 0.0).tolist()
+            for j, i in enumerate(ilist):
+                if dropped[j] and last5[i] is not None:
+                    l5, l6 = last5[i], last6[i]
+                    r5, r6 = Reading5(l5.position_m, l5.axis, False), Reading6(l6.position_m, l6.rotation, False)
+                else:
+                    r5, r6 = Reading5(p5[j], ax5[j], True), Reading6(p6[j], R6[j], True)
+                    last5[i], last6[i] = r5, r6
+                r5s.append(r5)
+                r6s.append(r6)
+        cols = out[:, :20].T.tolist()
+        steps = self.ist[rows, 0].tolist()
+        out_obs = list(map(
+            Observation, steps, cols[1], cols[2], cols[3], cols[4], cols[5], out[:, 6:9], out[:, 9:18].reshape(b, 3, 3),
+            cols[18], cols[19], r5s, r6s, contacts if contacts else repeat((), b),
+        ))
+        if b == self.n:
+            self.last = out_obs.copy()
+        else:
+            for i, o in zip(ilist, out_obs):
+                self.last[i] = o
+        return out_obs
+
+    # ------------------------------------------------------------------ queries
+    def coil_pose(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """The pose insertion i's tracker sees now (`kernels.coil_pose_row`; the tip pose itself
+        without a setback): reported position (3,) m and coil rotation (3, 3)."""
+        setback = float(self.fcfg[K.F_SETBACK])
+        if setback == 0.0:
+            return self.P[i].copy(), self.R[i].copy()
+        pos, R, p = np.empty(3), np.empty((3, 3)), self.paths
+        K.coil_pose_row(float(self.kin[i, 0]), setback, p.sigma_m[i], p.positions_m[i], p.frames[i], int(p.n[i]),
+                        self.channel.sigma_m, self.channel.positions_m, self.channel.frames, self.node_s,
+                        self.mj.qpos[i], self.qadr, self.length_m, pos, R)
+        return pos, R
+
+    def link_frames(self, rows: np.ndarray, insert_len_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The path pose under every roll node of the rows with their tips at insert_len_m (b,):
+        positions (b, N, 3) and frames as quaternions (b, N, 4) (`kernels.link_frames_rows`; one
+        cached quaternion per path sample)."""
+        b, N = len(rows), len(self.node_s)
+        pos, quat, p, ch = np.empty((b, N, 3)), np.empty((b, N, 4)), self.paths, self.channel
+        K.link_frames_rows(rows, np.ascontiguousarray(insert_len_m, dtype=float), self.length_m, self.node_s, ch.sigma_m,
+                           ch.positions_m, ch.frames, ch.quats, p.sigma_m, p.positions_m, p.frames, p.n, p.quats,
+                           p.n_quats, pos, quat)
+        return pos, quat
+
+    def _contacts(self, rows: np.ndarray, insert_len_m: np.ndarray) -> list[tuple[int, ...]]:
+        """The obstacle contact query of the rows: the link frames are moved to the path poses
+        under them, in MuJoCo's mocap state too (the next period's dynamics run from them), then
+        each insertion's own Simulator answers (`contacts_at`) with the rows' rolls."""
+        pos, quat = self.link_frames(rows, insert_len_m)
+        mj = self.mj
+        mj.mocap_pos[rows[:, None], self.mocap] = pos
+        mj.mocap_quat[rows[:, None], self.mocap] = quat
+        return [self.sims[i].contacts_at(mj.qpos[i], pos[j], quat[j]) for j, i in enumerate(rows.tolist())]
+
+
+__all__ = ["BatchRows", "DataRows", "InsertionState", "Observation", "PeriodRows"]
