@@ -101,20 +101,8 @@ from needle_mj.config import (
     load_tissue,
     params_sections,
 )
-from needle_mj.geometry import (
-    from_swing_twist_scalar,
-    hat,
-    rot_z,
-    rot_z_scalar,
-    se3_exp,
-    so3_exp,
-    so3_exp_scalar,
-    swing,
-    twist_angle_scalar,
-    unicycle_increment_scalar,
-    unwrap_next_scalar,
-    wrap_angle,
-)
+from needle_mj.geometry import from_swing_twist_scalar, rot_z_scalar, twist_angle, twist_angle_scalar, unwrap_next_scalar
+from needle_mj.kernels import mm3, mv3, njit_cached, so3_exp_into, twist_angle_fast, unicycle_increment
 
 DIM_X = 7  # (δp (3), δφ (3), δs)
 
@@ -277,18 +265,18 @@ class LumpedChain:
             raise ValueError("channel_coulomb_nm_per_m needs one density per segment")
         self._ch_bounds = cb
         self._ch_cum = np.concatenate([[0.0], np.cumsum(cd * np.diff(cb))])
-        idx = np.arange(M)
-        self._diag = (idx, idx)
-        self._sub = (idx[1:], idx[:-1])
-        self._sup = (idx[:-1], idx[1:])
-        self._interior = np.ones(M)
-        self._interior[-1] = 0.0  # the tip link has no distal element
 
         # friction is piecewise linear in the insertion length: tabulate it once (both the
         # batch and the one-insertion path read the table, so they agree to the bit)
         grid = np.arange(0.0, TABLE_MAX_INSERT_M + TABLE_STEP_M / 2, TABLE_STEP_M)
         self._table = np.stack(self.friction_exact(grid), 1)  # (G, 3, M)
         self._dtable = np.diff(self._table, axis=0)
+
+    @property
+    def friction_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """The table `friction` reads: (G, 3, M) Coulomb, tissue part, viscous at insertion
+        lengths 0, `TABLE_STEP_M`, … `TABLE_MAX_INSERT_M`, and its differences (G − 1, 3, M)."""
+        return self._table, self._dtable
 
     def friction(self, insert_len_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per-link friction for tip insertion lengths (n,) m: Coulomb torque (n, M) N·m, its
@@ -298,12 +286,6 @@ class LumpedChain:
         i = np.minimum(x.astype(int), len(self._dtable) - 1)
         T = self._table[i] + (x - i)[:, None, None] * self._dtable[i]
         return T[:, 0], T[:, 1], T[:, 2]
-
-    def friction_one(self, insert_len_m: float) -> np.ndarray:
-        """`friction` for one insertion length: (3, M) rows Coulomb, tissue part, viscous."""
-        x = min(max(insert_len_m, 0.0), TABLE_MAX_INSERT_M) / TABLE_STEP_M
-        i = min(int(x), len(self._dtable) - 1)
-        return self._table[i] + (x - i) * self._dtable[i]
 
     def friction_exact(self, insert_len_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """`friction` computed directly from the path (no table)."""
@@ -326,50 +308,20 @@ class LumpedChain:
         q (n, M) link rolls (rad) before; J (n, M) = ∂q/∂s before; sign (n, M) in {−1, 0, +1}:
         each link's state over the last increment (0 = stuck). Coulomb friction of each link is
         scale·coulomb_nm; a link that was stuck breaks away only above scale·(coulomb + static_extra).
-        Returns (q⁺, J⁺, sign⁺, iterations).
+        Returns (q⁺, J⁺, sign⁺, iterations) (`chain_step_row`, the filter's own step, on each row).
         """
         n, M = q.shape
         k = self.k_nm_per_rad
         vd = viscous_nms / (np.maximum(dt, 1e-9)[:, None] * k)   # viscous, in units of k
         f = scale[:, None] * coulomb_nm / k                       # kinetic friction, rad of twist
         thr = f + (sign == 0) * scale[:, None] * static_extra_nm / k
-        s = sign.astype(float)
-        max_iter = max_iter or 2 * M + 4
-        for it in range(1, max_iter + 1):
-            x, Jn = self._solve(q, J, s, alpha, f / np.maximum(scale[:, None], 1e-12), f, vd)
-            d = x - q
-            g = self._elastic(x, alpha) - vd * d  # net torque on each link, units of k
-            new = s.copy()
-            new[(s != 0) & (s * d < 0)] = 0.0
-            over = (s == 0) & (np.abs(g) > thr * (1 + 1e-9))
-            new[over] = np.sign(g[over])
-            if np.array_equal(new, s):
-                break
-            s = new
-        return x, Jn, s.astype(np.int8), it
-
-    def _elastic(self, x: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-        """Net elastic torque on each link (n, M), in units of k: (q_{i−1} − q_i) − (q_i − q_{i+1})."""
-        xf = np.concatenate([alpha[:, None], x], axis=1)
-        t = xf[:, :-1] - xf[:, 1:]  # twist of elements 1..M
-        out = t.copy()
-        out[:, :-1] -= t[:, 1:]
-        return out
-
-    def _solve(self, q, J, s, alpha, f_unit, f, vd):
-        """The linear system of an active set, for x = q⁺ and for the tangent J⁺ (two RHS)."""
-        n, M = q.shape
-        slip = s != 0
-        A = np.zeros((n, M, M))
-        diag = np.where(slip, -(1.0 + self._interior + vd), 1.0)
-        A[:, self._diag[0], self._diag[1]] = diag
-        A[:, self._sub[0], self._sub[1]] = slip[:, 1:]
-        A[:, self._sup[0], self._sup[1]] = slip[:, :-1]
-        rx = np.where(slip, s * f - vd * q, q)
-        rx[:, 0] -= slip[:, 0] * alpha
-        rj = np.where(slip, s * f_unit - vd * J, J)
-        sol = np.linalg.solve(A, np.stack([rx, rj], -1))
-        return sol[..., 0], sol[..., 1]
+        fu = f / np.maximum(scale[:, None], 1e-12)
+        s = np.array(sign, dtype=np.int8)
+        x, Jn, iters = np.empty((n, M)), np.empty((n, M)), np.zeros(n, dtype=np.int64)
+        chain_step_rows(np.ascontiguousarray(q, dtype=float), np.ascontiguousarray(J, dtype=float), s,
+                        np.ascontiguousarray(alpha, dtype=float), np.ascontiguousarray(f), np.ascontiguousarray(thr),
+                        np.ascontiguousarray(fu), np.ascontiguousarray(vd), max_iter or 2 * M + 4, True, x, Jn, iters)
+        return x, Jn, s, int(iters.max())
 
     def prewound(self, alpha0: float, insert_len_m: float, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Initial (q (M,), J (M,), sign (M,)) with the base at α0 after `params.prewind_rad`
@@ -412,156 +364,27 @@ class LumpedChain:
         return out
 
 
-# ---------------------------------------------------------------------------- the filter
+# ---------------------------------------------------------------------------- compiled update
+# One update of the filter for each row of a batch (a single insertion is a batch of one): the
+# active-set chain step, the prediction and the Joseph-form correction, compiled (numba), since at
+# M ≈ 8 and a 7-state filter the cost of numpy is its calls, not its arithmetic.
 
 
-def _roll_of(R: np.ndarray) -> np.ndarray:
-    """Swing–twist roll of R (..., 3, 3), wrapped (as `estimation.ekf.roll_of`)."""
-    return 2.0 * np.arctan2(R[..., 1, 0] - R[..., 0, 1], 1.0 + R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2])
-
-
-class TorsionBatch(BatchEstimator):
-    """n torsion-aware filters in lockstep, vectorised over insertions.
-
-    Public state after each call: R (n, 3, 3), p (n, 3) m, P (n, 7, 7) over (δp, δφ, δs),
-    scale (n,) friction scale, chain (n, M) modelled link rolls (rad, base to tip), tangent
-    (n, M) = ∂chain/∂scale, theta (n,) rad unwrapped.
-    """
-
-    def __init__(self, params: TorsionParams, n: int):
-        self.params = params
-        self.n = n
-        self.model = LumpedChain(params)
-        self._Rm = params.measurement_cov()
-
-    # ------------------------------------------------------------------ interface
-    def reset(self, ms: Sequence[Measurement]) -> list[Estimate]:
-        self._check(ms)
-        pr = self.params
-        pos = np.array([m.position_m for m in ms], dtype=float)
-        axis = np.array([m.axis for m in ms], dtype=float)
-        alpha = np.array([m.alpha_rad for m in ms], dtype=float)
-        b0 = alpha - pr.coil_roll_offset_rad  # the bevel's roll when the coil reads α0
-        self.R = swing(axis) @ rot_z(b0)
-        self.p = pos
-        self.P = np.broadcast_to(pr.initial_cov(), (self.n, DIM_X, DIM_X)).copy()
-        init = [self.model.prewound(float(a), float(m.insert_len_m)) for a, m in zip(alpha, ms)]
-        self.chain = np.array([c[0] for c in init])
-        self.tangent = np.array([c[1] for c in init])
-        self.sign = np.array([c[2] for c in init], dtype=np.int8)
-        self.scale = np.ones(self.n)
-        self.alpha_rad = alpha
-        self.theta_rad = b0 + wrap_angle(_roll_of(self.R) - b0)
-        self._held: list[list[Estimate]] = []
-        return self._estimates()
-
-    def update(self, ms: Sequence[Measurement]) -> list[Estimate]:
-        self._check(ms)
-        u1 = np.array([m.u_insert_m_per_s for m in ms], dtype=float)
-        dt = np.array([m.dt_s for m in ms], dtype=float)
-        alpha = np.array([m.alpha_rad for m in ms], dtype=float)
-        L = np.array([m.insert_len_m for m in ms], dtype=float)
-        valid = np.array([m.valid for m in ms], dtype=bool)
-        self._predict(u1, dt, alpha, L)
-        pos = np.array([m.position_m for m in ms], dtype=float)
-        axis = np.array([m.axis for m in ms], dtype=float)
-        self._correct(pos, axis, valid)
-        self.theta_rad = self.theta_rad + wrap_angle(_roll_of(self.R) - self.theta_rad)
-        return self._estimates()
-
-    # ------------------------------------------------------------------ steps
-    def _predict(self, u1, dt, alpha, insert_len) -> None:
-        pr = self.params
-        # friction where the material was during the period (its start; the shaft moves
-        # u1·dt ≤ 0.125 mm per period)
-        L0 = np.maximum(insert_len - u1 * dt, 0.0)
-        c, tis, v = self.model.friction(L0)
-        extra = (pr.stick_slip_ratio - 1.0) * tis
-        q_tip0, J_tip0 = self.chain[:, -1].copy(), self.tangent[:, -1].copy()
-        self.chain, self.tangent, self.sign, _ = self.model.step(
-            self.chain, self.tangent, self.sign, alpha, c, extra, v, dt, self.scale)
-        dq = self.chain[:, -1] - q_tip0
-        dJ = self.tangent[:, -1] - J_tip0
-        dwind = (alpha - self.alpha_rad) - dq
-        self.alpha_rad = alpha
-        z = np.zeros(self.n)
-        dR, dp = se3_exp(np.stack([z, z, u1 * dt], -1), np.stack([pr.kappa_per_m * u1 * dt, z, dq], -1))
-        R = self.R
-        F = np.zeros((self.n, DIM_X, DIM_X))
-        F[:, range(DIM_X), range(DIM_X)] = 1.0
-        F[:, 0:3, 3:6] = -R @ hat(dp)
-        F[:, 3:6, 3:6] = np.swapaxes(dR, -1, -2)
-        F[:, 5, 6] = dJ  # a friction-scale error δs adds ΔJ_tip·δs of roll this period
-        P = F @ self.P @ np.swapaxes(F, -1, -2)
-        ds = np.abs(u1) * dt
-        qd = np.stack([pr.q_pos_m2_per_m * ds] * 3 + [pr.q_bend_rad2_per_m * ds] * 2
-                      + [pr.q_roll_rad2_per_rad * np.abs(dq) + pr.q_twist_rad2_per_rad * np.abs(dwind),
-                         pr.q_scale_per_m * ds], -1)
-        P[:, range(DIM_X), range(DIM_X)] += qd
-        self.p = self.p + (R @ dp[..., None])[..., 0]
-        self.R = R @ dR
-        self.P = P
-
-    def _correct(self, pos, axis, valid) -> None:
-        from estimation.ekf import innovation
-
-        if not valid.any():
-            return
-        P = self.P
-        # a dropout's held (or NaN) reading must not reach the state: zero its innovation
-        y = np.where(valid[:, None], innovation(self.R, self.p, np.where(valid[:, None], pos, self.p),
-                                                 np.where(valid[:, None], axis, self.R[:, :, 2])), 0.0)
-        PHt = P @ _H.T
-        S = _H @ PHt + self._Rm
-        K = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, -1, -2)), -1, -2) * valid[:, None, None]
-        delta = (K @ y[..., None])[..., 0]
-        IKH = np.eye(DIM_X) - K @ _H
-        P = IKH @ P @ np.swapaxes(IKH, -1, -2) + K @ self._Rm @ np.swapaxes(K, -1, -2)
-        self.p = self.p + delta[:, 0:3]
-        self.R = self.R @ so3_exp(delta[:, 3:6])
-        new_scale = np.clip(self.scale + delta[:, 6], *SCALE_BOUNDS)
-        ds = new_scale - self.scale
-        self.scale = new_scale
-        # the chain as it would be had the friction been s + δs all along (first order)
-        self.chain = self.chain + self.tangent * ds[:, None]
-        G = np.broadcast_to(np.eye(DIM_X), P.shape).copy()
-        G[:, 3:6, 3:6] -= 0.5 * hat(delta[:, 3:6])
-        self.P = G @ P @ np.swapaxes(G, -1, -2)
-
-    def _check(self, ms: Sequence[Measurement]) -> None:
-        if len(ms) != self.n:
-            raise ValueError(f"this batch holds {self.n} insertions, got {len(ms)} measurements")
-
-    def _estimates(self) -> list[Estimate]:
-        d = self.params.coil_roll_offset_rad
-        R = self.R @ rot_z(d) if d else self.R
-        now = [Estimate(float(self.theta_rad[i] + d), self.p[i].copy(), R[i].copy()) for i in range(self.n)]
-        return report_late(self._held, now, self.params.output_latency_steps)
-
-    @property
-    def model_tip_roll(self) -> np.ndarray:
-        """The chain's modelled tip-link roll q_M (n,) rad (the physics prediction)."""
-        return self.chain[:, -1].copy()
-
-
-def _chain_step_scalar(q: list, J: list, sign: list, alpha: float, f: list, thr: list, fu: list, vd: list,
-                       max_iter: int, tangent: bool = True) -> tuple[list, list, list]:
-    """`LumpedChain.step` for one insertion in Python floats (the same active-set iteration
-    and equations, tridiagonal by the Thomas algorithm; all quantities in units of k):
-    at M ≈ 8 the cost is the number of interpreter operations, not numpy calls. Without
-    `tangent` J is returned unchanged (it is only read when the friction scale is estimated)."""
+@njit_cached()
+def chain_step_row(q, J, sign, alpha, f, thr, fu, vd, max_iter, tangent, x, Jn, cp, dx, dj):
+    """`LumpedChain.step` for one chain, all quantities in units of k: the active-set iteration
+    (each link stuck, or slipping up/down), each active set's tridiagonal system solved by the
+    Thomas algorithm, for q⁺ and (with `tangent`) J⁺ = ∂q⁺/∂s. q, J (M,) in; sign (M,) int8
+    updated in place; f (M,) kinetic friction, thr (M,) breakaway level of a stuck link, fu (M,)
+    friction per unit scale, vd (M,) viscous/dt. Writes x = q⁺, Jn = J⁺ (J itself without
+    `tangent`); cp, dx, dj (M,) scratch. Returns the iterations taken."""
     M = len(q)
-    s = list(sign)
     last = M - 1
-    x = q
-    Jn = J
-    for _ in range(max_iter):
-        cp = [0.0] * M
-        dx = [0.0] * M
-        dj = [0.0] * M
+    it = 0
+    for it in range(1, max_iter + 1):
         px = pj = pc = 0.0
         for i in range(M):
-            si = s[i]
+            si = sign[i]
             if si:
                 a = 1.0 if i else 0.0
                 b = -(2.0 if i < last else 1.0) - vd[i]
@@ -577,15 +400,15 @@ def _chain_step_scalar(q: list, J: list, sign: list, alpha: float, f: list, thr:
                 pj = ((si * fu[i] - vd[i] * J[i]) if si else J[i]) - a * pj
                 pj /= den
                 dj[i] = pj
-        x = [0.0] * M
         x[last] = dx[last]
         for i in range(last - 1, -1, -1):
             x[i] = dx[i] - cp[i] * x[i + 1]
         if tangent:
-            Jn = [0.0] * M
             Jn[last] = dj[last]
             for i in range(last - 1, -1, -1):
                 Jn[i] = dj[i] - cp[i] * Jn[i + 1]
+        else:
+            Jn[:] = J
         changed = False
         prev = alpha
         for i in range(M):
@@ -593,27 +416,311 @@ def _chain_step_scalar(q: list, J: list, sign: list, alpha: float, f: list, thr:
             d = xi - q[i]
             g = (prev - xi) - ((xi - x[i + 1]) if i < last else 0.0) - vd[i] * d
             prev = xi
-            si = s[i]
+            si = sign[i]
             if si:
                 if si * d < 0:
-                    s[i] = 0
+                    sign[i] = 0
                     changed = True
             elif abs(g) > thr[i] * (1 + 1e-9):
-                s[i] = 1 if g > 0 else -1
+                sign[i] = 1 if g > 0 else -1
                 changed = True
         if not changed:
             break
-    return x, Jn, s
+    return it
 
 
-_HT = _H.T.copy()
-_EYE = np.eye(DIM_X)
+@njit_cached()
+def chain_step_rows(q, J, sign, alpha, f, thr, fu, vd, max_iter, tangent, x, Jn, iters):
+    """`chain_step_row` for every row of q, J, sign, f, thr, fu, vd (n, M), alpha (n,); x, Jn
+    (n, M) and iters (n,) out."""
+    M = q.shape[1]
+    cp, dx, dj = np.empty(M), np.empty(M), np.empty(M)
+    for r in range(q.shape[0]):
+        iters[r] = chain_step_row(q[r], J[r], sign[r], alpha[r], f[r], thr[r], fu[r], vd[r], max_iter, tangent, x[r],
+                                  Jn[r], cp, dx, dj)
+
+
+@njit_cached()
+def _mm(A, B, C):
+    """C = A·B (small matrices; C must alias neither)."""
+    n, m, p = A.shape[0], A.shape[1], B.shape[1]
+    for i in range(n):
+        for j in range(p):
+            acc = 0.0
+            for k in range(m):
+                acc += A[i, k] * B[k, j]
+            C[i, j] = acc
+
+
+@njit_cached()
+def _mmt(A, B, C):
+    """C = A·Bᵀ (small matrices; C must alias neither)."""
+    n, m, p = A.shape[0], A.shape[1], B.shape[0]
+    for i in range(n):
+        for j in range(p):
+            acc = 0.0
+            for k in range(m):
+                acc += A[i, k] * B[j, k]
+            C[i, j] = acc
+
+
+@njit_cached()
+def _sandwich(F, P, T, out):
+    """out = F·P·Fᵀ (T scratch, as P)."""
+    _mm(F, P, T)
+    _mmt(T, F, out)
+
+
+@njit_cached()
+def torsion_update_rows(R, p, P, scale, chain, tangent, sign, alpha_prev, u1, dt, alpha, insert_len, pos, axis, valid,
+                        table, dtable, cfg, H, Rm, use_tangent):
+    """One update of the torsion-aware filter for every row (the module docstring's steps 1–3),
+    in place on the state R (n, 3, 3), p (n, 3), P (n, 7, 7), scale (n,), chain, tangent (n, M),
+    sign (n, M) int8, alpha_prev (n,); the measurements u1, dt, alpha, insert_len (n,), pos,
+    axis (n, 3), valid (n,) bool; the friction table (G, 3, M) and its differences; cfg: k,
+    stick–slip ratio, κ, q_pos, q_bend, q_roll, q_twist, q_scale, table step, table length;
+    H (5, 7); Rm (5, 5)."""
+    k, ratio, kappa = cfg[0], cfg[1], cfg[2]
+    q_pos, q_bend, q_roll, q_twist, q_scale, step, tmax = cfg[3], cfg[4], cfg[5], cfg[6], cfg[7], cfg[8], cfg[9]
+    n, M = chain.shape
+    G1 = dtable.shape[0]
+    c, tis, v = np.empty(M), np.empty(M), np.empty(M)
+    f, thr, vd = np.empty(M), np.empty(M), np.empty(M)
+    x, Jn, cp, dx, dj = np.empty(M), np.empty(M), np.empty(M), np.empty(M), np.empty(M)
+    dR, dp, dpw, Rn = np.empty((3, 3)), np.empty(3), np.empty(3), np.empty((3, 3))
+    F, T, Pn = np.eye(7), np.empty((7, 7)), np.empty((7, 7))
+    PHt, S, Kt, K, KH = np.empty((7, 5)), np.empty((5, 5)), np.empty((5, 7)), np.empty((7, 5)), np.empty((7, 7))
+    KR, y, d, L, E = np.empty((7, 5)), np.empty(5), np.empty(7), np.zeros((5, 5)), np.empty((3, 3))
+    for r in range(n):
+        # ---- predict: the chain with the friction where the material was (the period's start)
+        u, h = u1[r], dt[r]
+        xx = min(max(max(insert_len[r] - u * h, 0.0), 0.0), tmax) / step
+        i0 = int(xx)
+        if i0 > G1 - 1:
+            i0 = G1 - 1
+        w = xx - i0
+        sc = scale[r]
+        ex = (ratio - 1.0) * sc
+        idt = 1.0 / max(h, 1e-9)
+        for i in range(M):
+            c[i] = (table[i0, 0, i] + w * dtable[i0, 0, i]) / k
+            tis[i] = (table[i0, 1, i] + w * dtable[i0, 1, i]) / k
+            v[i] = (table[i0, 2, i] + w * dtable[i0, 2, i]) / k
+            f[i] = sc * c[i]
+            thr[i] = f[i] + (ex * tis[i] if sign[r, i] == 0 else 0.0)
+            vd[i] = v[i] * idt
+        q_tip0, J_tip0 = chain[r, M - 1], tangent[r, M - 1]
+        chain_step_row(chain[r], tangent[r], sign[r], alpha[r], f, thr, c, vd, 2 * M + 4, use_tangent, x, Jn, cp, dx, dj)
+        chain[r] = x
+        tangent[r] = Jn
+        dq = chain[r, M - 1] - q_tip0
+        dJ = tangent[r, M - 1] - J_tip0
+        dwind = (alpha[r] - alpha_prev[r]) - dq
+        alpha_prev[r] = alpha[r]
+        # the unicycle increment depends on u1·dt and dq only: written with dt = 1
+        unicycle_increment(u * h, dq, kappa, 1.0, dR, dp)
+        Rr = R[r]
+        F[:, :] = 0.0
+        for i in range(7):
+            F[i, i] = 1.0
+        for i in range(3):  # −R·[dp]×
+            F[i, 3] = Rr[i, 1] * -dp[2] + Rr[i, 2] * dp[1]
+            F[i, 4] = Rr[i, 0] * dp[2] - Rr[i, 2] * dp[0]
+            F[i, 5] = -Rr[i, 0] * dp[1] + Rr[i, 1] * dp[0]
+            for j in range(3):
+                F[3 + i, 3 + j] = dR[j, i]
+        F[5, 6] = dJ
+        _sandwich(F, P[r], T, Pn)
+        ds = abs(u) * h
+        qp, qb = q_pos * ds, q_bend * ds
+        Pn[0, 0] += qp
+        Pn[1, 1] += qp
+        Pn[2, 2] += qp
+        Pn[3, 3] += qb
+        Pn[4, 4] += qb
+        Pn[5, 5] += q_roll * abs(dq) + q_twist * abs(dwind)
+        Pn[6, 6] += q_scale * ds
+        mv3(Rr, dp[0], dp[1], dp[2], dpw)
+        for i in range(3):
+            p[r, i] = p[r, i] + dpw[i]
+        mm3(Rr, dR, Rn)
+        Rr[:, :] = Rn
+        P[r] = Pn
+        if not valid[r]:  # a dropout: the chain keeps predicting from α and the insertion length
+            continue
+        # ---- correct: position plus the sensed axis on the tangent plane of the predicted frame
+        ax, ay, az = axis[r, 0], axis[r, 1], axis[r, 2]
+        vx = Rr[0, 0] * ax + Rr[1, 0] * ay + Rr[2, 0] * az
+        vy = Rr[0, 1] * ax + Rr[1, 1] * ay + Rr[2, 1] * az
+        vz = Rr[0, 2] * ax + Rr[1, 2] * ay + Rr[2, 2] * az
+        s = math.hypot(vx, vy)
+        fa = math.atan2(s, vz) / s if s > 1e-12 else 1.0
+        y[0], y[1], y[2], y[3], y[4] = pos[r, 0] - p[r, 0], pos[r, 1] - p[r, 1], pos[r, 2] - p[r, 2], vx * fa, vy * fa
+        Pr = P[r]
+        _mmt(Pr, H, PHt)
+        _mm(H, PHt, S)
+        for i in range(5):
+            for j in range(5):
+                S[i, j] += Rm[i, j]
+        # K = P·Hᵀ·S⁻¹ by Cholesky (S is symmetric positive definite): S = L·Lᵀ, S·Kᵀ = (P·Hᵀ)ᵀ
+        for i in range(5):
+            for j in range(i + 1):
+                acc = S[i, j]
+                for m in range(j):
+                    acc -= L[i, m] * L[j, m]
+                L[i, j] = math.sqrt(acc) if i == j else acc / L[j, j]
+        for col in range(7):
+            for i in range(5):
+                acc = PHt[col, i]
+                for m in range(i):
+                    acc -= L[i, m] * Kt[m, col]
+                Kt[i, col] = acc / L[i, i]
+            for i in range(4, -1, -1):
+                acc = Kt[i, col]
+                for m in range(i + 1, 5):
+                    acc -= L[m, i] * Kt[m, col]
+                Kt[i, col] = acc / L[i, i]
+        for i in range(7):
+            acc = 0.0
+            for j in range(5):
+                K[i, j] = Kt[j, i]
+                acc += K[i, j] * y[j]
+            d[i] = acc
+        # Joseph form: (I − KH)·P·(I − KH)ᵀ + K·Rm·Kᵀ
+        _mm(K, H, KH)
+        for i in range(7):
+            for j in range(7):
+                KH[i, j] = (1.0 if i == j else 0.0) - KH[i, j]
+        _sandwich(KH, Pr, T, Pn)
+        _mm(K, Rm, KR)
+        _mmt(KR, K, T)
+        for i in range(7):
+            for j in range(7):
+                Pn[i, j] += T[i, j]
+        for i in range(3):
+            p[r, i] = p[r, i] + d[i]
+        so3_exp_into(d[3], d[4], d[5], E)
+        mm3(Rr, E, Rn)
+        Rr[:, :] = Rn
+        new_scale = min(max(scale[r] + d[6], SCALE_BOUNDS[0]), SCALE_BOUNDS[1])
+        dsc = new_scale - scale[r]
+        scale[r] = new_scale
+        if dsc:  # the chain as it would be had the friction been s + δs all along (first order)
+            for i in range(M):
+                chain[r, i] = chain[r, i] + tangent[r, i] * dsc
+        # re-centre P on the corrected state: G = blkdiag(I, I − ½[δφ]×, 1)
+        F[:, :] = 0.0
+        for i in range(7):
+            F[i, i] = 1.0
+        F[3, 4], F[3, 5], F[4, 3], F[4, 5], F[5, 3], F[5, 4] = 0.5 * d[5], -0.5 * d[4], -0.5 * d[5], 0.5 * d[3], 0.5 * d[4], -0.5 * d[3]
+        _sandwich(F, Pn, T, P[r])
+
+
+@njit_cached()
+def unwrap_roll_rows(R, theta, raw):
+    """θ ← the unwrapped swing–twist roll of R (n, 3, 3) nearest θ (n,) (`geometry.twist_angle_scalar`,
+    `unwrap_next_scalar`). raw (n,) out: the wrapped roll, NaN near a half turn, where θ is left
+    for the caller (`geometry.twist_angle`). Returns whether any row was left."""
+    left = False
+    for r in range(R.shape[0]):
+        w = twist_angle_fast(R[r])
+        raw[r] = w
+        if w != w:
+            left = True
+            continue
+        prev = theta[r]
+        dd = w - prev
+        theta[r] = prev + (dd - 2.0 * math.pi * math.floor((dd + math.pi) / (2.0 * math.pi)))
+    return left
+
+
+# ---------------------------------------------------------------------------- the filter
+
+
+class TorsionBatch(BatchEstimator):
+    """n torsion-aware filters in lockstep: one compiled update per row (`torsion_update_rows`),
+    which a single insertion (`TorsionEstimator`) runs as a batch of one.
+
+    Public state after each call: R (n, 3, 3), p (n, 3) m, P (n, 7, 7) over (δp, δφ, δs),
+    scale (n,) friction scale, chain (n, M) modelled link rolls (rad, base to tip), tangent
+    (n, M) = ∂chain/∂scale, theta_rad (n,) rad unwrapped.
+    """
+
+    def __init__(self, params: TorsionParams, n: int):
+        self.params = pr = params
+        self.n = n
+        self.model = LumpedChain(params)
+        self._Rm = params.measurement_cov()
+        self._table, self._dtable = self.model.friction_table
+        self._cfg = np.array([self.model.k_nm_per_rad, pr.stick_slip_ratio, pr.kappa_per_m, pr.q_pos_m2_per_m,
+                              pr.q_bend_rad2_per_m, pr.q_roll_rad2_per_rad, pr.q_twist_rad2_per_rad, pr.q_scale_per_m,
+                              TABLE_STEP_M, TABLE_MAX_INSERT_M])
+        # the tangent ∂q/∂s matters only where the scale can move
+        self._tangent = pr.scale_std > 0 or pr.q_scale_per_m > 0
+        self._raw = np.empty(n)
+        self._rot_d = rot_z_scalar(pr.coil_roll_offset_rad) if pr.coil_roll_offset_rad else None
+
+    # ------------------------------------------------------------------ interface
+    def reset(self, ms: Sequence[Measurement]) -> list[Estimate]:
+        self._check(ms)
+        pr = self.params
+        n, M = self.n, self.model.n_elements
+        self.R, self.p = np.empty((n, 3, 3)), np.empty((n, 3))
+        self.P = np.broadcast_to(pr.initial_cov(), (n, DIM_X, DIM_X)).copy()
+        self.chain, self.tangent, self.sign = np.empty((n, M)), np.empty((n, M)), np.empty((n, M), dtype=np.int8)
+        self.scale, self.alpha_rad, self.theta_rad = np.ones(n), np.empty(n), np.empty(n)
+        for i, m in enumerate(ms):
+            a = float(m.alpha_rad)
+            b0 = a - pr.coil_roll_offset_rad  # the bevel's roll when the coil reads α0
+            self.R[i] = from_swing_twist_scalar(np.asarray(m.axis, dtype=float), b0)
+            self.p[i] = m.position_m
+            self.chain[i], self.tangent[i], self.sign[i] = self.model.prewound(a, float(m.insert_len_m))
+            self.alpha_rad[i] = a
+            self.theta_rad[i] = unwrap_next_scalar(b0, twist_angle_scalar(self.R[i]))
+        self._held: list[list[Estimate]] = []
+        return self._estimates()
+
+    def update(self, ms: Sequence[Measurement]) -> list[Estimate]:
+        self._check(ms)
+        if self.n == 1:  # (the arrays of one insertion, without a list comprehension per field)
+            m = ms[0]
+            u1, dt, alpha, L = np.array([(m.u_insert_m_per_s, m.dt_s, m.alpha_rad, m.insert_len_m)], dtype=float).T
+            valid = np.array([m.valid])
+            pos = np.array(m.position_m, dtype=float).reshape(1, 3)
+            axis = np.array(m.axis, dtype=float).reshape(1, 3)
+        else:
+            u1, dt, alpha, L = np.array([(m.u_insert_m_per_s, m.dt_s, m.alpha_rad, m.insert_len_m) for m in ms],
+                                        dtype=float).T.copy()
+            valid = np.array([m.valid for m in ms], dtype=bool)
+            pos = np.array([m.position_m for m in ms], dtype=float)
+            axis = np.array([m.axis for m in ms], dtype=float)
+        torsion_update_rows(self.R, self.p, self.P, self.scale, self.chain, self.tangent, self.sign, self.alpha_rad,
+                            u1, dt, alpha, L, pos, axis, valid, self._table, self._dtable, self._cfg, _H, self._Rm,
+                            self._tangent)
+        if unwrap_roll_rows(self.R, self.theta_rad, self._raw):  # near a half turn: the reference split
+            for i in np.flatnonzero(np.isnan(self._raw)).tolist():
+                self.theta_rad[i] = unwrap_next_scalar(float(self.theta_rad[i]), float(twist_angle(self.R[i][None])[0]))
+        return self._estimates()
+
+    def _check(self, ms: Sequence[Measurement]) -> None:
+        if len(ms) != self.n:
+            raise ValueError(f"this batch holds {self.n} insertions, got {len(ms)} measurements")
+
+    def _estimates(self) -> list[Estimate]:
+        d, Rd = self.params.coil_roll_offset_rad, self._rot_d
+        th = self.theta_rad.tolist()
+        now = [Estimate(th[i] + d, self.p[i].copy(), self.R[i] @ Rd if d else self.R[i].copy()) for i in range(self.n)]
+        return report_late(self._held, now, self.params.output_latency_steps)
+
+    @property
+    def model_tip_roll(self) -> np.ndarray:
+        """The chain's modelled tip-link roll q_M (n,) rad (the physics prediction)."""
+        return self.chain[:, -1].copy()
 
 
 class TorsionEstimator(Estimator):
-    """The torsion-aware filter for one insertion: the same maths as `TorsionBatch`, written
-    for one insertion (Python floats for the chain, one numpy call per matrix product for
-    the filter) because at this size the cost is call overhead (the ≤ 100 µs budget).
+    """The torsion-aware filter of one insertion: a `TorsionBatch` of one (the same code, the
+    same bits).
 
     Public state after reset: `R` (3, 3), `p` (3,) m, `P` (7, 7), `scale`, `chain` (M,) rad
     (modelled link rolls, base to tip), `tangent` (M,) = ∂chain/∂scale, `model_tip_roll`.
@@ -623,109 +730,51 @@ class TorsionEstimator(Estimator):
 
     def __init__(self, params: TorsionParams | None = None):
         self.params = params or TorsionParams()
-        self.model = LumpedChain(self.params)
-        self._Rm = self.params.measurement_cov()
-        self._P0 = self.params.initial_cov()
-        self._k = self.model.k_nm_per_rad
-        # the tangent ∂q/∂s matters only where the scale can move
-        self._tangent = self.params.scale_std > 0 or self.params.q_scale_per_m > 0
+        self._one = TorsionBatch(self.params, 1)
+        self.model = self._one.model
         self._started = False
 
     def reset(self, m: Measurement) -> Estimate:
-        a = float(m.alpha_rad)
-        b0 = a - self.params.coil_roll_offset_rad  # the bevel's roll when the coil reads α0
-        self.R = from_swing_twist_scalar(np.asarray(m.axis, dtype=float), b0)
-        self.p = np.array(m.position_m, dtype=float)
-        self.P = self._P0.copy()
-        q, J, sign = self.model.prewound(a, float(m.insert_len_m))
-        self.chain, self.tangent, self.sign = q.tolist(), J.tolist(), [int(x) for x in sign]
-        self.scale = 1.0
-        self.alpha_rad = a
-        self.theta_rad = unwrap_next_scalar(b0, twist_angle_scalar(self.R))
         self._started = True
-        self._held: list[Estimate] = []
-        return self._output()
+        return self._one.reset((m,))[0]
 
     def update(self, m: Measurement) -> Estimate:
         if not self._started:
             raise RuntimeError("call reset() with the first measurement before update()")
-        self._predict(float(m.u_insert_m_per_s), float(m.dt_s), float(m.alpha_rad), float(m.insert_len_m))
-        if m.valid:
-            self._correct(np.asarray(m.position_m, dtype=float), np.asarray(m.axis, dtype=float))
-        self.theta_rad = unwrap_next_scalar(self.theta_rad, twist_angle_scalar(self.R))
-        return self._output()
+        return self._one.update((m,))[0]
 
-    def _output(self) -> Estimate:
-        d = self.params.coil_roll_offset_rad
-        now = Estimate(self.theta_rad + d, self.p.copy(), self.R @ rot_z_scalar(d) if d else self.R.copy())
-        return report_late(self._held, now, self.params.output_latency_steps)
+    @property
+    def R(self) -> np.ndarray:
+        return self._one.R[0]
 
-    def _predict(self, u1: float, dt: float, alpha: float, insert_len: float) -> None:
-        pr = self.params
-        k = self._k
-        c, tis, v = (self.model.friction_one(max(insert_len - u1 * dt, 0.0)) / k).tolist()
-        sc = self.scale
-        f = [sc * x for x in c]
-        ex = (pr.stick_slip_ratio - 1.0) * sc
-        thr = [fi + (ex * e if si == 0 else 0.0) for fi, e, si in zip(f, tis, self.sign)]
-        idt = 1.0 / max(dt, 1e-9)
-        vd = [x * idt for x in v]
-        fu = c
-        q_tip0, J_tip0 = self.chain[-1], self.tangent[-1]
-        self.chain, self.tangent, self.sign = _chain_step_scalar(
-            self.chain, self.tangent, self.sign, alpha, f, thr, fu, vd, 2 * len(f) + 4, self._tangent)
-        dq = self.chain[-1] - q_tip0
-        dJ = self.tangent[-1] - J_tip0
-        dwind = (alpha - self.alpha_rad) - dq
-        self.alpha_rad = alpha
-        # the increment depends on u1·dt and dq only: written with dt = 1
-        dR, dp = unicycle_increment_scalar(u1 * dt, dq, pr.kappa_per_m, 1.0)
-        R = self.R
-        dpx, dpy, dpz = dp.tolist()
-        F = _EYE.copy()
-        F[0:3, 3:6] = R @ np.array((0.0, dpz, -dpy, -dpz, 0.0, dpx, dpy, -dpx, 0.0)).reshape(3, 3)  # −R·[dp]×
-        F[3:6, 3:6] = dR.T
-        F[5, 6] = dJ
-        P = F @ self.P @ F.T
-        ds = abs(u1) * dt
-        qp, qb = pr.q_pos_m2_per_m * ds, pr.q_bend_rad2_per_m * ds
-        q_th = pr.q_roll_rad2_per_rad * abs(dq) + pr.q_twist_rad2_per_rad * abs(dwind)
-        P.flat[::DIM_X + 1] += (qp, qp, qp, qb, qb, q_th, pr.q_scale_per_m * ds)
-        self.p = self.p + R @ dp
-        self.R = R @ dR
-        self.P = P
+    @property
+    def p(self) -> np.ndarray:
+        return self._one.p[0]
 
-    def _correct(self, position: np.ndarray, axis: np.ndarray) -> None:
-        R = self.R
-        vx, vy, vz = (R.T @ axis).tolist()
-        s = math.hypot(vx, vy)
-        fa = math.atan2(s, vz) / s if s > 1e-12 else 1.0
-        px, py, pz = self.p.tolist()
-        qx, qy, qz = position.tolist()
-        y = np.array((qx - px, qy - py, qz - pz, vx * fa, vy * fa))
-        P = self.P
-        PHt = P @ _HT
-        S = _H @ PHt + self._Rm
-        K = np.linalg.solve(S, PHt.T).T
-        d = (K @ y).tolist()
-        IKH = _EYE - K @ _H
-        P = IKH @ P @ IKH.T + K @ self._Rm @ K.T
-        self.p = np.array((px + d[0], py + d[1], pz + d[2]))
-        self.R = R @ so3_exp_scalar(d[3], d[4], d[5])
-        new_scale = min(max(self.scale + d[6], SCALE_BOUNDS[0]), SCALE_BOUNDS[1])
-        dsc = new_scale - self.scale
-        self.scale = new_scale
-        if dsc:
-            self.chain = [x + j * dsc for x, j in zip(self.chain, self.tangent)]
-        G = _EYE.copy()
-        G[3:6, 3:6] = np.array((1.0, 0.5 * d[5], -0.5 * d[4], -0.5 * d[5], 1.0, 0.5 * d[3],
-                                0.5 * d[4], -0.5 * d[3], 1.0)).reshape(3, 3)
-        self.P = G @ P @ G.T
+    @property
+    def P(self) -> np.ndarray:
+        return self._one.P[0]
+
+    @property
+    def scale(self) -> float:
+        return float(self._one.scale[0])
+
+    @property
+    def chain(self) -> np.ndarray:
+        return self._one.chain[0]
+
+    @property
+    def tangent(self) -> np.ndarray:
+        return self._one.tangent[0]
+
+    @property
+    def theta_rad(self) -> float:
+        return float(self._one.theta_rad[0])
 
     @property
     def model_tip_roll(self) -> float:
         """The chain's modelled tip-link roll q_M (rad): the physics prediction."""
-        return self.chain[-1]
+        return float(self._one.chain[0, -1])
 
     def batch(self, n: int) -> TorsionBatch:
         return TorsionBatch(self.params, n)

@@ -21,9 +21,9 @@ its order (numba, without `fastmath`, does not reorder or fuse them):
   same bits on every machine. Each is one correctly rounded fma chain: the error bound of
   tests/test_kernels.py holds everywhere.
 
-Compiled with `cache=True` (`_njit`): numba writes its cache to `__pycache__` beside this
+Compiled with `cache=True` (`njit_cached`, which estimation/ uses too): numba writes its cache to `__pycache__` beside this
 module, or where that is read-only to its user cache directory; where neither is writable numba
-refuses `cache=True`, and `_njit` then compiles in memory in each process instead.
+refuses `cache=True`, and `njit_cached` then compiles in memory in each process instead.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from numba import njit, types
 from numba.extending import intrinsic
 
 
-def _njit(**options):
+def njit_cached(**options):
     """numba's `njit(cache=True, **options)`, or without the cache where numba finds no
     writable cache directory (it raises at decoration then)."""
 
@@ -68,7 +68,7 @@ def fma(typingctx, a, b, c):
 
 
 # ------------------------------------------------------------------------------ small algebra
-@_njit(inline="always")
+@njit_cached(inline="always")
 def mm3(A, B, C):
     """C = A·B for 3×3 arrays (C must not alias A or B); the fma order of the module docstring."""
     for i in range(3):
@@ -77,24 +77,24 @@ def mm3(A, B, C):
             C[i, j] = fma(a2, B[2, j], fma(a1, B[1, j], a0 * B[0, j]))
 
 
-@_njit(inline="always")
+@njit_cached(inline="always")
 def mv3(A, x0, x1, x2, y):
     """y = A·(x0, x1, x2) for a 3×3 A; the fma order of the module docstring."""
     for i in range(3):
         y[i] = fma(A[i, 2], x2, fma(A[i, 0], x0, A[i, 1] * x1))
 
 
-@_njit(inline="always")
+@njit_cached(inline="always")
 def _max(a, b):
     return a if a > b else b  # np.maximum: b when equal
 
 
-@_njit(inline="always")
+@njit_cached(inline="always")
 def _min(a, b):
     return a if a < b else b  # np.minimum: b when equal
 
 
-@_njit()
+@njit_cached()
 def interp_row(x, xp, fp, off):
     """np.interp(x, xp, fp[off : off + len(xp)]) at one point, with numpy's arithmetic:
     slope·(x − xp[j]) + fp[j] for xp[j] < x < xp[j+1], slope = (fp[j+1] − fp[j])/(xp[j+1] −
@@ -116,7 +116,7 @@ def interp_row(x, xp, fp, off):
 
 
 # ------------------------------------------------------------------------------ 1. friction
-@_njit()
+@njit_cached()
 def link_friction_rows(bounds_s, length_m, tip_sigma, ch_bounds, ch_cum, visc_setup, visc_tissue, grid, tissue_cum, row0, out):
     """Every link's friction from where its material is (the arithmetic of
     `tissue.friction_from_tables`, and the tissue's part of the viscous coefficient, which
@@ -153,7 +153,7 @@ def link_friction_rows(bounds_s, length_m, tip_sigma, ch_bounds, ch_cum, visc_se
 
 
 # ------------------------------------------------------------------------------ 3. the tip
-@_njit()
+@njit_cached()
 def unicycle_increment(u1, u2, kappa, dt, dR, dp):
     """The body-frame increment of one exact unicycle step (`geometry.unicycle_step`, written
     out for ω = (κ·u1, 0, u2)·dt, v = (0, 0, u1·dt)) into dR (3, 3), dp (3,)."""
@@ -180,7 +180,7 @@ def unicycle_increment(u1, u2, kappa, dt, dR, dp):
     dp[2] = vz * (1.0 - c * wx * wx)
 
 
-@_njit()
+@njit_cached()
 def twist_angle_fast(R):
     """θ = 2·atan2(q_z, q_w) of R's quaternion (`geometry.twist_angle_scalar`), or NaN where
     w ≤ `_HALF_TURN_W` (near a half turn the ratio is rounding noise; the caller then takes
@@ -191,7 +191,7 @@ def twist_angle_fast(R):
     return 2.0 * math.atan2(R[1, 0] - R[0, 1], 4.0 * w * w)
 
 
-@_njit()
+@njit_cached()
 def advance_tip_rows(R, p, tip_sigma, u1, q0, q1, grid, kappa_flat, row0, dt, ins_raw, F):
     """The tip's step with the simulated tip roll rate, per row: κ at mid-period depth from
     each row's table, the unicycle increment with u2 = (q1 − q0)/dt, p ← p + R·dp, R ← R·dR,
@@ -223,8 +223,8 @@ def advance_tip_rows(R, p, tip_sigma, u1, q0, q1, grid, kappa_flat, row0, dt, in
 
 
 # ------------------------------------------------------------------------------ 4. sensors
-@_njit()
-def _so3_exp(wx, wy, wz, S):
+@njit_cached()
+def so3_exp_into(wx, wy, wz, S):
     """exp([w]×) by Rodrigues' formula into S (3, 3) (`geometry.so3_exp_scalar`)."""
     th2 = wx * wx + wy * wy + wz * wz
     if th2 < 1e-16:
@@ -243,7 +243,7 @@ def _so3_exp(wx, wy, wz, S):
     S[2, 2] = 1.0 - b * (wx * wx + wy * wy)
 
 
-@_njit()
+@njit_cached()
 def _tracker_row(pos, R, distortion, bias, mount, mounted, g5, g6, w5, w6, a, bw, slow, jitter, sigma5, sigma6, out):
     """`tracker_rows` for one reading: pos (3,), R (3, 3), distortion (9,) row-major, bias (3,),
     g5 (5,), g6 (6,) updated in place, w5 (10,), w6 (12,); writes out (18,)."""
@@ -268,21 +268,21 @@ def _tracker_row(pos, R, distortion, bias, mount, mounted, g5, g6, w5, w6, a, bw
         Rc[:, :] = R
     # axis noise: a rotation about an axis perpendicular to η (coil x/y): w = Rc[:, 0]·n_x + Rc[:, 1]·n_y
     nx, ny = e5[3], e5[4]
-    _so3_exp(Rc[0, 0] * nx + Rc[0, 1] * ny, Rc[1, 0] * nx + Rc[1, 1] * ny, Rc[2, 0] * nx + Rc[2, 1] * ny, S)
+    so3_exp_into(Rc[0, 0] * nx + Rc[0, 1] * ny, Rc[1, 0] * nx + Rc[1, 1] * ny, Rc[2, 0] * nx + Rc[2, 1] * ny, S)
     mv3(S, Rc[0, 2], Rc[1, 2], Rc[2, 2], ax)
     norm = math.sqrt(ax[0] * ax[0] + ax[1] * ax[1] + ax[2] * ax[2])
     for i in range(3):
         out[i] = seen[i] + e5[i]
         out[3 + i] = ax[i] / norm
         out[6 + i] = seen[i] + e6[i]
-    _so3_exp(e6[3], e6[4], e6[5], S)
+    so3_exp_into(e6[3], e6[4], e6[5], S)
     mm3(Rc, S, R6)
     for i in range(3):
         for j in range(3):
             out[9 + 3 * i + j] = R6[i, j]
 
 
-@_njit()
+@njit_cached()
 def tracker_rows(pos, R, distortion, bias, mount, g5, g6, w5, w6, a, bw, slow, jitter, sigma5, sigma6, out):
     """The EM tracker's arithmetic for one reading per row (`sensors.EMTracker.measure` and
     `sensors.NoiseModel`): the distorted, biased position, the Gauss–Markov errors, the 5-DOF
@@ -337,7 +337,7 @@ BEGIN_STICK, BEGIN_NOISE, BEGIN_GROW, BEGIN_TOO_DEEP = 1, 2, 4, 8
 END_HALF_TURN, END_DROPPED = 1, 2
 
 
-@_njit()
+@njit_cached()
 def _link_friction_row(r, bounds_s, length_m, tip, ch_bounds, ch_cum, visc_setup, visc_tissue, grid, tissue_cum, off,
                        coul, tis, visc, tvisc):
     """`link_friction_rows` for one row r, into the row r of its outputs (any 2-D arrays)."""
@@ -361,11 +361,11 @@ def _link_friction_row(r, bounds_s, length_m, tip, ch_bounds, ch_cum, visc_setup
         prev_ch, prev_t, prev_in_t, prev_in_ch = cum_ch, cum_t, in_t, in_ch
 
 
-@_njit()
+@njit_cached()
 def period_begin(rows, u_roll, drive, sc, stick, icfg, fcfg, bounds_s, ch_bounds, ch_cum, grid, tables, ist, kin, pend,
                  fric, fl, damp, gk, gd, qpos, ctrl, path_n, path_cap, tint):
     """Steps 1–2 of a period for the rows `rows` (b,), up to MuJoCo's step: with `drive`, the
-    actuator's latency ring and timing (`simulator.drive_executed_rate`; otherwise u_roll is
+    actuator's latency ring and timing (`SetupParams.drive_skips_short_slot_reversals`; otherwise u_roll is
     executed as it is: the pre-wind), every link's friction from where its material is
     (`link_friction_rows`; `TorsionChain.set_friction`, `set_grip`: the elastic grip moves the
     tissue's share onto the collars), the stick–slip static extra, and the drive's command.
@@ -436,7 +436,7 @@ def period_begin(rows, u_roll, drive, sc, stick, icfg, fcfg, bounds_s, ch_bounds
     return flags
 
 
-@_njit()
+@njit_cached()
 def stick_slip_levels(rows, icfg, fcfg, fric, fl, qvel):
     """A substep's dry-friction level of every link of the rows (`torsion.stick_slip_frictionloss`):
     kinetic + extra where |q̇| < the stick velocity; on the collars with the elastic grip."""
@@ -450,7 +450,7 @@ def stick_slip_levels(rows, icfg, fcfg, fric, fl, qvel):
             fl[r, d + i] = base[r, i] + (1.0 if abs(qvel[r, d + i]) < v else 0.0) * extra[r, i]
 
 
-@_njit()
+@njit_cached()
 def so3_log_into(M, out):
     """`geometry.so3_log_scalar` of M (3, 3) into out (3,), with libm's acos and sin."""
     cos = _min(_max((M[0, 0] + M[1, 1] + M[2, 2] - 1.0) / 2.0, -1.0), 1.0)
@@ -459,7 +459,7 @@ def so3_log_into(M, out):
     out[0], out[1], out[2] = f * (M[2, 1] - M[1, 2]), f * (M[0, 2] - M[2, 0]), f * (M[1, 0] - M[0, 1])
 
 
-@_njit()
+@njit_cached()
 def path_pose_at_row(sigma, positions, frames, n, s_in, pos, F):
     """`path.TissuePath.pose_at` of one path (its first n samples: sigma (≥ n,), positions,
     frames) at σ = s_in, into pos (3,), F (3, 3): position linear between the samples, the
@@ -480,11 +480,11 @@ def path_pose_at_row(sigma, positions, frames, n, s_in, pos, F):
     M, E, w = np.empty((3, 3)), np.empty((3, 3)), np.empty(3)
     mm3(F0.T, frames[j + 1], M)
     so3_log_into(M, w)
-    _so3_exp(t * w[0], t * w[1], t * w[2], E)
+    so3_exp_into(t * w[0], t * w[1], t * w[2], E)
     mm3(F0, E, F)
 
 
-@_njit()
+@njit_cached()
 def path_pose_at_rows(rows, sigma_in, sigma, positions, frames, n, pos, F):
     """`path_pose_at_row` for the rows `rows` of stacked paths (B, cap, ...) at sigma_in (b,)."""
     for j in range(len(rows)):
@@ -492,7 +492,7 @@ def path_pose_at_rows(rows, sigma_in, sigma, positions, frames, n, pos, F):
         path_pose_at_row(sigma[r], positions[r], frames[r], n[r], sigma_in[j], pos[j], F[j])
 
 
-@_njit()
+@njit_cached()
 def nearest_row(xp, fp, n, s_in, pos):
     """`path._interp_nearest` at one σ on the first n samples (xp increasing, fp (≥ n, 3)), σ
     clipped to them first: the position by np.interp's arithmetic into pos (3,); returns the
@@ -516,7 +516,7 @@ def nearest_row(xp, fp, n, s_in, pos):
     return first if first < n - 1 else n - 1
 
 
-@_njit()
+@njit_cached()
 def channel_pose_row(s_in, ch_sigma, ch_pos, ch_frames, pos):
     """`path.ChannelPath.pose` at one σ ≤ 0: the position into pos (3,) (proximal of the
     channel, straight back along its entry tangent); returns the index of the frame."""
@@ -527,7 +527,7 @@ def channel_pose_row(s_in, ch_sigma, ch_pos, ch_frames, pos):
     return idx
 
 
-@_njit()
+@njit_cached()
 def mat_to_quat_row(R, q):
     """`geometry.mat_to_quat_scalar` of R (3, 3) into q (4,) (w, x, y, z), with its bits."""
     m00, m01, m02, m10, m11, m12, m20, m21, m22 = R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1], R[2, 2]
@@ -563,7 +563,7 @@ def mat_to_quat_row(R, q):
     q[0], q[1], q[2], q[3] = w / norm, x / norm, y / norm, z / norm
 
 
-@_njit()
+@njit_cached()
 def path_pose_quat_row(r, sigma, psig, ppos, pfr, pn, pquats, pnq, pos, quat):
     """`path.TissuePath.pose_quat` of row r of stacked paths at one σ: the position into pos (3,),
     the nearest frame's quaternion into quat (4,), from the per-sample cache (pquats, valid for
@@ -575,14 +575,14 @@ def path_pose_quat_row(r, sigma, psig, ppos, pfr, pn, pquats, pnq, pos, quat):
     quat[:] = pquats[r, nearest_row(psig[r], ppos[r], pn[r], sigma, pos)]
 
 
-@_njit()
+@njit_cached()
 def path_pose_quat_rows(rows, sigma, psig, ppos, pfr, pn, pquats, pnq, pos, quat):
     """`path_pose_quat_row` for (row, σ) pairs rows (m,), sigma (m,) → pos (m, 3), quat (m, 4)."""
     for j in range(len(rows)):
         path_pose_quat_row(rows[j], sigma[j], psig, ppos, pfr, pn, pquats, pnq, pos[j], quat[j])
 
 
-@_njit()
+@njit_cached()
 def link_frames_rows(rows, insert_len, length_m, node_s, ch_sigma, ch_pos, ch_frames, ch_quats, psig, ppos, pfr, pn,
                      pquats, pnq, pos, quat):
     """The path pose under every roll node of the rows (`Simulator.link_sigma`: σ = L_ins − (L − s)):
@@ -598,10 +598,10 @@ def link_frames_rows(rows, insert_len, length_m, node_s, ch_sigma, ch_pos, ch_fr
                 quat[j, i] = ch_quats[channel_pose_row(sig, ch_sigma, ch_pos, ch_frames, pos[j, i])]
 
 
-@_njit()
+@njit_cached()
 def coil_pose_row(tip_sigma, setback, psig, ppos, pfr, n, ch_sigma, ch_pos, ch_frames, node_s, qpos_row, qadr, length_m,
                   pos, R):
-    """`simulator.coil_pose` for one insertion into pos (3,), R (3, 3): the path pose d behind
+    """`Simulator.coil_pose` for one insertion into pos (3,), R (3, 3): the path pose d behind
     the tip (the channel's while σ_c < 0), rolled by the shaft's roll at material coordinate
     L − d (np.interp's arithmetic between the roll nodes), the position d ahead along its axis."""
     sc = tip_sigma - setback
@@ -628,7 +628,7 @@ def coil_pose_row(tip_sigma, setback, psig, ppos, pfr, n, ch_sigma, ch_pos, ch_f
         pos[i] = pos[i] + setback * R[i, 2]
 
 
-@_njit()
+@njit_cached()
 def path_append_row(r, sigma, pos, F, psig, ppos, pfr, pn, pnq):
     """`path.TissuePath.append` on row r of stacked paths (`path.append_slot`: a sample that cuts
     no new length replaces the last one); pnq (B,): the count of valid cached quaternions."""
@@ -643,14 +643,14 @@ def path_append_row(r, sigma, pos, F, psig, ppos, pfr, pn, pnq):
         pnq[r] = slot
 
 
-@_njit()
+@njit_cached()
 def path_append_rows(rows, sigma, pos, F, psig, ppos, pfr, pn, pnq):
     """`path_append_row` for the rows `rows` (b,): sigma (b,), pos (b, 3), F (b, 3, 3)."""
     for j in range(len(rows)):
         path_append_row(rows[j], sigma[j], pos[j], F[j], psig, ppos, pfr, pn, pnq)
 
 
-@_njit()
+@njit_cached()
 def period_end(rows, u1, advance, sc, out, icfg, fcfg, grid, tables, ist, kin, P, R, qpos, act, psig, ppos, pfr, pn, pnq,
                ch_sigma, ch_pos, ch_frames, node_s, qadr, mount, trk, line, noise, tint):
     """Steps 3–4 of a period for the rows `rows` after MuJoCo's step (with `advance` False: the

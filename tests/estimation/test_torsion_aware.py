@@ -75,7 +75,6 @@ def test_friction_table_matches_the_path():
     c, tis, _ = chain.friction(between)
     c0, tis0, _ = chain.friction_exact(between)
     assert np.abs(c - c0).max() < 1e-3 * c0.max()
-    np.testing.assert_allclose(chain.friction_one(0.0421), np.stack(chain.friction(np.array([0.0421])), 1)[0])
     # the tissue part is the preset's density times the inserted length each link holds
     assert tis0.sum(1) == pytest.approx(load_tissue("gelatin").friction.coulomb_nm_per_m * between, rel=1e-9)
 

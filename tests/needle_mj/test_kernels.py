@@ -159,7 +159,7 @@ def test_the_tracker_kernel_applies_the_noise_model():
 
 
 def test_kernels_compile_where_no_cache_directory_is_writable(monkeypatch):
-    """A read-only install: numba then finds no cache locator and refuses cache=True; `_njit`
+    """A read-only install: numba then finds no cache locator and refuses cache=True; `njit_cached`
     compiles in memory instead."""
     from numba.core import caching
 
@@ -168,6 +168,6 @@ def test_kernels_compile_where_no_cache_directory_is_writable(monkeypatch):
     def twice(x):
         return 2.0 * x
 
-    f = K._njit()(twice)
+    f = K.njit_cached()(twice)
     assert f(1.5) == 3.0
     assert not f._cache.__class__.__name__.endswith("FunctionCache")  # (the in-memory NullCache)
