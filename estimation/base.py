@@ -19,7 +19,8 @@ from typing import ClassVar
 import numpy as np
 
 from needle_mj import constants as C
-from needle_mj.geometry import from_swing_twist_scalar, twist_angle_scalar, twist_angle_rows, unwrap_next
+from needle_mj.geometry import from_swing_twist_scalar, twist_angle, unwrap_next_scalar
+from needle_mj.kernels import unwrap_roll_rows
 
 
 @dataclass(frozen=True)
@@ -141,32 +142,28 @@ class OracleEstimator(Estimator):
     name = "oracle"
     needs_6dof = True
 
+    def __init__(self):
+        self._one = OracleBatch(1)
+
     def reset(self, m: Measurement) -> Estimate:
-        self._theta = 0.0
-        return self.update(m)
+        return self._one.reset((m,))[0]
 
     def update(self, m: Measurement) -> Estimate:
-        if m.rotation6 is None or m.position6_m is None:
-            raise ValueError("the oracle needs the 6-DOF reading (Measurement.rotation6/position6)")
-        raw = twist_angle_scalar(m.rotation6)
-        from needle_mj.geometry import unwrap_next_scalar
-
-        self._theta = unwrap_next_scalar(self._theta, raw)
-        return Estimate(self._theta, m.position6_m, m.rotation6)
+        return self._one.update((m,))[0]
 
     def batch(self, n: int) -> "OracleBatch":
         return OracleBatch(n)
 
 
 class OracleBatch(BatchEstimator):
-    """n oracles in lockstep: the same bits as n `OracleEstimator`s (the swing–twist roll of
-    the 6-DOF readings, vectorised with `twist_angle_rows`), at a fraction of the cost
-    per insertion (the closed loop of `needle-mj generate`)."""
+    """n oracles in lockstep (`OracleEstimator` is a batch of one): the unwrapped swing–twist roll
+    of the 6-DOF readings (`kernels.unwrap_roll_rows`; `geometry.twist_angle` near a half turn)."""
 
     needs_6dof = True
 
     def __init__(self, n: int):
         self.n = n
+        self._raw = np.empty(n)
 
     def reset(self, ms: Sequence[Measurement]) -> list[Estimate]:
         self._theta = np.zeros(self.n)
@@ -177,7 +174,10 @@ class OracleBatch(BatchEstimator):
             raise ValueError(f"this batch holds {self.n} insertions, got {len(ms)} measurements")
         if any(m.rotation6 is None or m.position6_m is None for m in ms):
             raise ValueError("the oracle needs the 6-DOF reading (Measurement.rotation6/position6)")
-        self._theta = unwrap_next(self._theta, twist_angle_rows(np.array([m.rotation6 for m in ms])))
+        R = np.array([m.rotation6 for m in ms], dtype=float)
+        if unwrap_roll_rows(R, self._theta, self._raw):  # near a half turn: the reference split
+            for i in np.flatnonzero(np.isnan(self._raw)).tolist():
+                self._theta[i] = unwrap_next_scalar(float(self._theta[i]), float(twist_angle(R[i][None])[0]))
         return [Estimate(th, m.position6_m, m.rotation6) for th, m in zip(self._theta.tolist(), ms)]
 
 

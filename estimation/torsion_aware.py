@@ -101,8 +101,8 @@ from needle_mj.config import (
     load_tissue,
     params_sections,
 )
-from needle_mj.geometry import from_swing_twist_scalar, rot_z_scalar, twist_angle, twist_angle_scalar, unwrap_next_scalar
-from needle_mj.kernels import mm3, mv3, njit_cached, so3_exp_into, twist_angle_fast, unicycle_increment
+from needle_mj.geometry import from_swing_twist_scalar, rot_z, twist_angle, twist_angle_scalar, unwrap_next_scalar
+from needle_mj.kernels import mm3, mv3, njit_cached, so3_exp_into, unicycle_increment, unwrap_roll_rows
 
 DIM_X = 7  # (δp (3), δφ (3), δs)
 
@@ -616,22 +616,6 @@ def torsion_update_rows(R, p, P, scale, chain, tangent, sign, alpha_prev, u1, dt
         _sandwich(F, Pn, T, P[r])
 
 
-@njit_cached()
-def unwrap_roll_rows(R, theta, raw):
-    """θ ← the unwrapped swing–twist roll of R (n, 3, 3) nearest θ (n,) (`geometry.twist_angle_scalar`,
-    `unwrap_next_scalar`). raw (n,) out: the wrapped roll, NaN near a half turn, where θ is left
-    for the caller (`geometry.twist_angle`). Returns whether any row was left."""
-    left = False
-    for r in range(R.shape[0]):
-        w = twist_angle_fast(R[r])
-        raw[r] = w
-        if w != w:
-            left = True
-            continue
-        prev = theta[r]
-        dd = w - prev
-        theta[r] = prev + (dd - 2.0 * math.pi * math.floor((dd + math.pi) / (2.0 * math.pi)))
-    return left
 
 
 # ---------------------------------------------------------------------------- the filter
@@ -658,7 +642,7 @@ class TorsionBatch(BatchEstimator):
         # the tangent ∂q/∂s matters only where the scale can move
         self._tangent = pr.scale_std > 0 or pr.q_scale_per_m > 0
         self._raw = np.empty(n)
-        self._rot_d = rot_z_scalar(pr.coil_roll_offset_rad) if pr.coil_roll_offset_rad else None
+        self._rot_d = rot_z(pr.coil_roll_offset_rad) if pr.coil_roll_offset_rad else None
 
     # ------------------------------------------------------------------ interface
     def reset(self, ms: Sequence[Measurement]) -> list[Estimate]:

@@ -4,16 +4,13 @@ unicycle (Webster et al. 2006).
 Conventions: rotation matrices act on column vectors and map tip-frame coordinates to the
 insertion (world) frame. Quaternions are MuJoCo's (w, x, y, z).
 
-Naming, one rule for every function here:
+Naming, one rule for every function here (docs/conventions.md "Scalar, batched and compiled"):
 - `f`: numpy, over any leading batch axes (one value is the batch of none). The reference.
-- `f_scalar`: one value in Python floats and `math`, for the once-per-period hot paths of a
-  single insertion (numpy's per-call overhead would dominate there).
-- `f_rows`: a stack (n, ...) with exactly the bits of `f_scalar` on every row (the same
-  elementwise IEEE operations in the same order, transcendentals from `math`, since numpy's
-  SIMD sin/cos/atan2 may differ from libm in the last bit), for the batched simulator.
-  It exists where `f` itself does not give `f_scalar`'s bits.
-tests/needle_mj/test_geometry.py checks every `_rows` and `unwrap_next` bitwise against the
-`_scalar` twin.
+- `f_scalar`: one value in Python floats and `math`, only where an estimator's per-sample hot
+  path needs it and numpy's per-call overhead would dominate (the measurement is in
+  docs/conventions.md); `twist_angle_scalar` is the compiled kernel's.
+- The control period's own arithmetic is not here: `needle_mj.kernels` compiles it over rows.
+tests/needle_mj/test_geometry.py checks each `_scalar` against its `f`.
 """
 
 from __future__ import annotations
@@ -21,6 +18,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from needle_mj.kernels import twist_angle_fast
 
 E_Z = np.array([0.0, 0.0, 1.0])
 
@@ -69,30 +68,6 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     return f[..., None] * v
 
 
-def so3_log_scalar(R: np.ndarray) -> tuple[float, float, float]:
-    """`so3_log` of one rotation (3, 3) as three floats, with its bits: the same operations,
-    and its transcendentals through the same numpy ufuncs (on floats, not `math`, since
-    numpy's arccos and sin may be SIMD kernels that differ from libm in the last bit)."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
-    cos = min(max((r00 + r11 + r22 - 1.0) / 2.0, -1.0), 1.0)
-    th = float(np.arccos(cos))
-    f = 0.5 + th * th / 12.0 if th < 1e-8 else th / (2.0 * float(np.sin(th)))
-    return f * (r21 - r12), f * (r02 - r20), f * (r10 - r01)
-
-
-def so3_log_rows(R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`so3_log_scalar` of each rotation of a stack (n, 3, 3) → three arrays (n,), with its
-    bits: the same operations, and numpy's arccos and sin on the whole column (numpy gives
-    every element the bits it gives that element alone; tests/needle_mj/test_geometry.py)."""
-    cos = np.minimum(np.maximum((R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0) / 2.0, -1.0), 1.0)
-    th = np.arccos(cos)
-    small = th < 1e-8
-    f = th / (2.0 * np.sin(np.where(small, 1.0, th)))
-    if small.any():
-        f[small] = 0.5 + th[small] * th[small] / 12.0
-    return f * (R[:, 2, 1] - R[:, 1, 2]), f * (R[:, 0, 2] - R[:, 2, 0]), f * (R[:, 1, 0] - R[:, 0, 1])
-
-
 def se3_exp(v: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """exp of the body twist (v, w) held for unit time: returns (R, p) with p = V·v.
 
@@ -134,56 +109,13 @@ def unicycle_step(
     return R @ dR, p + (R @ dp[..., None])[..., 0]
 
 
-def unicycle_increment_scalar(u1: float, u2: float, kappa: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Scalar fast path of one unicycle step: the body-frame increment (dR, dp) such that
-    R_{k+1} = R_k·dR and p_{k+1} = p_k + R_k·dp. Same maths as `unicycle_step`, written out
-    for ω = (wx, 0, wz), v = (0, 0, vz)."""
-    wx, wz, vz = kappa * u1 * dt, u2 * dt, u1 * dt
-    th2 = wx * wx + wz * wz
-    if th2 < 1e-12:
-        a, b, c = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0, 1.0 / 6.0 - th2 / 120.0
-    else:
-        th = math.sqrt(th2)
-        sn, cs = math.sin(th), math.cos(th)
-        a, b, c = sn / th, (1.0 - cs) / th2, (th - sn) / (th2 * th)
-    # K = [[0,-wz,0],[wz,0,-wx],[0,wx,0]];  K² = [[-wz²,0,wx·wz],[0,-th²,0],[wx·wz,0,-wx²]]
-    dR = np.array(
-        [
-            [1.0 - b * wz * wz, -a * wz, b * wx * wz],
-            [a * wz, 1.0 - b * th2, -a * wx],
-            [b * wx * wz, a * wx, 1.0 - b * wx * wx],
-        ]
-    )
-    dp = np.array([vz * c * wx * wz, -vz * b * wx, vz * (1.0 - c * wx * wx)])
-    return dR, dp
-
-
-_HALF_TURN_W = 1e-6
-"""Quaternion w below which `twist_angle_scalar` falls back to `twist_angle`: 100× the rounding
-floor of w = √(1 + tr R)/2 (≈ 1e-8), so the fast ratio's error stays below ~1e-10 rad."""
-
-
 def twist_angle_scalar(R: np.ndarray) -> float:
-    """Scalar `twist_angle`: θ = 2·atan2(q_z, q_w) of R's quaternion. For R = S(η)·Rz(θ)
-    the swing quaternion has no z part, so the product's z/w ratio is tan(θ/2)."""
-    w = math.sqrt(max(0.0, 1.0 + R[0, 0] + R[1, 1] + R[2, 2])) / 2.0
-    z_times_4w = R[1, 0] - R[0, 1]
-    # w comes from 1 + tr(R), whose rounding leaves w ~ 1e-8 at a true half turn (θ = π):
-    # below _HALF_TURN_W the ratio is noise (errors up to 2 rad were seen at θ = π exactly)
-    return 2.0 * math.atan2(z_times_4w, 4.0 * w * w) if w > _HALF_TURN_W else float(twist_angle(R[None])[0])
-
-
-def twist_angle_rows(R: np.ndarray) -> np.ndarray:
-    """`twist_angle_scalar` of each of R (n, 3, 3) → (n,), with the same bits: the same
-    operations elementwise, and atan2 from `math` (numpy's SIMD transcendentals may differ
-    from libm in the last bit on some CPUs)."""
-    R = np.asarray(R, dtype=float)
-    w = np.sqrt(np.maximum(0.0, 1.0 + R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2])) / 2.0
-    y, x = (R[:, 1, 0] - R[:, 0, 1]).tolist(), (4.0 * w * w).tolist()
-    out = 2.0 * np.fromiter(map(math.atan2, y, x), float, len(y))
-    for k in np.flatnonzero(~(w > _HALF_TURN_W)).tolist():  # near a half turn: the scalar fallback
-        out[k] = twist_angle(R[k][None])[0]
-    return out
+    """Scalar `twist_angle`: θ = 2·atan2(q_z, q_w) of R's quaternion (`kernels.twist_angle_fast`,
+    the period's own). For R = S(η)·Rz(θ) the swing quaternion has no z part, so the product's
+    z/w ratio is tan(θ/2). Near a half turn (w ≤ `kernels.HALF_TURN_W`) the ratio is rounding noise
+    (errors up to 2 rad were seen at θ = π exactly), and `twist_angle` answers."""
+    raw = twist_angle_fast(R)
+    return raw if raw == raw else float(twist_angle(R[None])[0])
 
 
 def unwrap_next(prev: np.ndarray, raw: np.ndarray) -> np.ndarray:
@@ -191,68 +123,6 @@ def unwrap_next(prev: np.ndarray, raw: np.ndarray) -> np.ndarray:
     of `unwrap_next_scalar` (floor is exact, the rest elementwise IEEE arithmetic)."""
     d = np.asarray(raw, dtype=float) - prev
     return prev + (d - 2.0 * math.pi * np.floor((d + math.pi) / (2.0 * math.pi)))
-
-
-def rot_z_scalar(theta: float) -> np.ndarray:
-    """Scalar Rz(θ)."""
-    c, s = math.cos(theta), math.sin(theta)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def so3_exp_scalar(wx: float, wy: float, wz: float) -> np.ndarray:
-    """Scalar `so3_exp` for one rotation vector (Rodrigues, written out)."""
-    th2 = wx * wx + wy * wy + wz * wz
-    if th2 < 1e-16:
-        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
-    else:
-        th = math.sqrt(th2)
-        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
-    return np.array(
-        [
-            [1.0 - b * (wy * wy + wz * wz), b * wx * wy - a * wz, b * wx * wz + a * wy],
-            [b * wx * wy + a * wz, 1.0 - b * (wx * wx + wz * wz), b * wy * wz - a * wx],
-            [b * wx * wz - a * wy, b * wy * wz + a * wx, 1.0 - b * (wx * wx + wy * wy)],
-        ]
-    )
-
-
-def _math_rows(f, v: np.ndarray) -> np.ndarray:
-    """f from `math` on every element of the 1-D array v (libm's bits, see the module docstring)."""
-    return np.fromiter(map(f, v.tolist()), float, len(v))
-
-
-def rot_z_rows(theta: np.ndarray) -> np.ndarray:
-    """`rot_z_scalar` of each θ (n,) → (n, 3, 3), with the same bits."""
-    theta = np.asarray(theta, dtype=float)
-    c, s = _math_rows(math.cos, theta), _math_rows(math.sin, theta)
-    out = np.zeros(theta.shape + (3, 3))
-    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1], out[:, 2, 2] = c, -s, s, c, 1.0
-    return out
-
-
-def so3_exp_rows(wx: np.ndarray, wy: np.ndarray, wz: np.ndarray) -> np.ndarray:
-    """`so3_exp_scalar` of each rotation vector (wx, wy, wz), arrays (n,) → (n, 3, 3), with the
-    same bits (the scalar's products associate left to right: (b·wx)·wy)."""
-    th2 = wx * wx + wy * wy + wz * wz
-    a = 1.0 - th2 / 6.0
-    b = 0.5 - th2 / 24.0
-    big = ~(th2 < 1e-16)
-    if big.any():
-        th = np.sqrt(th2[big])
-        a[big] = _math_rows(math.sin, th) / th
-        b[big] = (1.0 - _math_rows(math.cos, th)) / th2[big]
-    bx, by = b * wx, b * wy
-    R = np.empty(wx.shape + (3, 3))
-    R[:, 0, 0] = 1.0 - b * (wy * wy + wz * wz)
-    R[:, 0, 1] = bx * wy - a * wz
-    R[:, 0, 2] = bx * wz + a * wy
-    R[:, 1, 0] = bx * wy + a * wz
-    R[:, 1, 1] = 1.0 - b * (wx * wx + wz * wz)
-    R[:, 1, 2] = by * wz - a * wx
-    R[:, 2, 0] = bx * wz - a * wy
-    R[:, 2, 1] = by * wz + a * wx
-    R[:, 2, 2] = 1.0 - b * (wx * wx + wy * wy)
-    return R
 
 
 def swing(eta: np.ndarray) -> np.ndarray:
@@ -405,42 +275,6 @@ def mat_to_quat(R: np.ndarray) -> np.ndarray:
 _SHEPPERD = np.array([[0, 0, 1, 2], [0, 0, 3, 4], [1, 3, 0, 5], [2, 4, 5, 0]])
 """For each branch of `mat_to_quat`, the numerator of every quaternion component (the
 branch's own component, s/4, is overwritten)."""
-
-
-def mat_to_quat_scalar(R: np.ndarray) -> tuple[float, float, float, float]:
-    """`mat_to_quat` of one rotation (3, 3) as four floats, with its bits: the same branch
-    (the first of the largest of trace, R00, R11, R22, as np.argmax picks), the same
-    operations, and the norm summed left to right as numpy's reduction over four elements
-    does (tests/needle_mj/test_geometry.py). For caching one quaternion per path sample."""
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
-    tr = m00 + m11 + m22
-    branch, best = 0, tr
-    if m00 > best:
-        branch, best = 1, m00
-    if m11 > best:
-        branch, best = 2, m11
-    if m22 > best:
-        branch = 3
-    if branch == 0:
-        d = tr + 1.0
-    elif branch == 1:
-        d = 1.0 + m00 - m11 - m22
-    elif branch == 2:
-        d = 1.0 + m11 - m00 - m22
-    else:
-        d = 1.0 + m22 - m00 - m11
-    s = 2.0 * math.sqrt(max(d, 1e-300))
-    num = (m21 - m12, m02 - m20, m10 - m01, m01 + m10, m02 + m20, m12 + m21)
-    q = [num[k] / s for k in _SHEPPERD_ROWS[branch]]
-    q[branch] = 0.25 * s
-    if q[0] < 0:
-        q = [-x for x in q]
-    w, x, y, z = q
-    norm = math.sqrt(w * w + x * x + y * y + z * z)
-    return w / norm, x / norm, y / norm, z / norm
-
-
-_SHEPPERD_ROWS = tuple(tuple(int(k) for k in row) for row in _SHEPPERD)
 
 
 def quat_to_mat(q: np.ndarray) -> np.ndarray:

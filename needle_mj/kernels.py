@@ -49,9 +49,9 @@ def njit_cached(**options):
     return wrap
 
 
-_HALF_TURN_W = 1e-6
-"""Quaternion w below which `twist_angle_rows` leaves a row to `geometry.twist_angle` (the
-value of `geometry._HALF_TURN_W`; kept equal by tests/needle_mj/test_kernels.py)."""
+HALF_TURN_W = 1e-6
+"""Quaternion w below which `twist_angle_fast` leaves a rotation to `geometry.twist_angle`: 100×
+the rounding floor of w = √(1 + tr R)/2 (≈ 1e-8), so the fast ratio's error stays below ~1e-10 rad."""
 
 
 @intrinsic
@@ -183,12 +183,30 @@ def unicycle_increment(u1, u2, kappa, dt, dR, dp):
 @njit_cached()
 def twist_angle_fast(R):
     """θ = 2·atan2(q_z, q_w) of R's quaternion (`geometry.twist_angle_scalar`), or NaN where
-    w ≤ `_HALF_TURN_W` (near a half turn the ratio is rounding noise; the caller then takes
+    w ≤ `HALF_TURN_W` (near a half turn the ratio is rounding noise; the caller then takes
     `geometry.twist_angle`)."""
     w = math.sqrt(_max(0.0, 1.0 + R[0, 0] + R[1, 1] + R[2, 2])) / 2.0
-    if not w > _HALF_TURN_W:
+    if not w > HALF_TURN_W:
         return np.nan
     return 2.0 * math.atan2(R[1, 0] - R[0, 1], 4.0 * w * w)
+
+
+@njit_cached()
+def unwrap_roll_rows(R, theta, raw):
+    """θ ← the unwrapped swing–twist roll of R (n, 3, 3) nearest θ (n,) (`geometry.twist_angle_scalar`,
+    `unwrap_next_scalar`). raw (n,) out: the wrapped roll, NaN near a half turn, where θ is left
+    for the caller (`geometry.twist_angle`). Returns whether any row was left."""
+    left = False
+    for r in range(R.shape[0]):
+        w = twist_angle_fast(R[r])
+        raw[r] = w
+        if w != w:
+            left = True
+            continue
+        prev = theta[r]
+        dd = w - prev
+        theta[r] = prev + (dd - 2.0 * math.pi * math.floor((dd + math.pi) / (2.0 * math.pi)))
+    return left
 
 
 @njit_cached()
@@ -225,7 +243,7 @@ def advance_tip_rows(R, p, tip_sigma, u1, q0, q1, grid, kappa_flat, row0, dt, in
 # ------------------------------------------------------------------------------ 4. sensors
 @njit_cached()
 def so3_exp_into(wx, wy, wz, S):
-    """exp([w]×) by Rodrigues' formula into S (3, 3) (`geometry.so3_exp_scalar`)."""
+    """exp([w]×) by Rodrigues' formula into S (3, 3), written out: I + a·K + b·K², a = sin θ/θ, b = (1 − cos θ)/θ² (series below θ² = 1e-16)."""
     th2 = wx * wx + wy * wy + wz * wz
     if th2 < 1e-16:
         a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
@@ -452,7 +470,7 @@ def stick_slip_levels(rows, icfg, fcfg, fric, fl, qvel):
 
 @njit_cached()
 def so3_log_into(M, out):
-    """`geometry.so3_log_scalar` of M (3, 3) into out (3,), with libm's acos and sin."""
+    """`geometry.so3_log` of M (3, 3) into out (3,), with its operations and libm's acos and sin."""
     cos = _min(_max((M[0, 0] + M[1, 1] + M[2, 2] - 1.0) / 2.0, -1.0), 1.0)
     th = math.acos(cos)
     f = 0.5 + th * th / 12.0 if th < 1e-8 else th / (2.0 * math.sin(th))
@@ -529,7 +547,7 @@ def channel_pose_row(s_in, ch_sigma, ch_pos, ch_frames, pos):
 
 @njit_cached()
 def mat_to_quat_row(R, q):
-    """`geometry.mat_to_quat_scalar` of R (3, 3) into q (4,) (w, x, y, z), with its bits."""
+    """`geometry.mat_to_quat` of one R (3, 3) into q (4,) (w, x, y, z), with its bits: the branch np.argmax picks (the first largest of trace, R00, R11, R22), the same operations, the norm summed left to right as numpy reduces four elements."""
     m00, m01, m02, m10, m11, m12, m20, m21, m22 = R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1], R[2, 2]
     tr = m00 + m11 + m22
     branch, best = 0, tr

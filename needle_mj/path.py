@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from needle_mj.config import ChannelSegment
-from needle_mj.geometry import mat_to_quat, mat_to_quat_scalar, rot_z, se3_exp
+from needle_mj.geometry import mat_to_quat, rot_z, se3_exp
 from needle_mj.kernels import path_append_rows, path_pose_at_row, path_pose_at_rows, path_pose_quat_rows
 
 _SAMPLE_M = 1e-3  # channel centreline sampling for poses (display and collisions only)
@@ -208,15 +208,15 @@ class TissuePath:
 
     def pose_quat(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """`pose` with the frames as quaternions (n, 4) (w, x, y, z): mat_to_quat of them,
-        with its bits, one per sample, converted once (`mat_to_quat_scalar`) when first asked
-        for (a lung period asks for all 16 links' frames)."""
-        pos, idx = self._lookup(sigma)
-        if self._nq < self._n:
-            q, F = self._quats, self._frames
-            for k in range(self._nq, self._n):
-                q[k] = mat_to_quat_scalar(F[k])
-            self._nq = self._n
-        return pos, self._quats[idx]
+        with its bits, one per sample, converted once when first asked for
+        (`kernels.path_pose_quat_rows` on a row of one)."""
+        sig = np.asarray(sigma, dtype=float).reshape(-1)
+        m = len(sig)
+        pos, quat, n, nq = np.empty((m, 3)), np.empty((m, 4)), np.array([self._n]), np.array([self._nq])
+        path_pose_quat_rows(np.zeros(m, dtype=np.int64), sig, self._sigma[None], self._pos[None], self._frames[None], n,
+                            self._quats[None], nq, pos, quat)
+        self._nq = int(nq[0])
+        return pos, quat
 
     def _lookup(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         sig = self._sigma[: self._n]

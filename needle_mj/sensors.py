@@ -30,8 +30,8 @@ import numpy as np
 
 from needle_mj import constants as C
 from needle_mj.config import SensorParams
-from needle_mj.geometry import rot_z_scalar, so3_exp_scalar
-from needle_mj.kernels import tracker_rows
+from needle_mj.geometry import rot_z
+from needle_mj.kernels import so3_exp_into, tracker_rows
 
 
 @dataclass(frozen=True)
@@ -99,8 +99,12 @@ def coil_mount(params: SensorParams) -> np.ndarray | None:
     ex, ey = (float(v) for v in params.axis_tilt_rad)
     if params.roll_offset_rad == 0.0 and ex == 0.0 and ey == 0.0:
         return None
-    M = rot_z_scalar(params.roll_offset_rad)
-    return M if ex == 0.0 and ey == 0.0 else M @ so3_exp_scalar(-ey, ex, 0.0)
+    M = rot_z(float(params.roll_offset_rad))
+    if ex == 0.0 and ey == 0.0:
+        return M
+    tilt = np.empty((3, 3))
+    so3_exp_into(-ey, ex, 0.0, tilt)
+    return M @ tilt
 
 
 def coil_mount_angle_rad(params: SensorParams) -> float:

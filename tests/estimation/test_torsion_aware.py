@@ -229,7 +229,7 @@ def test_batch_equals_single_insertions():
     b = est.batch(3)
     b.reset([s[0] for s in seqs])
     batched = np.array([[e.theta_rad for e in b.update([s[k] for s in seqs])] for k in range(1, T)]).T
-    np.testing.assert_allclose(batched, np.array(single), atol=1e-9)
+    np.testing.assert_array_equal(batched, np.array(single))  # one compiled update per row: the same bits
 
 
 def test_parameters_come_from_the_preset_and_manifest():

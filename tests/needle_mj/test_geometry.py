@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from needle_mj import geometry as g
+from needle_mj import kernels as K
 
 
 def random_rotations(n, seed=0, max_tilt=math.radians(80)):
@@ -76,12 +77,14 @@ def test_fast_paths_match_batched():
     rng = np.random.default_rng(4)
     for _ in range(50):
         u1, u2, k = rng.uniform(0, 0.01), rng.normal() * 6, rng.uniform(0, 10)
-        dR, dp = g.unicycle_increment_scalar(u1, u2, k, 0.025)
+        dR, dp, S = np.empty((3, 3)), np.empty(3), np.empty((3, 3))
+        K.unicycle_increment(u1, u2, k, 0.025, dR, dp)
         R2, p2 = g.unicycle_step(np.eye(3), np.zeros(3), u1, u2, k, 0.025)
         np.testing.assert_allclose(dR, R2, atol=1e-15)
         np.testing.assert_allclose(dp, p2, atol=1e-17)
         w = rng.normal(size=3)
-        np.testing.assert_allclose(g.so3_exp_scalar(*w), g.so3_exp(w), atol=1e-15)
+        K.so3_exp_into(*w.tolist(), S)
+        np.testing.assert_allclose(S, g.so3_exp(w), atol=1e-15)
 
 
 def test_quaternion_round_trip():
@@ -107,23 +110,23 @@ def test_scalar_swing_twist_matches_batched():
         np.testing.assert_allclose(g.from_swing_twist_scalar(r[:, 2], th), g.from_swing_twist(r[:, 2], th), atol=1e-12)
 
 
-def test_rows_versions_have_the_scalar_bits():
-    """geometry's naming rule: every `f_rows` (and `unwrap_next`) gives `f_scalar`'s bits on each
-    row, including the small-angle branches and the half-turn fallback of the twist angle."""
+def test_unwrap_next_has_the_scalars_bits_and_the_kernel_unwraps_as_they_do():
+    """`unwrap_next` gives `unwrap_next_scalar`'s bits on each element, and the compiled
+    `kernels.unwrap_roll_rows` (the oracle's and the torsion filter's) gives both, leaving the
+    half turns to the reference split."""
     rng = np.random.default_rng(7)
     n = 400
-    w = np.concatenate([rng.normal(size=(n - 2, 3)) * rng.uniform(0, 3, (n - 2, 1)), [[0.0, 0.0, 0.0], [1e-9, 0.0, 0.0]]])
-    S = g.so3_exp_rows(w[:, 0], w[:, 1], w[:, 2])
-    theta = rng.normal(size=n) * 4
-    Z = g.rot_z_rows(theta)
-    for i in range(n):
-        np.testing.assert_array_equal(S[i], g.so3_exp_scalar(*w[i].tolist()))
-        np.testing.assert_array_equal(Z[i], g.rot_z_scalar(float(theta[i])))
     R = np.concatenate([random_rotations(n - 2, seed=8, max_tilt=math.pi), g.rot_z(np.array([math.pi, -math.pi]))])
-    tw = g.twist_angle_rows(R)
-    np.testing.assert_array_equal(tw, [g.twist_angle_scalar(r) for r in R])
+    tw = np.array([g.twist_angle_scalar(r) for r in R])
     prev = rng.normal(size=n) * 20
-    np.testing.assert_array_equal(g.unwrap_next(prev, tw), [g.unwrap_next_scalar(float(a), float(b)) for a, b in zip(prev, tw)])
+    want = [g.unwrap_next_scalar(float(a), float(b)) for a, b in zip(prev, tw)]
+    np.testing.assert_array_equal(g.unwrap_next(prev, tw), want)
+    theta, raw = prev.copy(), np.empty(n)
+    assert K.unwrap_roll_rows(R, theta, raw)
+    half = np.isnan(raw)
+    assert half[-2:].all() and not half[:-2].any()
+    np.testing.assert_array_equal(theta[~half], np.array(want)[~half])
+    np.testing.assert_array_equal(theta[half], prev[half])  # left for the caller
 
 
 def test_frame_with_z_is_batched_and_keeps_the_half_turn_at_minus_z():
@@ -137,12 +140,14 @@ def test_frame_with_z_is_batched_and_keeps_the_half_turn_at_minus_z():
     np.testing.assert_array_equal(F[2], np.diag([1.0, -1.0, -1.0]))
 
 
-def test_so3_log_scalar_has_so3_logs_bits():
+def test_the_kernels_so3_log_has_so3_logs_bits():
     rng = np.random.default_rng(9)
     w = np.concatenate([rng.normal(size=(500, 3)) * rng.uniform(0, 3, (500, 1)), [[0.0, 0.0, 0.0], [1e-9, 0.0, 2e-9]],
                         rng.normal(size=(50, 3)) * 1e-4])
+    out = np.empty(3)
     for R in g.so3_exp(w):
-        np.testing.assert_array_equal(g.so3_log_scalar(R), g.so3_log(R))
+        K.so3_log_into(R, out)
+        np.testing.assert_array_equal(out, g.so3_log(R))
 
 
 def _mat_to_quat_by_masked_branches(R):
@@ -184,22 +189,19 @@ def _bits(a):
     return np.asarray(a, dtype=float).view(np.int64)
 
 
-def test_so3_log_rows_and_mat_to_quat_scalar_have_their_twins_bits():
-    """The cached-quaternion and batched-geodesic twins: `so3_log_rows` gives `so3_log_scalar`'s
-    bits on every row (small-angle branch included), `mat_to_quat_scalar` gives `mat_to_quat`'s
-    (all four Shepperd branches, half turns and the identity), compared as raw bits (−0.0 too)."""
-    rng = np.random.default_rng(11)
-    w = np.concatenate([rng.normal(size=(500, 3)) * rng.uniform(0, 3, (500, 1)), [[0.0, 0.0, 0.0], [1e-9, 0.0, 2e-9]],
-                        rng.normal(size=(50, 3)) * 1e-4])
-    R = g.so3_exp(w)
-    rows = np.stack(g.so3_log_rows(R), 1)
-    np.testing.assert_array_equal(_bits(rows), _bits([g.so3_log_scalar(r) for r in R]))
+def test_the_kernels_mat_to_quat_has_mat_to_quats_bits():
+    """The cached quaternion of every path sample (`kernels.mat_to_quat_row`) gives `mat_to_quat`'s
+    bits (all four Shepperd branches, half turns and the identity), compared as raw bits (−0.0 too)."""
+    R = g.so3_exp(np.random.default_rng(11).normal(size=(500, 3)) * 2)
     Rq = np.concatenate([random_rotations(3000, seed=12, max_tilt=math.pi), R,
                          g.rot_z(np.array([0.0, math.pi, -math.pi / 2])), np.diag([1.0, -1, -1])[None],
                          np.diag([-1.0, 1, -1])[None], np.diag([-1.0, -1, 1])[None]])
     branches = np.argmax(np.stack([np.trace(Rq, axis1=1, axis2=2), Rq[:, 0, 0], Rq[:, 1, 1], Rq[:, 2, 2]], 1), 1)
     assert set(branches.tolist()) == {0, 1, 2, 3}
-    np.testing.assert_array_equal(_bits([g.mat_to_quat_scalar(r) for r in Rq]), _bits(g.mat_to_quat(Rq)))
+    q = np.empty((len(Rq), 4))
+    for r, qr in zip(Rq, q):
+        K.mat_to_quat_row(r, qr)
+    np.testing.assert_array_equal(_bits(q), _bits(g.mat_to_quat(Rq)))
 
 
 def test_wrap_angle_scalar_has_wrap_angles_bits():

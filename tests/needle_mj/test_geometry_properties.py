@@ -11,6 +11,7 @@ import numpy as np
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
+from needle_mj.kernels import unicycle_increment
 from needle_mj.geometry import (
     angular_error,
     from_swing_twist,
@@ -22,7 +23,6 @@ from needle_mj.geometry import (
     swing,
     twist_angle,
     twist_angle_scalar,
-    unicycle_increment_scalar,
     unicycle_step,
     unwrap_next_scalar,
     wrap_angle,
@@ -120,7 +120,8 @@ def test_wrap_and_unwrap(prev, raw):
 @example(0.0, 0.0, 0.0, 0.025)
 @example(0.005, 0.0, 0.0, 0.025)
 def test_unicycle_increment_matches_the_exact_step_and_the_arc(u1, u2, kappa, dt):
-    dR, dp = unicycle_increment_scalar(u1, u2, kappa, dt)
+    dR, dp = np.empty((3, 3)), np.empty(3)
+    unicycle_increment(u1, u2, kappa, dt, dR, dp)  # the period's kernel
     assert is_rotation(dR)
     R, p = unicycle_step(np.eye(3), np.zeros(3), u1, u2, kappa, dt)
     np.testing.assert_allclose(dR, R, atol=1e-12)

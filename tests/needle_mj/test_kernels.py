@@ -93,7 +93,7 @@ def test_the_tip_step_is_the_unicycle_exactly():
     grid = np.arange(0.0, 0.3 + 5e-5, 1e-4)
     kap = rng.uniform(0.5, 8.0, n)
     tables = np.repeat(kap[:, None], len(grid), 1).ravel()
-    R0 = np.array([g.so3_exp_scalar(*w) for w in rng.normal(size=(n, 3))])
+    R0 = g.so3_exp(rng.normal(size=(n, 3)))
     p0 = rng.normal(size=(n, 3)) * 0.01
     tip = rng.uniform(0, 0.1, n)
     u1 = rng.uniform(0, 0.01, n)
@@ -120,9 +120,9 @@ def test_the_tip_step_is_the_unicycle_exactly():
 
 
 def test_twist_angle_leaves_half_turns_to_the_reference():
-    assert K._HALF_TURN_W == g._HALF_TURN_W
     R = g.rot_z(np.array([math.pi, 0.5]))
     assert math.isnan(K.twist_angle_fast(R[0]))
+    assert g.twist_angle_scalar(R[0]) == g.twist_angle(R[:1])[0]  # the reference split answers
     assert K.twist_angle_fast(R[1]) == g.twist_angle_scalar(R[1])
 
 
@@ -138,7 +138,7 @@ def test_the_tracker_kernel_applies_the_noise_model():
     rng = np.random.default_rng(2)
     b = 20
     pos = rng.normal(size=(b, 3)) * 0.05
-    R = np.array([g.so3_exp_scalar(*w) for w in rng.normal(size=(b, 3))])
+    R = g.so3_exp(rng.normal(size=(b, 3)))
     g5, g6 = rng.normal(size=(b, 5)), rng.normal(size=(b, 6))
     w5, w6 = rng.normal(size=(b, 10)), rng.normal(size=(b, 12))
     want = nm.step(g5, g6, w5, w6)

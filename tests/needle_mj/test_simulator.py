@@ -274,6 +274,19 @@ actuator_latency_steps = 2
         assert ("setup" in t.model_dump(by_alias=True)) == bool(t.setup)
 
 
+def _rodrigues(wx, wy, wz):
+    """exp([w]×) in floats: I + a·K + b·K², written out (a = sin θ/θ, b = (1 − cos θ)/θ²)."""
+    th2 = wx * wx + wy * wy + wz * wz
+    if th2 < 1e-16:
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    return np.array([[1.0 - b * (wy * wy + wz * wz), b * wx * wy - a * wz, b * wx * wz + a * wy],
+                     [b * wx * wy + a * wz, 1.0 - b * (wx * wx + wz * wz), b * wy * wz - a * wx],
+                     [b * wx * wz - a * wy, b * wy * wz + a * wx, 1.0 - b * (wx * wx + wy * wy)]])
+
+
 def test_the_coil_pose_is_its_definition_bit_for_bit_in_the_channel_and_the_tissue():
     """The period's coil pose (`kernels.coil_pose_row`, on stacked paths as the period runs it)
     is its definition written in numpy, as raw bits: the path pose d behind the tip (linear in
@@ -281,7 +294,7 @@ def test_the_coil_pose_is_its_definition_bit_for_bit_in_the_channel_and_the_tiss
     rolled by np.interp of the node rolls, reported d ahead along its axis. Coils still in the
     channel (σ_tip < setback), at the tip's own sample and between samples."""
     from needle_mj.config import default_route
-    from needle_mj.geometry import rot_z_scalar, so3_exp, so3_exp_scalar, so3_log_scalar
+    from needle_mj.geometry import rot_z, so3_exp, so3_log
     from needle_mj.kernels import coil_pose_row
     from needle_mj.model import node_positions_m
     from needle_mj.path import ChannelPath, PathRows, TissuePath
@@ -323,11 +336,10 @@ def test_the_coil_pose_is_its_definition_bit_for_bit_in_the_channel_and_the_tiss
                 P0, P1 = tp.positions_m[j], tp.positions_m[j + 1]
                 pc = P0 + t * (P1 - P0)
                 F0, F1 = tp.frames[j], tp.frames[j + 1]
-                lx, ly, lz = so3_log_scalar(F0.T @ F1)
-                F = F0 @ so3_exp_scalar(t * lx, t * ly, t * lz)
+                F = F0 @ _rodrigues(*(t * so3_log(F0.T @ F1)).tolist())
         else:
             pc, F = channel.pose(np.array([sc]))[0][0], channel.pose(np.array([sc]))[1][0]
-        Rr = F @ rot_z_scalar(float(np.interp(needle.length_m - d, node_s, rolls[i])))
+        Rr = F @ rot_z(float(np.interp(needle.length_m - d, node_s, rolls[i])))
         np.testing.assert_array_equal(R1.view(np.int64), Rr.view(np.int64))
         np.testing.assert_array_equal(p1.view(np.int64), (pc + d * Rr[:, 2]).view(np.int64))
     assert between  # the geodesic between two samples was exercised

@@ -90,7 +90,8 @@ def test_closed_form_fit_is_exact_on_a_noise_free_unicycle_with_offset_tilt_and_
     periods of insertion behind the bevel: the coil's heading is the path's m periods ago,
     its roll the shaft's now (`SensorParams`: the mount R·Rz(δ)·exp([−ε_y, ε_x, 0]×))."""
     from needle_mj.config import SensorParams
-    from needle_mj.geometry import mat_to_quat, rot_z, unicycle_increment_scalar
+    from needle_mj.geometry import mat_to_quat, rot_z
+    from needle_mj.kernels import unicycle_increment
     from needle_mj.sensors import coil_mount
 
     kappa, delta, tilt, m = 6.0, -0.8, (0.01, -0.02), setback_steps
@@ -102,7 +103,8 @@ def test_closed_form_fit_is_exact_on_a_noise_free_unicycle_with_offset_tilt_and_
         if k % 25 == 0:
             u2 = rng.choice([-2 * math.pi, 2 * math.pi])
         path.append((R, L, th))
-        dR, _ = unicycle_increment_scalar(0.005, u2, kappa, 0.025)
+        dR, dp = np.empty((3, 3)), np.empty(3)
+        unicycle_increment(0.005, u2, kappa, 0.025, dR, dp)
         R, L, th = R @ dR, L + 0.005 * 0.025, th + u2 * 0.025
     rows = []
     for k in range(m, len(path)):
