@@ -21,7 +21,8 @@ Per preset and tree the worker measures, with a workload defined here (so both t
 same commands whatever their own benchmark helpers are):
 - single: `Simulator(preset)`, `--single` insertions one after the other (reset + 480 periods
   of a steering-like profile: 5 mm/s, ±2π rad/s reversing every 0.3–0.9 s);
-- batched: `BatchSimulator` of B = `--batch` insertions, the same profile per insertion;
+- batched: `BatchSimulator` of B = `--batch` insertions, the same profile per insertion, and a
+  `BatchSimulator` of one (the single insertions again);
 - MuJoCo: `mj_step` alone on the preset's model for the same periods (the friction of the
   single run's last period, the profile's roll command), i.e. the step's share of a period.
 Budgets (DESIGN.md, issue 22): single ≥ 300×, batched ≥ 600× real time. `--clock cpu` times the
@@ -124,6 +125,16 @@ def worker(args: argparse.Namespace) -> dict:
         for k in range(PERIODS):
             bs.step(v, uB[:, k])
         out["batched_us"] = 1e6 * (clock() - t0) / (B * PERIODS)
+        # a batch of one: the same period code as the Simulator's since issue 21 item 2 (before it, the
+        # batch's own, 2.3–3.1× slower than the Simulator's)
+        b1 = BatchSimulator([Simulator(preset)])
+        v1 = np.full(1, SPEED_M_PER_S)
+        t0 = clock()
+        for s in range(n_single):
+            b1.reset([s])
+            for k in range(PERIODS):
+                b1.step(v1, u[s][k : k + 1])
+        out["batch1_us"] = 1e6 * (clock() - t0) / (n_single * PERIODS)
     except (ImportError, TypeError, ValueError, AttributeError) as err:
         out["batched_error"] = f"{type(err).__name__}: {err}"
 
@@ -211,7 +222,8 @@ def table(labels: list[str], results: dict, presets: list[str], args) -> list[st
     head += [f"{lab} / {ref} speed" for lab in labels[1:]] + ["budget"]
     rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for p in presets:
-        for key, name in (("single_us", "single insertion"), ("batched_us", f"batched, B = {args.batch}"),
+        for key, name in (("single_us", "single insertion"), ("batch1_us", "`BatchSimulator` of one"),
+                          ("batched_us", f"batched, B = {args.batch}"),
                           ("mujoco_us", "MuJoCo alone (`mj_step` on `Simulator.model`)")):
             med = {}
             for lab in labels:

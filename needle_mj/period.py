@@ -261,11 +261,14 @@ class PeriodRows:
             mj.step(None if full else rows, self.substeps)
             return sc
         # stick–slip: the static level is re-evaluated every substep where a row sticks
-        ss = stick.astype(bool)
-        plain, sticky = rows[~ss], rows[ss]
-        if len(plain):
-            mj.step(plain, self.substeps)
-        whole = None if full and len(plain) == 0 else sticky
+        if b == 1:  # (a single insertion: it is the row that sticks)
+            sticky, whole = rows, None
+        else:
+            ss = stick.astype(bool)
+            plain, sticky = rows[~ss], rows[ss]
+            if len(plain):
+                mj.step(plain, self.substeps)
+            whole = None if full and len(plain) == 0 else sticky
         for _ in range(self.substeps):
             K.stick_slip_levels(sticky, self.icfg, self.fcfg, self.fric, mj.fl, mj.qvel)
             mj.step(whole, 1)
