@@ -129,27 +129,9 @@ def link_friction_rows(bounds_s, length_m, tip_sigma, ch_bounds, ch_cum, visc_se
     tables, row0 (b,): each row's table start. Writes out (4, b, N): coulomb_nm, tissue_nm,
     viscous_nms, tissue_viscous_nms. (Outputs are passed in: numba's boxing of a returned
     array costs about a microsecond each.)"""
-    b, n1 = len(tip_sigma), len(bounds_s)
-    coul, tis, visc, tvisc = out[0], out[1], out[2], out[3]
-    c0 = ch_bounds[0]
-    for r in range(b):
-        tip = tip_sigma[r]
-        lag = length_m - tip
-        prev_ch = prev_t = prev_in_t = prev_in_ch = 0.0
-        for k in range(n1):
-            s = bounds_s[k] - lag
-            cum_ch = interp_row(s, ch_bounds, ch_cum, 0)
-            in_t = _min(_max(s, 0.0), tip)
-            cum_t = interp_row(in_t, grid, tissue_cum, row0[r])
-            in_ch = _min(_max(s, c0), 0.0)
-            if k:
-                t = cum_t - prev_t
-                tis[r, k - 1] = t
-                coul[r, k - 1] = (cum_ch - prev_ch) + t
-                tv = visc_tissue * (in_t - prev_in_t)
-                visc[r, k - 1] = visc_setup * (in_ch - prev_in_ch) + tv
-                tvisc[r, k - 1] = tv
-            prev_ch, prev_t, prev_in_t, prev_in_ch = cum_ch, cum_t, in_t, in_ch
+    for r in range(len(tip_sigma)):
+        _link_friction_row(r, bounds_s, length_m, tip_sigma[r], ch_bounds, ch_cum, visc_setup, visc_tissue, grid,
+                           tissue_cum, row0[r], out[0], out[1], out[2], out[3])
 
 
 # ------------------------------------------------------------------------------ 3. the tip
@@ -219,25 +201,27 @@ def advance_tip_rows(R, p, tip_sigma, u1, q0, q1, grid, kappa_flat, row0, dt, in
     R (b, 3, 3), p (b, 3): the tip poses, updated in place; tip_sigma, u1 (m/s), q0, q1 (rad)
     (b,); grid (G,), kappa_flat (B·G,), row0 (b,): the curvature tables (1/m). Writes
     ins_raw (2, b): insert_len_m and raw_roll_rad, and F (b, 3, 3): the path frames."""
-    b = len(tip_sigma)
-    ins, raw = ins_raw[0], ins_raw[1]
+    for r in range(len(tip_sigma)):
+        ins_raw[0, r] = advance_tip_row(R[r], p[r], tip_sigma[r], u1[r], q0[r], q1[r], grid, kappa_flat, row0[r], dt, F[r])
+        ins_raw[1, r] = twist_angle_fast(R[r])
+
+
+@njit_cached()
+def advance_tip_row(R, p, tip, v, q0, q1, grid, kappa_flat, off, dt, F):
+    """`advance_tip_rows` for one tip: R (3, 3), p (3,) updated in place, F (3, 3) the path frame
+    R·Rz(−q1) written; returns the new insertion length."""
     dR, dp, Rn, dpw, Z = np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(3), np.zeros((3, 3))
-    Z[2, 2] = 1.0
-    for r in range(b):
-        tip, v = tip_sigma[r], u1[r]
-        kappa = interp_row(tip + 0.5 * v * dt, grid, kappa_flat, row0[r])
-        unicycle_increment(v, (q1[r] - q0[r]) / dt, kappa, dt, dR, dp)
-        Rr = R[r]
-        mv3(Rr, dp[0], dp[1], dp[2], dpw)
-        for i in range(3):
-            p[r, i] = p[r, i] + dpw[i]
-        mm3(Rr, dR, Rn)
-        Rr[:, :] = Rn
-        ins[r] = tip + v * dt
-        c, s = math.cos(-q1[r]), math.sin(-q1[r])
-        Z[0, 0], Z[0, 1], Z[1, 0], Z[1, 1] = c, -s, s, c
-        mm3(Rn, Z, F[r])
-        raw[r] = twist_angle_fast(Rn)
+    kappa = interp_row(tip + 0.5 * v * dt, grid, kappa_flat, off)
+    unicycle_increment(v, (q1 - q0) / dt, kappa, dt, dR, dp)
+    mv3(R, dp[0], dp[1], dp[2], dpw)
+    for i in range(3):
+        p[i] = p[i] + dpw[i]
+    mm3(R, dR, Rn)
+    R[:, :] = Rn
+    c, s = math.cos(-q1), math.sin(-q1)
+    Z[0, 0], Z[0, 1], Z[1, 0], Z[1, 1], Z[2, 2] = c, -s, s, c, 1.0
+    mm3(Rn, Z, F)
+    return tip + v * dt
 
 
 # ------------------------------------------------------------------------------ 4. sensors
@@ -680,7 +664,6 @@ def period_end(rows, u1, advance, sc, out, icfg, fcfg, grid, tables, ist, kin, P
     b = len(rows)
     dt, setback, L = fcfg[F_DT], fcfg[F_SETBACK], fcfg[F_LENGTH]
     La1, tipq = icfg[I_L1], icfg[I_TIPQ]
-    dR, dp, Rn, dpw, Z = np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(3), np.zeros((3, 3))
     Fp, cpos, cR = np.empty((3, 3)), np.empty(3), np.empty((3, 3))
     mounted = mount.shape[0] == 3
     flags = 0
@@ -689,19 +672,9 @@ def period_end(rows, u1, advance, sc, out, icfg, fcfg, grid, tables, ist, kin, P
         Rr, pr = R[r], P[r]
         q1 = qpos[r, tipq]
         if advance:
-            tip, v = sc[0, j], u1[j]
-            kappa = interp_row(tip + 0.5 * v * dt, grid, tables[1], ist[r, 3])
-            unicycle_increment(v, (q1 - sc[2, j]) / dt, kappa, dt, dR, dp)
-            mv3(Rr, dp[0], dp[1], dp[2], dpw)
-            for i in range(3):
-                pr[i] = pr[i] + dpw[i]
-            mm3(Rr, dR, Rn)
-            Rr[:, :] = Rn
-            ins = tip + v * dt
+            v = u1[j]
+            ins = advance_tip_row(Rr, pr, sc[0, j], v, sc[2, j], q1, grid, tables[1], ist[r, 3], dt, Fp)
             kin[r, 0] = ins
-            c, s = math.cos(-q1), math.sin(-q1)
-            Z[0, 0], Z[0, 1], Z[1, 0], Z[1, 1], Z[2, 2] = c, -s, s, c, 1.0
-            mm3(Rn, Z, Fp)
             path_append_row(r, ins, pr, Fp, psig, ppos, pfr, pn, pnq)
             ist[r, 0] += 1
             u_exec = sc[1, j]
