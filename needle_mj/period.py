@@ -261,8 +261,8 @@ class PeriodRows:
             mj.step(None if full else rows, self.substeps)
             return sc
         # stick–slip: the static level is re-evaluated every substep where a row sticks
-        if b == 1:  # (a single insertion: it is the row that sticks)
-            sticky, whole = rows, None
+        if b == 1:  # (one row stepping: it is the row that sticks)
+            sticky, whole = rows, None if full else rows
         else:
             ss = stick.astype(bool)
             plain, sticky = rows[~ss], rows[ss]
