@@ -291,9 +291,13 @@ class Simulator:
         m.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
         try:
             mujoco.mj_collision(m, d)
-            # collision filtering admits only link–obstacle pairs; map geoms to obstacles
-            pairs = np.asarray(d.contact.geom[: d.ncon]).ravel()
-            hit = set(self._obstacle_index[pairs[self._obstacle_index[pairs] >= 0]].tolist())
+            # collision filtering admits only link–obstacle pairs; map geoms to obstacles (most
+            # periods touch nothing: `d.contact` builds its arrays on every access, so skip it then)
+            if d.ncon:
+                pairs = np.asarray(d.contact.geom[: d.ncon]).ravel()
+                hit = set(self._obstacle_index[pairs[self._obstacle_index[pairs] >= 0]].tolist())
+            else:
+                hit = set()
         finally:
             m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
             d.ncon = 0
