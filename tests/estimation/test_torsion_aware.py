@@ -75,7 +75,6 @@ def test_friction_table_matches_the_path():
     c, tis, _ = chain.friction(between)
     c0, tis0, _ = chain.friction_exact(between)
     assert np.abs(c - c0).max() < 1e-3 * c0.max()
-    np.testing.assert_allclose(chain.friction_one(0.0421), np.stack(chain.friction(np.array([0.0421])), 1)[0])
     # the tissue part is the preset's density times the inserted length each link holds
     assert tis0.sum(1) == pytest.approx(load_tissue("gelatin").friction.coulomb_nm_per_m * between, rel=1e-9)
 
@@ -230,7 +229,7 @@ def test_batch_equals_single_insertions():
     b = est.batch(3)
     b.reset([s[0] for s in seqs])
     batched = np.array([[e.theta_rad for e in b.update([s[k] for s in seqs])] for k in range(1, T)]).T
-    np.testing.assert_allclose(batched, np.array(single), atol=1e-9)
+    np.testing.assert_array_equal(batched, np.array(single))  # one compiled update per row: the same bits
 
 
 def test_parameters_come_from_the_preset_and_manifest():

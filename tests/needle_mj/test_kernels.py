@@ -96,7 +96,7 @@ def test_the_tip_step_is_the_unicycle_exactly():
     grid = np.arange(0.0, 0.3 + 5e-5, 1e-4)
     kap = rng.uniform(0.5, 8.0, n)
     tables = np.repeat(kap[:, None], len(grid), 1).ravel()
-    R0 = np.array([g.so3_exp_scalar(*w) for w in rng.normal(size=(n, 3))])
+    R0 = g.so3_exp(rng.normal(size=(n, 3)))
     p0 = rng.normal(size=(n, 3)) * 0.01
     tip = rng.uniform(0, 0.1, n)
     u1 = rng.uniform(0, 0.01, n)
@@ -131,7 +131,7 @@ def test_a_slipping_tip_travels_off_its_axis_by_the_sideslip():
     rng = np.random.default_rng(5)
     n, dt = 16, 0.025
     grid = np.arange(0.0, 0.3 + 5e-5, 1e-4)
-    R0 = np.array([g.so3_exp_scalar(*w) for w in rng.normal(size=(n, 3))])
+    R0 = g.so3_exp(rng.normal(size=(n, 3)))
     p0 = rng.normal(size=(n, 3)) * 0.01
     tip, u1, q = rng.uniform(0, 0.1, n), rng.uniform(1e-3, 0.01, n), rng.normal(size=n)
     beta = np.array([0.004, -0.085])
@@ -167,9 +167,9 @@ def test_a_slipping_tip_travels_off_its_axis_by_the_sideslip():
 
 
 def test_twist_angle_leaves_half_turns_to_the_reference():
-    assert K._HALF_TURN_W == g._HALF_TURN_W
     R = g.rot_z(np.array([math.pi, 0.5]))
     assert math.isnan(K.twist_angle_fast(R[0]))
+    assert g.twist_angle_scalar(R[0]) == g.twist_angle(R[:1])[0]  # the reference split answers
     assert K.twist_angle_fast(R[1]) == g.twist_angle_scalar(R[1])
 
 
@@ -185,7 +185,7 @@ def test_the_tracker_kernel_applies_the_noise_model():
     rng = np.random.default_rng(2)
     b = 20
     pos = rng.normal(size=(b, 3)) * 0.05
-    R = np.array([g.so3_exp_scalar(*w) for w in rng.normal(size=(b, 3))])
+    R = g.so3_exp(rng.normal(size=(b, 3)))
     g5, g6 = rng.normal(size=(b, 5)), rng.normal(size=(b, 6))
     w5, w6 = rng.normal(size=(b, 10)), rng.normal(size=(b, 12))
     want = nm.step(g5, g6, w5, w6)
@@ -206,7 +206,7 @@ def test_the_tracker_kernel_applies_the_noise_model():
 
 
 def test_kernels_compile_where_no_cache_directory_is_writable(monkeypatch):
-    """A read-only install: numba then finds no cache locator and refuses cache=True; `_njit`
+    """A read-only install: numba then finds no cache locator and refuses cache=True; `njit_cached`
     compiles in memory instead."""
     from numba.core import caching
 
@@ -215,6 +215,6 @@ def test_kernels_compile_where_no_cache_directory_is_writable(monkeypatch):
     def twice(x):
         return 2.0 * x
 
-    f = K._njit()(twice)
+    f = K.njit_cached()(twice)
     assert f(1.5) == 3.0
     assert not f._cache.__class__.__name__.endswith("FunctionCache")  # (the in-memory NullCache)
