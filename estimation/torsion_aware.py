@@ -200,13 +200,6 @@ class TorsionParams(BaseModel):
     tissue_viscous_nms_per_m: float = Field(default=2.5e-4, ge=0, allow_inf_nan=False)
     stick_slip_ratio: float = Field(default=1.0, ge=1.0, allow_inf_nan=False)
     kappa_per_m: float = Field(default=5.0, gt=0, allow_inf_nan=False)
-    sideslip_rad: tuple[Annotated[float, Field(ge=-0.3, le=0.3, allow_inf_nan=False)],
-                        Annotated[float, Field(ge=-0.3, le=0.3, allow_inf_nan=False)]] = (0.0, 0.0)
-    """The tip's sideslip (the preset's `curvature.sideslip_rad`): the predicted displacement runs
-    off the tip's axis as the simulator's does (`needle_mj.kernels.advance_tip_row`). Why: the
-    position is measured to 0.1 mm, and a tip that travels 0.11 rad off its axis moves 0.1 mm
-    sideways every 1 mm; a filter that predicts it on its axis pushes that into the heading and,
-    through it, the friction scale."""
     position_std_m: float = Field(default=C.AURORA_5DOF_POSITION_RMS_M / math.sqrt(3.0), gt=0, allow_inf_nan=False)
     axis_std_rad: float = Field(default=C.AURORA_5DOF_ANGLE_RMS_RAD / math.sqrt(2.0), gt=0, allow_inf_nan=False)
     q_pos_m2_per_m: float = Field(default=1e-10, ge=0, allow_inf_nan=False)
@@ -279,7 +272,6 @@ class TorsionParams(BaseModel):
             tissue_viscous_nms_per_m=preset.friction.viscous_nms_per_m,
             stick_slip_ratio=preset.friction.stick_slip_ratio,
             kappa_per_m=float(kappa_per_m) if kappa_per_m is not None else preset.curvature.mean_per_m,
-            sideslip_rad=tuple(float(v) for v in preset.curvature.sideslip_rad),
             position_std_m=r.position_std_m,
             axis_std_rad=r.axis_std_rad,
             q_pos_m2_per_m=DEFAULT_Q["q_pos_m2_per_m"],
@@ -578,15 +570,11 @@ def torsion_update_rows(R, p, P, scale, chain, tangent, sign, alpha_prev, u1, dt
     in place on the state R (n, 3, 3), p (n, 3), P (n, 7, 7), scale (n,), chain, tangent (n, M),
     sign (n, M) int8, alpha_prev (n,); the measurements u1, dt, alpha, insert_len (n,), pos,
     axis (n, 3), valid (n,) bool; the friction table (G, 3, M) and its differences; cfg: k,
-    stick–slip ratio, κ, q_pos, q_bend, q_roll, q_twist, q_scale, table step, table length,
-    the sideslip (β_x, β_y);
+    stick–slip ratio, κ, q_pos, q_bend, q_roll, q_twist, q_scale, table step, table length;
     H (5, 7); Rm (5, 5); mount (3, 3), with `mounted`: the sensed axis is R·mount·e_z (a tilted
     coil, `TorsionParams.axis_mount`; H then carries the mount too)."""
     k, ratio, kappa = cfg[0], cfg[1], cfg[2]
     q_pos, q_bend, q_roll, q_twist, q_scale, step, tmax = cfg[3], cfg[4], cfg[5], cfg[6], cfg[7], cfg[8], cfg[9]
-    bx, by = cfg[10], cfg[11]
-    slipping = bx != 0.0 or by != 0.0
-    unit = 1.0 / math.sqrt(1.0 + bx * bx + by * by)
     n, M = chain.shape
     G1 = dtable.shape[0]
     c, tis, v = np.empty(M), np.empty(M), np.empty(M)
@@ -624,11 +612,6 @@ def torsion_update_rows(R, p, P, scale, chain, tangent, sign, alpha_prev, u1, dt
         alpha_prev[r] = alpha[r]
         # the unicycle increment depends on u1·dt and dq only: written with dt = 1
         unicycle_increment(u * h, dq, kappa, 1.0, dR, dp)
-        if slipping:  # the displacement off the axis, as the simulator's (kernels.advance_tip_row)
-            ch, sh = math.cos(0.5 * dq), math.sin(0.5 * dq)
-            dp[0] = (dp[0] + (ch * bx - sh * by) * u * h) * unit
-            dp[1] = (dp[1] + (sh * bx + ch * by) * u * h) * unit
-            dp[2] = dp[2] * unit
         Rr = R[r]
         F[:, :] = 0.0
         for i in range(7):
@@ -755,7 +738,7 @@ class TorsionBatch(BatchEstimator):
         self._table, self._dtable = self.model.friction_table
         self._cfg = np.array([self.model.k_nm_per_rad, pr.stick_slip_ratio, pr.kappa_per_m, pr.q_pos_m2_per_m,
                               pr.q_bend_rad2_per_m, pr.q_roll_rad2_per_rad, pr.q_twist_rad2_per_rad, pr.q_scale_per_m,
-                              TABLE_STEP_M, TABLE_MAX_INSERT_M, *pr.sideslip_rad])
+                              TABLE_STEP_M, TABLE_MAX_INSERT_M])
         # the tangent ∂q/∂s matters only where the scale can move
         self._tangent = pr.scale_std > 0 or pr.q_scale_per_m > 0
         self._raw = np.empty(n)

@@ -152,10 +152,16 @@ def test_converges_on_a_frictionless_needle():
     assert err[1] == pytest.approx(offset, abs=0.05)
 
 
+def _on_axis(preset):
+    """The preset with the tip travelling along its axis (`curvature.sideslip_rad` = 0)."""
+    return preset.model_copy(update={"curvature": preset.curvature.model_copy(update={"sideslip_rad": (0.0, 0.0)})})
+
+
 def _mismatch_case(k: float):
-    """Gelatin without spread, stick–slip or elastic grip (the filter's model is a Coulomb shaft);
-    the true channel and tissue friction are k× the preset's, the sensor noise-free."""
-    g = load_tissue("gelatin")
+    """Gelatin without spread, stick–slip or elastic grip (the filter's model is a Coulomb shaft)
+    and with the tip on its axis (the filter predicts no sideslip); the true channel and tissue
+    friction are k× the preset's, the sensor noise-free."""
+    g = _on_axis(load_tissue("gelatin"))
     fr = g.friction.model_copy(update={"coulomb_spread": 0.0, "depth_variation": 0.0, "stick_slip_ratio": 1.0,
                                        "presliding_rad": 0.0})
     nominal = g.model_copy(update={"friction": fr, "setup": {}})  # the channel at SetupParams' defaults, as below
@@ -402,7 +408,7 @@ def test_friction_scale_is_recovered_through_a_tilted_coil():
     it reads the axis's circling as bending and ends far from the true scale."""
     tilted = NOISE_FREE.model_copy(
         update={"axis_tilt_rad": (-0.04, 0.045), "roll_offset_rad": 0.5})
-    g = load_tissue("gelatin")
+    g = _on_axis(load_tissue("gelatin"))  # the filter predicts no sideslip
     fr = g.friction.model_copy(update={"coulomb_spread": 0.0, "depth_variation": 0.0, "stick_slip_ratio": 1.0,
                                        "presliding_rad": 0.0})
     nominal = g.model_copy(update={"friction": fr, "setup": {}})
