@@ -4,10 +4,17 @@ import numpy as np
 import pytest
 
 from needle_mj import constants as C
-from needle_mj.config import ObstacleParams
+from needle_mj.config import ObstacleParams, load_tissue
 from needle_mj.experiments.pipeline.demo import run_open_loop
 from needle_mj.obstacles import Capsule, generate_obstacles, point_segment_distance
 from needle_mj.simulator import Simulator
+
+
+def lung_on_axis():
+    """The lung with its tip travelling along its axis (`curvature.sideslip_rad` = 0), so that
+    the path these tests place obstacles across is the unicycle's arc."""
+    lung = load_tissue("lung")
+    return lung.model_copy(update={"curvature": lung.curvature.model_copy(update={"sideslip_rad": (0.0, 0.0)})})
 
 
 def test_obstacles_keep_clear_of_target_and_entry():
@@ -22,7 +29,7 @@ def test_obstacles_keep_clear_of_target_and_entry():
 
 
 def test_crossing_obstacle_is_detected_where_geometry_says():
-    sim = Simulator("lung")
+    sim = Simulator(lung_on_axis())
     sim.reset(0, target=np.array([0.0, 0.0, 0.06]))
     r = 0.003
     sim.obstacles = [Capsule(np.array([-0.04, 0.0, 0.03]), np.array([0.04, 0.0, 0.03]), r)] + [
@@ -45,7 +52,7 @@ def test_crossing_obstacle_is_detected_where_geometry_says():
 
 def test_obstacles_do_not_change_the_roll_dynamics():
     """Contacts are detected, never applied: the same seed without obstacles rolls the same."""
-    lung = Simulator("lung")
+    lung = Simulator(lung_on_axis())
     a = run_open_loop(lung, 4, depth_m=0.07)
     assert lung.collided  # this seed does hit something
     plain = Simulator(lung.preset.model_copy(update={"obstacles": None}))
