@@ -90,9 +90,9 @@ from needle_mj.geometry import angular_error
 from needle_mj.io import Writer, atomic_path, prepare_publish, publishing
 from needle_mj.registration import Registration, simulate_registration
 from needle_mj.seeding import stream
-from needle_mj.world import World
 from needle_mj.simulator import Simulator
 from needle_mj.workers import WorkerDied, WorkerFailed, run_jobs
+from needle_mj.world import World
 
 RESULTS_SCHEMA = "needle-mj/results/1"
 RESULTS_FILE = "results.json"
