@@ -132,7 +132,44 @@ class LoopBatch(BatchEstimator):
         return [e.update(m) for e, m in zip(self.members, ms, strict=True)]
 
 
-class OracleEstimator(Estimator):
+class BatchOfOne(Estimator):
+    """An estimator of one insertion that runs its vectorised batch on one row, so that single
+    and batched runs are one piece of code with the same bits. A subclass implements `batch(n)`
+    and calls `super().__init__()` once `batch` can build (its parameters set); the row's state
+    lives in `_one`."""
+
+    def __init__(self):
+        self._one = self.batch(1)
+
+    @abstractmethod
+    def batch(self, n: int) -> "BatchEstimator":
+        """n insertions of this estimator in lockstep."""
+
+    def reset(self, m: Measurement) -> Estimate:
+        return self._one.reset((m,))[0]
+
+    def update(self, m: Measurement) -> Estimate:
+        return self._one.update((m,))[0]
+
+
+class FilterOfOne(BatchOfOne):
+    """A `BatchOfOne` of a filter whose batch holds R (n, 3, 3), p (n, 3) m and P (n, k, k):
+    this insertion's rows."""
+
+    @property
+    def R(self) -> np.ndarray:
+        return self._one.R[0]
+
+    @property
+    def p(self) -> np.ndarray:
+        return self._one.p[0]
+
+    @property
+    def P(self) -> np.ndarray:
+        return self._one.P[0]
+
+
+class OracleEstimator(BatchOfOne):
     """The embedded 6-DOF EM sensor: how the paper collected its training data. It reports the
     coil's frame as it reads it: where the coil is mounted off the bevel
     (`SensorParams.roll_offset_rad`, `axis_tilt_rad`; the shipped presets' coil is rolled
@@ -141,15 +178,6 @@ class OracleEstimator(Estimator):
 
     name = "oracle"
     needs_6dof = True
-
-    def __init__(self):
-        self._one = OracleBatch(1)
-
-    def reset(self, m: Measurement) -> Estimate:
-        return self._one.reset((m,))[0]
-
-    def update(self, m: Measurement) -> Estimate:
-        return self._one.update((m,))[0]
 
     def batch(self, n: int) -> "OracleBatch":
         return OracleBatch(n)

@@ -152,7 +152,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from estimation.base import BatchEstimator, Estimate, Estimator, Measurement
+from estimation.base import BatchEstimator, Estimate, FilterOfOne, Measurement
 from needle_mj import constants as C
 from needle_mj.geometry import rot_z, swing, twist_angle, wrap_angle
 
@@ -518,7 +518,7 @@ class EKFBatch(BatchEstimator):
         return [Estimate(th, p, R) for th, p, R in zip(self.theta_rad.tolist(), self.p.copy(), self.R.copy())]
 
 
-class EKFEstimator(Estimator):
+class EKFEstimator(FilterOfOne):
     """The EKF of one insertion: an `EKFBatch` of one (the same code, the same bits).
 
     Attributes after each call: `R` (3, 3), `p` (3,) m, `P` (6, 6) over (δp, δφ).
@@ -528,25 +528,7 @@ class EKFEstimator(Estimator):
 
     def __init__(self, params: EKFParams | None = None):
         self.params = params or EKFParams()
-        self._one = EKFBatch(self.params, 1)
-
-    def reset(self, m: Measurement) -> Estimate:
-        return self._one.reset((m,))[0]
-
-    def update(self, m: Measurement) -> Estimate:
-        return self._one.update((m,))[0]
-
-    @property
-    def R(self) -> np.ndarray:
-        return self._one.R[0]
-
-    @property
-    def p(self) -> np.ndarray:
-        return self._one.p[0]
-
-    @property
-    def P(self) -> np.ndarray:
-        return self._one.P[0]
+        super().__init__()
 
     def batch(self, n: int) -> EKFBatch:
         return EKFBatch(self.params, n)

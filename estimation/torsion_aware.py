@@ -71,9 +71,9 @@ Cost
 One update is an active-set iteration of tridiagonal solves over the M links (one solve in
 most periods; up to 7 at the end of a dead band, when the breakaway runs down the shaft;
 capped at 2M + 4), a 7×7 covariance propagation and a 5×5 innovation solve.
-`TorsionEstimator` (one insertion) is a scalar fast path of the same maths (Python floats
-for the chain; the tests check it against the batch to 1e-9 rad); `batch(n)` vectorises
-over insertions. Its latency and its offline scores (simulated gelatin, brain and lung; the
+`TorsionEstimator` (one insertion) runs the batch's compiled update on one row
+(`torsion_update_rows`; the tests check it against the batch bit for bit); `batch(n)` runs it
+over n insertions. Its latency and its offline scores (simulated gelatin, brain and lung; the
 authors' held-out gelatin recordings) are measured in benchmarks/RESULTS.md, "Torsion-aware
 filter: offline scores and the noise search". In simulation the reduced chain is the
 simulator's own physics with nominal friction, so it is nearly exact there (an inverse crime,
@@ -93,7 +93,7 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
-from estimation.base import BatchEstimator, Estimate, Estimator, Measurement
+from estimation.base import BatchEstimator, Estimate, FilterOfOne, Measurement
 from needle_mj import constants as C
 from needle_mj.config import (
     NeedleParams,
@@ -806,7 +806,7 @@ class TorsionBatch(BatchEstimator):
         return self.chain[:, -1].copy()
 
 
-class TorsionEstimator(Estimator):
+class TorsionEstimator(FilterOfOne):
     """The torsion-aware filter of one insertion: a `TorsionBatch` of one (the same code, the
     same bits).
 
@@ -818,30 +818,18 @@ class TorsionEstimator(Estimator):
 
     def __init__(self, params: TorsionParams | None = None):
         self.params = params or TorsionParams()
-        self._one = TorsionBatch(self.params, 1)
+        super().__init__()
         self.model = self._one.model
         self._started = False
 
     def reset(self, m: Measurement) -> Estimate:
         self._started = True
-        return self._one.reset((m,))[0]
+        return super().reset(m)
 
     def update(self, m: Measurement) -> Estimate:
         if not self._started:
             raise RuntimeError("call reset() with the first measurement before update()")
-        return self._one.update((m,))[0]
-
-    @property
-    def R(self) -> np.ndarray:
-        return self._one.R[0]
-
-    @property
-    def p(self) -> np.ndarray:
-        return self._one.p[0]
-
-    @property
-    def P(self) -> np.ndarray:
-        return self._one.P[0]
+        return super().update(m)
 
     @property
     def scale(self) -> float:
