@@ -114,19 +114,26 @@ def estimator_options(name: str, world: World) -> dict[str, Any]:
     lab's gelatin-calibrated κ as `calibrated_kappa_per_m` (the paper's EKF takes that one;
     `ekf-informed` the nominal). The torsion filter, which models the shaft's twist, also gets
     what it cannot read from the first reading: on a recording, the recording's coil frame,
-    tracker latency and expected pre-wind (`estimation.torsion_aware.recording_options`); in a
-    trial that starts pre-wound by a draw, the set-up's expected pre-wind."""
+    tracker latency and expected pre-wind (`estimation.torsion_aware.recording_options`), and
+    under a calibration record (`World.calibrated`) the same with the record's pre-wind (its
+    channel friction is already the world's set-up); in a trial that starts pre-wound by a
+    draw, the set-up's expected pre-wind."""
     opts: dict[str, Any] = {k: v for k, v in (("tissue", world.tissue), ("needle", world.needle), ("setup", world.setup),
                                                ("sensor", world.sensor)) if v is not None}
     if world.kappa_nominal_per_m is not None:
         opts["kappa_per_m"] = world.kappa_nominal_per_m
     if world.kappa_calibrated_per_m is not None:
         opts["calibrated_kappa_per_m"] = world.kappa_calibrated_per_m
-    if name == "torsion" and (world.recording or world.prewind_unknown):
+    if name == "torsion" and (world.recording or world.calibration is not None or world.prewind_unknown):
         from estimation.torsion_aware import expected_prewind_rad, recording_options
 
-        preset = world.tissue or load_tissue(CALIBRATION_TISSUE)
-        opts.update(recording_options(preset) if world.recording else {"prewind_rad": expected_prewind_rad(preset)})
+        preset = world.preset()
+        if world.recording or world.calibration is not None:
+            opts.update(recording_options(preset))
+            if world.calibration is not None:
+                opts["prewind_rad"] = world.calibration.prewind_rad
+        else:
+            opts["prewind_rad"] = expected_prewind_rad(preset)
     return opts
 
 

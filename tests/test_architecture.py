@@ -95,7 +95,8 @@ GRAPH = {name: imports_of(name, path) for name, path in MODULES.items()}
 def test_the_graph_sees_the_packages():
     # guards the reader itself: a broken walk would make every rule below pass vacuously
     assert len(MODULES) > 40
-    assert "needle_mj.simulator" in GRAPH["needle_mj.experiments.realdata.replay"]
+    assert "needle_mj.batch" in GRAPH["needle_mj.experiments.realdata.replay"]  # (inside a function)
+    assert "needle_mj.simulator" in GRAPH["needle_mj.world"]  # (inside a function, and under TYPE_CHECKING)
     assert "estimation.base" in GRAPH["needle_mj.experiments.pipeline.runner"]
     assert "needle_mj.cli.support" in GRAPH["needle_mj.cli.estimators"]
     assert "needle_mj.cli.replay" in GRAPH[APP]

@@ -277,13 +277,15 @@ def _scored_estimator(model: str, ds, model_dir, kappa_per_m, preset, calibratio
         world = World.from_manifest(ds.manifest)
         if model == "torsion" and preset is not None:
             world = dataclasses.replace(world, tissue=_load_preset(preset), setup=None)  # the preset's own route then
+        if calibration is not None:
+            world = world.calibrated(_read_calibration(calibration))
         opts = estimator_options(model, world)
         if kappa_per_m is not None:
             opts["kappa_per_m"] = kappa_per_m
-        if model == "torsion":
-            opts.update(_torsion_overrides(opts, calibration, prewind_rad))
-            if friction_scale_std is not None:
-                opts["scale_std"] = friction_scale_std
+        if prewind_rad is not None:  # over the world's (a recording's or a record's)
+            opts["prewind_rad"] = prewind_rad
+        if friction_scale_std is not None:
+            opts["scale_std"] = friction_scale_std
         estimator, label = make_estimator(model, model_dir=model_dir, **opts), model
     elif path.exists():
         raise UserError(f"MODEL {model} is a file, not a model directory")
@@ -302,28 +304,15 @@ def _load_preset(preset):
         raise UserError(str(err)) from None
 
 
-def _torsion_overrides(opts: dict, calibration, prewind_rad) -> dict:
-    """What `score torsion`'s options change over the registry's: the calibration record's
-    set-up, pre-wind, coil frame and latency, then --prewind-rad (each later one wins)."""
+def _read_calibration(calibration: Path):
+    """The `calibrate` record at `calibration` (`read_calibration`), its problems one line."""
     from needle_mj.cli.support import UserError
-    from needle_mj.config import load_tissue
+    from needle_mj.experiments.realdata.calibrate import CalibrationError, read_calibration
 
-    out: dict = {}
-    if calibration is not None:
-        from needle_mj.experiments.realdata.calibrate import CalibrationError, read_calibration
-
-        try:
-            rec = read_calibration(calibration)
-        except CalibrationError as err:
-            raise UserError(str(err)) from None
-        tp = opts.get("tissue") or load_tissue("gelatin")
-        sens = tp.sensor_params()
-        out["setup"] = rec.setup_for(opts.get("setup") or tp.setup_params())
-        out.update(prewind_rad=rec.prewind_rad, coil_roll_offset_rad=sens.roll_offset_rad,
-                   output_latency_steps=sens.latency_steps)
-    if prewind_rad is not None:
-        out["prewind_rad"] = prewind_rad
-    return out
+    try:
+        return read_calibration(calibration)
+    except CalibrationError as err:
+        raise UserError(str(err)) from None
 
 
 def _confidence_of(model: str, insertions) -> dict | None:

@@ -57,10 +57,10 @@ def register(app: typer.Typer) -> None:
         _check_replay_options(play_width_rad, prewind_rad, fit_on, part, holdout)
         if out is not None:
             rp.check_out(out)  # before any work
-        ds, insertions, model, record, fit_cols, fit_label = _replay_inputs(dataset, tissue, calibration, fit_on, part, seed,
-                                                                             holdout, realization, links)
-        if record is not None and prewind_rad is None:
-            prewind_rad = record.prewind_rad
+        ds, insertions, model, fit_cols, fit_label = _replay_inputs(dataset, tissue, calibration, fit_on, part, seed,
+                                                                     holdout, realization, links)
+        if prewind_rad is None and model.world.calibration is not None:  # the record's, unless given
+            prewind_rad = model.world.calibration.prewind_rad
         with Progress(TextColumn("[bold]replay"), BarColumn(), TextColumn("{task.completed}/{task.total} periods"),
                       TimeElapsedColumn(), console=console, transient=True, disable=as_json) as bar:
             task = bar.add_task("replay", total=None)
@@ -169,8 +169,8 @@ def _check_replay_options(play_width_rad, prewind_rad, fit_on, part: str, holdou
 def _replay_inputs(dataset, tissue: str, calibration, fit_on, part: str, seed: int, holdout: float, realization: str,
                    links):
     """What `replay` replays: the dataset, its insertions (one part of the split, or all), the
-    replay model (a preset, or the dataset's own parameters; with a calibration record's
-    setup), the record, and the backlash's fitting set and its label."""
+    replay model (the world of a preset, or of the dataset's own parameters; with a calibration
+    record applied, `World.calibrated`), and the backlash's fitting set and its label."""
     from needle_mj.config import NeedleParams
     from needle_mj.experiments.realdata import replay as rp
 
@@ -190,17 +190,14 @@ def _replay_inputs(dataset, tissue: str, calibration, fit_on, part: str, seed: i
         model = rp.ReplayModel.from_manifest(ds.manifest, needle=needle)
     else:
         model = rp.ReplayModel.from_tissue(tissue, needle=NeedleParams(n_links=links) if links else None)
-    record = None
     if calibration is not None:
         from needle_mj.experiments.realdata.calibrate import read_calibration
 
-        record = read_calibration(calibration)
-        model = rp.ReplayModel(model.preset, model.needle, record.setup_for(model.setup), model.sensor,
-                               model.numerics, model.label)
+        model = model.calibrated(read_calibration(calibration))
     fit_cols = _load(fit_on, "--fit-on")[1] if fit_on is not None else other
     fit_label = str(fit_on) if fit_on is not None else (
         f"the {'fit' if part == 'heldout' else 'held-out'} part (seed {seed}, holdout {holdout})" if other is not None else None)
-    return ds, insertions, model, record, fit_cols, fit_label
+    return ds, insertions, model, fit_cols, fit_label
 
 
 def _print_replay(r: dict, dataset, label: str, out, files) -> None:

@@ -71,7 +71,7 @@ import math
 import re
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Annotated, Any, ClassVar
 
@@ -212,12 +212,12 @@ class EvaluateSpec(RunSpec):
 
         return calibrated_kappa_per_m(self.model_dir)
 
-    def world(self) -> World:
-        """What the trials show their estimators (`needle_mj.world.World`): the tissue, needle,
-        set-up and sensor, the gelatin-calibrated κ, and whether trials start pre-wound by a draw."""
-        return World(tissue=self.tissue, needle=self.needle, setup=self.setup, sensor=self.sensor,
-                     kappa_calibrated_per_m=self.kappa_calibrated_per_m,
-                     prewind_unknown=self.randomize is not None and self.randomize.prewind_rad is not None)
+    def estimator_world(self) -> World:
+        """What the trials show their estimators (`needle_mj.world.World`): the spec's world
+        (`RunSpec.world()`, without any trial's draws), the gelatin-calibrated κ, and whether
+        trials start pre-wound by a draw."""
+        return replace(self.world(), kappa_calibrated_per_m=self.kappa_calibrated_per_m,
+                       prewind_unknown=self.randomize is not None and self.randomize.prewind_rad is not None)
 
     def params(self) -> dict[str, Any]:
         """The full parameters as JSON-ready data (SI units), keys in PARAMS_ORDER first."""
@@ -275,13 +275,13 @@ def model_hash(model_dir: str | Path) -> str:
 def build_estimators(spec: EvaluateSpec) -> dict[str, Estimator]:
     """One estimator per name, built once (the LSTM's weights are loaded once); trials use
     clones. What each is told comes from `estimation.registry.estimator_options` on the
-    trial's world (`EvaluateSpec.world`): the paper's EKF (`ekf`) the gelatin-calibrated
+    trials' world (`EvaluateSpec.estimator_world`): the paper's EKF (`ekf`) the gelatin-calibrated
     curvature, `ekf-informed` the tissue's own; both the tissue's 5-DOF sensor noise and their
     Q from the model's ekf.json when it has one (tuned on its training split), else the module
     defaults."""
     from estimation.registry import estimator_options, make_estimator
 
-    world = spec.world()
+    world = spec.estimator_world()
     return {n: make_estimator(n, model_dir=spec.model_dir, **estimator_options(n, world)) for n in spec.estimators}
 
 
@@ -533,7 +533,7 @@ def record_trial(path: str | Path, spec: EvaluateSpec, outcome: TrialOutcome, si
     s = outcome.setup
     replay_setup = sim.setup.replaying_executed_rates()
     if replay_setup != sim.setup:  # the recorded u_roll is the rate the actuator executed
-        sim = Simulator(sim.preset, needle=sim.needle, setup=replay_setup, sensor=sim.sensor_params, numerics=sim.numerics)
+        sim = replace(World.of_simulator(sim), setup=replay_setup).simulator(sim.numerics)
     names = list(outcome.records)
     stride = max(1, int(round(C.CONTROL_RATE_HZ / spec.record_3d_hz)))
     lengths = sim.link_lengths_m

@@ -35,6 +35,7 @@ from needle_mj.config import (
 )
 from needle_mj.seeding import child, stream
 from needle_mj.simulator import Simulator
+from needle_mj.world import World
 
 DEFAULT_CURVATURE_MARGIN_SIGMAS = 2.0
 """Targets must be reachable by a needle of curvature mean − 2 spreads of the preset (README
@@ -134,12 +135,17 @@ class RunSpec(BaseModel):
                 self._randomized({k: v[end] for k, v in self.randomize.declared().items()})
         return self
 
-    def simulator(self, index: int | None = None) -> Simulator:
-        """A Simulator with the spec's parameters, or (randomized) with insertion `index`'s."""
+    def world(self, index: int | None = None) -> World:
+        """The world the run simulates (`needle_mj.world.World`): the spec's tissue, needle,
+        set-up and sensor, or (randomized) with insertion `index`'s draws applied."""
         if index is None or self.randomize is None:
-            return Simulator(self.tissue, needle=self.needle, setup=self.setup, sensor=self.sensor, numerics=self.numerics)
+            return World(tissue=self.tissue, needle=self.needle, setup=self.setup, sensor=self.sensor)
         tissue, setup, sensor = self._randomized(self.draws(index))
-        return Simulator(tissue, needle=self.needle, setup=setup, sensor=sensor, numerics=self.numerics)
+        return World(tissue=tissue, needle=self.needle, setup=setup, sensor=sensor)
+
+    def simulator(self, index: int | None = None) -> Simulator:
+        """A Simulator of `world(index)`, with the spec's numerics."""
+        return self.world(index).simulator(self.numerics)
 
     def draws(self, index: int) -> dict[str, float | int]:
         """Insertion `index`'s randomized parameters ({} when off), from the "randomize"

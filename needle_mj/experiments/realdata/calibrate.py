@@ -75,6 +75,7 @@ from needle_mj.experiments.realdata import replay as rp
 from needle_mj.experiments.realdata.split import holdout_split
 from needle_mj.geometry import quat_to_mat, relative_roll
 from needle_mj.sensors import coil_mount
+from needle_mj.world import Calibration, World
 
 CALIBRATION_SCHEMA = "needle-mj/calibration/1"
 MARKER = "# written by needle-mj calibrate"
@@ -453,9 +454,9 @@ class _Objective:
         each tracker latency of lat_range (L,), at coordinates x (clipped to the bounds)."""
         v = self.space.decode(np.clip(np.asarray(x, dtype=float), self.space.lo, self.space.hi))
         b = self.base
-        model = rp.ReplayModel(with_friction(b.preset, v["tissue_coulomb_nm_per_m"], v["tissue_viscous_nms_per_m"],
-                                             v.get("presliding_rad")),
-                               b.needle, setup_scaled(b.setup, v["channel_scale"]), b.sensor, b.numerics, b.label)
+        model = b.with_world(tissue=with_friction(b.preset, v["tissue_coulomb_nm_per_m"], v["tissue_viscous_nms_per_m"],
+                                                  v.get("presliding_rad")),
+                             setup=setup_scaled(b.setup, v["channel_scale"]))
         ins = [self.insertions[i] for i in part]
         # nominal always: the calibrated preset predicts insertions whose realization is unknown
         reps = rp.simulate(model, ins, [self.seeds[i] for i in part], nominal=True,
@@ -566,15 +567,12 @@ def objective_for(base: rp.ReplayModel, insertions: Sequence[Mapping[str, np.nda
 
 # ------------------------------------------------------------------------------ the calibration
 @dataclass(frozen=True)
-class CalibrationRecord:
-    """What `replay --calibration` applies: the setup (channel) friction and the pre-wind."""
+class CalibrationRecord(Calibration):
+    """A calibration record as read: what it sets (`needle_mj.world.Calibration`: the set-up's
+    channel friction and the pre-wind, applied by `World.calibrated` for `replay --calibration`
+    and `score torsion --calibration` alike) and the whole record, `raw`."""
 
-    setup: dict[str, float]
-    prewind_rad: float
     raw: dict[str, Any]
-
-    def setup_for(self, setup: SetupParams) -> SetupParams:
-        return setup.model_copy(update=dict(self.setup))
 
 
 RECORD_SETUP_KEYS = ("coulomb_nm_per_m", "coulomb_curvature_nm", "viscous_nms_per_m")
@@ -669,8 +667,7 @@ def calibrate(
     fit, held = [by_id[i] for i in fit_ids], [by_id[i] for i in held_ids]
     sensed = not rp.is_simulated(ds.manifest)
 
-    fit_model = rp.ReplayModel(base.preset, base.needle.model_copy(update={"n_links": min(fit_links, base.needle.n_links)}),
-                               base.setup, base.sensor, base.numerics, base.label)
+    fit_model = base.with_world(needle=base.needle.model_copy(update={"n_links": min(fit_links, base.needle.n_links)}))
     objective = objective_for(fit_model, fit, ds.manifest, fit_prewind=sensed, fit_latency=sensed, threads=threads)
     data = {"fit": list(fit), "held": list(held), "manifest": dict(ds.manifest), "threads": threads}
     with contextlib.ExitStack() as stack:
@@ -727,7 +724,7 @@ def _calibrate_with(ds, base, fit_model, objective, pool, data, ids, fit_ids, he
 
     # held-out figures: base preset, calibrated, θ = α, backlash fitted on the fit part
     width = rp.fit_play_width(fit)
-    cal_model = rp.ReplayModel(preset, base.needle, preset.setup_params(), preset.sensor_params(), base.numerics, pname)
+    cal_model = rp.ReplayModel(World.of_tissue(preset, needle=base.needle), base.numerics, pname)
     finals = [("replay", {"which": "held", "model": base, "prewind_rad": None, "width": width}),
               ("replay", {"which": "held", "model": cal_model, "prewind_rad": prewind, "width": width}),
               ("replay", {"which": "fit", "model": cal_model, "prewind_rad": prewind, "width": width})]

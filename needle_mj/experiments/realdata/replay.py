@@ -48,7 +48,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -62,13 +62,13 @@ from needle_mj.config import (
     SensorParams,
     SetupParams,
     TissuePreset,
-    load_tissue,
     params_sections,
 )
 from needle_mj.dataset import is_simulated  # noqa: F401 (re-exported: replay's callers ask it)
 from needle_mj.geometry import from_swing_twist
 from needle_mj.io import Writer, atomic_path, prepare_publish, publishing, write_bytes_atomic
 from needle_mj.seeding import child
+from needle_mj.world import Calibration, World
 
 REPLAY_SCHEMA = "needle-mj/replay/1"
 RESULTS_FILE = "replay.json"
@@ -92,12 +92,11 @@ class ReplayError(ValueError):
 # ------------------------------------------------------------------------------ what is simulated
 @dataclass(frozen=True)
 class ReplayModel:
-    """The simulator configuration a replay runs: tissue preset, needle, setup, sensor, numerics."""
+    """What a replay simulates: the recording's world (`needle_mj.world.World`: the tissue
+    preset, needle, set-up and sensor; with `calibrated`, a calibration record applied), the
+    MuJoCo numerics, and the label its reports name it by."""
 
-    preset: TissuePreset
-    needle: NeedleParams
-    setup: SetupParams
-    sensor: SensorParams
+    world: World
     numerics: NumericsParams
     label: str
 
@@ -105,9 +104,8 @@ class ReplayModel:
     def from_tissue(cls, tissue: str | Path | TissuePreset, needle: NeedleParams | None = None,
                     numerics: NumericsParams | None = None) -> "ReplayModel":
         """A preset (name, .toml path or object) with the paper's needle and the preset's setup and sensor."""
-        preset = tissue if isinstance(tissue, TissuePreset) else load_tissue(tissue)
-        return cls(preset, needle or NeedleParams(), preset.setup_params(), preset.sensor_params(),
-                   numerics or NumericsParams(), preset.name if isinstance(tissue, TissuePreset) else str(tissue))
+        return cls(World.of_tissue(tissue, needle=needle), numerics or NumericsParams(),
+                   tissue.name if isinstance(tissue, TissuePreset) else str(tissue))
 
     @classmethod
     def from_manifest(cls, manifest: Mapping[str, Any], needle: NeedleParams | None = None) -> "ReplayModel":
@@ -117,22 +115,44 @@ class ReplayModel:
         if not isinstance(params, Mapping) or any(not isinstance(params.get(k), Mapping) for k in need):
             raise ReplayError("--tissue dataset needs a manifest with the full parameters (params.needle, setup, sensor, tissue, numerics)")
         try:  # the presets' own models, naming the field (one path for presets and manifests)
-            sec = params_sections(params, "dataset manifest")
+            world = World.from_manifest(manifest)
+            numerics = params_sections({"numerics": params["numerics"]}, "dataset manifest")["numerics"]
         except ConfigError as err:
             raise ReplayError(str(err)) from None
-        return cls(sec["tissue"], needle or sec["needle"], sec["setup"], sec["sensor"], sec["numerics"], "dataset")
+        return cls(world if needle is None else replace(world, needle=needle), numerics, "dataset")
+
+    @property
+    def preset(self) -> TissuePreset:
+        return self.world.tissue
+
+    @property
+    def needle(self) -> NeedleParams:
+        return self.world.needle
+
+    @property
+    def setup(self) -> SetupParams:
+        return self.world.setup
+
+    @property
+    def sensor(self) -> SensorParams:
+        return self.world.sensor
+
+    def with_world(self, **changes: Any) -> "ReplayModel":
+        """This model in its world with `changes` (World fields: tissue, needle, setup, sensor)."""
+        return replace(self, world=replace(self.world, **changes))
 
     def with_preset(self, preset: TissuePreset) -> "ReplayModel":
-        return ReplayModel(preset, self.needle, self.setup, self.sensor, self.numerics, self.label)
+        return self.with_world(tissue=preset)
+
+    def calibrated(self, calibration: Calibration) -> "ReplayModel":
+        """This model with a calibration record applied (`World.calibrated`)."""
+        return replace(self, world=self.world.calibrated(calibration))
 
     def simulator(self):
         """The simulator that replays: the recorded α is what the actuator executed, so the
         set-up's actuator latency (a delay between a roll command and its execution) must
         not delay it a second time, nor the drive's timing drop a reversal it already made."""
-        from needle_mj.simulator import Simulator
-
-        setup = self.setup.replaying_executed_rates()
-        return Simulator(self.preset, needle=self.needle, setup=setup, sensor=self.sensor, numerics=self.numerics)
+        return replace(self.world, setup=self.setup.replaying_executed_rates()).simulator(self.numerics)
 
 
 def nominal_preset(preset: TissuePreset) -> TissuePreset:

@@ -58,6 +58,7 @@ import math
 import os
 import sys
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Annotated, Any, NamedTuple
 
 # dm_control picks a GL backend on import and warns (GLFW/X11) on a headless Linux machine;
@@ -125,8 +126,9 @@ class SteerConfig(BaseModel):
     curvature_margin_sigmas: Annotated[float, Field(ge=0, le=10)] = 2.0
 
     def simulator(self) -> Simulator:
+        """A Simulator of the episode's world: the preset with the paper's needle (or `n_links` links)."""
         needle = NeedleParams(n_links=self.n_links) if self.n_links is not None else None
-        return Simulator(self.tissue, needle=needle)
+        return World.of_tissue(self.tissue, needle=needle).simulator()
 
     def difficulty(self, episode: int) -> float:
         return 1.0 if not self.curriculum else float(self.curriculum[min(episode, len(self.curriculum) - 1)])
@@ -144,8 +146,7 @@ def build_estimator(cfg: SteerConfig, sim: Simulator) -> Estimator | None:
         return None
     from estimation.registry import calibrated_kappa_per_m, estimator_options, make_estimator
 
-    world = World(tissue=sim.preset, needle=sim.needle, setup=sim.setup, sensor=sim.sensor_params,
-                  kappa_calibrated_per_m=calibrated_kappa_per_m(cfg.model_dir))
+    world = replace(World.of_simulator(sim), kappa_calibrated_per_m=calibrated_kappa_per_m(cfg.model_dir))
     return make_estimator(cfg.estimator, model_dir=cfg.model_dir, **estimator_options(cfg.estimator, world))
 
 

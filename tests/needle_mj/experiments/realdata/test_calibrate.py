@@ -204,8 +204,8 @@ def test_written_preset_loads_and_replays_with_its_calibration_record(perturbed,
     held = set(report.record["split"]["heldout_ids"])
     rows = {r["insertion"]: r["rmse"] for r in full["per_insertion"]}
     _, ins = load(path)
-    model = rp.ReplayModel(p, NeedleParams(n_links=LINKS), rec.setup_for(p.setup_params()), p.sensor_params(),
-                           rp.ReplayModel.from_tissue(p).numerics, "x")
+    model = rp.ReplayModel.from_tissue(p, needle=NeedleParams(n_links=LINKS)).calibrated(rec)
+    assert model.setup == rec.setup_for(p.setup_params()) and model.world.calibration is rec
     mine = rp.replay(model, [c for c in ins if int(c["insertion"][0]) in held], {"seed": None}, realization="nominal",
                      play_width_rad=1.0, prewind_rad=rec.prewind_rad)
     for r in mine.results["per_insertion"]:
