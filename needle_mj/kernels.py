@@ -262,8 +262,10 @@ def so3_exp_into(wx, wy, wz, S):
 
 @njit_cached()
 def _tracker_row(pos, R, distortion, bias, mount, mounted, g5, g6, w5, w6, a, bw, slow, jitter, sigma5, sigma6, out):
-    """`tracker_rows` for one reading: pos (3,), R (3, 3), distortion (9,) row-major, bias (3,),
-    g5 (5,), g6 (6,) updated in place, w5 (10,), w6 (12,); writes out (18,)."""
+    """The EM tracker's arithmetic for one reading (`tracker_read_row`'s; `sensors.NoiseModel`):
+    pos (3,), R (3, 3) the (delayed) true coil pose, distortion (9,) row-major, bias (3,), g5 (5,),
+    g6 (6,) the slow errors, updated in place, w5 (10,), w6 (12,) this period's white draws;
+    writes out (18,)."""
     Rc, S, seen, ax, R6 = np.empty((3, 3)), np.empty((3, 3)), np.empty(3), np.empty(3), np.empty((3, 3))
     e5, e6 = np.empty(5), np.empty(6)
     p0, p1, p2 = pos[0], pos[1], pos[2]
@@ -300,25 +302,54 @@ def _tracker_row(pos, R, distortion, bias, mount, mounted, g5, g6, w5, w6, a, bw
 
 
 @njit_cached()
-def tracker_rows(pos, R, distortion, bias, mount, g5, g6, w5, w6, a, bw, slow, jitter, sigma5, sigma6, out):
-    """The EM tracker's arithmetic for one reading per row (`sensors.EMTracker.measure` and
-    `sensors.NoiseModel`): the distorted, biased position, the Gauss–Markov errors, the 5-DOF
-    axis rotated by its noise about the coil's x/y, the 6-DOF frame rotated by its noise.
+def tracker_read_row(r, cpos, cR, mount, mounted, trk, line, noise, tint, L1, a, bw, slow, jitter, sigma5, sigma6,
+                     dropout, o):
+    """Row r's EM tracker reads one true coil pose, cpos (3,) m and cR (3, 3): the pose enters
+    the latency line (a ring: sample c in slot c % L1), its oldest sample is read with this
+    period's white noise (`_tracker_row`: the distorted, biased position, the Gauss–Markov
+    errors, the 5-DOF axis rotated by its noise about the coil's x/y, the 6-DOF frame rotated
+    by its noise) into o (18,): p5 (m), axis5 (unit), p6 (m), R6 row-major. cpos and cR are
+    overwritten with the sample read. Returns whether the reading drops out (the caller holds
+    the last one). The state (`sensors.TrackerRows`, layouts below): trk (B, 23), line
+    (B, L1, 12), noise (B, NOISE_BLOCK, 23), tint (B, 2); mount (3, 3) (`sensors.coil_mount`)
+    or (0, 0) for none; a, bw, slow, jitter, sigma5 (5,), sigma6 (6,): `NoiseModel`'s
+    constants; dropout: the dropout probability."""
+    c = tint[r, 0]
+    ln = line[r, c % L1]
+    for i in range(3):
+        ln[i] = cpos[i]
+    for i in range(9):
+        ln[3 + i] = cR[i // 3, i % 3]
+    tint[r, 0] = c + 1
+    old = line[r, (c + 1 - L1 if c + 1 > L1 else 0) % L1]
+    for i in range(3):
+        cpos[i] = old[i]
+    for i in range(9):
+        cR[i // 3, i % 3] = old[3 + i]
+    k = tint[r, 1]
+    tint[r, 1] = k + 1
+    w = noise[r, k]
+    t_r = trk[r]
+    _tracker_row(cpos, cR, t_r[3:12], t_r[0:3], mount, mounted, t_r[12:17], t_r[17:23], w[0:10], w[10:22], a, bw, slow,
+                 jitter, sigma5, sigma6, o)
+    return dropout > 0 and w[22] < dropout
 
-    pos (b, 3) m, R (b, 3, 3): the (delayed) true coil poses; distortion (b, 3, 3), bias
-    (b, 3) m; mount (3, 3) (`sensors.coil_mount`) or a (0, 0) array for none; g5 (b, 5), g6
-    (b, 6): the slow errors, updated in place; w5 (b, 10), w6 (b, 12): this period's white
-    draws; a, bw, slow, jitter, sigma5 (5,), sigma6 (6,): `NoiseModel`'s constants. Writes
-    out (b, 18): per row p5 (m), axis5 (unit), p6 (m) and R6 row-major (`split_readings`)."""
+
+@njit_cached()
+def tracker_read_rows(rows, pos, R, mount, trk, line, noise, tint, L1, a, bw, slow, jitter, sigma5, sigma6, dropout, out):
+    """`tracker_read_row` for the rows `rows` reading pos (b, 3), R (b, 3, 3) (overwritten) into
+    out (b, 19): the reading (18) and dropped (1.0/0.0), as `period_end`'s out[:, 20:39].
+    Returns END_DROPPED where some reading dropped out."""
     mounted = mount.shape[0] == 3
-    for r in range(len(pos)):
-        _tracker_row(pos[r], R[r], distortion[r].ravel(), bias[r], mount, mounted, g5[r], g6[r], w5[r], w6[r], a, bw, slow,
-                     jitter, sigma5, sigma6, out[r])
-
-
-def split_readings(out):
-    """`tracker_rows`'s out (b, 18) as views: p5 (b, 3), axis5 (b, 3), p6 (b, 3), R6 (b, 3, 3)."""
-    return out[:, 0:3], out[:, 3:6], out[:, 6:9], out[:, 9:18].reshape(len(out), 3, 3)
+    flags = 0
+    for j in range(len(rows)):
+        o = out[j]
+        dropped = tracker_read_row(rows[j], pos[j], R[j], mount, mounted, trk, line, noise, tint, L1, a, bw, slow, jitter,
+                                   sigma5, sigma6, dropout, o[0:18])
+        o[18] = 1.0 if dropped else 0.0
+        if dropped:
+            flags |= END_DROPPED
+    return flags
 
 
 # ------------------------------------------------------------------------------ the whole period
@@ -512,9 +543,11 @@ def path_pose_at_rows(rows, sigma_in, sigma, positions, frames, n, pos, F):
 
 @njit_cached()
 def nearest_row(xp, fp, n, s_in, pos):
-    """`path._interp_nearest` at one σ on the first n samples (xp increasing, fp (≥ n, 3)), σ
-    clipped to them first: the position by np.interp's arithmetic into pos (3,); returns the
-    nearest-frame index (the sample at or above σ)."""
+    """The path lookup at one σ on the first n samples (xp increasing, fp (≥ n, 3)), σ clipped
+    to them first: the position by np.interp's arithmetic into pos (3,) (slope·(σ − xp[j]) +
+    fp[j], slope = (fp[j+1] − fp[j]) / (xp[j+1] − xp[j]) for xp[j] ≤ σ < xp[j+1], fp[j] itself
+    where σ equals xp[j]); returns the nearest-frame index min(searchsorted(xp, σ), n − 1) (the
+    sample at or above σ)."""
     s = _min(_max(s_in, xp[0]), xp[n - 1])
     j = np.searchsorted(xp[:n], s, side="right") - 1
     if n == 1:
@@ -543,6 +576,20 @@ def channel_pose_row(s_in, ch_sigma, ch_pos, ch_frames, pos):
         for i in range(3):
             pos[i] = ch_pos[0, i] + (s_in - ch_sigma[0]) * ch_frames[0, i, 2]
     return idx
+
+
+@njit_cached()
+def nearest_rows(xp, fp, n, sigma, pos, idx):
+    """`nearest_row` at every σ of sigma (m,): positions into pos (m, 3), frame indices into idx (m,)."""
+    for j in range(len(sigma)):
+        idx[j] = nearest_row(xp, fp, n, sigma[j], pos[j])
+
+
+@njit_cached()
+def channel_pose_rows(sigma, ch_sigma, ch_pos, ch_frames, pos, idx):
+    """`channel_pose_row` at every σ of sigma (m,): positions into pos (m, 3), frame indices into idx (m,)."""
+    for j in range(len(sigma)):
+        idx[j] = channel_pose_row(sigma[j], ch_sigma, ch_pos, ch_frames, pos[j])
 
 
 @njit_cached()
@@ -675,7 +722,7 @@ def period_end(rows, u1, advance, sc, out, icfg, fcfg, grid, tables, ist, kin, P
     observation of the current state, as at a reset): the tip's unicycle step with the simulated
     tip roll rate (`advance_tip_rows`), the cut path's new sample (`path.append_slot`), the
     unwrapped roll, the coil pose (`coil_pose_row`; the tip's own with no setback), the tracker
-    (its latency line, this period's noise, `tracker_rows`), and out (b, OUT_COLS). Returns END_*
+    (`tracker_read_row`: its latency line, this period's noise), and out (b, OUT_COLS). Returns END_*
     flags: some raw roll was near a half turn (θ left for the caller), some reading dropped out."""
     b = len(rows)
     dt, setback, L = fcfg[F_DT], fcfg[F_SETBACK], fcfg[F_LENGTH]
@@ -713,27 +760,10 @@ def period_end(rows, u1, advance, sc, out, icfg, fcfg, grid, tables, ist, kin, P
         else:
             cpos[:] = pr
             cR[:, :] = Rr
-        # the tracker's latency line (a ring: sample c in slot c % L1), then its oldest sample
-        c = tint[r, 0]
-        ln = line[r, c % La1]
-        for i in range(3):
-            ln[i] = cpos[i]
-        for i in range(9):
-            ln[3 + i] = cR[i // 3, i % 3]
-        tint[r, 0] = c + 1
-        old = line[r, (c + 1 - La1 if c + 1 > La1 else 0) % La1]
-        for i in range(3):
-            cpos[i] = old[i]
-        for i in range(9):
-            cR[i // 3, i % 3] = old[3 + i]
-        k = tint[r, 1]
-        tint[r, 1] = k + 1
-        w = noise[r, k]
-        t_r = trk[r]
-        _tracker_row(cpos, cR, t_r[3:12], t_r[0:3], mount, mounted, t_r[12:17], t_r[17:23], w[0:10],
-                     w[10:22], fcfg[F_A], fcfg[F_BW], fcfg[F_SLOW], fcfg[F_JITTER], fcfg[F_SIGMA5:F_SIGMA5 + 5],
-                     fcfg[F_SIGMA6:F_SIGMA6 + 6], o[20:38])
-        dropped = fcfg[F_DROPOUT] > 0 and w[22] < fcfg[F_DROPOUT]
+        # the tracker reads it (its latency line, this period's noise)
+        dropped = tracker_read_row(r, cpos, cR, mount, mounted, trk, line, noise, tint, La1, fcfg[F_A], fcfg[F_BW],
+                                   fcfg[F_SLOW], fcfg[F_JITTER], fcfg[F_SIGMA5:F_SIGMA5 + 5], fcfg[F_SIGMA6:F_SIGMA6 + 6],
+                                   fcfg[F_DROPOUT], o[20:38])
         if dropped:
             flags |= END_DROPPED
         step = ist[r, 0]

@@ -16,32 +16,16 @@ import numpy as np
 
 from needle_mj.config import ChannelSegment
 from needle_mj.geometry import mat_to_quat, rot_z, se3_exp
-from needle_mj.kernels import path_append_rows, path_pose_at_row, path_pose_at_rows, path_pose_quat_rows
+from needle_mj.kernels import (
+    channel_pose_rows,
+    nearest_rows,
+    path_append_rows,
+    path_pose_at_row,
+    path_pose_at_rows,
+    path_pose_quat_rows,
+)
 
 _SAMPLE_M = 1e-3  # channel centreline sampling for poses (display and collisions only)
-
-
-def _interp_nearest(xp: np.ndarray, fp: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For s (k,) within [xp[0], xp[-1]] (xp (n,) increasing, fp (n, 3)): np.interp(s, xp,
-    fp[:, c]) for every column c at once, and the nearest-frame index min(searchsorted(xp, s),
-    n − 1), from one search. The arithmetic is np.interp's (as in `kernels.interp_row`):
-    slope·(s − xp[j]) + fp[j], slope = (fp[j+1] − fp[j]) / (xp[j+1] − xp[j]) for
-    xp[j] ≤ s < xp[j+1], and fp[j] itself where s equals xp[j]. Three np.interp calls and a
-    second search cost a lung period ~15 µs more for the same bits."""
-    n = len(xp)
-    j = xp.searchsorted(s, side="right") - 1
-    if n == 1:
-        return fp[j], j
-    first = xp.searchsorted(s)  # = j where s equals xp[j], else j + 1
-    jc = np.minimum(j, n - 2)
-    jn = jc + 1
-    x0 = xp.take(jc)  # (take: fancy indexing's result, at half its cost)
-    P0 = fp.take(jc, 0)
-    pos = (fp.take(jn, 0) - P0) / (xp.take(jn) - x0)[:, None] * (s - x0)[:, None] + P0
-    at = first == j
-    if at.any():
-        pos[at] = fp[j[at]]
-    return pos, np.minimum(first, n - 1)
 
 
 @dataclass(frozen=True)
@@ -121,16 +105,11 @@ class ChannelPath:
         return pos, self.quats[idx]
 
     def _lookup(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Positions (n, 3) and the frame index (n,) of every σ (1-D)."""
-        sigma = np.asarray(sigma, dtype=float).reshape(-1)
-        # (np.minimum/np.maximum are np.clip's definition, without its Python-level overhead,
-        # which the lung pays every period for every link)
-        s = np.minimum(np.maximum(sigma, self.sigma_m[0]), self.sigma_m[-1])
-        pos, idx = _interp_nearest(self.sigma_m, self.positions_m, s)
-        before = sigma < self.sigma_m[0]
-        if before.any():
-            t0 = self.frames[0][:, 2]
-            pos[before] = self.positions_m[0] + (sigma[before] - self.sigma_m[0])[:, None] * t0
+        """Positions (n, 3) and the frame index (n,) of every σ (1-D): the period's own lookup,
+        `kernels.channel_pose_row`, at each."""
+        sigma = np.ascontiguousarray(sigma, dtype=float).reshape(-1)
+        pos, idx = np.empty((len(sigma), 3)), np.empty(len(sigma), dtype=np.int64)
+        channel_pose_rows(sigma, self.sigma_m, self.positions_m, self.frames, pos, idx)
         return pos, idx
 
 
@@ -219,9 +198,12 @@ class TissuePath:
         return pos, quat
 
     def _lookup(self, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        sig = self._sigma[: self._n]
-        s = np.minimum(np.maximum(np.asarray(sigma, dtype=float).reshape(-1), sig[0]), sig[-1])  # np.clip, as in ChannelPath.pose
-        return _interp_nearest(sig, self._pos[: self._n], s)
+        """Positions (n, 3) and the frame index (n,) of every σ (1-D), σ clipped to the path:
+        the period's own lookup, `kernels.nearest_row`, at each."""
+        sigma = np.ascontiguousarray(sigma, dtype=float).reshape(-1)
+        pos, idx = np.empty((len(sigma), 3)), np.empty(len(sigma), dtype=np.int64)
+        nearest_rows(self._sigma, self._pos, self._n, sigma, pos, idx)
+        return pos, idx
 
     def pose_at(self, sigma: float) -> tuple[np.ndarray, np.ndarray]:
         """Position (3,) and frame (3, 3) at one σ (clipped to 0 … σ_tip), interpolated

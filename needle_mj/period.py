@@ -172,7 +172,6 @@ class PeriodRows:
         self.dropout = sp.dropout_probability > 0
         self.bounds_s = s0.link_bounds_m
         self.node_s = s0.node_positions_m
-        self.mount = np.zeros((0, 0)) if self.sensors.mount is None else self.sensors.mount
         self.grid = self.ch_bounds = self.ch_cum = None  # the tables: from the first `load`
         self.tables = np.zeros((2, 0))
         self.ist = np.zeros((B, 4), dtype=np.int64)
@@ -294,52 +293,26 @@ class PeriodRows:
         flags = K.period_end(rows, u_insert, advance, sc, out, self.icfg, self.fcfg, self.grid, self.tables, self.ist,
                              self.kin, self.P, self.R, mj.qpos, mj.act, paths.sigma_m, paths.positions_m, paths.frames,
                              paths.n, paths.n_quats, self.channel.sigma_m, self.channel.positions_m, self.channel.frames,
-                             self.node_s, self.qadr, self.mount, sens.trk, sens.line, sens.noise, sens.counts)
+                             self.node_s, self.qadr, sens.kernel_mount, sens.trk, sens.line, sens.noise, sens.counts)
         if flags & K.END_HALF_TURN:  # near a half turn: the reference swing–twist split
             for j in np.flatnonzero(np.isnan(out[:, 39])).tolist():
                 r = int(rows[j])
                 theta = float(unwrap_next(self.kin[r, 1], twist_angle(self.R[r][None])[0]))
                 self.kin[r, 1] = out[j, 18] = theta
         contacts = self._contacts(rows, out[:, 3]) if advance and self.obstacles else None
-        last5, last6 = sens.last5, sens.last6
         if b == 1:  # a single insertion: the objects built directly
             r = int(rows[0])
             o = out[0]
             v = o[:20].tolist()
-            if flags & K.END_DROPPED and last5[r] is not None:
-                l5, l6 = last5[r], last6[r]
-                r5, r6 = Reading5(l5.position_m, l5.axis, False), Reading6(l6.position_m, l6.rotation, False)
-            else:
-                r5, r6 = Reading5(o[20:23], o[23:26], True), Reading6(o[26:29], o[29:38].reshape(3, 3), True)
-                last5[r], last6[r] = r5, r6
+            r5, r6 = sens.reading(r, o[20:38], flags & K.END_DROPPED)
             obs = Observation(  # (positional, in field order: keywords cost a per-period call ~0.5 µs)
                 int(self.ist[r, 0]), v[1], v[2], v[3], v[4], v[5], o[6:9], o[9:18].reshape(3, 3), v[18], v[19], r5, r6,
                 contacts[0] if contacts else (),
             )
             self.last[r] = obs
             return [obs]
-        p5, ax5, p6, R6 = out[:, 20:23], out[:, 23:26], out[:, 26:29], out[:, 29:38].reshape(b, 3, 3)
+        r5s, r6s = sens.readings(rows, out[:, 20:39], flags & K.END_DROPPED)
         ilist = rows.tolist()
-        if not flags & K.END_DROPPED:  # every reading is new (map: the same objects, without a Python loop body)
-            r5s = list(map(Reading5, p5, ax5, repeat(True, b)))
-            r6s = list(map(Reading6, p6, R6, repeat(True, b)))
-            if b == self.n:
-                sens.last5, sens.last6 = r5s.copy(), r6s.copy()
-            else:
-                for j, i in enumerate(ilist):
-                    last5[i], last6[i] = r5s[j], r6s[j]
-        else:
-            r5s, r6s = [], []
-            dropped = (out[:, 38] != 0.0).tolist()
-            for j, i in enumerate(ilist):
-                if dropped[j] and last5[i] is not None:
-                    l5, l6 = last5[i], last6[i]
-                    r5, r6 = Reading5(l5.position_m, l5.axis, False), Reading6(l6.position_m, l6.rotation, False)
-                else:
-                    r5, r6 = Reading5(p5[j], ax5[j], True), Reading6(p6[j], R6[j], True)
-                    last5[i], last6[i] = r5, r6
-                r5s.append(r5)
-                r6s.append(r6)
         cols = out[:, :20].T.tolist()
         steps = self.ist[rows, 0].tolist()
         out_obs = list(map(

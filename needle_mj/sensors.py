@@ -10,10 +10,12 @@ Frames: readings are in the insertion frame (m, unit axis, rotation tip→insert
 is mounted on the tip by `coil_mount` (a roll offset and an axis tilt; none by default): both
 readings see the coil's frame R·M, the position the tracker's pivot-calibrated tip.
 
-One sensor model: `EMTracker` is the component (its Generators, bias, distortion and state,
-and `measure` for a reading on its own); the control period reads every tracker, of one
-insertion or of a batch, through `TrackerRows` (their states as rows) and the period kernel
-(`kernels.period_end`), with the arithmetic of `kernels.tracker_rows`, which `measure` runs too.
+One sensor model, one reading path: `EMTracker` is the component (its Generators, bias,
+distortion and state); every reading, of one insertion or of a batch, goes through
+`TrackerRows` (the trackers' states as rows) and the compiled `kernels.tracker_read_row`, which
+the period kernel (`kernels.period_end`) calls on the coil pose it computes and
+`TrackerRows.read` on a pose given (what the sensor's own tests drive). A dropout holds the
+last reading (`TrackerRows.reading`).
 Every tracker draws its white noise `NOISE_BLOCK` periods at a time from its own Generators
 (`EMTracker.draw_noise`), and numpy's Generators fill a block with the same values as that many
 single draws, so the block size never changes a value, and handing state between `EMTracker`
@@ -25,13 +27,14 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from itertools import repeat
 
 import numpy as np
 
 from needle_mj import constants as C
 from needle_mj.config import SensorParams
 from needle_mj.geometry import rot_z
-from needle_mj.kernels import so3_exp_into, tracker_rows
+from needle_mj import kernels as K
 
 
 @dataclass(frozen=True)
@@ -103,7 +106,7 @@ def coil_mount(params: SensorParams) -> np.ndarray | None:
     if ex == 0.0 and ey == 0.0:
         return M
     tilt = np.empty((3, 3))
-    so3_exp_into(-ey, ex, 0.0, tilt)
+    K.so3_exp_into(-ey, ex, 0.0, tilt)
     return M @ tilt
 
 
@@ -141,7 +144,9 @@ class TrackerState:
 
 
 class EMTracker:
-    """Both sensors' error = slow Gauss–Markov part + white jitter (`NoiseModel`)."""
+    """One insertion's tracker: both sensors' error = slow Gauss–Markov part + white jitter
+    (`NoiseModel`), through its per-insertion bias and distortion. It is read through
+    `TrackerRows` (`load` it into a row, `read` or step the period, `store` it back)."""
 
     def __init__(self, params: SensorParams):
         self.params = params
@@ -159,9 +164,8 @@ class EMTracker:
         self._rng5, self._rng6, self._rngf = rng_5dof, rng_6dof, rng_faults
         self.bias_m = np.asarray(p.bias_m, dtype=float) + rng_faults.normal(0.0, 1.0, 3) * p.bias_spread_m
         self.distortion = np.eye(3) + rng_faults.normal(0.0, 1.0, (3, 3)) * p.distortion_per_m
-        self._g5 = rng_5dof.standard_normal(5).reshape(1, 5)  # stationary start of the slow errors (a row of one: `kernels.tracker_rows`)
-        self._g6 = rng_6dof.standard_normal(6).reshape(1, 6)
-        self._dist1, self._bias1 = self.distortion[None], self.bias_m[None]
+        self._g5 = rng_5dof.standard_normal(5)  # stationary start of the slow errors
+        self._g6 = rng_6dof.standard_normal(6)
         self._delay: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=p.latency_steps + 1)
         self._last5: Reading5 | None = None
         self._last6: Reading6 | None = None
@@ -183,55 +187,29 @@ class EMTracker:
     @property
     def state(self) -> TrackerState:
         return TrackerState(
-            self._g5[0].copy(), self._g6[0].copy(), tuple((p.copy(), R.copy()) for p, R in self._delay),
+            self._g5.copy(), self._g6.copy(), tuple((p.copy(), R.copy()) for p, R in self._delay),
             self._last5, self._last6, self._noise, self._used,
         )
 
     @state.setter
     def state(self, s: TrackerState) -> None:
-        self._g5, self._g6 = np.array(s.g5, dtype=float).reshape(1, 5), np.array(s.g6, dtype=float).reshape(1, 6)
+        self._g5, self._g6 = np.array(s.g5, dtype=float), np.array(s.g6, dtype=float)
         self._delay = deque(((p.copy(), R.copy()) for p, R in s.delay), maxlen=self.params.latency_steps + 1)
         self._last5, self._last6 = s.last5, s.last6
         self._noise, self._used = s.noise, s.noise_used
 
-    def measure(self, position: np.ndarray, rotation: np.ndarray) -> tuple[Reading5, Reading6]:
-        """Read the true tip pose (position (3,) m, rotation (3, 3)) once per control period."""
-        p = self.params
-        self._delay.append((position.copy(), rotation.copy()))
-        pos, R = self._delay[0]  # oldest held sample = latency_steps periods ago
 
-        if self._used == NOISE_BLOCK:
-            self._noise, self._used = self.draw_noise(), 0
-        k, noise = self._used, self._noise
-        self._used = k + 1
-        dropped = p.dropout_probability > 0 and noise.uf[k] < p.dropout_probability
-        # the arithmetic is the batch's kernel on a row of one (it updates the slow errors in place)
-        nm = self.noise_model
-        out = np.empty((1, 18))
-        tracker_rows(
-            pos[None], R[None], self._dist1, self._bias1, _NO_MOUNT if self.mount is None else self.mount,
-            self._g5, self._g6, noise.w5[k : k + 1], noise.w6[k : k + 1], nm.a, nm.b, nm.slow, nm.jitter, nm.sigma5,
-            nm.sigma6, out,
-        )
-        if dropped and self._last5 is not None:
-            r5 = Reading5(self._last5.position_m, self._last5.axis, False)
-            r6 = Reading6(self._last6.position_m, self._last6.rotation, False)
-        else:
-            r5, r6 = Reading5(out[0, 0:3], out[0, 3:6], True), Reading6(out[0, 6:9], out[0, 9:18].reshape(3, 3), True)
-            self._last5, self._last6 = r5, r6
-        return r5, r6
-
-
-_NO_MOUNT = np.zeros((0, 0))  # `kernels.tracker_rows`'s "coaxial coil, no roll offset"
+_NO_MOUNT = np.zeros((0, 0))  # the kernels' "coaxial coil, no roll offset"
 
 
 class TrackerRows:
-    """The state of B trackers of one `SensorParams`, as rows, for the period kernel
-    (`kernels.period_end` reads them with the arithmetic of `EMTracker.measure`, for a batch of
-    one and of B alike). Public arrays (layouts in `needle_mj.kernels`): `trk` (B, 23) bias,
-    distortion, slow errors; `line` (B, L1, 12) the latency line; `noise` (B, NOISE_BLOCK, 23)
-    the current noise block; `counts` (B, 2) samples in the line, noise periods used; `last5`,
-    `last6` the readings a dropout holds.
+    """The state of B trackers of one `SensorParams`, as rows: what every reading goes through,
+    of a batch of one and of B alike (`kernels.tracker_read_row`, from the period kernel
+    `kernels.period_end` or from `read`). Public arrays (layouts in `needle_mj.kernels`): `trk`
+    (B, 23) bias, distortion, slow errors; `line` (B, L1, 12) the latency line; `noise`
+    (B, NOISE_BLOCK, 23) the current noise block; `counts` (B, 2) samples in the line, noise
+    periods used; `last5`, `last6` the readings a dropout holds; `kernel_mount` the coil mount
+    as the kernels take it.
 
     `load(i, tracker)` takes over tracker i's state (and its Generators, for noise blocks);
     `store(i)` hands it back, after which the EMTracker reads on as if it had read every
@@ -250,6 +228,7 @@ class TrackerRows:
         self.last5: list[Reading5 | None] = [None] * n
         self.last6: list[Reading6 | None] = [None] * n
         self.mount = coil_mount(params)
+        self.kernel_mount = _NO_MOUNT if self.mount is None else self.mount
 
     def load(self, i: int, tracker: EMTracker) -> None:
         st = tracker.state
@@ -284,6 +263,49 @@ class TrackerRows:
         for i in rows[self.counts[rows, 1] >= NOISE_BLOCK].tolist():
             self._fill(i, self._trackers[i].draw_noise())
             self.counts[i, 1] = 0
+
+    def read(self, rows: np.ndarray, positions_m: np.ndarray, rotations: np.ndarray) -> tuple[list[Reading5], list[Reading6]]:
+        """The rows `rows` (sorted distinct int64) each read one true coil pose, positions_m
+        (b, 3) and rotations (b, 3, 3), as a period reads the pose it computes: a new noise
+        block where one is used up, then `kernels.tracker_read_rows` (the latency line, the
+        noise, the tracker's arithmetic) and the dropout hold (`reading`). Their readings."""
+        rows = np.asarray(rows, dtype=np.int64)
+        self.refill(rows)
+        m = self.model
+        out = np.empty((len(rows), 19))
+        flags = K.tracker_read_rows(rows, np.array(positions_m, dtype=float), np.array(rotations, dtype=float),
+                                    self.kernel_mount, self.trk, self.line, self.noise, self.counts, self.latency_line,
+                                    m.a, m.b, m.slow, m.jitter, m.sigma5, m.sigma6, self.params.dropout_probability, out)
+        return self.readings(rows, out, bool(flags & K.END_DROPPED))
+
+    def reading(self, r: int, o: np.ndarray, dropped: bool) -> tuple[Reading5, Reading6]:
+        """Row r's Reading objects from the kernel's reading o (18,) (p5, axis5, p6, R6 row-major):
+        a dropped one holds the row's last valid reading (as a tracker's "Missing" is held),
+        marked invalid; a new one becomes the last."""
+        if dropped and self.last5[r] is not None:
+            l5, l6 = self.last5[r], self.last6[r]
+            return Reading5(l5.position_m, l5.axis, False), Reading6(l6.position_m, l6.rotation, False)
+        r5, r6 = Reading5(o[0:3], o[3:6], True), Reading6(o[6:9], o[9:18].reshape(3, 3), True)
+        self.last5[r], self.last6[r] = r5, r6
+        return r5, r6
+
+    def readings(self, rows: np.ndarray, out: np.ndarray, any_dropped: bool) -> tuple[list[Reading5], list[Reading6]]:
+        """`reading` of every row of `rows` from out (b, 19) (the reading and the dropped flag,
+        `kernels.tracker_read_rows`'s layout); `any_dropped` False: none dropped out, so every
+        reading is new."""
+        b, ilist = len(rows), rows.tolist()
+        if any_dropped:
+            pairs = [self.reading(i, out[j, :18], out[j, 18] != 0.0) for j, i in enumerate(ilist)]
+            return [p[0] for p in pairs], [p[1] for p in pairs]
+        # every reading new: the objects made by map, without a Python loop body (a batch's period)
+        r5s = list(map(Reading5, out[:, 0:3], out[:, 3:6], repeat(True, b)))
+        r6s = list(map(Reading6, out[:, 6:9], out[:, 9:18].reshape(b, 3, 3), repeat(True, b)))
+        if b == self.n:
+            self.last5, self.last6 = r5s.copy(), r6s.copy()
+        else:
+            for j, i in enumerate(ilist):
+                self.last5[i], self.last6[i] = r5s[j], r6s[j]
+        return r5s, r6s
 
 
 __all__ = ["NOISE_BLOCK", "EMTracker", "coil_mount", "coil_mount_angle_rad", "NoiseBlock", "NoiseModel", "Reading5", "Reading6", "TrackerRows", "TrackerState"]

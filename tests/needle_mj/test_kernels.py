@@ -11,7 +11,7 @@ from numba import njit
 from needle_mj import geometry as g
 from needle_mj import kernels as K
 from needle_mj.config import SensorParams
-from needle_mj.sensors import NoiseModel, coil_mount
+from needle_mj.sensors import NoiseModel, TrackerRows, coil_mount
 from needle_mj.simulator import Simulator
 from needle_mj.tissue import friction_from_tables
 
@@ -174,10 +174,11 @@ def test_twist_angle_leaves_half_turns_to_the_reference():
 
 
 def test_the_tracker_kernel_applies_the_noise_model():
-    """`tracker_rows`: the slow errors and the position errors are `NoiseModel.step`'s (bit
-    for bit through an identity distortion and zero bias); the axis is the coil axis rotated
-    about a perpendicular by the angle noise (unit, tilted by |e|); the 6-DOF frame is
-    Rc·exp([e]×)."""
+    """`tracker_read_rows` (what every reading runs, `TrackerRows.read` and the period): the
+    slow errors and the position errors are `NoiseModel.step`'s (bit for bit through an
+    identity distortion and zero bias); the axis is the coil axis rotated about a perpendicular
+    by the angle noise (unit, tilted by |e|); the 6-DOF frame is Rc·exp([e]×); with no latency
+    the pose read is this period's."""
     params = SensorParams(jitter_fraction=0.3, error_correlation_time_s=2.0, roll_offset_rad=0.4,
                           axis_tilt_rad=(0.02, -0.01))
     nm = NoiseModel.from_params(params)
@@ -189,13 +190,19 @@ def test_the_tracker_kernel_applies_the_noise_model():
     g5, g6 = rng.normal(size=(b, 5)), rng.normal(size=(b, 6))
     w5, w6 = rng.normal(size=(b, 10)), rng.normal(size=(b, 12))
     want = nm.step(g5, g6, w5, w6)
-    out = np.empty((b, 18))
-    g5k, g6k = g5.copy(), g6.copy()
-    K.tracker_rows(pos, R, np.broadcast_to(np.eye(3), (b, 3, 3)).copy(), np.zeros((b, 3)), M, g5k, g6k, w5, w6,
-                   nm.a, nm.b, nm.slow, nm.jitter, nm.sigma5, nm.sigma6, out)
-    p5, ax5, p6, R6 = K.split_readings(out)
-    np.testing.assert_array_equal(g5k, want[0])
-    np.testing.assert_array_equal(g6k, want[1])
+    rows = TrackerRows(params, b)  # its state set by hand: distortion I, bias 0, the slow errors, one period of noise
+    rows.trk[:, 3:12] = np.eye(3).ravel()
+    rows.trk[:, 12:17], rows.trk[:, 17:23] = g5, g6
+    rows.noise[:, 0, 0:10], rows.noise[:, 0, 10:22], rows.noise[:, 0, 22] = w5, w6, 1.0
+    rows.counts[:, 1] = 0
+    out = np.empty((b, 19))
+    flags = K.tracker_read_rows(np.arange(b), pos.copy(), R.copy(), rows.kernel_mount, rows.trk, rows.line, rows.noise,
+                                rows.counts, rows.latency_line, nm.a, nm.b, nm.slow, nm.jitter, nm.sigma5, nm.sigma6,
+                                params.dropout_probability, out)
+    assert flags == 0 and not out[:, 18].any() and (rows.counts == 1).all()
+    p5, ax5, p6, R6 = out[:, 0:3], out[:, 3:6], out[:, 6:9], out[:, 9:18].reshape(b, 3, 3)
+    np.testing.assert_array_equal(rows.trk[:, 12:17], want[0])
+    np.testing.assert_array_equal(rows.trk[:, 17:23], want[1])
     np.testing.assert_allclose(p5 - pos, want[2][:, :3], rtol=0, atol=1e-16)  # (pos + e) − pos: one rounding of pos
     np.testing.assert_allclose(p6 - pos, want[3][:, :3], rtol=0, atol=1e-16)
     Rc = R @ M

@@ -7,14 +7,39 @@ import pytest
 
 from needle_mj.config import SensorParams
 from needle_mj.geometry import so3_exp
-from needle_mj.sensors import EMTracker
+from needle_mj.sensors import EMTracker, TrackerRows
+
+ROW0 = np.zeros(1, dtype=np.int64)
 
 
-def tracker(seed=0, **kw):
+class Reader:
+    """One tracker read one pose at a time through the path every reading takes: its state in
+    a `TrackerRows` row of one, `TrackerRows.read` (the compiled `kernels.tracker_read_row` the
+    period kernel calls on its coil pose)."""
+
+    def __init__(self, t: EMTracker):
+        self.tracker, self.rows = t, TrackerRows(t.params, 1)
+        self.rows.load(0, t)
+
+    def measure(self, p, R):
+        r5, r6 = self.rows.read(ROW0, p[None], R[None])
+        return r5[0], r6[0]
+
+    def handed_back(self) -> EMTracker:
+        """The tracker with the row's state stored back into it (`TrackerRows.store`)."""
+        self.rows.store(0)
+        return self.tracker
+
+
+def emtracker(seed=0, **kw):
     t = EMTracker(SensorParams(**kw))
     rngs = [np.random.default_rng([seed, k]) for k in range(3)]
     t.reset(*rngs)
     return t
+
+
+def tracker(seed=0, **kw):
+    return Reader(emtracker(seed, **kw))
 
 
 def poses(n, seed=1):
@@ -95,7 +120,7 @@ def test_dropouts_hold_the_last_reading_at_the_set_rate():
 
 def test_distortion_is_a_per_insertion_linear_map():
     t = tracker(position_rms_5dof_m=0, angle_rms_5dof_rad=0, position_rms_6dof_m=0, angle_rms_6dof_rad=0, distortion_per_m=0.01)
-    D = t.distortion
+    D = t.tracker.distortion
     assert not np.allclose(D, np.eye(3))
     for p, R in poses(10):
         np.testing.assert_allclose(t.measure(p, R)[0].position_m, D @ p, atol=1e-15)
@@ -247,7 +272,8 @@ def test_the_noise_block_size_changes_no_reading(monkeypatch):
 
 def test_a_state_handed_over_reads_on_the_same():
     """`EMTracker.state` is all a tracker's next readings depend on besides its Generators:
-    a second tracker given the first one's state and Generators reads what the first would."""
+    a second tracker given the first one's state (stored back from its row) and Generators
+    reads, loaded into another row, what the first would."""
     kw = dict(latency_steps=3, dropout_probability=0.2)
     ps = poses(150)
     ref = tracker(9, **kw)
@@ -255,12 +281,14 @@ def test_a_state_handed_over_reads_on_the_same():
     a = tracker(9, **kw)
     for p, R in ps[:70]:  # mid noise block, with the latency line full
         a.measure(p, R)
-    b = tracker(0, **kw)  # another insertion, then made the first one's
-    for g, h in zip(b.generators, a.generators):
+    first = a.handed_back()
+    b = emtracker(0, **kw)  # another insertion, then made the first one's
+    for g, h in zip(b.generators, first.generators):
         g.bit_generator.state = h.bit_generator.state
-    b.bias_m, b.distortion = a.bias_m, a.distortion
-    b.state = a.state
-    got = [b.measure(p, R) for p, R in ps[70:]]
+    b.bias_m, b.distortion = first.bias_m, first.distortion
+    b.state = first.state
+    again = Reader(b)
+    got = [again.measure(p, R) for p, R in ps[70:]]
     for (g5, g6), (w5, w6) in zip(got, want[70:]):
         np.testing.assert_array_equal(g5.position_m, w5.position_m)
         np.testing.assert_array_equal(g6.rotation, w6.rotation)
