@@ -32,6 +32,7 @@ from pathlib import Path  # noqa: E402
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+from machine import cpu_model, load_average  # noqa: E402 (benchmarks/machine.py: this script's folder)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -51,20 +52,6 @@ CPUS = sorted(os.sched_getaffinity(0))
 
 def pin(n: int) -> None:
     os.sched_setaffinity(0, set(CPUS[:n]))
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def load() -> str:
-    return " / ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 def profiles(seeds) -> np.ndarray:
@@ -397,7 +384,7 @@ def main() -> None:
     rep = 1 if args.quick else 3
     only = set(filter(None, args.only.split(",")))
     want = lambda s: not only or s in only  # noqa: E731
-    start_load = load()
+    start_load = load_average()
     out = [
         f"### Batched simulation ({datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC)",
         "",
@@ -421,7 +408,7 @@ def main() -> None:
         out += section_closed_loop(rep, (1, 8) if args.quick else (1, 4, 8, 16, 32))
     if want("estimators"):
         out += section_estimators(B)
-    out.append(f"Load average at the end: {load()}.")
+    out.append(f"Load average at the end: {load_average()}.")
     pin(len(CPUS))
     print("\n".join(out))
 

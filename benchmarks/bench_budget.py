@@ -48,6 +48,8 @@ import time  # noqa: E402
 from datetime import datetime, timezone  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+from machine import cpu_model, load_average  # noqa: E402 (benchmarks/machine.py: this script's folder)
+
 REPO = Path(__file__).resolve().parents[1]
 OLD_COMMIT = "e5c908a"
 """The last commit before issue 11's restructuring and MuJoCo settings (2026-12-17)."""
@@ -194,20 +196,6 @@ def describe(tree: Path) -> str:
     return res.stdout.strip() if res.returncode == 0 else "not a git checkout"
 
 
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def load() -> str:
-    return " / ".join(f"{x:.2f}" for x in os.getloadavg())
-
-
 def fmt(us: float | None) -> tuple[str, str]:
     if us is None:
         return "n/a", "n/a"
@@ -279,14 +267,14 @@ def main(argv: list[str] | None = None) -> int:
         if not trees:
             trees = {"old": extract(args.old_commit, Path(tmp)), "new": REPO}
         labels = list(trees)
-        start_load, started = load(), datetime.now(timezone.utc)
+        start_load, started = load_average(), datetime.now(timezone.utc)
         results: dict = {lab: {p: [] for p in presets} for lab in labels}
         for r in range(args.rounds):
             for p in presets:
                 for lab in labels:
                     results[lab][p].append(run_worker(trees[lab], p, args, args.cpu))
-            print(f"round {r + 1}/{args.rounds} done ({load()})", file=sys.stderr, flush=True)
-        end_load = load()
+            print(f"round {r + 1}/{args.rounds} done ({load_average()})", file=sys.stderr, flush=True)
+        end_load = load_average()
 
     first = results[labels[0]][presets[0]][0]
     desc = {lab: (f"commit {args.old_commit}" if lab == "old" and not args.tree else describe(t)) for lab, t in trees.items()}

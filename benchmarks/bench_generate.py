@@ -27,20 +27,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+from machine import cpu_model  # benchmarks/machine.py: this script's folder
 
 
 def _files(d: Path) -> dict[str, bytes]:
     return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
 
 
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def main() -> int:
@@ -96,7 +89,7 @@ def main() -> int:
     lines = [
         f"### `needle-mj generate` — {args.insertions} {args.tissue} insertions, seed {args.seed} (oracle in the loop)",
         "",
-        f"Machine: {os.cpu_count()} cores, {_cpu_model()}; load average at start {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} "
+        f"Machine: {os.cpu_count()} cores, {cpu_model()}; load average at start {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} "
         f"(shared machine). needle-mj {__version__}, Python {platform.python_version()}.",
         f"Command: `needle-mj generate --tissue {args.tissue} --insertions {args.insertions} --seed {args.seed} --out {args.out} --workers K`. "
         f"Rerun (into directories that do not exist yet): `python benchmarks/bench_generate.py --out DIR"

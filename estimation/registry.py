@@ -16,7 +16,7 @@ Installed packages add estimators through the `needle_mj.estimators` entry-point
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -214,6 +214,18 @@ def _first_line(err: BaseException) -> str:
 def available() -> list[str]:
     """Registered estimator names and installed plugin names, sorted."""
     return sorted(set(_FACTORIES) | set(_plugin_entry_points()))
+
+
+def check_names(names: Sequence[str], error: type[ValueError], empty: str) -> None:
+    """Refuse, as `error` (one line), a list of estimator names that is empty or holds an empty
+    name (the message `empty`, which says what to give) or a name `available()` does not know
+    (`evaluate` and `benchmark` check their estimators with it before any work)."""
+    if not names or any(not n for n in names):
+        raise error(empty)
+    known = available()
+    for n in names:
+        if n not in known:
+            raise error(f"unknown estimator {n!r}: choose from {', '.join(known)}")
 
 
 def make_estimator(name: str, model_dir: str | Path | None = None, **options: Any) -> Estimator:

@@ -534,7 +534,8 @@ def chain_step_rows(q, J, sign, alpha, f, thr, fu, vd, max_iter, tangent, x, Jn,
 
 @njit_cached()
 def _mm(A, B, C):
-    """C = A·B (small matrices; C must alias neither)."""
+    """C = A·B (small matrices; C must alias neither). A·Bᵀ is `_mm(A, B.T, C)`: the same sums in
+    the same order on a transposed view."""
     n, m, p = A.shape[0], A.shape[1], B.shape[1]
     for i in range(n):
         for j in range(p):
@@ -545,22 +546,10 @@ def _mm(A, B, C):
 
 
 @njit_cached()
-def _mmt(A, B, C):
-    """C = A·Bᵀ (small matrices; C must alias neither)."""
-    n, m, p = A.shape[0], A.shape[1], B.shape[0]
-    for i in range(n):
-        for j in range(p):
-            acc = 0.0
-            for k in range(m):
-                acc += A[i, k] * B[j, k]
-            C[i, j] = acc
-
-
-@njit_cached()
 def _sandwich(F, P, T, out):
     """out = F·P·Fᵀ (T scratch, as P)."""
     _mm(F, P, T)
-    _mmt(T, F, out)
+    _mm(T, F.T, out)
 
 
 @njit_cached()
@@ -654,7 +643,7 @@ def torsion_update_rows(R, p, P, scale, chain, tangent, sign, alpha_prev, u1, dt
         fa = math.atan2(s, vz) / s if s > 1e-12 else 1.0
         y[0], y[1], y[2], y[3], y[4] = pos[r, 0] - p[r, 0], pos[r, 1] - p[r, 1], pos[r, 2] - p[r, 2], vx * fa, vy * fa
         Pr = P[r]
-        _mmt(Pr, H, PHt)
+        _mm(Pr, H.T, PHt)
         _mm(H, PHt, S)
         for i in range(5):
             for j in range(5):
@@ -690,7 +679,7 @@ def torsion_update_rows(R, p, P, scale, chain, tangent, sign, alpha_prev, u1, dt
                 KH[i, j] = (1.0 if i == j else 0.0) - KH[i, j]
         _sandwich(KH, Pr, T, Pn)
         _mm(K, Rm, KR)
-        _mmt(KR, K, T)
+        _mm(KR, K.T, T)
         for i in range(7):
             for j in range(7):
                 Pn[i, j] += T[i, j]

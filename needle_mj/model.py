@@ -182,17 +182,4 @@ def build_spec(
     return spec
 
 
-def build_model(
-    needle: NeedleParams,
-    numerics: NumericsParams,
-    channel: ChannelPath | None = None,
-    n_obstacles: int = 0,
-    obstacle_max_radius_m: float = 0.005,
-    obstacle_half_length_m: float = 0.04,
-    elastic_grip: bool = False,
-) -> mujoco.MjModel:
-    return build_spec(needle, numerics, channel, n_obstacles, obstacle_max_radius_m, obstacle_half_length_m,
-                      elastic_grip).compile()
-
-
-__all__ = ["build_model", "build_spec", "collar_joint", "grip_tendon", "link_spans_m", "models_dir", "node_positions_m"]
+__all__ = ["build_spec", "collar_joint", "grip_tendon", "link_spans_m", "models_dir", "node_positions_m"]

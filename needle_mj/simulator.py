@@ -45,7 +45,7 @@ from needle_mj.config import (
     load_tissue,
 )
 from needle_mj.geometry import frame_with_z, mat_to_quat, rot_z
-from needle_mj.model import build_model, link_spans_m, node_positions_m
+from needle_mj.model import build_spec, link_spans_m, node_positions_m
 from needle_mj.obstacles import Capsule, generate_obstacles
 from needle_mj.path import ChannelPath, TissuePath
 from needle_mj.period import DataRows, InsertionState, Observation, PeriodRows
@@ -101,12 +101,12 @@ class Simulator:
         self.channel = ChannelPath.from_route(self.setup.route)
         self.n_obstacles = self.preset.obstacles.count if self.preset.obstacles else 0
         obs_params = self.preset.obstacles
-        self.model: mujoco.MjModel = build_model(
+        self.model: mujoco.MjModel = build_spec(
             self.needle, self.numerics, self.channel, self.n_obstacles,
             obstacle_max_radius_m=obs_params.radius_range_m[1] if obs_params else 0.005,
             obstacle_half_length_m=obs_params.length_m / 2 if obs_params else 0.04,
             elastic_grip=self.preset.friction.presliding_rad > 0.0,
-        )
+        ).compile()
         self._chain = TorsionChain(self.model, self.needle, self.numerics)
         self._tracker = EMTracker(self.sensor_params)
         self._act_latency = self.setup.actuator_latency_steps

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from needle_mj.config import NeedleParams, NumericsParams
-from needle_mj.model import build_model, link_spans_m
+from needle_mj.model import build_spec, link_spans_m
 from needle_mj.torsion import TorsionChain
 
 
@@ -33,7 +33,7 @@ def tip_twist(torque_nm: float, needle: NeedleParams) -> float:
 def straight_chain(needle: NeedleParams, m_f: float, numerics: NumericsParams | None = None) -> TorsionChain:
     """A bare chain (no path) with uniform Coulomb friction m_f (N·m/m), no viscous term."""
     numerics = numerics or NumericsParams()
-    chain = TorsionChain(build_model(needle, numerics), needle, numerics)
+    chain = TorsionChain(build_spec(needle, numerics).compile(), needle, numerics)
     chain.reset()
     spans = link_spans_m(needle)
     chain.set_friction(m_f * (spans[:, 1] - spans[:, 0]), np.zeros(needle.n_links))

@@ -24,15 +24,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from needle_mj.config import (
-    NeedleParams,
-    NumericsParams,
-    SensorParams,
-    SetupParams,
-    TissuePreset,
-    load_tissue,
-    params_sections,
-)
+from needle_mj.config import (NeedleParams, NumericsParams, SensorParams, SetupParams, TissuePreset, load_tissue,
+                              params_sections)
 from needle_mj.dataset import is_simulated
 
 if TYPE_CHECKING:  # (for annotations only: the simulator loads MuJoCo, which an estimator's world does not need)

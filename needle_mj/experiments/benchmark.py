@@ -199,17 +199,12 @@ def run_benchmark(
     """Run (or resume) the benchmark of `estimators` into `out`; see the module docstring.
     Raises BenchmarkError / OutputError / ValueError (one line) before any work for an
     unknown estimator, lstm without a model, a bad model or real dataset, or a foreign out."""
-    from estimation.registry import available
+    from estimation.registry import check_names
 
     say = progress or (lambda msg: None)
     out = Path(out)
     names = [str(n).strip() for n in estimators]
-    if not names or any(not n for n in names):
-        raise BenchmarkError("give at least one estimator name, e.g. rigid ekf")
-    known = available()
-    for n in names:
-        if n not in known:
-            raise BenchmarkError(f"unknown estimator {n!r}: choose from {', '.join(known)}")
+    check_names(names, BenchmarkError, "give at least one estimator name, e.g. rigid ekf")
     if len(set(names)) != len(names):
         raise BenchmarkError("an estimator is listed twice")
     if model_dir is not None:

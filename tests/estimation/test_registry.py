@@ -213,3 +213,13 @@ def test_a_manifest_world_is_a_recording_unless_generate_wrote_it(tmp_path):
     ds = load(synthetic_dataset(tmp_path / "d", n_insertions=1))[0]
     assert World.from_manifest(ds.manifest).recording
     assert World.from_manifest({}).tissue is None
+
+
+def test_check_names_refuses_empty_and_unknown_names_as_the_callers_error():
+    class Refused(ValueError):
+        pass
+
+    registry.check_names(["rigid", "ekf"], Refused, "give one")
+    for names, match in (([], "give one"), (["rigid", ""], "give one"), (["rigid", "nope"], "unknown estimator 'nope': choose from")):
+        with pytest.raises(Refused, match=match):
+            registry.check_names(names, Refused, "give one")

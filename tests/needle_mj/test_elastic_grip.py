@@ -17,7 +17,7 @@ import pytest
 
 from needle_mj.batch import BatchSimulator
 from needle_mj.config import NeedleParams, NumericsParams, load_tissue
-from needle_mj.model import build_model
+from needle_mj.model import build_spec
 from needle_mj.simulator import Simulator
 from needle_mj.torsion import TorsionChain
 
@@ -26,7 +26,7 @@ TOL = 0.02  # the torsion validation's 2 % (tests/needle_mj/test_torsion.py)
 
 def _tip_held_chain(needle: NeedleParams, F: float, phi: float) -> TorsionChain:
     numerics = NumericsParams()
-    chain = TorsionChain(build_model(needle, numerics, elastic_grip=True), needle, numerics)
+    chain = TorsionChain(build_spec(needle, numerics, elastic_grip=True).compile(), needle, numerics)
     chain.reset()
     held = np.zeros(needle.n_links)
     held[-1] = F
@@ -77,8 +77,8 @@ def test_tip_grip_closed_forms(n_links, phi):
 
 def test_off_adds_nothing():
     needle, numerics = NeedleParams(n_links=8), NumericsParams()
-    assert build_model(needle, numerics).nv == 8
-    assert build_model(needle, numerics, elastic_grip=True).nv == 16
+    assert build_spec(needle, numerics).compile().nv == 8
+    assert build_spec(needle, numerics, elastic_grip=True).compile().nv == 16
     brain = load_tissue("brain")
     assert brain.friction.presliding_rad == 0.0
     assert "presliding_rad" not in brain.model_dump()["friction"]

@@ -57,5 +57,5 @@ def test_replay_applies_a_record_through_the_world():
     base = ReplayModel.from_tissue("gelatin", needle=NeedleParams(n_links=8))
     m = base.calibrated(RECORD)
     assert m.world == base.world.calibrated(RECORD) and (m.numerics, m.label) == (base.numerics, base.label)
-    assert m.setup == RECORD.setup_for(base.setup) and m.preset == base.preset
-    assert dataclasses.replace(m.world, setup=m.setup.replaying_executed_rates()).simulator().setup == m.simulator().setup
+    assert m.world.setup == RECORD.setup_for(base.world.setup) and m.world.tissue == base.world.tissue
+    assert dataclasses.replace(m.world, setup=m.world.setup.replaying_executed_rates()).simulator().setup == m.simulator().setup

@@ -162,18 +162,13 @@ class EvaluateSpec(RunSpec):
         cannot use (e.g. another feature definition). randomize: each trial draws its start state
         and the other per-insertion quantities from the preset's `[randomize]` table, as
         `generate --randomize` does (a preset without one runs every trial with its own values)."""
-        from estimation.registry import available
+        from estimation.registry import check_names
 
         preset = cls.load_preset(tissue)
         seed = cls.checked_seed(seed)
         n_trials = cls.checked_count(n_trials, "trials", MAX_TRIALS)
         names = tuple(str(n).strip() for n in estimators)
-        if not names or any(not n for n in names):
-            raise EvaluateError("give at least one estimator, e.g. lstm,ekf,rigid,oracle (no empty names)")
-        known = available()
-        for n in names:
-            if n not in known:
-                raise EvaluateError(f"unknown estimator {n!r}: choose from {', '.join(known)}")
+        check_names(names, EvaluateError, "give at least one estimator, e.g. lstm,ekf,rigid,oracle (no empty names)")
         dup = sorted({n for n in names if names.count(n) > 1})
         if dup:
             raise EvaluateError(f"estimator {dup[0]!r} is listed twice")

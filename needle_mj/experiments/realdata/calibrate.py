@@ -408,7 +408,7 @@ class _Space:
 
 def _space(base: rp.ReplayModel, fit_prewind: bool) -> _Space:
     """The parameters, their start (the base preset's values, no pre-wind), bounds and scales."""
-    fr = base.preset.friction
+    fr = base.world.tissue.friction
     names = ["channel_scale", "tissue_coulomb_nm_per_m", "tissue_viscous_nms_per_m"] + (["prewind_rad"] if fit_prewind else [])
     x0 = [0.0, math.log10(max(fr.coulomb_nm_per_m, 1e-4)), math.log10(max(fr.viscous_nms_per_m, 1e-6))]
     lo = [math.log10(BOUNDS[n][0]) for n in names[:3]]
@@ -454,9 +454,9 @@ class _Objective:
         each tracker latency of lat_range (L,), at coordinates x (clipped to the bounds)."""
         v = self.space.decode(np.clip(np.asarray(x, dtype=float), self.space.lo, self.space.hi))
         b = self.base
-        model = b.with_world(tissue=with_friction(b.preset, v["tissue_coulomb_nm_per_m"], v["tissue_viscous_nms_per_m"],
+        model = b.with_world(tissue=with_friction(b.world.tissue, v["tissue_coulomb_nm_per_m"], v["tissue_viscous_nms_per_m"],
                                                   v.get("presliding_rad")),
-                             setup=setup_scaled(b.setup, v["channel_scale"]))
+                             setup=setup_scaled(b.world.setup, v["channel_scale"]))
         ins = [self.insertions[i] for i in part]
         # nominal always: the calibrated preset predicts insertions whose realization is unknown
         reps = rp.simulate(model, ins, [self.seeds[i] for i in part], nominal=True,
@@ -667,7 +667,7 @@ def calibrate(
     fit, held = [by_id[i] for i in fit_ids], [by_id[i] for i in held_ids]
     sensed = not rp.is_simulated(ds.manifest)
 
-    fit_model = base.with_world(needle=base.needle.model_copy(update={"n_links": min(fit_links, base.needle.n_links)}))
+    fit_model = base.with_world(needle=base.world.needle.model_copy(update={"n_links": min(fit_links, base.world.needle.n_links)}))
     objective = objective_for(fit_model, fit, ds.manifest, fit_prewind=sensed, fit_latency=sensed, threads=threads)
     data = {"fit": list(fit), "held": list(held), "manifest": dict(ds.manifest), "threads": threads}
     with contextlib.ExitStack() as stack:
@@ -698,20 +698,20 @@ def _calibrate_with(ds, base, fit_model, objective, pool, data, ids, fit_ids, he
                     name, dataset_label, on_eval, t0, c0, workers) -> CalibrationReport:
     fit, held = data["fit"], data["held"]
     geo = curvature_and_offset(fit)
-    noise = sensor_noise(fit, base.sensor.jitter_fraction, base.sensor.error_correlation_time_s)
+    noise = sensor_noise(fit, base.world.sensor.jitter_fraction, base.world.sensor.error_correlation_time_s)
     tor = fit_torsion(fit_model, fit, ds.manifest, fit_prewind=sensed, fit_latency=sensed, max_evals=max_evals,
                       threads=data["threads"], objective=objective, pool=pool, on_eval=on_eval)
     v = tor.values
     fit_wall = time.perf_counter() - t0
 
     # the calibrated preset: fitted values over the base preset's priors
-    p0 = base.preset
+    p0 = base.world.tissue
     cur = p0.curvature.model_copy(update={"mean_per_m": geo["kappa_per_m"], "spread_per_m": geo["spread_per_m"],
                                           **({"sideslip_rad": tuple(geo["sideslip_rad"])} if "sideslip_rad" in geo else {})})
     sensor = {**p0.sensor, "position_rms_5dof_m": noise["position_rms_5dof_m"], "angle_rms_5dof_rad": noise["angle_rms_5dof_rad"],
               "roll_offset_rad": geo["roll_offset_rad"], "axis_tilt_rad": geo["axis_tilt_rad"],
               "coil_setback_m": geo["coil_setback_m"], "latency_steps": tor.latency_steps}
-    setup = setup_scaled(base.setup, v["channel_scale"])
+    setup = setup_scaled(base.world.setup, v["channel_scale"])
     prewind = v.get("prewind_rad", 0.0)
     pname = name or f"{p0.name}-calibrated"
     # the fitted channel friction is the set-up's: it goes into the preset's [setup] table
@@ -724,7 +724,7 @@ def _calibrate_with(ds, base, fit_model, objective, pool, data, ids, fit_ids, he
 
     # held-out figures: base preset, calibrated, θ = α, backlash fitted on the fit part
     width = rp.fit_play_width(fit)
-    cal_model = rp.ReplayModel(World.of_tissue(preset, needle=base.needle), base.numerics, pname)
+    cal_model = rp.ReplayModel(World.of_tissue(preset, needle=base.world.needle), base.numerics, pname)
     finals = [("replay", {"which": "held", "model": base, "prewind_rad": None, "width": width}),
               ("replay", {"which": "held", "model": cal_model, "prewind_rad": prewind, "width": width}),
               ("replay", {"which": "fit", "model": cal_model, "prewind_rad": prewind, "width": width})]
@@ -750,7 +750,7 @@ def _calibrate_with(ds, base, fit_model, objective, pool, data, ids, fit_ids, he
                                 f"preset's values; each evaluation's replay in {PARTS} fixed parts on the worker processes",
                       "max_evals": max_evals, "n_evals": tor.n_evals, "stop": tor.stop,
                       "tolerance": {"fatol_rmse": TOL_RMSE, "xatol": TOL_X},
-                      "wall_s": tor.wall_s, "workers": workers, "fit_links": fit_model.needle.n_links,
+                      "wall_s": tor.wall_s, "workers": workers, "fit_links": fit_model.world.needle.n_links,
                       "bounds": {k: list(b) for k, b in BOUNDS.items()}},
         "fitted": {
             "torsion (replay objective)": {
@@ -771,12 +771,12 @@ def _calibrate_with(ds, base, fit_model, objective, pool, data, ids, fit_ids, he
                                              "position_jitter_m": noise["position_jitter_m"], "angle_jitter_rad": noise["angle_jitter_rad"]},
         },
         "fixed_at_prior": {
-            "needle.shear_modulus_pa": base.needle.shear_modulus_pa, "setup.viscous_nms_per_m": base.setup.viscous_nms_per_m,
+            "needle.shear_modulus_pa": base.world.needle.shear_modulus_pa, "setup.viscous_nms_per_m": base.world.setup.viscous_nms_per_m,
             "friction.stick_slip_ratio": fr0.stick_slip_ratio, "friction.coulomb_spread": fr0.coulomb_spread,
             "friction.depth_variation": fr0.depth_variation, "curvature.depth_variation": p0.curvature.depth_variation,
-            "sensor.jitter_fraction": base.sensor.jitter_fraction, "sensor.error_correlation_time_s": base.sensor.error_correlation_time_s,
+            "sensor.jitter_fraction": base.world.sensor.jitter_fraction, "sensor.error_correlation_time_s": base.world.sensor.error_correlation_time_s,
             "sensor 6-DOF noise, bias, distortion, dropouts": "base preset",
-            **({} if sensed else {"prewind_rad": 0.0, "sensor.latency_steps": base.sensor.latency_steps}),
+            **({} if sensed else {"prewind_rad": 0.0, "sensor.latency_steps": base.world.sensor.latency_steps}),
         },
         "not_identifiable": "G and friction only enter the roll as friction/GJ; the values above are effective "
                             "values for G at its prior",

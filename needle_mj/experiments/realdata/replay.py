@@ -55,15 +55,7 @@ from typing import Any
 import numpy as np
 
 from needle_mj import constants as C
-from needle_mj.config import (
-    ConfigError,
-    NeedleParams,
-    NumericsParams,
-    SensorParams,
-    SetupParams,
-    TissuePreset,
-    params_sections,
-)
+from needle_mj.config import ConfigError, NeedleParams, NumericsParams, TissuePreset, params_sections
 from needle_mj.dataset import is_simulated  # noqa: F401 (re-exported: replay's callers ask it)
 from needle_mj.geometry import from_swing_twist
 from needle_mj.io import Writer, atomic_path, prepare_publish, publishing, write_bytes_atomic
@@ -121,28 +113,9 @@ class ReplayModel:
             raise ReplayError(str(err)) from None
         return cls(world if needle is None else replace(world, needle=needle), numerics, "dataset")
 
-    @property
-    def preset(self) -> TissuePreset:
-        return self.world.tissue
-
-    @property
-    def needle(self) -> NeedleParams:
-        return self.world.needle
-
-    @property
-    def setup(self) -> SetupParams:
-        return self.world.setup
-
-    @property
-    def sensor(self) -> SensorParams:
-        return self.world.sensor
-
     def with_world(self, **changes: Any) -> "ReplayModel":
         """This model in its world with `changes` (World fields: tissue, needle, setup, sensor)."""
         return replace(self, world=replace(self.world, **changes))
-
-    def with_preset(self, preset: TissuePreset) -> "ReplayModel":
-        return self.with_world(tissue=preset)
 
     def calibrated(self, calibration: Calibration) -> "ReplayModel":
         """This model with a calibration record applied (`World.calibrated`)."""
@@ -152,7 +125,7 @@ class ReplayModel:
         """The simulator that replays: the recorded α is what the actuator executed, so the
         set-up's actuator latency (a delay between a roll command and its execution) must
         not delay it a second time, nor the drive's timing drop a reversal it already made."""
-        return replace(self.world, setup=self.setup.replaying_executed_rates()).simulator(self.numerics)
+        return replace(self.world, setup=self.world.setup.replaying_executed_rates()).simulator(self.numerics)
 
 
 def nominal_preset(preset: TissuePreset) -> TissuePreset:
@@ -250,7 +223,7 @@ def simulate(
     from needle_mj.batch import BatchSimulator
 
     if nominal:
-        model = model.with_preset(nominal_preset(model.preset))
+        model = model.with_world(tissue=nominal_preset(model.world.tissue))
     drives = [drive_from_encoders(c) for c in insertions]
     scalar = np.ndim(prewind_rad) == 0
     pws = [float(prewind_rad)] * len(insertions) if scalar else [float(x) for x in prewind_rad]
@@ -576,7 +549,7 @@ def replay(
     real = resolve_realization(realization, manifest)
     sensed = not is_simulated(manifest)
     ids = [int(c["insertion"][0]) for c in insertions]
-    latency = model.sensor.latency_steps if sensed else 0
+    latency = model.world.sensor.latency_steps if sensed else 0
     estimates = None
     if isinstance(prewind_rad, str):
         if prewind_rad != "estimate":
@@ -638,7 +611,7 @@ def replay(
                          "width_rad": width, "width_deg": math.degrees(width), "fit_on": source, "in_sample": in_sample},
         },
         "dead_band": dead_band_table(bands(rolls), bands(theta_sim)),
-        "tissue": model.preset.name,
+        "tissue": model.world.tissue.name,
         "model": model.label,
         "realization": real,
         "roll_is_sensed": sensed,
@@ -647,7 +620,7 @@ def replay(
         "prewind": {"source": "estimated per recording (replay.estimate_prewinds)" if estimates is not None else "given",
                     "per_insertion_rad": pws,
                     **({"estimates": [e.to_json() for e in estimates]} if estimates is not None else {})},
-        "n_links": model.needle.n_links,
+        "n_links": model.world.needle.n_links,
         "own_commands": all(r.own_commands for r in reps),
         "max_alpha_error_rad": max_alpha_err,
         "wall_s": time.perf_counter() - t0,

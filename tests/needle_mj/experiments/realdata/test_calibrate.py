@@ -205,7 +205,7 @@ def test_written_preset_loads_and_replays_with_its_calibration_record(perturbed,
     rows = {r["insertion"]: r["rmse"] for r in full["per_insertion"]}
     _, ins = load(path)
     model = rp.ReplayModel.from_tissue(p, needle=NeedleParams(n_links=LINKS)).calibrated(rec)
-    assert model.setup == rec.setup_for(p.setup_params()) and model.world.calibration is rec
+    assert model.world.setup == rec.setup_for(p.setup_params()) and model.world.calibration is rec
     mine = rp.replay(model, [c for c in ins if int(c["insertion"][0]) in held], {"seed": None}, realization="nominal",
                      play_width_rad=1.0, prewind_rad=rec.prewind_rad)
     for r in mine.results["per_insertion"]:
@@ -335,7 +335,7 @@ def test_the_fit_is_the_same_on_two_workers_and_starts_at_the_base_preset(tmp_pa
     with WorkerPool(cal._worker_job, workers=2, initializer=cal._worker_init, initargs=(obj, {})) as pool:
         there = cal.fit_torsion(base, ins, ds.manifest, objective=obj, pool=pool, **kw)
     assert there.history == here.history and there.values == here.values
-    fr = base.preset.friction
+    fr = base.world.tissue.friction
     first = here.history[0]
     assert (first["channel_scale"], first["tissue_coulomb_nm_per_m"], first["tissue_viscous_nms_per_m"]) == (
         1.0, fr.coulomb_nm_per_m, fr.viscous_nms_per_m)

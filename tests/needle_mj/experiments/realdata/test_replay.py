@@ -236,14 +236,14 @@ def test_estimate_prewinds_recovers_a_known_pre_wind_of_either_sign(tmp_path, pr
     ds, ins = synthetic_recording(tmp_path, prewind)
     assert not rp.is_simulated(ds.manifest)
     model = rp.ReplayModel.from_tissue(nominal_small_preset(), needle=NeedleParams(n_links=LINKS))
-    est = rp.estimate_prewinds(model, ins, latency_steps=model.sensor.latency_steps)
+    est = rp.estimate_prewinds(model, ins, latency_steps=model.world.sensor.latency_steps)
     assert [e.insertion for e in est] == [int(c["insertion"][0]) for c in ins]
     for e in est:  # to the grid's 0.05 rad
         assert e.prewind_rad == pytest.approx(prewind, abs=0.026)
         assert e.rmse <= e.rmse_untwisted
         if prewind:
             assert e.rmse < 0.1 * e.rmse_untwisted  # the twist explains what an untwisted shaft cannot
-    back = rp.estimate_prewinds(model, [mirrored(c) for c in ins], latency_steps=model.sensor.latency_steps)
+    back = rp.estimate_prewinds(model, [mirrored(c) for c in ins], latency_steps=model.world.sensor.latency_steps)
     assert [e.prewind_rad for e in back] == pytest.approx([-e.prewind_rad for e in est], abs=0.026)
 
 
