@@ -54,7 +54,7 @@ class Calibration:
 
 @dataclass(frozen=True)
 class World:
-    """What an estimator may be told about its run.
+    """A run's world: what is simulated (`simulator`), and what an estimator may be told about it.
 
     tissue, needle, setup, sensor: the run's configuration (None where unknown, e.g. a
         dataset whose manifest lacks that section). sensor carries the tracker's 5-DOF RMS,
