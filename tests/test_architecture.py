@@ -149,6 +149,32 @@ def test_the_app_imports_every_command_module_and_lists_none_as_an_entry_point()
     assert project["scripts"]["needle-mj"] == f"{APP}:main"
 
 
+COMMAND_LINES_MAX = 60
+"""docs/conventions.md: a command function is at most 60 lines, its options included."""
+
+
+def _long_functions(tree: ast.Module, limit: int) -> list[str]:
+    return sorted(f"{n.name} ({n.end_lineno - n.lineno + 1} lines)" for n in ast.walk(tree)
+                  if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.end_lineno - n.lineno + 1 > limit)
+
+
+def test_command_functions_are_short_and_at_module_level():
+    cli = sorted(m for m in MODULES if layer(m) == 3)
+    long = {m: got for m in cli if (got := _long_functions(ast.parse(MODULES[m].read_text()), COMMAND_LINES_MAX))}
+    assert not long, long
+    # each module's register(app) only adds its module-level commands: nothing defined inside it
+    for m in cli:
+        for n in ast.parse(MODULES[m].read_text()).body:
+            if isinstance(n, ast.FunctionDef) and n.name == "register":
+                nested = [s.name for s in ast.walk(n) if isinstance(s, ast.FunctionDef) and s is not n]
+                assert not nested, f"{m}.register defines {nested}"
+
+
+def test_the_length_check_can_fail():
+    tree = ast.parse("def f():\n" + "    x = 1\n" * COMMAND_LINES_MAX)
+    assert _long_functions(tree, COMMAND_LINES_MAX) == [f"f ({COMMAND_LINES_MAX + 1} lines)"]
+
+
 @pytest.mark.parametrize("name", sorted(MODULES))
 def test_no_upward_import(name):
     bad = sorted(m for m in GRAPH[name] if layer(m) > layer(name))

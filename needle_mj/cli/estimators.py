@@ -25,6 +25,8 @@ from typing import Annotated
 
 import typer
 
+from needle_mj.cli.support import UserError, console, guarded
+
 PAPER_VAL_RMSE = 0.0457
 
 
@@ -49,119 +51,120 @@ def _check_learning_rate(value: float, option: str) -> None:
         raise UserError(f"{option}: {str(err).replace('cannot be physical', 'cannot train')}") from None
 
 
-def register(app: typer.Typer) -> None:
-    from needle_mj.cli.support import UserError, console, guarded
+@guarded
+def train(
+    dataset: Annotated[Path, typer.Argument(help="Dataset directory (contract schema).")],
+    out: Annotated[Path, typer.Option("--out", help="Model directory to write (replaced if it is a model directory).")],
+    seed: Annotated[int, typer.Option(min=0, help="Root seed: split, initialisation, mini-batch order.")] = 0,
+    epochs: Annotated[int, typer.Option(min=1, help="Maximum epochs (early stopping may end sooner).")] = 300,
+    patience: Annotated[int, typer.Option(min=1, help="Epochs without a better validation RMSE before stopping.")] = 40,
+    hidden_size: Annotated[int, typer.Option(min=1, max=1024, help="LSTM units (paper: 30).")] = 30,
+    ensemble: Annotated[int, typer.Option(min=1, max=64, help="Members trained on disjoint validation folds.")] = 1,
+    batch_size: Annotated[int, typer.Option(min=1, help="Insertions per mini-batch.")] = 16,
+    learning_rate: Annotated[float, typer.Option(help="Adam learning rate.")] = 5e-3,
+    dropout: Annotated[float, typer.Option(help="Dropout between the fully connected layers.")] = 0.2,
+    threads: Annotated[int, typer.Option(min=1, max=2, help="torch threads. The weights depend on it: bit-identical for the same seed and thread count, not across counts (it is recorded in config.json).")] = 2,
+    tune_ekf: Annotated[bool, typer.Option("--tune-ekf/--no-tune-ekf", help="Also tune the EKF's Q on the training split (MODEL/ekf.json).")] = True,
+    init: Annotated[Path | None, typer.Option("--init", help="Warm-start from this model directory and fine-tune (its lineage is recorded).")] = None,
+    freeze: Annotated[str | None, typer.Option("--freeze", help="With --init: layer groups to keep frozen, comma-separated (lstm, fc, out).")] = None,
+    finetune_lr: Annotated[float | None, typer.Option("--finetune-lr", help="With --init: Adam learning rate for fine-tuning (default 1e-3).")] = None,
+    target: Annotated[str, typer.Option("--target", help=(
+        "Training label: roll (the dataset's roll column) or tracker (the 6-DOF tracker's roll from sensor6_quat_*, "
+        "relative to its first reading, as a real recording's roll is made). Recorded in config.json training.target."))] = "roll",
+) -> None:
+    """Train the paper's LSTM roll estimator (split by insertion, ~89/11, seeded); with
+    --init, fine-tune a trained model on DATASET instead."""
+    from estimation.training import check_out, load, train as run_train, write_model
 
-    @app.command()
-    @guarded
-    def train(
-        dataset: Annotated[Path, typer.Argument(help="Dataset directory (contract schema).")],
-        out: Annotated[Path, typer.Option("--out", help="Model directory to write (replaced if it is a model directory).")],
-        seed: Annotated[int, typer.Option(min=0, help="Root seed: split, initialisation, mini-batch order.")] = 0,
-        epochs: Annotated[int, typer.Option(min=1, help="Maximum epochs (early stopping may end sooner).")] = 300,
-        patience: Annotated[int, typer.Option(min=1, help="Epochs without a better validation RMSE before stopping.")] = 40,
-        hidden_size: Annotated[int, typer.Option(min=1, max=1024, help="LSTM units (paper: 30).")] = 30,
-        ensemble: Annotated[int, typer.Option(min=1, max=64, help="Members trained on disjoint validation folds.")] = 1,
-        batch_size: Annotated[int, typer.Option(min=1, help="Insertions per mini-batch.")] = 16,
-        learning_rate: Annotated[float, typer.Option(help="Adam learning rate.")] = 5e-3,
-        dropout: Annotated[float, typer.Option(help="Dropout between the fully connected layers.")] = 0.2,
-        threads: Annotated[int, typer.Option(min=1, max=2, help="torch threads. The weights depend on it: bit-identical for the same seed and thread count, not across counts (it is recorded in config.json).")] = 2,
-        tune_ekf: Annotated[bool, typer.Option("--tune-ekf/--no-tune-ekf", help="Also tune the EKF's Q on the training split (MODEL/ekf.json).")] = True,
-        init: Annotated[Path | None, typer.Option("--init", help="Warm-start from this model directory and fine-tune (its lineage is recorded).")] = None,
-        freeze: Annotated[str | None, typer.Option("--freeze", help="With --init: layer groups to keep frozen, comma-separated (lstm, fc, out).")] = None,
-        finetune_lr: Annotated[float | None, typer.Option("--finetune-lr", help="With --init: Adam learning rate for fine-tuning (default 1e-3).")] = None,
-        target: Annotated[str, typer.Option("--target", help=(
-            "Training label: roll (the dataset's roll column) or tracker (the 6-DOF tracker's roll from sensor6_quat_*, "
-            "relative to its first reading, as a real recording's roll is made). Recorded in config.json training.target."))] = "roll",
-    ) -> None:
-        """Train the paper's LSTM roll estimator (split by insertion, ~89/11, seeded); with
-        --init, fine-tune a trained model on DATASET instead."""
-        from estimation.training import check_out, load, train as run_train, write_model
+    arch, warm, settings = _train_request(out, seed, epochs, patience, hidden_size, ensemble, batch_size, learning_rate,
+                                          dropout, threads, tune_ekf, init, freeze, finetune_lr, target, check_out)
+    ds, insertions = load(dataset)
+    console.print(
+        f"training on {dataset} ({len(insertions)} insertions, {sum(len(c['t']) for c in insertions)} samples), "
+        f"seed {seed}, {ensemble} member(s), {threads} thread(s)" + (", target: the tracker's roll" if target == "tracker" else ""),
+        highlight=False,
+    )
+    if console.is_terminal:
+        result = _train_with_bar(run_train, ds, insertions, arch, settings, warm, ensemble)
+    else:  # a log file or a pipe: a rich bar would show nothing until the end
+        result = _train_with_lines(run_train, ds, insertions, arch, settings, warm, ensemble)
+    write_model(out, result)
+    _print_trained(result, threads)
+    console.print(f"model written to {out}", highlight=False)
 
-        arch, warm, settings = _train_request(out, seed, epochs, patience, hidden_size, ensemble, batch_size, learning_rate,
-                                              dropout, threads, tune_ekf, init, freeze, finetune_lr, target, check_out)
-        ds, insertions = load(dataset)
-        console.print(
-            f"training on {dataset} ({len(insertions)} insertions, {sum(len(c['t']) for c in insertions)} samples), "
-            f"seed {seed}, {ensemble} member(s), {threads} thread(s)" + (", target: the tracker's roll" if target == "tracker" else ""),
-            highlight=False,
+@guarded
+def score(
+    model: Annotated[str, typer.Argument(help=(
+        "An estimator name (rigid, ekf, oracle, lstm, ...) or a model directory. A registered name wins over a "
+        "directory of the same name unless the argument looks like a path (holds a / or starts with .): "
+        "write ./rigid for a directory called rigid."))],
+    dataset: Annotated[Path, typer.Argument(help="Dataset directory (contract schema).")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object (the results contract).")] = False,
+    model_dir: Annotated[Path | None, typer.Option("--model-dir", help="Model directory for a named estimator (lstm weights; the EKF's tuned ekf.json).")] = None,
+    kappa_per_m: Annotated[float | None, typer.Option("--kappa-per-m", help="EKF: nominal curvature κ (1/m); default from the dataset manifest.")] = None,
+    preset: Annotated[str | None, typer.Option("--preset", help="torsion: tissue preset (name or .toml) for its shaft model; default the dataset manifest's parameters.")] = None,
+    calibration: Annotated[Path | None, typer.Option("--calibration", help="torsion: a `calibrate` record (.calibration.json): its channel friction and pre-wind; the estimate is then reported in the recording's coil frame and tracker latency (the preset's sensor roll_offset_rad, latency_steps).")] = None,
+    prewind_rad: Annotated[float | None, typer.Option("--prewind-rad", help="torsion: the twist each insertion carries in (rad); default on a recording: the preset's [recording] prewind_rad, on a simulated dataset 0.")] = None,
+    friction_scale_std: Annotated[float | None, typer.Option("--friction-scale-std", help="torsion: adapt the shaft's friction per insertion from the heading, with this prior std of its scale about the preset's (e.g. 0.3 for a preset whose friction may be off by ±30 %); default 0: the preset's friction as it is.")] = None,
+) -> None:
+    """Offline RMSE of (sin θ, cos θ) and mean angular error Ω, per insertion and overall."""
+    from estimation.training import load, score_estimator
+
+    _check_score_options(model, model_dir, kappa_per_m, preset, calibration, prewind_rad, friction_scale_std)
+    ds, insertions = load(dataset)
+    estimator, label = _scored_estimator(model, ds, model_dir, kappa_per_m, preset, calibration, prewind_rad,
+                                         friction_scale_std)
+    t0 = time.perf_counter()
+    res = score_estimator(estimator, insertions)
+    wall = time.perf_counter() - t0
+    bad = [r["insertion"] for r in res.per_insertion
+           if not (math.isfinite(r["rmse"]) and math.isfinite(r["mean_angular_error_rad"]))]
+    if bad or not (math.isfinite(res.rmse) and math.isfinite(res.mean_angular_error_rad)):
+        raise UserError(
+            f"{label} gave non-finite estimates on {dataset}"
+            + (f" (insertion {bad[0]}, {len(bad)} insertion(s) in all)" if bad else "")
         )
-        if console.is_terminal:
-            result = _train_with_bar(run_train, ds, insertions, arch, settings, warm, ensemble)
-        else:  # a log file or a pipe: a rich bar would show nothing until the end
-            result = _train_with_lines(run_train, ds, insertions, arch, settings, warm, ensemble)
-        write_model(out, result)
-        _print_trained(result, threads)
-        console.print(f"model written to {out}", highlight=False)
+    conf = _confidence_of(model, insertions) if label.startswith("lstm (") else None
+    if as_json:
+        # the contract's keys unchanged; a calibrated model adds its interval's record
+        sys.stdout.write(json.dumps({**res.to_json(), **({"confidence": conf} if conf else {})}, allow_nan=False) + "\n")
+        return
+    _print_scores(res, label, dataset, wall)
+    if conf:
+        _print_confidence(conf)
 
-    @app.command()
-    @guarded
-    def score(
-        model: Annotated[str, typer.Argument(help=(
-            "An estimator name (rigid, ekf, oracle, lstm, ...) or a model directory. A registered name wins over a "
-            "directory of the same name unless the argument looks like a path (holds a / or starts with .): "
-            "write ./rigid for a directory called rigid."))],
-        dataset: Annotated[Path, typer.Argument(help="Dataset directory (contract schema).")],
-        as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object (the results contract).")] = False,
-        model_dir: Annotated[Path | None, typer.Option("--model-dir", help="Model directory for a named estimator (lstm weights; the EKF's tuned ekf.json).")] = None,
-        kappa_per_m: Annotated[float | None, typer.Option("--kappa-per-m", help="EKF: nominal curvature κ (1/m); default from the dataset manifest.")] = None,
-        preset: Annotated[str | None, typer.Option("--preset", help="torsion: tissue preset (name or .toml) for its shaft model; default the dataset manifest's parameters.")] = None,
-        calibration: Annotated[Path | None, typer.Option("--calibration", help="torsion: a `calibrate` record (.calibration.json): its channel friction and pre-wind; the estimate is then reported in the recording's coil frame and tracker latency (the preset's sensor roll_offset_rad, latency_steps).")] = None,
-        prewind_rad: Annotated[float | None, typer.Option("--prewind-rad", help="torsion: the twist each insertion carries in (rad); default on a recording: the preset's [recording] prewind_rad, on a simulated dataset 0.")] = None,
-        friction_scale_std: Annotated[float | None, typer.Option("--friction-scale-std", help="torsion: adapt the shaft's friction per insertion from the heading, with this prior std of its scale about the preset's (e.g. 0.3 for a preset whose friction may be off by ±30 %); default 0: the preset's friction as it is.")] = None,
-    ) -> None:
-        """Offline RMSE of (sin θ, cos θ) and mean angular error Ω, per insertion and overall."""
-        from estimation.training import load, score_estimator
+@guarded
+def confidence(
+    model: Annotated[Path, typer.Argument(help="Model directory (an LSTM; --condition spread_rad needs an ensemble).")],
+    dataset: Annotated[Path, typer.Argument(help="Calibration insertions the model never trained on (e.g. the rest of your recordings: needle-mj subset).")],
+    coverage: Annotated[float, typer.Option(help="Share of steps whose roll error the interval must cover.")] = 0.9,
+    condition: Annotated[str, typer.Option(help="What the interval's width follows: spread_rad (the ensemble's spread), time_since_reversal_s, or none (one width).")] = "spread_rad",
+    bins: Annotated[int, typer.Option(min=1, max=32, help="Bins of the condition (each at least 20 calibration samples).")] = 4,
+) -> None:
+    """Calibrate the model's confidence: split-conformal bounds on its roll error, written to
+    MODEL/confidence.json (then `score` reports coverage and LSTMEstimator.interval_rad the bound)."""
+    from estimation.confidence import ConfidenceError
+    from estimation.confidence_run import calibrate_model, write
+    from estimation.modeldir import ModelDirError
 
-        _check_score_options(model, model_dir, kappa_per_m, preset, calibration, prewind_rad, friction_scale_std)
-        ds, insertions = load(dataset)
-        estimator, label = _scored_estimator(model, ds, model_dir, kappa_per_m, preset, calibration, prewind_rad,
-                                             friction_scale_std)
-        t0 = time.perf_counter()
-        res = score_estimator(estimator, insertions)
-        wall = time.perf_counter() - t0
-        bad = [r["insertion"] for r in res.per_insertion
-               if not (math.isfinite(r["rmse"]) and math.isfinite(r["mean_angular_error_rad"]))]
-        if bad or not (math.isfinite(res.rmse) and math.isfinite(res.mean_angular_error_rad)):
-            raise UserError(
-                f"{label} gave non-finite estimates on {dataset}"
-                + (f" (insertion {bad[0]}, {len(bad)} insertion(s) in all)" if bad else "")
-            )
-        conf = _confidence_of(model, insertions) if label.startswith("lstm (") else None
-        if as_json:
-            # the contract's keys unchanged; a calibrated model adds its interval's record
-            sys.stdout.write(json.dumps({**res.to_json(), **({"confidence": conf} if conf else {})}, allow_nan=False) + "\n")
-            return
-        _print_scores(res, label, dataset, wall)
-        if conf:
-            _print_confidence(conf)
+    if not (math.isfinite(coverage) and 0.5 <= coverage < 1.0):
+        raise UserError(f"--coverage must be in [0.5, 1), got {coverage}")
+    try:
+        cal, stats = calibrate_model(model, dataset, coverage, condition, bins)
+    except (ConfidenceError, ModelDirError) as err:
+        raise UserError(str(err)) from None
+    path = write(model, cal)
+    widths = ", ".join(f"{math.degrees(b):.1f}°" for b in cal.bounds_rad)
+    console.print(f"{cal.condition}: {len(cal.bounds_rad)} bin(s), bounds {widths} at {coverage:.0%} "
+                  f"({stats['n_samples']} samples of {len(cal.source['insertions'])} insertions); written to {path}",
+                  highlight=False)
 
-    @app.command()
-    @guarded
-    def confidence(
-        model: Annotated[Path, typer.Argument(help="Model directory (an LSTM; --condition spread_rad needs an ensemble).")],
-        dataset: Annotated[Path, typer.Argument(help="Calibration insertions the model never trained on (e.g. the rest of your recordings: needle-mj subset).")],
-        coverage: Annotated[float, typer.Option(help="Share of steps whose roll error the interval must cover.")] = 0.9,
-        condition: Annotated[str, typer.Option(help="What the interval's width follows: spread_rad (the ensemble's spread), time_since_reversal_s, or none (one width).")] = "spread_rad",
-        bins: Annotated[int, typer.Option(min=1, max=32, help="Bins of the condition (each at least 20 calibration samples).")] = 4,
-    ) -> None:
-        """Calibrate the model's confidence: split-conformal bounds on its roll error, written to
-        MODEL/confidence.json (then `score` reports coverage and LSTMEstimator.interval_rad the bound)."""
-        from estimation.confidence import ConfidenceError
-        from estimation.confidence_run import calibrate_model, write
-        from estimation.modeldir import ModelDirError
 
-        if not (math.isfinite(coverage) and 0.5 <= coverage < 1.0):
-            raise UserError(f"--coverage must be in [0.5, 1), got {coverage}")
-        try:
-            cal, stats = calibrate_model(model, dataset, coverage, condition, bins)
-        except (ConfidenceError, ModelDirError) as err:
-            raise UserError(str(err)) from None
-        path = write(model, cal)
-        widths = ", ".join(f"{math.degrees(b):.1f}°" for b in cal.bounds_rad)
-        console.print(f"{cal.condition}: {len(cal.bounds_rad)} bin(s), bounds {widths} at {coverage:.0%} "
-                      f"({stats['n_samples']} samples of {len(cal.source['insertions'])} insertions); written to {path}",
-                      highlight=False)
+def register(app: typer.Typer) -> None:
+    """Add this module's commands to `app` (in the order --help lists them)."""
+    app.command()(train)
+    app.command()(score)
+    app.command()(confidence)
 
 
 def _train_request(out, seed, epochs, patience, hidden_size, ensemble, batch_size, learning_rate, dropout, threads,

@@ -16,6 +16,8 @@ from typing import Annotated
 
 import typer
 
+from needle_mj.cli.support import guarded, int_option
+
 
 def _estimator_list(text: str) -> tuple[str, ...]:
     from needle_mj.cli.support import UserError
@@ -93,113 +95,114 @@ def _record_hz(text: str) -> float:
     return hz
 
 
+@guarded
+def evaluate(
+    model: Annotated[Path | None, typer.Option(help="Model directory (LSTM weights; the EKF's tuned Q if it has ekf.json).", metavar="MODEL")] = None,
+    tissue: Annotated[str, typer.Option(help="Preset name (gelatin, brain, lung) or a preset .toml.", metavar="T")] = "gelatin",
+    trials: Annotated[str, typer.Option(help="Paired trials N (≥ 1); trial k uses child(S, k).", metavar="N")] = "10",
+    estimators: Annotated[str, typer.Option(help="Comma-separated estimator names, run in every trial.", metavar="LIST")] = "lstm,ekf,rigid,oracle",
+    seed: Annotated[str, typer.Option(help="Root seed S (≥ 0).", metavar="S")] = "0",
+    out: Annotated[Path | None, typer.Option(help="Output directory (results.json, figures, .rrd); an earlier evaluation there is replaced.", metavar="DIR")] = None,
+    recordings: Annotated[bool, typer.Option("--recordings/--no-recordings", help="Write one rerun recording per trial.")] = True,
+    figures: Annotated[bool, typer.Option("--figures/--no-figures", help="Write the PNG figures.")] = True,
+    record_hz: Annotated[str, typer.Option("--record-hz", help="Rate of the 3-D entities in the recordings (Hz, ≤ 40).", metavar="H")] = "10",
+    randomize: Annotated[bool, typer.Option("--randomize/--no-randomize", help="Start each trial as a real insertion does: draw the pre-wind, the coil's mount, latency, friction and noise scales from the preset's [randomize] table.")] = True,
+    workers: Annotated[str, typer.Option(help="Processes running trials side by side (the result is the same for any K).", metavar="K")] = "1",
+) -> None:
+    """Closed-loop paired trials (same tissue, target and noise for each estimator):
+    results.json, figures (PNG) and one rerun recording per trial."""
+    from needle_mj.cli.support import UserError, console, fail, progress_bar
+    from needle_mj.experiments.pipeline.evaluate import EvaluateSpec, check_out
+    from needle_mj.experiments.pipeline.evaluate import evaluate as run_evaluate
+
+    n = int_option("--trials", trials, 1)
+    s = int_option("--seed", seed, 0)
+    k = int_option("--workers", workers, 1)
+    if out is None:
+        raise UserError("--out is required")
+    hz = _record_hz(record_hz)
+    names = _estimator_list(estimators)
+    check_out(out)
+    spec = EvaluateSpec.create(tissue, seed=s, n_trials=n, estimators=names, model_dir=model,
+                               recordings=recordings, figures=figures, record_3d_hz=hz, randomize=randomize)
+    progress = progress_bar("evaluate", info=True, eta=False)
+    task = progress.add_task(f"{spec.tissue.name}: {n} paired trial(s) × {len(names)} estimator(s)", total=n, info="")
+
+    def on_progress(done: int, total: int, last) -> None:
+        info = ""
+        if last:
+            info = "  ".join(f"{k} {v['targeting_error_m'] * 1e3:.2f} mm" for k, v in last.items())
+        progress.update(task, completed=done, info=info)
+
+    try:
+        with progress:
+            report = run_evaluate(spec, out, workers=k, on_progress=on_progress)
+    except KeyboardInterrupt:
+        fail(f"interrupted; {out} was left as it was", code=130)
+    console.print(_summary_table(report.results, f"{out}: {spec.tissue.name}, seed {s}, {n} paired trial(s)"))
+    reg = report.results.get("registration")
+    if reg:
+        console.print(
+            f"registration: TRE mean {reg['tre_m']['mean'] * 1e3:.2f} mm, FRE mean {reg['fre_m']['mean'] * 1e3:.2f} mm "
+            f"({reg['n_fiducials']} fiducials); targeting error is to the true target, tracker-frame error to the commanded one",
+            highlight=False,
+        )
+    console.print(
+        f"wrote {out / 'results.json'}, {len(report.figures)} figure(s), {len(report.recordings)} recording(s) "
+        f"in {report.wall_s:.1f} s" + (f"  (view one: needle-mj view {report.recordings[0]})" if report.recordings else ""),
+        highlight=False,
+    )
+
+@guarded
+def reproduce(
+    out: Annotated[Path | None, typer.Option(help="Output directory; a rerun reuses its finished stages.", metavar="DIR")] = None,
+    quick: Annotated[bool, typer.Option("--quick", help="The same pipeline at small sizes (about a minute on 2 cores).")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Redo every stage (deletes the files an earlier run wrote in DIR: dataset, model, evaluations; nothing else).")] = False,
+    workers: Annotated[str, typer.Option(help="Processes for dataset generation (the dataset is the same for any count).", metavar="K")] = "2",
+) -> None:
+    """The paper end to end: generate the gelatin dataset, train the LSTM, evaluate
+    lstm/ekf/rigid/oracle in gelatin, brain and lung, and write DIR/report.md."""
+    from rich.table import Table
+
+    from needle_mj.cli.support import UserError, console, fail, progress_bar
+    from needle_mj.experiments.pipeline.reproduce import ReproducePlan, inspect_out, table_columns
+    from needle_mj.experiments.pipeline.reproduce import reproduce as run_reproduce
+
+    if out is None:
+        raise UserError("--out is required")
+    k = int_option("--workers", workers, 1)
+    plan = ReproducePlan.quick_sizes() if quick else ReproducePlan.paper_sizes()
+    inspect_out(out, plan, force)  # refuse an unusable DIR before drawing anything
+    progress = progress_bar("reproduce", info=True, eta=False)
+    try:
+        with progress:
+            result = run_reproduce(plan, out, force=force, workers=k, reporter=_RichReporter(progress, console))
+    except KeyboardInterrupt:
+        fail(f"interrupted; finished stages are kept in {out}: rerun the same command to resume", code=130)
+    from rich import box
+
+    title = f"side by side with the paper (full table: {out / 'report.md'})"
+    if quick:
+        title += "; --quick sizes are too small to compare"
+    table = Table(title=title, box=box.SIMPLE_HEAD, padding=(0, 1), pad_edge=False, collapse_padding=True)
+    cols = table_columns(plan)
+    rows = [[r["short"], *[r[src].get(n, "–") for _k, src, n in cols]] for r in result.table]
+    table.add_column("measure", no_wrap=True, min_width=max(len(r[0]) for r in rows))
+    for j, (key, _src, _n) in enumerate(cols, start=1):
+        width = max([len(r[j]) for r in rows] + [len(w) for w in key.split()])
+        table.add_column(key.replace(" ", "\n"), justify="right", no_wrap=True, min_width=width)
+    for r in rows:
+        table.add_row(*r)
+    console.print(table)
+    console.print(
+        "stages: " + "; ".join(f"{s.name} {s.status} {s.wall_s:.1f} s" for s in result.stages)
+        + f"; total {result.wall_s:.1f} s",
+        highlight=False,
+    )
+    console.print(f"report: {out / 'report.md'}", highlight=False)
+
+
 def register(app: typer.Typer) -> None:
-    from needle_mj.cli.support import guarded, int_option
-
-    @app.command()
-    @guarded
-    def evaluate(
-        model: Annotated[Path | None, typer.Option(help="Model directory (LSTM weights; the EKF's tuned Q if it has ekf.json).", metavar="MODEL")] = None,
-        tissue: Annotated[str, typer.Option(help="Preset name (gelatin, brain, lung) or a preset .toml.", metavar="T")] = "gelatin",
-        trials: Annotated[str, typer.Option(help="Paired trials N (≥ 1); trial k uses child(S, k).", metavar="N")] = "10",
-        estimators: Annotated[str, typer.Option(help="Comma-separated estimator names, run in every trial.", metavar="LIST")] = "lstm,ekf,rigid,oracle",
-        seed: Annotated[str, typer.Option(help="Root seed S (≥ 0).", metavar="S")] = "0",
-        out: Annotated[Path | None, typer.Option(help="Output directory (results.json, figures, .rrd); an earlier evaluation there is replaced.", metavar="DIR")] = None,
-        recordings: Annotated[bool, typer.Option("--recordings/--no-recordings", help="Write one rerun recording per trial.")] = True,
-        figures: Annotated[bool, typer.Option("--figures/--no-figures", help="Write the PNG figures.")] = True,
-        record_hz: Annotated[str, typer.Option("--record-hz", help="Rate of the 3-D entities in the recordings (Hz, ≤ 40).", metavar="H")] = "10",
-        randomize: Annotated[bool, typer.Option("--randomize/--no-randomize", help="Start each trial as a real insertion does: draw the pre-wind, the coil's mount, latency, friction and noise scales from the preset's [randomize] table.")] = True,
-        workers: Annotated[str, typer.Option(help="Processes running trials side by side (the result is the same for any K).", metavar="K")] = "1",
-    ) -> None:
-        """Closed-loop paired trials (same tissue, target and noise for each estimator):
-        results.json, figures (PNG) and one rerun recording per trial."""
-        from needle_mj.cli.support import UserError, console, fail, progress_bar
-        from needle_mj.experiments.pipeline.evaluate import EvaluateSpec, check_out
-        from needle_mj.experiments.pipeline.evaluate import evaluate as run_evaluate
-
-        n = int_option("--trials", trials, 1)
-        s = int_option("--seed", seed, 0)
-        k = int_option("--workers", workers, 1)
-        if out is None:
-            raise UserError("--out is required")
-        hz = _record_hz(record_hz)
-        names = _estimator_list(estimators)
-        check_out(out)
-        spec = EvaluateSpec.create(tissue, seed=s, n_trials=n, estimators=names, model_dir=model,
-                                   recordings=recordings, figures=figures, record_3d_hz=hz, randomize=randomize)
-        progress = progress_bar("evaluate", info=True, eta=False)
-        task = progress.add_task(f"{spec.tissue.name}: {n} paired trial(s) × {len(names)} estimator(s)", total=n, info="")
-
-        def on_progress(done: int, total: int, last) -> None:
-            info = ""
-            if last:
-                info = "  ".join(f"{k} {v['targeting_error_m'] * 1e3:.2f} mm" for k, v in last.items())
-            progress.update(task, completed=done, info=info)
-
-        try:
-            with progress:
-                report = run_evaluate(spec, out, workers=k, on_progress=on_progress)
-        except KeyboardInterrupt:
-            fail(f"interrupted; {out} was left as it was", code=130)
-        console.print(_summary_table(report.results, f"{out}: {spec.tissue.name}, seed {s}, {n} paired trial(s)"))
-        reg = report.results.get("registration")
-        if reg:
-            console.print(
-                f"registration: TRE mean {reg['tre_m']['mean'] * 1e3:.2f} mm, FRE mean {reg['fre_m']['mean'] * 1e3:.2f} mm "
-                f"({reg['n_fiducials']} fiducials); targeting error is to the true target, tracker-frame error to the commanded one",
-                highlight=False,
-            )
-        console.print(
-            f"wrote {out / 'results.json'}, {len(report.figures)} figure(s), {len(report.recordings)} recording(s) "
-            f"in {report.wall_s:.1f} s" + (f"  (view one: needle-mj view {report.recordings[0]})" if report.recordings else ""),
-            highlight=False,
-        )
-
-    @app.command()
-    @guarded
-    def reproduce(
-        out: Annotated[Path | None, typer.Option(help="Output directory; a rerun reuses its finished stages.", metavar="DIR")] = None,
-        quick: Annotated[bool, typer.Option("--quick", help="The same pipeline at small sizes (about a minute on 2 cores).")] = False,
-        force: Annotated[bool, typer.Option("--force", help="Redo every stage (deletes the files an earlier run wrote in DIR: dataset, model, evaluations; nothing else).")] = False,
-        workers: Annotated[str, typer.Option(help="Processes for dataset generation (the dataset is the same for any count).", metavar="K")] = "2",
-    ) -> None:
-        """The paper end to end: generate the gelatin dataset, train the LSTM, evaluate
-        lstm/ekf/rigid/oracle in gelatin, brain and lung, and write DIR/report.md."""
-        from rich.table import Table
-
-        from needle_mj.cli.support import UserError, console, fail, progress_bar
-        from needle_mj.experiments.pipeline.reproduce import ReproducePlan, inspect_out, table_columns
-        from needle_mj.experiments.pipeline.reproduce import reproduce as run_reproduce
-
-        if out is None:
-            raise UserError("--out is required")
-        k = int_option("--workers", workers, 1)
-        plan = ReproducePlan.quick_sizes() if quick else ReproducePlan.paper_sizes()
-        inspect_out(out, plan, force)  # refuse an unusable DIR before drawing anything
-        progress = progress_bar("reproduce", info=True, eta=False)
-        try:
-            with progress:
-                result = run_reproduce(plan, out, force=force, workers=k, reporter=_RichReporter(progress, console))
-        except KeyboardInterrupt:
-            fail(f"interrupted; finished stages are kept in {out}: rerun the same command to resume", code=130)
-        from rich import box
-
-        title = f"side by side with the paper (full table: {out / 'report.md'})"
-        if quick:
-            title += "; --quick sizes are too small to compare"
-        table = Table(title=title, box=box.SIMPLE_HEAD, padding=(0, 1), pad_edge=False, collapse_padding=True)
-        cols = table_columns(plan)
-        rows = [[r["short"], *[r[src].get(n, "–") for _k, src, n in cols]] for r in result.table]
-        table.add_column("measure", no_wrap=True, min_width=max(len(r[0]) for r in rows))
-        for j, (key, _src, _n) in enumerate(cols, start=1):
-            width = max([len(r[j]) for r in rows] + [len(w) for w in key.split()])
-            table.add_column(key.replace(" ", "\n"), justify="right", no_wrap=True, min_width=width)
-        for r in rows:
-            table.add_row(*r)
-        console.print(table)
-        console.print(
-            "stages: " + "; ".join(f"{s.name} {s.status} {s.wall_s:.1f} s" for s in result.stages)
-            + f"; total {result.wall_s:.1f} s",
-            highlight=False,
-        )
-        console.print(f"report: {out / 'report.md'}", highlight=False)
+    """Add this module's commands to `app` (in the order --help lists them)."""
+    app.command()(evaluate)
+    app.command()(reproduce)

@@ -14,72 +14,75 @@ from typing import Annotated
 
 import typer
 
+from needle_mj.cli.support import guarded, int_option
+
+
+@guarded
+def generate(
+    tissue: Annotated[str | None, typer.Option(help="Preset name (gelatin, brain, lung) or a preset .toml.", metavar="T")] = None,
+    insertions: Annotated[str | None, typer.Option(help="Number of insertions N (≥ 1).", metavar="N")] = None,
+    seed: Annotated[str | None, typer.Option(help="Root seed S (≥ 0); insertion i uses child(S, i).", metavar="S")] = None,
+    out: Annotated[Path | None, typer.Option(help="Dataset directory (created; rerun the same command to resume).", metavar="DIR")] = None,
+    workers: Annotated[
+        str | None, typer.Option(help="Parallel workers K (local default 1; Ray default: the cluster's CPUs).", metavar="K")
+    ] = None,
+    backend: Annotated[str, typer.Option(help="local (processes) or ray.", metavar="local|ray")] = "local",
+    address: Annotated[
+        str | None, typer.Option(help="Ray cluster to join (e.g. auto, host:6379, ray://host:10001); default: start a local one.", metavar="ADDR")
+    ] = None,
+    randomize: Annotated[
+        bool, typer.Option("--randomize", help="Draw each insertion's friction, sensor noise, coil setback, "
+                           "actuator latency, pre-wind and coil roll offset from the preset's randomize "
+                           "table (its own seeded stream).")
+    ] = False,
+) -> None:
+    """Steer N insertions with the oracle estimator in the loop and write a dataset
+    (manifest.json + data/*.parquet); resumable, identical for any worker count or backend."""
+    from needle_mj.cli.support import UserError, console, fail, progress_bar
+    from needle_mj.experiments.pipeline.generate import BACKENDS, GenerateSpec
+    from needle_mj.experiments.pipeline.generate import generate as run_generate
+
+    if tissue is None:
+        raise UserError("--tissue is required")
+    n = int_option("--insertions", insertions, 1)
+    s = int_option("--seed", seed, 0)
+    k = int_option("--workers", workers, 1, required=False)
+    if out is None:
+        raise UserError("--out is required")
+    if backend not in BACKENDS:
+        raise UserError(f"--backend must be local or ray, got {backend!r}")
+    if address is not None and backend != "ray":
+        raise UserError("--address needs --backend ray")
+    spec = GenerateSpec.create(tissue, seed=s, n_insertions=n, randomize=randomize)
+
+    # the bar starts with the first progress call, after the request and the output
+    # directory have been checked: a refused request prints only its error line
+    progress = progress_bar("generate")
+    task = progress.add_task(f"{spec.tissue.name} seed {s}{' randomized' if randomize else ''}", total=n)
+
+    started = []
+
+    def on_progress(done: int, total: int, index: int | None) -> None:
+        if not started:
+            progress.start()
+            started.append(True)
+        progress.update(task, completed=done)
+
+    try:
+        report = run_generate(spec, out, workers=k, backend=backend, address=address, on_progress=on_progress)
+    except KeyboardInterrupt:
+        if started:
+            progress.stop()
+        fail(f"interrupted; the finished insertions are kept in {out}: rerun the same command to resume", code=130)
+    finally:
+        if started:
+            progress.stop()
+    _print_summary(console, out, spec, report)
+
 
 def register(app: typer.Typer) -> None:
-    from needle_mj.cli.support import guarded, int_option
-
-    @app.command()
-    @guarded
-    def generate(
-        tissue: Annotated[str | None, typer.Option(help="Preset name (gelatin, brain, lung) or a preset .toml.", metavar="T")] = None,
-        insertions: Annotated[str | None, typer.Option(help="Number of insertions N (≥ 1).", metavar="N")] = None,
-        seed: Annotated[str | None, typer.Option(help="Root seed S (≥ 0); insertion i uses child(S, i).", metavar="S")] = None,
-        out: Annotated[Path | None, typer.Option(help="Dataset directory (created; rerun the same command to resume).", metavar="DIR")] = None,
-        workers: Annotated[
-            str | None, typer.Option(help="Parallel workers K (local default 1; Ray default: the cluster's CPUs).", metavar="K")
-        ] = None,
-        backend: Annotated[str, typer.Option(help="local (processes) or ray.", metavar="local|ray")] = "local",
-        address: Annotated[
-            str | None, typer.Option(help="Ray cluster to join (e.g. auto, host:6379, ray://host:10001); default: start a local one.", metavar="ADDR")
-        ] = None,
-        randomize: Annotated[
-            bool, typer.Option("--randomize", help="Draw each insertion's friction, sensor noise, coil setback, "
-                               "actuator latency, pre-wind and coil roll offset from the preset's randomize "
-                               "table (its own seeded stream).")
-        ] = False,
-    ) -> None:
-        """Steer N insertions with the oracle estimator in the loop and write a dataset
-        (manifest.json + data/*.parquet); resumable, identical for any worker count or backend."""
-        from needle_mj.cli.support import UserError, console, fail, progress_bar
-        from needle_mj.experiments.pipeline.generate import BACKENDS, GenerateSpec
-        from needle_mj.experiments.pipeline.generate import generate as run_generate
-
-        if tissue is None:
-            raise UserError("--tissue is required")
-        n = int_option("--insertions", insertions, 1)
-        s = int_option("--seed", seed, 0)
-        k = int_option("--workers", workers, 1, required=False)
-        if out is None:
-            raise UserError("--out is required")
-        if backend not in BACKENDS:
-            raise UserError(f"--backend must be local or ray, got {backend!r}")
-        if address is not None and backend != "ray":
-            raise UserError("--address needs --backend ray")
-        spec = GenerateSpec.create(tissue, seed=s, n_insertions=n, randomize=randomize)
-
-        # the bar starts with the first progress call, after the request and the output
-        # directory have been checked: a refused request prints only its error line
-        progress = progress_bar("generate")
-        task = progress.add_task(f"{spec.tissue.name} seed {s}{' randomized' if randomize else ''}", total=n)
-
-        started = []
-
-        def on_progress(done: int, total: int, index: int | None) -> None:
-            if not started:
-                progress.start()
-                started.append(True)
-            progress.update(task, completed=done)
-
-        try:
-            report = run_generate(spec, out, workers=k, backend=backend, address=address, on_progress=on_progress)
-        except KeyboardInterrupt:
-            if started:
-                progress.stop()
-            fail(f"interrupted; the finished insertions are kept in {out}: rerun the same command to resume", code=130)
-        finally:
-            if started:
-                progress.stop()
-        _print_summary(console, out, spec, report)
+    """Add this module's commands to `app` (in the order --help lists them)."""
+    app.command()(generate)
 
 
 def _print_summary(console, out: Path, spec, report) -> None:

@@ -15,6 +15,8 @@ from typing import Annotated
 
 import typer
 
+from needle_mj.cli.support import UserError, console, guarded
+
 
 def _load(path: Path, what: str):
     from estimation.training import load
@@ -26,127 +28,128 @@ def _load(path: Path, what: str):
         raise ValueError(f"{what}: {err}") from None
 
 
+@guarded
+def replay(
+    dataset: Annotated[Path, typer.Argument(help="Dataset directory (contract schema): recordings or simulated.")],
+    tissue: Annotated[str, typer.Option("--tissue", help="Preset name, a preset .toml, or 'dataset' (a needle-mj dataset's own parameters).")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object (score's keys, lag, baselines, dead band).")] = False,
+    out: Annotated[Path | None, typer.Option("--out", help="Directory for replay.json, figures and replay.rrd.")] = None,
+    fit_on: Annotated[Path | None, typer.Option("--fit-on", help="Dataset the backlash width is fitted on (default: DATASET itself, flagged in-sample).")] = None,
+    play_width_rad: Annotated[float | None, typer.Option("--play-width-rad", help="Use this backlash width (rad) instead of fitting one.")] = None,
+    calibration: Annotated[Path | None, typer.Option("--calibration", help="A calibrate record (PRESET.calibration.json): its setup friction and pre-wind are applied.")] = None,
+    prewind_rad: Annotated[float | None, typer.Option("--prewind-rad", help="Twist carried at the start of each recording (rad; see replay.simulate). Default: each recording's own, estimated from it (replay.estimate_prewinds); a needle-mj dataset's 0.")] = None,
+    part: Annotated[str, typer.Option("--part", help="all, or the heldout/fit part of holdout_split(ids, --seed, --holdout); "
+                                                     "replaying one part fits the backlash on the other.")] = "all",
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the split (with --part).")] = 0,
+    holdout: Annotated[float, typer.Option("--holdout", help="Held-out share of the split (with --part).")] = 0.3,
+    realization: Annotated[str, typer.Option("--realization", help="auto (seeds for needle-mj datasets, else nominal), seeds, or nominal.")] = "auto",
+    links: Annotated[int | None, typer.Option("--links", min=2, max=512, help="Needle links (default: the dataset's, or 16).")] = None,
+    threads: Annotated[int, typer.Option("--threads", min=1, max=64, help="MuJoCo threads across insertions.")] = 1,
+) -> None:
+    """Drive the simulator open loop with each insertion's recorded α(t) and insertion
+    length; compare simulated and recorded roll, with θ = α and a fitted backlash."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from needle_mj.experiments.realdata import replay as rp
+
+    _check_replay_options(play_width_rad, prewind_rad, fit_on, part, holdout)
+    if out is not None:
+        rp.check_out(out)  # before any work
+    ds, insertions, model, fit_cols, fit_label = _replay_inputs(dataset, tissue, calibration, fit_on, part, seed,
+                                                                 holdout, realization, links)
+    if prewind_rad is None and model.world.calibration is not None:  # the record's, unless given
+        prewind_rad = model.world.calibration.prewind_rad
+    with Progress(TextColumn("[bold]replay"), BarColumn(), TextColumn("{task.completed}/{task.total} periods"),
+                  TimeElapsedColumn(), console=console, transient=True, disable=as_json) as bar:
+        task = bar.add_task("replay", total=None)
+
+        def on_period(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        res = rp.replay(model, insertions, ds.manifest, realization=realization, fit_on=fit_cols,
+                        fit_on_label=fit_label, play_width_rad=play_width_rad,
+                        prewind_rad="estimate" if prewind_rad is None else prewind_rad, threads=threads,
+                        on_period=on_period)
+    r = res.results
+    r["dataset"] = str(dataset)
+    if part != "all":
+        r["part"] = {"part": part, "seed": seed, "holdout": holdout,
+                     "insertions": [int(c["insertion"][0]) for c in insertions]}
+    if calibration is not None:
+        r["calibration"] = str(calibration)
+    files = rp.write_outputs(out, res) if out is not None else []
+    if as_json:
+        sys.stdout.write(json.dumps(r, allow_nan=False) + "\n")
+        return
+    _print_replay(r, dataset, model.label, out, files)
+
+@guarded
+def calibrate(
+    dataset: Annotated[Path, typer.Argument(help="Dataset directory (contract schema), usually imported recordings.")],
+    out: Annotated[Path, typer.Option("--out", help="Preset .toml to write (with PRESET.calibration.json beside it).")],
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the split by insertion (needle_mj.experiments.realdata.split).")] = 0,
+    holdout: Annotated[float, typer.Option("--holdout", help="Share of insertions held out of the fit, in (0, 1).")] = 0.3,
+    base_tissue: Annotated[str, typer.Option("--base-tissue", help="Preset whose unfitted parameters are the priors.")] = "gelatin",
+    max_evals: Annotated[int, typer.Option("--max-evals", min=1, max=100_000, help="Replay evaluations the optimizer may spend (it stops earlier once converged).")] = 200,
+    links: Annotated[int | None, typer.Option("--links", min=2, max=512, help="Needle links (default 16).")] = None,
+    threads: Annotated[int, typer.Option("--threads", min=1, max=64, help="MuJoCo threads across insertions.")] = 1,
+    workers: Annotated[int | None, typer.Option("--workers", min=1, max=64, help="Processes sharing each evaluation's replay, and the final replays (default: the CPUs this process may use, at most 2). The fit does not depend on it.")] = None,
+    name: Annotated[str | None, typer.Option("--name", help="Name of the written preset (default: BASE-calibrated).")] = None,
+) -> None:
+    """Fit the torsion and sensing parameters of a preset to recordings, on a seeded split
+    by insertion; write the preset and report the held-out replay error."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from needle_mj.cli.support import ProgressLines
+
+    from needle_mj.config import NeedleParams
+    from needle_mj.experiments.realdata import calibrate as cal
+
+    if not (math.isfinite(holdout) and 0.0 < holdout < 1.0):
+        raise UserError(f"--holdout must lie strictly between 0 and 1, got {holdout}")
+    cal.check_preset_out(out)
+    ds, insertions = _load(dataset, "DATASET")
+    if workers is None:
+        from needle_mj.workers import usable_cpus
+
+        workers = min(2, usable_cpus())
+    t0 = time.perf_counter()
+
+    def run(on_eval) -> cal.CalibrationReport:
+        return cal.calibrate(ds, insertions, seed=seed, holdout=holdout, base_tissue=base_tissue,
+                             max_evals=max_evals, needle=NeedleParams(n_links=links) if links else None,
+                             threads=threads, workers=workers, name=name, dataset_label=str(dataset), on_eval=on_eval)
+
+    if console.is_terminal:
+        with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                      TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(), console=console) as bar:
+            task = bar.add_task("calibrate", total=max_evals, info="")
+            report = run(lambda done, total, best: bar.update(task, completed=min(done, total), total=total,
+                                                               info=f"best fit RMSE {best:.4f}"))
+    else:  # a log file or a pipe: a rich bar would show nothing until the end
+        lines = ProgressLines("calibrate: evaluation", every=5, upper_bound=True)
+        report = run(lambda done, total, best: lines.update(done, total, f"best fit RMSE {best:.4f}"))
+    paths = cal.write_calibration(out, report)
+    h = report.record["heldout"]
+    o = report.record["optimizer"]
+    console.print(
+        f"fit: {o['n_evals']} evaluations (of at most {o['max_evals']}; stopped: {o['stop'] or 'converged'}) in "
+        f"{o['wall_s']:.1f} s on {o['workers']} worker(s), fit RMSE {report.record['fit']['rmse_objective']:.4f}",
+        highlight=False,
+    )
+    console.print(
+        f"held-out replay RMSE {h['calibrated']['rmse']:.4f} (base preset {h['base']['rmse']:.4f}, "
+        f"θ = α {h['rigid']['rmse']:.4f}, backlash fitted on the fit part {h['backlash']['rmse']:.4f}) "
+        f"on {len(report.record['split']['heldout_ids'])} held-out insertions; "
+        f"calibration {time.perf_counter() - t0:.1f} s; wrote {', '.join(str(p) for p in paths)}",
+        highlight=False,
+    )
+
+
 def register(app: typer.Typer) -> None:
-    from needle_mj.cli.support import UserError, console, guarded
-
-    @app.command()
-    @guarded
-    def replay(
-        dataset: Annotated[Path, typer.Argument(help="Dataset directory (contract schema): recordings or simulated.")],
-        tissue: Annotated[str, typer.Option("--tissue", help="Preset name, a preset .toml, or 'dataset' (a needle-mj dataset's own parameters).")],
-        as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object (score's keys, lag, baselines, dead band).")] = False,
-        out: Annotated[Path | None, typer.Option("--out", help="Directory for replay.json, figures and replay.rrd.")] = None,
-        fit_on: Annotated[Path | None, typer.Option("--fit-on", help="Dataset the backlash width is fitted on (default: DATASET itself, flagged in-sample).")] = None,
-        play_width_rad: Annotated[float | None, typer.Option("--play-width-rad", help="Use this backlash width (rad) instead of fitting one.")] = None,
-        calibration: Annotated[Path | None, typer.Option("--calibration", help="A calibrate record (PRESET.calibration.json): its setup friction and pre-wind are applied.")] = None,
-        prewind_rad: Annotated[float | None, typer.Option("--prewind-rad", help="Twist carried at the start of each recording (rad; see replay.simulate). Default: each recording's own, estimated from it (replay.estimate_prewinds); a needle-mj dataset's 0.")] = None,
-        part: Annotated[str, typer.Option("--part", help="all, or the heldout/fit part of holdout_split(ids, --seed, --holdout); "
-                                                         "replaying one part fits the backlash on the other.")] = "all",
-        seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the split (with --part).")] = 0,
-        holdout: Annotated[float, typer.Option("--holdout", help="Held-out share of the split (with --part).")] = 0.3,
-        realization: Annotated[str, typer.Option("--realization", help="auto (seeds for needle-mj datasets, else nominal), seeds, or nominal.")] = "auto",
-        links: Annotated[int | None, typer.Option("--links", min=2, max=512, help="Needle links (default: the dataset's, or 16).")] = None,
-        threads: Annotated[int, typer.Option("--threads", min=1, max=64, help="MuJoCo threads across insertions.")] = 1,
-    ) -> None:
-        """Drive the simulator open loop with each insertion's recorded α(t) and insertion
-        length; compare simulated and recorded roll, with θ = α and a fitted backlash."""
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-        from needle_mj.experiments.realdata import replay as rp
-
-        _check_replay_options(play_width_rad, prewind_rad, fit_on, part, holdout)
-        if out is not None:
-            rp.check_out(out)  # before any work
-        ds, insertions, model, fit_cols, fit_label = _replay_inputs(dataset, tissue, calibration, fit_on, part, seed,
-                                                                     holdout, realization, links)
-        if prewind_rad is None and model.world.calibration is not None:  # the record's, unless given
-            prewind_rad = model.world.calibration.prewind_rad
-        with Progress(TextColumn("[bold]replay"), BarColumn(), TextColumn("{task.completed}/{task.total} periods"),
-                      TimeElapsedColumn(), console=console, transient=True, disable=as_json) as bar:
-            task = bar.add_task("replay", total=None)
-
-            def on_period(done: int, total: int) -> None:
-                bar.update(task, completed=done, total=total)
-
-            res = rp.replay(model, insertions, ds.manifest, realization=realization, fit_on=fit_cols,
-                            fit_on_label=fit_label, play_width_rad=play_width_rad,
-                            prewind_rad="estimate" if prewind_rad is None else prewind_rad, threads=threads,
-                            on_period=on_period)
-        r = res.results
-        r["dataset"] = str(dataset)
-        if part != "all":
-            r["part"] = {"part": part, "seed": seed, "holdout": holdout,
-                         "insertions": [int(c["insertion"][0]) for c in insertions]}
-        if calibration is not None:
-            r["calibration"] = str(calibration)
-        files = rp.write_outputs(out, res) if out is not None else []
-        if as_json:
-            sys.stdout.write(json.dumps(r, allow_nan=False) + "\n")
-            return
-        _print_replay(r, dataset, model.label, out, files)
-
-    @app.command()
-    @guarded
-    def calibrate(
-        dataset: Annotated[Path, typer.Argument(help="Dataset directory (contract schema), usually imported recordings.")],
-        out: Annotated[Path, typer.Option("--out", help="Preset .toml to write (with PRESET.calibration.json beside it).")],
-        seed: Annotated[int, typer.Option(min=0, help="Seed of the split by insertion (needle_mj.experiments.realdata.split).")] = 0,
-        holdout: Annotated[float, typer.Option("--holdout", help="Share of insertions held out of the fit, in (0, 1).")] = 0.3,
-        base_tissue: Annotated[str, typer.Option("--base-tissue", help="Preset whose unfitted parameters are the priors.")] = "gelatin",
-        max_evals: Annotated[int, typer.Option("--max-evals", min=1, max=100_000, help="Replay evaluations the optimizer may spend (it stops earlier once converged).")] = 200,
-        links: Annotated[int | None, typer.Option("--links", min=2, max=512, help="Needle links (default 16).")] = None,
-        threads: Annotated[int, typer.Option("--threads", min=1, max=64, help="MuJoCo threads across insertions.")] = 1,
-        workers: Annotated[int | None, typer.Option("--workers", min=1, max=64, help="Processes sharing each evaluation's replay, and the final replays (default: the CPUs this process may use, at most 2). The fit does not depend on it.")] = None,
-        name: Annotated[str | None, typer.Option("--name", help="Name of the written preset (default: BASE-calibrated).")] = None,
-    ) -> None:
-        """Fit the torsion and sensing parameters of a preset to recordings, on a seeded split
-        by insertion; write the preset and report the held-out replay error."""
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-        from needle_mj.cli.support import ProgressLines
-
-        from needle_mj.config import NeedleParams
-        from needle_mj.experiments.realdata import calibrate as cal
-
-        if not (math.isfinite(holdout) and 0.0 < holdout < 1.0):
-            raise UserError(f"--holdout must lie strictly between 0 and 1, got {holdout}")
-        cal.check_preset_out(out)
-        ds, insertions = _load(dataset, "DATASET")
-        if workers is None:
-            from needle_mj.workers import usable_cpus
-
-            workers = min(2, usable_cpus())
-        t0 = time.perf_counter()
-
-        def run(on_eval) -> cal.CalibrationReport:
-            return cal.calibrate(ds, insertions, seed=seed, holdout=holdout, base_tissue=base_tissue,
-                                 max_evals=max_evals, needle=NeedleParams(n_links=links) if links else None,
-                                 threads=threads, workers=workers, name=name, dataset_label=str(dataset), on_eval=on_eval)
-
-        if console.is_terminal:
-            with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                          TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(), console=console) as bar:
-                task = bar.add_task("calibrate", total=max_evals, info="")
-                report = run(lambda done, total, best: bar.update(task, completed=min(done, total), total=total,
-                                                                   info=f"best fit RMSE {best:.4f}"))
-        else:  # a log file or a pipe: a rich bar would show nothing until the end
-            lines = ProgressLines("calibrate: evaluation", every=5, upper_bound=True)
-            report = run(lambda done, total, best: lines.update(done, total, f"best fit RMSE {best:.4f}"))
-        paths = cal.write_calibration(out, report)
-        h = report.record["heldout"]
-        o = report.record["optimizer"]
-        console.print(
-            f"fit: {o['n_evals']} evaluations (of at most {o['max_evals']}; stopped: {o['stop'] or 'converged'}) in "
-            f"{o['wall_s']:.1f} s on {o['workers']} worker(s), fit RMSE {report.record['fit']['rmse_objective']:.4f}",
-            highlight=False,
-        )
-        console.print(
-            f"held-out replay RMSE {h['calibrated']['rmse']:.4f} (base preset {h['base']['rmse']:.4f}, "
-            f"θ = α {h['rigid']['rmse']:.4f}, backlash fitted on the fit part {h['backlash']['rmse']:.4f}) "
-            f"on {len(report.record['split']['heldout_ids'])} held-out insertions; "
-            f"calibration {time.perf_counter() - t0:.1f} s; wrote {', '.join(str(p) for p in paths)}",
-            highlight=False,
-        )
+    """Add this module's commands to `app` (in the order --help lists them)."""
+    app.command()(replay)
+    app.command()(calibrate)
 
 
 def _check_replay_options(play_width_rad, prewind_rad, fit_on, part: str, holdout: float) -> None:
