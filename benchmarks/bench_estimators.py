@@ -10,7 +10,7 @@ warm-up, so p99 includes the machine's jitter (it is shared: compare within a ru
 
 Rows: lstm (numpy online step, the estimator itself), its bare numpy LSTM step, the same
 network stepped in torch eager (inference_mode, for reference), an ensemble of 3, the EKF
-(one insertion: its vectorised filter at a batch of one), the same EKF over 30 insertions in
+(one insertion: its compiled step at a batch of one), the same EKF over 30 insertions in
 lockstep (cost per insertion), the torsion-aware filter (one insertion, and vectorised over 30), and rigid.
 Budgets: ≤ 50 µs (lstm) and ≤ 100 µs (ekf, torsion) at p99.
 Without --model the LSTM has the paper's architecture with MATLAB-initialised weights (the
@@ -122,7 +122,7 @@ def main() -> None:
     rows.append(("lstm ensemble of 3 (numpy online)", time_updates(ens.reset, ens.update, ms, N // 2), "–"))
 
     ekf = EKFEstimator(EKFParams())
-    rows.append(("ekf (one insertion: the vectorised filter at n = 1)", time_updates(ekf.reset, ekf.update, ms, N), "≤ 100 µs"))
+    rows.append(("ekf (one insertion: the compiled step at n = 1)", time_updates(ekf.reset, ekf.update, ms, N), "≤ 100 µs"))
 
     nb = 30
     batch = ekf.batch(nb)
@@ -134,7 +134,7 @@ def main() -> None:
         batch.update([m] * nb)
 
     per = time_updates(b_reset, b_update, ms, N // 20, warmup=200) / nb
-    rows.append((f"ekf vectorised over {nb} insertions (per insertion)", per, "–"))
+    rows.append((f"ekf compiled over {nb} insertions (per insertion)", per, "–"))
 
     from estimation.torsion_aware import TorsionEstimator, TorsionParams
 

@@ -1,4 +1,4 @@
-"""The model-based baseline: an error-state Extended Kalman Filter on SE(3), vectorised.
+"""The model-based baseline: an error-state Extended Kalman Filter on SE(3), compiled over rows.
 
 This is the paper's EKF (Emerson et al. 2020, "the EKF had knowledge of the same measured
 5-DOF position and axis ... and the control input velocities applied at the actuators"):
@@ -121,26 +121,30 @@ so there both read the executed rate.
 
 One implementation
 ------------------
-The filter is written once, as functions over a leading batch shape (n filters, or none):
-`predict`, `innovation`, `kalman_update` (filterpy's `ExtendedKalmanFilter.update` — gain
-P Hᵀ S⁻¹, Joseph covariance — written for a batch) and `inject`. `EKFBatch` steps n insertions
-in lockstep with them (the closed-loop runner, `score`), `EKFEstimator` is an `EKFBatch` of
-one, and `filter_sequences`/`tune` (the Q search of `needle-mj train`) run them over padded
-whole insertions. tests/estimation/test_ekf.py checks that the three agree to 1e-12 and that
-`kalman_update` equals filterpy's update on the same linearisation to 1e-12.
+The period is written once, as compiled functions of one filter's row (numba, as the
+simulator's kernels and the torsion filter): predict (the SE(3) step, F, Q), update (the
+innovation; filterpy's `ExtendedKalmanFilter.update` — gain P Hᵀ S⁻¹, Joseph covariance — and
+the innovation likelihood; the injection and reset). `EKFBatch` runs them over n rows in
+lockstep (the closed-loop runner, `score`), `EKFEstimator` is an `EKFBatch` of one, and
+`filter_sequences`/`tune` (the Q search of `needle-mj train`) run each filter of a grid over its
+whole insertion in one compiled loop. `predict`, `innovation`, `kalman_update`, `inject` and
+`update` take any leading batch shape (or none) and run the same row functions.
+tests/estimation/test_ekf.py checks that the three uses agree bit for bit, that the step equals
+the equations written out with numpy, and that `kalman_update` equals filterpy's update on the
+same linearisation to 1e-12.
 
-Why vectorised rather than a filterpy subclass: filterpy filters step one insertion each,
-so a batch of n costs n filter objects per period, and the Q search (a grid of Q values over
-every training sample) costs about ten times as much. At 6 × 6 the cost is the number of numpy
-calls, not the arithmetic, so the functions are written for few calls. A batch of one pays
-that per-call cost alone and is slower than a scalar path would be; the measurements (before
-and after, latency percentiles, the Q search, and the round-off between the old and the new
-filter) are in benchmarks/RESULTS.md, "One EKF: latency before and after".
+Why compiled rather than a filterpy subclass or stacked numpy: filterpy filters step one
+insertion each, so a batch of n costs n filter objects per period; stacked 6 × 6 numpy costs
+about 100 numpy calls per period whatever the batch, which a single insertion pays alone, and
+about 12 µs per filter-step in the Q search. Compiled, a filter-step is about 1.5 µs and a
+single insertion's update is mostly the dispatch and the Estimate objects. The floating-point
+order follows the numpy filter this replaced where it is cheap to keep (the section's comment
+below); the measurements, and the round-off between the two, are in benchmarks/RESULTS.md,
+"2026-12-22 (session 3): the compiled EKF".
 """
 
 from __future__ import annotations
 
-import functools
 import itertools
 import json
 import math
@@ -154,7 +158,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from estimation.base import BatchEstimator, Estimate, FilterOfOne, Measurement
 from needle_mj import constants as C
-from needle_mj.geometry import rot_z, swing, twist_angle, wrap_angle
+from needle_mj.geometry import rot_z, swing, twist_angle
+from needle_mj.kernels import fma, mm3, mv3, njit_cached
 
 DIM_X = 6
 DIM_Z = 5
@@ -164,7 +169,6 @@ H[0:3, 0:3] = np.eye(3)
 H[3, 4] = 1.0   # r_x ≈ +δφ_y
 H[4, 3] = -1.0  # r_y ≈ −δφ_x
 """Measurement Jacobian of h(δ) = (δp, r) at δ = 0 (constant in this chart)."""
-_HT = H.T.copy()
 
 POSITION_STD_FLOOR_M = 1e-6
 AXIS_STD_FLOOR_RAD = 1e-6
@@ -263,39 +267,395 @@ def load_params(path: str | Path, objective: str = "rmse") -> tuple[EKFParams, d
 
 
 # ------------------------------------------------------------------------ the one filter
-# Every function below takes a leading batch shape (...) or none; the batch of one is the
-# scalar case. Written for few numpy calls: at 6×6 the cost is the number of calls, not
-# the arithmetic (the ≤ 100 µs per-update budget of a single insertion).
+# The step is written once, over rows, and compiled (numba, `njit_cached`): `_predict_row`,
+# `_kalman_row` (gain, Joseph form, likelihood), `_inject_row`, `_innovation_row` and
+# `_roll_row`. The closed loop's batch (`_step_rows`, n ≥ 1 rows), whole insertions and the
+# Q grid (`_sequence_rows`), and the public functions below (any leading batch shape, or none,
+# run as rows) all call these; there is no numpy copy.
+#
+# Floating-point order (numba without fastmath neither reorders nor fuses): the 3×3 products
+# are `kernels.mm3`/`mv3`, OpenBLAS's fma order on the project's machine; a 6×6 product entry
+# is one fma chain over k in index order (the order of OpenBLAS's gemm microkernel); ηᵀ·R is
+# numpy's own loop (no fma); products with H are exact picks of entries, as numpy's were. So
+# predict, the innovation, S and inject keep the numpy filter's bits (measured on the AMD EPYC
+# machine). The gain comes from a Cholesky factor of S instead of LAPACK's LU inverse, and the
+# log-determinant from its diagonal: there the figures move at round-off (benchmarks/RESULTS.md,
+# "2026-12-22 (session 3): the compiled EKF").
 
-_I6 = np.eye(DIM_X)
-_I3 = np.eye(3)
-_E_Z = np.array([0.0, 0.0, 1.0])
-_HAT = np.array([
-    [0, 0, 0, 0, 0, -1, 0, 1, 0],
-    [0, 0, 1, 0, 0, 0, -1, 0, 0],
-    [0, -1, 0, 1, 0, 0, 0, 0, 0],
-], dtype=float)
-"""w @ _HAT is [w]× flattened row-major: exact (each entry is ±one component of w)."""
-_HAT_X, _HAT_Z = _HAT[0].reshape(3, 3), _HAT[2].reshape(3, 3)
-
-
-def _hat(w: np.ndarray) -> np.ndarray:
-    return (w @ _HAT).reshape(w.shape[:-1] + (3, 3))
+_LOG_2PI_DZ = DIM_Z * math.log(2.0 * math.pi)
 
 
-def _rodrigues(K: np.ndarray, th2: np.ndarray):
-    """exp(K) for K = [w]× (..., 3, 3) with θ² = |w|² given: (R (..., 3, 3), K², b, θ, sin θ),
-    b = (1 − cos θ)/θ² (..., ), the rest for the SE(3) exponential's V (see `predict`).
+@njit_cached()
+def _workspace():
+    """Scratch of one row's step: K, K², Exp, a 3×3 product; F (or G, I − KH), F·P, P'; P·Hᵀ, gain
+    (6, 5); S, its Cholesky factor (5, 5); δ (6,), a 3-vector, L⁻¹·y (5,)."""
+    return (np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)),
+            np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 5)), np.empty((6, 5)),
+            np.empty((5, 5)), np.empty((5, 5)), np.empty(6), np.empty(3), np.empty(5))
+
+
+@njit_cached()
+def _mm6(A, B, C):
+    """C = A·B for 6×6 arrays (C aliases neither): each entry one fma chain over k in index order."""
+    for i in range(6):
+        for j in range(6):
+            acc = A[i, 0] * B[0, j]
+            for k in range(1, 6):
+                acc = fma(A[i, k], B[k, j], acc)
+            C[i, j] = acc
+
+
+@njit_cached()
+def _mm6t(A, B, C):
+    """C = A·Bᵀ for 6×6 arrays (C aliases neither), in `_mm6`'s order."""
+    for i in range(6):
+        for j in range(6):
+            acc = A[i, 0] * B[j, 0]
+            for k in range(1, 6):
+                acc = fma(A[i, k], B[j, k], acc)
+            C[i, j] = acc
+
+
+# The two sandwiches below skip F's and G's exact zeros and ones: an fma with a zero factor,
+# or 1·x + 0, leaves a chain unchanged, so they give `_mm6`/`_mm6t`'s bits in half the work.
+@njit_cached()
+def _sandwich_f(M, E, P, T, out):
+    """out = F·P·Fᵀ for F = [[I, M], [0, Eᵀ]] (6, 6) (T scratch (6, 6); out aliases neither)."""
+    for j in range(6):
+        p3, p4, p5 = P[3, j], P[4, j], P[5, j]
+        for i in range(3):
+            T[i, j] = fma(M[i, 2], p5, fma(M[i, 1], p4, fma(M[i, 0], p3, P[i, j])))
+            T[3 + i, j] = fma(E[2, i], p5, fma(E[1, i], p4, E[0, i] * p3))
+    for i in range(6):
+        t3, t4, t5 = T[i, 3], T[i, 4], T[i, 5]
+        for j in range(3):
+            out[i, j] = fma(M[j, 2], t5, fma(M[j, 1], t4, fma(M[j, 0], t3, T[i, j])))
+            out[i, 3 + j] = fma(E[2, j], t5, fma(E[1, j], t4, E[0, j] * t3))
+
+
+@njit_cached()
+def _sandwich_g(C, P, T, out):
+    """out = G·P·Gᵀ for G = blkdiag(I, C) (6, 6) (T scratch (6, 6); out aliases neither)."""
+    for j in range(6):
+        p3, p4, p5 = P[3, j], P[4, j], P[5, j]
+        for i in range(3):
+            T[i, j] = P[i, j]
+            T[3 + i, j] = fma(C[i, 2], p5, fma(C[i, 1], p4, C[i, 0] * p3))
+    for i in range(6):
+        t3, t4, t5 = T[i, 3], T[i, 4], T[i, 5]
+        for j in range(3):
+            out[i, j] = T[i, j]
+            out[i, 3 + j] = fma(C[j, 2], t5, fma(C[j, 1], t4, C[j, 0] * t3))
+
+
+@njit_cached()
+def _rodrigues(wx, wy, wz, K, K2, E):
+    """E = exp([w]×) (3, 3), with K = [w]× and K² = K·K written too; returns (θ, sin θ, b),
+    b = (1 − cos θ)/θ² (for the SE(3) exponential's V in `_predict_row`).
 
     No small-angle branch: (1 − cos θ)/θ² is written 2·sin²(θ/2)/θ², which has no
     cancellation, and θ is floored at 1e-150 so that θ = 0 gives I.
     """
-    th = np.sqrt(np.maximum(th2, 1e-300))
-    sn = np.sin(th)
-    h = np.sin(0.5 * th) / th
+    th2 = wx * wx + wy * wy + wz * wz
+    th = math.sqrt(1e-300 if th2 < 1e-300 else th2)
+    sn = math.sin(th)
+    h = math.sin(0.5 * th) / th
     b = 2.0 * h * h
-    K2 = K @ K
-    return _I3 + (sn / th)[..., None, None] * K + b[..., None, None] * K2, K2, b, th, sn
+    a = sn / th
+    K[0, 0], K[0, 1], K[0, 2] = 0.0, -wz, wy
+    K[1, 0], K[1, 1], K[1, 2] = wz, 0.0, -wx
+    K[2, 0], K[2, 1], K[2, 2] = -wy, wx, 0.0
+    mm3(K, K, K2)
+    for i in range(3):
+        for j in range(3):
+            E[i, j] = ((1.0 if i == j else 0.0) + a * K[i, j]) + b * K2[i, j]
+    return th, sn, b
+
+
+@njit_cached()
+def _q_row(ds, da, q_roll, q_bend, q_pos, out):
+    """Q's diagonal (6,) from the inserted length ds (m) and the actuator turn da (rad) of a period."""
+    qp = q_pos * ds
+    qb = q_bend * ds
+    out[0], out[1], out[2], out[3], out[4], out[5] = qp, qp, qp, qb, qb, q_roll * da
+
+
+@njit_cached()
+def _predict_row(R, p, P, u1, u2, dt, kappa, q_roll, q_bend, q_pos, ws):
+    """`predict` of one row, in place: R (3, 3), p (3,) m, P (6, 6)."""
+    K, K2, E, M3, _f, T, Pn, _pht, _kg, _s, _l, q, dp, _w = ws
+    vz = u1 * dt  # the body twist over the period: v = (0, 0, u1)·dt, ω = (κ·u1, 0, u2)·dt
+    wx = kappa * vz
+    wz = u2 * dt
+    th, sn, b = _rodrigues(wx, 0.0, wz, K, K2, E)
+    # dp = V·(0, 0, vz) with V = I + b·K + c·K²: the third columns. c = (θ − sin θ)/θ³ loses digits
+    # for small θ but multiplies K²·e_z = O(θ²), so its error stays ~1e-16·|dp|
+    c = (th - sn) / th / (th * th)  # in this order: θ³ would underflow at the floor θ = 1e-150
+    for i in range(3):
+        dp[i] = vz * (((1.0 if i == 2 else 0.0) + b * K[i, 2]) + c * K2[i, 2])
+    # F = [[I, −R·[dp]×], [0, dRᵀ]]
+    T[0, 0], T[0, 1], T[0, 2] = 0.0, dp[2], -dp[1]  # [−dp]× (T as scratch)
+    T[1, 0], T[1, 1], T[1, 2] = -dp[2], 0.0, dp[0]
+    T[2, 0], T[2, 1], T[2, 2] = dp[1], -dp[0], 0.0
+    mm3(R, T, M3)
+    _sandwich_f(M3, E, P, T, Pn)
+    # |u1|·dt = |u1·dt| exactly (dt ≥ 0): the inserted length and the actuator turn of the period
+    _q_row(abs(vz), abs(wz), q_roll, q_bend, q_pos, q)
+    for i in range(6):
+        Pn[i, i] = Pn[i, i] + q[i]
+    P[:, :] = Pn
+    mv3(R, dp[0], dp[1], dp[2], q)  # R·dp, with the period's start R
+    for i in range(3):
+        p[i] = p[i] + q[i]
+    mm3(R, E, M3)
+    R[:, :] = M3
+
+
+@njit_cached()
+def _innovation_row(R, p, z_pos, z_axis, y):
+    """y (5,) = z − h(0): the position residual (m), then the measured axis in the predicted tip
+    frame on its tangent plane at e_z by the log map of the sphere (rad; exact, not a projection)."""
+    for i in range(3):
+        y[i] = z_pos[i] - p[i]
+    a0, a1, a2 = z_axis[0], z_axis[1], z_axis[2]
+    # v = Rᵀ·η, summed as numpy's ηᵀ·R was (its own loop, not BLAS: no fma)
+    vx = (a0 * R[0, 0] + a1 * R[1, 0]) + a2 * R[2, 0]
+    vy = (a0 * R[0, 1] + a1 * R[1, 1]) + a2 * R[2, 1]
+    vz = (a0 * R[0, 2] + a1 * R[1, 2]) + a2 * R[2, 2]
+    s = math.hypot(vx, vy)
+    f = math.atan2(s, vz) / (1e-300 if s < 1e-300 else s)  # ψ/s; at s = 0, v_xy = 0 and r = 0
+    y[3] = vx * f
+    y[4] = vy * f
+
+
+@njit_cached()
+def _kalman_row(P, y, Rd, likelihood, ws):
+    """The linear Kalman update of one row at δ = 0 in filterpy's form (gain P·Hᵀ·S⁻¹, Joseph
+    covariance): writes δ (ws[11]), P⁺ (ws[6]) and S (ws[9]); returns the log-likelihood of y
+    (0.0 without `likelihood`). Rd (5,): R's diagonal."""
+    _k, _k2, _e, _m3, F, T, Pn, PHt, Kg, S, L, d, _dp, w = ws
+    # H picks (δp, δφ_y, −δφ_x): P·Hᵀ and H·P·Hᵀ are entries of P (exact, as numpy's products were)
+    for i in range(6):
+        PHt[i, 0], PHt[i, 1], PHt[i, 2], PHt[i, 3], PHt[i, 4] = P[i, 0], P[i, 1], P[i, 2], P[i, 4], -P[i, 3]
+    for j in range(5):
+        S[0, j], S[1, j], S[2, j], S[3, j], S[4, j] = PHt[0, j], PHt[1, j], PHt[2, j], PHt[4, j], -PHt[3, j]
+    for i in range(5):
+        S[i, i] = S[i, i] + Rd[i]
+    # S = L·Lᵀ (S is symmetric positive definite: R > 0); the gain solves S·Kᵀ = (P·Hᵀ)ᵀ
+    for i in range(5):
+        for j in range(i + 1):
+            acc = S[i, j]
+            for m in range(j):
+                acc -= L[i, m] * L[j, m]
+            L[i, j] = math.sqrt(acc) if i == j else acc / L[j, j]
+    for col in range(6):
+        for i in range(5):
+            acc = PHt[col, i]
+            for m in range(i):
+                acc -= L[i, m] * Kg[col, m]
+            Kg[col, i] = acc / L[i, i]
+        for i in range(4, -1, -1):
+            acc = Kg[col, i]
+            for m in range(i + 1, 5):
+                acc -= L[m, i] * Kg[col, m]
+            Kg[col, i] = acc / L[i, i]
+    for i in range(6):
+        acc = Kg[i, 0] * y[0]
+        for j in range(1, 5):
+            acc = fma(Kg[i, j], y[j], acc)
+        d[i] = acc
+    # Joseph form (I − K·H)·P·(I − K·H)ᵀ + K·R·Kᵀ; K·H is K's columns, picked (exact)
+    for i in range(6):
+        F[i, 0], F[i, 1], F[i, 2] = -Kg[i, 0], -Kg[i, 1], -Kg[i, 2]
+        F[i, 3], F[i, 4], F[i, 5] = Kg[i, 4], -Kg[i, 3], 0.0
+        F[i, i] = F[i, i] + 1.0
+    _mm6(F, P, T)
+    _mm6t(T, F, Pn)
+    for i in range(6):
+        for j in range(6):
+            acc = (Kg[i, 0] * Rd[0]) * Kg[j, 0]
+            for k in range(1, 5):
+                acc = fma(Kg[i, k] * Rd[k], Kg[j, k], acc)
+            Pn[i, j] = Pn[i, j] + acc
+    if not likelihood:
+        return 0.0
+    # −½·(yᵀS⁻¹y + log det S + 5·log 2π), both from the factor: yᵀS⁻¹y = |L⁻¹y|², det S = Π L_ii²
+    maha = 0.0
+    det_l = 1.0  # Π L_ii ≥ the floors' 1e-30: no underflow
+    for i in range(5):
+        acc = y[i]
+        for m in range(i):
+            acc -= L[i, m] * w[m]
+        w[i] = acc / L[i, i]
+        maha += w[i] * w[i]
+        det_l *= L[i, i]
+    return -0.5 * ((maha + 2.0 * math.log(det_l)) + _LOG_2PI_DZ)
+
+
+@njit_cached()
+def _inject_row(R, p, P, Pn, d, ws):
+    """Move the nominal state of one row by δ (6,) and re-centre: R ← R·Exp(δφ), p ← p + δp,
+    P ← G·Pn·Gᵀ with the reset Jacobian G = blkdiag(I, I − ½[δφ]×) (Pn may be ws's P⁺)."""
+    K, K2, E, M3, _g, T, _pn, _pht, _kg, _s, _l, _d, _dp, _w = ws
+    _rodrigues(d[3], d[4], d[5], K, K2, E)
+    for i in range(3):  # G's lower block I − ½[δφ]× (M3 as scratch)
+        for j in range(3):
+            M3[i, j] = (1.0 if i == j else 0.0) - 0.5 * K[i, j]
+    _sandwich_g(M3, Pn, T, P)
+    for i in range(3):
+        p[i] = p[i] + d[i]
+    mm3(R, E, M3)
+    R[:, :] = M3
+
+
+@njit_cached()
+def _update_row(R, p, P, z_pos, z_axis, Rd, likelihood, ws, y):
+    """`update` of one valid row, in place (innovation into y (5,), `_kalman_row`, `_inject_row`);
+    returns the log-likelihood."""
+    _innovation_row(R, p, z_pos, z_axis, y)
+    ll = _kalman_row(P, y, Rd, likelihood, ws)
+    _inject_row(R, p, P, ws[6], ws[11], ws)
+    return ll
+
+
+@njit_cached()
+def _roll_row(prev, R):
+    """The swing–twist roll of R (3, 3) (`roll_of`: 2·atan2(R10 − R01, 1 + tr R)), unwrapped to
+    the nearest of prev (rad; `geometry.wrap_angle`'s arithmetic)."""
+    raw = 2.0 * math.atan2(R[1, 0] - R[0, 1], 1.0 + ((R[0, 0] + R[1, 1]) + R[2, 2]))
+    return prev + (math.pi - (math.pi - (raw - prev)) % (2.0 * math.pi))
+
+
+# ---- compiled entry points (each a loop over rows; outputs are passed in)
+@njit_cached()
+def _step_rows(R, p, P, theta, z, cfg, Rd):
+    """One period of every row of the closed loop (`EKFBatch.update`), in place on R (n, 3, 3),
+    p (n, 3), P (n, 6, 6), theta (n,): z (n, 10) = u1 m/s, u2 rad/s, dt s, position (3) m,
+    axis (3), valid (1.0 or 0.0); cfg (4,) = κ 1/m, q_roll, q_bend, q_pos; Rd (5,)."""
+    ws = _workspace()
+    y = np.empty(5)
+    for r in range(R.shape[0]):
+        zr = z[r]
+        _predict_row(R[r], p[r], P[r], zr[0], zr[1], zr[2], cfg[0], cfg[1], cfg[2], cfg[3], ws)
+        if zr[9] != 0.0:  # a dropout predicts only
+            _update_row(R[r], p[r], P[r], zr[3:6], zr[6:9], Rd, False, ws, y)
+        theta[r] = _roll_row(theta[r], R[r])
+
+
+@njit_cached()
+def _sequence_rows(src, stop, alpha, u1, u2, dt, pos, axis, valid, lengths, roll_true, cfg, Rd, R, p, P,
+                   theta_out, pos_out, rot_out, cov_out, ll, sq):
+    """Filter r of m runs over insertion src[r] of the padded inputs (alpha, u1, u2, dt, valid
+    (n, T), pos, axis (n, T, 3), lengths (n,)) from R, p, P (m, ...) (updated in place) for
+    samples 0 … stop[r] − 1, with cfg[r] = (κ, q_roll, q_bend, q_pos): sample 0 the reset, sample
+    k ≥ 1 a predict over the period ending at k, then the update where valid. Writes ll (m,) the
+    summed log-likelihood; where theta_out, pos_out, rot_out, cov_out have m rows, the states per
+    sample; where roll_true has rows, sq (m,) the summed squared (sin, cos) error
+    (`sincos_sq_error`) over the insertion's real samples."""
+    ws = _workspace()
+    y = np.empty(5)
+    keep_th, keep_pos, keep_rot, keep_cov = (theta_out.shape[0] > 0, pos_out.shape[0] > 0, rot_out.shape[0] > 0,
+                                             cov_out.shape[0] > 0)
+    score = roll_true.shape[0] > 0
+    for r in range(R.shape[0]):
+        s = src[r]
+        Rr, pr, Pr, c = R[r], p[r], P[r], cfg[r]
+        th = _roll_row(alpha[s, 0], Rr)
+        acc = 0.0
+        lk = 0.0
+        for k in range(stop[r]):
+            if k > 0:
+                _predict_row(Rr, pr, Pr, u1[s, k], u2[s, k], dt[s, k], c[0], c[1], c[2], c[3], ws)
+                if valid[s, k]:
+                    lk += _update_row(Rr, pr, Pr, pos[s, k], axis[s, k], Rd, True, ws, y)
+                th = _roll_row(th, Rr)
+            if keep_th:
+                theta_out[r, k] = th
+            if keep_pos:
+                pos_out[r, k, :] = pr
+            if keep_rot:
+                rot_out[r, k, :, :] = Rr
+            if keep_cov:
+                cov_out[r, k, :, :] = Pr
+            if score and k < lengths[s]:
+                e = math.sin(0.5 * (th - roll_true[s, k]))
+                acc += 2.0 * (e * e)
+        ll[r] = lk
+        sq[r] = acc
+
+
+@njit_cached()
+def _predict_rows(R, p, P, c):
+    ws = _workspace()
+    for r in range(R.shape[0]):
+        _predict_row(R[r], p[r], P[r], c[r, 0], c[r, 1], c[r, 2], c[r, 3], c[r, 4], c[r, 5], c[r, 6], ws)
+
+
+@njit_cached()
+def _q_rows(c, out):
+    for r in range(c.shape[0]):
+        _q_row(c[r, 0], c[r, 1], c[r, 2], c[r, 3], c[r, 4], out[r])
+
+
+@njit_cached()
+def _innovation_rows(R, p, z_pos, z_axis, y):
+    for r in range(R.shape[0]):
+        _innovation_row(R[r], p[r], z_pos[r], z_axis[r], y[r])
+
+
+@njit_cached()
+def _kalman_rows(P, y, Rd, valid, likelihood, delta, P_post, S, ll):
+    ws = _workspace()
+    for r in range(P.shape[0]):
+        if not valid[r]:  # a dropout: K = 0, δ = 0, P⁺ = P (S is still the predicted one's)
+            delta[r, :] = 0.0
+            P_post[r, :, :] = P[r]
+            _kalman_row(P[r], y[r], Rd, False, ws)
+            S[r, :, :] = ws[9]
+            ll[r] = 0.0
+            continue
+        ll[r] = _kalman_row(P[r], y[r], Rd, likelihood, ws)
+        delta[r, :] = ws[11]
+        P_post[r, :, :] = ws[6]
+        S[r, :, :] = ws[9]
+
+
+@njit_cached()
+def _inject_rows(R, p, P, delta):
+    ws = _workspace()
+    for r in range(R.shape[0]):
+        ws[6][:, :] = P[r]
+        _inject_row(R[r], p[r], P[r], ws[6], delta[r], ws)
+
+
+@njit_cached()
+def _update_rows(R, p, P, z_pos, z_axis, Rd, valid, likelihood, y, S, ll):
+    ws = _workspace()
+    for r in range(R.shape[0]):
+        if valid[r]:
+            ll[r] = _update_row(R[r], p[r], P[r], z_pos[r], z_axis[r], Rd, likelihood, ws, y[r])
+        else:  # a dropout changes nothing; y and S are still this reading's
+            _innovation_row(R[r], p[r], z_pos[r], z_axis[r], y[r])
+            _kalman_row(P[r], y[r], Rd, False, ws)
+            ll[r] = 0.0
+        S[r, :, :] = ws[9]
+
+
+@njit_cached()
+def _roll_rows(prev, R):
+    for r in range(R.shape[0]):
+        prev[r] = _roll_row(prev[r], R[r])
+
+
+# ---- the public functions: any leading batch shape (...) or none, run as rows of the kernels
+def _rows(a, shape: tuple, tail: tuple = ()) -> np.ndarray:
+    """a broadcast to shape + tail, as a fresh C-ordered float array of rows (-1,) + tail."""
+    full = np.broadcast_to(np.asarray(a, dtype=float), shape + tail)
+    return np.array(full, dtype=float, order="C").reshape((-1,) + tail)
+
+
+def _batch_shape(*parts) -> tuple:
+    return np.broadcast_shapes(*(np.shape(a)[: np.ndim(a) - k] for a, k in parts))
 
 
 def process_noise(u_insert: np.ndarray | float, u_roll: np.ndarray | float, dt: np.ndarray | float,
@@ -304,36 +664,15 @@ def process_noise(u_insert: np.ndarray | float, u_roll: np.ndarray | float, dt: 
 
     q = (q_roll, q_bend, q_pos), each broadcastable to the batch, overrides the params' values
     per filter (used by `tune` to run a whole grid at once)."""
-    return _q_diag(np.abs(u_insert) * dt, np.abs(u_roll) * dt, params, q)
-
-
-def _q_diag(ds, da, params: EKFParams, q: tuple | None):
-    """Q's diagonal (..., 6) from the inserted length ds (...,) m and actuator turn da (...,) rad."""
     if q is None:
         q = (params.q_roll_rad2_per_rad, params.q_bend_rad2_per_m, params.q_pos_m2_per_m)
-    q_roll, q_bend, q_pos = q
-    ds, da = np.broadcast_arrays(ds, da)
-    qp = q_pos * ds
-    qb = q_bend * ds
-    return np.stack([qp, qp, qp, qb, qb, q_roll * da], -1)
-
-
-def _q_matrix(ds, da, params: EKFParams, q: tuple | None):
-    """Q (..., 6, 6) from the inserted length ds (...,) m and actuator turn da (...,) rad."""
-    if q is not None:
-        return _q_diag(ds, da, params, q)[..., None] * _I6
-    # the module's parameters: ds·Q_s + da·Q_a with two constant diagonal matrices, fewer numpy
-    # calls than the stack, the same bits (each diagonal entry has one non-zero term)
-    Qs, Qa = _q_basis(params.q_pos_m2_per_m, params.q_bend_rad2_per_m, params.q_roll_rad2_per_rad)
-    return ds[..., None, None] * Qs + da[..., None, None] * Qa
-
-
-@functools.lru_cache(maxsize=64)
-def _q_basis(q_pos: float, q_bend: float, q_roll: float) -> tuple[np.ndarray, np.ndarray]:
-    Qs = np.diag([q_pos] * 3 + [q_bend] * 2 + [0.0])
-    Qa = np.diag([0.0] * 5 + [q_roll])
-    Qs.flags.writeable = Qa.flags.writeable = False  # shared through the cache
-    return Qs, Qa
+    shape = _batch_shape((u_insert, 0), (u_roll, 0), (dt, 0), *((v, 0) for v in q))
+    ds = np.abs(np.asarray(u_insert, dtype=float)) * dt
+    da = np.abs(np.asarray(u_roll, dtype=float)) * dt
+    c = np.stack([_rows(v, shape) for v in (ds, da, *q)], -1)
+    out = np.empty((len(c), 6))
+    _q_rows(c, out)
+    return out.reshape(shape + (6,))
 
 
 def predict(R: np.ndarray, p: np.ndarray, P: np.ndarray, u_insert, u_roll, dt, params: EKFParams,
@@ -344,52 +683,46 @@ def predict(R: np.ndarray, p: np.ndarray, P: np.ndarray, u_insert, u_roll, dt, p
     dt (...,) s, kappa_per_m (...,) 1/m (default params.kappa_per_m); q per-filter process
     noise (see `process_noise`). Returns (R', p', P').
     """
-    kap = params.kappa_per_m if kappa_per_m is None else np.asarray(kappa_per_m, dtype=float)
-    u1 = np.asarray(u_insert, dtype=float)
-    u2 = np.asarray(u_roll, dtype=float)
-    dt = np.asarray(dt, dtype=float)
-    vz = u1 * dt  # the body twist over the period: v = (0, 0, u1)·dt, ω = (κ·u1, 0, u2)·dt
-    wx = kap * vz
-    wz = u2 * dt
-    K = wx[..., None, None] * _HAT_X + wz[..., None, None] * _HAT_Z
-    dR, K2, b, th, sn = _rodrigues(K, wx * wx + wz * wz)
-    # dp = V·(0, 0, vz) with V = I + b·K + c·K²: the third columns. c = (θ − sin θ)/θ³ loses digits
-    # for small θ but multiplies K²·e_z = O(θ²), so its error stays ~1e-16·|dp|
-    c = (th - sn) / th / (th * th)  # in this order: θ³ would underflow at the floor θ = 1e-150
-    dp = vz[..., None] * (_E_Z + b[..., None] * K[..., :, 2] + c[..., None] * K2[..., :, 2])
-    F = np.empty(dR.shape[:-2] + (6, 6))
-    F[...] = _I6
-    F[..., 0:3, 3:6] = R @ _hat(-dp)  # −R·[dp]×
-    F[..., 3:6, 3:6] = dR.mT
-    # |u1|·dt = |u1·dt| exactly (dt ≥ 0): the inserted length and the actuator turn of the period
-    P_new = F @ P @ F.mT + _q_matrix(np.abs(vz), np.abs(wz), params, q)
-    return R @ dR, p + (R @ dp[..., None])[..., 0], P_new
+    kap = params.kappa_per_m if kappa_per_m is None else kappa_per_m
+    if q is None:
+        q = (params.q_roll_rad2_per_rad, params.q_bend_rad2_per_m, params.q_pos_m2_per_m)
+    scalars = (u_insert, u_roll, dt, kap, *q)
+    shape = _batch_shape((R, 2), (p, 1), (P, 2), *((v, 0) for v in scalars))
+    Rr, pr, Pr = _rows(R, shape, (3, 3)), _rows(p, shape, (3,)), _rows(P, shape, (6, 6))
+    _predict_rows(Rr, pr, Pr, np.stack([_rows(v, shape) for v in scalars], -1))
+    return Rr.reshape(shape + (3, 3)), pr.reshape(shape + (3,)), Pr.reshape(shape + (6, 6))
 
 
 def axis_tangent(R: np.ndarray, axis: np.ndarray) -> np.ndarray:
     """r (..., 2): the measured axis (..., 3) in the tangent plane of the predicted tip frame
     R (..., 3, 3) at e_z, by the log map of the sphere (exact, not a projection)."""
-    v = (np.asarray(axis, dtype=float)[..., None, :] @ R)[..., 0, :]  # ηᵀR = (Rᵀη)ᵀ
-    s = np.hypot(v[..., 0], v[..., 1])
-    f = np.arctan2(s, v[..., 2]) / np.maximum(s, 1e-300)  # ψ/s; at s = 0, v_xy = 0 and r = 0
-    return v[..., :2] * f[..., None]
+    return innovation(R, np.zeros(3), np.zeros(3), axis)[..., 3:]
 
 
 def innovation(R: np.ndarray, p: np.ndarray, z_position: np.ndarray, z_axis: np.ndarray) -> np.ndarray:
     """y (..., 5) = z − h(0): position residual (insertion frame, m) and axis tangent (rad)."""
-    return np.concatenate([np.asarray(z_position, dtype=float) - p, axis_tangent(R, z_axis)], -1)
+    shape = _batch_shape((R, 2), (p, 1), (z_position, 1), (z_axis, 1))
+    y = np.empty((math.prod(shape), 5))
+    _innovation_rows(_rows(R, shape, (3, 3)), _rows(p, shape, (3,)), _rows(z_position, shape, (3,)),
+                     _rows(z_axis, shape, (3,)), y)
+    return y.reshape(shape + (5,))
 
 
 def inject(R: np.ndarray, p: np.ndarray, P: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Move the nominal state by the estimated error δ (..., 6) and re-centre P on it with the
     reset Jacobian G = blkdiag(I, I − ½[δφ]×)."""
-    dphi = delta[..., 3:6]
-    K = _hat(dphi)
-    G = np.empty(delta.shape[:-1] + (6, 6))
-    G[...] = _I6
-    G[..., 3:6, 3:6] -= 0.5 * K
-    dR = _rodrigues(K, (dphi * dphi).sum(-1))[0]
-    return R @ dR, p + delta[..., 0:3], G @ P @ G.mT
+    shape = _batch_shape((R, 2), (p, 1), (P, 2), (delta, 1))
+    Rr, pr, Pr = _rows(R, shape, (3, 3)), _rows(p, shape, (3,)), _rows(P, shape, (6, 6))
+    _inject_rows(Rr, pr, Pr, _rows(delta, shape, (6,)))
+    return Rr.reshape(shape + (3, 3)), pr.reshape(shape + (3,)), Pr.reshape(shape + (6, 6))
+
+
+def _measurement_diag(R_meas: np.ndarray) -> np.ndarray:
+    """R's diagonal (5,): the kernels take R diagonal, as the sensor model makes it."""
+    R_meas = np.asarray(R_meas, dtype=float)
+    if np.any(R_meas != np.diag(np.diagonal(R_meas))):
+        raise ValueError("the EKF's measurement covariance R must be diagonal")
+    return np.ascontiguousarray(np.diagonal(R_meas))
 
 
 def kalman_update(P: np.ndarray, y: np.ndarray, R_meas: np.ndarray, valid: np.ndarray | bool = True,
@@ -401,22 +734,14 @@ def kalman_update(P: np.ndarray, y: np.ndarray, R_meas: np.ndarray, valid: np.nd
     P⁺ (..., 6, 6), S (..., 5, 5), log-likelihood (...,) or None without `likelihood`).
     Where `valid` is False (a sensor dropout) δ = 0, P⁺ = P and the log-likelihood is 0.
     """
-    PHt = P @ _HT
-    S = H @ PHt + R_meas
-    Si = np.linalg.inv(S)
-    K = PHt @ Si
-    v = np.asarray(valid, dtype=bool)
-    if valid is not True and not v.all():  # a dropout: K = 0, so δ = 0 and the Joseph form returns P itself
-        K = K * v[..., None, None]
-    delta = (K @ y[..., None])[..., 0]
-    IKH = _I6 - K @ H
-    # K·R·Kᵀ with R diagonal: K * diag(R) has the bits of K @ R (the other terms are exact zeros)
-    P_post = IKH @ P @ IKH.mT + (K * R_meas.diagonal()) @ K.mT
-    loglik = None
-    if likelihood:
-        maha = (y[..., None, :] @ Si @ y[..., None])[..., 0, 0]
-        loglik = np.where(v, -0.5 * (maha + np.linalg.slogdet(S)[1] + DIM_Z * math.log(2.0 * math.pi)), 0.0)
-    return delta, P_post, S, loglik
+    shape = _batch_shape((P, 2), (y, 1), (valid, 0))
+    n = math.prod(shape)
+    delta, P_post, S, ll = np.empty((n, 6)), np.empty((n, 6, 6)), np.empty((n, 5, 5)), np.empty(n)
+    v = np.array(np.broadcast_to(np.asarray(valid, dtype=bool), shape), order="C").reshape(-1)
+    _kalman_rows(_rows(P, shape, (6, 6)), _rows(y, shape, (5,)), _measurement_diag(R_meas), v, likelihood,
+                 delta, P_post, S, ll)
+    return (delta.reshape(shape + (6,)), P_post.reshape(shape + (6, 6)), S.reshape(shape + (5, 5)),
+            ll.reshape(shape) if likelihood else None)
 
 
 def update(R: np.ndarray, p: np.ndarray, P: np.ndarray, z_position: np.ndarray, z_axis: np.ndarray,
@@ -426,14 +751,15 @@ def update(R: np.ndarray, p: np.ndarray, P: np.ndarray, z_position: np.ndarray, 
     Returns (R', p', P', y (..., 5), S (..., 5, 5), log_likelihood (...,) or None without
     `likelihood`). Where `valid` is False nothing changes and the log-likelihood is 0.
     """
-    return _update(R, p, P, z_position, z_axis, params.measurement_cov(), valid, likelihood)
-
-
-def _update(R, p, P, z_position, z_axis, R_meas, valid, likelihood):
-    y = innovation(R, p, z_position, z_axis)
-    delta, P_post, S, loglik = kalman_update(P, y, R_meas, valid, likelihood)
-    R_new, p_new, P_new = inject(R, p, P_post, delta)
-    return R_new, p_new, P_new, y, S, loglik
+    shape = _batch_shape((R, 2), (p, 1), (P, 2), (z_position, 1), (z_axis, 1), (valid, 0))
+    n = math.prod(shape)
+    Rr, pr, Pr = _rows(R, shape, (3, 3)), _rows(p, shape, (3,)), _rows(P, shape, (6, 6))
+    y, S, ll = np.empty((n, 5)), np.empty((n, 5, 5)), np.empty(n)
+    v = np.array(np.broadcast_to(np.asarray(valid, dtype=bool), shape), order="C").reshape(-1)
+    _update_rows(Rr, pr, Pr, _rows(z_position, shape, (3,)), _rows(z_axis, shape, (3,)),
+                 _measurement_diag(params.measurement_cov()), v, likelihood, y, S, ll)
+    return (Rr.reshape(shape + (3, 3)), pr.reshape(shape + (3,)), Pr.reshape(shape + (6, 6)), y.reshape(shape + (5,)),
+            S.reshape(shape + (5, 5)), ll.reshape(shape) if likelihood else None)
 
 
 def error_state(R_est: np.ndarray, p_est: np.ndarray, R_true: np.ndarray, p_true: np.ndarray) -> np.ndarray:
@@ -449,18 +775,6 @@ def roll_of(R: np.ndarray) -> np.ndarray:
     return 2.0 * np.arctan2(R[..., 1, 0] - R[..., 0, 1], 1.0 + R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2])
 
 
-_ROLL = np.zeros((9, 2))
-_ROLL[[3, 1], 0] = (1.0, -1.0)  # R10 − R01
-_ROLL[[0, 4, 8], 1] = 1.0       # tr R
-"""R (..., 9) @ _ROLL = (R10 − R01, tr R): `roll_of`'s two arguments in one numpy call."""
-
-
-def _unwrap(prev: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """The roll of R (..., 3, 3) (`roll_of`, to round-off) unwrapped to the nearest of prev (...,)."""
-    yx = R.reshape(R.shape[:-2] + (9,)) @ _ROLL
-    return prev + wrap_angle(2.0 * np.arctan2(yx[..., 0], 1.0 + yx[..., 1]) - prev)
-
-
 def initial_state(position: np.ndarray, axis: np.ndarray, alpha, params: EKFParams):
     """(R̂0, p̂0, P0) from the first reading: heading from the sensed axis, roll θ0 = α0."""
     R0 = swing(np.asarray(axis, dtype=float)) @ rot_z(np.asarray(alpha, dtype=float))
@@ -471,16 +785,22 @@ def initial_state(position: np.ndarray, axis: np.ndarray, alpha, params: EKFPara
 
 # ------------------------------------------------------------------------ the estimator interface
 class EKFBatch(BatchEstimator):
-    """n independent EKFs stepped in lockstep (the closed-loop runner, `score`).
+    """n independent EKFs stepped in lockstep (the closed-loop runner, `score`): one compiled
+    step over the rows (`_step_rows`), which a single insertion (`EKFEstimator`) runs as a batch
+    of one.
 
     Attributes after each call: `R` (n, 3, 3), `p` (n, 3) m, `P` (n, 6, 6) over (δp, δφ),
-    `theta` (n,) rad unwrapped.
+    `theta_rad` (n,) rad unwrapped. `update` moves them in place.
     """
 
     def __init__(self, params: EKFParams, n: int):
         self.params = params
         self.n = n
         self._R_meas = params.measurement_cov()
+        self._Rd = _measurement_diag(self._R_meas)
+        self._cfg = np.array([params.kappa_per_m, params.q_roll_rad2_per_rad, params.q_bend_rad2_per_m,
+                              params.q_pos_m2_per_m])
+        self._z = np.empty((n, 10))
         self.theta_rad: np.ndarray | None = None
 
     def reset(self, ms: Sequence[Measurement]) -> list[Estimate]:
@@ -492,8 +812,11 @@ class EKFBatch(BatchEstimator):
             # without a tracker reading (a dataset with no 6-DOF columns) the lab's frame is the actuator's
             start = np.array([a if m.rotation6 is None else float(twist_angle(np.asarray(m.rotation6, dtype=float)))
                               for a, m in zip(alpha, ms)])
-        self.R, self.p, self.P = initial_state(reading[:, 0], reading[:, 1], start, self.params)
-        self.theta_rad = _unwrap(start, self.R)
+        R, p, P = initial_state(reading[:, 0], reading[:, 1], start, self.params)
+        # C-ordered float rows: the compiled step moves them in place
+        self.R, self.p, self.P = (np.ascontiguousarray(a, dtype=float) for a in (R, p, P))
+        self.theta_rad = np.array(start, dtype=float)
+        _roll_rows(self.theta_rad, self.R)
         return self._estimates()
 
     def update(self, ms: Sequence[Measurement]) -> list[Estimate]:
@@ -501,13 +824,14 @@ class EKFBatch(BatchEstimator):
             raise RuntimeError("call reset() with the first measurements before update()")
         self._check(ms)
         commanded = self.params.roll_input == "commanded"
-        u = np.array([(m.u_insert_m_per_s, m.u_roll_commanded_or_executed if commanded else m.u_roll_rad_per_s, m.dt_s)
-                      for m in ms], dtype=float)  # (n, 3)
-        reading = np.array([(m.position_m, m.axis) for m in ms], dtype=float)
-        valid = True if all(m.valid for m in ms) else np.array([m.valid for m in ms], dtype=bool)
-        R, p, P = predict(self.R, self.p, self.P, u[:, 0], u[:, 1], u[:, 2], self.params)
-        self.R, self.p, self.P, *_ = _update(R, p, P, reading[:, 0], reading[:, 1], self._R_meas, valid, False)
-        self.theta_rad = _unwrap(self.theta_rad, self.R)
+        z = self._z  # per row: u1, u2, dt, position (3), axis (3), valid
+        for i, m in enumerate(ms):
+            u2 = m.u_roll_commanded_or_executed if commanded else m.u_roll_rad_per_s
+            z[i, 0:3] = (m.u_insert_m_per_s, u2, m.dt_s)
+            z[i, 3:6] = m.position_m
+            z[i, 6:9] = m.axis
+            z[i, 9] = 1.0 if m.valid else 0.0
+        _step_rows(self.R, self.p, self.P, self.theta_rad, z, self._cfg, self._Rd)
         return self._estimates()
 
     def _check(self, ms: Sequence[Measurement]) -> None:
@@ -583,29 +907,34 @@ class SequenceInputs:
         return cls(lengths=lengths, **out)
 
 
-def _steps(inputs: SequenceInputs, params: EKFParams, q: tuple | None = None, kappa_per_m=None, initial=None):
-    """Yield (k, θ (n,), R (n, 3, 3), p (n, 3), P (n, 6, 6), log-likelihood (n,)) after each
-    sample k of the padded insertions (k = 0 is the reset, from `initial` = (R0, p0, P0) if
-    given, else from the first reading)."""
+def _run_sequences(inputs: SequenceInputs, params: EKFParams, cfg: np.ndarray, src: np.ndarray, stop: np.ndarray,
+                   initial=None, keep=(False, False, False, False), roll_true: np.ndarray | None = None):
+    """`_sequence_rows` for filters r reading insertion src[r] with cfg[r] = (κ, q_roll, q_bend,
+    q_pos), run for stop[r] samples from `initial` = (R0, p0, P0) (m, ...) or the first reading.
+    keep: (theta, position, rotation, cov). Returns (theta (m, T), position (m, T, 3),
+    rotation (m, T, 3, 3), cov (m, T, 6, 6): None where not kept; log-likelihood (m,); summed
+    squared (sin, cos) error (m,) against roll_true (n, T), or zeros without it)."""
+    m, T = len(src), inputs.alpha_rad.shape[1]
     if initial is None:
-        R, p, P = initial_state(inputs.position_m[:, 0], inputs.axis[:, 0], inputs.alpha_rad[:, 0], params)
+        R, p, P = initial_state(inputs.position_m[src, 0], inputs.axis[src, 0], inputs.alpha_rad[src, 0], params)
     else:
-        R, p, P = (np.array(a, dtype=float) for a in initial)
-    th = _unwrap(inputs.alpha_rad[:, 0], R)
-    lk = np.zeros(len(th))
-    yield 0, th, R, p, P, lk
-    R_meas = params.measurement_cov()
-    for k in range(1, inputs.alpha_rad.shape[1]):
-        R, p, P = predict(R, p, P, inputs.u_insert_m_per_s[:, k], inputs.u_roll_rad_per_s[:, k], inputs.dt_s[:, k], params,
-                          kappa_per_m=kappa_per_m, q=q)
-        R, p, P, _, _, lk = _update(R, p, P, inputs.position_m[:, k], inputs.axis[:, k], R_meas, inputs.valid[:, k], True)
-        th = _unwrap(th, R)
-        yield k, th, R, p, P, lk
+        R, p, P = (_rows(a, (m,), tail) for a, tail in zip(initial, ((3, 3), (3,), (6, 6))))
+    R, p, P = (np.ascontiguousarray(a, dtype=float) for a in (R, p, P))
+    outs = [np.empty((m if k else 0, T) + tail) for k, tail in zip(keep, ((), (3,), (3, 3), (6, 6)))]
+    ll, sq = np.zeros(m), np.zeros(m)
+    truth = np.zeros((0, T)) if roll_true is None else np.ascontiguousarray(roll_true, dtype=float)
+    c = np.ascontiguousarray
+    _sequence_rows(c(src, dtype=np.int64), c(stop, dtype=np.int64), c(inputs.alpha_rad, dtype=float),
+                   c(inputs.u_insert_m_per_s, dtype=float), c(inputs.u_roll_rad_per_s, dtype=float),
+                   c(inputs.dt_s, dtype=float), c(inputs.position_m, dtype=float), c(inputs.axis, dtype=float),
+                   c(inputs.valid, dtype=bool), c(inputs.lengths, dtype=np.int64), truth, c(cfg, dtype=float),
+                   _measurement_diag(params.measurement_cov()), R, p, P, *outs, ll, sq)
+    return (*(o if k else None for o, k in zip(outs, keep)), ll, sq)
 
 
 def filter_sequences(inputs: SequenceInputs, params: EKFParams, keep_rotation: bool = True, keep_cov: bool = False,
                      initial: tuple | None = None):
-    """Run the EKF over whole insertions at once (vectorised over insertions).
+    """Run the EKF over whole insertions at once (the compiled step, one filter per insertion).
 
     Returns a dict: theta (n, T) rad unwrapped; position (n, T, 3); rotation (n, T, 3, 3) if
     keep_rotation; cov (n, T, 6, 6) if keep_cov; log_likelihood (n,) summed over updates.
@@ -614,29 +943,16 @@ def filter_sequences(inputs: SequenceInputs, params: EKFParams, keep_rotation: b
     `initial` = (R0 (n, 3, 3), p0 (n, 3), P0 (n, 6, 6)) replaces the reset from the first reading.
     """
     n, T = inputs.alpha_rad.shape
-    theta = np.empty((n, T))
-    pos = np.empty((n, T, 3))
-    rot = np.empty((n, T, 3, 3)) if keep_rotation else None
-    cov = np.empty((n, T, 6, 6)) if keep_cov else None
-    ll = np.zeros(n)
-    for k, th, R, p, P, lk in _steps(inputs, params, initial=initial):
-        theta[:, k] = th
-        pos[:, k] = p
-        if rot is not None:
-            rot[:, k] = R
-        if cov is not None:
-            cov[:, k] = P
-        ll += lk
+    cfg = np.tile([params.kappa_per_m, params.q_roll_rad2_per_rad, params.q_bend_rad2_per_m, params.q_pos_m2_per_m],
+                  (n, 1))
+    theta, pos, rot, cov, ll, _ = _run_sequences(inputs, params, cfg, np.arange(n), np.full(n, T), initial,
+                                                 (True, True, keep_rotation, keep_cov))
     return {"theta": theta, "position": pos, "rotation": rot, "cov": cov, "log_likelihood": ll}
 
 
 def sincos_sq_error(theta_est: np.ndarray, theta_true: np.ndarray) -> np.ndarray:
     """Mean over the two components of the squared error of (sin θ, cos θ): 2·sin²(Δθ/2)."""
     return 2.0 * np.sin(0.5 * (theta_est - theta_true)) ** 2
-
-
-def _tile(inputs: SequenceInputs, reps: int) -> SequenceInputs:
-    return SequenceInputs(**{f: np.concatenate([getattr(inputs, f)] * reps, axis=0) for f in inputs.__dataclass_fields__})
 
 
 TUNE_NAMES = ("q_roll_rad2_per_rad", "q_bend_rad2_per_m", "q_pos_m2_per_m")
@@ -662,23 +978,16 @@ def grid_scores(inputs: SequenceInputs, roll_true: np.ndarray, base: EKFParams, 
     side by side as extra filters (at most `max_filters` at once); a point's figures depend only
     on that point and these inputs."""
     n = len(inputs.lengths)
-    T = inputs.alpha_rad.shape[1]
-    mask = np.arange(T)[None, :] < inputs.lengths[:, None]
     per_chunk = max(1, max_filters // max(n, 1))
     sq = np.zeros(len(combos))
     nll = np.zeros(len(combos))
     for c0 in range(0, len(combos), per_chunk):
-        chunk = combos[c0:c0 + per_chunk]
+        chunk = np.asarray(combos[c0:c0 + per_chunk], dtype=float)
         m = len(chunk)
-        tiled = _tile(inputs, m)
-        q = tuple(np.repeat(chunk[:, j], n) for j in range(3))
-        acc = np.zeros(m * n)
-        ll = np.zeros(m * n)
-        tm = np.tile(mask, (m, 1))
-        tr = np.tile(roll_true, (m, 1))
-        for k, th, *_rest, lk in _steps(tiled, base, q=q):
-            acc += np.where(tm[:, k], sincos_sq_error(th, tr[:, k]), 0.0)
-            ll += lk
+        # filter j·n + i: grid point j on insertion i, run to the insertion's end (padding adds nothing)
+        src = np.tile(np.arange(n), m)
+        cfg = np.column_stack([np.full(m * n, base.kappa_per_m), *(np.repeat(chunk[:, j], n) for j in range(3))])
+        *_, ll, acc = _run_sequences(inputs, base, cfg, src, inputs.lengths[src], roll_true=roll_true)
         sq[c0:c0 + m] = acc.reshape(m, n).sum(1)
         nll[c0:c0 + m] = -ll.reshape(m, n).sum(1)
         if progress:

@@ -603,8 +603,8 @@ def _grid_job(job: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
 
 class BackgroundTune:
     """`tune_ekf`'s jobs on `workers` spawned processes (needle_mj.workers.run_jobs, driven from
-    a thread of this process) while the caller trains the LSTM: the search is plain numpy on
-    one core per process, so beside the LSTM it costs little wall time. The record has the
+    a thread of this process) while the caller trains the LSTM: the search is the EKF's compiled
+    step on one core per process, so beside the LSTM it costs little wall time. The record has the
     bits of `tune_ekf` (the same jobs, each deterministic). `progress(done, total)` is called
     (from that thread) as the jobs come back."""
 

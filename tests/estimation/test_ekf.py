@@ -147,7 +147,7 @@ def test_update_with_an_invalid_reading_changes_nothing():
 # ----------------------------------------------------------------------------- one implementation
 def test_single_batch_and_sequence_filters_agree(gel_test):
     """EKFEstimator (a batch of one), EKFBatch (lockstep) and filter_sequences (padded whole
-    insertions) run the same code: the same θ̃, p̃, R̃ and P to round-off, dropouts included."""
+    insertions) run the same compiled step: the same θ̃, p̃, R̃ and P bit for bit, dropouts included."""
     from needle_mj.dataset import read_dataset
 
     ins = list(read_dataset(gel_test).insertions())[:3]
@@ -164,15 +164,74 @@ def test_single_batch_and_sequence_filters_agree(gel_test):
         est = EKFEstimator(params)
         one = [est.reset(mss[i][0])] + [est.update(m) for m in mss[i][1:]]
         L = len(one)
-        np.testing.assert_allclose([e.theta_rad for e in one], seq["theta"][i, :L], rtol=0, atol=1e-12)
-        np.testing.assert_allclose([e.position_m for e in one], seq["position"][i, :L], rtol=0, atol=1e-15)
-        np.testing.assert_allclose([e.rotation for e in one], seq["rotation"][i, :L], rtol=0, atol=1e-12)
-        np.testing.assert_allclose(est.P, seq["cov"][i, L - 1], rtol=1e-12, atol=0)
-        np.testing.assert_allclose([r[i].theta_rad for r in rows], seq["theta"][i, :T], rtol=0, atol=1e-12)
-        np.testing.assert_allclose(batch.P[i], seq["cov"][i, T - 1], rtol=1e-12, atol=0)
+        np.testing.assert_array_equal([e.theta_rad for e in one], seq["theta"][i, :L])
+        np.testing.assert_array_equal([e.position_m for e in one], seq["position"][i, :L])
+        np.testing.assert_array_equal([e.rotation for e in one], seq["rotation"][i, :L])
+        np.testing.assert_array_equal(est.P, seq["cov"][i, L - 1])
+        np.testing.assert_array_equal([r[i].theta_rad for r in rows], seq["theta"][i, :T])
+        np.testing.assert_array_equal(batch.P[i], seq["cov"][i, T - 1])
     assert not np.allclose(seq["theta"][0, :T], seq["theta"][1, :T])  # three different insertions
     # and through the registry, `batch(n)` is the lockstep form of the same filter
     assert isinstance(make_estimator("ekf").batch(2), EKFBatch)
+
+
+def _reference_step(R, p, P, u1, u2, dt, z_pos, z_axis, params):
+    """One period of the filter written from the module docstring's equations with numpy,
+    geometry and scipy (none of estimation.ekf's code): (R', p', P', log-likelihood)."""
+    from scipy.stats import multivariate_normal
+
+    from needle_mj.geometry import hat
+
+    dR, dp = unicycle_step(np.eye(3), np.zeros(3), u1, u2, params.kappa_per_m, dt)
+    F = np.block([[np.eye(3), -R @ hat(dp)], [np.zeros((3, 3)), dR.T]])
+    ds, da = abs(u1) * dt, abs(u2) * dt
+    q_pos, q_bend, q_roll = params.q_pos_m2_per_m * ds, params.q_bend_rad2_per_m * ds, params.q_roll_rad2_per_rad * da
+    Q = np.diag([q_pos] * 3 + [q_bend] * 2 + [q_roll])
+    R1, p1, P1 = R @ dR, p + R @ dp, F @ P @ F.T + Q
+    v = R1.T @ z_axis  # the axis in the predicted tip frame, on the sphere's tangent plane at e_z
+    psi = math.atan2(math.hypot(v[0], v[1]), v[2])
+    y = np.concatenate([z_pos - p1, psi * v[:2] / math.hypot(v[0], v[1])])
+    Rm = params.measurement_cov()
+    S = H @ P1 @ H.T + Rm
+    K = P1 @ H.T @ np.linalg.inv(S)
+    delta = K @ y
+    IKH = np.eye(6) - K @ H
+    P2 = IKH @ P1 @ IKH.T + K @ Rm @ K.T
+    G = np.eye(6)
+    G[3:, 3:] -= 0.5 * hat(delta[3:])
+    ll = multivariate_normal(np.zeros(5), S).logpdf(y)
+    return R1 @ so3_exp(delta[3:]), p1 + delta[:3], G @ P2 @ G.T, ll
+
+
+def test_the_compiled_step_equals_the_equations_written_out():
+    """The compiled period (`EKFBatch.update`, and `predict` + `update`) on known states and
+    readings against `_reference_step`: the same pose, covariance and likelihood to round-off."""
+    rng = np.random.default_rng(11)
+    params = EKFParams(kappa_per_m=KAPPA, q_roll_rad2_per_rad=0.3, q_bend_rad2_per_m=1e-4, q_pos_m2_per_m=1e-8)
+    n = 5
+    R, p = _random_rotation(rng, n), rng.normal(size=(n, 3)) * 0.01
+    A = rng.normal(size=(n, 6, 6)) * 3e-3
+    P = A @ A.mT + np.eye(6) * 1e-8
+    u1, u2, dt = np.array([5e-3, 0.0, 2e-3, 8e-3, 5e-3]), np.array([2 * math.pi, 3.0, -6.0, 0.0, 0.5]), np.full(n, 0.025)
+    z_pos = p + rng.normal(size=(n, 3)) * 1e-3
+    z_axis = R[:, :, 2] + rng.normal(size=(n, 3)) * 0.05
+    z_axis /= np.linalg.norm(z_axis, axis=-1, keepdims=True)
+    batch = EKFBatch(params, n)
+    batch.reset([Measurement(position_m=p[i], axis=R[i, :, 2], alpha_rad=0.0) for i in range(n)])
+    batch.R[...], batch.p[...], batch.P[...] = R, p, P  # the state under test (public attributes)
+    batch.update([Measurement(position_m=z_pos[i], axis=z_axis[i], alpha_rad=0.0, u_insert_m_per_s=u1[i],
+                              u_roll_rad_per_s=u2[i], dt_s=dt[i]) for i in range(n)])
+    R1, p1, P1 = predict(R, p, P, u1, u2, dt, params)
+    R2, p2, P2, _, _, ll = update(R1, p1, P1, z_pos, z_axis, params)
+    for i in range(n):
+        Rr, pr, Pr, llr = _reference_step(R[i], p[i], P[i], u1[i], u2[i], dt[i], z_pos[i], z_axis[i], params)
+        assert np.abs(Rr - R[i]).max() > 1e-3 and np.abs(Pr - P[i]).max() > 1e-6  # the step moved it
+        for got_R, got_p, got_P in ((batch.R[i], batch.p[i], batch.P[i]), (R2[i], p2[i], P2[i])):
+            np.testing.assert_allclose(got_R, Rr, rtol=0, atol=1e-13)
+            np.testing.assert_allclose(got_p, pr, rtol=0, atol=1e-15)
+            np.testing.assert_allclose(got_P, Pr, rtol=0, atol=1e-12 * np.abs(Pr).max())
+        assert ll[i] == pytest.approx(llr, rel=1e-12)
+        assert batch.theta_rad[i] == pytest.approx(float(twist_angle(Rr[None])[0]), abs=1e-12)
 
 
 def test_update_before_reset_is_refused():
