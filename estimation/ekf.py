@@ -288,10 +288,10 @@ _LOG_2PI_DZ = DIM_Z * math.log(2.0 * math.pi)
 @njit_cached()
 def _workspace():
     """Scratch of one row's step: K, K², Exp, a 3×3 product; F (or G, I − KH), F·P, P'; P·Hᵀ, gain
-    (6, 5); S, its Cholesky factor (5, 5); δ (6,), a 3-vector, L⁻¹·y (5,)."""
+    (6, 5); S, its Cholesky factor L (5, 5); δ (6,), a 3-vector, L⁻¹·y (5,), 1/L_ii (5,)."""
     return (np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)),
             np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 5)), np.empty((6, 5)),
-            np.empty((5, 5)), np.empty((5, 5)), np.empty(6), np.empty(3), np.empty(5))
+            np.empty((5, 5)), np.empty((5, 5)), np.empty(6), np.empty(3), np.empty(5), np.empty(5))
 
 
 @njit_cached()
@@ -383,7 +383,7 @@ def _q_row(ds, da, q_roll, q_bend, q_pos, out):
 @njit_cached()
 def _predict_row(R, p, P, u1, u2, dt, kappa, q_roll, q_bend, q_pos, ws):
     """`predict` of one row, in place: R (3, 3), p (3,) m, P (6, 6)."""
-    K, K2, E, M3, _f, T, Pn, _pht, _kg, _s, _l, q, dp, _w = ws
+    K, K2, E, M3, _f, T, Pn, _pht, _kg, _s, _l, q, dp, _w, _inv = ws
     vz = u1 * dt  # the body twist over the period: v = (0, 0, u1)·dt, ω = (κ·u1, 0, u2)·dt
     wx = kappa * vz
     wz = u2 * dt
@@ -433,7 +433,7 @@ def _kalman_row(P, y, Rd, likelihood, ws):
     """The linear Kalman update of one row at δ = 0 in filterpy's form (gain P·Hᵀ·S⁻¹, Joseph
     covariance): writes δ (ws[11]), P⁺ (ws[6]) and S (ws[9]); returns the log-likelihood of y
     (0.0 without `likelihood`). Rd (5,): R's diagonal."""
-    _k, _k2, _e, _m3, F, T, Pn, PHt, Kg, S, L, d, _dp, w = ws
+    _k, _k2, _e, _m3, F, T, Pn, PHt, Kg, S, L, d, _dp, w, inv = ws
     # H picks (δp, δφ_y, −δφ_x): P·Hᵀ and H·P·Hᵀ are entries of P (exact, as numpy's products were)
     for i in range(6):
         PHt[i, 0], PHt[i, 1], PHt[i, 2], PHt[i, 3], PHt[i, 4] = P[i, 0], P[i, 1], P[i, 2], P[i, 4], -P[i, 3]
@@ -441,24 +441,29 @@ def _kalman_row(P, y, Rd, likelihood, ws):
         S[0, j], S[1, j], S[2, j], S[3, j], S[4, j] = PHt[0, j], PHt[1, j], PHt[2, j], PHt[4, j], -PHt[3, j]
     for i in range(5):
         S[i, i] = S[i, i] + Rd[i]
-    # S = L·Lᵀ (S is symmetric positive definite: R > 0); the gain solves S·Kᵀ = (P·Hᵀ)ᵀ
+    # S = L·Lᵀ (S is symmetric positive definite: R > 0); the gain solves S·Kᵀ = (P·Hᵀ)ᵀ. One
+    # division per diagonal entry (inv): the solves multiply by it (a division per entry cost ~20 %)
     for i in range(5):
         for j in range(i + 1):
             acc = S[i, j]
             for m in range(j):
                 acc -= L[i, m] * L[j, m]
-            L[i, j] = math.sqrt(acc) if i == j else acc / L[j, j]
+            if i == j:
+                L[i, i] = math.sqrt(acc)
+                inv[i] = 1.0 / L[i, i]
+            else:
+                L[i, j] = acc * inv[j]
     for col in range(6):
         for i in range(5):
             acc = PHt[col, i]
             for m in range(i):
                 acc -= L[i, m] * Kg[col, m]
-            Kg[col, i] = acc / L[i, i]
+            Kg[col, i] = acc * inv[i]
         for i in range(4, -1, -1):
             acc = Kg[col, i]
             for m in range(i + 1, 5):
                 acc -= L[m, i] * Kg[col, m]
-            Kg[col, i] = acc / L[i, i]
+            Kg[col, i] = acc * inv[i]
     for i in range(6):
         acc = Kg[i, 0] * y[0]
         for j in range(1, 5):
@@ -486,7 +491,7 @@ def _kalman_row(P, y, Rd, likelihood, ws):
         acc = y[i]
         for m in range(i):
             acc -= L[i, m] * w[m]
-        w[i] = acc / L[i, i]
+        w[i] = acc * inv[i]
         maha += w[i] * w[i]
         det_l *= L[i, i]
     return -0.5 * ((maha + 2.0 * math.log(det_l)) + _LOG_2PI_DZ)
@@ -496,7 +501,7 @@ def _kalman_row(P, y, Rd, likelihood, ws):
 def _inject_row(R, p, P, Pn, d, ws):
     """Move the nominal state of one row by δ (6,) and re-centre: R ← R·Exp(δφ), p ← p + δp,
     P ← G·Pn·Gᵀ with the reset Jacobian G = blkdiag(I, I − ½[δφ]×) (Pn may be ws's P⁺)."""
-    K, K2, E, M3, _g, T, _pn, _pht, _kg, _s, _l, _d, _dp, _w = ws
+    K, K2, E, M3, _g, T, _pn, _pht, _kg, _s, _l, _d, _dp, _w, _inv = ws
     _rodrigues(d[3], d[4], d[5], K, K2, E)
     for i in range(3):  # G's lower block I − ½[δφ]× (M3 as scratch)
         for j in range(3):
