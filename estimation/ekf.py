@@ -288,10 +288,12 @@ _LOG_2PI_DZ = DIM_Z * math.log(2.0 * math.pi)
 @njit_cached()
 def _workspace():
     """Scratch of one row's step: K, K², Exp, a 3×3 product; F (or G, I − KH), F·P, P'; P·Hᵀ, gain
-    (6, 5); S, its Cholesky factor L (5, 5); δ (6,), a 3-vector, L⁻¹·y (5,), 1/L_ii (5,)."""
-    return (np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)),
-            np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 5)), np.empty((6, 5)),
-            np.empty((5, 5)), np.empty((5, 5)), np.empty(6), np.empty(3), np.empty(5), np.empty(5))
+    (6, 5); S, its Cholesky factor L (5, 5); δ (6,), a 3-vector, L⁻¹·y (5,), 1/L_ii (5,). Rows of
+    five stacked buffers: fifteen allocations cost ~0.7 µs a call, half a single row's compute."""
+    m3, m6, m65 = np.empty((4, 3, 3)), np.empty((3, 6, 6)), np.empty((2, 6, 5))
+    m5, v = np.empty((2, 5, 5)), np.empty((4, 6))
+    return (m3[0], m3[1], m3[2], m3[3], m6[0], m6[1], m6[2], m65[0], m65[1], m5[0], m5[1], v[0], v[1, :3], v[2, :5],
+            v[3, :5])
 
 
 @njit_cached()
