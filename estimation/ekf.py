@@ -136,11 +136,11 @@ same linearisation to 1e-12.
 Why compiled rather than a filterpy subclass or stacked numpy: filterpy filters step one
 insertion each, so a batch of n costs n filter objects per period; stacked 6 × 6 numpy costs
 about 100 numpy calls per period whatever the batch, which a single insertion pays alone, and
-about 12 µs per filter-step in the Q search. Compiled, a filter-step is about 1.5 µs and a
-single insertion's update is mostly the dispatch and the Estimate objects. The floating-point
-order follows the numpy filter this replaced where it is cheap to keep (the section's comment
-below); the measurements, and the round-off between the two, are in benchmarks/RESULTS.md,
-"2026-12-22 (session 3): the compiled EKF".
+about 12 µs per filter-step in the Q search. Compiled, a filter-step is about 1.4 µs of CPU,
+and a single insertion's update is mostly the Python around it (the Measurement in, numba's
+dispatch, the Estimate out). The floating-point order follows the numpy filter this replaced
+where that is cheap (the comment above the row functions); the measurements, and the round-off
+between the two, are in benchmarks/RESULTS.md, "2026-12-22 (session 3): the compiled EKF".
 """
 
 from __future__ import annotations
