@@ -68,19 +68,9 @@ with the innovation negative log-likelihood recorded beside it. R, κ and P0 are
 validation split, never a test set) and writes the whole search to MODEL/ekf.json, which
 `make_estimator("ekf", model_dir=MODEL)` and `score ekf --model-dir MODEL` load.
 
-`DEFAULT_Q` (used without a model directory) came from that procedure on the training
-split (240 insertions, 123 548 samples) of the 270-insertion closed-loop gelatin set
-(`needle-mj generate --tissue gelatin --insertions 270 --seed 0`; `needle-mj train ...
---seed 0`), κ = 5.0 /m from its manifest:
-
-    q_roll (rad²/rad)   0      1e-3   1e-2   0.03   0.1    0.3    1      3      10
-    best training RMSE  0.601  0.537  0.473  0.430  0.381  0.353  0.380  0.504  0.758
-
-(rigid, θ̃ = α, on the same insertions: 0.610). q_bend and q_pos end at their grid
-floors (1e-7 rad²/m, 1e-10 m²/m) where the objective is flat: q_bend 1e-7 → 1e-5 changes it
-by 0.1 %. The innovation negative log-likelihood, recorded beside it, ranks the grid much
-the same way (its best, q_roll = 1, is 0.001 nats per sample better than q_roll = 0.3 and
-0.57 better than q_roll = 0); the objective is the RMSE because that is the task's metric.
+`DEFAULT_Q` (used without a model directory) came from that procedure on the training split
+of reproduce's 270-insertion closed-loop gelatin set; the search's figures are in
+benchmarks/RESULTS.md, "Where `DEFAULT_Q` comes from".
 
 Initial covariance: position σ_p, heading σ_a (the first reading's noise), roll 0.05 rad
 (an insertion starts with the tip roll equal to the actuator's, θ0 = α0).
@@ -135,10 +125,9 @@ same linearisation to 1e-12.
 
 Why compiled rather than a filterpy subclass or stacked numpy: filterpy filters step one
 insertion each, so a batch of n costs n filter objects per period; stacked 6 × 6 numpy costs
-about 100 numpy calls per period whatever the batch, which a single insertion pays alone, and
-about 12 µs per filter-step in the Q search. Compiled, a filter-step is about 1.4 µs of CPU,
-and a single insertion's update is mostly the Python around it (the Measurement in, numba's
-dispatch, the Estimate out). The floating-point order follows the numpy filter this replaced
+about 100 numpy calls per period whatever the batch, which a single insertion pays alone and
+the Q search pays per filter-step. Compiled, a single insertion's update is mostly the Python
+around it (the Measurement in, numba's dispatch, the Estimate out). The floating-point order follows the numpy filter this replaced
 where that is cheap (the comment above the row functions); the measurements, and the round-off
 between the two, are in benchmarks/RESULTS.md, "2026-12-22 (session 3): the compiled EKF".
 """
