@@ -13,12 +13,17 @@ them (closed-loop runner, dataset generation `GenerateSpec`/`generate`, evaluati
 
 Importing needle_mj registers the Gymnasium environment `needle_mj/Steer-v0` (and its native
 vector form for `gymnasium.make_vec`) by name only: the environment modules, and dm_control
-with them, load on the first `gymnasium.make`.
+with them, load on the first `gymnasium.make`. gymnasium itself is not imported for it: the id
+is registered when gymnasium is (at once if it already was).
 """
 
 __version__ = "0.2.0"
 
+import contextlib
 import importlib
+import importlib.abc
+import importlib.util
+import sys
 from typing import TYPE_CHECKING
 
 # The public names load on first use (PEP 562 `__getattr__` below), not on `import needle_mj`:
@@ -80,20 +85,52 @@ GYM_ENV_ID = "needle_mj/Steer-v0"
 """The Gymnasium id of the steering environment (the contract, docs/design.md)."""
 
 
-def _register_gymnasium_envs() -> None:
+_GYM_REGISTRATION = "gymnasium.envs.registration"
+
+
+def _register_gymnasium_envs(registration) -> None:
     # Gymnasium 1.x loads no entry-point group of plugins (`gymnasium.envs` was gymnasium
-    # 0.x's; 1.4's registration.py has no loader), so the id is registered here, on
-    # `import needle_mj`, which `gym.make("needle_mj:needle_mj/Steer-v0")` also triggers.
-    # Entry points are strings, so this costs only gymnasium's own import (~40 ms on top of
-    # needle_mj's), not dm_control's.
-    from gymnasium.envs.registration import register, registry
-
-    if GYM_ENV_ID not in registry:
-        register(id=GYM_ENV_ID, entry_point="needle_mj.experiments.rl.env_gym:SteerEnv",
-                 vector_entry_point="needle_mj.experiments.rl.env_gym:SteerVectorEnv")
+    # 0.x's; 1.4's registration.py has no loader), so needle_mj registers the id itself.
+    # Entry points are strings: registering loads neither the environment nor dm_control.
+    if GYM_ENV_ID not in registration.registry:
+        registration.register(id=GYM_ENV_ID, entry_point="needle_mj.experiments.rl.env_gym:SteerEnv",
+                              vector_entry_point="needle_mj.experiments.rl.env_gym:SteerVectorEnv")
 
 
-_register_gymnasium_envs()
+class _RegisterWhenGymnasiumLoads(importlib.abc.MetaPathFinder):
+    """Registers `needle_mj/Steer-v0` right after `gymnasium.envs.registration` is executed,
+    which every `import gymnasium` does first. Importing gymnasium here instead cost every
+    process that imports needle_mj and never makes an environment its import (about 0.05 s
+    idle, 0.1 s at load 7): the spawned pool workers of `generate`, `calibrate` and
+    `learning-curve` (the 50-kill test alone starts about 120) and every command line
+    (benchmarks/RESULTS.md 2026-12-22 session 3). The finder only wraps the spec that the
+    other finders return, and removes itself on use."""
+
+    def find_spec(self, fullname, path=None, target=None):
+        if fullname != _GYM_REGISTRATION:
+            return None
+        with contextlib.suppress(ValueError):
+            sys.meta_path.remove(self)
+        spec = importlib.util.find_spec(fullname)  # the real finders (the parent package is loading)
+        loader = getattr(spec, "loader", None)
+        if loader is None or not hasattr(loader, "exec_module"):
+            return spec
+
+        def exec_module(module):
+            del loader.exec_module  # the loader's own method again
+            loader.exec_module(module)
+            _register_gymnasium_envs(module)
+
+        loader.exec_module = exec_module
+        return spec
+
+
+# The contract (docs/design.md): after `import needle_mj`, `gymnasium.make(GYM_ENV_ID)` works,
+# whether gymnasium was imported before needle_mj or after it.
+if _GYM_REGISTRATION in sys.modules:
+    _register_gymnasium_envs(sys.modules[_GYM_REGISTRATION])
+else:
+    sys.meta_path.insert(0, _RegisterWhenGymnasiumLoads())
 
 __all__ = [
     "__version__", "GYM_ENV_ID",

@@ -144,9 +144,10 @@ def test_main_refuses_to_run_with_a_broken_plugin(monkeypatch, capsys):
 
 # ------------------------------------------------------------------------------ issue 22: start-up
 HEAVY = ("torch", "mujoco", "numba", "pyarrow", "pydantic", "scipy", "filterpy", "dm_control", "rerun", "onnxruntime",
-         "matplotlib", "ray", "safetensors")
+         "matplotlib", "ray", "safetensors", "gymnasium")
 """Dependencies that only some commands use and that each cost a measurable start-up (torch
-about 2.4 s, the others tens to hundreds of ms: benchmarks/RESULTS.md, 2026-12-22 session 2)."""
+about 2.4 s, the others tens to hundreds of ms: benchmarks/RESULTS.md, 2026-12-22 sessions 2
+and 3; gymnasium: only `gymnasium.make` needs it, needle_mj registers its id when it loads)."""
 
 
 def _heavy_loaded_by(code: str) -> list[str]:

@@ -1,7 +1,8 @@
 """Gymnasium's conventions for `needle_mj/Steer-v0` (needle_mj.experiments.rl.env_gym).
 
 Truths checked: a plain `import needle_mj` registers the id (and its vector entry point) without
-loading the environment modules; `gym.make("needle_mj:needle_mj/Steer-v0")` works from a
+loading the environment modules, whether gymnasium is imported before it or after it (needle_mj
+itself does not import gymnasium); `gym.make("needle_mj:needle_mj/Steer-v0")` works from a
 fresh interpreter that imported nothing of needle-mj; `check_env` passes on what `gym.make`
 builds, rendering included; `gym.make_vec` gives the native batched env, or a SyncVectorEnv; a
 partial reset (`options={"reset_mask": m}`) starts new episodes for exactly the masked
@@ -45,6 +46,25 @@ def test_import_needle_mj_registers_the_id_by_name_only():
     assert lines[0] == "needle_mj.experiments.rl.env_gym:SteerEnv needle_mj.experiments.rl.env_gym:SteerVectorEnv"
     assert lines[1] == "[]"
     assert ENV_ID == needle_mj.GYM_ENV_ID == "needle_mj/Steer-v0"
+
+
+def test_the_id_is_registered_when_gymnasium_is_imported_after_needle_mj():
+    """`import needle_mj` does not import gymnasium (a pool worker or a command never needs it);
+    the id is there as soon as gymnasium is, however it is imported."""
+    for late in ("import gymnasium", "import gymnasium.envs.registration", "from gymnasium import make"):
+        r = _python(
+            "import sys, needle_mj\n"
+            "print('gymnasium' in sys.modules)\n"
+            f"{late}\n"
+            "import gymnasium\n"
+            "spec = gymnasium.spec('needle_mj/Steer-v0')\n"
+            "print(spec.entry_point, spec.vector_entry_point, 'CartPole-v1' in gymnasium.registry)\n"
+            "print(sorted(m for m in sys.modules if m.startswith(('needle_mj.experiments', 'dm_control'))))\n")
+        assert r.returncode == 0, r.stderr
+        assert r.stdout.splitlines() == [
+            "False",
+            "needle_mj.experiments.rl.env_gym:SteerEnv needle_mj.experiments.rl.env_gym:SteerVectorEnv True",
+            "[]"], late
 
 
 def test_gymnasium_module_prefix_form_works_without_importing_needle_mj():
