@@ -28,17 +28,23 @@ import contextlib
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 from pydantic import BaseModel, ConfigDict, Field, StrictInt, StrictStr, ValidationError
 
 from needle_mj import constants as C
 from needle_mj.config import ConfigError, params_sections
 from needle_mj.geometry import mat_to_quat
 from needle_mj.io import atomic_path
+
+if TYPE_CHECKING:
+    import pyarrow as pa
+
+# pyarrow (about 0.13 s of a process's start-up, docs/conventions.md) is imported by the functions
+# that read or write Parquet: the spawned pool workers of `generate` import this module only for
+# `observations_to_columns`, and every one of them paid for it (the 50-kill test alone starts
+# about 120).
 
 SCHEMA_VERSION = "needle-mj/dataset/1"
 
@@ -245,6 +251,9 @@ def _readable_like_a_normal_file(tmp: Path) -> None:
 
 def write_shard(path: str | Path, columns: Mapping[str, np.ndarray]) -> None:
     """Write one Parquet shard atomically (temporary file, then rename)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     table = pa.table({k: pa.array(np.asarray(v)) for k, v in columns.items()})
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd")
@@ -399,6 +408,8 @@ def read_shard(path: str | Path) -> dict[str, np.ndarray]:
     """Read and validate one shard: its columns as arrays. Raises `DatasetError` naming the
     file and the problem (unreadable file, missing or non-numeric column, bad values, or an
     `insertion` column that disagrees with a `shard_name`-style file name)."""
+    import pyarrow.parquet as pq
+
     shard = Path(path)
     if shard.is_dir():  # pyarrow would read a directory as an (empty) partitioned dataset
         raise DatasetError(f"shard {shard} is a directory, not a Parquet file")
@@ -419,6 +430,8 @@ def read_shard(path: str | Path) -> dict[str, np.ndarray]:
 
 
 def _validate_table(table: pa.Table, shard: Path) -> dict[str, np.ndarray]:
+    import pyarrow as pa
+
     present = set(table.column_names)
     if len(present) != len(table.column_names):
         dup = sorted({c for c in table.column_names if table.column_names.count(c) > 1})

@@ -512,11 +512,14 @@ def _generate_locked(spec: GenerateSpec, out: Path, workers: int | None, backend
 @contextlib.contextmanager
 def _single_threaded_children() -> Iterator[None]:
     """Each worker runs one small-matrix simulation; BLAS thread pools in the children would
-    only oversubscribe the cores. Children read the environment when they start."""
-    keys = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+    only oversubscribe the cores. Nor does a worker render: MUJOCO_GL=disable keeps `import
+    mujoco` from loading its GL context (EGL or GLFW, about 0.1 s of each worker's start-up;
+    benchmarks/RESULTS.md 2026-12-22 session 3). Children read the environment when they start."""
+    keys = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "MUJOCO_GL")
     saved = {k: os.environ.get(k) for k in keys}
-    for k in keys:
+    for k in keys[:3]:
         os.environ.setdefault(k, "1")
+    os.environ["MUJOCO_GL"] = "disable"
     try:
         yield
     finally:
