@@ -67,3 +67,66 @@ def _build_tiny_model(root):
 @pytest.fixture(scope="session")
 def tiny_model(tmp_path_factory):
     return build_once(tmp_path_factory, "tiny_model", _build_tiny_model)
+
+
+# ------------------------------------------------------------------------------ xdist: slowest first
+# Under `--dist worksteal` (the README's command) xdist hands worker i the i-th contiguous slice
+# of the collected items (by count: N // k each), and a worker that runs dry steals from the
+# *end* of another's queue. A long test therefore ends the run late if it sits in the middle of
+# a slice: the 50-kill test took 584 s on its worker in the fresh-clone run before this hook,
+# where the whole run took 1649 s (benchmarks/RESULTS.md, 2026-12-22 session 3). So the known
+# long tests go to the front of the slices, each to the slice with the least expected time so
+# far (longest first, LPT), and the rest fill the slices in their collected order.
+#
+# The weights are that run's per-test times in seconds (setup + call, load 6-10): only their
+# order matters. A group runs back to back on one worker because its tests share a module
+# fixture (built once per worker). A renamed test only loses its place; nothing is skipped or
+# deselected, and without xdist (or with another --dist) the order is pytest's own.
+KNOWN_SLOW: tuple[tuple[float, tuple[str, ...]], ...] = (
+    (584, ("tests/needle_mj/test_faults.py::test_a_worker_killed_at_any_point_stops_the_run_with_one_line_and_the_rerun_completes",)),
+    (190, ("tests/needle_mj/experiments/realdata/test_calibrate.py::test_calibration_recovers_the_identifiable_parameters_within_10_percent",
+           "tests/needle_mj/experiments/realdata/test_calibrate.py::test_written_preset_loads_and_replays_with_its_calibration_record")),
+    (106, ("tests/needle_mj/experiments/realdata/test_calibrate.py::test_calibration_recovers_the_presliding_angle",)),
+    (86, ("tests/needle_mj/experiments/pipeline/test_reproduce.py::test_a_stale_tissue_result_is_redone",)),
+    (73, ("tests/estimation/test_torsion_aware.py::test_estimator_internal_prediction_tracks_the_closed_forms",)),
+    (70, ("tests/needle_mj/experiments/pipeline/test_generate.py::test_ray_backend_writes_identical_bytes",)),
+    (120, ("tests/needle_mj/experiments/realdata/test_learning_curve.py::test_cli_with_workers_and_an_ensemble_and_its_refusals",
+           "tests/needle_mj/experiments/realdata/test_learning_curve.py::test_a_sim_dataset_is_pretrained_into_the_output_directory")),
+    (64, ("tests/estimation/test_training.py::test_tune_ekf_ranks_the_papers_q_on_the_commanded_rates_a_dataset_records",)),
+    (63, ("tests/needle_mj/test_convergence.py::test_doubling_links_changes_steering_lag_by_under_2_percent[16-gelatin]",)),
+)
+
+
+def slowest_first(items: list, n_workers: int) -> list:
+    """`items` reordered so that xdist's worksteal slices (N // n_workers each, in order) each
+    start with their share of KNOWN_SLOW (see above)."""
+    where = {item.nodeid: i for i, item in enumerate(items)}
+    slices: list[list[int]] = [[] for _ in range(n_workers)]
+    load = [0.0] * n_workers
+    for seconds, group in sorted(KNOWN_SLOW, key=lambda g: -g[0]):
+        found = [where[nodeid] for nodeid in group if nodeid in where]
+        if found:
+            w = min(range(n_workers), key=lambda j: (load[j], j))
+            slices[w] += found
+            load[w] += seconds
+    moved = {i for s in slices for i in s}
+    rest = iter(i for i in range(len(items)) if i not in moved)
+    order: list[int] = []
+    remaining = len(items)
+    for w, front in enumerate(slices):
+        size = remaining // (n_workers - w)  # xdist's split (WorkStealingScheduling.check_schedule)
+        remaining -= size
+        order += front
+        order += [next(rest) for _ in range(max(0, size - len(front)))]
+    order += list(rest)  # (only if the fronts outgrew their slices)
+    return [items[i] for i in order]
+
+
+def pytest_collection_modifyitems(config, items):
+    # Collection runs on the workers, and each must hold the same order (xdist compares them):
+    # slowest_first is a pure function of the items. A worker sees `--dist` as "no" (xdist
+    # resets it there), so the order is changed under any --dist; only worksteal's slices are
+    # what it is made for, and any order runs the same tests.
+    n_workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if os.environ.get("PYTEST_XDIST_WORKER") is not None and n_workers > 1:
+        items[:] = slowest_first(items, n_workers)
