@@ -221,13 +221,19 @@ def test_a_dead_worker_stops_the_curve_with_one_line_and_the_rerun_completes(wor
     killed = []
 
     def kill_first_worker():
+        # Only once both workers run, and 0.2 s later: the pool sends the initializer and the
+        # two jobs right after starting its last worker, and a worker killed before it was sent
+        # anything holds no job, so by design the run goes on with the other one (it then
+        # completed: one run in four of this session's, benchmarks/RESULTS.md 2026-12-22
+        # session 3). A worker spends seconds importing torch, so the kill still lands in it.
         deadline = time.monotonic() + 60
         while not killed and time.monotonic() < deadline:
-            for pid in proctable.child_pids(os.getpid()):
-                if "spawn_main" in proctable.cmdline(pid):
-                    os.kill(pid, signal.SIGKILL)
-                    killed.append(pid)
-                    break
+            workers = [pid for pid in proctable.child_pids(os.getpid()) if "spawn_main" in proctable.cmdline(pid)]
+            if len(workers) == 2:
+                time.sleep(0.2)
+                os.kill(workers[0], signal.SIGKILL)
+                killed.append(workers[0])
+                break
             time.sleep(0.005)
 
     killer = threading.Thread(target=kill_first_worker, daemon=True)
