@@ -452,20 +452,30 @@ class _Objective:
     def part_sums(self, x: np.ndarray, part: range) -> np.ndarray:
         """Summed (sin θ, cos θ) squared error over the samples of the insertions in `part`, for
         each tracker latency of lat_range (L,), at coordinates x (clipped to the bounds)."""
+        return self.parts_sums(x, [part])[0]
+
+    def parts_sums(self, x: np.ndarray, parts: Sequence[range]) -> list[np.ndarray]:
+        """`part_sums` of each part, with every part's insertions replayed in one batch: the
+        same figures as one batch per part (a batch's rows step as they would alone, and each
+        part's sum runs in its own order), for one batch's per-period cost instead of one per part."""
         v = self.space.decode(np.clip(np.asarray(x, dtype=float), self.space.lo, self.space.hi))
         b = self.base
         model = b.with_world(tissue=with_friction(b.world.tissue, v["tissue_coulomb_nm_per_m"], v["tissue_viscous_nms_per_m"],
                                                   v.get("presliding_rad")),
                              setup=setup_scaled(b.world.setup, v["channel_scale"]))
-        ins = [self.insertions[i] for i in part]
+        idx = [i for part in parts for i in part]
         # nominal always: the calibrated preset predicts insertions whose realization is unknown
-        reps = rp.simulate(model, ins, [self.seeds[i] for i in part], nominal=True,
+        reps = rp.simulate(model, [self.insertions[i] for i in idx], [self.seeds[i] for i in idx], nominal=True,
                            prewind_rad=v.get("prewind_rad", 0.0), threads=self.threads)
+        by_index = dict(zip(idx, reps))
         from estimation.ekf import sincos_sq_error  # score's own per-sample error (replay_rmse's)
 
-        truth = [np.asarray(c["roll"], dtype=float) for c in ins]
-        return np.array([sum(float(np.sum(sincos_sq_error(rp.delayed(r.theta_rad, k), t))) for r, t in zip(reps, truth))
-                         for k in self.lat_range])
+        out = []
+        for part in parts:
+            got = [(by_index[i], np.asarray(self.insertions[i]["roll"], dtype=float)) for i in part]
+            out.append(np.array([sum(float(np.sum(sincos_sq_error(rp.delayed(r.theta_rad, k), t))) for r, t in got)
+                                 for k in self.lat_range]))
+        return out
 
     def row(self, x: np.ndarray, sums: Sequence[np.ndarray]) -> dict[str, float]:
         """The evaluation's record from its parts' sums: the pooled RMSE at the best latency."""
@@ -478,7 +488,7 @@ class _Objective:
     def __call__(self, x: np.ndarray) -> dict[str, float]:
         """The replay RMSE at coordinates x (clipped to the bounds), with the best tracker latency:
         the parts one after the other, here."""
-        return self.row(x, [self.part_sums(x, p) for p in self.parts()])
+        return self.row(x, self.parts_sums(x, self.parts()))
 
 
 _WORKER: dict[str, Any] = {}
@@ -532,7 +542,7 @@ def fit_torsion(
 
     def evaluate(x: np.ndarray) -> float:
         x = np.asarray(x, dtype=float)
-        sums = pool.map([("eval", (x, p)) for p in parts]) if pool is not None else [objective.part_sums(x, p) for p in parts]
+        sums = pool.map([("eval", (x, p)) for p in parts]) if pool is not None else objective.parts_sums(x, parts)
         r = objective.row(x, sums)
         history.append(r)
         best[0] = min(best[0], r["rmse"])
