@@ -19,8 +19,9 @@ Rows (the issue's table, benchmarks/RESULTS.md "the commands a user waits for"):
 - reproduce: `needle-mj reproduce --out D --quick` (README command 1's main job).
 - train: `needle-mj train D --out M --threads 1 --epochs E` on a `generate`d dataset of 60 randomized
   insertions, with the EKF's Q grid.
-- tests: the README's test command on a fresh clone of the tree (`git clone`, the tree's own venv:
-  the clone runs with PYTHONPATH pointing at itself).
+- tests: the tree's README test command (with `-n auto --dist worksteal` where the tree's venv has
+  pytest-xdist, else serial, as its README said) on a fresh clone of the tree (`git clone`, the
+  tree's own venv: the clone runs with PYTHONPATH pointing at itself).
 
 Each tree first compiles its kernels (`warm_up`). Prints a markdown table; `--out` keeps every command's output under DIR (never deleted).
 """
@@ -89,8 +90,10 @@ def measure(args, label: str, tree: Path, row: str, work: Path) -> dict:
         subprocess.run(["git", "clone", "-q", str(tree), str(clone)], check=True)
         env = dict(os.environ, PYTHONPATH=str(clone))
         py = str(tree / ".venv" / "bin" / "python")
-        return run([py, "-m", "pytest", "-q", "-n", "auto", "--dist", "worksteal", "-p", "no:cacheprovider"], clone,
-                   env, work / "log.txt")
+        # each tree's own README command: on every core where the tree installs pytest-xdist
+        has_xdist = subprocess.run([py, "-c", "import xdist"], capture_output=True).returncode == 0
+        parallel = ["-n", "auto", "--dist", "worksteal"] if has_xdist else []
+        return run([py, "-m", "pytest", "-q", *parallel, "-p", "no:cacheprovider"], clone, env, work / "log.txt")
     rows = row_jobs(args, tree, work)
     names = ["generate-1", "generate-2"] if row == "generate" else [row]
     out = {}
