@@ -54,6 +54,7 @@ def tissues(
     for t in rows:
         console.print(f"[bold]{t.name}[/]: {t.description}", highlight=False)
 
+
 # ---------------------------------------------------------------------------- demo
 @guarded
 def demo(
@@ -73,14 +74,14 @@ def demo(
     from needle_mj import constants as C
     from needle_mj.experiments.pipeline.demo import DEMO_WRITER, lag_statistics, record_demo, recording_name
     from needle_mj.io import check_output_path, owned_file
-    from needle_mj.simulator import Simulator
+    from needle_mj.world import World
 
     depth_m = finite_positive("--depth-mm", depth_mm) / 1e3
     if depth_m > 0.2:
         raise UserError(f"--depth-mm must be at most 200 mm, got {depth_mm}")
     needle = load_needle(needle_file, links)
     check_output_path(out, ours=DEMO_WRITER)  # an unusable --out fails now, not after the simulation
-    sim = Simulator(tissue, needle=needle)
+    sim = World.of_tissue(tissue, needle=needle).simulator()
     t0 = time.perf_counter()
     stats = lag_statistics(sim, [seed + i for i in range(insertions)], depth_m)
     wall = time.perf_counter() - t0
@@ -99,6 +100,7 @@ def demo(
     warnings = sim.mujoco_warnings()
     console.print(f"MuJoCo warnings: {warnings or 'none'}")
     console.print(f"rerun recording: {rrd}  (open with: needle-mj view {rrd})", highlight=False)
+
 
 # ---------------------------------------------------------------------------- view
 @guarded
