@@ -37,26 +37,21 @@ import sys
 import time
 from pathlib import Path
 
-from machine import cpu_model
+from machine import cpu_model, load_average
 
 CONTROL_PERIOD_S = 0.025  # needle_mj.constants.CONTROL_PERIOD_S (not imported: each tree is its own)
 
 
-def load() -> str:
-    """The 1- and 5-minute load averages, "a/b" (the 15-minute one says little about one command)."""
-    return "/".join(f"{x:.1f}" for x in os.getloadavg()[:2])
-
-
 def run(cmd: list[str], cwd: Path, env: dict[str, str] | None = None, log: Path | None = None) -> dict:
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    l0, t0 = load(), time.perf_counter()
+    l0, t0 = load_average(), time.perf_counter()
     with open(log, "w") if log else open(os.devnull, "w") as fh:
         res = subprocess.run(cmd, cwd=cwd, env=env, stdout=fh, stderr=subprocess.STDOUT)
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if res.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed with {res.returncode} (log: {log})")
-    return {"wall_s": wall, "user_s": after.ru_utime - before.ru_utime, "load_before": l0, "load_after": load()}
+    return {"wall_s": wall, "user_s": after.ru_utime - before.ru_utime, "load_before": l0, "load_after": load_average()}
 
 
 def simulated_s(dataset: Path) -> float:
