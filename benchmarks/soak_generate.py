@@ -32,7 +32,7 @@ import time
 from pathlib import Path
 
 from needle_mj import proctable
-from needle_mj.proctable import child_pids, is_alive
+from needle_mj.proctable import child_pids, is_alive, pool_worker_pids
 
 
 def generate_cmd(out: Path, args) -> list[str]:
@@ -90,11 +90,11 @@ def main() -> int:
         # the clock of a kill starts once this start has written a shard of its own, so that
         # every kill lands mid-run (on a loaded machine the start-up alone can take seconds)
         while proc.poll() is None and n_shards(soak) <= have:
-            workers |= set(child_pids(proc.pid))
+            workers |= set(child_pids(proc.pid)) | set(pool_worker_pids(proc.pid))
             time.sleep(0.05)
         deadline = time.monotonic() + (rng.uniform(*args.kill_after) if kills < args.kills else float("inf"))
         while proc.poll() is None and time.monotonic() < deadline:
-            workers |= set(child_pids(proc.pid))
+            workers |= set(child_pids(proc.pid)) | set(pool_worker_pids(proc.pid))
             time.sleep(0.05)
         if proc.poll() is not None:
             err = proc.stderr.read()
@@ -102,7 +102,7 @@ def main() -> int:
                 print(f"run {restarts} failed (exit {proc.returncode}): {err.strip()}", file=sys.stderr)
                 return 1
             break
-        workers |= set(child_pids(proc.pid))
+        workers |= set(child_pids(proc.pid)) | set(pool_worker_pids(proc.pid))
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         proc.stderr.close()

@@ -40,7 +40,7 @@ import time
 from pathlib import Path
 
 from needle_mj import proctable
-from needle_mj.proctable import child_pids, cmdline, is_alive
+from needle_mj.proctable import child_pids, cmdline, is_alive, pool_worker_pids
 
 DIED = re.compile(r"a worker died \(SIGKILL, signal 9\) while running insertion\(s\) (\d+(?:, \d+)*); .*rerun to resume")
 PHASES = ("start-up", "mid-batch", "between", "shutdown")
@@ -59,7 +59,7 @@ def n_shards(out: Path) -> int:
 
 
 def workers_of(pid: int) -> list[int]:
-    return [k for k in child_pids(pid) if "spawn_main" in cmdline(k)]
+    return pool_worker_pids(pid)
 
 
 class Killer:
@@ -183,7 +183,7 @@ def main() -> int:
                 signal.setitimer(signal.ITIMER_REAL, 0)
                 signal.signal(signal.SIGALRM, old)
                 killer.stop()
-            left = [k for k in child_pids(os.getpid()) if not is_alive(k) or "spawn_main" in cmdline(k)]
+            left = pool_worker_pids(os.getpid()) + [k for k in child_pids(os.getpid()) if not is_alive(k)]
         else:
             proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
             killer.driver = proc.pid

@@ -101,8 +101,8 @@ class _RegisterWhenGymnasiumLoads(importlib.abc.MetaPathFinder):
     """Registers `needle_mj/Steer-v0` right after `gymnasium.envs.registration` is executed,
     which every `import gymnasium` does first. Importing gymnasium here instead cost every
     process that imports needle_mj and never makes an environment its import (about 0.05 s
-    idle, 0.1 s at load 7): the spawned pool workers of `generate`, `calibrate` and
-    `learning-curve` (the 50-kill test alone starts about 120) and every command line
+    idle, 0.1 s at load 7): the worker pools' fork server (`needle_mj.workers`) and
+    every command line
     (benchmarks/RESULTS.md 2026-12-22 session 3). The finder only wraps the spec that the
     other finders return, and removes itself on use."""
 

@@ -42,9 +42,8 @@ if TYPE_CHECKING:
     import pyarrow as pa
 
 # pyarrow (about 0.13 s of a process's start-up, docs/conventions.md) is imported by the functions
-# that read or write Parquet: the spawned pool workers of `generate` import this module only for
-# `observations_to_columns`, and every one of them paid for it (the 50-kill test alone starts
-# about 120).
+# that read or write Parquet: the pool workers of `generate` import this module only for
+# `observations_to_columns` (the pool's fork server preloads it, needle_mj.pool_preload).
 
 SCHEMA_VERSION = "needle-mj/dataset/1"
 

@@ -1,6 +1,6 @@
 """The Linux process table, read from /proc: which processes a process started, and whether
-a process still runs. Used where a check must see processes from the outside (the generate
-pool's workers outliving a killed driver: benchmarks/soak_generate.py and the generate tests).
+a process still runs. Used where a check must see processes from the outside (the worker
+pools' workers outliving a killed driver: benchmarks/soak_generate.py and the generate tests).
 Linux only: `available()` says whether /proc can be read.
 """
 
@@ -36,6 +36,20 @@ def child_pids(pid: int) -> list[int]:
     return kids
 
 
+def pool_worker_pids(pid: int) -> list[int]:
+    """The worker processes of the pools `pid` runs (needle_mj.workers): the children of its
+    multiprocessing fork server, and any children it spawned directly (`spawn_main`). The fork
+    server itself, which lives as long as `pid`, is not one."""
+    found = []
+    for k in child_pids(pid):
+        line = cmdline(k)
+        if "spawn_main" in line:
+            found.append(k)
+        elif "multiprocessing.forkserver" in line:
+            found.extend(child_pids(k))
+    return found
+
+
 def is_alive(pid: int) -> bool:
     """Whether `pid` exists and is not a zombie (exited, not yet reaped)."""
     fields = _stat_fields(pid)
@@ -50,4 +64,4 @@ def cmdline(pid: int) -> str:
         return ""
 
 
-__all__ = ["available", "child_pids", "cmdline", "is_alive"]
+__all__ = ["available", "child_pids", "cmdline", "is_alive", "pool_worker_pids"]

@@ -3,7 +3,10 @@
     run_jobs(fn, jobs, on_result, workers=2, initializer=init, initargs=(spec,),
              describe=lambda job: f"insertion(s) {job}")
 
-Each worker is a spawned `multiprocessing` process with its own Pipe. It runs
+Each worker is a `multiprocessing` process with its own Pipe, forked from one fork server
+(`worker_context`) that has already imported the simulation core and loaded numba's compiler
+tables: a worker starts in milliseconds instead of the ~2 s of CPU a spawned interpreter spends
+importing them (benchmarks/RESULTS.md, "session 4: worker start-up"). It runs
 `initializer(*initargs)` once, then `fn(job)` for one job at a time, and sends the result
 back; `on_result(job, result)` runs in the driver, so the driver alone writes files. The
 driver waits with `multiprocessing.connection.wait` on every worker's result connection *and*
@@ -32,6 +35,11 @@ loses at most those) and a death names exactly the job that was lost. The next j
 before `on_result` runs, so a worker does not wait for the driver's writes. Results do not
 depend on which worker ran a job, so the output is the same for any worker count.
 Workers ignore SIGINT: Ctrl-C reaches the whole process group, and the driver handles it.
+
+The fork server is a single-threaded process started once per driver, fresh from the
+interpreter (not forked from the driver, which may hold threads: torch, MuJoCo), with
+WORKER_ENV set; every worker inherits that environment, not the driver's at the time of the
+pool. It exits when the driver does.
 """
 
 from __future__ import annotations
@@ -43,6 +51,7 @@ import pickle
 import signal
 import threading
 import time
+from multiprocessing import forkserver
 from collections.abc import Callable, Iterable, Sequence
 from multiprocessing.connection import Connection, wait
 from typing import Any
@@ -54,7 +63,14 @@ STOP_GRACE_S = 2.0
 """How long a stopped worker gets to exit after SIGTERM (or, at the end, after its stop
 message) before it is killed."""
 PARENT_POLL_S = 0.5
-"""How often a worker checks that its driver is still alive."""
+"""How often a worker checks that its driver is still alive (where it has no parent sentinel)."""
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+"""Set (where the driver has not set them) for the fork server and so for every worker: each
+worker runs small-matrix work, and BLAS thread pools in two workers on two cores only
+oversubscribe them. MUJOCO_GL is always `disable`: no worker renders, and `import mujoco` then
+skips loading a GL context (about 0.1 s of a start-up; RESULTS.md 2026-12-22 session 3)."""
+PRELOAD = ("needle_mj.pool_preload",)
+"""What the fork server imports before it forks the first worker."""
 
 
 class WorkerError(Exception):
@@ -104,20 +120,58 @@ def first_line(err: BaseException) -> str:
 
 # ------------------------------------------------------------------------------ the worker
 def exit_with_parent(parent_pid: int) -> None:
-    """Make this (worker) process exit when `parent_pid` dies, e.g. by kill -9, instead of
-    living on as an orphan: a daemon thread polls os.getppid(), which changes when the parent
-    dies and the process is re-parented. Portable; a kill is noticed within PARENT_POLL_S
-    (once the worker's current Python step yields the GIL)."""
-    if os.getppid() != parent_pid:
-        os._exit(1)
+    """Make this (worker) process exit when its driver `parent_pid` dies, e.g. by kill -9,
+    instead of living on as an orphan. A daemon thread waits on multiprocessing's parent
+    sentinel: a pipe whose only write end the driver holds, so it reads end-of-file the moment
+    the driver is gone, whether the worker was spawned or forked by the fork server (whose
+    child it then is; os.getppid() is no use there). Without a sentinel (a process started some
+    other way) it polls os.getppid(), which changes when the parent dies. The exit happens once
+    the worker's current Python step yields the GIL."""
+    parent = multiprocessing.parent_process()
+    if parent is not None and parent.pid == parent_pid and parent.sentinel is not None:
+        sentinel = parent.sentinel
 
-    def watch() -> None:
-        while True:
-            time.sleep(PARENT_POLL_S)
-            if os.getppid() != parent_pid:
-                os._exit(1)  # no clean-up to do: the driver writes every file
+        def watch() -> None:
+            wait([sentinel])
+            os._exit(1)  # no clean-up to do: the driver writes every file
+    else:
+        if os.getppid() != parent_pid:
+            os._exit(1)
+
+        def watch() -> None:
+            while True:
+                time.sleep(PARENT_POLL_S)
+                if os.getppid() != parent_pid:
+                    os._exit(1)
 
     threading.Thread(target=watch, name="needle-mj-parent-watch", daemon=True).start()
+
+
+_server_lock = threading.Lock()
+
+
+def worker_context() -> multiprocessing.context.BaseContext:
+    """The context every pool starts its workers from: the fork server, started on first use
+    with PRELOAD imported and WORKER_ENV (and MUJOCO_GL=disable) in its environment. Where the
+    platform has no fork server, plain spawn. A fork server some other code of this process
+    started first is used as it is (then without the preload)."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    ctx = multiprocessing.get_context("forkserver")
+    with _server_lock:  # ensure_running starts the server, or restarts a dead one, or does nothing
+        ctx.set_forkserver_preload(list(PRELOAD))
+        env = {**WORKER_ENV, **{k: v for k, v in os.environ.items() if k in WORKER_ENV}, "MUJOCO_GL": "disable"}
+        saved = {k: os.environ.get(k) for k in env}
+        os.environ.update(env)
+        try:
+            forkserver.ensure_running()
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+    return ctx
 
 
 def _failure(key: int | None, err: BaseException) -> bytes:
@@ -183,7 +237,7 @@ def run_jobs(
     initargs: Sequence[Any] = (),
     describe: Callable[[Any], str] = repr,
 ) -> None:
-    """Run `fn(job)` for every job on `workers` spawned processes and call `on_result(job,
+    """Run `fn(job)` for every job on `workers` worker processes and call `on_result(job,
     result)` in this process as each finishes (in completion order). `fn`, `initializer` and
     the jobs must be picklable (module-level functions). Raises WorkerDied or WorkerFailed
     (one line, naming `describe(job)`), or whatever `on_result` raises; in every case all
@@ -192,7 +246,7 @@ def run_jobs(
     if not queue:
         return
     by_key = dict(queue)
-    ctx = multiprocessing.get_context("spawn")  # no fork: the driver may hold threads (torch, MuJoCo)
+    ctx = worker_context()
     pool: list[_Worker] = []
     try:
         for _ in range(max(1, min(workers, len(queue)))):
@@ -244,7 +298,7 @@ class WorkerPool:
         self._open = False
 
     def __enter__(self) -> "WorkerPool":
-        ctx = multiprocessing.get_context("spawn")  # no fork: the driver may hold threads (torch, MuJoCo)
+        ctx = worker_context()
         try:
             for _ in range(self.n_workers):
                 ours, theirs = ctx.Pipe(duplex=True)
@@ -415,4 +469,4 @@ def _stop(pool: list[_Worker]) -> None:
             w.process.close()
 
 
-__all__ = ["POLL_S", "WorkerDied", "WorkerError", "WorkerFailed", "WorkerPool", "exit_how", "exit_with_parent", "run_jobs", "usable_cpus"]
+__all__ = ["POLL_S", "WorkerDied", "WorkerError", "WorkerFailed", "WorkerPool", "exit_how", "exit_with_parent", "run_jobs", "usable_cpus", "worker_context"]

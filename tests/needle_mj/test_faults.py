@@ -29,7 +29,7 @@ from needle_mj.experiments.pipeline.evaluate import EvaluateSpec, evaluate
 from needle_mj.dataset import read_shard, shard_name
 from needle_mj.experiments.pipeline.generate import GenerateError, GenerateSpec, generate
 from needle_mj.io import OutputError, Writer, publishing
-from needle_mj.proctable import child_pids, cmdline, is_alive
+from needle_mj.proctable import child_pids, is_alive, pool_worker_pids
 
 KINDS = ("replace", "rename", "mkdir", "open-write")
 SHALLOW = Workspace(depth_min_m=0.005, depth_max_m=0.01)
@@ -241,13 +241,13 @@ def hard_timeout(seconds: float):
 
 
 def pool_workers() -> list[int]:
-    return [k for k in child_pids(os.getpid()) if "spawn_main" in cmdline(k)]
+    return pool_worker_pids(os.getpid())
 
 
 def leftovers(before: set[int]) -> list[int]:
     """This process's children that are pool workers still alive, or zombies that were not
     there `before` (another test's helper processes are not this run's)."""
-    return [k for k in child_pids(os.getpid()) if "spawn_main" in cmdline(k) or (k not in before and not is_alive(k))]
+    return pool_worker_pids(os.getpid()) + [k for k in child_pids(os.getpid()) if k not in before and not is_alive(k)]
 
 
 class Killer:

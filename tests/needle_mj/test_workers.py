@@ -4,8 +4,10 @@ the run within seconds, with every worker process joined (no zombies, no orphans
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import signal
+import sys
 import time
 
 import pytest
@@ -16,9 +18,17 @@ from needle_mj.workers import WorkerDied, WorkerFailed, exit_how, run_jobs
 pytestmark = pytest.mark.skipif(not proctable.available(), reason="reads the process table from /proc")
 
 
-# jobs (module level: the spawned workers import this module to find them)
+# jobs (module level: the workers import this module to find them)
 def square(x):
     return x * x, os.getpid()
+
+
+def how_started(_x):
+    """What a worker found at its first job: its parent, its environment, what was loaded."""
+    return {"pid": os.getpid(), "ppid": os.getppid(), "gl": os.environ.get("MUJOCO_GL"),
+            "omp": os.environ.get("OMP_NUM_THREADS"),
+            "preloaded": [m for m in ("mujoco", "numba", "needle_mj.kernels", "needle_mj.pool_preload") if m in sys.modules],
+            "torch": "torch" in sys.modules}
 
 
 def job(x):
@@ -47,10 +57,11 @@ def failing_init(path):
 
 
 def pool_children(before: set[int]) -> list[int]:
-    """This process's children that are pool workers, or zombies not there `before`
-    (multiprocessing's resource tracker, a long-lived helper, is neither)."""
-    return [k for k in proctable.child_pids(os.getpid())
-            if "spawn_main" in proctable.cmdline(k) or (k not in before and not proctable.is_alive(k))]
+    """This process's pool workers (its fork server's children), or its children that are
+    zombies not there `before` (multiprocessing's resource tracker and the fork server,
+    long-lived helpers, are neither)."""
+    return proctable.pool_worker_pids(os.getpid()) + [
+        k for k in proctable.child_pids(os.getpid()) if k not in before and not proctable.is_alive(k)]
 
 
 def run(fn, jobs, workers=2, **kw):
@@ -141,3 +152,26 @@ def test_a_failing_job_in_a_pool_is_one_line_and_stops_the_pool():
         with pytest.raises(RuntimeError, match="outside its `with` block"):
             pool.map([5])
     assert pool_children(before) == []
+
+
+@pytest.mark.skipif("forkserver" not in multiprocessing.get_all_start_methods(), reason="no fork server here")
+def test_workers_are_forked_from_one_preloaded_single_threaded_fork_server(monkeypatch):
+    """Workers are the fork server's children, not the driver's, and start with the simulation
+    core imported (what made a spawned worker cost ~2 s of CPU) but not torch; they run
+    single-threaded BLAS and no GL whatever the driver's environment says now; and every pool
+    of this process shares the one server."""
+    monkeypatch.setenv("MUJOCO_GL", "egl")  # the driver's environment at pool time does not reach them
+    got = []
+    for _ in range(2):
+        batch = []
+        run_jobs(how_started, range(2), lambda _j, r: batch.append(r), workers=2)
+        got.append(batch)
+    servers = {r["ppid"] for batch in got for r in batch}
+    assert len(servers) == 1 and os.getpid() not in servers
+    (server,) = servers
+    assert server in proctable.child_pids(os.getpid()) and "multiprocessing.forkserver" in proctable.cmdline(server)
+    for r in got[0] + got[1]:
+        assert r["gl"] == "disable" and r["omp"] is not None, r
+        assert r["preloaded"] == ["mujoco", "numba", "needle_mj.kernels", "needle_mj.pool_preload"], r
+        assert not r["torch"], r
+    assert len({r["pid"] for r in got[0] + got[1]}) == 4  # fresh workers for each pool

@@ -42,7 +42,7 @@ Batches. Each worker steps a batch of up to `BATCH_INSERTIONS` insertions togeth
 (`simulate_batch`: lockstep closed loop, MuJoCo batched in C, vectorised friction,
 kinematics and sensors); the driver writes their shards as each batch comes back.
 
-Backends. "local": one process (workers = 1) or a pool of spawned processes, each holding
+Backends. "local": one process (workers = 1) or a pool of worker processes (`needle_mj.workers`), each holding
 Simulators that it resets per batch. "ray": one actor per worker on a Ray cluster (the
 one at `address`, or a local one started with num_cpus = workers); workers send the columns
 back, so the cluster needs no shared file system, but it needs this package installed at
@@ -56,7 +56,7 @@ import hashlib
 import json
 import os
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, ClassVar
@@ -509,27 +509,6 @@ def _generate_locked(spec: GenerateSpec, out: Path, workers: int | None, backend
     )
 
 
-@contextlib.contextmanager
-def _single_threaded_children() -> Iterator[None]:
-    """Each worker runs one small-matrix simulation; BLAS thread pools in the children would
-    only oversubscribe the cores. Nor does a worker render: MUJOCO_GL=disable keeps `import
-    mujoco` from loading its GL context (EGL or GLFW, about 0.1 s of each worker's start-up;
-    benchmarks/RESULTS.md 2026-12-22 session 3). Children read the environment when they start."""
-    keys = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "MUJOCO_GL")
-    saved = {k: os.environ.get(k) for k in keys}
-    for k in keys[:3]:
-        os.environ.setdefault(k, "1")
-    os.environ["MUJOCO_GL"] = "disable"
-    try:
-        yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
 def _run_local(spec: GenerateSpec, pending: Sequence[int], workers: int, emit) -> None:
     if workers == 1:
         _worker_init(spec)
@@ -545,16 +524,15 @@ def _run_local(spec: GenerateSpec, pending: Sequence[int], workers: int, emit) -
         for result in results:
             emit(*result)
 
-    with _single_threaded_children():
-        try:
-            run_jobs(_worker_run, chunk_indices(pending, workers), on_result, workers=workers,
-                     initializer=_worker_init, initargs=(spec,), describe=_insertions)
-        except WorkerDied as err:
-            raise GenerateError(f"{err}; the shards written so far are kept: rerun to resume") from None
-        except WorkerFailed as err:
-            if isinstance(err.exception, GenerateError):
-                raise err.exception from None
-            raise GenerateError(f"an insertion failed in a worker: {err.type_name}: {err.line}") from None
+    try:  # the workers run single-threaded BLAS and no GL (needle_mj.workers.WORKER_ENV)
+        run_jobs(_worker_run, chunk_indices(pending, workers), on_result, workers=workers,
+                 initializer=_worker_init, initargs=(spec,), describe=_insertions)
+    except WorkerDied as err:
+        raise GenerateError(f"{err}; the shards written so far are kept: rerun to resume") from None
+    except WorkerFailed as err:
+        if isinstance(err.exception, GenerateError):
+            raise err.exception from None
+        raise GenerateError(f"an insertion failed in a worker: {err.type_name}: {err.line}") from None
 
 
 def _insertions(chunk: Sequence[int]) -> str:

@@ -23,7 +23,7 @@ from control.targets import Workspace, reachable_mask
 from needle_mj import __version__
 from needle_mj import constants as C
 from needle_mj import proctable
-from needle_mj.proctable import child_pids, cmdline, is_alive
+from needle_mj.proctable import child_pids, cmdline, is_alive, pool_worker_pids
 from needle_mj.config import SensorParams, TissuePreset, load_tissue
 from needle_mj.dataset import (
     COLUMN_UNITS,
@@ -585,7 +585,7 @@ def test_pool_workers_exit_when_the_driver_is_killed(tmp_path):
         workers: list[int] = []
         while len(workers) < 2 or not list((out / "data").glob("insertion_*.parquet")):
             assert proc.poll() is None and time.monotonic() < deadline, "the run ended before the workers were seen"
-            workers = [k for k in child_pids(proc.pid) if "spawn_main" in cmdline(k)]
+            workers = pool_worker_pids(proc.pid)
             time.sleep(0.05)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)

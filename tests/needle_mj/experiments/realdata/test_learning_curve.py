@@ -228,7 +228,7 @@ def test_a_dead_worker_stops_the_curve_with_one_line_and_the_rerun_completes(wor
         # session 3). A worker spends seconds importing torch, so the kill still lands in it.
         deadline = time.monotonic() + 60
         while not killed and time.monotonic() < deadline:
-            workers = [pid for pid in proctable.child_pids(os.getpid()) if "spawn_main" in proctable.cmdline(pid)]
+            workers = proctable.pool_worker_pids(os.getpid())
             if len(workers) == 2:
                 time.sleep(0.2)
                 os.kill(workers[0], signal.SIGKILL)
@@ -246,6 +246,6 @@ def test_a_dead_worker_stops_the_curve_with_one_line_and_the_rerun_completes(wor
         killer.join()
     assert re.fullmatch(r"a worker died \(SIGKILL, signal 9\) while running the (scratch|finetuned) run n=3 draw 0; "
                         r".*rerun to resume", str(err.value)), str(err.value)
-    assert not [k for k in proctable.child_pids(os.getpid()) if "spawn_main" in proctable.cmdline(k)]
+    assert not proctable.pool_worker_pids(os.getpid())
     c = learning_curve(world["real"], str(world["base"]), out, sizes="3", draws=1, settings=FAST)
     assert [r["draws"] for r in c["arms"]["scratch"] + c["arms"]["finetuned"]] == [1, 1]
