@@ -40,7 +40,7 @@ import time
 from pathlib import Path
 
 from needle_mj import proctable
-from needle_mj.proctable import child_pids, cmdline, is_alive, pool_worker_pids
+from needle_mj.proctable import child_pids, is_alive, pool_worker_pids
 
 DIED = re.compile(r"a worker died \(SIGKILL, signal 9\) while running insertion\(s\) (\d+(?:, \d+)*); .*rerun to resume")
 PHASES = ("start-up", "mid-batch", "between", "shutdown")
@@ -139,7 +139,6 @@ def main() -> int:
     ref, out = scratch / "uninterrupted", scratch / "killed"
     load0 = Path("/proc/loadavg").read_text().split()[:3]
     started = dt.datetime.now(dt.timezone.utc)
-    t0 = time.perf_counter()
     generate(spec, ref, workers=1)
     reference = files(ref)
     t_run = time.perf_counter()

@@ -24,7 +24,7 @@ from needle_mj import __version__
 from needle_mj import constants as C
 from needle_mj import proctable
 from needle_mj.proctable import child_pids, cmdline, is_alive, pool_worker_pids
-from needle_mj.config import SensorParams, TissuePreset, load_tissue
+from needle_mj.config import TissuePreset, load_tissue
 from needle_mj.dataset import (
     COLUMN_UNITS,
     EXTRA_COLUMN_UNITS,
@@ -520,7 +520,7 @@ def test_two_runs_started_together_never_leave_a_wrong_dataset(tmp_path):
 
 
 def test_each_shard_carries_its_specs_fingerprint_and_index(reference):
-    from needle_mj.experiments.pipeline.generate import SHARD_FINGERPRINT_KEY, SHARD_INSERTION_KEY, shard_metadata
+    from needle_mj.experiments.pipeline.generate import SHARD_FINGERPRINT_KEY, SHARD_INSERTION_KEY
 
     for i in range(N):
         meta = shard_metadata(reference / "data" / shard_name(i))
