@@ -47,7 +47,6 @@ import numpy as np
 from needle_mj.geometry import from_swing_twist_scalar, unwrap_next_scalar, wrap_angle, wrap_angle_scalar
 
 from estimation.base import BatchEstimator, Estimate, Estimator, Measurement
-from needle_mj import constants as C
 
 from estimation.lstm_spec import (  # noqa: F401  (re-exported: the network's definition)
     FEATURE_SPEC,

@@ -61,7 +61,7 @@ def build_graph(arch, members) -> "onnx.ModelProto":  # noqa: F821
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
-    K, H, F = arch.n_members, arch.hidden_size, arch.fc_size
+    K, H = arch.n_members, arch.hidden_size
     st = lambda k: np.stack([np.asarray(m[k], dtype=np.float32) for m in members])  # noqa: E731
     inits = [
         numpy_helper.from_array(np.ascontiguousarray(np.swapaxes(st("lstm.weight_ih"), 1, 2)), "Wx_t"),   # (K, 8, 4H)

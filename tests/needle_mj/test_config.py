@@ -133,7 +133,6 @@ from needle_mj.config import (  # noqa: E402
     RecordingPriors,
     PlausibilityWarning,
     RegistrationParams,
-    SensorParams,
     SetupParams,
     TissueCurvature,
     TissueFriction,

@@ -9,8 +9,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import numpy as np
-
 from needle_mj.seeding import stream
 
 DEFAULT_HOLDOUT_FRACTION = 0.3
