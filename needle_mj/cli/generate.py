@@ -39,8 +39,6 @@ def generate(
     """Steer N insertions with the oracle estimator in the loop and write a dataset
     (manifest.json + data/*.parquet); resumable, identical for any worker count or backend."""
     from needle_mj.cli.support import UserError, console, fail, progress_bar
-    from needle_mj.experiments.pipeline.generate import BACKENDS, GenerateSpec
-    from needle_mj.experiments.pipeline.generate import generate as run_generate
 
     if tissue is None:
         raise UserError("--tissue is required")
@@ -49,6 +47,14 @@ def generate(
     k = int_option("--workers", workers, 1, required=False)
     if out is None:
         raise UserError("--out is required")
+    if backend == "local" and (k or 1) > 1:
+        # the pool's fork server imports the core on the other CPU while this process does
+        # (about 1 s of a 2-worker run's start; benchmarks/RESULTS.md 2026-12-22 session 4)
+        from needle_mj.workers import worker_context
+
+        worker_context()
+    from needle_mj.experiments.pipeline.generate import BACKENDS, GenerateSpec
+    from needle_mj.experiments.pipeline.generate import generate as run_generate
     if backend not in BACKENDS:
         raise UserError(f"--backend must be local or ray, got {backend!r}")
     if address is not None and backend != "ray":
