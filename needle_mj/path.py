@@ -10,6 +10,7 @@ is its absolute roll against the path, and twist between links is q_i − q_{i�
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -47,6 +48,14 @@ class ChannelPath:
 
     @classmethod
     def from_route(cls, route: tuple[ChannelSegment, ...]) -> "ChannelPath":
+        """The path of `route`. A path depends on its route alone, and every Simulator of a
+        preset has the same one: it is built once per process (~11 ms each; its arrays are
+        read-only, shared by every simulator that asks)."""
+        return _path_of_route(cls, tuple(route))
+
+    @classmethod
+    def build(cls, route: tuple[ChannelSegment, ...]) -> "ChannelPath":
+        """The path of `route`, built anew (`from_route` gives the shared, cached one)."""
         R = np.eye(3)
         p = np.zeros(3)
         Rs, ps = [R], [p]
@@ -85,6 +94,11 @@ class ChannelPath:
     def length_m(self) -> float:
         return float(-self.bounds_m[0])
 
+    def read_only(self) -> "ChannelPath":
+        for a in (self.sigma_m, self.positions_m, self.frames, self.bounds_m, self.curvatures_per_m, self.quats):
+            a.setflags(write=False)
+        return self
+
     def curvature(self, sigma: np.ndarray) -> np.ndarray:
         """Centreline curvature κ(σ) (1/m) for σ in the channel; 0 outside it."""
         sigma = np.asarray(sigma)
@@ -111,6 +125,11 @@ class ChannelPath:
         pos, idx = np.empty((len(sigma), 3)), np.empty(len(sigma), dtype=np.int64)
         channel_pose_rows(sigma, self.sigma_m, self.positions_m, self.frames, pos, idx)
         return pos, idx
+
+
+@functools.lru_cache(maxsize=32)
+def _path_of_route(cls: type[ChannelPath], route: tuple[ChannelSegment, ...]) -> ChannelPath:
+    return cls.build(route).read_only()
 
 
 def append_slot(n, last_sigma, sigma):

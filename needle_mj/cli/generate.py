@@ -47,14 +47,8 @@ def generate(
     k = int_option("--workers", workers, 1, required=False)
     if out is None:
         raise UserError("--out is required")
-    if backend == "local" and (k or 1) > 1:
-        # the pool's fork server imports the core on the other CPU while this process does
-        # (about 1 s of a 2-worker run's start; benchmarks/RESULTS.md 2026-12-22 session 4)
-        from needle_mj.workers import worker_context
-
-        worker_context()
-    from needle_mj.experiments.pipeline.generate import BACKENDS, GenerateSpec
-    from needle_mj.experiments.pipeline.generate import generate as run_generate
+    _start_pool_early(backend, k)  # before the pipeline's imports, which it then overlaps
+    from needle_mj.experiments.pipeline.generate import BACKENDS, GenerateSpec, generate as run_generate
     if backend not in BACKENDS:
         raise UserError(f"--backend must be local or ray, got {backend!r}")
     if address is not None and backend != "ray":
@@ -84,6 +78,16 @@ def generate(
         if started:
             progress.stop()
     _print_summary(console, out, spec, report)
+
+
+def _start_pool_early(backend: str, workers: int | None) -> None:
+    """Start the pool's fork server now, for a local run on several workers: it imports the
+    core on the other CPU while this process imports the pipeline (about 1 s of a 2-worker
+    run's start; benchmarks/RESULTS.md 2026-12-22 session 4)."""
+    if backend == "local" and (workers or 1) > 1:
+        from needle_mj.workers import worker_context
+
+        worker_context()
 
 
 def register(app: typer.Typer) -> None:

@@ -178,3 +178,22 @@ def test_path_rows_pose_at_and_pose_quat_rows_have_the_tissue_paths_bits():
             p_rows, F_rows = rows.pose_at(full, sig.copy())  # every row at its tip: the last sample itself
             for i in range(B):
                 np.testing.assert_array_equal(F_rows[i], paths[i].frames[-1])
+
+
+def test_a_route_is_built_once_per_process_into_read_only_arrays_with_the_builds_bits():
+    """Every simulator of a preset asks for the same channel path: it is built once and shared,
+    so nothing may write into it, and it is exactly what a fresh build gives."""
+    from needle_mj.config import ChannelSegment
+    from needle_mj.path import ChannelPath
+
+    route = (ChannelSegment(length_m=0.30, curvature_per_m=0.0), ChannelSegment(length_m=0.25, curvature_per_m=4.0, plane_angle_rad=0.7))
+    again = tuple(ChannelSegment(**seg.model_dump()) for seg in route)  # equal, not the same objects
+    path = ChannelPath.from_route(route)
+    assert ChannelPath.from_route(again) is path
+    fresh = ChannelPath.build(route)
+    for name in ("sigma_m", "positions_m", "frames", "bounds_m", "curvatures_per_m", "quats"):
+        a = getattr(path, name)
+        np.testing.assert_array_equal(a, getattr(fresh, name), err_msg=name)
+        assert not a.flags.writeable, name
+        with pytest.raises(ValueError):
+            a[...] = 0.0
