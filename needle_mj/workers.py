@@ -39,7 +39,10 @@ Workers ignore SIGINT: Ctrl-C reaches the whole process group, and the driver ha
 The fork server is a single-threaded process started once per driver, fresh from the
 interpreter (not forked from the driver, which may hold threads: torch, MuJoCo), with
 WORKER_ENV set; every worker inherits that environment, not the driver's at the time of the
-pool. It exits when the driver does.
+pool. It exits when the driver does. It also carries each worker's exit status to the driver:
+killed, it can carry none, so every worker it forked reads as dead (exit code 255), the run
+stops with one line, and those workers (now orphans) are stopped like any others; the next pool
+starts a new server.
 """
 
 from __future__ import annotations

@@ -175,3 +175,37 @@ def test_workers_are_forked_from_one_preloaded_single_threaded_fork_server(monke
         assert r["preloaded"] == ["mujoco", "numba", "needle_mj.kernels", "needle_mj.pool_preload"], r
         assert not r["torch"], r
     assert len({r["pid"] for r in got[0] + got[1]}) == 4  # fresh workers for each pool
+
+
+@pytest.mark.skipif("forkserver" not in multiprocessing.get_all_start_methods(), reason="no fork server here")
+def test_a_killed_fork_server_stops_the_run_in_one_line_and_the_next_pool_starts_a_new_one():
+    """The workers' exit status reaches the driver through the fork server. Killed mid-run,
+    the server can report none: the run stops within seconds, one line naming a job, every
+    worker it had forked is stopped (they are no longer anyone's children here), and the next
+    pool starts a new server."""
+    import threading
+
+    seen: list[int] = []
+
+    def kill_server():
+        deadline = time.monotonic() + 30
+        while len(seen) < 2 and time.monotonic() < deadline:
+            seen[:] = proctable.pool_worker_pids(os.getpid())
+            time.sleep(0.01)
+        time.sleep(0.3)  # both hold a job: each sleeps two minutes
+        (server,) = {int(open(f"/proc/{k}/stat").read().rsplit(")", 1)[1].split()[1]) for k in seen}
+        os.kill(server, signal.SIGKILL)
+
+    t0 = time.monotonic()
+    killer = threading.Thread(target=kill_server, daemon=True)
+    killer.start()
+    with pytest.raises(WorkerDied) as err:
+        run_jobs(job, [0, 0], lambda j, r: None, workers=2, describe=lambda j: f"job {j}")
+    killer.join()
+    assert time.monotonic() - t0 < 30 and str(err.value).startswith("a worker died (exit code 255) while running job 0"), str(err.value)
+    assert len(seen) == 2
+    deadline = time.monotonic() + 10
+    while any(proctable.is_alive(k) for k in seen) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not [k for k in seen if proctable.is_alive(k)]
+    assert sorted(r for _, (r, _pid) in run(square, [1, 2, 3])) == [1, 4, 9]
