@@ -28,6 +28,8 @@ the tracker's state; `chain` and `tracker` bring their components up to date whe
 
 from __future__ import annotations
 
+import copy
+import functools
 import math
 from pathlib import Path
 
@@ -68,6 +70,18 @@ damping time (`NumericsParams.twist_damping_time_s`, ms) onto the channel's Coul
 the shaft is at rest well before (tests/needle_mj/test_prewind.py checks the rest)."""
 
 
+
+@functools.lru_cache(maxsize=16)
+def compiled_model(needle: NeedleParams, numerics: NumericsParams, route: tuple, n_obstacles: int,
+                   obstacle_max_radius_m: float, obstacle_half_length_m: float, elastic_grip: bool) -> mujoco.MjModel:
+    """The compiled scene (`build_spec(...).compile()`) for these parameters, built once per
+    process: about 8 ms a build, which a `replay` paid per recording and candidate pre-wind (443
+    builds for 17 recordings). MuJoCo's compile is deterministic, so a copy of the cached model
+    is the model a fresh build gives. Callers copy it (`copy.copy`, ~0.5 ms) before writing."""
+    return build_spec(needle, numerics, ChannelPath.from_route(route), n_obstacles,
+                      obstacle_max_radius_m=obstacle_max_radius_m, obstacle_half_length_m=obstacle_half_length_m,
+                      elastic_grip=elastic_grip).compile()
+
 class Simulator:
     """A needle in a tissue, stepped at the 40 Hz control rate.
 
@@ -101,12 +115,13 @@ class Simulator:
         self.channel = ChannelPath.from_route(self.setup.route)
         self.n_obstacles = self.preset.obstacles.count if self.preset.obstacles else 0
         obs_params = self.preset.obstacles
-        self.model: mujoco.MjModel = build_spec(
-            self.needle, self.numerics, self.channel, self.n_obstacles,
-            obstacle_max_radius_m=obs_params.radius_range_m[1] if obs_params else 0.005,
-            obstacle_half_length_m=obs_params.length_m / 2 if obs_params else 0.04,
-            elastic_grip=self.preset.friction.presliding_rad > 0.0,
-        ).compile()
+        # its own copy: the simulator writes obstacle sizes and grip stiffnesses into it
+        self.model: mujoco.MjModel = copy.copy(compiled_model(
+            self.needle, self.numerics, self.setup.route, self.n_obstacles,
+            obs_params.radius_range_m[1] if obs_params else 0.005,
+            obs_params.length_m / 2 if obs_params else 0.04,
+            self.preset.friction.presliding_rad > 0.0,
+        ))
         self._chain = TorsionChain(self.model, self.needle, self.numerics)
         self._tracker = EMTracker(self.sensor_params)
         self._act_latency = self.setup.actuator_latency_steps

@@ -52,6 +52,7 @@ import multiprocessing
 import os
 import pickle
 import signal
+import sys
 import threading
 import time
 from multiprocessing import forkserver
@@ -68,7 +69,7 @@ message) before it is killed."""
 PARENT_POLL_S = 0.5
 """How often a worker checks that its driver is still alive (where it has no parent sentinel)."""
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-"""Set (where the driver has not set them) for the fork server and so for every worker: each
+"""Set by the fork server's preload (where the driver had not set them) and so for every worker: each
 worker runs small-matrix work, and BLAS thread pools in two workers on two cores only
 oversubscribe them. MUJOCO_GL is always `disable`: no worker renders, and `import mujoco` then
 skips loading a GL context (about 0.1 s of a start-up; RESULTS.md 2026-12-22 session 3)."""
@@ -151,21 +152,33 @@ def exit_with_parent(parent_pid: int) -> None:
 
 
 _server_lock = threading.Lock()
+_server_started = False
 
 
 def worker_context() -> multiprocessing.context.BaseContext:
     """The context every pool starts its workers from: the fork server, started on first use
-    with PRELOAD imported and WORKER_ENV (and MUJOCO_GL=disable) in its environment. Where the
-    platform has no fork server, plain spawn. A fork server some other code of this process
-    started first is used as it is (then without the preload)."""
+    (and restarted by multiprocessing if it died) with PRELOAD imported, which also sets the
+    workers' environment (WORKER_ENV, MUJOCO_GL=disable). The server gets this process's
+    `sys.path` (PYTHONPATH, with PYTHONSAFEPATH so that its own working directory is not put
+    first), set in this process's environment only while the server is started: CPython
+    3.11's server ignores the path it is sent, so a server run from inside another checkout
+    would otherwise preload that checkout's modules, and its workers would run other code than
+    the driver's. A server multiprocessing restarts by itself (it died between two pools) has
+    the plain environment: its preload still sets the workers' variables. Where the platform has no fork server, plain spawn. A fork
+    server some other code of this process started first is used as it is (then without the
+    preload)."""
     if "forkserver" not in multiprocessing.get_all_start_methods():
         return multiprocessing.get_context("spawn")
+    global _server_started
     ctx = multiprocessing.get_context("forkserver")
-    with _server_lock:  # ensure_running starts the server, or restarts a dead one, or does nothing
+    with _server_lock:
+        if _server_started:
+            forkserver.ensure_running()  # restarts a dead server (then with the plain environment)
+            return ctx
         ctx.set_forkserver_preload(list(PRELOAD))
-        env = {**WORKER_ENV, **{k: v for k, v in os.environ.items() if k in WORKER_ENV}, "MUJOCO_GL": "disable"}
+        env = {"PYTHONPATH": os.pathsep.join(p or os.getcwd() for p in sys.path), "PYTHONSAFEPATH": "1"}
         saved = {k: os.environ.get(k) for k in env}
-        os.environ.update(env)
+        os.environ.update(env)  # once per process: the server's exec reads it, nothing is kept
         try:
             forkserver.ensure_running()
         finally:
@@ -174,6 +187,7 @@ def worker_context() -> multiprocessing.context.BaseContext:
                     os.environ.pop(k, None)
                 else:
                     os.environ[k] = v
+        _server_started = True
     return ctx
 
 
@@ -260,7 +274,7 @@ def run_jobs(
             w = _Worker(p, ours)
             pool.append(w)
             try:
-                p.start()
+                _start(p)
                 w.started = True
             finally:
                 theirs.close()  # else a dead worker's Pipe never reports end-of-file
@@ -309,7 +323,7 @@ class WorkerPool:
                 w = _Worker(p, ours)
                 self._pool.append(w)
                 try:
-                    p.start()
+                    _start(p)
                     w.started = True
                 finally:
                     theirs.close()
@@ -359,6 +373,14 @@ class WorkerPool:
         if self._pool:
             pool, self._pool = self._pool, []
             _stop(pool)
+
+
+def _start(p: multiprocessing.process.BaseProcess) -> None:
+    try:
+        p.start()
+    except (OSError, EOFError) as err:  # the fork server died, or the system refused a process
+        raise WorkerDied(f"a worker could not be started ({type(err).__name__}: {first_line(err) or 'no message'})",
+                         None, None) from None
 
 
 def _send(w: _Worker, data: bytes, by_key: dict[int, Any], describe: Callable[[Any], str]) -> None:

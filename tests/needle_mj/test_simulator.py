@@ -379,3 +379,30 @@ def test_the_drive_skips_only_a_one_period_reversal_due_in_a_short_period(flip_a
     plain = Simulator("gelatin", setup=setup.model_copy(update={"drive_skips_short_slot_reversals": False}))
     plain.reset(3)
     assert [plain.step(0.005, u).u_roll_rad_per_s for u in cmds] == [0.0] * lat + cmds[: len(cmds) - lat]
+
+
+def _model_bytes(m) -> np.ndarray:
+    import mujoco
+
+    buf = np.zeros(mujoco.mj_sizeModel(m), np.uint8)
+    mujoco.mj_saveModel(m, None, buf)
+    return buf
+
+
+@pytest.mark.parametrize("tissue", ["gelatin", "lung"])
+def test_each_simulator_has_its_own_copy_of_the_one_compiled_scene_with_a_fresh_builds_bytes(tissue):
+    """The compiled scene is cached per process; each simulator writes into its model (obstacle
+    sizes, grip stiffnesses), so each has its own copy, byte for byte what a fresh build gives."""
+    from needle_mj.model import build_spec
+    from needle_mj.path import ChannelPath
+
+    a, b = Simulator(tissue), Simulator(tissue)
+    assert a.model is not b.model
+    p = a.preset.obstacles
+    fresh = build_spec(a.needle, a.numerics, ChannelPath.build(a.setup.route), a.n_obstacles,
+                       obstacle_max_radius_m=p.radius_range_m[1] if p else 0.005,
+                       obstacle_half_length_m=p.length_m / 2 if p else 0.04,
+                       elastic_grip=a.preset.friction.presliding_rad > 0.0).compile()
+    np.testing.assert_array_equal(_model_bytes(b.model), _model_bytes(fresh))
+    a.model.geom_size[0, 0] += 1.0
+    assert b.model.geom_size[0, 0] == fresh.geom_size[0, 0] != a.model.geom_size[0, 0]

@@ -9,6 +9,7 @@ import os
 import signal
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -209,3 +210,40 @@ def test_a_killed_fork_server_stops_the_run_in_one_line_and_the_next_pool_starts
         time.sleep(0.05)
     assert not [k for k in seen if proctable.is_alive(k)]
     assert sorted(r for _, (r, _pid) in run(square, [1, 2, 3])) == [1, 4, 9]
+
+
+DRIVER_SCRIPT = """
+import json, sys
+import needle_mj
+from needle_mj.workers import run_jobs
+
+def where(_job):
+    import needle_mj, needle_mj.kernels
+    return [needle_mj.__file__, needle_mj.kernels.__file__]
+
+if __name__ == "__main__":
+    got = []
+    run_jobs(where, [0, 1], lambda _j, r: got.append(r), workers=2)
+    print(json.dumps({"driver": needle_mj.__file__, "workers": got}))
+"""
+
+
+@pytest.mark.skipif("forkserver" not in multiprocessing.get_all_start_methods(), reason="no fork server here")
+def test_workers_run_the_drivers_code_even_from_inside_another_checkout(tmp_path):
+    """Started from a directory that holds another `needle_mj` (another checkout or worktree),
+    the fork server once preloaded that one (CPython 3.11's server ignores the path it is sent),
+    and the workers ran other code than the driver. They must import what the driver imports."""
+    import json
+    import subprocess
+
+    other = tmp_path / "other_checkout"
+    (other / "needle_mj").mkdir(parents=True)
+    for name in ("__init__.py", "kernels.py", "pool_preload.py"):  # a package that imports fine, and is not ours
+        (other / "needle_mj" / name).write_text("")
+    script = tmp_path / "driver.py"
+    script.write_text(DRIVER_SCRIPT)
+    res = subprocess.run([sys.executable, str(script)], cwd=other, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert str(other) not in out["driver"]
+    assert out["workers"] == [[out["driver"], str(Path(out["driver"]).with_name("kernels.py"))]] * 2
