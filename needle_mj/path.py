@@ -95,6 +95,7 @@ class ChannelPath:
         return float(-self.bounds_m[0])
 
     def read_only(self) -> "ChannelPath":
+        """This path, its arrays made read-only (so that it can be shared); returns self."""
         for a in (self.sigma_m, self.positions_m, self.frames, self.bounds_m, self.curvatures_per_m, self.quats):
             a.setflags(write=False)
         return self

@@ -6,9 +6,9 @@ numba and the core, and ~0.6 s in numba's first compile-or-load, which imports i
 lowering tables (`load_additional_registries`) once per process. Both happen here, once; a
 forked worker shares the pages.
 
-The server's environment is set here, before numpy and MuJoCo load, rather than by the driver
-around the server's start: so a server that multiprocessing restarts on its own gets it too,
-and the driver never swaps its own environment under its other threads. Ctrl-C is ignored from
+The workers' environment is set here, before numpy and MuJoCo load, rather than by the driver
+around the server's start: so a server that multiprocessing restarts on its own gets it too.
+(The driver sets only the server's path, once per process: `workers.worker_context`.) Ctrl-C is ignored from
 the first line (the server ignores it anyway once its imports are done; the driver handles it).
 Nothing here may fail the server: whatever cannot be imported, the workers import themselves.
 """

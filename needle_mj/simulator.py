@@ -70,7 +70,6 @@ damping time (`NumericsParams.twist_damping_time_s`, ms) onto the channel's Coul
 the shaft is at rest well before (tests/needle_mj/test_prewind.py checks the rest)."""
 
 
-
 @functools.lru_cache(maxsize=16)
 def compiled_model(needle: NeedleParams, numerics: NumericsParams, route: tuple, n_obstacles: int,
                    obstacle_max_radius_m: float, obstacle_half_length_m: float, elastic_grip: bool) -> mujoco.MjModel:
@@ -81,6 +80,7 @@ def compiled_model(needle: NeedleParams, numerics: NumericsParams, route: tuple,
     return build_spec(needle, numerics, ChannelPath.from_route(route), n_obstacles,
                       obstacle_max_radius_m=obstacle_max_radius_m, obstacle_half_length_m=obstacle_half_length_m,
                       elastic_grip=elastic_grip).compile()
+
 
 class Simulator:
     """A needle in a tissue, stepped at the 40 Hz control rate.

@@ -37,12 +37,12 @@ depend on which worker ran a job, so the output is the same for any worker count
 Workers ignore SIGINT: Ctrl-C reaches the whole process group, and the driver handles it.
 
 The fork server is a single-threaded process started once per driver, fresh from the
-interpreter (not forked from the driver, which may hold threads: torch, MuJoCo), with
-WORKER_ENV set; every worker inherits that environment, not the driver's at the time of the
-pool. It exits when the driver does. It also carries each worker's exit status to the driver:
-killed, it can carry none, so every worker it forked reads as dead (exit code 255), the run
-stops with one line, and those workers (now orphans) are stopped like any others; the next pool
-starts a new server.
+interpreter (not forked from the driver, which may hold threads: torch, MuJoCo); its preload
+sets WORKER_ENV, and every worker inherits the server's environment, not the driver's at the
+time of the pool. It exits when the driver does. It also carries each worker's exit status to
+the driver: killed, it can carry none, so every worker it forked reads as dead (exit code 255),
+the run stops with one line, and those workers (now orphans) exit when the driver closes their
+pipes (`exit_with_parent`); the next pool starts a new server.
 """
 
 from __future__ import annotations
@@ -55,8 +55,8 @@ import signal
 import sys
 import threading
 import time
-from multiprocessing import forkserver
 from collections.abc import Callable, Iterable, Sequence
+from multiprocessing import forkserver
 from multiprocessing.connection import Connection, wait
 from typing import Any
 
@@ -69,8 +69,8 @@ message) before it is killed."""
 PARENT_POLL_S = 0.5
 """How often a worker checks that its driver is still alive (where it has no parent sentinel)."""
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-"""Set by the fork server's preload (where the driver had not set them) and so for every worker: each
-worker runs small-matrix work, and BLAS thread pools in two workers on two cores only
+"""Set by the fork server's preload (where the driver had not set them), so for every worker:
+each worker runs small-matrix work, and BLAS thread pools in two workers on two cores only
 oversubscribe them. MUJOCO_GL is always `disable`: no worker renders, and `import mujoco` then
 skips loading a GL context (about 0.1 s of a start-up; RESULTS.md 2026-12-22 session 3)."""
 PRELOAD = ("needle_mj.pool_preload",)
@@ -164,9 +164,9 @@ def worker_context() -> multiprocessing.context.BaseContext:
     3.11's server ignores the path it is sent, so a server run from inside another checkout
     would otherwise preload that checkout's modules, and its workers would run other code than
     the driver's. A server multiprocessing restarts by itself (it died between two pools) has
-    the plain environment: its preload still sets the workers' variables. Where the platform has no fork server, plain spawn. A fork
-    server some other code of this process started first is used as it is (then without the
-    preload)."""
+    the plain environment: its preload still sets the workers' variables. Where the platform
+    has no fork server, plain spawn. A fork server some other code of this process started
+    first is used as it is (then without the preload)."""
     if "forkserver" not in multiprocessing.get_all_start_methods():
         return multiprocessing.get_context("spawn")
     global _server_started

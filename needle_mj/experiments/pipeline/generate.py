@@ -42,8 +42,8 @@ Batches. Each worker steps a batch of up to `BATCH_INSERTIONS` insertions togeth
 (`simulate_batch`: lockstep closed loop, MuJoCo batched in C, vectorised friction,
 kinematics and sensors); the driver writes their shards as each batch comes back.
 
-Backends. "local": one process (workers = 1) or a pool of worker processes (`needle_mj.workers`), each holding
-Simulators that it resets per batch. "ray": one actor per worker on a Ray cluster (the
+Backends. "local": one process (workers = 1) or a pool of worker processes
+(`needle_mj.workers`), each holding Simulators that it resets per batch. "ray": one actor per worker on a Ray cluster (the
 one at `address`, or a local one started with num_cpus = workers); workers send the columns
 back, so the cluster needs no shared file system, but it needs this package installed at
 the same version (checked).

@@ -45,8 +45,8 @@ With --ensemble K each network is a K-member ensemble on disjoint folds of the n
 then also records, per held-out insertion, the mean member spread (rad) beside its angular
 RMS error, and their Spearman rank correlation (does the spread predict the real error?).
 
-Workers: processes (`needle_mj.workers`, forked from a fork server that never loads torch), one torch thread each, so a result is the
-same for any worker count; a dead worker stops the curve with one line, and a rerun resumes. RMSE is that of `score`: of (sin θ̃, cos θ̃) against (sin θ, cos θ), pooled over all
+Workers: processes (`needle_mj.workers`, forked from a fork server that never loads torch),
+one torch thread each, so a result is the same for any worker count; a dead worker stops the curve with one line, and a rerun resumes. RMSE is that of `score`: of (sin θ̃, cos θ̃) against (sin θ, cos θ), pooled over all
 held-out samples.
 
 Cost. The default run (sizes 5, 10, 20, 40; 3 draws; 24 runs; --sim a model directory) on
@@ -569,7 +569,8 @@ def learning_curve(
 def _run_pool(jobs: list[dict[str, Any]], workers: int, init_args: tuple[str, str, str],
               finish: Callable[[dict[str, Any]], None]) -> None:
     """The jobs on `workers` worker processes (`needle_mj.workers`: forked from a clean fork
-    server, never from this process, whose torch threads do not survive a fork); a dead worker or a failed run is one line, as with one worker."""
+    server, never from this process, whose torch threads do not survive a fork); a dead worker
+    or a failed run is one line, as with one worker."""
     from needle_mj.workers import WorkerDied, WorkerFailed, run_jobs
 
     try:
