@@ -7,7 +7,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # thread pools in them (torch defaults to one thread per core) would only oversubscribe the
 # cores. The variables are read when numpy, torch or a child process starts. No test result
 # depends on them: training sets its own torch thread count (TrainSettings.threads) and
-# generate's pool workers set the same variables for themselves.
+# the worker pools' fork server sets the same variables for its workers (needle_mj.workers).
 if os.environ.get("PYTEST_XDIST_WORKER") is not None:
     for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(_var, "1")
@@ -78,22 +78,27 @@ def tiny_model(tmp_path_factory):
 # long tests go to the front of the slices, each to the slice with the least expected time so
 # far (longest first, LPT), and the rest fill the slices in their collected order.
 #
-# The weights are that run's per-test times in seconds (setup + call, load 6-10): only their
-# order matters. A group runs back to back on one worker because its tests share a module
-# fixture (built once per worker). A renamed test only loses its place; nothing is skipped or
-# deselected, and without xdist (or with another --dist) the order is pytest's own.
+# The weights are per-test times in seconds (setup + call), from the warm run of
+# benchmarks/RESULTS.md 2026-12-22 session 4 (fork-server workers, AMD EPYC): only their order
+# matters. A group runs back to back on one worker because its tests share a module fixture,
+# built once per worker: the Ray tests' local cluster (`ray_local`, ~9 s to start) was started on
+# both workers when its tests were split. A renamed test only loses its place; nothing is skipped
+# or deselected, and without xdist (or with another --dist) the order is pytest's own.
 KNOWN_SLOW: tuple[tuple[float, tuple[str, ...]], ...] = (
-    (584, ("tests/needle_mj/test_faults.py::test_a_worker_killed_at_any_point_stops_the_run_with_one_line_and_the_rerun_completes",)),
-    (190, ("tests/needle_mj/experiments/realdata/test_calibrate.py::test_calibration_recovers_the_identifiable_parameters_within_10_percent",
-           "tests/needle_mj/experiments/realdata/test_calibrate.py::test_written_preset_loads_and_replays_with_its_calibration_record")),
-    (106, ("tests/needle_mj/experiments/realdata/test_calibrate.py::test_calibration_recovers_the_presliding_angle",)),
-    (86, ("tests/needle_mj/experiments/pipeline/test_reproduce.py::test_a_stale_tissue_result_is_redone",)),
-    (73, ("tests/estimation/test_torsion_aware.py::test_estimator_internal_prediction_tracks_the_closed_forms",)),
-    (70, ("tests/needle_mj/experiments/pipeline/test_generate.py::test_ray_backend_writes_identical_bytes",)),
-    (120, ("tests/needle_mj/experiments/realdata/test_learning_curve.py::test_cli_with_workers_and_an_ensemble_and_its_refusals",
-           "tests/needle_mj/experiments/realdata/test_learning_curve.py::test_a_sim_dataset_is_pretrained_into_the_output_directory")),
-    (64, ("tests/estimation/test_training.py::test_tune_ekf_ranks_the_papers_q_on_the_commanded_rates_a_dataset_records",)),
-    (63, ("tests/needle_mj/test_convergence.py::test_doubling_links_changes_steering_lag_by_under_2_percent[16-gelatin]",)),
+    (46, ("tests/needle_mj/test_faults.py::test_a_worker_killed_at_any_point_stops_the_run_with_one_line_and_the_rerun_completes",)),
+    (46, ("tests/needle_mj/experiments/realdata/test_calibrate.py::test_calibration_recovers_the_identifiable_parameters_within_10_percent",
+          "tests/needle_mj/experiments/realdata/test_calibrate.py::test_written_preset_loads_and_replays_with_its_calibration_record")),
+    (40, ("tests/needle_mj/experiments/pipeline/test_generate.py::test_ray_backend_writes_identical_bytes",
+          "tests/needle_mj/experiments/pipeline/test_generate.py::test_cli_joins_an_existing_ray_cluster",
+          "tests/needle_mj/experiments/pipeline/test_generate.py::test_the_ray_probe_accepts_a_gcs_and_refuses_a_closed_connection",
+          "tests/needle_mj/experiments/pipeline/test_generate.py::test_a_dead_ray_actor_stops_the_run_with_one_line")),
+    (30, ("tests/needle_mj/experiments/realdata/test_calibrate.py::test_calibration_recovers_the_presliding_angle",)),
+    (18, ("tests/needle_mj/experiments/realdata/test_learning_curve.py::test_cli_with_workers_and_an_ensemble_and_its_refusals",
+          "tests/needle_mj/experiments/realdata/test_learning_curve.py::test_a_sim_dataset_is_pretrained_into_the_output_directory")),
+    (16, ("tests/needle_mj/experiments/pipeline/test_reproduce.py::test_a_stale_tissue_result_is_redone",)),
+    (14, ("tests/needle_mj/test_faults.py::test_train_whose_weights_cannot_be_written_says_so_in_one_line",)),
+    (12, ("tests/needle_mj/experiments/pipeline/test_generate.py::test_a_ray_address_that_answers_nothing_or_http_fails_within_seconds_in_one_line",)),
+    (11, ("tests/needle_mj/experiments/pipeline/test_reproduce.py::test_every_stage_runs_and_writes_its_outputs",)),
 )
 
 
