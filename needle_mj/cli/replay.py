@@ -16,6 +16,7 @@ from typing import Annotated
 import typer
 
 from needle_mj.cli.support import UserError, console, guarded
+from needle_mj.workers import usable_cpus
 
 
 def _load(path: Path, what: str):
@@ -44,7 +45,7 @@ def replay(
     holdout: Annotated[float, typer.Option("--holdout", help="Held-out share of the split (with --part).")] = 0.3,
     realization: Annotated[str, typer.Option("--realization", help="auto (seeds for needle-mj datasets, else nominal), seeds, or nominal.")] = "auto",
     links: Annotated[int | None, typer.Option("--links", min=2, max=512, help="Needle links (default: the dataset's, or 16).")] = None,
-    threads: Annotated[int, typer.Option("--threads", min=1, max=64, help="MuJoCo threads across insertions.")] = 1,
+    threads: Annotated[int | None, typer.Option("--threads", min=1, max=64, help="MuJoCo threads across insertions (default: every usable CPU; the result is the same for any count).")] = None,
 ) -> None:
     """Drive the simulator open loop with each insertion's recorded α(t) and insertion
     length; compare simulated and recorded roll, with θ = α and a fitted backlash."""
@@ -68,7 +69,7 @@ def replay(
 
         res = rp.replay(model, insertions, ds.manifest, realization=realization, fit_on=fit_cols,
                         fit_on_label=fit_label, play_width_rad=play_width_rad,
-                        prewind_rad="estimate" if prewind_rad is None else prewind_rad, threads=threads,
+                        prewind_rad="estimate" if prewind_rad is None else prewind_rad, threads=threads or usable_cpus(),
                         on_period=on_period)
     r = res.results
     r["dataset"] = str(dataset)
