@@ -27,7 +27,7 @@ from machine import cpu_model, load_average
 import needle_mj.workers as workers
 from control.targets import Workspace
 from needle_mj.experiments.pipeline.generate import GenerateSpec, generate
-from needle_mj.proctable import child_pids, cmdline
+from needle_mj.proctable import child_pids, cmdline, stat_fields
 
 SHALLOW = Workspace(depth_min_m=0.005, depth_max_m=0.01)
 
@@ -40,8 +40,9 @@ def children_cpu_s() -> float:
     tick = os.sysconf("SC_CLK_TCK")
     for k in child_pids(os.getpid()):
         if "multiprocessing.forkserver" in cmdline(k):
-            fields = Path(f"/proc/{k}/stat").read_text().rsplit(")", 1)[1].split()
-            total += (int(fields[13]) + int(fields[14])) / tick
+            fields = stat_fields(k)  # after the name: [state, ppid, ...]; cutime, cstime at 13, 14
+            if fields is not None:
+                total += (int(fields[13]) + int(fields[14])) / tick
     return total
 
 

@@ -16,7 +16,7 @@ def available() -> bool:
     return (_PROC / "self" / "stat").exists()
 
 
-def _stat_fields(pid: int) -> list[str] | None:
+def stat_fields(pid: int) -> list[str] | None:
     """/proc/PID/stat after the command name, split: [state, ppid, ...]; None if gone. The name
     is in parentheses and may itself hold spaces or ')', so split after the last ')'."""
     try:
@@ -30,7 +30,7 @@ def child_pids(pid: int) -> list[int]:
     kids = []
     for d in _PROC.iterdir():
         if d.name.isdigit():
-            fields = _stat_fields(int(d.name))
+            fields = stat_fields(int(d.name))
             if fields is not None and int(fields[1]) == pid:
                 kids.append(int(d.name))
     return kids
@@ -50,9 +50,15 @@ def pool_worker_pids(pid: int) -> list[int]:
     return found
 
 
+def parent_pid(pid: int) -> int | None:
+    """The parent of `pid` (None if it is gone)."""
+    fields = stat_fields(pid)
+    return None if fields is None else int(fields[1])
+
+
 def is_alive(pid: int) -> bool:
     """Whether `pid` exists and is not a zombie (exited, not yet reaped)."""
-    fields = _stat_fields(pid)
+    fields = stat_fields(pid)
     return fields is not None and fields[0] != "Z"
 
 
@@ -64,4 +70,4 @@ def cmdline(pid: int) -> str:
         return ""
 
 
-__all__ = ["available", "child_pids", "cmdline", "is_alive", "pool_worker_pids"]
+__all__ = ["available", "child_pids", "cmdline", "is_alive", "parent_pid", "pool_worker_pids", "stat_fields"]

@@ -172,8 +172,7 @@ def worker_context() -> multiprocessing.context.BaseContext:
     global _server_started
     ctx = multiprocessing.get_context("forkserver")
     with _server_lock:
-        if _server_started:
-            forkserver.ensure_running()  # restarts a dead server (then with the plain environment)
+        if _server_started:  # Process.start restarts a dead server (then with the plain environment)
             return ctx
         ctx.set_forkserver_preload(list(PRELOAD))
         env = {"PYTHONPATH": os.pathsep.join(p or os.getcwd() for p in sys.path), "PYTHONSAFEPATH": "1"}

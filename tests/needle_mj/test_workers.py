@@ -194,7 +194,7 @@ def test_a_killed_fork_server_stops_the_run_in_one_line_and_the_next_pool_starts
             seen[:] = proctable.pool_worker_pids(os.getpid())
             time.sleep(0.01)
         time.sleep(0.3)  # both hold a job: each sleeps two minutes
-        (server,) = {int(open(f"/proc/{k}/stat").read().rsplit(")", 1)[1].split()[1]) for k in seen}
+        (server,) = {proctable.parent_pid(k) for k in seen}
         os.kill(server, signal.SIGKILL)
 
     t0 = time.monotonic()
