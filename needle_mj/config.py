@@ -150,7 +150,7 @@ class SetupParams(_Frozen):
     """Control periods between a roll command and the roll actuator executing it (controller,
     communication and motor-drive delay); α = ∫ of the executed rate."""
     drive_skips_short_slot_reversals: bool = False
-    """The drive's timing (`kernels.period_begin`): the real loop's periods alternate short and long
+    """The drive's timing (`kernels._begin_row`): the real loop's periods alternate short and long
     (about 14 / 36 ms, 25 ms on average), and a one-period reversal that reaches the drive in a
     short period is not executed, so the drive keeps turning the way it was for that period. Even
     periods are the short ones. The drive knows the command after it from its latency queue, so

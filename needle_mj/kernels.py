@@ -32,7 +32,7 @@ import math
 
 import numpy as np
 from llvmlite import ir
-from numba import njit, types
+from numba import carray, njit, types
 from numba.extending import intrinsic
 
 
@@ -338,7 +338,7 @@ def tracker_read_row(r, cpos, cR, mount, mounted, trk, line, noise, tint, L1, a,
 @njit_cached()
 def tracker_read_rows(rows, pos, R, mount, trk, line, noise, tint, L1, a, bw, slow, jitter, sigma5, sigma6, dropout, out):
     """`tracker_read_row` for the rows `rows` reading pos (b, 3), R (b, 3, 3) (overwritten) into
-    out (b, 19): the reading (18) and dropped (1.0/0.0), as `period_end`'s out[:, 20:39].
+    out (b, 19): the reading (18) and dropped (1.0/0.0), as `period_rows`' out[:, 20:39].
     Returns END_DROPPED where some reading dropped out."""
     mounted = mount.shape[0] == 3
     flags = 0
@@ -354,9 +354,9 @@ def tracker_read_rows(rows, pos, R, mount, trk, line, noise, tint, L1, a, bw, sl
 
 # ------------------------------------------------------------------------------ the whole period
 # The period of `needle_mj.period.PeriodRows`, for a batch of one (a `Simulator`) and of B (a
-# `BatchSimulator`) alike: `period_begin` (the drive, every link's friction into MuJoCo's
-# arrays), MuJoCo's own step between (with `stick_slip_levels` before each substep where a row
-# sticks), then `period_end` (the tip, the cut path, the coil pose, the tracker, the outputs).
+# `BatchSimulator`) alike, one call `period_rows`: per row `_begin_row` (the drive, every link's
+# friction into MuJoCo's arrays), MuJoCo's substeps (with `_stick_row` before each where the row
+# sticks), then `_end_row` (the tip, the cut path, the coil pose, the tracker, the outputs).
 # The state is in a few packed arrays, because numba's dispatch costs ≈ 0.15 µs per argument.
 #
 # Layouts (B rows; the column constants below name them):
@@ -366,8 +366,8 @@ def tracker_read_rows(rows, pos, R, mount, trk, line, noise, tint, L1, a, bw, sl
 #   P (B, 3), R (B, 3, 3): the tip pose; pend (B, max(latency, 1)): the latency ring;
 #   fric (3, B, N): kinetic level, tissue (collar) level, static extra;
 #   tables (2, B·G): the tissue's cumulative Coulomb and curvature tables, raveled per row;
-#   fl, damp (B, nv), gk, gd (B, ntendon), qpos (B, nq), qvel (B, nv), ctrl (B, nu), act (B, na):
-#   MuJoCo's per-row arrays (views into one MjModel/MjData, or into a mujoco.batch.Batch);
+#   MuJoCo's arrays of row r: fl, damp (nv), gk, gd (ntendon), qpos (nq), qvel (nv), ctrl (nu),
+#   act (na), in row r's own MjModel/MjData (found through mjp, below);
 #   trk (B, 23): bias (3), distortion (9), g5 (5), g6 (6); line (B, L1, 12): the tracker's
 #   latency line (position 3, rotation 9); noise (B, NOISE_BLOCK, 23): w5 (10), w6 (12), uf (1);
 #   tint (B, 2) int: latency-line count, noise periods used.
@@ -382,8 +382,7 @@ OUT_COLS = 40
 roll_rad, tip_link_roll_rad, 5-DOF position (3) and axis (3), 6-DOF position (3) and rotation (9),
 dropped (1.0/0.0), raw roll (NaN where `twist_angle_fast` left it to `geometry.twist_angle`)."""
 
-BEGIN_STICK, BEGIN_NOISE, BEGIN_GROW, BEGIN_TOO_DEEP = 1, 2, 4, 8
-END_HALF_TURN, END_DROPPED = 1, 2
+END_DROPPED = 2  # (`tracker_read_rows`; the same bit as STEP_DROPPED)
 
 
 @njit_cached()
@@ -411,92 +410,76 @@ def _link_friction_row(r, bounds_s, length_m, tip, ch_bounds, ch_cum, visc_setup
 
 
 @njit_cached()
-def period_begin(rows, u_roll, drive, sc, stick, icfg, fcfg, bounds_s, ch_bounds, ch_cum, grid, tables, ist, kin, pend,
-                 fric, fl, damp, gk, gd, qpos, ctrl, path_n, path_cap, tint):
-    """Steps 1–2 of a period for the rows `rows` (b,), up to MuJoCo's step: with `drive`, the
-    actuator's latency ring and timing (`SetupParams.drive_skips_short_slot_reversals`; otherwise u_roll is
-    executed as it is: the pre-wind), every link's friction from where its material is
-    (`link_friction_rows`; `TorsionChain.set_friction`, `set_grip`: the elastic grip moves the
-    tissue's share onto the collars), the stick–slip static extra, and the drive's command.
-    Writes sc (3, b): tip σ, executed rate, tip roll before; stick (b,): 1 where a row has a static
-    extra this period (its substeps need `stick_slip_levels`). Returns BEGIN_* flags (any row
-    sticking, out of noise, with a full path; BEGIN_TOO_DEEP alone, before any write)."""
-    b = len(rows)
-    for j in range(b):
-        if kin[rows[j], 0] > fcfg[F_MAX_DEPTH]:
-            return BEGIN_TOO_DEEP
+def _begin_row(j, r, u2, drive, sc, icfg, fcfg, bounds_s, ch_bounds, ch_cum, grid, tables, ist, kin, pend, fric,
+               fl, damp, gk, gd, qpos, ctrl, coul, tis, visc, tvisc):
+    """Steps 1–2 of a period up to MuJoCo's step, for row r (the j-th of the call) commanded at
+    u2 (rad/s): with `drive`, the actuator's latency ring and timing
+    (`SetupParams.drive_skips_short_slot_reversals`; otherwise u2 is executed as it is: the
+    pre-wind), every link's friction from where its material is (`link_friction_rows`;
+    `TorsionChain.set_friction`, `set_grip`: the elastic grip moves the tissue's share onto the
+    collars), the stick–slip static extra, and the drive's command. fl, damp (nv), gk, gd
+    (ntendon), qpos (nq), ctrl (nu) are row r's MuJoCo arrays; coul, tis, visc, tvisc (1, N)
+    scratch. Writes sc[:, j] (tip σ, executed rate, tip roll before). Returns True where the
+    row has a static extra this period (its substeps need `_stick_row`)."""
     La, n = icfg[I_LATENCY], icfg[I_NLINKS]
     d0, c0, g0 = icfg[I_DOF0], icfg[I_COLLAR0], icfg[I_GRIP0]
     grip, stick_slip = icfg[I_GRIP] != 0, icfg[I_STICK] != 0
     ratio, phi, tau = fcfg[F_RATIO], fcfg[F_PHI], fcfg[F_GRIP_TAU]
-    coul, tis, visc, tvisc = np.empty((1, n)), np.empty((1, n)), np.empty((1, n)), np.empty((1, n))
     kinetic, held, extra = fric[0], fric[1], fric[2]
-    flags = 0
-    for j in range(b):
-        r = rows[j]
-        u2 = u_roll[j]
-        if drive and La:  # the actuator executes the command of `latency` periods ago
-            k = ist[r, 1]
-            slot = k % La
-            executed = pend[r, slot]
-            pend[r, slot] = u2
-            ist[r, 1] = k + 1
-            u2 = executed
-            if icfg[I_SKIPS]:  # a one-period reversal due in a short (even) period is not executed
-                prev, nxt = kin[r, 3], pend[r, (k + 1) % La]
-                if ist[r, 0] % 2 == 0 and u2 * prev < 0.0 and nxt * prev > 0.0:
-                    u2 = prev
-                kin[r, 3] = u2
-        tip = kin[r, 0]
-        _link_friction_row(0, bounds_s, fcfg[F_LENGTH], tip, ch_bounds, ch_cum, fcfg[F_VISC_SETUP], fcfg[F_VISC_TISSUE],
-                           grid, tables[0], ist[r, 3], coul, tis, visc, tvisc)
-        any_extra = False
-        for i in range(n):
-            c, t = coul[0, i], tis[0, i]
-            if grip:
-                lc = c - t
-                fl[r, d0 + i] = lc
-                kinetic[r, i] = lc
-                damp[r, d0 + i] = visc[0, i] - tvisc[0, i]
-                held[r, i] = t
-                fl[r, c0 + i] = t
-                damp[r, c0 + i] = tvisc[0, i]
-                kg = t / phi
-                gk[r, g0 + i] = kg
-                gd[r, g0 + i] = tau * kg
-            else:
-                fl[r, d0 + i] = c
-                kinetic[r, i] = c
-                damp[r, d0 + i] = visc[0, i]
-            e = (ratio - 1.0) * t if stick_slip and tip > 0 else 0.0
-            extra[r, i] = e
-            any_extra = any_extra or e != 0.0
-        if stick_slip and tip > 0:
-            ist[r, 2] = 1
-        stick[j] = 1 if any_extra else 0
-        if any_extra:
-            flags |= BEGIN_STICK
-        sc[0, j], sc[1, j], sc[2, j] = tip, u2, qpos[r, icfg[I_TIPQ]]
-        ctrl[r, icfg[I_ACT_ID]] = u2
-        if tint[r, 1] >= icfg[I_NOISE_BLOCK]:
-            flags |= BEGIN_NOISE
-        if path_n[r] >= path_cap:
-            flags |= BEGIN_GROW
-    return flags
+    if drive and La:  # the actuator executes the command of `latency` periods ago
+        k = ist[r, 1]
+        slot = k % La
+        executed = pend[r, slot]
+        pend[r, slot] = u2
+        ist[r, 1] = k + 1
+        u2 = executed
+        if icfg[I_SKIPS]:  # a one-period reversal due in a short (even) period is not executed
+            prev, nxt = kin[r, 3], pend[r, (k + 1) % La]
+            if ist[r, 0] % 2 == 0 and u2 * prev < 0.0 and nxt * prev > 0.0:
+                u2 = prev
+            kin[r, 3] = u2
+    tip = kin[r, 0]
+    _link_friction_row(0, bounds_s, fcfg[F_LENGTH], tip, ch_bounds, ch_cum, fcfg[F_VISC_SETUP], fcfg[F_VISC_TISSUE],
+                       grid, tables[0], ist[r, 3], coul, tis, visc, tvisc)
+    any_extra = False
+    for i in range(n):
+        c, t = coul[0, i], tis[0, i]
+        if grip:
+            lc = c - t
+            fl[d0 + i] = lc
+            kinetic[r, i] = lc
+            damp[d0 + i] = visc[0, i] - tvisc[0, i]
+            held[r, i] = t
+            fl[c0 + i] = t
+            damp[c0 + i] = tvisc[0, i]
+            kg = t / phi
+            gk[g0 + i] = kg
+            gd[g0 + i] = tau * kg
+        else:
+            fl[d0 + i] = c
+            kinetic[r, i] = c
+            damp[d0 + i] = visc[0, i]
+        e = (ratio - 1.0) * t if stick_slip and tip > 0 else 0.0
+        extra[r, i] = e
+        any_extra = any_extra or e != 0.0
+    if stick_slip and tip > 0:
+        ist[r, 2] = 1
+    sc[0, j], sc[1, j], sc[2, j] = tip, u2, qpos[icfg[I_TIPQ]]
+    ctrl[icfg[I_ACT_ID]] = u2
+    return any_extra
 
 
 @njit_cached()
-def stick_slip_levels(rows, icfg, fcfg, fric, fl, qvel):
-    """A substep's dry-friction level of every link of the rows (`torsion.stick_slip_frictionloss`):
-    kinetic + extra where |q̇| < the stick velocity; on the collars with the elastic grip."""
+def _stick_row(r, icfg, fcfg, fric, fl, qvel):
+    """A substep's dry-friction level of every link of row r (`torsion.stick_slip_frictionloss`):
+    kinetic + extra where |q̇| < the stick velocity; on the collars with the elastic grip. fl, qvel
+    (nv): row r's MuJoCo arrays."""
     grip = icfg[I_GRIP] != 0
     d = icfg[I_COLLAR0] if grip else icfg[I_DOF0]
     base = fric[1] if grip else fric[0]
     extra, v = fric[2], fcfg[F_STICK_V]
-    for j in range(len(rows)):
-        r = rows[j]
-        for i in range(icfg[I_NLINKS]):
-            fl[r, d + i] = base[r, i] + (1.0 if abs(qvel[r, d + i]) < v else 0.0) * extra[r, i]
+    for i in range(icfg[I_NLINKS]):
+        fl[d + i] = base[r, i] + (1.0 if abs(qvel[d + i]) < v else 0.0) * extra[r, i]
 
 
 @njit_cached()
@@ -716,64 +699,167 @@ def path_append_rows(rows, sigma, pos, F, psig, ppos, pfr, pn, pnq):
 
 
 @njit_cached()
-def period_end(rows, u1, advance, sc, out, icfg, fcfg, grid, tables, ist, kin, P, R, qpos, act, psig, ppos, pfr, pn, pnq,
-               ch_sigma, ch_pos, ch_frames, node_s, qadr, mount, trk, line, noise, tint):
-    """Steps 3–4 of a period for the rows `rows` after MuJoCo's step (with `advance` False: the
-    observation of the current state, as at a reset): the tip's unicycle step with the simulated
-    tip roll rate (`advance_tip_rows`), the cut path's new sample (`path.append_slot`), the
-    unwrapped roll, the coil pose (`coil_pose_row`; the tip's own with no setback), the tracker
-    (`tracker_read_row`: its latency line, this period's noise), and out (b, OUT_COLS). Returns END_*
-    flags: some raw roll was near a half turn (θ left for the caller), some reading dropped out."""
-    b = len(rows)
+def _end_row(j, r, v, advance, sc, o, icfg, fcfg, grid, tables, ist, kin, P, R, qpos, act, psig, ppos, pfr, pn, pnq,
+             ch_sigma, ch_pos, ch_frames, node_s, qadr, mount, trk, line, noise, tint, Fp, cpos, cR):
+    """Steps 3–4 of a period for row r (the j-th of the call) after MuJoCo's step, with insertion
+    speed v (m/s) (with `advance` False: the observation of the current state, as at a reset): the
+    tip's unicycle step with the simulated tip roll rate (`advance_tip_row`), the cut path's new
+    sample (`path.append_slot`), the unwrapped roll, the coil pose (`coil_pose_row`; the tip's own
+    with no setback), the tracker (`tracker_read_row`: its latency line, this period's noise), and
+    o (OUT_COLS). qpos (nq), act (na): row r's MuJoCo arrays; Fp, cR (3, 3), cpos (3) scratch.
+    Returns STEP_* flags: the raw roll was near a half turn (θ left for the caller), the reading
+    dropped out."""
     dt, setback, L = fcfg[F_DT], fcfg[F_SETBACK], fcfg[F_LENGTH]
     La1, tipq = icfg[I_L1], icfg[I_TIPQ]
     slip = fcfg[F_SLIP:F_SLIP + 2]
-    Fp, cpos, cR = np.empty((3, 3)), np.empty(3), np.empty((3, 3))
     mounted = mount.shape[0] == 3
+    flags = 0
+    Rr, pr = R[r], P[r]
+    q1 = qpos[tipq]
+    if advance:
+        ins = advance_tip_row(Rr, pr, sc[0, j], v, sc[2, j], q1, grid, tables[1], ist[r, 3], dt, slip, Fp)
+        kin[r, 0] = ins
+        path_append_row(r, ins, pr, Fp, psig, ppos, pfr, pn, pnq)
+        ist[r, 0] += 1
+        u_exec = sc[1, j]
+    else:
+        v, u_exec = 0.0, 0.0
+    ins = kin[r, 0]
+    raw = twist_angle_fast(Rr)
+    if raw == raw:
+        prev = kin[r, 1]
+        d = raw - prev
+        kin[r, 1] = prev + (d - 2.0 * math.pi * math.floor((d + math.pi) / (2.0 * math.pi)))
+    else:
+        flags |= STEP_HALF_TURN
+    # the pose the tracker sees: the coil d behind the tip, or the tip itself
+    if setback > 0.0:
+        coil_pose_row(ins, setback, psig[r], ppos[r], pfr[r], pn[r], ch_sigma, ch_pos, ch_frames, node_s, qpos, qadr, L,
+                      cpos, cR)
+    else:
+        cpos[:] = pr
+        cR[:, :] = Rr
+    # the tracker reads it (its latency line, this period's noise)
+    dropped = tracker_read_row(r, cpos, cR, mount, mounted, trk, line, noise, tint, La1, fcfg[F_A], fcfg[F_BW],
+                               fcfg[F_SLOW], fcfg[F_JITTER], fcfg[F_SIGMA5:F_SIGMA5 + 5], fcfg[F_SIGMA6:F_SIGMA6 + 6],
+                               fcfg[F_DROPOUT], o[20:38])
+    if dropped:
+        flags |= STEP_DROPPED
+    step = ist[r, 0]
+    alpha = act[icfg[I_ACT_ADR]]
+    if icfg[I_PREWOUND]:  # α measured from the first sample
+        alpha = alpha - kin[r, 2]
+    o[0], o[1], o[2], o[3], o[4], o[5] = step, step * dt, alpha, ins, v, u_exec
+    for i in range(3):
+        o[6 + i] = pr[i]
+    for i in range(9):
+        o[9 + i] = Rr[i // 3, i % 3]
+    o[18], o[19], o[38], o[39] = kin[r, 1], q1, 1.0 if dropped else 0.0, raw
+    return flags
+
+
+# ------------------------------------------------------------------------------ MuJoCo's rows
+# Row r's MuJoCo arrays are found through mjp (B, M_COLS) int64: the addresses of its mjModel
+# and mjData and of the model and data arrays a period reads or writes (`period.MjRows` fills
+# it from the bindings' MjModel/MjData and their numpy views, which live as long as those
+# objects); mjn holds their lengths. MuJoCo's C `mj_step` is called through its address (the
+# same function the bindings' `mujoco.mj_step` calls), so a whole period, MuJoCo's substeps
+# included, is one compiled call, and the kernel stays cacheable (no address is compiled in).
+M_MODEL, M_DATA, M_FL, M_DAMP, M_GK, M_GD, M_QPOS, M_QVEL, M_CTRL, M_ACT = range(10)
+M_COLS = 10
+N_NV, N_NTENDON, N_NQ, N_NU, N_NA = range(5)
+
+
+@intrinsic
+def _f64_array_ptr(typingctx, addr):
+    """The float64 pointer at the integer address addr."""
+    sig = types.CPointer(types.float64)(types.int64)
+
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.float64)))
+
+    return sig, codegen
+
+
+@intrinsic
+def _call_step(typingctx, fn, model, data):
+    """fn(model, data) for the C function `void fn(const mjModel*, mjData*)` at address fn."""
+    sig = types.void(types.int64, types.int64, types.int64)
+
+    def codegen(context, builder, signature, args):
+        vp = ir.IntType(8).as_pointer()
+        fnty = ir.FunctionType(ir.VoidType(), [vp, vp])
+        f = builder.inttoptr(args[0], fnty.as_pointer())
+        builder.call(f, [builder.inttoptr(args[1], vp), builder.inttoptr(args[2], vp)])
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@njit_cached(inline="always")
+def _mj_array(mjp, r, col, n):
+    """Row r's MuJoCo array in column col of mjp, n float64s (empty at address 0)."""
+    a = mjp[r, col]
+    if a == 0 or n == 0:
+        return np.empty(0)
+    return carray(_f64_array_ptr(a), (n,))
+
+
+RUN_BEGIN, RUN_DRIVE, RUN_END, RUN_ADVANCE = 1, 2, 4, 8
+RUN_STEP = RUN_BEGIN | RUN_DRIVE | RUN_END | RUN_ADVANCE
+"""`period_rows`' modes: a control period (RUN_STEP); the physics alone without the drive's
+latency (RUN_BEGIN: the pre-wind); the observation of the current state (RUN_END: a reset's)."""
+
+STEP_HALF_TURN, STEP_DROPPED, STEP_NOISE, STEP_GROW, STEP_TOO_DEEP = 1, 2, 4, 8, 16
+STEP_PENDING = STEP_NOISE | STEP_GROW | STEP_TOO_DEEP
+"""`period_rows`' flags: some raw roll was near a half turn (θ left for the caller), some reading
+dropped out; or, with nothing written, some row needs Python first: a noise block (the
+Generators draw outside), a longer path storage, or it is deeper than the tissue."""
+
+
+@njit_cached(nogil=True)
+def period_rows(rows, u_insert, u_roll, mode, sc, out, icfg, fcfg, bounds_s, ch_bounds, ch_cum, grid, tables, ist, kin,
+                pend, fric, P, R, psig, ppos, pfr, pn, pnq, ch_sigma, ch_pos, ch_frames, node_s, qadr, mount, trk, line,
+                noise, tint, mjp, mjn, mj_step, substeps):
+    """One control period of the rows `rows` (b,) with commands u_insert (b,) m/s and u_roll (b,)
+    rad/s, in compiled code from the drive to the reading: per row `_begin_row`, MuJoCo's
+    `substeps` steps (`mj_step` at its address; `_stick_row` before each where the row sticks),
+    `_end_row` into out[j] (OUT_COLS). mode: RUN_* bits (`RUN_STEP` for a period). sc (3, b)
+    scratch. Rows are independent, so any split of them into calls (threads) gives the same
+    bits. Returns STEP_* flags; with one in STEP_PENDING nothing was written."""
+    b = len(rows)
+    begin, drive, end, advance = (mode & RUN_BEGIN) != 0, (mode & RUN_DRIVE) != 0, (mode & RUN_END) != 0, (mode & RUN_ADVANCE) != 0
+    pending = 0
+    for j in range(b):  # what only Python can do, before anything is written
+        r = rows[j]
+        if begin and kin[r, 0] > fcfg[F_MAX_DEPTH]:
+            return STEP_TOO_DEEP
+        if end and tint[r, 1] >= icfg[I_NOISE_BLOCK]:
+            pending |= STEP_NOISE
+        if end and advance and pn[r] >= psig.shape[1]:
+            pending |= STEP_GROW
+    if pending:
+        return pending
+    n = icfg[I_NLINKS]
+    nv, nt, nq, nu, na = mjn[N_NV], mjn[N_NTENDON], mjn[N_NQ], mjn[N_NU], mjn[N_NA]
+    coul, tis, visc, tvisc = np.empty((1, n)), np.empty((1, n)), np.empty((1, n)), np.empty((1, n))
+    Fp, cpos, cR = np.empty((3, 3)), np.empty(3), np.empty((3, 3))
     flags = 0
     for j in range(b):
         r = rows[j]
-        Rr, pr = R[r], P[r]
-        q1 = qpos[r, tipq]
-        if advance:
-            v = u1[j]
-            ins = advance_tip_row(Rr, pr, sc[0, j], v, sc[2, j], q1, grid, tables[1], ist[r, 3], dt, slip, Fp)
-            kin[r, 0] = ins
-            path_append_row(r, ins, pr, Fp, psig, ppos, pfr, pn, pnq)
-            ist[r, 0] += 1
-            u_exec = sc[1, j]
-        else:
-            v, u_exec = 0.0, 0.0
-        ins = kin[r, 0]
-        raw = twist_angle_fast(Rr)
-        o = out[j]
-        if raw == raw:
-            prev = kin[r, 1]
-            d = raw - prev
-            kin[r, 1] = prev + (d - 2.0 * math.pi * math.floor((d + math.pi) / (2.0 * math.pi)))
-        else:
-            flags |= END_HALF_TURN
-        # the pose the tracker sees: the coil d behind the tip, or the tip itself
-        if setback > 0.0:
-            coil_pose_row(ins, setback, psig[r], ppos[r], pfr[r], pn[r], ch_sigma, ch_pos, ch_frames, node_s, qpos[r],
-                          qadr, L, cpos, cR)
-        else:
-            cpos[:] = pr
-            cR[:, :] = Rr
-        # the tracker reads it (its latency line, this period's noise)
-        dropped = tracker_read_row(r, cpos, cR, mount, mounted, trk, line, noise, tint, La1, fcfg[F_A], fcfg[F_BW],
-                                   fcfg[F_SLOW], fcfg[F_JITTER], fcfg[F_SIGMA5:F_SIGMA5 + 5], fcfg[F_SIGMA6:F_SIGMA6 + 6],
-                                   fcfg[F_DROPOUT], o[20:38])
-        if dropped:
-            flags |= END_DROPPED
-        step = ist[r, 0]
-        alpha = act[r, icfg[I_ACT_ADR]]
-        if icfg[I_PREWOUND]:  # α measured from the first sample
-            alpha = alpha - kin[r, 2]
-        o[0], o[1], o[2], o[3], o[4], o[5] = step, step * dt, alpha, ins, v, u_exec
-        for i in range(3):
-            o[6 + i] = pr[i]
-        for i in range(9):
-            o[9 + i] = Rr[i // 3, i % 3]
-        o[18], o[19], o[38], o[39] = kin[r, 1], q1, 1.0 if dropped else 0.0, raw
+        qpos = _mj_array(mjp, r, M_QPOS, nq)
+        if begin:
+            fl, qvel = _mj_array(mjp, r, M_FL, nv), _mj_array(mjp, r, M_QVEL, nv)
+            sticky = _begin_row(j, r, u_roll[j], drive, sc, icfg, fcfg, bounds_s, ch_bounds, ch_cum, grid, tables, ist,
+                                kin, pend, fric, fl, _mj_array(mjp, r, M_DAMP, nv), _mj_array(mjp, r, M_GK, nt),
+                                _mj_array(mjp, r, M_GD, nt), qpos, _mj_array(mjp, r, M_CTRL, nu), coul, tis, visc, tvisc)
+            m, d = mjp[r, M_MODEL], mjp[r, M_DATA]
+            for _ in range(substeps):
+                if sticky:
+                    _stick_row(r, icfg, fcfg, fric, fl, qvel)
+                _call_step(mj_step, m, d)
+        if end:
+            flags |= _end_row(j, r, u_insert[j], advance, sc, out[j], icfg, fcfg, grid, tables, ist, kin, P, R, qpos,
+                              _mj_array(mjp, r, M_ACT, na), psig, ppos, pfr, pn, pnq, ch_sigma, ch_pos, ch_frames, node_s,
+                              qadr, mount, trk, line, noise, tint, Fp, cpos, cR)
     return flags

@@ -1,29 +1,35 @@
 """The control period, once: B insertions' state as rows, advanced by compiled kernels, for a
 `Simulator` (a batch of one) and a `BatchSimulator` (a batch of B) alike.
 
-    rows = PeriodRows(sims, DataRows(model, data))    # one insertion, on its own MjData
-    rows = PeriodRows(sims, BatchRows(batch))         # B insertions, rows of a mujoco.batch.Batch
+    rows = PeriodRows([sim], MjRows([model], [data]))  # one insertion, on its own MjModel/MjData
+    rows = PeriodRows(sims, MjRows(models, datas))     # B insertions, a model copy and MjData each
     rows.load(i, state, tissue, path, tracker, stick_velocity)
     obs = rows.step(ids, u_insert, u_roll)            # one 25 ms period of the rows `ids`
 
-A period (`step`): `kernels.period_begin` (the drive's latency and timing, every link's friction
-from where its material is, into MuJoCo's per-row arrays), MuJoCo's own step (`mj_step` on the
-MjData, or `Batch.step`; per substep with `kernels.stick_slip_levels` where a row sticks), then
-`kernels.period_end` (the tip, the cut path, the coil pose, the tracker, the outputs), and the
-Observation objects. Python does only what the kernels cannot: the Generators' noise blocks
-(every `NOISE_BLOCK` periods), growing the path storage, the rare half-turn roll
-(`geometry.twist_angle`), dropouts' held readings, and the lung's contact query.
+A period (`step`) is one compiled call, `kernels.period_rows`, per row: the drive's latency and
+timing and every link's friction from where its material is, into the row's MuJoCo arrays;
+MuJoCo's own substeps (its C `mj_step`, called from the kernel; the stick–slip level before
+each where the row sticks); then the tip, the cut path, the coil pose, the tracker and the
+outputs. Then the Observation objects. Python does only what the kernel cannot: the
+Generators' noise blocks (every `NOISE_BLOCK` periods), growing the path storage, the rare
+half-turn roll (`geometry.twist_angle`), dropouts' held readings, and the lung's contact query.
 
 The state: the kernels' packed arrays (layouts in `needle_mj.kernels`), `path.PathRows` and
-`sensors.TrackerRows`; MuJoCo's state stays in MuJoCo (`DataRows`, `BatchRows`). `load` takes an
+`sensors.TrackerRows`; MuJoCo's state stays in MuJoCo (`MjRows`). `load` takes an
 insertion's state over from its components' public accessors and `store` hands it back, so
 an insertion's trajectory depends only on its seed, target and commands, never on the batch.
 """
 
 from __future__ import annotations
 
+import ctypes
+import functools
+import os
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from itertools import repeat
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -91,40 +97,65 @@ class InsertionState:
 
 
 # ------------------------------------------------------------------------------ MuJoCo's rows
-class DataRows:
-    """MuJoCo's per-insertion arrays of one MjModel/MjData as rows of one (views: the kernels
-    write the model's friction and the data's control in place), stepped by `mj_step`."""
-
-    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData):
-        self.model, self.data = model, data
-        self.fl, self.damp = model.dof_frictionloss.reshape(1, -1), model.dof_damping.reshape(1, -1)
-        self.gk, self.gd = model.tendon_stiffness.reshape(1, -1), model.tendon_damping.reshape(1, -1)
-        self.qpos, self.qvel = data.qpos.reshape(1, -1), data.qvel.reshape(1, -1)
-        self.ctrl, self.act = data.ctrl.reshape(1, -1), data.act.reshape(1, -1)
-        self.mocap_pos, self.mocap_quat = data.mocap_pos.reshape(1, -1, 3), data.mocap_quat.reshape(1, -1, 4)
-
-    def step(self, ids: np.ndarray | None, nstep: int) -> None:
-        mujoco.mj_step(self.model, self.data, nstep=nstep)
+@functools.lru_cache(maxsize=1)
+def mj_step_address() -> int:
+    """The address of MuJoCo's C `mj_step` in the library the bindings loaded (the dynamic loader
+    hands back the loaded copy when the same file is opened again; the version check guards it)."""
+    libs = sorted(Path(mujoco.__file__).parent.glob("libmujoco.so*")) or sorted(Path(mujoco.__file__).parent.glob("libmujoco*.dylib"))
+    if not libs:
+        raise RuntimeError(f"no libmujoco beside {mujoco.__file__}")
+    lib = ctypes.CDLL(str(libs[0]))
+    lib.mj_version.restype = ctypes.c_int
+    if lib.mj_version() != mujoco.mj_version():
+        raise RuntimeError(f"{libs[0]} is MuJoCo {lib.mj_version()}, the bindings' is {mujoco.mj_version()}")
+    return int(ctypes.cast(lib.mj_step, ctypes.c_void_p).value)
 
 
-class BatchRows:
-    """MuJoCo's per-insertion arrays of a `mujoco.batch.Batch` (its state rows and expanded
-    model fields), stepped by `Batch.step`. MuJoCo documents, and tests/needle_mj/test_batch.py
-    checks, that a row steps exactly as an MjData would."""
+_POOLS: dict[int, tuple[int, ThreadPoolExecutor]] = {}
 
-    def __init__(self, batch, grip: bool):
-        self.batch = batch
-        self.fl, self.damp = batch.expand("dof_frictionloss"), batch.expand("dof_damping")
-        if grip:
-            self.gk, self.gd = batch.expand("tendon_stiffness"), batch.expand("tendon_damping")
-        else:  # (the kernels touch the tendons only with the elastic grip)
-            self.gk = self.gd = np.zeros((1, 1))
-        self.qpos, self.qvel = batch.bind("qpos"), batch.bind("qvel")
-        self.ctrl, self.act = batch.bind("ctrl"), batch.bind("act")
-        self.mocap_pos, self.mocap_quat = batch.bind("mocap_pos"), batch.bind("mocap_quat")
 
-    def step(self, ids: np.ndarray | None, nstep: int) -> None:
-        self.batch.step(ids=None if ids is None else ids.astype(np.int32), nstep=nstep)
+def _thread_pool(threads: int) -> ThreadPoolExecutor:
+    """One pool of `threads` threads per process (a forked child makes its own)."""
+    pid, pool = _POOLS.get(threads, (None, None))
+    if pid != os.getpid():
+        pool = ThreadPoolExecutor(threads, thread_name_prefix="needle-mj-period")
+        _POOLS[threads] = (os.getpid(), pool)
+    return pool
+
+
+class MjRows:
+    """MuJoCo's side of B rows: row i is the pair (models[i], datas[i]), stepped by MuJoCo's C
+    `mj_step` from inside the period kernel (`kernels.period_rows`), which finds each row's
+    arrays through `ptrs` (B, kernels.M_COLS): their addresses. A `Simulator` is a row of one on
+    its own MjModel/MjData; a `BatchSimulator` has a model copy and an MjData per row (the kernels
+    write each insertion's friction into its model).
+
+    threads: how many threads step the rows (the kernel releases the GIL; rows are independent,
+    so the bits do not depend on it).
+    """
+
+    def __init__(self, models: Sequence[mujoco.MjModel], datas: Sequence[mujoco.MjData], threads: int = 1):
+        self.models, self.datas = list(models), list(datas)
+        if len(self.models) != len(self.datas) or not self.models:
+            raise ValueError("need one MjData per MjModel, at least one")
+        m0 = self.models[0]
+        self.sizes = np.array([m0.nv, m0.ntendon, m0.nq, m0.nu, m0.na], dtype=np.int64)
+        self.ptrs = np.zeros((len(self.models), K.M_COLS), dtype=np.int64)
+        for i, (m, d) in enumerate(zip(self.models, self.datas)):
+            if (m.nv, m.ntendon, m.nq, m.nu, m.na) != tuple(self.sizes):
+                raise ValueError("the rows' models must share their sizes")
+            self.ptrs[i] = (m._address, d._address, _address(m.dof_frictionloss), _address(m.dof_damping),
+                            _address(m.tendon_stiffness), _address(m.tendon_damping), _address(d.qpos),
+                            _address(d.qvel), _address(d.ctrl), _address(d.act))
+        self.threads = int(threads)
+        self.step_address = mj_step_address()
+
+
+def _address(a: np.ndarray) -> int:
+    """The address of a bindings' array (0 when empty: the kernel then uses no memory)."""
+    if a.dtype != np.float64 or not a.flags.c_contiguous:
+        raise ValueError("MuJoCo's arrays are contiguous float64")
+    return int(a.ctypes.data) if a.size else 0
 
 
 # ------------------------------------------------------------------------------ the period
@@ -134,7 +165,7 @@ class PeriodRows:
     Args:
         sims: the B Simulators the rows belong to (their configuration; the lung's contact
             query is each one's `contacts_at`).
-        mj: MuJoCo's rows (`DataRows` for one insertion, `BatchRows` for a batch).
+        mj: MuJoCo's rows (`MjRows`: the Simulator's own model and data for one insertion).
 
     Rows are selected by `rows`: a sorted int64 array of distinct indices into 0…B−1.
     """
@@ -182,7 +213,6 @@ class PeriodRows:
         self.stick0 = np.full(B, np.inf)  # each insertion's stick velocity before it first stuck
         self.last: list[Observation | None] = [None] * B
         self.all = np.arange(B, dtype=np.int64)
-        self._sc, self._stick = np.zeros((3, B)), np.zeros(B, dtype=np.int64)
 
     # ------------------------------------------------------------------ state in and out
     def load(self, i: int, state: InsertionState, tissue, path: TissuePath, tracker: EMTracker,
@@ -228,73 +258,91 @@ class PeriodRows:
     def friction_states(self, i: int) -> tuple[FrictionState, GripState | None]:
         """Insertion i's friction as its TorsionChain holds it (`TorsionChain.friction_state`,
         `grip_state`)."""
-        mj, d = self.mj, self.dofs
+        m, d = self.mj.models[i], self.dofs
+        fl, damp = m.dof_frictionloss, m.dof_damping
         stick_v = self.fcfg[K.F_STICK_V] if self.ist[i, 2] else float(self.stick0[i])
-        f = FrictionState(mj.fl[i, d].copy(), mj.damp[i, d].copy(), self.fric[0, i].copy(), self.fric[2, i].copy(), stick_v)
+        f = FrictionState(fl[d].copy(), damp[d].copy(), self.fric[0, i].copy(), self.fric[2, i].copy(), stick_v)
         if not self.grip:
             return f, None
         c, g = self.collars, self.grips
-        return f, GripState(mj.fl[i, c].copy(), mj.damp[i, c].copy(), self.fric[1, i].copy(), mj.gk[i, g].copy(),
-                            mj.gd[i, g].copy())
+        return f, GripState(fl[c].copy(), damp[c].copy(), self.fric[1, i].copy(), m.tendon_stiffness[g].copy(),
+                            m.tendon_damping[g].copy())
 
     # ------------------------------------------------------------------ the period
-    def physics(self, rows: np.ndarray, u_roll: np.ndarray, drive: bool = True) -> np.ndarray:
-        """Steps 1–2 for the rows: friction, the drive (with `drive`: its latency and timing;
-        without, u_roll is executed as given: the pre-wind), MuJoCo. Returns the kernels'
-        scratch (3, b): tip σ, executed rate, tip roll before."""
+    def _run(self, rows: np.ndarray, u_insert: np.ndarray, u_roll: np.ndarray, mode: int) -> tuple[int, np.ndarray]:
+        """`kernels.period_rows` on the rows in `mode` (what only Python can do first: a noise
+        block, a longer path storage); with `MjRows.threads` > 1 the rows are split among the
+        threads. Returns its STEP_* flags and the output rows (b, OUT_COLS)."""
         b = len(rows)
-        sc, stick, mj = self._sc[:, :b], self._stick[:b], self.mj
-        flags = K.period_begin(rows, u_roll, drive, sc, stick, self.icfg, self.fcfg, self.bounds_s, self.ch_bounds,
-                               self.ch_cum, self.grid, self.tables, self.ist, self.kin, self.pend, self.fric, mj.fl,
-                               mj.damp, mj.gk, mj.gd, mj.qpos, mj.ctrl, self.paths.n, self.paths.sigma_m.shape[1],
-                               self.sensors.counts)
+        out = np.empty((b, K.OUT_COLS))
+        threads = min(self.mj.threads, b)
+        if threads > 1:  # every row's Python first, so that no thread's call leaves a row pending
+            self._prepare(rows, mode)
+        while True:
+            if threads > 1:
+                cuts = np.linspace(0, b, threads + 1).astype(int)
+                futures = [_thread_pool(threads).submit(self._kernel, rows[lo:hi], u_insert[lo:hi], u_roll[lo:hi], mode,
+                                                        out[lo:hi]) for lo, hi in zip(cuts[:-1], cuts[1:])]
+                flags = 0
+                for f in futures:
+                    flags |= f.result()
+            else:
+                flags = self._kernel(rows, u_insert, u_roll, mode, out)
+            if not flags & K.STEP_PENDING:
+                return flags, out
+            self._resolve(rows, flags)
+
+    def _kernel(self, rows, u_insert, u_roll, mode, out) -> int:
+        paths, sens, ch, mj = self.paths, self.sensors, self.channel, self.mj
+        return K.period_rows(rows, u_insert, u_roll, mode, np.empty((3, len(rows))), out, self.icfg, self.fcfg,
+                             self.bounds_s, self.ch_bounds, self.ch_cum, self.grid, self.tables, self.ist, self.kin,
+                             self.pend, self.fric, self.P, self.R, paths.sigma_m, paths.positions_m, paths.frames, paths.n,
+                             paths.n_quats, ch.sigma_m, ch.positions_m, ch.frames, self.node_s, self.qadr,
+                             sens.kernel_mount, sens.trk, sens.line, sens.noise, sens.counts, mj.ptrs, mj.sizes,
+                             mj.step_address, self.substeps)
+
+    def _prepare(self, rows: np.ndarray, mode: int) -> None:
+        """What `period_rows` would ask for (its STEP_PENDING flags), done before it runs."""
+        flags = 0
+        if mode & K.RUN_BEGIN and (self.kin[rows, 0] > self.fcfg[K.F_MAX_DEPTH]).any():
+            flags |= K.STEP_TOO_DEEP
+        if mode & K.RUN_END and (self.sensors.counts[rows, 1] >= NOISE_BLOCK).any():
+            flags |= K.STEP_NOISE
+        if mode & K.RUN_END and mode & K.RUN_ADVANCE and (self.paths.n[rows] >= self.paths.sigma_m.shape[1]).any():
+            flags |= K.STEP_GROW
         if flags:
-            if flags & K.BEGIN_TOO_DEEP:
-                deepest = float(self.kin[rows, 0].max())
-                raise ValueError(f"insertion depth {deepest:.3f} m is beyond the modelled {MAX_DEPTH_M} m of tissue")
-            if flags & K.BEGIN_GROW:
-                self.paths.grow()
-            if flags & K.BEGIN_NOISE:
-                self.sensors.refill(rows)
-        full = b == self.n
-        if not flags & K.BEGIN_STICK:
-            mj.step(None if full else rows, self.substeps)
-            return sc
-        # stick–slip: the static level is re-evaluated every substep where a row sticks
-        if b == 1:  # (one row stepping: it is the row that sticks)
-            sticky, whole = rows, None if full else rows
-        else:
-            ss = stick.astype(bool)
-            plain, sticky = rows[~ss], rows[ss]
-            if len(plain):
-                mj.step(plain, self.substeps)
-            whole = None if full and len(plain) == 0 else sticky
-        for _ in range(self.substeps):
-            K.stick_slip_levels(sticky, self.icfg, self.fcfg, self.fric, mj.fl, mj.qvel)
-            mj.step(whole, 1)
-        return sc
+            self._resolve(rows, flags)
+
+    def _resolve(self, rows: np.ndarray, flags: int) -> None:
+        if flags & K.STEP_TOO_DEEP:
+            deepest = float(self.kin[rows, 0].max())
+            raise ValueError(f"insertion depth {deepest:.3f} m is beyond the modelled {MAX_DEPTH_M} m of tissue")
+        if flags & K.STEP_GROW:
+            self.paths.grow()
+        if flags & K.STEP_NOISE:
+            self.sensors.refill(rows)
+
+    def physics(self, rows: np.ndarray, u_roll: np.ndarray, drive: bool = True) -> None:
+        """Steps 1–2 for the rows, without the tip and the tracker: friction, the drive (with
+        `drive`: its latency and timing; without, u_roll is executed as given: the pre-wind),
+        MuJoCo's substeps."""
+        self._run(rows, u_roll, u_roll, K.RUN_BEGIN | (K.RUN_DRIVE if drive else 0))
 
     def step(self, rows: np.ndarray, u_insert: np.ndarray, u_roll: np.ndarray) -> list[Observation]:
         """One control period of the rows (the commands in their order); their Observations."""
-        sc = self.physics(rows, u_roll)
-        return self._finish(rows, u_insert, sc, True)
+        flags, out = self._run(rows, u_insert, u_roll, K.RUN_STEP)
+        return self._finish(rows, out, flags, True)
 
     def observe(self, rows: np.ndarray) -> list[Observation]:
         """The observation of the rows' current state without a period (a reset's first
         reading; it takes a sample of the tracker's noise as every reading does)."""
-        b = len(rows)
-        if (self.sensors.counts[rows, 1] >= NOISE_BLOCK).any():
-            self.sensors.refill(rows)
-        return self._finish(rows, np.zeros(b), np.zeros((3, b)), False)
+        z = np.zeros(len(rows))
+        flags, out = self._run(rows, z, z, K.RUN_END)
+        return self._finish(rows, out, flags, False)
 
-    def _finish(self, rows, u_insert, sc, advance: bool) -> list[Observation]:
-        b, mj, paths, sens = len(rows), self.mj, self.paths, self.sensors
-        out = np.empty((b, K.OUT_COLS))
-        flags = K.period_end(rows, u_insert, advance, sc, out, self.icfg, self.fcfg, self.grid, self.tables, self.ist,
-                             self.kin, self.P, self.R, mj.qpos, mj.act, paths.sigma_m, paths.positions_m, paths.frames,
-                             paths.n, paths.n_quats, self.channel.sigma_m, self.channel.positions_m, self.channel.frames,
-                             self.node_s, self.qadr, sens.kernel_mount, sens.trk, sens.line, sens.noise, sens.counts)
-        if flags & K.END_HALF_TURN:  # near a half turn: the reference swing–twist split
+    def _finish(self, rows, out, flags: int, advance: bool) -> list[Observation]:
+        b, sens = len(rows), self.sensors
+        if flags & K.STEP_HALF_TURN:  # near a half turn: the reference swing–twist split
             for j in np.flatnonzero(np.isnan(out[:, 39])).tolist():
                 r = int(rows[j])
                 theta = float(unwrap_next(self.kin[r, 1], twist_angle(self.R[r][None])[0]))
@@ -304,14 +352,14 @@ class PeriodRows:
             r = int(rows[0])
             o = out[0]
             v = o[:20].tolist()
-            r5, r6 = sens.reading(r, o[20:38], flags & K.END_DROPPED)
+            r5, r6 = sens.reading(r, o[20:38], flags & K.STEP_DROPPED)
             obs = Observation(  # (positional, in field order: keywords cost a per-period call ~0.5 µs)
                 int(self.ist[r, 0]), v[1], v[2], v[3], v[4], v[5], o[6:9], o[9:18].reshape(3, 3), v[18], v[19], r5, r6,
                 contacts[0] if contacts else (),
             )
             self.last[r] = obs
             return [obs]
-        r5s, r6s = sens.readings(rows, out[:, 20:39], flags & K.END_DROPPED)
+        r5s, r6s = sens.readings(rows, out[:, 20:39], flags & K.STEP_DROPPED)
         ilist = rows.tolist()
         cols = out[:, :20].T.tolist()
         steps = self.ist[rows, 0].tolist()
@@ -336,7 +384,7 @@ class PeriodRows:
         pos, R, p = np.empty(3), np.empty((3, 3)), self.paths
         K.coil_pose_row(float(self.kin[i, 0]), setback, p.sigma_m[i], p.positions_m[i], p.frames[i], int(p.n[i]),
                         self.channel.sigma_m, self.channel.positions_m, self.channel.frames, self.node_s,
-                        self.mj.qpos[i], self.qadr, self.length_m, pos, R)
+                        self.mj.datas[i].qpos, self.qadr, self.length_m, pos, R)
         return pos, R
 
     def link_frames(self, rows: np.ndarray, insert_len_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -355,10 +403,13 @@ class PeriodRows:
         under them, in MuJoCo's mocap state too (the next period's dynamics run from them), then
         each insertion's own Simulator answers (`contacts_at`) with the rows' rolls."""
         pos, quat = self.link_frames(rows, insert_len_m)
-        mj = self.mj
-        mj.mocap_pos[rows[:, None], self.mocap] = pos
-        mj.mocap_quat[rows[:, None], self.mocap] = quat
-        return [self.sims[i].contacts_at(mj.qpos[i], pos[j], quat[j]) for j, i in enumerate(rows.tolist())]
+        out = []
+        for j, i in enumerate(rows.tolist()):
+            d = self.mj.datas[i]
+            d.mocap_pos[self.mocap] = pos[j]
+            d.mocap_quat[self.mocap] = quat[j]
+            out.append(self.sims[i].contacts_at(d.qpos, pos[j], quat[j]))
+        return out
 
 
-__all__ = ["BatchRows", "DataRows", "InsertionState", "Observation", "PeriodRows"]
+__all__ = ["InsertionState", "MjRows", "Observation", "PeriodRows", "mj_step_address"]

@@ -20,7 +20,7 @@ Structure: the Simulator composes the components (TorsionChain, TissueRealizatio
 TissuePath, EMTracker), each of which owns its state and exposes it publicly; the insertion's
 own state is `InsertionState` (`state` gets and sets it). The period itself is
 `needle_mj.period.PeriodRows` on this insertion's row of one, over the Simulator's own
-MjModel/MjData (`period.DataRows`): the implementation `needle_mj.batch.BatchSimulator` runs
+MjModel/MjData (`period.MjRows`): the implementation `needle_mj.batch.BatchSimulator` runs
 on B rows. While the Simulator steps, the rows hold the friction bookkeeping, the cut path and
 the tracker's state; `chain` and `tracker` bring their components up to date when read, and
 `tissue_path` is a view of the rows.
@@ -50,7 +50,7 @@ from needle_mj.geometry import frame_with_z, mat_to_quat, rot_z
 from needle_mj.model import build_spec, link_spans_m, node_positions_m
 from needle_mj.obstacles import Capsule, generate_obstacles
 from needle_mj.path import ChannelPath, TissuePath
-from needle_mj.period import DataRows, InsertionState, Observation, PeriodRows
+from needle_mj.period import InsertionState, MjRows, Observation, PeriodRows
 from needle_mj.seeding import as_seed_sequence, stream
 from needle_mj.sensors import EMTracker
 from needle_mj.tissue import TissueRealization
@@ -152,7 +152,7 @@ class Simulator:
         self.collided: set[int] = set()
 
         self._dirty = False  # the rows hold a newer friction bookkeeping and tracker state than the components
-        self._rows = PeriodRows([self], DataRows(self.model, self._chain.data))
+        self._rows = PeriodRows([self], MjRows([self.model], [self._chain.data]))
         self._u1, self._u2 = np.zeros(1), np.zeros(1)  # the commands as a row of one
 
     # ------------------------------------------------------------------ components

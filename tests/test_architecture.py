@@ -39,6 +39,10 @@ MOVED = {
 
 PRIVATE_ACCESS_ALLOWED: set[str] = set()  # no module is excused
 PRIVATE_ATTRIBUTES_OF_MODULES = {"os._exit", "sys._getframe"}  # the standard library's own API
+THIRD_PARTY_ATTRIBUTES = {"_address"}
+"""Other libraries' API that is spelt with an underscore: MuJoCo's bindings' `MjModel._address`
+and `MjData._address`, the C struct's address (mujoco/bindings_test.py tests it), which the
+period kernel steps through (`needle_mj.period.MjRows`)."""
 
 
 def _modules() -> dict[str, Path]:
@@ -273,6 +277,8 @@ def _private_uses(path: Path) -> list[str]:
             if isinstance(base, ast.Name) and base.id in ("self", "cls"):
                 continue
             if isinstance(base, ast.Name) and f"{base.id}.{node.attr}" in PRIVATE_ATTRIBUTES_OF_MODULES:
+                continue
+            if node.attr in THIRD_PARTY_ATTRIBUTES:
                 continue
             if node.attr not in defined:
                 uses.append(f"line {node.lineno}: .{node.attr}")

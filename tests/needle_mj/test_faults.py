@@ -543,6 +543,10 @@ def test_evaluate_under_a_file_size_limit_ends_with_one_line_and_leaves_nothing(
     rerun encoder's RuntimeError came out as a traceback."""
     x = tmp_path / "x"
     args = ["evaluate", "--trials", "1", "--estimators", "rigid", "--no-figures", "--out", x / "ev"]
+    # numba's compiled kernels must be in its cache first: under the limit its cache files cannot be
+    # written, and the first failed write would be the one reported (it names the run's directory)
+    from tests.cli import invoke
+    assert invoke(*args[:-1], tmp_path / "warm").returncode == 0
     _one_line_naming(_needle_mj(*args, fsize=20 * 1024), x / "ev" / "trial_000.rrd", "File too large")
     assert not x.exists() or list(x.iterdir()) == []  # no temporary directory, no lock file
     _one_line_naming(_needle_mj(*args, full_disk_under=tmp_path), x / "ev" / "trial_000.rrd", "No space left on device")

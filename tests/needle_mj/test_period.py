@@ -1,0 +1,46 @@
+"""The period kernel steps MuJoCo itself (`needle_mj.period.MjRows`, `kernels.period_rows`):
+its substeps are the bindings' `mujoco.mj_step`, bit for bit, on the row's own model and data."""
+
+from __future__ import annotations
+
+import copy
+
+import mujoco
+import numpy as np
+import pytest
+
+from needle_mj.period import MjRows, mj_step_address
+from needle_mj.simulator import Simulator
+
+
+def test_a_periods_mujoco_steps_are_the_bindings_mj_step():
+    """Brain has no stick–slip, so a period's friction is constant over its substeps: after the
+    period the model holds what the substeps ran with, and the bindings' `mj_step` from the state
+    before must give the chain state after, bit for bit (one substep fewer must not)."""
+    sim = Simulator("brain")
+    sim.reset(seed=3)
+    for k in range(30):
+        sim.step(0.005, 2.0 if k < 20 else -2.0)
+    model, data = sim.model, sim.chain.data
+    before = copy.copy(data)
+    sim.step(0.005, -2.0)
+    fields = ("qpos", "qvel", "act", "qacc_warmstart")
+    for nstep, equal in ((sim.numerics.substeps, True), (sim.numerics.substeps - 1, False)):
+        replay = copy.copy(before)
+        replay.ctrl[:] = data.ctrl
+        mujoco.mj_step(copy.copy(model), replay, nstep=nstep)  # the friction the kernel wrote this period
+        assert all(np.array_equal(getattr(replay, f), getattr(data, f)) for f in fields) == equal
+        assert (replay.time == data.time) == equal
+
+
+def test_the_rows_point_at_their_own_models_and_data():
+    sims = [Simulator("brain") for _ in range(2)]
+    rows = MjRows([s.model for s in sims], [s.chain.data for s in sims])
+    for i, s in enumerate(sims):
+        assert rows.ptrs[i, 0] == s.model._address and rows.ptrs[i, 1] == s.chain.data._address
+        assert rows.ptrs[i, 2] == s.model.dof_frictionloss.ctypes.data
+        assert rows.ptrs[i, 6] == s.chain.data.qpos.ctypes.data
+    assert rows.ptrs[0, 0] != rows.ptrs[1, 0]
+    assert mj_step_address() == mj_step_address() != 0
+    with pytest.raises(ValueError, match="share their sizes"):
+        MjRows([sims[0].model, Simulator("gelatin").model], [sims[0].chain.data, sims[1].chain.data])
