@@ -11,14 +11,16 @@ stepping each `Simulator` on its own.
 Structure: the period is `needle_mj.period.PeriodRows`, the one implementation a `Simulator`
 runs on its row of one; this batch runs it on B rows, so the two agree bit for bit by
 construction. What differs is only where MuJoCo's state lives:
-- each row has its own copy of one lean model and its own MjData (`period.MjRows`: the kernels
-  write each insertion's friction into its model's `dof_frictionloss`, `dof_damping` and, with
-  the elastic grip, the tendons' stiffness and damping), and the period kernel steps them with
-  MuJoCo's C `mj_step`, as it steps a Simulator's own. MuJoCo's step reads only the integration
-  state (`mjSTATE_INTEGRATION`, which `reset` and `sync` carry over), and
-  tests/needle_mj/test_batch.py checks that a row steps exactly as the Simulator would. The
-  batch steps the model without its geoms and lights (`_physics_model`): with explicit link
-  inertias and contacts off they only cost kinematics time; the dynamics never read them.
+- one `mujoco.batch.Batch` holds the B torsion chains as state rows of one model
+  (`dof_frictionloss`, `dof_damping` and, with the elastic grip, the tendons' stiffness and
+  damping expanded per insertion: `period.MjRows.of_batch`); each period is the period kernel's
+  begin, one C call (three, one per substep, for rows whose stick–slip friction is re-evaluated
+  every substep) and the kernel's end. (A Simulator's own row is stepped inside the kernel
+  instead; B separate MjData were slower here than the batch's one MjData per thread.) MuJoCo
+  documents, and tests/needle_mj/test_batch.py checks, that a row steps exactly as an MjData
+  would. The batch steps the model without its geoms and lights (`_physics_model`): with
+  explicit link inertias and contacts off they only cost kinematics time; the dynamics never
+  read them.
 - everything else (tissue draw, obstacles, pre-wind, the first reading) is `Simulator.reset`
   itself, and the lung's contact query is each insertion's `Simulator.contacts_at`.
 State passes through public accessors only: `Simulator.state` (`InsertionState`),
@@ -39,10 +41,9 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import copy
-
 import mujoco
 import numpy as np
+from mujoco.batch import Batch
 
 from needle_mj.model import build_spec
 from needle_mj.period import MjRows, Observation, PeriodRows
@@ -110,8 +111,7 @@ class BatchSimulator:
     Args:
         sims: B distinct Simulators built with equal parameters (`compatible(sims)`); each
             is the state holder of one insertion (see the module docstring).
-        nthread: threads stepping the insertions (1: the calling thread only; the bits do not
-            depend on it).
+        nthread: MuJoCo threads across the insertions (1: the calling thread only).
 
     Shapes: B insertions; b the insertions of one call (`ids`); N links. Units SI.
     """
@@ -131,11 +131,12 @@ class BatchSimulator:
         s0 = sims[0]
         self.model = m = _physics_model(s0)
         self.nthread = int(nthread)
-        self._models = [copy.copy(m) for _ in range(B)]
-        self._datas = [mujoco.MjData(mi) for mi in self._models]
-        self._state = np.empty(mujoco.mj_stateSize(m, _INTEGRATION))
+        # non-persistent: one MjData per thread, state in rows (faster here than one MjData
+        # per insertion, and the same bits)
+        self._batch = b = Batch(m, B, nthread=self.nthread)
+        self._state = b.state
         self._grip = s0.preset.friction.presliding_rad > 0.0
-        self._rows = PeriodRows(sims, MjRows(self._models, self._datas, threads=self.nthread))
+        self._rows = PeriodRows(sims, MjRows.of_batch(b, self._grip))
         self._all = np.arange(B, dtype=np.int64)
         self._is_reset = False
 
@@ -160,19 +161,18 @@ class BatchSimulator:
             raise ValueError(f"need one seed per insertion ({B}), got {len(seeds)}")
         tg = [None] * B if targets is None else list(np.asarray(targets, dtype=float).reshape(B, 3))
         first = [sim.reset(seed, target=t) for sim, seed, t in zip(self.sims, seeds, tg)]
-        m, rows, buf = self.model, self._rows, self._state
+        m, rows = self.model, self._rows
+        mj = rows.mj
         for i, sim in enumerate(self.sims):
-            chain, mi, di = sim.chain, self._models[i], self._datas[i]
-            mujoco.mj_getState(m, chain.data, buf, _INTEGRATION)
-            mujoco.mj_setState(mi, di, buf, _INTEGRATION)
-            mi.dof_frictionloss[:] = sim.model.dof_frictionloss
-            mi.dof_damping[:] = sim.model.dof_damping
+            chain = sim.chain
+            mujoco.mj_getState(m, chain.data, self._state[i], _INTEGRATION)
+            mj.fl[i][:] = sim.model.dof_frictionloss
+            mj.damp[i][:] = sim.model.dof_damping
             if self._grip:
-                mi.tendon_stiffness[:] = sim.model.tendon_stiffness
-                mi.tendon_damping[:] = sim.model.tendon_damping
-            for w in di.warning:  # (counted from the reset: `sync` hands them over)
-                w.lastinfo = w.number = 0
+                mj.gk[i][:] = sim.model.tendon_stiffness
+                mj.gd[i][:] = sim.model.tendon_damping
             rows.load(i, sim.state, sim.tissue, sim.tissue_path, sim.tracker, chain.friction_state.stick_velocity_rad_per_s)
+        self._batch.warning[...] = 0
         self._is_reset = True
         self._synced = np.zeros(B, dtype=bool)
         return first
@@ -216,16 +216,16 @@ class BatchSimulator:
         if not self._is_reset:
             return
         I = range(self.n) if ids is None else [int(i) for i in ids]
-        m, rows, buf = self.model, self._rows, self._state
+        m, rows = self.model, self._rows
         for i in I:
             if self._synced[i]:
                 continue
             sim = self.sims[i]
-            data, di = sim.chain.data, self._datas[i]
-            mujoco.mj_getState(self._models[i], di, buf, _INTEGRATION)
-            mujoco.mj_setState(m, data, buf, _INTEGRATION)
-            for w, src in zip(data.warning, di.warning):
-                w.lastinfo, w.number = src.lastinfo, src.number
+            data = sim.chain.data
+            mujoco.mj_setState(m, data, self._state[i], _INTEGRATION)
+            for w in range(self._batch.warning.shape[1]):
+                data.warning[w].lastinfo = int(self._batch.warning[i, w, 0])
+                data.warning[w].number = int(self._batch.warning[i, w, 1])
             rows.sensors.store(i)  # (into sim.tracker, which `restore` then reads)
             fs, gs = rows.friction_states(i)
             sim.restore(rows.state(i), fs, gs, rows.paths.path(i))
@@ -248,7 +248,7 @@ class BatchSimulator:
         for name, w in mujoco.mjtWarning.__members__.items():
             if name == "mjNWARNING":
                 continue
-            count = int(self._datas[i].warning[int(w)].number)
+            count = int(self._batch.warning[i, int(w), 1])
             if count:
                 out[name] = count
         return out

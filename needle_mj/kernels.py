@@ -760,11 +760,12 @@ def _end_row(j, r, v, advance, sc, o, icfg, fcfg, grid, tables, ist, kin, P, R, 
 
 # ------------------------------------------------------------------------------ MuJoCo's rows
 # Row r's MuJoCo arrays are found through mjp (B, M_COLS) int64: the addresses of its mjModel
-# and mjData and of the model and data arrays a period reads or writes (`period.MjRows` fills
-# it from the bindings' MjModel/MjData and their numpy views, which live as long as those
-# objects); mjn holds their lengths. MuJoCo's C `mj_step` is called through its address (the
-# same function the bindings' `mujoco.mj_step` calls), so a whole period, MuJoCo's substeps
-# included, is one compiled call, and the kernel stays cacheable (no address is compiled in).
+# and mjData (0 for the rows of a mujoco.batch.Batch, which the caller steps) and of the model
+# and data arrays a period reads or writes (`period.MjRows` fills it from the bindings' numpy
+# views, which live as long as their MjModel/MjData or Batch); mjn holds their lengths. For a
+# row with its own MjData, MuJoCo's C `mj_step` is called through its address (the function the
+# bindings' `mujoco.mj_step` calls), so a whole period, MuJoCo's substeps included, is one
+# compiled call; the kernel stays cacheable (no address is compiled in).
 M_MODEL, M_DATA, M_FL, M_DAMP, M_GK, M_GD, M_QPOS, M_QVEL, M_CTRL, M_ACT = range(10)
 M_COLS = 10
 N_NV, N_NTENDON, N_NQ, N_NU, N_NA = range(5)
@@ -805,30 +806,38 @@ def _mj_array(mjp, r, col, n):
     return carray(_f64_array_ptr(a), (n,))
 
 
-RUN_BEGIN, RUN_DRIVE, RUN_END, RUN_ADVANCE = 1, 2, 4, 8
+RUN_BEGIN, RUN_DRIVE, RUN_MUJOCO, RUN_END, RUN_ADVANCE = 1, 2, 4, 8, 16
 RUN_STEP = RUN_BEGIN | RUN_DRIVE | RUN_END | RUN_ADVANCE
-"""`period_rows`' modes: a control period (RUN_STEP); the physics alone without the drive's
-latency (RUN_BEGIN: the pre-wind); the observation of the current state (RUN_END: a reset's)."""
+"""`period_rows`' modes. RUN_BEGIN: the friction and the drive's command (with RUN_DRIVE its
+latency and timing; without, the pre-wind); RUN_MUJOCO: MuJoCo's substeps in the kernel (rows
+with their own MjData; without it the caller steps MuJoCo between a RUN_BEGIN and a RUN_END
+call, with `stick_rows` before each substep where a row sticks); RUN_END: the tip, the tracker
+and the outputs (with RUN_ADVANCE the tip moves; without, the observation of the current state,
+as at a reset). A control period is RUN_STEP | RUN_MUJOCO, or RUN_BEGIN | RUN_DRIVE, MuJoCo,
+then RUN_END | RUN_ADVANCE."""
 
-STEP_HALF_TURN, STEP_DROPPED, STEP_NOISE, STEP_GROW, STEP_TOO_DEEP = 1, 2, 4, 8, 16
+STEP_HALF_TURN, STEP_DROPPED, STEP_NOISE, STEP_GROW, STEP_TOO_DEEP, STEP_STICK = 1, 2, 4, 8, 16, 32
 STEP_PENDING = STEP_NOISE | STEP_GROW | STEP_TOO_DEEP
 """`period_rows`' flags: some raw roll was near a half turn (θ left for the caller), some reading
-dropped out; or, with nothing written, some row needs Python first: a noise block (the
-Generators draw outside), a longer path storage, or it is deeper than the tissue."""
+dropped out, some row sticks (without RUN_MUJOCO: its substeps need `stick_rows`); or, with
+nothing written, some row needs Python first: a noise block (the Generators draw outside), a
+longer path storage, or it is deeper than the tissue."""
 
 
 @njit_cached(nogil=True)
-def period_rows(rows, u_insert, u_roll, mode, sc, out, icfg, fcfg, bounds_s, ch_bounds, ch_cum, grid, tables, ist, kin,
+def period_rows(rows, u_insert, u_roll, mode, sc, stick, out, icfg, fcfg, bounds_s, ch_bounds, ch_cum, grid, tables, ist, kin,
                 pend, fric, P, R, psig, ppos, pfr, pn, pnq, ch_sigma, ch_pos, ch_frames, node_s, qadr, mount, trk, line,
                 noise, tint, mjp, mjn, mj_step, substeps):
     """One control period of the rows `rows` (b,) with commands u_insert (b,) m/s and u_roll (b,)
     rad/s, in compiled code from the drive to the reading: per row `_begin_row`, MuJoCo's
-    `substeps` steps (`mj_step` at its address; `_stick_row` before each where the row sticks),
-    `_end_row` into out[j] (OUT_COLS). mode: RUN_* bits (`RUN_STEP` for a period). sc (3, b)
-    scratch. Rows are independent, so any split of them into calls (threads) gives the same
-    bits. Returns STEP_* flags; with one in STEP_PENDING nothing was written."""
+    `substeps` steps (with RUN_MUJOCO: `mj_step` at its address; `_stick_row` before each where
+    the row sticks), `_end_row` into out[j] (OUT_COLS). mode: RUN_* bits. sc (3, b) carries the
+    begin's results to the end; stick (b,) is 1 where a row sticks this period. Rows are
+    independent, so any split of them into calls gives the same bits. Returns STEP_* flags;
+    with one in STEP_PENDING nothing was written."""
     b = len(rows)
     begin, drive, end, advance = (mode & RUN_BEGIN) != 0, (mode & RUN_DRIVE) != 0, (mode & RUN_END) != 0, (mode & RUN_ADVANCE) != 0
+    inside = (mode & RUN_MUJOCO) != 0
     pending = 0
     for j in range(b):  # what only Python can do, before anything is written
         r = rows[j]
@@ -853,13 +862,26 @@ def period_rows(rows, u_insert, u_roll, mode, sc, out, icfg, fcfg, bounds_s, ch_
             sticky = _begin_row(j, r, u_roll[j], drive, sc, icfg, fcfg, bounds_s, ch_bounds, ch_cum, grid, tables, ist,
                                 kin, pend, fric, fl, _mj_array(mjp, r, M_DAMP, nv), _mj_array(mjp, r, M_GK, nt),
                                 _mj_array(mjp, r, M_GD, nt), qpos, _mj_array(mjp, r, M_CTRL, nu), coul, tis, visc, tvisc)
-            m, d = mjp[r, M_MODEL], mjp[r, M_DATA]
-            for _ in range(substeps):
-                if sticky:
-                    _stick_row(r, icfg, fcfg, fric, fl, qvel)
-                _call_step(mj_step, m, d)
+            stick[j] = 1 if sticky else 0
+            if sticky:
+                flags |= STEP_STICK
+            if inside:
+                m, d = mjp[r, M_MODEL], mjp[r, M_DATA]
+                for _ in range(substeps):
+                    if sticky:
+                        _stick_row(r, icfg, fcfg, fric, fl, qvel)
+                    _call_step(mj_step, m, d)
         if end:
             flags |= _end_row(j, r, u_insert[j], advance, sc, out[j], icfg, fcfg, grid, tables, ist, kin, P, R, qpos,
                               _mj_array(mjp, r, M_ACT, na), psig, ppos, pfr, pn, pnq, ch_sigma, ch_pos, ch_frames, node_s,
                               qadr, mount, trk, line, noise, tint, Fp, cpos, cR)
     return flags
+
+
+@njit_cached()
+def stick_rows(rows, icfg, fcfg, fric, mjp, mjn):
+    """`_stick_row` for the rows `rows` (b,), before a substep that the caller steps."""
+    nv = mjn[N_NV]
+    for j in range(len(rows)):
+        r = rows[j]
+        _stick_row(r, icfg, fcfg, fric, _mj_array(mjp, r, M_FL, nv), _mj_array(mjp, r, M_QVEL, nv))

@@ -1,16 +1,18 @@
 """The control period, once: B insertions' state as rows, advanced by compiled kernels, for a
 `Simulator` (a batch of one) and a `BatchSimulator` (a batch of B) alike.
 
-    rows = PeriodRows([sim], MjRows([model], [data]))  # one insertion, on its own MjModel/MjData
-    rows = PeriodRows(sims, MjRows(models, datas))     # B insertions, a model copy and MjData each
+    rows = PeriodRows([sim], MjRows.of_data([model], [data]))  # one insertion, on its own MjModel/MjData
+    rows = PeriodRows(sims, MjRows.of_batch(batch, grip))      # B insertions, rows of a mujoco.batch.Batch
     rows.load(i, state, tissue, path, tracker, stick_velocity)
     obs = rows.step(ids, u_insert, u_roll)            # one 25 ms period of the rows `ids`
 
-A period (`step`) is one compiled call, `kernels.period_rows`, per row: the drive's latency and
-timing and every link's friction from where its material is, into the row's MuJoCo arrays;
-MuJoCo's own substeps (its C `mj_step`, called from the kernel; the stick–slip level before
-each where the row sticks); then the tip, the cut path, the coil pose, the tracker and the
-outputs. Then the Observation objects. Python does only what the kernel cannot: the
+A period (`step`) is `kernels.period_rows`, per row: the drive's latency and timing and every
+link's friction from where its material is, into the row's MuJoCo arrays; MuJoCo's own substeps
+(the stick–slip level before each where the row sticks); then the tip, the cut path, the coil
+pose, the tracker and the outputs. Then the Observation objects. A row with its own MjData (a
+`Simulator`) is stepped inside the kernel, which calls MuJoCo's C `mj_step`: one compiled call
+per period. The rows of a `mujoco.batch.Batch` are stepped by `Batch.step` between the kernel's
+begin and end. Python does only what the kernel cannot: the
 Generators' noise blocks (every `NOISE_BLOCK` periods), growing the path storage, the rare
 half-turn roll (`geometry.twist_angle`), dropouts' held readings, and the lung's contact query.
 
@@ -24,9 +26,7 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import os
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from itertools import repeat
 from pathlib import Path
@@ -111,49 +111,79 @@ def mj_step_address() -> int:
     return int(ctypes.cast(lib.mj_step, ctypes.c_void_p).value)
 
 
-_POOLS: dict[int, tuple[int, ThreadPoolExecutor]] = {}
-
-
-def _thread_pool(threads: int) -> ThreadPoolExecutor:
-    """One pool of `threads` threads per process (a forked child makes its own)."""
-    pid, pool = _POOLS.get(threads, (None, None))
-    if pid != os.getpid():
-        pool = ThreadPoolExecutor(threads, thread_name_prefix="needle-mj-period")
-        _POOLS[threads] = (os.getpid(), pool)
-    return pool
-
-
 class MjRows:
-    """MuJoCo's side of B rows: row i is the pair (models[i], datas[i]), stepped by MuJoCo's C
-    `mj_step` from inside the period kernel (`kernels.period_rows`), which finds each row's
-    arrays through `ptrs` (B, kernels.M_COLS): their addresses. A `Simulator` is a row of one on
-    its own MjModel/MjData; a `BatchSimulator` has a model copy and an MjData per row (the kernels
-    write each insertion's friction into its model).
+    """MuJoCo's side of B rows: per row its arrays that a period reads or writes (lists of B 1-D
+    arrays: `fl`, `damp` (nv), `gk`, `gd` (ntendon), `qpos` (nq), `qvel` (nv), `ctrl` (nu), `act`
+    (na), `mocap_pos`, `mocap_quat`), and `ptrs` (B, kernels.M_COLS): their addresses, through which
+    the period kernel finds them.
 
-    threads: how many threads step the rows (the kernel releases the GIL; rows are independent,
-    so the bits do not depend on it).
+    - `MjRows.of_data(models, datas)`: rows with their own MjModel/MjData (a `Simulator` is a row
+      of one): the kernel steps them itself, calling MuJoCo's C `mj_step` (`steps_inside`).
+    - `MjRows.of_batch(batch, grip)`: the state rows and expanded model fields of a
+      `mujoco.batch.Batch`: the caller steps them (`step`, `Batch.step`), whose one MjData per
+      thread stays in cache, where B separate MjData do not (benchmarks/RESULTS.md, 2026-12-22
+      session 5: B = 32 ran 0.88–0.94× as fast on separate MjData).
     """
 
-    def __init__(self, models: Sequence[mujoco.MjModel], datas: Sequence[mujoco.MjData], threads: int = 1):
-        self.models, self.datas = list(models), list(datas)
-        if len(self.models) != len(self.datas) or not self.models:
+    _COLUMNS = (("fl", K.M_FL, K.N_NV), ("damp", K.M_DAMP, K.N_NV), ("gk", K.M_GK, K.N_NTENDON),
+                ("gd", K.M_GD, K.N_NTENDON), ("qpos", K.M_QPOS, K.N_NQ), ("qvel", K.M_QVEL, K.N_NV),
+                ("ctrl", K.M_CTRL, K.N_NU), ("act", K.M_ACT, K.N_NA))
+
+    def __init__(self, arrays: dict[str, list[np.ndarray]], models_data: tuple[list, list] | None, batch=None):
+        self.fl, self.damp, self.gk, self.gd = arrays["fl"], arrays["damp"], arrays["gk"], arrays["gd"]
+        self.qpos, self.qvel, self.ctrl, self.act = arrays["qpos"], arrays["qvel"], arrays["ctrl"], arrays["act"]
+        self.mocap_pos, self.mocap_quat = arrays["mocap_pos"], arrays["mocap_quat"]
+        self.batch = batch
+        self.steps_inside = models_data is not None
+        self.sizes = np.zeros(5, dtype=np.int64)
+        for name, _, n in self._COLUMNS:
+            self.sizes[n] = len(arrays[name][0])
+        self.ptrs = np.zeros((len(self.qpos), K.M_COLS), dtype=np.int64)
+        for i in range(len(self.qpos)):
+            if models_data is not None:
+                self.ptrs[i, K.M_MODEL], self.ptrs[i, K.M_DATA] = models_data[0][i]._address, models_data[1][i]._address
+            for name, col, n in self._COLUMNS:
+                a = arrays[name][i]
+                if len(a) != self.sizes[n]:
+                    raise ValueError("the rows' models must share their sizes")
+                self.ptrs[i, col] = _address(a)
+        self.step_address = mj_step_address() if self.steps_inside else 0
+
+    @classmethod
+    def of_data(cls, models: Sequence[mujoco.MjModel], datas: Sequence[mujoco.MjData]) -> "MjRows":
+        models, datas = list(models), list(datas)
+        if len(models) != len(datas) or not models:
             raise ValueError("need one MjData per MjModel, at least one")
-        m0 = self.models[0]
-        self.sizes = np.array([m0.nv, m0.ntendon, m0.nq, m0.nu, m0.na], dtype=np.int64)
-        self.ptrs = np.zeros((len(self.models), K.M_COLS), dtype=np.int64)
-        for i, (m, d) in enumerate(zip(self.models, self.datas)):
-            if (m.nv, m.ntendon, m.nq, m.nu, m.na) != tuple(self.sizes):
-                raise ValueError("the rows' models must share their sizes")
-            self.ptrs[i] = (m._address, d._address, _address(m.dof_frictionloss), _address(m.dof_damping),
-                            _address(m.tendon_stiffness), _address(m.tendon_damping), _address(d.qpos),
-                            _address(d.qvel), _address(d.ctrl), _address(d.act))
-        self.threads = int(threads)
-        self.step_address = mj_step_address()
+        arrays = {"fl": [m.dof_frictionloss for m in models], "damp": [m.dof_damping for m in models],
+                  "gk": [m.tendon_stiffness for m in models], "gd": [m.tendon_damping for m in models],
+                  "qpos": [d.qpos for d in datas], "qvel": [d.qvel for d in datas], "ctrl": [d.ctrl for d in datas],
+                  "act": [d.act for d in datas], "mocap_pos": [d.mocap_pos for d in datas],
+                  "mocap_quat": [d.mocap_quat for d in datas]}
+        return cls(arrays, (models, datas))
+
+    @classmethod
+    def of_batch(cls, batch, grip: bool) -> "MjRows":
+        """The rows of `batch`: with the elastic grip its tendons' stiffness and damping are
+        expanded per row too (the kernels touch the tendons only then)."""
+        B = batch.nsim
+        rows = lambda a: list(a)  # noqa: E731 (row views of a (B, ...) array)
+        empty = [np.zeros(0)] * B
+        arrays = {"fl": rows(batch.expand("dof_frictionloss")), "damp": rows(batch.expand("dof_damping")),
+                  "gk": rows(batch.expand("tendon_stiffness")) if grip else empty,
+                  "gd": rows(batch.expand("tendon_damping")) if grip else empty,
+                  "qpos": rows(batch.bind("qpos")), "qvel": rows(batch.bind("qvel")), "ctrl": rows(batch.bind("ctrl")),
+                  "act": rows(batch.bind("act")), "mocap_pos": rows(batch.bind("mocap_pos")),
+                  "mocap_quat": rows(batch.bind("mocap_quat"))}
+        return cls(arrays, None, batch)
+
+    def step(self, ids: np.ndarray | None, nstep: int) -> None:
+        """MuJoCo's steps of the rows `ids` (all if None), for rows the kernel does not step."""
+        self.batch.step(ids=None if ids is None else ids.astype(np.int32), nstep=nstep)
 
 
 def _address(a: np.ndarray) -> int:
     """The address of a bindings' array (0 when empty: the kernel then uses no memory)."""
-    if a.dtype != np.float64 or not a.flags.c_contiguous:
+    if a.size and (a.dtype != np.float64 or not a.flags.c_contiguous):
         raise ValueError("MuJoCo's arrays are contiguous float64")
     return int(a.ctypes.data) if a.size else 0
 
@@ -165,7 +195,7 @@ class PeriodRows:
     Args:
         sims: the B Simulators the rows belong to (their configuration; the lung's contact
             query is each one's `contacts_at`).
-        mj: MuJoCo's rows (`MjRows`: the Simulator's own model and data for one insertion).
+        mj: MuJoCo's rows (`MjRows.of_data` for one insertion, `MjRows.of_batch` for a batch).
 
     Rows are selected by `rows`: a sorted int64 array of distinct indices into 0…B−1.
     """
@@ -258,86 +288,85 @@ class PeriodRows:
     def friction_states(self, i: int) -> tuple[FrictionState, GripState | None]:
         """Insertion i's friction as its TorsionChain holds it (`TorsionChain.friction_state`,
         `grip_state`)."""
-        m, d = self.mj.models[i], self.dofs
-        fl, damp = m.dof_frictionloss, m.dof_damping
+        mj, d = self.mj, self.dofs
+        fl, damp = mj.fl[i], mj.damp[i]
         stick_v = self.fcfg[K.F_STICK_V] if self.ist[i, 2] else float(self.stick0[i])
         f = FrictionState(fl[d].copy(), damp[d].copy(), self.fric[0, i].copy(), self.fric[2, i].copy(), stick_v)
         if not self.grip:
             return f, None
         c, g = self.collars, self.grips
-        return f, GripState(fl[c].copy(), damp[c].copy(), self.fric[1, i].copy(), m.tendon_stiffness[g].copy(),
-                            m.tendon_damping[g].copy())
+        return f, GripState(fl[c].copy(), damp[c].copy(), self.fric[1, i].copy(), mj.gk[i][g].copy(), mj.gd[i][g].copy())
 
     # ------------------------------------------------------------------ the period
-    def _run(self, rows: np.ndarray, u_insert: np.ndarray, u_roll: np.ndarray, mode: int) -> tuple[int, np.ndarray]:
-        """`kernels.period_rows` on the rows in `mode` (what only Python can do first: a noise
-        block, a longer path storage); with `MjRows.threads` > 1 the rows are split among the
-        threads. Returns its STEP_* flags and the output rows (b, OUT_COLS)."""
-        b = len(rows)
-        out = np.empty((b, K.OUT_COLS))
-        threads = min(self.mj.threads, b)
-        if threads > 1:  # every row's Python first, so that no thread's call leaves a row pending
-            self._prepare(rows, mode)
-        while True:
-            if threads > 1:
-                cuts = np.linspace(0, b, threads + 1).astype(int)
-                futures = [_thread_pool(threads).submit(self._kernel, rows[lo:hi], u_insert[lo:hi], u_roll[lo:hi], mode,
-                                                        out[lo:hi]) for lo, hi in zip(cuts[:-1], cuts[1:])]
-                flags = 0
-                for f in futures:
-                    flags |= f.result()
-            else:
-                flags = self._kernel(rows, u_insert, u_roll, mode, out)
-            if not flags & K.STEP_PENDING:
-                return flags, out
-            self._resolve(rows, flags)
-
-    def _kernel(self, rows, u_insert, u_roll, mode, out) -> int:
+    def _run(self, rows: np.ndarray, u_insert: np.ndarray, u_roll: np.ndarray, mode: int, sc: np.ndarray,
+             stick: np.ndarray, out: np.ndarray) -> int:
+        """`kernels.period_rows` on the rows in `mode`, after what only Python can do (a noise
+        block, a longer path storage: the kernel asks and has written nothing). Its STEP_* flags."""
         paths, sens, ch, mj = self.paths, self.sensors, self.channel, self.mj
-        return K.period_rows(rows, u_insert, u_roll, mode, np.empty((3, len(rows))), out, self.icfg, self.fcfg,
-                             self.bounds_s, self.ch_bounds, self.ch_cum, self.grid, self.tables, self.ist, self.kin,
-                             self.pend, self.fric, self.P, self.R, paths.sigma_m, paths.positions_m, paths.frames, paths.n,
-                             paths.n_quats, ch.sigma_m, ch.positions_m, ch.frames, self.node_s, self.qadr,
-                             sens.kernel_mount, sens.trk, sens.line, sens.noise, sens.counts, mj.ptrs, mj.sizes,
-                             mj.step_address, self.substeps)
+        while True:
+            flags = K.period_rows(rows, u_insert, u_roll, mode, sc, stick, out, self.icfg, self.fcfg, self.bounds_s,
+                                  self.ch_bounds, self.ch_cum, self.grid, self.tables, self.ist, self.kin, self.pend,
+                                  self.fric, self.P, self.R, paths.sigma_m, paths.positions_m, paths.frames, paths.n,
+                                  paths.n_quats, ch.sigma_m, ch.positions_m, ch.frames, self.node_s, self.qadr,
+                                  sens.kernel_mount, sens.trk, sens.line, sens.noise, sens.counts, mj.ptrs, mj.sizes,
+                                  mj.step_address, self.substeps)
+            if not flags & K.STEP_PENDING:
+                return flags
+            if flags & K.STEP_TOO_DEEP:
+                deepest = float(self.kin[rows, 0].max())
+                raise ValueError(f"insertion depth {deepest:.3f} m is beyond the modelled {MAX_DEPTH_M} m of tissue")
+            if flags & K.STEP_GROW:
+                self.paths.grow()
+            if flags & K.STEP_NOISE:
+                self.sensors.refill(rows)
 
-    def _prepare(self, rows: np.ndarray, mode: int) -> None:
-        """What `period_rows` would ask for (its STEP_PENDING flags), done before it runs."""
-        flags = 0
-        if mode & K.RUN_BEGIN and (self.kin[rows, 0] > self.fcfg[K.F_MAX_DEPTH]).any():
-            flags |= K.STEP_TOO_DEEP
-        if mode & K.RUN_END and (self.sensors.counts[rows, 1] >= NOISE_BLOCK).any():
-            flags |= K.STEP_NOISE
-        if mode & K.RUN_END and mode & K.RUN_ADVANCE and (self.paths.n[rows] >= self.paths.sigma_m.shape[1]).any():
-            flags |= K.STEP_GROW
-        if flags:
-            self._resolve(rows, flags)
+    def _period(self, rows: np.ndarray, u_insert: np.ndarray, u_roll: np.ndarray, begin: int, end: int) -> tuple[int, np.ndarray]:
+        """The kernel's begin mode, MuJoCo's substeps and its end mode (0: none) on the rows: one
+        call where the kernel steps MuJoCo itself, else MuJoCo's batch stepped between two."""
+        b = len(rows)
+        sc, stick, out = np.empty((3, b)), np.empty(b, dtype=np.int64), np.empty((b, K.OUT_COLS))
+        if self.mj.steps_inside:
+            return self._run(rows, u_insert, u_roll, begin | (K.RUN_MUJOCO if begin else 0) | end, sc, stick, out), out
+        if begin:
+            flags = self._run(rows, u_insert, u_roll, begin, sc, stick, out)
+            self._mujoco(rows, stick if flags & K.STEP_STICK else None)
+        return (self._run(rows, u_insert, u_roll, end, sc, stick, out) if end else 0), out
 
-    def _resolve(self, rows: np.ndarray, flags: int) -> None:
-        if flags & K.STEP_TOO_DEEP:
-            deepest = float(self.kin[rows, 0].max())
-            raise ValueError(f"insertion depth {deepest:.3f} m is beyond the modelled {MAX_DEPTH_M} m of tissue")
-        if flags & K.STEP_GROW:
-            self.paths.grow()
-        if flags & K.STEP_NOISE:
-            self.sensors.refill(rows)
+    def _mujoco(self, rows: np.ndarray, stick: np.ndarray | None) -> None:
+        """MuJoCo's substeps of rows the caller steps (`MjRows.step`); where a row sticks (stick,
+        (b,)), the static level is re-evaluated every substep (`kernels.stick_rows`)."""
+        mj, full = self.mj, len(rows) == self.n
+        if stick is None:
+            mj.step(None if full else rows, self.substeps)
+            return
+        if len(rows) == 1:  # (one row stepping: it is the row that sticks)
+            sticky, whole = rows, None if full else rows
+        else:
+            ss = stick.astype(bool)
+            plain, sticky = rows[~ss], rows[ss]
+            if len(plain):
+                mj.step(plain, self.substeps)
+            whole = None if full and len(plain) == 0 else sticky
+        for _ in range(self.substeps):
+            K.stick_rows(sticky, self.icfg, self.fcfg, self.fric, mj.ptrs, mj.sizes)
+            mj.step(whole, 1)
 
     def physics(self, rows: np.ndarray, u_roll: np.ndarray, drive: bool = True) -> None:
         """Steps 1–2 for the rows, without the tip and the tracker: friction, the drive (with
         `drive`: its latency and timing; without, u_roll is executed as given: the pre-wind),
         MuJoCo's substeps."""
-        self._run(rows, u_roll, u_roll, K.RUN_BEGIN | (K.RUN_DRIVE if drive else 0))
+        self._period(rows, u_roll, u_roll, K.RUN_BEGIN | (K.RUN_DRIVE if drive else 0), 0)
 
     def step(self, rows: np.ndarray, u_insert: np.ndarray, u_roll: np.ndarray) -> list[Observation]:
         """One control period of the rows (the commands in their order); their Observations."""
-        flags, out = self._run(rows, u_insert, u_roll, K.RUN_STEP)
+        flags, out = self._period(rows, u_insert, u_roll, K.RUN_BEGIN | K.RUN_DRIVE, K.RUN_END | K.RUN_ADVANCE)
         return self._finish(rows, out, flags, True)
 
     def observe(self, rows: np.ndarray) -> list[Observation]:
         """The observation of the rows' current state without a period (a reset's first
         reading; it takes a sample of the tracker's noise as every reading does)."""
         z = np.zeros(len(rows))
-        flags, out = self._run(rows, z, z, K.RUN_END)
+        flags, out = self._period(rows, z, z, 0, K.RUN_END)
         return self._finish(rows, out, flags, False)
 
     def _finish(self, rows, out, flags: int, advance: bool) -> list[Observation]:
@@ -384,7 +413,7 @@ class PeriodRows:
         pos, R, p = np.empty(3), np.empty((3, 3)), self.paths
         K.coil_pose_row(float(self.kin[i, 0]), setback, p.sigma_m[i], p.positions_m[i], p.frames[i], int(p.n[i]),
                         self.channel.sigma_m, self.channel.positions_m, self.channel.frames, self.node_s,
-                        self.mj.datas[i].qpos, self.qadr, self.length_m, pos, R)
+                        self.mj.qpos[i], self.qadr, self.length_m, pos, R)
         return pos, R
 
     def link_frames(self, rows: np.ndarray, insert_len_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -403,12 +432,11 @@ class PeriodRows:
         under them, in MuJoCo's mocap state too (the next period's dynamics run from them), then
         each insertion's own Simulator answers (`contacts_at`) with the rows' rolls."""
         pos, quat = self.link_frames(rows, insert_len_m)
-        out = []
+        mj, out = self.mj, []
         for j, i in enumerate(rows.tolist()):
-            d = self.mj.datas[i]
-            d.mocap_pos[self.mocap] = pos[j]
-            d.mocap_quat[self.mocap] = quat[j]
-            out.append(self.sims[i].contacts_at(d.qpos, pos[j], quat[j]))
+            mj.mocap_pos[i][self.mocap] = pos[j]
+            mj.mocap_quat[i][self.mocap] = quat[j]
+            out.append(self.sims[i].contacts_at(mj.qpos[i], pos[j], quat[j]))
         return out
 
 

@@ -152,7 +152,7 @@ class Simulator:
         self.collided: set[int] = set()
 
         self._dirty = False  # the rows hold a newer friction bookkeeping and tracker state than the components
-        self._rows = PeriodRows([self], MjRows([self.model], [self._chain.data]))
+        self._rows = PeriodRows([self], MjRows.of_data([self.model], [self._chain.data]))
         self._u1, self._u2 = np.zeros(1), np.zeros(1)  # the commands as a row of one
 
     # ------------------------------------------------------------------ components

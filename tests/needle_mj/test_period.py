@@ -35,7 +35,7 @@ def test_a_periods_mujoco_steps_are_the_bindings_mj_step():
 
 def test_the_rows_point_at_their_own_models_and_data():
     sims = [Simulator("brain") for _ in range(2)]
-    rows = MjRows([s.model for s in sims], [s.chain.data for s in sims])
+    rows = MjRows.of_data([s.model for s in sims], [s.chain.data for s in sims])
     for i, s in enumerate(sims):
         assert rows.ptrs[i, 0] == s.model._address and rows.ptrs[i, 1] == s.chain.data._address
         assert rows.ptrs[i, 2] == s.model.dof_frictionloss.ctypes.data
@@ -43,4 +43,4 @@ def test_the_rows_point_at_their_own_models_and_data():
     assert rows.ptrs[0, 0] != rows.ptrs[1, 0]
     assert mj_step_address() == mj_step_address() != 0
     with pytest.raises(ValueError, match="share their sizes"):
-        MjRows([sims[0].model, Simulator("gelatin").model], [sims[0].chain.data, sims[1].chain.data])
+        MjRows.of_data([sims[0].model, Simulator("gelatin").model], [sims[0].chain.data, sims[1].chain.data])
