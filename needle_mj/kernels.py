@@ -378,7 +378,7 @@ F_SIGMA6 = 20  # 6 entries
 F_SLIP = 26  # 2 entries: the tip's sideslip (β_x, β_y), `TissueCurvature.sideslip_rad`
 N_FCFG = 28
 OUT_COLS = 40
-"""`period_end`'s output row: step, t_s, alpha_rad, insert_len_m, u_insert, u_roll, p (3), R (9),
+"""`period_rows`' output row (`_end_row`): step, t_s, alpha_rad, insert_len_m, u_insert, u_roll, p (3), R (9),
 roll_rad, tip_link_roll_rad, 5-DOF position (3) and axis (3), 6-DOF position (3) and rotation (9),
 dropped (1.0/0.0), raw roll (NaN where `twist_angle_fast` left it to `geometry.twist_angle`)."""
 

@@ -149,6 +149,10 @@ class MjRows:
                 self.ptrs[i, col] = _address(a)
         self.step_address = mj_step_address() if self.steps_inside else 0
 
+    def __reduce__(self):  # (deepcopy and pickle come here; a shallow copy of a Simulator shares its rows)
+        raise TypeError("MuJoCo's rows hold the addresses of their arrays and cannot be copied or pickled: build a new "
+                        "Simulator and carry the insertion over with its state and restore")
+
     @classmethod
     def of_data(cls, models: Sequence[mujoco.MjModel], datas: Sequence[mujoco.MjData]) -> "MjRows":
         models, datas = list(models), list(datas)

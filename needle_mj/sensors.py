@@ -13,7 +13,7 @@ readings see the coil's frame R·M, the position the tracker's pivot-calibrated 
 One sensor model, one reading path: `EMTracker` is the component (its Generators, bias,
 distortion and state); every reading, of one insertion or of a batch, goes through
 `TrackerRows` (the trackers' states as rows) and the compiled `kernels.tracker_read_row`, which
-the period kernel (`kernels.period_end`) calls on the coil pose it computes and
+the period kernel (`kernels.period_rows`) calls on the coil pose it computes and
 `TrackerRows.read` on a pose given (what the sensor's own tests drive). A dropout holds the
 last reading (`TrackerRows.reading`).
 Every tracker draws its white noise `NOISE_BLOCK` periods at a time from its own Generators
@@ -205,7 +205,7 @@ _NO_MOUNT = np.zeros((0, 0))  # the kernels' "coaxial coil, no roll offset"
 class TrackerRows:
     """The state of B trackers of one `SensorParams`, as rows: what every reading goes through,
     of a batch of one and of B alike (`kernels.tracker_read_row`, from the period kernel
-    `kernels.period_end` or from `read`). Public arrays (layouts in `needle_mj.kernels`): `trk`
+    `kernels.period_rows` or from `read`). Public arrays (layouts in `needle_mj.kernels`): `trk`
     (B, 23) bias, distortion, slow errors; `line` (B, L1, 12) the latency line; `noise`
     (B, NOISE_BLOCK, 23) the current noise block; `counts` (B, 2) samples in the line, noise
     periods used; `last5`, `last6` the readings a dropout holds; `kernel_mount` the coil mount

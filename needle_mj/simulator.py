@@ -92,6 +92,10 @@ class Simulator:
         setup: the channel route and friction; None takes the tissue preset's scenario.
         sensor: the tracker's parameters; None takes the tissue preset's sensing conditions.
         numerics: the MuJoCo settings of the torsion chain; None takes the defaults.
+
+    A Simulator cannot be deep-copied or pickled: its period kernel holds the addresses of its
+    MuJoCo arrays (`period.MjRows`). Build another and carry an insertion over with `state`,
+    `chain.friction_state`, `tissue_path` and `restore`.
     """
 
     def __init__(

@@ -4,6 +4,7 @@ its substeps are the bindings' `mujoco.mj_step`, bit for bit, on the row's own m
 from __future__ import annotations
 
 import copy
+import pickle
 
 import mujoco
 import numpy as np
@@ -44,3 +45,13 @@ def test_the_rows_point_at_their_own_models_and_data():
     assert mj_step_address() == mj_step_address() != 0
     with pytest.raises(ValueError, match="share their sizes"):
         MjRows.of_data([sims[0].model, Simulator("gelatin").model], [sims[0].chain.data, sims[1].chain.data])
+
+
+def test_a_simulator_refuses_to_be_copied_rather_than_step_another_ones_memory():
+    """A copy would carry the original's addresses (`MjRows.ptrs`): its periods would write into
+    the original's MuJoCo arrays, or freed ones."""
+    sim = Simulator("brain")
+    sim.reset(seed=0)
+    for copier in (copy.deepcopy, pickle.dumps):  # (a shallow copy shares the rows themselves)
+        with pytest.raises(TypeError, match="cannot be copied or pickled"):
+            copier(sim)
