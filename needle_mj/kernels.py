@@ -783,6 +783,17 @@ def _f64_array_ptr(typingctx, addr):
 
 
 @intrinsic
+def _i64_array_ptr(typingctx, addr):
+    """The int64 pointer at the integer address addr."""
+    sig = types.CPointer(types.int64)(types.int64)
+
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.int64)))
+
+    return sig, codegen
+
+
+@intrinsic
 def _call_step(typingctx, fn, model, data):
     """fn(model, data) for the C function `void fn(const mjModel*, mjData*)` at address fn."""
     sig = types.void(types.int64, types.int64, types.int64)
@@ -816,28 +827,36 @@ and the outputs (with RUN_ADVANCE the tip moves; without, the observation of the
 as at a reset). A control period is RUN_STEP | RUN_MUJOCO, or RUN_BEGIN | RUN_DRIVE, MuJoCo,
 then RUN_END | RUN_ADVANCE."""
 
-STEP_HALF_TURN, STEP_DROPPED, STEP_NOISE, STEP_GROW, STEP_TOO_DEEP, STEP_STICK = 1, 2, 4, 8, 16, 32
-STEP_PENDING = STEP_NOISE | STEP_GROW | STEP_TOO_DEEP
+STEP_HALF_TURN, STEP_DROPPED, STEP_NOISE, STEP_GROW, STEP_TOO_DEEP, STEP_STICK, STEP_CALLBACKS = 1, 2, 4, 8, 16, 32, 64
+STEP_PENDING = STEP_NOISE | STEP_GROW | STEP_TOO_DEEP | STEP_CALLBACKS
 """`period_rows`' flags: some raw roll was near a half turn (θ left for the caller), some reading
 dropped out, some row sticks (without RUN_MUJOCO: its substeps need `stick_rows`); or, with
 nothing written, some row needs Python first: a noise block (the Generators draw outside), a
-longer path storage, or it is deeper than the tissue."""
+longer path storage, or it is deeper than the tissue; or (STEP_CALLBACKS, with RUN_MUJOCO) a
+MuJoCo callback (`mujoco.set_mjcb_*`) is installed, so MuJoCo must be stepped through the
+bindings, which turn a callback's exception or a MuJoCo error into a Python exception (from
+inside the kernel, MuJoCo's error handler would end the process)."""
 
 
 @njit_cached(nogil=True)
 def period_rows(rows, u_insert, u_roll, mode, sc, stick, out, icfg, fcfg, bounds_s, ch_bounds, ch_cum, grid, tables, ist, kin,
                 pend, fric, P, R, psig, ppos, pfr, pn, pnq, ch_sigma, ch_pos, ch_frames, node_s, qadr, mount, trk, line,
-                noise, tint, mjp, mjn, mj_step, substeps):
+                noise, tint, mjp, mjn, mj_step, callbacks, substeps):
     """One control period of the rows `rows` (b,) with commands u_insert (b,) m/s and u_roll (b,)
     rad/s, in compiled code from the drive to the reading: per row `_begin_row`, MuJoCo's
     `substeps` steps (with RUN_MUJOCO: `mj_step` at its address; `_stick_row` before each where
     the row sticks), `_end_row` into out[j] (OUT_COLS). mode: RUN_* bits. sc (3, b) carries the
     begin's results to the end; stick (b,) is 1 where a row sticks this period. Rows are
     independent, so any split of them into calls gives the same bits. Returns STEP_* flags;
-    with one in STEP_PENDING nothing was written."""
+    with one in STEP_PENDING nothing was written. callbacks (k,): the addresses of MuJoCo's callback
+    pointers (`mjcb_control`, …), all of which must be null for RUN_MUJOCO."""
     b = len(rows)
     begin, drive, end, advance = (mode & RUN_BEGIN) != 0, (mode & RUN_DRIVE) != 0, (mode & RUN_END) != 0, (mode & RUN_ADVANCE) != 0
     inside = (mode & RUN_MUJOCO) != 0
+    if inside:
+        for k in range(len(callbacks)):
+            if carray(_i64_array_ptr(callbacks[k]), (1,))[0] != 0:
+                return STEP_CALLBACKS
     pending = 0
     for j in range(b):  # what only Python can do, before anything is written
         r = rows[j]

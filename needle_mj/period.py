@@ -97,18 +97,43 @@ class InsertionState:
 
 
 # ------------------------------------------------------------------------------ MuJoCo's rows
+MJ_CALLBACKS = ("mjcb_passive", "mjcb_control", "mjcb_contactfilter", "mjcb_sensor", "mjcb_time", "mjcb_act_dyn",
+                "mjcb_act_gain", "mjcb_act_bias")
+"""MuJoCo's global callback pointers: where one is set (`mujoco.set_mjcb_*`), MuJoCo is stepped
+through the bindings (kernels.STEP_CALLBACKS)."""
+
+
 @functools.lru_cache(maxsize=1)
-def mj_step_address() -> int:
-    """The address of MuJoCo's C `mj_step` in the library the bindings loaded (the dynamic loader
-    hands back the loaded copy when the same file is opened again; the version check guards it)."""
-    libs = sorted(Path(mujoco.__file__).parent.glob("libmujoco.so*")) or sorted(Path(mujoco.__file__).parent.glob("libmujoco*.dylib"))
+def _libmujoco() -> ctypes.CDLL | None:
+    """The MuJoCo library the bindings loaded, or None where it cannot be found beside them (the
+    dynamic loader hands back the loaded copy when the same file is opened again; the version
+    check guards it)."""
+    here = Path(mujoco.__file__).parent
+    libs = sorted(here.glob("libmujoco.so*")) + sorted(here.glob("libmujoco*.dylib"))
     if not libs:
-        raise RuntimeError(f"no libmujoco beside {mujoco.__file__}")
-    lib = ctypes.CDLL(str(libs[0]))
-    lib.mj_version.restype = ctypes.c_int
-    if lib.mj_version() != mujoco.mj_version():
-        raise RuntimeError(f"{libs[0]} is MuJoCo {lib.mj_version()}, the bindings' is {mujoco.mj_version()}")
-    return int(ctypes.cast(lib.mj_step, ctypes.c_void_p).value)
+        return None
+    try:
+        lib = ctypes.CDLL(str(libs[0]))
+        lib.mj_version.restype = ctypes.c_int
+        return lib if lib.mj_version() == mujoco.mj_version() else None
+    except (OSError, AttributeError):
+        return None
+
+
+def mj_step_address() -> int:
+    """The address of MuJoCo's C `mj_step` in the library the bindings loaded; 0 where that library
+    is not found (a Simulator then steps MuJoCo through the bindings, with the same bits)."""
+    lib = _libmujoco()
+    return 0 if lib is None else int(ctypes.cast(lib.mj_step, ctypes.c_void_p).value)
+
+
+@functools.lru_cache(maxsize=1)
+def mj_callback_addresses() -> np.ndarray:
+    """The addresses of MuJoCo's callback pointers (`MJ_CALLBACKS`), which the kernel reads."""
+    lib = _libmujoco()
+    if lib is None:
+        return np.zeros(0, dtype=np.int64)
+    return np.array([ctypes.addressof(ctypes.c_void_p.in_dll(lib, n)) for n in MJ_CALLBACKS], dtype=np.int64)
 
 
 class MjRows:
@@ -118,7 +143,12 @@ class MjRows:
     the period kernel finds them.
 
     - `MjRows.of_data(models, datas)`: rows with their own MjModel/MjData (a `Simulator` is a row
-      of one): the kernel steps them itself, calling MuJoCo's C `mj_step` (`steps_inside`).
+      of one): the kernel steps them itself, calling MuJoCo's C `mj_step` (`steps_inside`);
+      while a MuJoCo callback is installed, or where the C library is not found beside the
+      bindings, they are stepped through the bindings' `mujoco.mj_step` instead (`step`), which
+      turns MuJoCo's errors into exceptions. An error inside the kernel's own `mj_step` (an
+      invalid `opt` enum written into the model, an exhausted arena) ends the process with
+      MuJoCo's one-line message instead.
     - `MjRows.of_batch(batch, grip)`: the state rows and expanded model fields of a
       `mujoco.batch.Batch`: the caller steps them (`step`, `Batch.step`), whose one MjData per
       thread stays in cache, where B separate MjData do not (benchmarks/RESULTS.md, 2026-12-22
@@ -133,8 +163,10 @@ class MjRows:
         self.fl, self.damp, self.gk, self.gd = arrays["fl"], arrays["damp"], arrays["gk"], arrays["gd"]
         self.qpos, self.qvel, self.ctrl, self.act = arrays["qpos"], arrays["qvel"], arrays["ctrl"], arrays["act"]
         self.mocap_pos, self.mocap_quat = arrays["mocap_pos"], arrays["mocap_quat"]
-        self.batch = batch
-        self.steps_inside = models_data is not None
+        self.batch, self.models_data = batch, models_data
+        self.step_address = mj_step_address() if models_data is not None else 0
+        self.steps_inside = self.step_address != 0
+        self.callbacks = mj_callback_addresses()
         self.sizes = np.zeros(5, dtype=np.int64)
         for name, _, n in self._COLUMNS:
             self.sizes[n] = len(arrays[name][0])
@@ -147,7 +179,6 @@ class MjRows:
                 if len(a) != self.sizes[n]:
                     raise ValueError("the rows' models must share their sizes")
                 self.ptrs[i, col] = _address(a)
-        self.step_address = mj_step_address() if self.steps_inside else 0
 
     def __reduce__(self):  # (deepcopy and pickle come here; a shallow copy of a Simulator shares its rows)
         raise TypeError("MuJoCo's rows hold the addresses of their arrays and cannot be copied or pickled: build a new "
@@ -181,8 +212,14 @@ class MjRows:
         return cls(arrays, None, batch)
 
     def step(self, ids: np.ndarray | None, nstep: int) -> None:
-        """MuJoCo's steps of the rows `ids` (all if None), for rows the kernel does not step."""
-        self.batch.step(ids=None if ids is None else ids.astype(np.int32), nstep=nstep)
+        """MuJoCo's steps of the rows `ids` (all if None) through the bindings (`Batch.step`, or
+        `mujoco.mj_step` on each row's own model and data), for rows the kernel does not step."""
+        if self.batch is not None:
+            self.batch.step(ids=None if ids is None else ids.astype(np.int32), nstep=nstep)
+            return
+        models, datas = self.models_data
+        for i in range(len(datas)) if ids is None else ids.tolist():
+            mujoco.mj_step(models[i], datas[i], nstep=nstep)
 
 
 def _address(a: np.ndarray) -> int:
@@ -313,8 +350,8 @@ class PeriodRows:
                                   self.fric, self.P, self.R, paths.sigma_m, paths.positions_m, paths.frames, paths.n,
                                   paths.n_quats, ch.sigma_m, ch.positions_m, ch.frames, self.node_s, self.qadr,
                                   sens.kernel_mount, sens.trk, sens.line, sens.noise, sens.counts, mj.ptrs, mj.sizes,
-                                  mj.step_address, self.substeps)
-            if not flags & K.STEP_PENDING:
+                                  mj.step_address, mj.callbacks, self.substeps)
+            if not flags & K.STEP_PENDING or flags & K.STEP_CALLBACKS:
                 return flags
             if flags & K.STEP_TOO_DEEP:
                 deepest = float(self.kin[rows, 0].max())
@@ -330,7 +367,9 @@ class PeriodRows:
         b = len(rows)
         sc, stick, out = np.empty((3, b)), np.empty(b, dtype=np.int64), np.empty((b, K.OUT_COLS))
         if self.mj.steps_inside:
-            return self._run(rows, u_insert, u_roll, begin | (K.RUN_MUJOCO if begin else 0) | end, sc, stick, out), out
+            flags = self._run(rows, u_insert, u_roll, begin | (K.RUN_MUJOCO if begin else 0) | end, sc, stick, out)
+            if not flags & K.STEP_CALLBACKS:  # (else nothing was written: through the bindings below)
+                return flags, out
         if begin:
             flags = self._run(rows, u_insert, u_roll, begin, sc, stick, out)
             self._mujoco(rows, stick if flags & K.STEP_STICK else None)

@@ -55,3 +55,31 @@ def test_a_simulator_refuses_to_be_copied_rather_than_step_another_ones_memory()
     for copier in (copy.deepcopy, pickle.dumps):  # (a shallow copy shares the rows themselves)
         with pytest.raises(TypeError, match="cannot be copied or pickled"):
             copier(sim)
+
+
+def test_with_a_mujoco_callback_installed_the_bindings_step_and_its_exception_is_raised():
+    """MuJoCo's error handler, met inside the kernel's own `mj_step`, would end the process; with a
+    callback installed (which may raise) the Simulator steps through the bindings, which raise."""
+    def run(sim):
+        sim.reset(seed=1)
+        return [sim.step(0.005, 2.0 if k < 10 else -2.0) for k in range(20)]
+
+    plain = run(Simulator("gelatin"))
+    calls = []
+    try:
+        mujoco.set_mjcb_control(lambda m, d: calls.append(1))
+        observed = run(Simulator("gelatin"))
+        assert len(calls) >= 20 * 3  # the callback ran in every substep: MuJoCo went through the bindings
+        for a, b in zip(plain, observed):
+            assert np.array_equal(a.tip_rotation, b.tip_rotation) and a.roll_rad == b.roll_rad
+
+        def boom(m, d):
+            raise RuntimeError("boom")
+
+        mujoco.set_mjcb_control(boom)
+        sim = Simulator("brain")
+        sim.reset(seed=0)
+        with pytest.raises(Exception, match="boom"):
+            sim.step(0.005, 1.0)
+    finally:
+        mujoco.set_mjcb_control(None)
