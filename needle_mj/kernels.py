@@ -848,14 +848,14 @@ def period_rows(rows, u_insert, u_roll, mode, sc, stick, out, icfg, fcfg, bounds
     the row sticks), `_end_row` into out[j] (OUT_COLS). mode: RUN_* bits. sc (3, b) carries the
     begin's results to the end; stick (b,) is 1 where a row sticks this period. Rows are
     independent, so any split of them into calls gives the same bits. Returns STEP_* flags;
-    with one in STEP_PENDING nothing was written. callbacks (k,): the addresses of MuJoCo's callback
-    pointers (`mjcb_control`, …), all of which must be null for RUN_MUJOCO."""
+    with one in STEP_PENDING nothing was written. callbacks (k, 2): the addresses of MuJoCo's callback
+    pointers (`mjcb_control`, …) and the value each must hold for RUN_MUJOCO (`period.mj_callback_addresses`)."""
     b = len(rows)
     begin, drive, end, advance = (mode & RUN_BEGIN) != 0, (mode & RUN_DRIVE) != 0, (mode & RUN_END) != 0, (mode & RUN_ADVANCE) != 0
     inside = (mode & RUN_MUJOCO) != 0
     if inside:
         for k in range(len(callbacks)):
-            if carray(_i64_array_ptr(callbacks[k]), (1,))[0] != 0:
+            if carray(_i64_array_ptr(callbacks[k, 0]), (1,))[0] != callbacks[k, 1]:
                 return STEP_CALLBACKS
     pending = 0
     for j in range(b):  # what only Python can do, before anything is written

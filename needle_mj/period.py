@@ -99,8 +99,9 @@ class InsertionState:
 # ------------------------------------------------------------------------------ MuJoCo's rows
 MJ_CALLBACKS = ("mjcb_passive", "mjcb_control", "mjcb_contactfilter", "mjcb_sensor", "mjcb_time", "mjcb_act_dyn",
                 "mjcb_act_gain", "mjcb_act_bias")
-"""MuJoCo's global callback pointers: where one is set (`mujoco.set_mjcb_*`), MuJoCo is stepped
-through the bindings (kernels.STEP_CALLBACKS)."""
+"""MuJoCo's global callback pointers: where one is set (`mujoco.set_mjcb_*`; the bindings set
+`mjcb_time` to their own C timer, which does not count), MuJoCo is stepped through the bindings
+(kernels.STEP_CALLBACKS)."""
 
 
 @functools.lru_cache(maxsize=1)
@@ -129,11 +130,20 @@ def mj_step_address() -> int:
 
 @functools.lru_cache(maxsize=1)
 def mj_callback_addresses() -> np.ndarray:
-    """The addresses of MuJoCo's callback pointers (`MJ_CALLBACKS`), which the kernel reads."""
+    """(k, 2) int64: the address of each of MuJoCo's callback pointers (`MJ_CALLBACKS`), which the
+    kernel reads, and the value it may hold: null, but for `mjcb_time` the bindings' own C timer
+    (where no Python timer is installed now; otherwise no value passes)."""
     lib = _libmujoco()
     if lib is None:
-        return np.zeros(0, dtype=np.int64)
-    return np.array([ctypes.addressof(ctypes.c_void_p.in_dll(lib, n)) for n in MJ_CALLBACKS], dtype=np.int64)
+        return np.zeros((0, 2), dtype=np.int64)
+    rows = []
+    for n in MJ_CALLBACKS:
+        ptr = ctypes.c_void_p.in_dll(lib, n)
+        allowed = 0
+        if n == "mjcb_time":
+            allowed = (ptr.value or 0) if mujoco.get_mjcb_time() is None else -1
+        rows.append((ctypes.addressof(ptr), allowed))
+    return np.array(rows, dtype=np.int64)
 
 
 class MjRows:

@@ -4,13 +4,14 @@ its substeps are the bindings' `mujoco.mj_step`, bit for bit, on the row's own m
 from __future__ import annotations
 
 import copy
+import ctypes
 import pickle
 
 import mujoco
 import numpy as np
 import pytest
 
-from needle_mj.period import MjRows, mj_step_address
+from needle_mj.period import MJ_CALLBACKS, MjRows, mj_callback_addresses, mj_step_address
 from needle_mj.simulator import Simulator
 
 
@@ -81,5 +82,19 @@ def test_with_a_mujoco_callback_installed_the_bindings_step_and_its_exception_is
         sim.reset(seed=0)
         with pytest.raises(Exception, match="boom"):
             sim.step(0.005, 1.0)
+    finally:
+        mujoco.set_mjcb_control(None)
+
+
+def test_by_default_no_callback_is_set_so_the_kernel_steps_mujoco_itself():
+    """The bindings set `mjcb_time` to their own timer; that must not send every period through
+    the bindings (which it did, unseen, until this test)."""
+    table = mj_callback_addresses()
+    assert table.shape == (len(MJ_CALLBACKS), 2) and mj_step_address() != 0
+    for addr, allowed in table.tolist():
+        assert ctypes.c_int64.from_address(addr).value == allowed
+    try:
+        mujoco.set_mjcb_control(lambda m, d: None)
+        assert any(ctypes.c_int64.from_address(a).value != v for a, v in table.tolist())
     finally:
         mujoco.set_mjcb_control(None)
