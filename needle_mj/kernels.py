@@ -849,7 +849,8 @@ def period_rows(rows, u_insert, u_roll, mode, sc, stick, out, icfg, fcfg, bounds
     begin's results to the end; stick (b,) is 1 where a row sticks this period. Rows are
     independent, so any split of them into calls gives the same bits. Returns STEP_* flags;
     with one in STEP_PENDING nothing was written. callbacks (k, 2): the addresses of MuJoCo's callback
-    pointers (`mjcb_control`, …) and the value each must hold for RUN_MUJOCO (`period.mj_callback_addresses`)."""
+    pointers (`mjcb_control`, …) and the value each must hold for RUN_MUJOCO (`period.mj_callback_addresses`).
+    It releases the GIL, as the bindings' `mj_step` does, so distinct Simulators can step in threads."""
     b = len(rows)
     begin, drive, end, advance = (mode & RUN_BEGIN) != 0, (mode & RUN_DRIVE) != 0, (mode & RUN_END) != 0, (mode & RUN_ADVANCE) != 0
     inside = (mode & RUN_MUJOCO) != 0
