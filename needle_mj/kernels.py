@@ -367,7 +367,8 @@ def tracker_read_rows(rows, pos, R, mount, trk, line, noise, tint, L1, a, bw, sl
 #   fric (3, B, N): kinetic level, tissue (collar) level, static extra;
 #   tables (2, B·G): the tissue's cumulative Coulomb and curvature tables, raveled per row;
 #   MuJoCo's arrays of row r: fl, damp (nv), gk, gd (ntendon), qpos (nq), qvel (nv), ctrl (nu),
-#   act (na), in row r's own MjModel/MjData (found through mjp, below);
+#   act (na), in row r's own MjModel/MjData or in a mujoco.batch.Batch's rows (found through mjp,
+#   below);
 #   trk (B, 23): bias (3), distortion (9), g5 (5), g6 (6); line (B, L1, 12): the tracker's
 #   latency line (position 3, rotation 9); noise (B, NOISE_BLOCK, 23): w5 (10), w6 (12), uf (1);
 #   tint (B, 2) int: latency-line count, noise periods used.

@@ -12,9 +12,9 @@ link's friction from where its material is, into the row's MuJoCo arrays; MuJoCo
 pose, the tracker and the outputs. Then the Observation objects. A row with its own MjData (a
 `Simulator`) is stepped inside the kernel, which calls MuJoCo's C `mj_step`: one compiled call
 per period. The rows of a `mujoco.batch.Batch` are stepped by `Batch.step` between the kernel's
-begin and end. Python does only what the kernel cannot: the
-Generators' noise blocks (every `NOISE_BLOCK` periods), growing the path storage, the rare
-half-turn roll (`geometry.twist_angle`), dropouts' held readings, and the lung's contact query.
+begin and end. Python does only what the kernel cannot: the Generators' noise blocks (every
+`NOISE_BLOCK` periods), growing the path storage, the rare half-turn roll
+(`geometry.twist_angle`), dropouts' held readings, and the lung's contact query.
 
 The state: the kernels' packed arrays (layouts in `needle_mj.kernels`), `path.PathRows` and
 `sensors.TrackerRows`; MuJoCo's state stays in MuJoCo (`MjRows`). `load` takes an
@@ -373,7 +373,8 @@ class PeriodRows:
 
     def _period(self, rows: np.ndarray, u_insert: np.ndarray, u_roll: np.ndarray, begin: int, end: int) -> tuple[int, np.ndarray]:
         """The kernel's begin mode, MuJoCo's substeps and its end mode (0: none) on the rows: one
-        call where the kernel steps MuJoCo itself, else MuJoCo's batch stepped between two."""
+        call where the kernel steps MuJoCo itself, else MuJoCo stepped between two (`_mujoco`: the
+        batch's `Batch.step`, or the bindings' `mj_step` while a MuJoCo callback is installed)."""
         b = len(rows)
         sc, stick, out = np.empty((3, b)), np.empty(b, dtype=np.int64), np.empty((b, K.OUT_COLS))
         if self.mj.steps_inside:
