@@ -339,7 +339,7 @@ def tracker_read_row(r, cpos, cR, mount, mounted, trk, line, noise, tint, L1, a,
 def tracker_read_rows(rows, pos, R, mount, trk, line, noise, tint, L1, a, bw, slow, jitter, sigma5, sigma6, dropout, out):
     """`tracker_read_row` for the rows `rows` reading pos (b, 3), R (b, 3, 3) (overwritten) into
     out (b, 19): the reading (18) and dropped (1.0/0.0), as `period_rows`' out[:, 20:39].
-    Returns END_DROPPED where some reading dropped out."""
+    Returns STEP_DROPPED where some reading dropped out."""
     mounted = mount.shape[0] == 3
     flags = 0
     for j in range(len(rows)):
@@ -348,7 +348,7 @@ def tracker_read_rows(rows, pos, R, mount, trk, line, noise, tint, L1, a, bw, sl
                                    sigma5, sigma6, dropout, o[0:18])
         o[18] = 1.0 if dropped else 0.0
         if dropped:
-            flags |= END_DROPPED
+            flags |= STEP_DROPPED
     return flags
 
 
@@ -383,7 +383,15 @@ OUT_COLS = 40
 roll_rad, tip_link_roll_rad, 5-DOF position (3) and axis (3), 6-DOF position (3) and rotation (9),
 dropped (1.0/0.0), raw roll (NaN where `twist_angle_fast` left it to `geometry.twist_angle`)."""
 
-END_DROPPED = 2  # (`tracker_read_rows`; the same bit as STEP_DROPPED)
+STEP_HALF_TURN, STEP_DROPPED, STEP_NOISE, STEP_GROW, STEP_TOO_DEEP, STEP_STICK, STEP_CALLBACKS = 1, 2, 4, 8, 16, 32, 64
+STEP_PENDING = STEP_NOISE | STEP_GROW | STEP_TOO_DEEP | STEP_CALLBACKS
+"""`period_rows`' flags: some raw roll was near a half turn (θ left for the caller), some reading
+dropped out, some row sticks (without RUN_MUJOCO: its substeps need `stick_rows`); or, with
+nothing written, some row needs Python first: a noise block (the Generators draw outside), a
+longer path storage, or it is deeper than the tissue; or (STEP_CALLBACKS, with RUN_MUJOCO) a
+MuJoCo callback (`mujoco.set_mjcb_*`) is installed, so MuJoCo must be stepped through the
+bindings, which turn a callback's exception or a MuJoCo error into a Python exception (from
+inside the kernel, MuJoCo's error handler would end the process)."""
 
 
 @njit_cached()
@@ -772,26 +780,22 @@ M_COLS = 10
 N_NV, N_NTENDON, N_NQ, N_NU, N_NA = range(5)
 
 
-@intrinsic
-def _f64_array_ptr(typingctx, addr):
-    """The float64 pointer at the integer address addr."""
-    sig = types.CPointer(types.float64)(types.int64)
+def _pointer_at(element):
+    """An intrinsic: the pointer to `element` (a numba type) at an integer address."""
+    ptr = types.CPointer(element)
 
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.float64)))
+    @intrinsic
+    def pointer(typingctx, addr):
+        def codegen(context, builder, signature, args):
+            return builder.inttoptr(args[0], context.get_value_type(ptr))
 
-    return sig, codegen
+        return ptr(types.int64), codegen
+
+    return pointer
 
 
-@intrinsic
-def _i64_array_ptr(typingctx, addr):
-    """The int64 pointer at the integer address addr."""
-    sig = types.CPointer(types.int64)(types.int64)
-
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.int64)))
-
-    return sig, codegen
+_f64_array_ptr = _pointer_at(types.float64)
+_i64_array_ptr = _pointer_at(types.int64)
 
 
 @intrinsic
@@ -828,15 +832,6 @@ and the outputs (with RUN_ADVANCE the tip moves; without, the observation of the
 as at a reset). A control period is RUN_STEP | RUN_MUJOCO, or RUN_BEGIN | RUN_DRIVE, MuJoCo,
 then RUN_END | RUN_ADVANCE."""
 
-STEP_HALF_TURN, STEP_DROPPED, STEP_NOISE, STEP_GROW, STEP_TOO_DEEP, STEP_STICK, STEP_CALLBACKS = 1, 2, 4, 8, 16, 32, 64
-STEP_PENDING = STEP_NOISE | STEP_GROW | STEP_TOO_DEEP | STEP_CALLBACKS
-"""`period_rows`' flags: some raw roll was near a half turn (θ left for the caller), some reading
-dropped out, some row sticks (without RUN_MUJOCO: its substeps need `stick_rows`); or, with
-nothing written, some row needs Python first: a noise block (the Generators draw outside), a
-longer path storage, or it is deeper than the tissue; or (STEP_CALLBACKS, with RUN_MUJOCO) a
-MuJoCo callback (`mujoco.set_mjcb_*`) is installed, so MuJoCo must be stepped through the
-bindings, which turn a callback's exception or a MuJoCo error into a Python exception (from
-inside the kernel, MuJoCo's error handler would end the process)."""
 
 
 @njit_cached(nogil=True)

@@ -210,15 +210,11 @@ class MjRows:
     def of_batch(cls, batch, grip: bool) -> "MjRows":
         """The rows of `batch`: with the elastic grip its tendons' stiffness and damping are
         expanded per row too (the kernels touch the tendons only then)."""
-        B = batch.nsim
-        rows = lambda a: list(a)  # noqa: E731 (row views of a (B, ...) array)
-        empty = [np.zeros(0)] * B
-        arrays = {"fl": rows(batch.expand("dof_frictionloss")), "damp": rows(batch.expand("dof_damping")),
-                  "gk": rows(batch.expand("tendon_stiffness")) if grip else empty,
-                  "gd": rows(batch.expand("tendon_damping")) if grip else empty,
-                  "qpos": rows(batch.bind("qpos")), "qvel": rows(batch.bind("qvel")), "ctrl": rows(batch.bind("ctrl")),
-                  "act": rows(batch.bind("act")), "mocap_pos": rows(batch.bind("mocap_pos")),
-                  "mocap_quat": rows(batch.bind("mocap_quat"))}
+        empty = [np.zeros(0)] * batch.nsim
+        arrays = {name: list(batch.bind(name)) for name in ("qpos", "qvel", "ctrl", "act", "mocap_pos", "mocap_quat")}
+        arrays |= {"fl": list(batch.expand("dof_frictionloss")), "damp": list(batch.expand("dof_damping")),
+                   "gk": list(batch.expand("tendon_stiffness")) if grip else empty,
+                   "gd": list(batch.expand("tendon_damping")) if grip else empty}
         return cls(arrays, None, batch)
 
     def step(self, ids: np.ndarray | None, nstep: int) -> None:

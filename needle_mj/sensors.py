@@ -276,7 +276,7 @@ class TrackerRows:
         flags = K.tracker_read_rows(rows, np.array(positions_m, dtype=float), np.array(rotations, dtype=float),
                                     self.kernel_mount, self.trk, self.line, self.noise, self.counts, self.latency_line,
                                     m.a, m.b, m.slow, m.jitter, m.sigma5, m.sigma6, self.params.dropout_probability, out)
-        return self.readings(rows, out, bool(flags & K.END_DROPPED))
+        return self.readings(rows, out, bool(flags & K.STEP_DROPPED))
 
     def reading(self, r: int, o: np.ndarray, dropped: bool) -> tuple[Reading5, Reading6]:
         """Row r's Reading objects from the kernel's reading o (18,) (p5, axis5, p6, R6 row-major):
