@@ -40,6 +40,7 @@ the period's Python is a few calls per period whatever B is.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
@@ -51,6 +52,17 @@ from needle_mj.sensors import NOISE_BLOCK
 from needle_mj.simulator import Simulator
 
 _INTEGRATION = int(mujoco.mjtState.mjSTATE_INTEGRATION)
+
+
+class AdvancedRows(NamedTuple):
+    """What `BatchSimulator.advance` returns for the b rows it advanced, in their order."""
+
+    alpha_rad: np.ndarray
+    """(b,) the actuator roll α, rad (`Observation.alpha_rad`)."""
+    insert_len_m: np.ndarray
+    """(b,) insertion length, m."""
+    roll_rad: np.ndarray
+    """(b,) the tip's true roll θ, unwrapped, rad (`Observation.roll_rad`)."""
 
 
 _PHYSICS_MODELS: dict[tuple[str, ...], mujoco.MjModel] = {}  # by configuration; Batch copies what it is given
@@ -139,6 +151,7 @@ class BatchSimulator:
         self._rows = PeriodRows(sims, MjRows.of_batch(b, self._grip))
         self._all = np.arange(B, dtype=np.int64)
         self._is_reset = False
+        self._advanced = np.zeros(B, dtype=bool)
 
     @staticmethod
     def compatible(sims: Sequence[Simulator]) -> bool:
@@ -175,6 +188,7 @@ class BatchSimulator:
         self._batch.warning[...] = 0
         self._is_reset = True
         self._synced = np.zeros(B, dtype=bool)
+        self._advanced[:] = False
         return first
 
     # ------------------------------------------------------------------ stepping
@@ -184,6 +198,31 @@ class BatchSimulator:
         u_insert (b,) m/s ≥ 0, u_roll (b,) rad/s: the commands, in the order of `ids`.
         Returns their b new observations, as `Simulator.step` would (`PeriodRows.step`).
         """
+        I, u1, u2 = self._commands(u_insert, u_roll, ids)
+        if len(I) == 0:
+            return []
+        if self._advanced[I].any():
+            raise RuntimeError(f"insertion {int(I[self._advanced[I]][0])} was advanced without observations "
+                               "(advance): reset before stepping it")
+        self._synced[I] = False
+        return self._rows.step(I, u1, u2)
+
+    def advance(self, u_insert: np.ndarray, u_roll: np.ndarray, ids: Sequence[int] | np.ndarray | None = None) -> AdvancedRows:
+        """`step` for an open-loop run that reads only the state: the same period and bits, without
+        building Observations (a replay's period costs about a third less). Returns the rows' new
+        α, insertion length and θ (`AdvancedRows`, each (b,), in the order of `ids`). Afterwards
+        these insertions have no current observation: `step`, `sync` and `observations` refuse
+        them until the next `reset`."""
+        I, u1, u2 = self._commands(u_insert, u_roll, ids)
+        if len(I) == 0:
+            return AdvancedRows(np.zeros(0), np.zeros(0), np.zeros(0))
+        self._synced[I] = False
+        self._advanced[I] = True
+        out = self._rows.advance(I, u1, u2)
+        return AdvancedRows(out[:, 2].copy(), out[:, 3].copy(), out[:, 18].copy())
+
+    def _commands(self, u_insert, u_roll, ids) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The rows `ids` and their commands, checked (`step`)."""
         if not self._is_reset:
             raise RuntimeError("call reset() before step()")
         if ids is None:
@@ -191,7 +230,7 @@ class BatchSimulator:
         else:
             I = np.asarray(ids, dtype=np.int64).reshape(-1)
             if len(I) == 0:
-                return []
+                return I, np.zeros(0), np.zeros(0)
             if len(I) > 1 and not (I[1:] > I[:-1]).all():
                 raise ValueError("ids must be sorted and distinct")
             if I[0] < 0 or I[-1] >= self.n:
@@ -205,8 +244,7 @@ class BatchSimulator:
             raise ValueError(f"commands must be finite, got u_insert={u1[k]}, u_roll={u2[k]}")
         if (u1 < 0).any():
             raise ValueError(f"u_insert must be ≥ 0 (no retraction), got {u1[u1 < 0][0]}")
-        self._synced[I] = False
-        return self._rows.step(I, u1, u2)
+        return I, u1, u2
 
     # ------------------------------------------------------------------ state out
     def sync(self, ids: Sequence[int] | np.ndarray | None = None) -> None:
@@ -216,6 +254,7 @@ class BatchSimulator:
         if not self._is_reset:
             return
         I = range(self.n) if ids is None else [int(i) for i in ids]
+        self._refuse_advanced(I)
         m, rows = self.model, self._rows
         for i in I:
             if self._synced[i]:
@@ -235,7 +274,14 @@ class BatchSimulator:
     @property
     def observations(self) -> list[Observation]:
         """The latest observation of every insertion."""
+        self._refuse_advanced(range(self.n))
         return list(self._rows.last)
+
+    def _refuse_advanced(self, ids) -> None:
+        bad = [i for i in ids if self._advanced[i]]
+        if bad:
+            raise RuntimeError(f"insertion {bad[0]} was advanced without observations (advance): it has no current "
+                               "observation or state to read until the next reset")
 
     @property
     def insert_len_m(self) -> np.ndarray:
@@ -254,4 +300,4 @@ class BatchSimulator:
         return out
 
 
-__all__ = ["NOISE_BLOCK", "BatchSimulator"]
+__all__ = ["NOISE_BLOCK", "AdvancedRows", "BatchSimulator"]

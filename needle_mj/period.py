@@ -419,14 +419,29 @@ class PeriodRows:
         flags, out = self._period(rows, z, z, 0, K.RUN_END)
         return self._finish(rows, out, flags, False)
 
-    def _finish(self, rows, out, flags: int, advance: bool) -> list[Observation]:
-        b, sens = len(rows), self.sensors
+    def advance(self, rows: np.ndarray, u_insert: np.ndarray, u_roll: np.ndarray) -> np.ndarray:
+        """`step` without its Observations, for an open-loop run that reads only the state: the
+        same period, the same bits, and the kernel's output rows (b, kernels.OUT_COLS; columns
+        as `_finish` reads them: 2 α, 3 insertion length, 18 θ). The rows' `last` observations
+        and held sensor readings are not updated, so nothing may read or step these rows
+        otherwise until they are loaded again (`BatchSimulator.advance` enforces it)."""
+        flags, out = self._period(rows, u_insert, u_roll, K.RUN_BEGIN | K.RUN_DRIVE, K.RUN_END | K.RUN_ADVANCE)
+        self._settle(rows, out, flags, True)
+        return out
+
+    def _settle(self, rows, out, flags: int, advance: bool) -> list[tuple[int, ...]] | None:
+        """What only Python finishes of a period: θ near a half turn, and (after a period) the
+        obstacle contact query, whose link frames the next period's dynamics start from."""
         if flags & K.STEP_HALF_TURN:  # near a half turn: the reference swing–twist split
             for j in np.flatnonzero(np.isnan(out[:, 39])).tolist():
                 r = int(rows[j])
                 theta = float(unwrap_next(self.kin[r, 1], twist_angle(self.R[r][None])[0]))
                 self.kin[r, 1] = out[j, 18] = theta
-        contacts = self._contacts(rows, out[:, 3]) if advance and self.obstacles else None
+        return self._contacts(rows, out[:, 3]) if advance and self.obstacles else None
+
+    def _finish(self, rows, out, flags: int, advance: bool) -> list[Observation]:
+        b, sens = len(rows), self.sensors
+        contacts = self._settle(rows, out, flags, advance)
         if b == 1:  # a single insertion: the objects built directly
             r = int(rows[0])
             o = out[0]

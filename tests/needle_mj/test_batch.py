@@ -282,3 +282,42 @@ def test_a_prewound_start():
     a0 = sims[0].state.alpha_ref_rad
     assert a0 > 0.3 and obs[0][0].alpha_rad == 0.0
     assert obs[0][-1].alpha_rad == sims[0].chain.alpha_rad - a0  # the same subtraction, the same bits
+
+
+# ------------------------------------------------------------------------------ advance
+@pytest.mark.parametrize("tissue,lengths,seeds", [
+    ("gelatin", [160, 60, 160], [20, 21, 22]),  # the grip and stick–slip
+    ("lung", [480, 300], [26, 21]),             # obstacle contacts at depth (their link frames feed the dynamics)
+])
+def test_advance_is_step_without_the_observations(tissue, lengths, seeds):
+    """`advance` runs the same periods as `step`: α, insertion length and θ equal the stepped
+    batch's observations bit for bit, rows stopping at different periods included."""
+    _, ref = run_batched(lambda: Simulator(tissue), seeds, lengths)
+    batch = BatchSimulator([Simulator(tissue) for _ in seeds])
+    cmds = [commands(s, n) for s, n in zip(seeds, lengths)]
+    first = batch.reset(seeds)
+    for i, o in enumerate(first):
+        assert_obs_equal(o, ref[i][0], f"insertion {i}, reset")
+    for k in range(max(lengths)):
+        ids = [i for i, n in enumerate(lengths) if k < n]
+        adv = batch.advance([cmds[i][0][k] for i in ids], [cmds[i][1][k] for i in ids], ids)
+        for j, i in enumerate(ids):
+            o = ref[i][k + 1]
+            assert (adv.alpha_rad[j], adv.insert_len_m[j], adv.roll_rad[j]) == (o.alpha_rad, o.insert_len_m, o.roll_rad), (i, k)
+    if tissue == "lung":
+        assert any(o.obstacle_contacts for ob in ref for o in ob)
+
+
+def test_advanced_rows_are_not_read_or_stepped_until_reset():
+    """After `advance` the rows' observations and held readings are not kept: stepping,
+    syncing or reading them is refused; the other rows go on; a reset clears it."""
+    batch = BatchSimulator([Simulator("brain") for _ in range(3)])
+    batch.reset([1, 2, 3])
+    batch.advance([V], [1.0], [1])
+    batch.step([V, V], [1.0, 1.0], [0, 2])
+    batch.sync([0, 2])
+    for call in (lambda: batch.step([V], [1.0], [1]), lambda: batch.sync(), lambda: batch.observations):
+        with pytest.raises(RuntimeError, match="insertion 1 was advanced"):
+            call()
+    batch.reset([1, 2, 3])
+    assert len(batch.step([V] * 3, [1.0] * 3)) == 3 and len(batch.observations) == 3

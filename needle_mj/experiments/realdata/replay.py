@@ -243,17 +243,19 @@ def simulate(
     batch = BatchSimulator(sims, nthread=threads)
     first = batch.reset(list(seeds))
     P = np.array([len(d.u_roll_rad_per_s) for d in drives])
-    theta = [np.empty(p + 1) for p in P]
-    alpha = [np.empty(p + 1) for p in P]
-    length = [np.empty(p + 1) for p in P]
-    for i, o in enumerate(first):
-        theta[i][0], alpha[i][0], length[i][0] = o.roll_rad, o.alpha_rad, o.insert_len_m
     total = int(P.max())
+    # (B, total) commands and (B, total + 1) states: row i holds its P[i] periods, padding after
+    U1, U2 = np.zeros((B, total)), np.zeros((B, total))
+    for i, d in enumerate(drives):
+        U1[i, :P[i]], U2[i, :P[i]] = d.u_insert_m_per_s, d.u_roll_rad_per_s
+    TH, AL, LN = (np.full((B, total + 1), np.nan) for _ in range(3))
+    for i, o in enumerate(first):
+        TH[i, 0], AL[i, 0], LN[i, 0] = o.roll_rad, o.alpha_rad, o.insert_len_m
+    theta, alpha, length = TH, AL, LN
     for p in range(total):
         ids = np.flatnonzero(P > p)
-        obs = batch.step(np.array([drives[i].u_insert_m_per_s[p] for i in ids]), np.array([drives[i].u_roll_rad_per_s[p] for i in ids]), ids)
-        for i, o in zip(ids.tolist(), obs):
-            theta[i][p + 1], alpha[i][p + 1], length[i][p + 1] = o.roll_rad, o.alpha_rad, o.insert_len_m
+        adv = batch.advance(U1[ids, p], U2[ids, p], ids)
+        TH[ids, p + 1], AL[ids, p + 1], LN[ids, p + 1] = adv.roll_rad, adv.alpha_rad, adv.insert_len_m
         if on_period is not None:
             on_period(p + 1, total)
     out = []
