@@ -209,7 +209,7 @@ class BatchSimulator:
 
     def advance(self, u_insert: np.ndarray, u_roll: np.ndarray, ids: Sequence[int] | np.ndarray | None = None) -> AdvancedRows:
         """`step` for an open-loop run that reads only the state: the same period and bits, without
-        building Observations (a replay's period costs about a third less). Returns the rows' new
+        building Observations (a calibration evaluation takes about a fifth less CPU). Returns the rows' new
         α, insertion length and θ (`AdvancedRows`, each (b,), in the order of `ids`). Afterwards
         these insertions have no current observation: `step`, `sync` and `observations` refuse
         them until the next `reset`."""

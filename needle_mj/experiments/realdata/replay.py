@@ -251,7 +251,6 @@ def simulate(
     TH, AL, LN = (np.full((B, total + 1), np.nan) for _ in range(3))
     for i, o in enumerate(first):
         TH[i, 0], AL[i, 0], LN[i, 0] = o.roll_rad, o.alpha_rad, o.insert_len_m
-    theta, alpha, length = TH, AL, LN
     for p in range(total):
         ids = np.flatnonzero(P > p)
         adv = batch.advance(U1[ids, p], U2[ids, p], ids)
@@ -261,13 +260,13 @@ def simulate(
     out = []
     for i, (cols, d) in enumerate(zip(insertions, drives)):
         k = d.sample_period_s
-        th0 = float(np.asarray(cols["roll"], dtype=float)[0]) - theta[i][k[0]]
-        a0 = float(np.asarray(cols["alpha"], dtype=float)[0]) - alpha[i][k[0]]
+        th0 = float(np.asarray(cols["roll"], dtype=float)[0]) - TH[i, k[0]]
+        a0 = float(np.asarray(cols["alpha"], dtype=float)[0]) - AL[i, k[0]]
         l0 = float(np.asarray(cols["insert_len"], dtype=float)[0])
         # a needle-mj dataset starts at θ = α = 0 exactly: no offsets, so the bits are kept
-        th = theta[i][k] + th0 if th0 != 0.0 else theta[i][k]
-        al = alpha[i][k] + a0 if a0 != 0.0 else alpha[i][k]
-        out.append(Replayed(int(cols["insertion"][0]), th, al, length[i][k] + l0, d.own_commands))
+        th = TH[i, k] + th0 if th0 != 0.0 else TH[i, k]
+        al = AL[i, k] + a0 if a0 != 0.0 else AL[i, k]
+        out.append(Replayed(int(cols["insertion"][0]), th, al, LN[i, k] + l0, d.own_commands))
     return out
 
 
