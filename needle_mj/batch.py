@@ -198,7 +198,7 @@ class BatchSimulator:
         u_insert (b,) m/s ≥ 0, u_roll (b,) rad/s: the commands, in the order of `ids`.
         Returns their b new observations, as `Simulator.step` would (`PeriodRows.step`).
         """
-        I, u1, u2 = self._commands(u_insert, u_roll, ids)
+        I, u1, u2 = self._commands(u_insert, u_roll, ids, "step")
         if len(I) == 0:
             return []
         if self._advanced[I].any():
@@ -213,7 +213,7 @@ class BatchSimulator:
         α, insertion length and θ (`AdvancedRows`, each (b,), in the order of `ids`). Afterwards
         these insertions have no current observation: `step`, `sync` and `observations` refuse
         them until the next `reset`."""
-        I, u1, u2 = self._commands(u_insert, u_roll, ids)
+        I, u1, u2 = self._commands(u_insert, u_roll, ids, "advance")
         if len(I) == 0:
             return AdvancedRows(np.zeros(0), np.zeros(0), np.zeros(0))
         self._synced[I] = False
@@ -221,10 +221,10 @@ class BatchSimulator:
         out = self._rows.advance(I, u1, u2)
         return AdvancedRows(out[:, 2].copy(), out[:, 3].copy(), out[:, 18].copy())
 
-    def _commands(self, u_insert, u_roll, ids) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The rows `ids` and their commands, checked (`step`)."""
+    def _commands(self, u_insert, u_roll, ids, call: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The rows `ids` and their commands, checked (`step`, `advance`)."""
         if not self._is_reset:
-            raise RuntimeError("call reset() before step()")
+            raise RuntimeError(f"call reset() before {call}()")
         if ids is None:
             I = self._all
         else:

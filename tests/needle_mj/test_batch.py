@@ -312,6 +312,8 @@ def test_advanced_rows_are_not_read_or_stepped_until_reset():
     """After `advance` the rows' observations and held readings are not kept: stepping,
     syncing or reading them is refused; the other rows go on; a reset clears it."""
     batch = BatchSimulator([Simulator("brain") for _ in range(3)])
+    with pytest.raises(RuntimeError, match=r"call reset\(\) before advance\(\)"):
+        batch.advance([V], [1.0], [1])
     batch.reset([1, 2, 3])
     batch.advance([V], [1.0], [1])
     batch.step([V, V], [1.0, 1.0], [0, 2])
