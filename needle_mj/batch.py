@@ -209,16 +209,21 @@ class BatchSimulator:
 
     def advance(self, u_insert: np.ndarray, u_roll: np.ndarray, ids: Sequence[int] | np.ndarray | None = None) -> AdvancedRows:
         """`step` for an open-loop run that reads only the state: the same period and bits, without
-        building Observations (a calibration evaluation takes about a fifth less CPU). Returns the rows' new
+        building Observations (a calibration evaluation takes about a sixth less CPU). Returns the rows' new
         α, insertion length and θ (`AdvancedRows`, each (b,), in the order of `ids`). Afterwards
         these insertions have no current observation: `step`, `sync` and `observations` refuse
         them until the next `reset`."""
         I, u1, u2 = self._commands(u_insert, u_roll, ids, "advance")
         if len(I) == 0:
             return AdvancedRows(np.zeros(0), np.zeros(0), np.zeros(0))
+        before = self._advanced[I].copy()
         self._synced[I] = False
         self._advanced[I] = True
-        out = self._rows.advance(I, u1, u2)
+        try:
+            out = self._rows.advance(I, u1, u2)
+        except ValueError:  # (too deep: refused before anything was written, so the rows are as they were)
+            self._advanced[I] = before
+            raise
         return AdvancedRows(out[:, 2].copy(), out[:, 3].copy(), out[:, 18].copy())
 
     def _commands(self, u_insert, u_roll, ids, call: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -281,7 +286,7 @@ class BatchSimulator:
         bad = [i for i in ids if self._advanced[i]]
         if bad:
             raise RuntimeError(f"insertion {bad[0]} was advanced without observations (advance): it has no current "
-                               "observation or state to read until the next reset")
+                               "observation, readings or synced state until the next reset")
 
     @property
     def insert_len_m(self) -> np.ndarray:

@@ -323,3 +323,15 @@ def test_advanced_rows_are_not_read_or_stepped_until_reset():
             call()
     batch.reset([1, 2, 3])
     assert len(batch.step([V] * 3, [1.0] * 3)) == 3 and len(batch.observations) == 3
+
+
+def test_a_refused_advance_leaves_its_rows_as_they_were():
+    """A period refused before anything is written (beyond the modelled depth) marks no row."""
+    batch = BatchSimulator([Simulator("brain") for _ in range(2)])
+    batch.reset([1, 2])
+    for _ in range(2):
+        batch.step([8.0], [0.0], [0])  # row 0 to 0.4 m in two periods: the next one is refused
+    with pytest.raises(ValueError, match="beyond the modelled"):
+        batch.advance([8.0, V], [0.0, 0.0])
+    assert len(batch.step([V], [1.0], [1])) == 1 and len(batch.observations) == 2
+    batch.sync([1])
