@@ -833,7 +833,6 @@ as at a reset). A control period is RUN_STEP | RUN_MUJOCO, or RUN_BEGIN | RUN_DR
 then RUN_END | RUN_ADVANCE."""
 
 
-
 @njit_cached(nogil=True)
 def period_rows(rows, u_insert, u_roll, mode, sc, stick, out, icfg, fcfg, bounds_s, ch_bounds, ch_cum, grid, tables, ist, kin,
                 pend, fric, P, R, psig, ppos, pfr, pn, pnq, ch_sigma, ch_pos, ch_frames, node_s, qadr, mount, trk, line,
